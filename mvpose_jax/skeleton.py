@@ -1,0 +1,150 @@
+"""The 10-joint MVOR upper-body skeleton: names, order, inference tree, flips, COCO mapping.
+
+Joint order (MVOR's ``categories[0].keypoints``)::
+
+    0 head, 1 neck, 2 left_shoulder, 3 right_shoulder, 4 left_hip, 5 right_hip,
+    6 left_elbow, 7 right_elbow, 8 left_wrist, 9 right_wrist
+
+The inference tree is rooted at the neck and has 9 edges; MVOR's drawing skeleton adds the
+hip-hip edge, which closes a cycle and is therefore not an inference edge.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+JOINT_NAMES: tuple[str, ...] = (
+    "head",
+    "neck",
+    "left_shoulder",
+    "right_shoulder",
+    "left_hip",
+    "right_hip",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+)
+NUM_JOINTS = len(JOINT_NAMES)
+JOINT_INDEX = {name: i for i, name in enumerate(JOINT_NAMES)}
+
+HEAD, NECK, LSHO, RSHO, LHIP, RHIP, LELB, RELB, LWRI, RWRI = range(NUM_JOINTS)
+
+ROOT = NECK
+#: parent of every joint in the inference tree (-1 at the root, the neck).
+PARENTS: np.ndarray = np.array([NECK, -1, NECK, NECK, LSHO, RSHO, LSHO, RSHO, LELB, RELB], np.int32)
+#: the 9 inference edges as (parent, child), in a top-down (breadth-first) order.
+TREE_EDGES: tuple[tuple[int, int], ...] = (
+    (NECK, HEAD),
+    (NECK, LSHO),
+    (NECK, RSHO),
+    (LSHO, LHIP),
+    (RSHO, RHIP),
+    (LSHO, LELB),
+    (RSHO, RELB),
+    (LELB, LWRI),
+    (RELB, RWRI),
+)
+#: MVOR's drawing skeleton (0-based), ``categories[0].skeleton`` minus one; includes hip-hip.
+DRAW_EDGES: tuple[tuple[int, int], ...] = (
+    (0, 1), (1, 3), (3, 7), (3, 5), (7, 9), (1, 2), (2, 4), (2, 6), (6, 8), (4, 5),
+)
+#: joint i of a mirrored skeleton is joint FLIP_PERM[i] of the original.
+FLIP_PERM: np.ndarray = np.array([0, 1, 3, 2, 5, 4, 7, 6, 9, 8], np.int32)
+#: left/right pairs, left first.
+LR_PAIRS: tuple[tuple[int, int], ...] = ((LSHO, RSHO), (LHIP, RHIP), (LELB, RELB), (LWRI, RWRI))
+
+#: part groups of the paper's tables; each maps to the joints it averages.
+PCK_GROUPS: dict[str, tuple[int, ...]] = {
+    "Head": (HEAD, NECK),
+    "Shou": (LSHO, RSHO),
+    "Hip": (LHIP, RHIP),
+    "Elbo": (LELB, RELB),
+    "Wris": (LWRI, RWRI),
+}
+ERROR3D_GROUPS: dict[str, tuple[int, ...]] = {
+    "Head": (HEAD,),
+    "Neck": (NECK,),
+    "Shld": (LSHO, RSHO),
+    "Hip": (LHIP, RHIP),
+    "Elbow": (LELB, RELB),
+    "Wrist": (LWRI, RWRI),
+}
+
+COCO_NAMES: tuple[str, ...] = (
+    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder",
+    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip",
+    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+)
+
+
+def tree_depths() -> np.ndarray:
+    """Depth of every joint in the inference tree (root 0), shape (J,)."""
+    depth = np.zeros(NUM_JOINTS, np.int32)
+    for parent, child in TREE_EDGES:
+        depth[child] = depth[parent] + 1
+    return depth
+
+
+def flip_keypoints(kpts: np.ndarray) -> np.ndarray:
+    """Exchanges left and right joints along the joint axis (-2 of ``(..., J, D)``)."""
+    kpts = np.asarray(kpts)
+    if kpts.shape[-2] != NUM_JOINTS:
+        raise ValueError(f"flip_keypoints: expected {NUM_JOINTS} joints on axis -2, got shape {kpts.shape}")
+    return kpts[..., FLIP_PERM, :]
+
+
+def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
+    """Converts COCO-17 keypoints to the 10 MVOR joints, as MVOR's evaluation does.
+
+    Head: the mean of both eyes, else both ears, else the nose, else the single eye, else the
+    single ear. Neck: the mid-point of both shoulders, else the one shoulder present. A joint
+    is present when its visibility is > 0.
+
+    Args:
+      coco: (17, 3) or (N, 17, 3) array of (x, y, v).
+
+    Returns:
+      (10, 3) or (N, 10, 3) float array of (x, y, v); v is 1 where the joint is present and 0
+      (with x = y = 0) where it is not.
+    """
+    coco = np.asarray(coco, np.float64)
+    single = coco.ndim == 2
+    if single:
+        coco = coco[None]
+    if coco.ndim != 3 or coco.shape[1:] != (17, 3):
+        raise ValueError(f"coco17_to_mvor10: expected (17, 3) or (N, 17, 3), got {coco.shape}")
+    out = np.zeros((coco.shape[0], NUM_JOINTS, 3))
+    c = {name: i for i, name in enumerate(COCO_NAMES)}
+    direct = {
+        LSHO: c["left_shoulder"], RSHO: c["right_shoulder"], LHIP: c["left_hip"],
+        RHIP: c["right_hip"], LELB: c["left_elbow"], RELB: c["right_elbow"],
+        LWRI: c["left_wrist"], RWRI: c["right_wrist"],
+    }
+    for n, person in enumerate(coco):
+        present = person[:, 2] > 0
+
+        def mean_of(*idx, person=person, present=present):
+            if all(present[i] for i in idx):
+                return np.append(person[list(idx), :2].mean(0), 1.0)
+            return None
+
+        for j, ci in direct.items():
+            if present[ci]:
+                out[n, j] = (*person[ci, :2], 1.0)
+        head_rules = (
+            (c["left_eye"], c["right_eye"]), (c["left_ear"], c["right_ear"]), (c["nose"],),
+            (c["left_eye"],), (c["right_eye"],), (c["left_ear"],), (c["right_ear"],),
+        )
+        for rule in head_rules:
+            h = mean_of(*rule)
+            if h is not None:
+                out[n, HEAD] = h
+                break
+        for rule in ((c["left_shoulder"], c["right_shoulder"]), (c["left_shoulder"],),
+                     (c["right_shoulder"],)):
+            nk = mean_of(*rule)
+            if nk is not None:
+                out[n, NECK] = nk
+                break
+    return out[0] if single else out
