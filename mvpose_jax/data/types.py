@@ -26,6 +26,8 @@ class Person2D:
         1 = occluded, 2 = visible. Unannotated joints have u = v = 0.
       bbox: (4,) float [x, y, w, h] in pixels.
       only_bbox: True when the person has a box but no keypoints.
+      annotation_id: the ``id`` of the JSON entry, or -1 when not yet assigned.
+      face_blurred: MVOR's ``face_blurred`` flag.
     """
 
     image_id: int
@@ -35,13 +37,26 @@ class Person2D:
     bbox: np.ndarray
     only_bbox: bool = False
     annotation_id: int = -1
+    face_blurred: bool = False
 
     def __post_init__(self):
-        self.keypoints = np.asarray(self.keypoints, np.float64).reshape(-1, 3)
-        if self.keypoints.shape != (NUM_JOINTS, 3):
-            raise ValueError(f"Person2D image {self.image_id}: keypoints must be {NUM_JOINTS}x3, "
-                             f"got {self.keypoints.shape}")
-        self.bbox = np.asarray(self.bbox, np.float64).reshape(4)
+        kp = np.asarray(self.keypoints, np.float64)
+        if kp.size != NUM_JOINTS * 3:
+            raise ValueError(f"Person2D image {self.image_id}: keypoints must hold {NUM_JOINTS}x3 "
+                             f"values, got shape {kp.shape}")
+        self.keypoints = kp.reshape(NUM_JOINTS, 3)
+        bbox = np.asarray(self.bbox, np.float64)
+        if bbox.size != 4:
+            raise ValueError(f"Person2D image {self.image_id}: bbox must be [x, y, w, h], got "
+                             f"shape {bbox.shape}")
+        self.bbox = bbox.reshape(4)
+        self.only_bbox = bool(self.only_bbox)
+        self.face_blurred = bool(self.face_blurred)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(10,) bool: joints with an annotation (MVOR: not both coordinates zero)."""
+        return ~((self.keypoints[:, 0] == 0) & (self.keypoints[:, 1] == 0))
 
 
 @dataclasses.dataclass
@@ -53,6 +68,13 @@ class Person3D:
       person_id: identity within the frame.
       keypoints: (10, 3) float, mm, in the reference (MVOR camera 1) frame.
       visibility: (10,) int; 2 visible, 1 occluded, 0 missing (coordinates meaningless).
+      role: "clinician" or "patient" (MVOR's 3D entries carry no role; the loader takes it
+        from the 2D annotations of the same person, else "clinician").
+      extra_keypoints: (K, 4) the points MVOR stores after the 10 joints (X, Y, Z, v), kept
+        only so that a dataset is written back unchanged; (0, 4) when absent.
+      ref_camera: MVOR's ``ref_camera`` field (not used for the coordinates, which are
+        always in camera 1's frame).
+      annotation_id: the ``id`` of the JSON entry ("" when not yet assigned).
     """
 
     frame_id: str
@@ -60,10 +82,27 @@ class Person3D:
     keypoints: np.ndarray
     visibility: np.ndarray
     role: str = "clinician"
+    extra_keypoints: np.ndarray | None = None
+    ref_camera: int = 0
+    annotation_id: str = ""
 
     def __post_init__(self):
-        self.keypoints = np.asarray(self.keypoints, np.float64).reshape(NUM_JOINTS, 3)
-        self.visibility = np.asarray(self.visibility, np.int32).reshape(NUM_JOINTS)
+        kp = np.asarray(self.keypoints, np.float64)
+        if kp.size != NUM_JOINTS * 3:
+            raise ValueError(f"Person3D frame {self.frame_id}: keypoints must hold {NUM_JOINTS}x3 "
+                             f"values, got shape {kp.shape}")
+        self.keypoints = kp.reshape(NUM_JOINTS, 3)
+        vis = np.asarray(self.visibility)
+        if vis.size != NUM_JOINTS:
+            raise ValueError(f"Person3D frame {self.frame_id}: visibility must hold {NUM_JOINTS} "
+                             f"values, got shape {vis.shape}")
+        self.visibility = vis.astype(np.int32).reshape(NUM_JOINTS)
+        extra = np.zeros((0, 4)) if self.extra_keypoints is None else self.extra_keypoints
+        extra = np.asarray(extra, np.float64)
+        if extra.size % 4:
+            raise ValueError(f"Person3D frame {self.frame_id}: extra_keypoints must be (K, 4), "
+                             f"got shape {extra.shape}")
+        self.extra_keypoints = extra.reshape(-1, 4)
 
     @property
     def valid(self) -> np.ndarray:
@@ -72,7 +111,18 @@ class Person3D:
 
 @dataclasses.dataclass
 class ImageInfo:
-    """An MVOR ``images`` entry."""
+    """An MVOR ``images`` entry.
+
+    Attributes:
+      id: image id, ``day * 10**10 + cam * 10**7 + index`` (e.g. 20010000228).
+      file_name: colour image path relative to the dataset root
+        (``dayN/camM/color/NNNNNN.png``); the depth image is the same path with
+        ``/depth/`` in place of ``/color/``.
+      width, height: image size in pixels.
+      cam_id: camera number, 1-based.
+      day_id: recording day, 1-based.
+      date_captured: MVOR's capture time stamp ("" when unknown).
+    """
 
     id: int
     file_name: str
@@ -80,6 +130,22 @@ class ImageInfo:
     height: int
     cam_id: int
     day_id: int
+    date_captured: str = ""
+
+    @property
+    def depth_file_name(self) -> str:
+        return depth_file_name(self.file_name)
+
+
+def depth_file_name(color_file_name: str) -> str:
+    """The depth image path of an MVOR colour image path (``/color/`` → ``/depth/``)."""
+    parts = color_file_name.replace("\\", "/").split("/")
+    if "color" not in parts:
+        raise ValueError(f"image file name {color_file_name!r} has no 'color' folder; MVOR "
+                         f"stores dayN/camM/color/NNNNNN.png")
+    i = len(parts) - 1 - parts[::-1].index("color")
+    parts[i] = "depth"
+    return "/".join(parts)
 
 
 @dataclasses.dataclass
@@ -95,6 +161,8 @@ class MultiViewFrame:
       depth: (V, H, W) uint16 mm (0 = no reading), or None.
       persons2d: per view, the list of 2D annotations of that image.
       persons3d: the 3D annotations of the frame (reference-camera frame, mm).
+      images: the V image entries (file names, sizes, time stamps) when the frame came
+        from an annotation file; empty otherwise (the writer then derives them from the ids).
     """
 
     frame_id: str
@@ -105,6 +173,7 @@ class MultiViewFrame:
     depth: np.ndarray | None = None
     persons2d: list[list[Person2D]] = dataclasses.field(default_factory=list)
     persons3d: list[Person3D] = dataclasses.field(default_factory=list)
+    images: list[ImageInfo] = dataclasses.field(default_factory=list)
 
     @property
     def num_views(self) -> int:
