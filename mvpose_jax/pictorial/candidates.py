@@ -1,0 +1,194 @@
+"""The state space of inference: top-K local maxima of each part's score map, with depth.
+
+For part j the candidates are the K highest local maxima (3x3 max-pool non-maximum
+suppression) of its stride-8 score map, optionally refined to sub-cell precision by a
+parabola through the neighbouring cells, mapped to pixels of the ORIGINAL image::
+
+    detector input pixel  p = stride * cell + offset        (per axis, cell = c or r)
+    original pixel        u = (p + 0.5) / input_scale - 0.5
+
+Candidates that are not local maxima (fewer than K maxima) or whose score is below
+``min_score`` (except the ``min_keep`` best) are masked out. Each candidate carries the
+median of the non-zero depths in the ``median_size`` window around its pixel (the value of
+the masked median filter at that pixel, computed only where needed); when that window has
+no reading, the median of a sparse ``search_size`` window; when that is empty too the
+candidate has no depth (``depth_valid`` False) and its 3D edge features take the fixed value
+``PSConfig.missing_depth_m``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mvpose_jax import geometry
+from mvpose_jax.pictorial.config import PSConfig
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Candidates:
+    """Per part candidate locations (J parts, K candidates).
+
+    Attributes:
+      uv: (J, K, 2) pixels of the original image (u = column, v = row).
+      score: (J, K) detector score in [0, 1].
+      depth: (J, K) mm, 0 where no depth was found.
+      xyz: (J, K, 3) camera-frame mm (zeros where no depth).
+      valid: (J, K) bool, the candidate is a state of the model.
+      depth_valid: (J, K) bool.
+    """
+
+    uv: jax.Array
+    score: jax.Array
+    depth: jax.Array
+    xyz: jax.Array
+    valid: jax.Array
+    depth_valid: jax.Array
+
+
+def _window_offsets(size: int, step: int) -> np.ndarray:
+    r = np.arange(-(size // 2), size // 2 + 1, step)
+    dv, du = np.meshgrid(r, r, indexing="ij")
+    return np.stack([du.ravel(), dv.ravel()], -1).astype(np.int32)
+
+
+def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Median over the last axis of the entries > 0 (mean of the two middle ones).
+
+    Returns:
+      (median (...), any_valid (...)); median is 0 where no entry is > 0.
+    """
+    valid = values > 0
+    n = jnp.sum(valid, axis=-1)
+    srt = jnp.sort(jnp.where(valid, values, jnp.inf), axis=-1)
+    lo = jnp.maximum((n - 1) // 2, 0)
+    hi = jnp.maximum(n // 2, 0)
+    a = jnp.take_along_axis(srt, lo[..., None], -1)[..., 0]
+    b = jnp.take_along_axis(srt, hi[..., None], -1)[..., 0]
+    med = jnp.where(n > 0, 0.5 * (a + b), 0.0)
+    return med, n > 0
+
+
+def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
+    """Depth (mm, 0 = none) at pixels ``uv`` (..., 2) of ``depth`` (H, W), as documented above."""
+    h, w = depth.shape
+    depth = depth.astype(jnp.float32)
+    pix = jnp.round(uv).astype(jnp.int32)
+
+    def window(offsets):
+        q = pix[..., None, :] + jnp.asarray(offsets)
+        inside = (q[..., 0] >= 0) & (q[..., 0] < w) & (q[..., 1] >= 0) & (q[..., 1] < h)
+        vals = depth[jnp.clip(q[..., 1], 0, h - 1), jnp.clip(q[..., 0], 0, w - 1)]
+        return masked_median(jnp.where(inside, vals, 0.0))
+
+    near, ok = window(_window_offsets(config.median_size, 1))
+    far, ok_far = window(_window_offsets(config.search_size, config.search_step))
+    return jnp.where(ok, near, jnp.where(ok_far, far, 0.0))
+
+
+def cell_to_pixel(cell: jax.Array, config: PSConfig) -> jax.Array:
+    """Score-map cell coordinates (..., 2) as (c, r) → original-image pixels (..., 2) (u, v)."""
+    p = config.stride * cell + config.offset
+    return (p + 0.5) / config.input_scale - 0.5
+
+
+def pixel_to_cell(uv: jax.Array, config: PSConfig) -> jax.Array:
+    """Inverse of :func:`cell_to_pixel`."""
+    p = (uv + 0.5) * config.input_scale - 0.5
+    return (p - config.offset) / config.stride
+
+
+def _subcell(scores: jax.Array, r: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Parabola-vertex offsets (in cells, |.| <= 0.5) of the maps at (r, c), per part."""
+    _, h, w = scores.shape
+    j = jnp.arange(scores.shape[0])[:, None]
+
+    def at(rr, cc):
+        return scores[j, jnp.clip(rr, 0, h - 1), jnp.clip(cc, 0, w - 1)]
+
+    s0 = at(r, c)
+
+    def vertex(sm, sp, has_m, has_p):
+        den = sm - 2 * s0 + sp
+        off = jnp.where(den < -1e-8, 0.5 * (sm - sp) / jnp.where(den < -1e-8, den, -1.0), 0.0)
+        return jnp.where(has_m & has_p, jnp.clip(off, -0.5, 0.5), 0.0)
+
+    dc = vertex(at(r, c - 1), at(r, c + 1), c > 0, c < w - 1)
+    dr = vertex(at(r - 1, c), at(r + 1, c), r > 0, r < h - 1)
+    return dc, dr
+
+
+def extract_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.Camera,
+                       config: PSConfig) -> Candidates:
+    """Top-K local maxima of every part's map, their pixels, depth and 3D points.
+
+    Args:
+      scores: (J, h, w) float32 detector scores in [0, 1].
+      depth: (H, W) depth, mm, 0 where the sensor gave no reading.
+      camera: the view's camera (intrinsics used for back-projection).
+      config: state-space settings.
+
+    Returns:
+      :class:`Candidates` with K = min(config.num_candidates, h * w).
+    """
+    nj, h, w = scores.shape
+    k = min(config.num_candidates, h * w)
+    scores = scores.astype(jnp.float32)
+    pooled = jax.lax.reduce_window(scores, -jnp.inf, jax.lax.max, (1, 3, 3), (1, 1, 1), "SAME")
+    peak = jnp.where(scores >= pooled, scores, -1.0)
+    vals, idx = jax.lax.top_k(peak.reshape(nj, h * w), k)
+    r, c = idx // w, idx % w
+    rank = jnp.arange(k)[None, :]
+    valid = (vals >= 0) & ((vals >= config.min_score) | (rank < config.min_keep))
+    if config.subcell:
+        dc, dr = _subcell(scores, r, c)
+    else:
+        dc = dr = jnp.zeros_like(vals)
+    cell = jnp.stack([c + dc, r + dr], -1).astype(jnp.float32)
+    uv = cell_to_pixel(cell, config)
+    z = depth_at(depth, uv, config)
+    xyz = geometry.backproject(camera, uv, z)
+    dvalid = z > 0
+    xyz = jnp.where(dvalid[..., None], xyz, 0.0)
+    return Candidates(uv, jnp.maximum(vals, 0.0), z, xyz, valid, dvalid)
+
+
+def points_as_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.Camera,
+                         uv: jax.Array, present: jax.Array, config: PSConfig) -> Candidates:
+    """Candidates at given pixels (e.g. ground-truth joints), one per part.
+
+    Args:
+      scores: (J, h, w) score maps; the score at a point is bilinear in cell coordinates.
+      depth: (H, W) mm.
+      uv: (J, 2) original-image pixels.
+      present: (J,) bool, the point exists.
+
+    Returns:
+      :class:`Candidates` with K = 1.
+    """
+    nj, h, w = scores.shape
+    cell = pixel_to_cell(uv, config)
+    x = jnp.clip(cell[:, 0], 0, w - 1)
+    y = jnp.clip(cell[:, 1], 0, h - 1)
+    x0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, max(w - 2, 0))
+    y0 = jnp.clip(jnp.floor(y).astype(jnp.int32), 0, max(h - 2, 0))
+    x1 = jnp.minimum(x0 + 1, w - 1)
+    y1 = jnp.minimum(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    j = jnp.arange(nj)
+    s = ((1 - fy) * ((1 - fx) * scores[j, y0, x0] + fx * scores[j, y0, x1])
+         + fy * ((1 - fx) * scores[j, y1, x0] + fx * scores[j, y1, x1]))
+    z = depth_at(depth, uv, config)
+    dvalid = (z > 0) & present
+    xyz = jnp.where(dvalid[:, None], geometry.backproject(camera, uv, z), 0.0)
+    return Candidates(uv[:, None], s[:, None].astype(jnp.float32), jnp.where(dvalid, z, 0.0)[:, None],
+                      xyz[:, None], present[:, None], dvalid[:, None])
+
+
+def concat_candidates(a: Candidates, b: Candidates) -> Candidates:
+    """Candidates of ``a`` followed by those of ``b`` along the K axis."""
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), a, b)

@@ -1,0 +1,261 @@
+"""Exact multi-person inference of the single-view model, jitted and vmapped over views.
+
+Per view: candidates (top-K local maxima x m types, see :mod:`.candidates`) → potentials
+of Eq. (1) (:mod:`.model`) → exact max-product on the tree with
+:func:`mvpose_jax.ops.tree.tree_max_product` → the ``num_roots`` best root states (neck
+candidate x type) whose max-marginal exceeds ``threshold`` are each decoded by backtracking
+(vmapped :func:`~mvpose_jax.ops.tree.tree_backtrack`) → greedy non-maximum suppression in
+score order: a skeleton is dropped when the mean, over joints, of the IoU of the
+``part_box_px`` squares around its joints and those of a better kept skeleton exceeds
+``nms_overlap`` → the first ``max_people`` kept skeletons, with a validity mask.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mvpose_jax import geometry
+from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
+from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
+from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.pictorial.model import PSParams, potentials
+from mvpose_jax.skeleton import NUM_JOINTS, PARENTS
+
+_PARENTS = tuple(int(p) for p in PARENTS)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Skeletons2D:
+    """Skeletons detected in one view (P = max_people; leading V axis from detect_views).
+
+    Attributes:
+      uv: (P, J, 2) joint pixels of the original image.
+      xyz_cam: (P, J, 3) joints in the camera frame, mm (zeros where joint_valid is False).
+      joint_valid: (P, J) bool, the joint has depth, hence a 3D position.
+      types: (P, J) int32 mixture types.
+      part_scores: (P, J) detector score in [0, 1] at each joint's candidate.
+      score: (P,) total model score S of Eq. (1) (the root max-marginal).
+      valid: (P,) bool, the slot holds a skeleton (slots are sorted by score).
+    """
+
+    uv: jax.Array
+    xyz_cam: jax.Array
+    joint_valid: jax.Array
+    types: jax.Array
+    part_scores: jax.Array
+    score: jax.Array
+    valid: jax.Array
+
+    @property
+    def num_valid(self) -> int:
+        return int(np.sum(np.asarray(self.valid)))
+
+
+def part_box_overlap(uv_a: jax.Array, uv_b: jax.Array, box: float) -> jax.Array:
+    """Mean over joints of the IoU of equal squares (side ``box``) centred at the joints.
+
+    Args:
+      uv_a: (..., J, 2); uv_b: (..., J, 2), broadcastable.
+
+    Returns:
+      (...) mean IoU in [0, 1].
+    """
+    d = jnp.abs(uv_a - uv_b)
+    inter = jnp.prod(jnp.maximum(box - d, 0.0), axis=-1)
+    iou = inter / (2.0 * box * box - inter)
+    return jnp.mean(iou, axis=-1)
+
+
+def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: float) -> jax.Array:
+    """Greedy suppression of items given in decreasing score order.
+
+    Args:
+      scores: (R,) unused for ordering (items must already be sorted); kept for clarity.
+      ok: (R,) bool candidates.
+      overlap: (R, R) pairwise overlap.
+
+    Returns:
+      (R,) bool kept.
+    """
+    del scores
+    r = ok.shape[0]
+
+    def body(i, keep):
+        suppressed = jnp.any(keep & (overlap[i] > thresh))
+        return keep.at[i].set(ok[i] & ~suppressed)
+
+    return jax.lax.fori_loop(0, r, body, jnp.zeros((r,), bool))
+
+
+def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
+    """Max-product, multi-root backtracking and NMS for one view's candidates."""
+    m = params.num_types
+    unaries, pairwise, mask = potentials(params, cand, config)
+    result = tree_max_product(unaries, pairwise, _PARENTS, state_mask=mask)
+    num_states = unaries.shape[1]
+    r = min(config.num_roots, num_states)
+    top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
+    ok = jnp.isfinite(top_vals) & (top_vals > config.threshold)
+    states = jax.vmap(tree_backtrack, (None, 0))(result, top_idx)          # (R, J)
+    k_idx, types = states // m, states % m
+    j = jnp.arange(NUM_JOINTS)[None, :]
+    uv = cand.uv[j, k_idx]
+    overlap = part_box_overlap(uv[:, None], uv[None, :], config.part_box_px)
+    keep = greedy_nms(top_vals, ok, overlap, config.nms_overlap)
+    p = config.max_people
+    rank = jnp.cumsum(keep) - 1
+    slot = jnp.where(keep & (rank < p), rank, p)
+
+    def place(x, fill):
+        out = jnp.full((p + 1,) + x.shape[1:], fill, x.dtype)
+        return out.at[slot].set(x)[:p]
+
+    dvalid = cand.depth_valid[j, k_idx]
+    skel = Skeletons2D(
+        uv=place(uv, 0.0),
+        xyz_cam=place(jnp.where(dvalid[..., None], cand.xyz[j, k_idx], 0.0), 0.0),
+        joint_valid=place(dvalid, False),
+        types=place(types.astype(jnp.int32), 0),
+        part_scores=place(cand.score[j, k_idx], 0.0),
+        score=place(jnp.where(ok, top_vals, -jnp.inf), -jnp.inf),
+        valid=place(keep, False),
+    )
+    return skel
+
+
+def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
+    cand = extract_candidates(scores, depth, camera, config)
+    return decode(params, cand, config)
+
+
+_detect_jit = jax.jit(_detect_impl, static_argnames=("config",))
+_detect_views_jit = jax.jit(jax.vmap(_detect_impl, in_axes=(None, 0, 0, 0, None)),
+                            static_argnames=("config",))
+
+
+def resolve_config(params: PSParams, config) -> PSConfig:
+    """The config to run ``params`` with: theirs, or an override of inference settings."""
+    if not isinstance(params, PSParams):
+        raise ValueError(f"params must be PSParams, got {type(params).__name__}")
+    if config is None:
+        return params.config
+    config = PSConfig.from_mapping(config)
+    if config.structure() != params.config.structure():
+        raise ValueError(
+            "config does not match the parameters' model structure (mode, num_types, "
+            f"length_anchor, disp_scale_px): {config.structure()} vs {params.config.structure()}")
+    return config
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def check_inputs(params: PSParams, scores, depth, camera: geometry.Camera, config: PSConfig,
+                 *, batched: bool) -> None:
+    """Raises ValueError for inputs inference cannot interpret (see :func:`detect`)."""
+    if not params.trained and config.mode != "argmax":
+        raise ValueError("params are untrained: fit them (pictorial.fit) or load shipped ones "
+                         "(pictorial.load_params); init_params(..., trained=True) to force")
+    if params.b_node.shape != (NUM_JOINTS, config.num_types):
+        raise ValueError(f"params have b_node {params.b_node.shape}, config wants "
+                         f"{(NUM_JOINTS, config.num_types)}")
+    lead = 1 if batched else 0
+    if scores.ndim != 3 + lead or scores.shape[lead] != NUM_JOINTS:
+        raise ValueError(f"scores must be {'(V, ' if batched else '('}{NUM_JOINTS}, h, w), "
+                         f"got shape {scores.shape}")
+    if depth.ndim != 2 + lead:
+        raise ValueError(f"depth must be {'(V, H, W)' if batched else '(H, W)'}, got {depth.shape}")
+    if batched and scores.shape[0] != depth.shape[0]:
+        raise ValueError(f"scores have {scores.shape[0]} views but depth has {depth.shape[0]}")
+    hh, ww = depth.shape[-2:]
+    if (hh, ww) != (camera.height, camera.width):
+        raise ValueError(f"depth is {hh}x{ww} (H x W) but the camera is "
+                         f"{camera.height}x{camera.width}")
+    h, w = scores.shape[-2:]
+    exp_h = hh * config.input_scale / config.stride
+    exp_w = ww * config.input_scale / config.stride
+    if abs(h - exp_h) > 1 or abs(w - exp_w) > 1:
+        raise ValueError(
+            f"score maps {h}x{w} do not fit a {hh}x{ww} depth image at stride {config.stride} "
+            f"and input_scale {config.input_scale} (expected about {exp_h:.1f}x{exp_w:.1f})")
+    if _is_concrete(scores) and scores.size:
+        s = np.asarray(scores)
+        if not np.all(np.isfinite(s)):
+            raise ValueError(f"scores contain {int(np.sum(~np.isfinite(s)))} NaN/inf values")
+        if s.min() < 0 or s.max() > 1:
+            raise ValueError(f"scores must lie in [0, 1], got range [{s.min():.3g}, {s.max():.3g}]")
+    if _is_concrete(depth) and depth.size:
+        d = np.asarray(depth)
+        if not np.all(np.isfinite(d)) or d.min() < 0:
+            raise ValueError("depth must be finite and >= 0 (mm, 0 = no reading)")
+
+
+def detect(params: PSParams, scores, depth, camera: geometry.Camera, *,
+           config: PSConfig | dict | None = None) -> Skeletons2D:
+    """Detects the skeletons of an unknown number of people in one view.
+
+    Args:
+      params: trained :class:`PSParams` (or :func:`~.model.argmax_params`).
+      scores: (J, h, w) float32 detector scores in [0, 1] (stride-8 maps).
+      depth: (H, W) depth, mm, 0 = no reading (uint16 or float).
+      camera: the view's :class:`~mvpose_jax.geometry.Camera` (H x W image).
+      config: inference settings overriding ``params.config`` (same model structure).
+
+    Returns:
+      :class:`Skeletons2D` with P = config.max_people slots.
+
+    Raises:
+      ValueError: untrained parameters, a config of another structure, scores/depth of
+        incompatible sizes, NaN or out-of-range scores, negative depth.
+    """
+    config = resolve_config(params, config)
+    scores = jnp.asarray(scores, jnp.float32) if _is_concrete(scores) else scores
+    depth = jnp.asarray(depth) if _is_concrete(depth) else depth
+    check_inputs(params, scores, depth, camera, config, batched=False)
+    return _detect_jit(params, scores, depth.astype(jnp.float32), camera, config=config)
+
+
+def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geometry.Rig, *,
+                 config: PSConfig | dict | None = None) -> Skeletons2D:
+    """:func:`detect` vmapped over the V views of a frame.
+
+    Args:
+      scores: (V, J, h, w); depth: (V, H, W); cameras: a Camera with arrays stacked over V
+        or a :class:`~mvpose_jax.geometry.Rig`.
+
+    Returns:
+      :class:`Skeletons2D` with a leading V axis (V = 0 gives empty arrays).
+    """
+    config = resolve_config(params, config)
+    if isinstance(cameras, geometry.Rig):
+        cameras = cameras.cameras
+    scores = jnp.asarray(scores, jnp.float32) if _is_concrete(scores) else scores
+    depth = jnp.asarray(depth) if _is_concrete(depth) else depth
+    check_inputs(params, scores, depth, cameras, config, batched=True)
+    v = scores.shape[0]
+    if cameras.focal.shape[0] != v:
+        raise ValueError(f"{v} views of scores but {cameras.focal.shape[0]} cameras")
+    if v == 0:
+        p = config.max_people
+        j = NUM_JOINTS
+        return Skeletons2D(jnp.zeros((0, p, j, 2)), jnp.zeros((0, p, j, 3)),
+                           jnp.zeros((0, p, j), bool), jnp.zeros((0, p, j), jnp.int32),
+                           jnp.zeros((0, p, j)), jnp.zeros((0, p)), jnp.zeros((0, p), bool))
+    return _detect_views_jit(params, scores, depth.astype(jnp.float32), cameras, config=config)
+
+
+def to_coco_results(skeletons: Skeletons2D, image_id: int) -> list[dict]:
+    """COCO-style results of one view: {"image_id", "score", "keypoints": 10 x (x, y, v)}."""
+    s = jax.device_get(skeletons)
+    out = []
+    for i in np.flatnonzero(np.asarray(s.valid)):
+        kp = np.concatenate([np.asarray(s.uv[i]), np.ones((NUM_JOINTS, 1))], axis=1)
+        out.append({"image_id": int(image_id), "category_id": 1, "score": float(s.score[i]),
+                    "keypoints": [float(x) for x in kp.ravel()]})
+    return out
