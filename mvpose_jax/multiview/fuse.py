@@ -1,0 +1,304 @@
+"""Cross-view fusion of single-view 3D skeletons (paper Section 3.3.1).
+
+All kept room-frame skeletons of all views go into one set, each a cluster of one. Then,
+repeatedly, the two closest clusters that share no view are merged, provided the distance
+between their heads and the distance between their necks are both below ``T_s``
+(``threshold_mm``, 300 mm by default); "closest" is the mean of those two distances. It
+stops when no pair qualifies. The number of people is never assumed.
+
+Joint association. Single-view side labels are unreliable, so before two clusters are
+merged the left/right assignment of the second is chosen by 3D geometry: its sides are
+exchanged when that brings its shoulders closer to the first cluster's shoulders (the
+summed distance over the shoulder pairs both clusters have). Every supporting skeleton
+keeps a flag saying whether its side labels were exchanged to fit the cluster.
+
+Merged joints. Each joint of a cluster is the plain (unweighted) mean of that joint over
+the supporting skeletons where it is valid (after their side exchange); it is invalid only
+when no supporting skeleton has it. The plain mean is used because single-view scores are
+detection scores of whole skeletons, not per-joint precisions, and are not on a scale that
+would make good weights.
+
+Side labels of the result. A majority vote of the supporting skeletons decides which side
+is called left: the naming that most of them gave (with their original labels) wins. When
+the vote is tied — two supporting skeletons that disagree, as in the paper, or any even
+split — the most confident supporting skeleton decides (ties of score: the first by
+(view, index)).
+
+Score of a fused skeleton: the highest score of its supporting skeletons.
+
+Bad input. Shapes are checked; a valid joint with a non-finite coordinate, a non-finite
+score, or a skeleton whose valid coordinates all lie within 10 of the origin (metres given
+where millimetres are expected) raises ``ValueError`` naming the view and skeleton.
+Coordinates of invalid joints are ignored (they may be NaN). Empty views are fine.
+Skeletons without any valid joint are dropped, and, when ``room_bounds_mm`` is given,
+skeletons whose valid joints' median lies outside those bounds (a skeleton left in its
+camera frame, for example) are dropped too; both are counted in :class:`FuseStats`.
+Skeletons without a valid head or neck can never satisfy the merge rule and stay single.
+
+Determinism: the result depends only on the input values; pair ties are broken by the
+(view, index) keys of the clusters' first members, and the output is sorted by number of
+supporting views (descending), score (descending), then first member key. Permuting the
+views gives the same skeletons (as a set, up to floating-point rounding of the means)
+except when two candidate pairs are at exactly equal distance or two disagreeing
+supporting skeletons have exactly equal scores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from mvpose_jax.skeleton import FLIP_PERM, HEAD, JOINT_NAMES, LSHO, NECK, NUM_JOINTS, RSHO
+
+#: a skeleton whose valid coordinates are all smaller than this (in magnitude) is in metres.
+METRES_SUSPECT_MM = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class FusedSkeleton:
+    """A skeleton supported by one or more views.
+
+    Attributes:
+      joints: (J, 3) float64, room frame, mm; zeros where ``valid`` is False.
+      valid: (J,) bool.
+      score: the highest score of the supporting skeletons.
+      views: sorted tuple of the supporting views.
+      num_support: ``len(views)``.
+      members: the supporting input skeletons as (view, index in that view's list).
+      flipped: per member, True when its side labels were exchanged to match ``joints``.
+      joint_support: (J,) int, how many supporting skeletons had each joint.
+    """
+
+    joints: np.ndarray
+    valid: np.ndarray
+    score: float
+    views: tuple[int, ...]
+    num_support: int
+    members: tuple[tuple[int, int], ...] = ()
+    flipped: tuple[bool, ...] = ()
+    joint_support: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class FuseStats:
+    """Counts of what :func:`fuse_with_stats` did with its input."""
+
+    num_input: int = 0
+    num_empty_views: int = 0
+    num_dropped_no_joints: int = 0
+    num_dropped_out_of_bounds: int = 0
+    num_without_head_or_neck: int = 0
+    num_merges: int = 0
+    num_output: int = 0
+
+
+@dataclasses.dataclass
+class _Member:
+    key: tuple[int, int]
+    views: frozenset
+    joints: np.ndarray  # (J, 3) with invalid joints zeroed
+    valid: np.ndarray  # (J,) bool
+    score: float
+
+
+@dataclasses.dataclass
+class _Cluster:
+    members: list  # of _Member
+    flips: list  # of bool, per member, relative to the cluster's own side naming
+    views: frozenset
+    joints: np.ndarray = None
+    valid: np.ndarray = None
+    count: np.ndarray = None
+
+    def update(self):
+        acc = np.zeros((NUM_JOINTS, 3))
+        cnt = np.zeros(NUM_JOINTS, np.int64)
+        for m, f in zip(self.members, self.flips):
+            j, v = (m.joints[FLIP_PERM], m.valid[FLIP_PERM]) if f else (m.joints, m.valid)
+            acc += np.where(v[:, None], j, 0.0)
+            cnt += v
+        self.count = cnt
+        self.valid = cnt > 0
+        self.joints = np.where(self.valid[:, None], acc / np.maximum(cnt, 1)[:, None], 0.0)
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return min(m.key for m in self.members)
+
+
+def _check_skeleton(s, v: int, i: int):
+    where = f"fuse: view {v} skeleton {i}"
+    try:
+        joints = np.asarray(s.joints, np.float64)
+        valid = np.asarray(s.valid)
+        score = float(s.score)
+    except (AttributeError, TypeError) as e:
+        raise ValueError(f"{where}: expected a Skeleton3D (joints, valid, score), got "
+                         f"{type(s).__name__}") from e
+    if joints.shape != (NUM_JOINTS, 3):
+        raise ValueError(f"{where}: joints must be ({NUM_JOINTS}, 3), got {joints.shape}")
+    if valid.shape != (NUM_JOINTS,):
+        raise ValueError(f"{where}: valid must be ({NUM_JOINTS},), got {valid.shape}")
+    if valid.dtype != bool:
+        if not np.all(np.isin(valid, (0, 1))):
+            raise ValueError(f"{where}: valid must be boolean or 0/1")
+        valid = valid.astype(bool)
+    if not np.isfinite(score):
+        raise ValueError(f"{where}: non-finite score {score}")
+    bad = valid & ~np.all(np.isfinite(joints), axis=1)
+    if np.any(bad):
+        names = [JOINT_NAMES[j] for j in np.flatnonzero(bad)]
+        raise ValueError(f"{where}: non-finite coordinates on valid joints {names}; mark "
+                         "missing joints invalid instead")
+    if np.any(valid) and np.max(np.abs(joints[valid])) < METRES_SUSPECT_MM:
+        raise ValueError(
+            f"{where}: all valid coordinates are within {METRES_SUSPECT_MM:g} of the origin "
+            f"(max |x| = {np.max(np.abs(joints[valid])):.3g}); these look like metres, but "
+            "fuse expects room-frame millimetres")
+    views = tuple(int(x) for x in getattr(s, "views", ()) or ())
+    if views and v not in views:
+        raise ValueError(f"{where}: is listed under view {v} but its views are {views}")
+    return np.where(valid[:, None], joints, 0.0), valid, score, frozenset(views or (v,))
+
+
+def _side_swap(a: _Cluster, b: _Cluster) -> bool:
+    """Whether b's sides must be exchanged to match a's, judged by 3D shoulder positions."""
+    keep, swap = [], []
+    for sa, sb_keep, sb_swap in ((LSHO, LSHO, RSHO), (RSHO, RSHO, LSHO)):
+        if a.valid[sa] and b.valid[sb_keep]:
+            keep.append(np.linalg.norm(a.joints[sa] - b.joints[sb_keep]))
+        if a.valid[sa] and b.valid[sb_swap]:
+            swap.append(np.linalg.norm(a.joints[sa] - b.joints[sb_swap]))
+    if not keep or not swap:
+        return False
+    return float(np.mean(swap)) < float(np.mean(keep))
+
+
+def fuse_with_stats(
+    skeletons: Sequence[Sequence],
+    *,
+    threshold_mm: float = 300.0,
+    room_bounds_mm=None,
+) -> tuple[list[FusedSkeleton], FuseStats]:
+    """Fuses per-view room-frame skeletons; see the module docstring for the rules.
+
+    Args:
+      skeletons: per view, a list of :class:`mvpose_jax.data.types.Skeleton3D` (anything
+        with ``joints`` (J, 3) mm room frame, ``valid`` (J,), ``score`` and optionally
+        ``views``). A skeleton's supporting views are its ``views`` when set, else its
+        list's index.
+      threshold_mm: T_s, mm; heads and necks must both be closer than this to merge.
+      room_bounds_mm: optional ((xmin, ymin, zmin), (xmax, ymax, zmax)) in mm; skeletons
+        whose median valid joint lies outside are dropped and counted.
+
+    Returns:
+      (fused skeletons, statistics).
+    """
+    threshold_mm = float(threshold_mm)
+    if not np.isfinite(threshold_mm) or threshold_mm <= 0:
+        raise ValueError(f"fuse: threshold_mm must be finite and > 0, got {threshold_mm}")
+    if threshold_mm < METRES_SUSPECT_MM:
+        raise ValueError(f"fuse: threshold_mm={threshold_mm:g} looks like metres; the "
+                         "threshold is in millimetres (the paper's T_s is 300 mm)")
+    bounds = None
+    if room_bounds_mm is not None:
+        bounds = np.asarray(room_bounds_mm, np.float64)
+        if bounds.shape != (2, 3) or not np.all(bounds[0] < bounds[1]):
+            raise ValueError(f"fuse: room_bounds_mm must be ((xmin, ymin, zmin), (xmax, ymax, "
+                             f"zmax)) with min < max, got {room_bounds_mm}")
+    if isinstance(skeletons, (str, bytes)) or not isinstance(skeletons, Sequence):
+        raise ValueError("fuse: skeletons must be a list (per view) of lists of skeletons")
+    stats = FuseStats()
+    clusters: list[_Cluster] = []
+    for v, view in enumerate(skeletons):
+        if isinstance(view, (str, bytes)) or not isinstance(view, Sequence):
+            raise ValueError(f"fuse: view {v} must be a list of skeletons, got "
+                             f"{type(view).__name__}")
+        if len(view) == 0:
+            stats.num_empty_views += 1
+        for i, s in enumerate(view):
+            stats.num_input += 1
+            joints, valid, score, views = _check_skeleton(s, v, i)
+            if not np.any(valid):
+                stats.num_dropped_no_joints += 1
+                continue
+            if bounds is not None:
+                centre = np.median(joints[valid], axis=0)
+                if np.any(centre < bounds[0]) or np.any(centre > bounds[1]):
+                    stats.num_dropped_out_of_bounds += 1
+                    continue
+            if not (valid[HEAD] and valid[NECK]):
+                stats.num_without_head_or_neck += 1
+            c = _Cluster([_Member((v, i), views, joints, valid, score)], [False], views)
+            c.update()
+            clusters.append(c)
+
+    while True:
+        best = None
+        for a in range(len(clusters)):
+            ca = clusters[a]
+            if not (ca.valid[HEAD] and ca.valid[NECK]):
+                continue
+            for b in range(a + 1, len(clusters)):
+                cb = clusters[b]
+                if ca.views & cb.views or not (cb.valid[HEAD] and cb.valid[NECK]):
+                    continue
+                dh = np.linalg.norm(ca.joints[HEAD] - cb.joints[HEAD])
+                dn = np.linalg.norm(ca.joints[NECK] - cb.joints[NECK])
+                if dh < threshold_mm and dn < threshold_mm:
+                    rank = (0.5 * (dh + dn), *sorted((ca.key, cb.key)))
+                    if best is None or rank < best[0]:
+                        best = (rank, a, b)
+        if best is None:
+            break
+        _, a, b = best
+        ca, cb = clusters[a], clusters[b]
+        swap = _side_swap(ca, cb)
+        merged = _Cluster(ca.members + cb.members, ca.flips + [f ^ swap for f in cb.flips],
+                          ca.views | cb.views)
+        merged.update()
+        clusters = [c for k, c in enumerate(clusters) if k not in (a, b)] + [merged]
+        stats.num_merges += 1
+
+    out = []
+    for c in clusters:
+        order = sorted(range(len(c.members)), key=lambda k: c.members[k].key)
+        members = [c.members[k] for k in order]
+        flips = np.array([c.flips[k] for k in order], bool)
+        n_flip = int(flips.sum())
+        if 2 * n_flip != len(flips):
+            rename = 2 * n_flip > len(flips)
+        else:
+            top = max(range(len(members)), key=lambda k: (members[k].score, -k))
+            rename = bool(flips[top])
+        joints, valid, count = c.joints, c.valid, c.count
+        if rename:
+            joints, valid, count = joints[FLIP_PERM], valid[FLIP_PERM], count[FLIP_PERM]
+            flips = ~flips
+        views = tuple(sorted(c.views))
+        out.append(FusedSkeleton(
+            joints=joints.copy(), valid=valid.copy(), score=max(m.score for m in members),
+            views=views, num_support=len(views), members=tuple(m.key for m in members),
+            flipped=tuple(bool(f) for f in flips), joint_support=count.copy()))
+    out.sort(key=lambda f: (-f.num_support, -f.score, f.members[0]))
+    stats.num_output = len(out)
+    return out, stats
+
+
+def fuse(
+    skeletons: Sequence[Sequence],
+    *,
+    threshold_mm: float = 300.0,
+    room_bounds_mm=None,
+) -> list[FusedSkeleton]:
+    """Fuses per-view room-frame skeletons (paper Section 3.3.1).
+
+    See :func:`fuse_with_stats` for the arguments and the module docstring for the rules.
+
+    Returns:
+      The fused skeletons, most supported first.
+    """
+    return fuse_with_stats(skeletons, threshold_mm=threshold_mm,
+                           room_bounds_mm=room_bounds_mm)[0]
