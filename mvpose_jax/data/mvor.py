@@ -408,8 +408,8 @@ class MVORDataset:
 
         self._calibrations = _parse_calibrations(data, src)
         self._rigs: dict[int, Rig] = {}
-        for fid in self.frame_ids:  # every day of a frame needs a calibration
-            self._calibration_for_day(self.day_of(fid))
+        for day in self.days:  # checks every calibration in use now, not at first access
+            self.rig_for(self._first_frame_of_day(day))
 
     # -- parsing helpers
     @staticmethod
@@ -473,6 +473,9 @@ class MVORDataset:
                         role=str(role), extra_keypoints=pts[NUM_JOINTS:],
                         ref_camera=int(e.get("ref_camera", 0)),
                         annotation_id=str(e.get("id", "")))
+
+    def _first_frame_of_day(self, day: int) -> str:
+        return next(fid for fid in self.frame_ids if self.day_of(fid) == day)
 
     def _calibration_for_day(self, day: int) -> tuple[str, dict]:
         for days, where, params in self._calibrations:
