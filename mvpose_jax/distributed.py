@@ -1,0 +1,221 @@
+"""Scale-out of per-frame inference: devices of one host, and several hosts.
+
+Two levels, both data parallel over frames (frames are independent, so nothing needs to be
+communicated between devices during inference):
+
+* **Devices.** :class:`ShardedMap` turns a function of one example into a function of a
+  batch whose leading axis is split over a 1-D device mesh (``jax.make_mesh``, axis
+  ``"data"``) with ``jax.shard_map``; each device runs ``jax.vmap`` of the function on its
+  block. Batches are padded (by repeating the last example) to a bucketed size that is a
+  multiple of the device count, so a stream of batches of varying size compiles once per
+  bucket, and the padding is cut off before the results come back to the host. Because
+  every example is computed by the same per-example program, results do not depend on the
+  number of devices (the tests compare 4 forced CPU devices with 1).
+* **Hosts.** :func:`initialize_distributed` calls ``jax.distributed.initialize`` when the
+  config asks for it; :func:`process_shard` gives each process its own slice of the frame
+  list, each process runs on a mesh of its *local* devices and writes its own results file;
+  the processes meet only at :func:`barrier` before process 0 merges the files. The
+  filesystem is the only thing they share.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+DATA_AXIS = "data"
+
+
+def initialize_distributed(config=None) -> bool:
+    """Starts multi-process JAX when configured; returns True when it did.
+
+    Args:
+      config: a mapping (e.g. ``config.distributed`` of ``configs/pipeline.py``) with
+        ``enabled`` (bool) and optionally ``coordinator_address`` ("host:port"),
+        ``num_processes``, ``process_id`` and ``local_device_ids``. Empty or zero values are
+        left to ``jax.distributed.initialize``'s cluster auto-detection (SLURM, TPU pods, ...).
+        None or ``enabled = False`` does nothing.
+
+    Raises:
+      ValueError: on inconsistent values (process_id outside [0, num_processes), a
+        coordinator address without a port).
+    """
+    if config is None or not config.get("enabled", False):
+        return False
+    addr = config.get("coordinator_address") or None
+    nproc = config.get("num_processes") or None
+    pid = config.get("process_id")
+    pid = None if pid is None or (isinstance(pid, int) and pid < 0) else pid
+    local = config.get("local_device_ids") or None
+    if addr is not None and ":" not in str(addr):
+        raise ValueError(f"distributed.coordinator_address must be 'host:port', got {addr!r}")
+    if nproc is not None and int(nproc) < 1:
+        raise ValueError(f"distributed.num_processes must be >= 1, got {nproc}")
+    if pid is not None and nproc is not None and not 0 <= int(pid) < int(nproc):
+        raise ValueError(f"distributed.process_id {pid} is outside [0, {nproc})")
+    if jax.distributed.is_initialized():
+        return True
+    jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid,
+                               local_device_ids=local)
+    return True
+
+
+def process_shard(items: Sequence, process_index: int | None = None,
+                  process_count: int | None = None) -> list:
+    """The items of this process: ``items[process_index::process_count]``.
+
+    Round-robin rather than contiguous blocks so that frames of every day (and hence of
+    similar cost) spread evenly over the processes.
+    """
+    pi = jax.process_index() if process_index is None else int(process_index)
+    pc = jax.process_count() if process_count is None else int(process_count)
+    if pc < 1 or not 0 <= pi < pc:
+        raise ValueError(f"process_shard: bad process index {pi} of {pc}")
+    return list(items)[pi::pc]
+
+
+def barrier(name: str) -> None:
+    """Blocks until every process reaches the barrier ``name`` (no-op with one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A 1-D mesh with axis ``"data"`` over ``devices`` (default: this process's devices)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("data_mesh: no devices")
+    return jax.make_mesh((len(devices),), (DATA_AXIS,), devices=devices)
+
+
+def bucket_size(n: int, multiple: int, *, min_size: int = 1) -> int:
+    """The smallest size >= max(n, min_size) of the form multiple * 2**k.
+
+    Batches padded to these sizes compile at most log2(max batch) times per function.
+    """
+    if n < 0 or multiple < 1:
+        raise ValueError(f"bucket_size: bad n={n} or multiple={multiple}")
+    n = max(n, min_size, 1)
+    per = -(-n // multiple)
+    return multiple * (1 << max(0, math.ceil(math.log2(per))))
+
+
+def pad_batch(tree: Any, size: int) -> Any:
+    """Pads every leaf of ``tree`` along axis 0 to ``size`` by repeating the last row.
+
+    Repeating a real example (rather than zeros) keeps padded rows numerically harmless for
+    functions that divide or take logs.
+    """
+    leaves = jax.tree.leaves(tree)
+    if not leaves:
+        return tree
+    n = {int(np.shape(x)[0]) for x in leaves}
+    if len(n) != 1:
+        raise ValueError(f"pad_batch: leaves disagree on the batch size: {sorted(n)}")
+    (n,) = n
+    if n == 0:
+        raise ValueError("pad_batch: empty batch")
+    if size < n:
+        raise ValueError(f"pad_batch: cannot pad a batch of {n} down to {size}")
+
+    def pad(x):
+        x = np.asarray(x)
+        if size == n:
+            return x
+        reps = np.repeat(x[-1:], size - n, axis=0)
+        return np.concatenate([x, reps], axis=0)
+
+    return jax.tree.map(pad, tree)
+
+
+@dataclasses.dataclass
+class ShardedMap:
+    """``jax.vmap(fn)`` over a batch whose leading axis is split across a device mesh.
+
+    Args:
+      fn: a pure, jittable function of one example. Its positional arguments are pytrees of
+        arrays; those marked 0 in ``in_axes`` carry a leading batch axis in the call, those
+        marked None are shared by all examples (replicated on every device: model
+        parameters, a rig). Outputs are pytrees of arrays; each gets the batch axis.
+      in_axes: per positional argument, 0 (batched) or None (shared).
+      mesh: the device mesh (default: :func:`data_mesh` over this process's devices).
+      min_bucket: smallest padded batch (examples per call before the power-of-two buckets).
+
+    Calling it with host or device arrays returns host NumPy arrays of the true batch size.
+    """
+
+    fn: Callable
+    in_axes: tuple
+    mesh: jax.sharding.Mesh | None = None
+    min_bucket: int = 1
+
+    def __post_init__(self):
+        if any(a not in (0, None) for a in self.in_axes):
+            raise ValueError(f"ShardedMap: in_axes must be 0 or None, got {self.in_axes}")
+        if all(a is None for a in self.in_axes):
+            raise ValueError("ShardedMap: at least one argument must be batched (in_axes 0)")
+        if self.mesh is None:
+            self.mesh = data_mesh()
+        self.num_devices = int(self.mesh.devices.size)
+        specs = tuple(P(DATA_AXIS) if a == 0 else P() for a in self.in_axes)
+        self._in_shardings = tuple(NamedSharding(self.mesh, s) for s in specs)
+        vm = jax.vmap(self.fn, in_axes=self.in_axes)
+        self._mapped = jax.jit(jax.shard_map(vm, mesh=self.mesh, in_specs=specs,
+                                             out_specs=P(DATA_AXIS), check_vma=False))
+
+    def padded_size(self, n: int) -> int:
+        """The bucketed batch size used for a batch of ``n`` examples."""
+        return bucket_size(n, self.num_devices, min_size=self.min_bucket)
+
+    def __call__(self, *args):
+        if len(args) != len(self.in_axes):
+            raise ValueError(f"ShardedMap: expected {len(self.in_axes)} arguments, got "
+                             f"{len(args)}")
+        batched = [a for a, ax in zip(args, self.in_axes) if ax == 0]
+        sizes = {int(np.shape(x)[0]) for a in batched for x in jax.tree.leaves(a)}
+        if len(sizes) != 1:
+            raise ValueError(f"ShardedMap: batched arguments disagree on the batch size: "
+                             f"{sorted(sizes)}")
+        (n,) = sizes
+        if n == 0:
+            raise ValueError("ShardedMap: empty batch")
+        size = self.padded_size(n)
+        placed = []
+        for a, ax, sh in zip(args, self.in_axes, self._in_shardings):
+            if ax == 0:
+                a = pad_batch(jax.device_get(a), size)
+            placed.append(jax.device_put(a, sh))
+        out = self._mapped(*placed)
+        return jax.tree.map(lambda x: np.asarray(jax.device_get(x))[:n], out)
+
+
+def stack_trees(trees: Sequence[Any]) -> Any:
+    """Stacks a list of equally-shaped pytrees along a new leading axis (host NumPy)."""
+    if not trees:
+        raise ValueError("stack_trees: nothing to stack")
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def unstack_tree(tree: Any, n: int) -> list:
+    """The inverse of :func:`stack_trees`: ``n`` pytrees from one with a leading axis ``n``."""
+    return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(n)]
+
+
+def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
+    """Places a pytree on every device of ``mesh`` (fully replicated)."""
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+__all__ = [
+    "DATA_AXIS", "ShardedMap", "barrier", "bucket_size", "data_mesh", "initialize_distributed",
+    "pad_batch", "process_shard", "replicate", "stack_trees", "unstack_tree",
+]
