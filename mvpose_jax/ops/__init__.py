@@ -1,0 +1,32 @@
+"""Reusable jitted kernels; this package imports only jax, numpy and the standard library.
+
+- :mod:`~mvpose_jax.ops.tree`: exact tree max-product / min-sum with backtracking.
+- :mod:`~mvpose_jax.ops.sampling`: bilinear / nearest sampling with validity masks.
+- :mod:`~mvpose_jax.ops.dt`: generalized (quadratic) distance transforms, 1-D and 2-D.
+- :mod:`~mvpose_jax.ops.label_cube`: cube label offsets and vectorised label evaluation.
+- :mod:`~mvpose_jax.ops.median`: masked median filter for depth images.
+"""
+
+from mvpose_jax.ops._tracing import trace_counts
+from mvpose_jax.ops.tree import (
+    TreeMaxProduct,
+    TreeStructure,
+    configuration_score,
+    tree_backtrack,
+    tree_max_product,
+    tree_max_product_fn,
+    tree_min_sum,
+    tree_structure,
+)
+
+__all__ = [
+    "TreeMaxProduct",
+    "TreeStructure",
+    "configuration_score",
+    "trace_counts",
+    "tree_backtrack",
+    "tree_max_product",
+    "tree_max_product_fn",
+    "tree_min_sum",
+    "tree_structure",
+]

@@ -1,0 +1,239 @@
+"""Tree max-product / min-sum against brute-force enumeration of small trees."""
+
+import functools
+import itertools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mvpose_jax import ops
+from mvpose_jax.ops import (
+    configuration_score,
+    tree_backtrack,
+    tree_max_product,
+    tree_max_product_fn,
+    tree_min_sum,
+    tree_structure,
+)
+
+
+def random_parents(rng, n):
+    """A random tree over n nodes with a random root and a random node order."""
+    perm = rng.permutation(n)
+    parents = np.full(n, -1, np.int64)
+    for k in range(1, n):
+        parents[perm[k]] = perm[rng.integers(0, k)]
+    return parents
+
+
+def random_problem(rng, n, s, *, ties=False, neg_inf=True, masked=True):
+    if ties:
+        u = rng.integers(-2, 3, size=(n, s)).astype(np.float32)
+        pw = rng.integers(-2, 3, size=(n, s, s)).astype(np.float32)
+    else:
+        u = rng.standard_normal((n, s)).astype(np.float32)
+        pw = rng.standard_normal((n, s, s)).astype(np.float32)
+    if neg_inf:
+        u[rng.random((n, s)) < 0.15] = -np.inf
+        pw[rng.random((n, s, s)) < 0.15] = -np.inf
+    mask = None
+    if masked:
+        mask = rng.random((n, s)) > 0.2
+    return u, pw, mask
+
+
+def brute_force(u, pw, parents, mask):
+    n, s = u.shape
+    root = int(np.flatnonzero(parents == -1)[0])
+    um = u if mask is None else np.where(mask, u, -np.inf)
+    best = np.full(s, -np.inf)
+    for cfg in itertools.product(range(s), repeat=n):
+        total = sum(float(um[i, cfg[i]]) for i in range(n))
+        for c in range(n):
+            if parents[c] >= 0:
+                total += float(pw[c, cfg[parents[c]], cfg[c]])
+        best[cfg[root]] = max(best[cfg[root]], total)
+    return best
+
+
+def score_np(u, pw, parents, mask, states):
+    um = u if mask is None else np.where(mask, u, -np.inf)
+    total = sum(float(um[i, states[i]]) for i in range(len(states)))
+    for c in range(len(states)):
+        if parents[c] >= 0:
+            total += float(pw[c, states[parents[c]], states[c]])
+    return total
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_max_product_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 6))
+    s = int(rng.integers(2, 5)) if n < 5 else int(rng.integers(2, 4))
+    parents = random_parents(rng, n)
+    u, pw, mask = random_problem(rng, n, s, ties=seed % 3 == 0, masked=seed % 2 == 0)
+    expected = brute_force(u, pw, parents, mask)
+    layouts = [pw, [None if parents[c] < 0 else pw[c] for c in range(n)]]
+    for pairwise in layouts:
+        result = tree_max_product(u, pairwise, parents, state_mask=mask)
+        np.testing.assert_allclose(np.asarray(result.root_scores), expected, rtol=1e-5, atol=1e-5)
+        for r in range(s):
+            states = np.asarray(tree_backtrack(result, r))
+            assert states[result.root] == r
+            got = score_np(u, pw, parents, mask, states)
+            if np.isfinite(expected[r]):
+                np.testing.assert_allclose(got, expected[r], rtol=1e-5, atol=1e-5)
+                if mask is not None:
+                    assert mask[np.arange(n), states].all()
+            else:
+                assert got == -np.inf
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_argmax_table_consistent_with_backtrack(seed):
+    rng = np.random.default_rng(100 + seed)
+    n, s = 5, 3
+    parents = random_parents(rng, n)
+    u, pw, mask = random_problem(rng, n, s, ties=True)
+    result = tree_max_product(u, pw, parents, state_mask=mask)
+    table = np.asarray(result.argmax)
+    assert table.shape == (n, s) and table.dtype == np.int32
+    st = tree_structure(parents)
+    for r in range(s):
+        states = np.asarray(tree_backtrack(result, r))
+        for c in st.order[1:]:
+            assert states[c] == table[c, states[parents[c]]]
+
+
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("block_size", [None, 1, 2, 3])
+def test_fn_variant_equals_table_variant(seed, block_size):
+    rng = np.random.default_rng(200 + seed)
+    n = int(rng.integers(3, 6))
+    s = int(rng.integers(2, 6))
+    parents = random_parents(rng, n)
+    u, pw, mask = random_problem(rng, n, s, ties=seed % 2 == 0)
+    table = jnp.asarray(pw)
+
+    def pairwise_fn(c, sp_idx, sc_idx):
+        return table[c][sp_idx][:, sc_idx]
+
+    ref = tree_max_product(u, pw, parents, state_mask=mask)
+    got = tree_max_product_fn(u, pairwise_fn, parents, block_size=block_size, state_mask=mask)
+    np.testing.assert_array_equal(np.asarray(got.root_scores), np.asarray(ref.root_scores))
+    np.testing.assert_array_equal(np.asarray(got.argmax), np.asarray(ref.argmax))
+    for r in range(s):
+        np.testing.assert_array_equal(
+            np.asarray(tree_backtrack(got, r)), np.asarray(tree_backtrack(ref, r))
+        )
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_min_sum_matches_brute_force(seed):
+    rng = np.random.default_rng(300 + seed)
+    n = int(rng.integers(3, 6))
+    s = int(rng.integers(2, 4))
+    parents = random_parents(rng, n)
+    e_u = rng.random((n, s)).astype(np.float32) * 5
+    e_pw = rng.random((n, s, s)).astype(np.float32) * 5
+    e_pw[rng.random((n, s, s)) < 0.1] = np.inf
+    mask = rng.random((n, s)) > 0.2 if seed % 2 else None
+    best = -brute_force(-e_u, -e_pw, parents, mask).max()
+    energy, states = tree_min_sum(e_u, e_pw, parents, state_mask=mask)
+    np.testing.assert_allclose(float(energy), best, rtol=1e-5)
+    if np.isfinite(best):
+        np.testing.assert_allclose(-score_np(-e_u, -e_pw, parents, mask, np.asarray(states)), best, rtol=1e-5)
+        np.testing.assert_allclose(
+            -float(configuration_score(-e_u, -e_pw, parents, states, state_mask=mask)), best, rtol=1e-5
+        )
+
+
+def test_all_neg_inf_and_single_node():
+    parents = np.array([-1, 0, 0])
+    u = np.full((3, 2), -np.inf, np.float32)
+    pw = np.zeros((3, 2, 2), np.float32)
+    result = tree_max_product(u, pw, parents)
+    assert np.all(np.asarray(result.root_scores) == -np.inf)
+    states = tree_backtrack(result, 1)
+    assert states.shape == (3,) and int(states[0]) == 1
+    single = tree_max_product(np.array([[1.0, 3.0]], np.float32), np.zeros((1, 2, 2), np.float32), [-1])
+    np.testing.assert_array_equal(np.asarray(single.root_scores), [1.0, 3.0])
+    np.testing.assert_array_equal(np.asarray(tree_backtrack(single, 1)), [1])
+
+
+def test_vmap_over_problems_and_root_states():
+    rng = np.random.default_rng(7)
+    n, s, p = 4, 3, 5
+    parents = random_parents(rng, n)
+    probs = [random_problem(rng, n, s, masked=False) for _ in range(p)]
+    u = np.stack([q[0] for q in probs])
+    pw = np.stack([q[1] for q in probs])
+    solve = jax.jit(jax.vmap(functools.partial(tree_max_product, parents=parents)))
+    res = solve(u, pw)
+    assert res.root_scores.shape == (p, s)
+    decode_all = jax.vmap(jax.vmap(tree_backtrack, (None, 0)), (0, None))
+    states = np.asarray(decode_all(res, jnp.arange(s)))
+    assert states.shape == (p, s, n)
+    for i in range(p):
+        exp = brute_force(u[i], pw[i], parents, None)
+        np.testing.assert_allclose(np.asarray(res.root_scores[i]), exp, rtol=1e-5, atol=1e-5)
+        for r in range(s):
+            if np.isfinite(exp[r]):
+                np.testing.assert_allclose(score_np(u[i], pw[i], parents, None, states[i, r]), exp[r], rtol=1e-5)
+
+
+def test_no_retrace_for_same_shapes():
+    rng = np.random.default_rng(3)
+    parents = np.array([2, 2, -1, 1])
+    before = ops.trace_counts()
+    for _ in range(3):
+        u, pw, mask = random_problem(rng, 4, 3)
+        res = tree_max_product(u, pw, parents, state_mask=mask)
+        tree_backtrack(res, 0)
+    after = ops.trace_counts()
+    assert after.get("tree_max_product", 0) - before.get("tree_max_product", 0) <= 1
+    assert after.get("tree_backtrack", 0) - before.get("tree_backtrack", 0) <= 1
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def solve(u, pw):
+        return tree_max_product(u, pw, parents).root_scores
+
+    for _ in range(3):
+        u, pw, _ = random_problem(rng, 4, 3, masked=False)
+        solve(u, pw)
+
+
+def test_bad_input():
+    u = np.zeros((3, 2), np.float32)
+    pw = np.zeros((3, 2, 2), np.float32)
+    with pytest.raises(ValueError, match="exactly one root"):
+        tree_max_product(u, pw, [-1, -1, 0])
+    with pytest.raises(ValueError, match="not a tree"):
+        tree_max_product(u, pw, [-1, 2, 1])
+    with pytest.raises(ValueError, match="self-loop"):
+        tree_max_product(u, pw, [-1, 1, 0])
+    with pytest.raises(ValueError, match="entries"):
+        tree_structure([-1, 0], num_nodes=3)
+    with pytest.raises(ValueError, match=r"lie in \[-1"):
+        tree_max_product(u, pw, [-1, 5, 0])
+    with pytest.raises(ValueError, match="pairwise must have shape"):
+        tree_max_product(u, np.zeros((3, 2, 3), np.float32), [-1, 0, 0])
+    with pytest.raises(ValueError, match="unaries must have shape"):
+        tree_max_product(np.zeros(3, np.float32), pw, [-1, 0, 0])
+    with pytest.raises(ValueError, match="state_mask must have shape"):
+        tree_max_product(u, pw, [-1, 0, 0], state_mask=np.ones((3, 3), bool))
+    with pytest.raises(ValueError, match=r"pairwise\[1\] must have shape"):
+        tree_max_product(u, [None, np.zeros((2, 3)), np.zeros((2, 2))], [-1, 0, 0])
+    with pytest.raises(ValueError, match="block_size"):
+        tree_max_product_fn(u, lambda c, a, b: jnp.zeros((a.shape[0], 2)), [-1, 0, 0], block_size=0)
+    with pytest.raises(ValueError, match="must return shape"):
+        tree_max_product_fn(u, lambda c, a, b: jnp.zeros((2, 5)), [-1, 0, 0])
+    with pytest.raises(ValueError, match="traced"):
+        jax.jit(lambda par: tree_max_product(u, pw, par).root_scores)(jnp.array([-1, 0, 0]))
+    res = tree_max_product(u, pw, [-1, 0, 0])
+    with pytest.raises(ValueError, match="scalar"):
+        tree_backtrack(res, jnp.array([0, 1]))
