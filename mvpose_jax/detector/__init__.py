@@ -1,0 +1,69 @@
+"""The RGB-D part detector: a Flax NNX ResNet at output stride 8 with sigmoid part maps.
+
+Public API:
+
+* :func:`create_detector` (config -> model), :func:`load_detector` (checkpoint -> model,
+  config), :func:`predict_scores` (model, normalised inputs -> (B, J, h, w) scores).
+* :func:`prepare_inputs` — colour/depth to normalised network input (see
+  :mod:`mvpose_jax.detector.inputs` for the constants and the pixel <-> cell mapping:
+  cell (r, c) is centred on network-input pixel (8c + 3.5, 8r + 3.5)).
+* Training: :func:`mvpose_jax.detector.train.train`; weight import:
+  :func:`mvpose_jax.detector.torch_import.load_torchvision_weights`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from mvpose_jax.detector.checkpoint import export_detector, load_detector
+from mvpose_jax.detector.inputs import (CELL_OFFSET, DEPTH_SCALE, RGB_MEAN, RGB_STD,
+                                        cell_to_pixel, pixel_to_cell, prepare_inputs)
+from mvpose_jax.detector.model import (ARCHITECTURES, MODALITY_CHANNELS, OUTPUT_STRIDE,
+                                       ResNet18, ResNet34, ResNet50, ResNet101, ResNetDetector,
+                                       ResNetTiny, create_detector, output_shape,
+                                       scores_from_logits)
+
+__all__ = [
+    "ARCHITECTURES", "CELL_OFFSET", "DEPTH_SCALE", "MODALITY_CHANNELS", "OUTPUT_STRIDE",
+    "RGB_MEAN", "RGB_STD", "ResNet18", "ResNet34", "ResNet50", "ResNet101", "ResNetDetector",
+    "ResNetTiny", "cell_to_pixel", "create_detector", "export_detector", "load_detector",
+    "output_shape", "pixel_to_cell", "predict_scores", "prepare_inputs", "scores_from_logits",
+]
+
+
+@jax.jit(static_argnums=0)
+def _scores(graphdef, params, batch_stats, images):
+    model = nnx.merge(graphdef, params, batch_stats)
+    return scores_from_logits(model(images)["logits"])
+
+
+def predict_scores(model: ResNetDetector, images) -> jax.Array:
+    """Part score maps of a batch, in the model's current mode (eval after loading).
+
+    Args:
+      model: a detector (from :func:`create_detector` or :func:`load_detector`).
+      images: (B, H, W, C) float32 network input from :func:`prepare_inputs` (C = 4 RGB-D,
+        3 RGB, 1 depth), or a list of (H, W, C) arrays of one size.
+
+    Returns:
+      (B, J, ceil(H/8), ceil(W/8)) float32 scores in [0, 1]; cell (r, c) is centred on input
+      pixel (8c + 3.5, 8r + 3.5).
+    """
+    if isinstance(images, (list, tuple)):
+        shapes = {tuple(np.shape(x)) for x in images}
+        if len(shapes) != 1:
+            raise ValueError(f"predict_scores: images of a batch must have one size, got "
+                             f"{sorted(shapes)}")
+        images = np.stack([np.asarray(x) for x in images])
+    if np.ndim(images) != 4 or np.shape(images)[-1] != model.in_channels:
+        raise ValueError(f"predict_scores: expected images (B, H, W, {model.in_channels}) for this "
+                         f"model, got shape {np.shape(images)}")
+    if np.asarray(images).dtype == np.uint8 if isinstance(images, np.ndarray) else \
+            images.dtype == jnp.uint8:
+        raise ValueError("predict_scores: images must be normalised float32 (use prepare_inputs), "
+                         "got uint8")
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return _scores(graphdef, params, batch_stats, jnp.asarray(images, jnp.float32))

@@ -1,0 +1,100 @@
+"""Config of the RGB-D part detector (``mvpose_jax.detector``).
+
+Train on an MVOR-layout dataset (synthetic or real)::
+
+    python -m experiments.train_detector --config=configs/detector.py \
+        --config.data.annotations=outputs/synth/annotations/mvor.json \
+        --config.data.root=outputs/synth --workdir=outputs/train_detector
+
+``--config=configs/detector.py:smoke`` shrinks everything (tiny model, a few steps);
+``:rgb`` / ``:depth`` select the modality (combine as ``:smoke,rgb``). Every entry can be
+overridden on the command line (``--config.model.width=32``).
+"""
+
+import ml_collections
+
+
+def get_config(arg=None):
+    args = set(arg.split(",")) if arg else set()
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+
+    c.data = ml_collections.ConfigDict()
+    c.data.annotations = ""  # MVOR-layout annotation JSON
+    c.data.root = ""  # dataset root with dayN/camM/{color,depth}/
+    c.data.modality = "rgbd"  # "rgbd" | "rgb" | "depth"
+    c.data.scale = 0.85  # input scale (the paper's 85 %)
+    c.data.val_days = (-1,)  # days held out for validation; -1 = the last day
+    c.data.val_fraction = 0.15  # with a single day: the last fraction of frames
+    c.data.max_persons = 8
+    c.data.max_frames = -1  # -1 = all
+
+    c.model = ml_collections.ConfigDict()
+    c.model.arch = "resnet50"  # resnet18 | resnet34 | resnet50 | resnet101 | tiny
+    c.model.width = 64
+    c.model.locref = False
+    c.model.head_bias_init = -4.0
+    c.model.init_torchvision = ""  # path to a torchvision ResNet state_dict (.pth/.pt/.npz)
+
+    c.aug = ml_collections.ConfigDict()
+    c.aug.flip = 0.5
+    c.aug.scale_jitter = 0.15
+    c.aug.shift = 0.08
+    c.aug.color_jitter = 0.25
+    c.aug.depth_scale_jitter = 0.02
+    c.aug.depth_noise_mm = 8.0
+    c.aug.depth_dropout = 0.02
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.name = "adam"  # "adam" (from scratch) | "sgd" (paper fine-tuning)
+    c.optim.lr = 1e-3  # adapted layers (stem + heads)
+    c.optim.backbone_lr_mult = 1.0  # 0.1 for the paper's 5e-5 / 5e-6 fine-tuning
+    c.optim.schedule = "warmup_cosine"  # | "constant"
+    c.optim.warmup_steps = 100
+    c.optim.end_lr_fraction = 0.01
+    c.optim.weight_decay = 1e-4
+    c.optim.momentum = 0.9
+    c.optim.grad_clip = 10.0
+
+    c.train = ml_collections.ConfigDict()
+    c.train.steps = 5000
+    c.train.batch_size = 8
+    c.train.radius = 15.0  # positive radius, network-input pixels
+    c.train.neg_ratio = 3.0
+    c.train.locref_weight = 0.05
+    c.train.log_every = 10
+    c.train.eval_every = 500
+    c.train.ckpt_every = 500
+    c.train.max_to_keep = 3
+
+    if "finetune" in args:  # the paper's recipe from pretrained weights
+        c.optim.name = "sgd"
+        c.optim.lr = 5e-5
+        c.optim.backbone_lr_mult = 0.1
+        c.optim.schedule = "constant"
+        c.optim.weight_decay = 1e-4
+        c.train.batch_size = 2
+        c.train.steps = 50000
+    if "shipped" in args:  # the small models in mvpose_jax/assets/detector_*
+        c.model.arch = "resnet18"
+        c.model.width = 16
+        c.data.scale = 0.5
+        c.train.radius = 15.0 * 0.5 / 0.85
+    if "smoke" in args:
+        c.model.arch = "tiny"
+        c.model.width = 8
+        c.data.scale = 0.25
+        c.data.max_frames = 6
+        c.train.steps = 6
+        c.train.batch_size = 2
+        c.train.log_every = 1
+        c.train.eval_every = 3
+        c.train.ckpt_every = 3
+        c.optim.warmup_steps = 2
+    for m in ("rgb", "depth", "rgbd"):
+        if m in args:
+            c.data.modality = m
+    unknown = args - {"finetune", "shipped", "smoke", "rgb", "depth", "rgbd"}
+    if unknown:
+        raise ValueError(f"configs/detector.py: unknown variants {sorted(unknown)}")
+    return c

@@ -1,0 +1,224 @@
+"""Checkpoints of the detector with orbax: training state, and weights-only exports.
+
+Training checkpoints (``<workdir>/checkpoints/<step>/``, an orbax ``CheckpointManager``)
+hold one pytree ``state`` — ``params``, ``batch_stats``, ``opt_state``, ``step``, ``rng``
+(the raw data of the training key) and ``data`` (the data-order state ``epoch``,
+``position``) — and the config as JSON. Orbax writes each step into a temporary directory
+and renames it only when complete, so a crash while saving leaves the previous step intact;
+a finalised step that is damaged raises a :class:`ValueError` naming the step, and
+:meth:`TrainCheckpoints.restore_latest` then falls back to the newest step that restores.
+
+Weights-only exports (the shipped models, ``mvpose_jax/assets/detector_*``) hold
+``config.json`` and ``weights/`` (``params`` and ``batch_stats``); :func:`load_detector`
+reads either kind.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+from absl import logging
+from flax import nnx
+
+from mvpose_jax.detector.model import create_detector
+
+#: config entries that decide the parameter shapes; a checkpoint must agree on them.
+ARCH_KEYS = (("model", "arch"), ("model", "width"), ("model", "locref"), ("data", "modality"))
+
+
+def config_to_dict(config) -> dict:
+    if isinstance(config, ml_collections.ConfigDict):
+        return json.loads(config.to_json())
+    return json.loads(json.dumps(config))
+
+
+def architecture_of(config) -> dict:
+    """The shape-deciding entries of a config, as a flat dict."""
+    cfg = config_to_dict(config)
+    out = {}
+    for sec, key in ARCH_KEYS:
+        out[f"{sec}.{key}"] = cfg.get(sec, {}).get(key, False if key == "locref" else None)
+    return out
+
+
+def check_architecture(stored: dict, expected, where: str) -> None:
+    a, b = architecture_of(stored), architecture_of(expected)
+    if a != b:
+        diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
+        raise ValueError(f"{where} was written for another architecture: "
+                         + ", ".join(f"{k}={s!r} in the checkpoint vs {e!r} requested"
+                                     for k, (s, e) in diff.items()))
+
+
+def _with_sharding(abstract, sharding):
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                        abstract)
+
+
+class TrainCheckpoints:
+    """A ``CheckpointManager`` over ``directory`` for full training states.
+
+    Args:
+      directory: where the numbered step directories live.
+      max_to_keep: how many steps to keep (older ones are deleted).
+    """
+
+    def __init__(self, directory, max_to_keep: int = 3):
+        self.directory = pathlib.Path(directory).absolute()
+        self.manager = ocp.CheckpointManager(
+            self.directory, item_names=("state", "config"),
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+
+    def all_steps(self) -> list[int]:
+        return sorted(self.manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state, config) -> None:
+        """Saves a state pytree and the config at ``step`` (asynchronously; see :meth:`wait`)."""
+        self.manager.save(int(step), args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state),
+            config=ocp.args.JsonSave(config_to_dict(config))))
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+    def restore_config(self, step: int) -> dict:
+        try:
+            out = self.manager.restore(int(step), args=ocp.args.Composite(
+                config=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax raises many kinds; name the step
+            raise ValueError(f"checkpoint step {step} in {self.directory} is corrupt or "
+                             f"incomplete (config unreadable: {type(e).__name__}: {e})") from e
+        return out["config"]
+
+    def restore(self, step: int, abstract_state, config, sharding=None):
+        """Restores ``step`` into the structure of ``abstract_state``.
+
+        Args:
+          step: which step.
+          abstract_state: the state pytree of ShapeDtypeStructs (from ``nnx.eval_shape`` and
+            ``jax.eval_shape`` of the optimiser init).
+          config: the config the caller trains with; the checkpoint's architecture must match.
+          sharding: the sharding every restored array gets (default: the first device).
+
+        Raises:
+          ValueError: unknown step, another architecture, or a corrupt step.
+        """
+        if step not in self.all_steps():
+            raise ValueError(f"no checkpoint step {step} in {self.directory}; "
+                             f"available: {self.all_steps()}")
+        stored = self.restore_config(step)
+        check_architecture(stored, config, f"checkpoint step {step} in {self.directory}")
+        target = _with_sharding(abstract_state, sharding)
+        try:
+            out = self.manager.restore(int(step), args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target)))
+        except Exception as e:
+            raise ValueError(f"checkpoint step {step} in {self.directory} is corrupt or "
+                             f"incomplete: {type(e).__name__}: {e}") from e
+        return out["state"]
+
+    def restore_latest(self, abstract_state, config, sharding=None):
+        """Restores the newest step that restores; returns (step, state) or (None, None).
+
+        A step that fails for another reason than its architecture is logged and skipped.
+        """
+        for step in reversed(self.all_steps()):
+            try:
+                return step, self.restore(step, abstract_state, config, sharding)
+            except ValueError as e:
+                if "another architecture" in str(e):
+                    raise
+                logging.error("skipping checkpoint step %d: %s", step, e)
+        return None, None
+
+
+def abstract_model_state(config):
+    """(graphdef, abstract params, abstract batch_stats) without allocating weights."""
+    abstract = nnx.eval_shape(lambda: create_detector(config))
+    return nnx.split(abstract, nnx.Param, nnx.BatchStat)
+
+
+def export_detector(model: nnx.Module, config, out_dir) -> pathlib.Path:
+    """Writes a weights-only checkpoint (no optimiser state) and its config.
+
+    Args:
+      model: a trained :class:`~mvpose_jax.detector.model.ResNetDetector`.
+      config: its config (saved as ``config.json``).
+      out_dir: destination directory (replaced when it exists).
+    """
+    out = pathlib.Path(out_dir).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    _, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    ckpt = ocp.StandardCheckpointer()
+    ckpt.save(out / "weights", {"params": params, "batch_stats": batch_stats}, force=True)
+    ckpt.wait_until_finished()
+    ckpt.close()
+    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
+    return out
+
+
+def load_detector(checkpoint_dir, config=None):
+    """Loads a detector in eval mode from an export or a training checkpoint directory.
+
+    Args:
+      checkpoint_dir: a weights-only export (``config.json`` + ``weights/``), a training
+        workdir's ``checkpoints/`` directory (its newest step is used), or a training workdir.
+      config: optional expected config; when given, the checkpoint's architecture must match.
+
+    Returns:
+      (model, config) — the model in eval mode and the checkpoint's config as a ConfigDict.
+
+    Raises:
+      ValueError: missing or corrupt checkpoint, or an architecture other than ``config``'s.
+    """
+    path = pathlib.Path(checkpoint_dir).absolute()
+    if not path.exists():
+        raise ValueError(f"load_detector: {path} does not exist")
+    if (path / "config.json").exists() and (path / "weights").exists():
+        stored = json.loads((path / "config.json").read_text())
+        if config is not None:
+            check_architecture(stored, config, f"detector checkpoint {path}")
+        graphdef, abs_params, abs_bs = abstract_model_state(stored)
+        target = _with_sharding({"params": abs_params, "batch_stats": abs_bs}, None)
+        ckpt = ocp.StandardCheckpointer()
+        try:
+            state = ckpt.restore(path / "weights", target)
+        except Exception as e:
+            raise ValueError(f"load_detector: {path} is corrupt or was written for another "
+                             f"architecture: {type(e).__name__}: {e}") from e
+        finally:
+            ckpt.close()
+        params, batch_stats = state["params"], state["batch_stats"]
+    else:
+        ckdir = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+        mgr = TrainCheckpoints(ckdir)
+        try:
+            step = mgr.latest_step()
+            if step is None:
+                raise ValueError(f"load_detector: no detector checkpoint in {path}")
+            stored = mgr.restore_config(step)
+            if config is not None:
+                check_architecture(stored, config, f"detector checkpoint {ckdir} step {step}")
+            graphdef, abs_params, abs_bs = abstract_model_state(stored)
+            from mvpose_jax.detector.train import abstract_train_state  # avoid an import cycle
+
+            full = mgr.restore(step, abstract_train_state(stored), stored)
+        finally:
+            mgr.close()
+        params, batch_stats = full["params"], full["batch_stats"]
+    model = nnx.merge(graphdef, params, batch_stats)
+    model.eval()
+    return model, ml_collections.ConfigDict(stored)

@@ -1,0 +1,152 @@
+"""Input normalisation and the pixel <-> score-cell mapping of the detector.
+
+Normalisation (the constants below; imported ImageNet weights expect the RGB part):
+
+* RGB: ``(rgb / 255 - RGB_MEAN) / RGB_STD`` per channel (ImageNet statistics).
+* Depth: metres, ``depth_mm / 1000``; a missing reading (0 mm) stays exactly 0. No mean is
+  subtracted, so "no reading" and "very near" are distinguishable only through context, as
+  in the paper's raw depth channel.
+* RGB-D: the 3 RGB channels then the depth channel (C = 4).
+
+Geometry: the network runs on the image resized by ``scale`` (network-input pixels
+``p_in = scale * p_image``; cv2's resize maps pixel centres this way up to half a pixel,
+which we ignore as the detector is trained under the same convention). Score cell (r, c) of
+the stride-8 output is centred on network-input pixel ``(u, v) = (8c + 3.5, 8r + 3.5)``,
+i.e. on the centre of the 8x8 block of pixels it covers (pixel centres at integer
+coordinates). Training targets are built with this mapping, so it is what the network
+learns; :func:`cell_to_pixel` and :func:`pixel_to_cell` convert both ways.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from mvpose_jax.detector.model import MODALITY_CHANNELS, OUTPUT_STRIDE
+
+RGB_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+RGB_STD = np.array([0.229, 0.224, 0.225], np.float32)
+DEPTH_SCALE = 1.0e-3  # mm -> m
+#: offset of a cell centre inside its 8x8 block, network-input pixels.
+CELL_OFFSET = (OUTPUT_STRIDE - 1) / 2.0
+
+
+def cell_to_pixel(cells, scale: float = 1.0) -> np.ndarray:
+    """Cell coordinates (..., 2) as (c, r) -> original-image pixels (..., 2) as (u, v).
+
+    Args:
+      cells: (..., 2) column, row of the score map (may be fractional).
+      scale: the input scale the network ran at (network pixels = scale * image pixels).
+    """
+    cells = np.asarray(cells, np.float64)
+    return (OUTPUT_STRIDE * cells + CELL_OFFSET) / float(scale)
+
+
+def pixel_to_cell(uv, scale: float = 1.0) -> np.ndarray:
+    """Original-image pixels (..., 2) as (u, v) -> fractional cells (..., 2) as (c, r).
+
+    The inverse of :func:`cell_to_pixel`; round to get the nearest cell.
+    """
+    uv = np.asarray(uv, np.float64)
+    return (uv * float(scale) - CELL_OFFSET) / OUTPUT_STRIDE
+
+
+def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """Network-input size (rounded to the nearest pixel) of an image resized by ``scale``."""
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0, got {scale}")
+    return max(1, int(round(height * scale))), max(1, int(round(width * scale)))
+
+
+def normalize_color(color: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 RGB -> float32 ImageNet-normalised."""
+    return ((np.asarray(color, np.float32) / 255.0) - RGB_MEAN) / RGB_STD
+
+
+def normalize_depth(depth: np.ndarray) -> np.ndarray:
+    """(...) uint16 mm -> (..., 1) float32 metres, 0 where there was no reading."""
+    return (np.asarray(depth, np.float32) * DEPTH_SCALE)[..., None]
+
+
+def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:
+    if isinstance(arrs, np.ndarray):
+        a = arrs
+    else:
+        arrs = list(arrs)
+        shapes = {tuple(np.shape(x)) for x in arrs}
+        if len(shapes) > 1:
+            raise ValueError(f"prepare_inputs: all {name} images of a batch must have the same "
+                             f"size, got shapes {sorted(shapes)}")
+        a = np.stack([np.asarray(x) for x in arrs]) if arrs else np.zeros((0,))
+    if a.ndim == ndim_one:
+        a = a[None]
+    return a
+
+
+def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> np.ndarray:
+    """Resizes and normalises a batch of images into network input (host side, NumPy).
+
+    Args:
+      color: (B, H, W, 3) uint8 RGB (or a list of (H, W, 3)); may be None for "depth".
+      depth: (B, H, W) uint16 mm, 0 = no reading (or a list); may be None for "rgb".
+      modality: "rgbd" (C = 4: RGB then depth), "rgb" (C = 3) or "depth" (C = 1).
+      scale: resize factor (the paper trains and tests at 0.85); colour uses area/linear
+        interpolation, depth nearest-neighbour so missing readings never blend with valid
+        ones.
+
+    Returns:
+      (B, round(H*scale), round(W*scale), C) float32.
+    """
+    if modality not in MODALITY_CHANNELS:
+        raise ValueError(f"prepare_inputs: modality must be one of {sorted(MODALITY_CHANNELS)}, "
+                         f"got {modality!r}")
+    parts = []
+    size = None
+    if modality in ("rgbd", "rgb"):
+        if color is None:
+            raise ValueError(f"prepare_inputs: modality {modality!r} needs color images")
+        c = _stack(color, "color", 3)
+        if c.ndim != 4 or c.shape[-1] != 3:
+            raise ValueError(f"prepare_inputs: color must be (B, H, W, 3), got {c.shape}")
+        size = c.shape[1:3]
+        parts.append(c)
+    if modality in ("rgbd", "depth"):
+        if depth is None:
+            raise ValueError(f"prepare_inputs: modality {modality!r} needs depth images")
+        d = _stack(depth, "depth", 2)
+        if d.ndim != 3:
+            raise ValueError(f"prepare_inputs: depth must be (B, H, W), got {d.shape}")
+        if size is not None and (d.shape[1:3] != size or d.shape[0] != parts[0].shape[0]):
+            raise ValueError(f"prepare_inputs: color {parts[0].shape} and depth {d.shape} "
+                             "batches differ in size")
+        size = d.shape[1:3]
+        parts.append(d)
+    h, w = scaled_size(size[0], size[1], scale)
+    out = []
+    for b in range(parts[0].shape[0]):
+        chans = []
+        if modality in ("rgbd", "rgb"):
+            img = parts[0][b]
+            if (h, w) != tuple(size):
+                interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+                img = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=interp)
+            chans.append(normalize_color(img))
+        if modality in ("rgbd", "depth"):
+            dep = parts[-1][b]
+            if (h, w) != tuple(size):
+                dep = cv2.resize(np.ascontiguousarray(dep), (w, h), interpolation=cv2.INTER_NEAREST)
+            chans.append(normalize_depth(dep))
+        out.append(np.concatenate(chans, -1))
+    if not out:
+        return np.zeros((0, h, w, MODALITY_CHANNELS[modality]), np.float32)
+    return np.stack(out).astype(np.float32)
+
+
+def validate_batch(images: Sequence | np.ndarray, channels: int) -> np.ndarray:
+    """Stacks network inputs, checking equal sizes and the channel count."""
+    x = _stack(images, "input", 3)
+    if x.ndim != 4 or x.shape[-1] != channels:
+        raise ValueError(f"detector input must be (B, H, W, {channels}), got shape {x.shape}")
+    return x

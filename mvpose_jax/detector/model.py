@@ -1,0 +1,250 @@
+"""The ResNet part detector in Flax NNX (DeeperCut-style, output stride 8).
+
+Architecture: a ResNet backbone (BasicBlock for ResNet-18/34, Bottleneck for ResNet-50/101)
+whose stem accepts 1 (depth), 3 (RGB) or 4 (RGB-D) input channels, with the strides of the
+last two stages replaced by dilation (2 and 4), so the output stride is 8. A 1x1 part head
+gives one logit per joint per cell (a sigmoid gives the part score); an optional
+location-refinement head gives a (du, dv) offset per joint per cell (off by default; the
+paper found it did not help).
+
+Layout is NHWC throughout. Paddings are those of torchvision's ResNet (7x7/2 pad 3, 3x3
+max-pool/2 pad 1, 3x3 pad = dilation), so weights imported from a torchvision state dict
+compute the same function, and an input of H x W gives ``ceil(H/8) x ceil(W/8)`` cells.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from mvpose_jax.skeleton import NUM_JOINTS
+
+OUTPUT_STRIDE = 8
+#: stage strides (first block) and dilations of a stride-8 backbone.
+_STAGE_STRIDES = (1, 2, 1, 1)
+_STAGE_DILATIONS = (1, 1, 2, 4)
+
+
+def _conv(cin, cout, k, stride=1, dilation=1, *, rngs):
+    pad = dilation * (k - 1) // 2
+    return nnx.Conv(cin, cout, (k, k), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
+                    kernel_dilation=(dilation, dilation), use_bias=False,
+                    kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
+                    rngs=rngs)
+
+
+def _bn(c, *, rngs, zero_init=False):
+    return nnx.BatchNorm(c, momentum=0.9, epsilon=1e-5, rngs=rngs,
+                         scale_init=nnx.initializers.zeros if zero_init else nnx.initializers.ones)
+
+
+class BasicBlock(nnx.Module):
+    """Two 3x3 convolutions with a residual connection (ResNet-18/34)."""
+
+    expansion = 1
+
+    def __init__(self, cin: int, planes: int, stride: int = 1, first_dilation: int = 1,
+                 dilation: int = 1, *, rngs: nnx.Rngs):
+        self.conv1 = _conv(cin, planes, 3, stride, first_dilation, rngs=rngs)
+        self.bn1 = _bn(planes, rngs=rngs)
+        self.conv2 = _conv(planes, planes, 3, 1, dilation, rngs=rngs)
+        self.bn2 = _bn(planes, rngs=rngs, zero_init=True)
+        if stride != 1 or cin != planes:
+            self.downsample_conv = nnx.data(_conv(cin, planes, 1, stride, rngs=rngs))
+            self.downsample_bn = nnx.data(_bn(planes, rngs=rngs))
+        else:
+            self.downsample_conv = nnx.data(None)
+            self.downsample_bn = nnx.data(None)
+
+    def __call__(self, x):
+        y = jax.nn.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        if self.downsample_conv is not None:
+            x = self.downsample_bn(self.downsample_conv(x))
+        return jax.nn.relu(x + y)
+
+
+class Bottleneck(nnx.Module):
+    """1x1 - 3x3 - 1x1 bottleneck with a residual connection (ResNet-50/101)."""
+
+    expansion = 4
+
+    def __init__(self, cin: int, planes: int, stride: int = 1, first_dilation: int = 1,
+                 dilation: int = 1, *, rngs: nnx.Rngs):
+        del dilation  # a bottleneck has a single 3x3 convolution
+        cout = planes * self.expansion
+        self.conv1 = _conv(cin, planes, 1, rngs=rngs)
+        self.bn1 = _bn(planes, rngs=rngs)
+        self.conv2 = _conv(planes, planes, 3, stride, first_dilation, rngs=rngs)
+        self.bn2 = _bn(planes, rngs=rngs)
+        self.conv3 = _conv(planes, cout, 1, rngs=rngs)
+        self.bn3 = _bn(cout, rngs=rngs, zero_init=True)
+        if stride != 1 or cin != cout:
+            self.downsample_conv = nnx.data(_conv(cin, cout, 1, stride, rngs=rngs))
+            self.downsample_bn = nnx.data(_bn(cout, rngs=rngs))
+        else:
+            self.downsample_conv = nnx.data(None)
+            self.downsample_bn = nnx.data(None)
+
+    def __call__(self, x):
+        y = jax.nn.relu(self.bn1(self.conv1(x)))
+        y = jax.nn.relu(self.bn2(self.conv2(y)))
+        y = self.bn3(self.conv3(y))
+        if self.downsample_conv is not None:
+            x = self.downsample_bn(self.downsample_conv(x))
+        return jax.nn.relu(x + y)
+
+
+_BLOCKS = {"basic": BasicBlock, "bottleneck": Bottleneck}
+
+
+class ResNetDetector(nnx.Module):
+    """ResNet backbone at output stride 8 with a sigmoid part head.
+
+    Args:
+      stage_sizes: number of blocks in each of the 4 stages.
+      block: "basic" or "bottleneck".
+      in_channels: 1 (depth), 3 (RGB) or 4 (RGB-D).
+      width: channels of the stem and the first stage (64 is the standard ResNet); stage k has
+        ``width * 2**k`` planes.
+      num_joints: number of part score maps.
+      locref: add the location-refinement head (two offsets per joint and cell).
+      head_bias_init: initial logit of the part head (a low prior keeps early training
+        stable when positives are rare).
+      rngs: parameter initialisation randomness.
+
+    Calling the module on ``x`` of shape (B, H, W, in_channels) float32 (normalised as in
+    :func:`mvpose_jax.detector.inputs.prepare_inputs`) returns a dict with ``"logits"``
+    (B, ceil(H/8), ceil(W/8), J) and, when ``locref``, ``"locref"`` (B, h, w, J, 2) offsets
+    in units of :data:`mvpose_jax.detector.targets.LOCREF_STDEV` pixels.
+    """
+
+    def __init__(self, stage_sizes: Sequence[int], block: str = "basic", *, in_channels: int = 4,
+                 width: int = 64, num_joints: int = NUM_JOINTS, locref: bool = False,
+                 head_bias_init: float = -4.0, rngs: nnx.Rngs):
+        if block not in _BLOCKS:
+            raise ValueError(f"ResNetDetector: block must be one of {sorted(_BLOCKS)}, got {block!r}")
+        if in_channels not in (1, 3, 4):
+            raise ValueError(f"ResNetDetector: in_channels must be 1, 3 or 4, got {in_channels}")
+        if len(stage_sizes) != 4 or min(stage_sizes) < 1:
+            raise ValueError(f"ResNetDetector: stage_sizes must be 4 positive ints, got {stage_sizes}")
+        if width < 1:
+            raise ValueError(f"ResNetDetector: width must be >= 1, got {width}")
+        self.in_channels = in_channels
+        self.num_joints = num_joints
+        block_cls = _BLOCKS[block]
+        self.stem_conv = _conv(in_channels, width, 7, 2, rngs=rngs)
+        self.stem_bn = _bn(width, rngs=rngs)
+        stages = []
+        cin = width
+        prev_dilation = 1
+        for k, (n, stride, dilation) in enumerate(zip(stage_sizes, _STAGE_STRIDES,
+                                                      _STAGE_DILATIONS)):
+            planes = width * 2**k
+            blocks = []
+            for i in range(n):
+                blocks.append(block_cls(cin, planes, stride if i == 0 else 1,
+                                        prev_dilation if i == 0 else dilation, dilation,
+                                        rngs=rngs))
+                cin = planes * block_cls.expansion
+            prev_dilation = dilation
+            stages.append(nnx.List(blocks))
+        self.stages = nnx.List(stages)
+        self.feature_channels = cin
+        self.head = nnx.Conv(cin, num_joints, (1, 1),
+                             kernel_init=nnx.initializers.normal(0.01),
+                             bias_init=nnx.initializers.constant(head_bias_init), rngs=rngs)
+        if locref:
+            self.locref_head = nnx.data(nnx.Conv(cin, 2 * num_joints, (1, 1),
+                                                 kernel_init=nnx.initializers.normal(0.01),
+                                                 rngs=rngs))
+        else:
+            self.locref_head = nnx.data(None)
+
+    def features(self, x: jax.Array) -> jax.Array:
+        """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels)."""
+        if x.ndim != 4 or x.shape[-1] != self.in_channels:
+            raise ValueError(f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
+                             f"got shape {tuple(x.shape)}")
+        x = jax.nn.relu(self.stem_bn(self.stem_conv(x)))
+        x = nnx.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        for stage in self.stages:
+            for blk in stage:
+                x = blk(x)
+        return x
+
+    def __call__(self, x: jax.Array) -> dict[str, jax.Array]:
+        f = self.features(x)
+        out = {"logits": self.head(f)}
+        if self.locref_head is not None:
+            loc = self.locref_head(f)
+            out["locref"] = loc.reshape(*loc.shape[:-1], self.num_joints, 2)
+        return out
+
+
+#: the standard depths; all share :class:`ResNetDetector`.
+ARCHITECTURES: dict[str, tuple[tuple[int, ...], str]] = {
+    "resnet18": ((2, 2, 2, 2), "basic"),
+    "resnet34": ((3, 4, 6, 3), "basic"),
+    "resnet50": ((3, 4, 6, 3), "bottleneck"),
+    "resnet101": ((3, 4, 23, 3), "bottleneck"),
+    # one block per stage; used for testing only.
+    "tiny": ((1, 1, 1, 1), "basic"),
+}
+
+ResNet18 = functools.partial(ResNetDetector, ARCHITECTURES["resnet18"][0], "basic")
+ResNet34 = functools.partial(ResNetDetector, ARCHITECTURES["resnet34"][0], "basic")
+ResNet50 = functools.partial(ResNetDetector, ARCHITECTURES["resnet50"][0], "bottleneck")
+ResNet101 = functools.partial(ResNetDetector, ARCHITECTURES["resnet101"][0], "bottleneck")
+ResNetTiny = functools.partial(ResNetDetector, ARCHITECTURES["tiny"][0], "basic")
+
+MODALITY_CHANNELS = {"rgbd": 4, "rgb": 3, "depth": 1}
+
+
+def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
+    """Builds the detector described by a config.
+
+    Args:
+      config: the full detector config (with ``model`` and ``data.modality``) or its
+        ``model`` sub-dict plus a ``modality`` key. ``model`` has ``arch`` (a key of
+        :data:`ARCHITECTURES`), ``width``, ``locref`` and optionally ``head_bias_init``.
+      seed: parameter-initialisation seed (default ``config.seed`` or 0).
+
+    Returns:
+      A :class:`ResNetDetector` in training mode.
+    """
+    model_cfg = config["model"] if "model" in config else config
+    modality = config["data"]["modality"] if "data" in config else config["modality"]
+    if modality not in MODALITY_CHANNELS:
+        raise ValueError(f"create_detector: modality must be one of {sorted(MODALITY_CHANNELS)}, "
+                         f"got {modality!r}")
+    arch = model_cfg["arch"]
+    if arch not in ARCHITECTURES:
+        raise ValueError(f"create_detector: arch must be one of {sorted(ARCHITECTURES)}, got {arch!r}")
+    if seed is None:
+        seed = int(config.get("seed", 0))
+    stages, block = ARCHITECTURES[arch]
+    return ResNetDetector(stages, block, in_channels=MODALITY_CHANNELS[modality],
+                          width=int(model_cfg["width"]), locref=bool(model_cfg.get("locref", False)),
+                          head_bias_init=float(model_cfg.get("head_bias_init", -4.0)),
+                          rngs=nnx.Rngs(seed))
+
+
+def output_shape(height: int, width: int) -> tuple[int, int]:
+    """Score-map size (h, w) = (ceil(H/8), ceil(W/8)) of an H x W network input."""
+    return -(-int(height) // OUTPUT_STRIDE), -(-int(width) // OUTPUT_STRIDE)
+
+
+def count_params(model: nnx.Module) -> int:
+    """Number of trainable parameters."""
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
+
+
+def scores_from_logits(logits: jax.Array) -> jax.Array:
+    """(B, h, w, J) logits -> (B, J, h, w) float32 sigmoid scores in [0, 1]."""
+    return jnp.transpose(jax.nn.sigmoid(logits.astype(jnp.float32)), (0, 3, 1, 2))

@@ -1,0 +1,356 @@
+"""Training and evaluation of the part detector: optimiser, jitted step, data parallelism.
+
+The training state is a plain pytree (``params``, ``batch_stats``, ``opt_state``, ``step``,
+``rng``, ``data``), so the jitted step is a pure function and the state checkpoints as is.
+Data parallelism: a 1-D mesh ``("data",)`` over all devices, the batch sharded along its
+first axis and everything else replicated; XLA inserts the gradient all-reduce, and batch
+statistics are those of the whole (global) batch, so any device count computes the same
+step up to floating-point reduction order.
+
+Per-layer learning rates (``optax.multi_transform``): the "adapted" layers — the input stem
+(``stem_conv``, ``stem_bn``) and the heads — get ``optim.lr``, the rest of the backbone
+``optim.lr * optim.backbone_lr_mult``. The paper's fine-tuning is SGD with 5e-5 / 5e-6
+(``backbone_lr_mult = 0.1``); from scratch on synthetic data we use Adam with linear
+warm-up and cosine decay and ``backbone_lr_mult = 1``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from absl import logging
+from flax import nnx
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from mvpose_jax.detector.checkpoint import (TrainCheckpoints, abstract_model_state,
+                                            export_detector)
+from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample
+from mvpose_jax.detector.inputs import CELL_OFFSET
+from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, output_shape
+from mvpose_jax.detector.targets import batch_targets, detector_loss, sample_negatives
+from mvpose_jax.skeleton import JOINT_NAMES, PCK_GROUPS
+
+ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "head", "locref_head")
+
+
+def _top_key(path) -> str:
+    p = path[0]
+    return str(getattr(p, "key", getattr(p, "name", p)))
+
+
+def param_labels(params):
+    """"adapted" for the stem and heads, "backbone" for the residual stages (a pytree)."""
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "adapted" if _top_key(path) in ADAPTED_PREFIXES else "backbone", params)
+
+
+def learning_rate_schedule(optim, total_steps: int, base_lr: float):
+    if optim.schedule == "constant":
+        return optax.constant_schedule(base_lr)
+    if optim.schedule == "warmup_cosine":
+        warm = int(min(optim.warmup_steps, max(total_steps - 1, 0)))
+        return optax.warmup_cosine_decay_schedule(
+            0.0, base_lr, warmup_steps=max(warm, 1), decay_steps=max(total_steps, warm + 1),
+            end_value=base_lr * optim.end_lr_fraction)
+    raise ValueError(f"optim.schedule must be 'constant' or 'warmup_cosine', got {optim.schedule!r}")
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+    """The optax transformation for ``config.optim`` over ``config.train.steps`` steps."""
+    optim, steps = config.optim, int(config.train.steps)
+
+    def one(lr_mult):
+        sched = learning_rate_schedule(optim, steps, optim.lr * lr_mult)
+        if optim.name == "adam":
+            return optax.adamw(sched, weight_decay=optim.weight_decay)
+        if optim.name == "sgd":
+            return optax.chain(optax.add_decayed_weights(optim.weight_decay),
+                               optax.sgd(sched, momentum=optim.momentum))
+        raise ValueError(f"optim.name must be 'adam' or 'sgd', got {optim.name!r}")
+
+    tx = optax.multi_transform({"adapted": one(1.0), "backbone": one(optim.backbone_lr_mult)},
+                               param_labels)
+    if optim.grad_clip > 0:
+        tx = optax.chain(optax.clip_by_global_norm(optim.grad_clip), tx)
+    return tx
+
+
+def init_train_state(config, model=None) -> tuple[nnx.GraphDef, dict]:
+    """(graphdef in train mode, state pytree) of a fresh run (or of a given model)."""
+    if model is None:
+        model = create_detector(config)
+    model.train()
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    tx = make_optimizer(config)
+    state = {
+        "params": params, "batch_stats": batch_stats, "opt_state": tx.init(params),
+        "step": jnp.zeros((), jnp.int32),
+        "rng": jax.random.key_data(jax.random.key(int(config.seed))),
+        "data": {"epoch": jnp.zeros((), jnp.int32), "position": jnp.zeros((), jnp.int32)},
+    }
+    return graphdef, state
+
+
+def abstract_train_state(config) -> dict:
+    """The state pytree as ShapeDtypeStructs, built with ``nnx.eval_shape`` (no allocation)."""
+    _, abs_params, abs_bs = abstract_model_state(config)
+    tx = make_optimizer(config)
+    sds = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype)
+    return {
+        "params": abs_params, "batch_stats": abs_bs,
+        "opt_state": jax.eval_shape(tx.init, abs_params),
+        "step": sds((), jnp.int32),
+        "rng": jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0))),
+        "data": {"epoch": sds((), jnp.int32), "position": sds((), jnp.int32)},
+    }
+
+
+def make_mesh(devices=None) -> jax.sharding.Mesh:
+    """A 1-D ``("data",)`` mesh over ``devices`` (default: all)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.sharding.Mesh(np.array(devices), ("data",))
+
+
+def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
+    """The jitted step ``(state, images, keypoints) -> (state, metrics)``.
+
+    ``images`` (B, H, W, C) float32 normalised inputs and ``keypoints`` (B, P, J, 3) in
+    network-input pixels are sharded over the mesh's "data" axis; B must be a multiple of
+    the number of devices. The negative-sampling key of step ``t`` is
+    ``fold_in(key(rng), t)``.
+    """
+    tx = make_optimizer(config)
+    radius, neg_ratio = float(config.train.radius), float(config.train.neg_ratio)
+    locref_weight = float(config.train.locref_weight)
+    repl = NamedSharding(mesh, P())
+
+    def step_fn(state, images, keypoints, data_state):
+        out_hw = output_shape(images.shape[1], images.shape[2])
+        targets, loc_t = batch_targets(keypoints, out_hw, radius)
+        key = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
+        weights = sample_negatives(key, targets, neg_ratio)
+
+        def loss_fn(params):
+            model = nnx.merge(graphdef, params, state["batch_stats"], copy=True)
+            outputs = model(images)
+            loss, metrics = detector_loss(outputs, targets, loc_t, weights, locref_weight)
+            return loss, (metrics, nnx.state(model, nnx.BatchStat))
+
+        (loss, (metrics, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state["params"])
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        new_state = dict(state, params=params, batch_stats=new_bs, opt_state=opt_state,
+                         step=state["step"] + 1, data=data_state)
+        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        return new_state, metrics
+
+    jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(repl, repl))
+    batch_sharding = NamedSharding(mesh, P("data"))
+    n_dev = mesh.devices.size
+
+    def step(state, images, keypoints, data_state=None):
+        """One step; ``data_state`` ({"epoch", "position"} after this batch) is stored in the
+        new state (default: unchanged)."""
+        if images.ndim != 4 or keypoints.ndim != 4 or images.shape[0] != keypoints.shape[0]:
+            raise ValueError(f"train step: images must be (B, H, W, C) and keypoints (B, P, J, 3) "
+                             f"with one B, got {images.shape} and {keypoints.shape}")
+        if images.shape[0] % n_dev:
+            raise ValueError(f"train step: batch size {images.shape[0]} is not a multiple of the "
+                             f"{n_dev} devices of the mesh")
+        images = jax.device_put(np.asarray(images, np.float32), batch_sharding)
+        keypoints = jax.device_put(np.asarray(keypoints, np.float32), batch_sharding)
+        if data_state is None:
+            data_state = state["data"]
+        data_state = jax.device_put({k: jnp.asarray(v, jnp.int32) for k, v in data_state.items()},
+                                    repl)
+        return jitted(state, images, keypoints, data_state)
+
+    step.replicated = repl
+    step.jitted = jitted
+    return step
+
+
+def replicate(state, mesh):
+    return jax.device_put(state, NamedSharding(mesh, P()))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _forward_logits(graphdef, params, batch_stats, images):
+    model = nnx.merge(graphdef, params, batch_stats)
+    return model(images)["logits"]
+
+
+def peak_locations(logits: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per image and part, the arg-max cell in original-image pixels and its score.
+
+    Args:
+      logits: (B, h, w, J) logits.
+      scale: the network-input scale.
+
+    Returns:
+      uv: (B, J, 2) original-image pixels of the peaks; score: (B, J) sigmoid scores.
+    """
+    b, h, w, j = logits.shape
+    flat = np.transpose(logits, (0, 3, 1, 2)).reshape(b, j, h * w)
+    idx = flat.argmax(-1)
+    r, c = idx // w, idx % w
+    uv = np.stack([OUTPUT_STRIDE * c + CELL_OFFSET, OUTPUT_STRIDE * r + CELL_OFFSET], -1) / scale
+    score = 1.0 / (1.0 + np.exp(-np.take_along_axis(flat, idx[..., None], -1)[..., 0]))
+    return uv, score
+
+
+def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> dict:
+    """Per-part peak PCK (MVOR threshold): is each part's single peak on some annotated joint?
+
+    For every image and part with at least one annotated ground-truth joint, the part's
+    peak counts as correct when it lies within ``alpha * (max side + 1)`` of the keypoint
+    box (of that person's annotated joints) from the same joint of any person.
+
+    Args:
+      peaks: (N, J, 2) peak pixels (original image).
+      keypoints: (N, P, J, 3) ground truth in the same pixels, vis 0 = absent.
+      alpha: the PCK factor (0.2 in MVOR).
+
+    Returns:
+      dict with per-joint accuracies (JOINT_NAMES), the paper's groups (PCK_GROUPS) and
+      "mean" (over all counted image-part pairs), all in [0, 1] (NaN if a part is never
+      annotated), plus "count".
+    """
+    vis = keypoints[..., 2] > 0  # (N, P, J)
+    big = 1e9
+    lo = np.where(vis[..., None], keypoints[..., :2], big).min(2)  # (N, P, 2)
+    hi = np.where(vis[..., None], keypoints[..., :2], -big).max(2)
+    has = vis.any(-1)
+    side = np.where(has, np.max(hi - lo, -1), 0.0)
+    thr = alpha * (side + 1.0)  # (N, P)
+    dist = np.linalg.norm(keypoints[..., :2] - peaks[:, None], axis=-1)  # (N, P, J)
+    hit = (vis & (dist <= thr[..., None])).any(1)  # (N, J)
+    counted = vis.any(1)
+    out = {}
+    for j, name in enumerate(JOINT_NAMES):
+        n = counted[:, j].sum()
+        out[name] = float(hit[:, j].sum() / n) if n else float("nan")
+    for g, joints in PCK_GROUPS.items():
+        n = counted[:, list(joints)].sum()
+        out[g] = float(hit[:, list(joints)].sum() / n) if n else float("nan")
+    out["mean"] = float(hit[counted].mean()) if counted.any() else float("nan")
+    out["count"] = int(counted.sum())
+    return out
+
+
+def evaluate_pck(graphdef_eval, params, batch_stats, data: DetectorData, modality: str,
+                 batch_size: int = 8, alpha: float = 0.2) -> dict:
+    """Per-part peak PCK of a model on un-augmented samples (see :func:`peak_pck`)."""
+    peaks = []
+    for start in range(0, len(data), batch_size):
+        xs = [augment_sample(data, i, None, None, modality)[0]
+              for i in range(start, min(start + batch_size, len(data)))]
+        logits = np.asarray(jax.device_get(
+            _forward_logits(graphdef_eval, params, batch_stats, jnp.asarray(np.stack(xs)))))
+        peaks.append(peak_locations(logits, data.scale)[0])
+    peaks = np.concatenate(peaks)
+    gt = data.keypoints.copy()
+    gt[..., :2] /= data.scale
+    return peak_pck(peaks, gt, alpha)
+
+
+def _eval_graphdef(graphdef, state):
+    model = nnx.merge(graphdef, state["params"], state["batch_stats"])
+    model.eval()
+    return nnx.split(model, nnx.Param, nnx.BatchStat)[0]
+
+
+def _to_float(x):
+    return float(np.asarray(jax.device_get(x)))
+
+
+def train(config, workdir, train_data: DetectorData, val_data: DetectorData | None = None, *,
+          stop_at_step: int | None = None, mesh=None, init_model=None, progress: bool = True
+          ) -> dict:
+    """Trains (or resumes) a detector; returns the last logged train and validation metrics.
+
+    Writes ``<workdir>/metrics.jsonl`` (one JSON object per logged step / evaluation),
+    ``<workdir>/checkpoints/`` (full states every ``train.ckpt_every`` steps and at the end)
+    and ``<workdir>/export/`` (weights only) when the run reaches ``train.steps``.
+
+    Args:
+      config: the detector config (``configs/detector.py``).
+      workdir: output directory; an existing checkpoint there is resumed.
+      train_data, val_data: samples (see :func:`mvpose_jax.detector.data.data_from_mvor`).
+      stop_at_step: stop (after checkpointing) at this step without changing the schedule —
+        what an interrupted run would have done.
+      mesh: device mesh (default: all devices).
+      init_model: a model to start from (e.g. with imported torchvision weights); ignored
+        when resuming.
+      progress: show a tqdm progress bar.
+    """
+    from tqdm import tqdm
+
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    mesh = make_mesh() if mesh is None else mesh
+    total = int(config.train.steps)
+    stop = total if stop_at_step is None else min(int(stop_at_step), total)
+    modality = config.data.modality
+    ckpts = TrainCheckpoints(workdir / "checkpoints", max_to_keep=int(config.train.max_to_keep))
+    graphdef, state = init_train_state(config, init_model)
+    repl = NamedSharding(mesh, P())
+    step0, restored = ckpts.restore_latest(abstract_train_state(config), config, sharding=repl)
+    if restored is not None:
+        state = restored
+        logging.info("resumed from step %d", step0)
+    state = replicate(state, mesh)
+    step_fn = make_train_step(graphdef, config, mesh)
+    data_state = jax.device_get(state["data"])
+    it = BatchIterator(train_data, int(config.train.batch_size), int(config.seed) + 1,
+                       config.aug, modality, int(data_state["epoch"]),
+                       int(data_state["position"]))
+    start = int(jax.device_get(state["step"]))
+    metrics_path = workdir / "metrics.jsonl"
+    last_train, last_val = {}, {}
+    log_every, eval_every = int(config.train.log_every), int(config.train.eval_every)
+    ckpt_every = int(config.train.ckpt_every)
+    bar = tqdm(total=stop, initial=start, disable=not progress, desc="detector", leave=False)
+    t0 = time.time()
+    with metrics_path.open("a") as log:
+        for step in range(start + 1, stop + 1):
+            images, kps = it.next()
+            state, m = step_fn(state, images, kps, it.state())
+            bar.update(1)
+            if step % log_every == 0 or step == stop:
+                last_train = {k: _to_float(v) for k, v in m.items()}
+                last_train.update(step=step, time_s=time.time() - t0)
+                log.write(json.dumps({"kind": "train", **last_train}) + "\n")
+                log.flush()
+                bar.set_postfix(loss=f"{last_train['loss']:.4f}")
+            if val_data is not None and (step % eval_every == 0 or step == total):
+                gd = _eval_graphdef(graphdef, state)
+                last_val = evaluate_pck(gd, state["params"], state["batch_stats"], val_data,
+                                        modality)
+                log.write(json.dumps({"kind": "val", "step": step,
+                                      **{f"pck/{k}": v for k, v in last_val.items()}}) + "\n")
+                log.flush()
+            if step % ckpt_every == 0 or step == stop:
+                ckpts.save(step, state, config)
+    bar.close()
+    ckpts.close()
+    if stop == total:
+        model = nnx.merge(graphdef, state["params"], state["batch_stats"])
+        model.eval()
+        export_detector(model, config, workdir / "export")
+    return {"train": last_train, "val": last_val, "step": stop}
+
+
+def read_metrics(workdir) -> list[dict]:
+    """The records of ``<workdir>/metrics.jsonl``."""
+    path = pathlib.Path(workdir) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
