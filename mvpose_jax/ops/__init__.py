@@ -8,6 +8,7 @@
 """
 
 from mvpose_jax.ops._tracing import trace_counts
+from mvpose_jax.ops.sampling import bilinear_sample, nearest_sample
 from mvpose_jax.ops.tree import (
     TreeMaxProduct,
     TreeStructure,
@@ -20,6 +21,8 @@ from mvpose_jax.ops.tree import (
 )
 
 __all__ = [
+    "bilinear_sample",
+    "nearest_sample",
     "TreeMaxProduct",
     "TreeStructure",
     "configuration_score",
