@@ -1,0 +1,444 @@
+"""Structured-SVM learning of the pictorial-structures weights through exact inference.
+
+Training data are views with detector score maps, depth and annotated 2D skeletons. The
+score of Eq. (1) is linear in the weights theta = (alpha, w, b_node, b_edge), and the loss
+is the structured hinge of a detection SSVM (as in flexible mixtures of parts)::
+
+    L(theta) = l2/2 |theta - theta_0|^2
+             + mean_pos [ relu(1 - S(y_gt)) + relu(max_y [S(y) + Delta(y, y_gt)] - S(y_gt)) ]
+             + c_neg * mean_neg sum_{n best root states r} relu(1 + S*(r))
+
+* Mixture types: k-means (scikit-learn) of each part's image offset to its parent gives
+  m anchors per part; the root's (neck's) types cluster the concatenated offsets of its
+  children. Each annotated joint gets the type of the nearest anchor; a joint whose type
+  cannot be computed (it or its parent unannotated) is latent.
+* Positives: every annotated person. Its ground-truth joint locations are ADDED as one extra
+  state (slot K) of each part, with the detector score read bilinearly and the depth from the
+  same masked median as the candidates. S(y_gt) is the best score with annotated joints at
+  their slot and type and unannotated joints / latent types free (max over them).
+* Loss-augmented inference: Delta = (1/J) sum over annotated joints of [joint farther than
+  ``loss_radius`` from its annotation]; the states allowed are all candidates except those
+  within ``loss_radius`` of the same joint of ANOTHER annotated person (so that other
+  people are not hard negatives of this one), plus the ground-truth slot.
+* Negatives: per view, the candidates outside every annotated person's box (padded): the
+  ``num_neg_roots`` best root max-marginals of this person-free region must stay below -1
+  (hard negatives of the whole view at once).
+
+The (sub)gradient is JAX autodiff through the max of :func:`mvpose_jax.ops.tree.tree_max_product`
+(Danskin: the gradient of a max is the feature vector of its argmax), optimised with optax.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mvpose_jax import geometry
+from mvpose_jax.ops.tree import tree_max_product
+from mvpose_jax.pictorial.candidates import (
+    Candidates,
+    concat_candidates,
+    extract_candidates,
+    points_as_candidates,
+)
+from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.pictorial.model import ROOT_CHILDREN, PSParams, init_params, potentials
+from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS, PARENTS, ROOT
+
+_PARENTS = tuple(int(p) for p in PARENTS)
+
+
+@dataclasses.dataclass
+class TrainView:
+    """One training view.
+
+    Attributes:
+      scores: (J, h, w) detector scores in [0, 1].
+      depth: (H, W) mm, 0 = no reading.
+      camera: the view's camera.
+      keypoints: (P, J, 3) annotated people (u, v, visibility > 0 = annotated), P may be 0.
+    """
+
+    scores: np.ndarray
+    depth: np.ndarray
+    camera: geometry.Camera
+    keypoints: np.ndarray
+
+    def __post_init__(self):
+        self.scores = np.asarray(self.scores, np.float32)
+        self.keypoints = np.asarray(self.keypoints, np.float64).reshape(-1, NUM_JOINTS, 3)
+        if self.scores.ndim != 3 or self.scores.shape[0] != NUM_JOINTS:
+            raise ValueError(f"TrainView.scores must be ({NUM_JOINTS}, h, w), got {self.scores.shape}")
+        if np.asarray(self.depth).shape != (self.camera.height, self.camera.width):
+            raise ValueError(f"TrainView.depth {np.asarray(self.depth).shape} does not match the "
+                             f"camera {self.camera.height}x{self.camera.width}")
+        if not np.all(np.isfinite(self.scores)):
+            raise ValueError("TrainView.scores contain NaN/inf")
+
+
+# ----------------------------------------------------------------------------- mixtures
+
+
+def _kmeans(x: np.ndarray, m: int, seed: int) -> np.ndarray:
+    from sklearn.cluster import KMeans
+
+    if len(x) < m:
+        raise ValueError(f"need at least num_types={m} annotated samples per part, got {len(x)}")
+    km = KMeans(n_clusters=m, n_init=4, random_state=seed).fit(x)
+    centres = km.cluster_centers_
+    # Stable type order: by angle of the mean offset (types are then comparable across runs).
+    order = np.argsort(np.arctan2(centres[:, 1], centres[:, 0]))
+    return centres[order]
+
+
+def _root_vector(kp: np.ndarray) -> np.ndarray:
+    return np.concatenate([kp[c, :2] - kp[ROOT, :2] for c in ROOT_CHILDREN])
+
+
+def fit_mixtures(keypoints: np.ndarray, num_types: int, *, seed: int = 0):
+    """k-means mixture anchors from annotated people.
+
+    Args:
+      keypoints: (N, J, 3) (u, v, visibility) of N annotated people.
+
+    Returns:
+      anchors (J, m, 2) pixels (root row zeros), root_centres (m, 2 * n_root_children).
+    """
+    kp = np.asarray(keypoints, np.float64).reshape(-1, NUM_JOINTS, 3)
+    vis = kp[..., 2] > 0
+    anchors = np.zeros((NUM_JOINTS, num_types, 2))
+    for c in range(NUM_JOINTS):
+        p = PARENTS[c]
+        if p < 0:
+            continue
+        both = vis[:, c] & vis[:, p]
+        anchors[c] = _kmeans(kp[both, c, :2] - kp[both, p, :2], num_types, seed)
+    full = vis[:, ROOT] & np.all(vis[:, list(ROOT_CHILDREN)], axis=1)
+    root = _kmeans(np.stack([_root_vector(k) for k in kp[full]]) if full.any()
+                   else np.zeros((0, 2 * len(ROOT_CHILDREN))), num_types, seed)
+    return anchors.astype(np.float32), root.astype(np.float32)
+
+
+def assign_types(keypoints: np.ndarray, anchors: np.ndarray, root_centres: np.ndarray) -> np.ndarray:
+    """Mixture type of every annotated joint: (N, J) int, -1 where it is latent."""
+    kp = np.asarray(keypoints, np.float64).reshape(-1, NUM_JOINTS, 3)
+    vis = kp[..., 2] > 0
+    types = np.full(kp.shape[:2], -1, np.int64)
+    anchors = np.asarray(anchors, np.float64)
+    root_centres = np.asarray(root_centres, np.float64)
+    for c in range(NUM_JOINTS):
+        p = PARENTS[c]
+        if p < 0:
+            continue
+        off = kp[:, c, :2] - kp[:, p, :2]
+        d = np.linalg.norm(off[:, None] - anchors[c][None], axis=-1)
+        types[:, c] = np.where(vis[:, c] & vis[:, p], np.argmin(d, axis=1), -1)
+    for n in range(len(kp)):
+        if not vis[n, ROOT]:
+            continue
+        dims = []
+        for i, c in enumerate(ROOT_CHILDREN):
+            if vis[n, c]:
+                dims += [2 * i, 2 * i + 1]
+        if not dims:
+            continue
+        vec = _root_vector(kp[n])[dims]
+        d = np.linalg.norm(root_centres[:, dims] - vec[None], axis=1)
+        types[n, ROOT] = int(np.argmin(d))
+    return types
+
+
+# ----------------------------------------------------------------------------- examples
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Examples:
+    """Stacked training examples (leading axis N).
+
+    Attributes:
+      cand: Candidates with K + 1 slots (slot K = the ground truth for positives).
+      gt_mask: (N, J, S) bool, states of the ground-truth configuration (latent parts free).
+      aug_mask: (N, J, S) bool, states allowed in loss-augmented inference.
+      delta: (N, J, S) float, the loss of each state.
+      weight: (N,) float, 1 for a real example, 0 for padding.
+    """
+
+    cand: Candidates
+    gt_mask: jax.Array
+    aug_mask: jax.Array
+    delta: jax.Array
+    weight: jax.Array
+
+
+def _radius(kp: np.ndarray, radius_frac: float, min_radius_px: float) -> float:
+    if kp[HEAD, 2] > 0 and kp[NECK, 2] > 0:
+        return max(min_radius_px, radius_frac * float(np.linalg.norm(kp[HEAD, :2] - kp[NECK, :2])))
+    return 2.0 * min_radius_px
+
+
+_extract = jax.jit(jax.vmap(extract_candidates, in_axes=(0, 0, 0, None)), static_argnames=("config",))
+_points = jax.jit(jax.vmap(points_as_candidates, in_axes=(0, 0, 0, 0, 0, None)),
+                  static_argnames=("config",))
+
+
+def _stack_cameras(cams):
+    return jax.tree.map(lambda *x: jnp.stack(x), *cams)
+
+
+def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *,
+                   radius_frac: float = 0.5, min_radius_px: float = 6.0, box_pad_px: float = 16.0,
+                   min_joints: int = 4):
+    """Positive (per annotated person) and negative (per view) examples.
+
+    Returns:
+      (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
+      person-free region) and ``weight``.
+    """
+    if not views:
+        raise ValueError("build_examples: no training views")
+    shapes = {(v.scores.shape, np.asarray(v.depth).shape) for v in views}
+    if len(shapes) != 1:
+        raise ValueError(f"build_examples: views must share score/depth shapes, got {sorted(shapes)}")
+    m = config.num_types
+    scores = jnp.asarray(np.stack([v.scores for v in views]))
+    depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
+    cams = _stack_cameras([v.camera for v in views])
+    cand = jax.device_get(_extract(scores, depth, cams, config))
+    k = cand.score.shape[-1]
+
+    # positives
+    pos_view, pos_kp = [], []
+    for vi, v in enumerate(views):
+        for kp in v.keypoints:
+            if np.sum(kp[:, 2] > 0) >= min_joints and kp[ROOT, 2] > 0:
+                pos_view.append(vi)
+                pos_kp.append(kp)
+    types = (assign_types(np.stack(pos_kp), params.anchors, params.root_centres)
+             if pos_kp else np.zeros((0, NUM_JOINTS), np.int64))
+    pos = None
+    if pos_kp:
+        pv = np.asarray(pos_view)
+        kps = np.stack(pos_kp)
+        gt = jax.device_get(_points(scores[pv], depth[pv], jax.tree.map(lambda x: x[pv], cams),
+                                    jnp.asarray(kps[..., :2], jnp.float32),
+                                    jnp.asarray(kps[..., 2] > 0), config))
+        base = jax.tree.map(lambda x: x[pv], cand)
+        full = jax.device_get(jax.vmap(concat_candidates)(base, gt))
+        n = len(pos_kp)
+        s = (k + 1) * m
+        gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
+        aug_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
+        delta = np.zeros((n, NUM_JOINTS, k + 1, m), np.float32)
+        for i in range(n):
+            kp = kps[i]
+            others = views[pv[i]].keypoints
+            r = _radius(kp, radius_frac, min_radius_px)
+            valid = full.valid[i]                                  # (J, K+1)
+            uv = full.uv[i]
+            for j in range(NUM_JOINTS):
+                allowed = valid[j].copy()
+                if kp[j, 2] > 0:
+                    t = types[i, j]
+                    if t >= 0:
+                        gt_mask[i, j, k, t] = True
+                    else:
+                        gt_mask[i, j, k, :] = True
+                    dist = np.linalg.norm(uv[j] - kp[j, :2], axis=-1)
+                    delta[i, j] = (dist > r)[:, None] / NUM_JOINTS
+                    for o in others:
+                        if o[j, 2] <= 0 or np.allclose(o, kp):
+                            continue
+                        near_other = np.linalg.norm(uv[j] - o[j, :2], axis=-1) < r
+                        allowed &= ~(near_other & (dist >= r))
+                else:
+                    gt_mask[i, j, :k, :] = valid[j, :k, None]
+                    allowed[k] = False
+                aug_mask[i, j] = allowed[:, None]
+        pos = Examples(full, jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
+                       jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
+                       jnp.asarray(delta.reshape(n, NUM_JOINTS, s)), jnp.ones((n,), jnp.float32))
+
+    # negatives: candidates outside all annotated boxes
+    nv = len(views)
+    neg_mask = np.zeros((nv, NUM_JOINTS, k, m), bool)
+    weight = np.zeros((nv,), np.float32)
+    for vi, v in enumerate(views):
+        free = cand.valid[vi].copy()
+        for kp in v.keypoints:
+            vis = kp[:, 2] > 0
+            if not vis.any():
+                continue
+            lo = kp[vis, :2].min(0)
+            hi = kp[vis, :2].max(0)
+            pad = 0.2 * (hi - lo) + box_pad_px
+            inside = np.all((cand.uv[vi] >= lo - pad) & (cand.uv[vi] <= hi + pad), axis=-1)
+            free &= ~inside
+        neg_mask[vi] = free[..., None]
+        weight[vi] = float(np.all(free.any(axis=1)))
+    neg = Examples(cand, jnp.zeros((nv, NUM_JOINTS, k * m), bool),
+                   jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
+                   jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32), jnp.asarray(weight))
+    as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
+    return as_jnp(pos), as_jnp(neg)
+
+
+# ----------------------------------------------------------------------------- losses
+
+
+def _best(unaries, pairwise, mask):
+    res = tree_max_product(unaries, pairwise, _PARENTS, state_mask=mask)
+    return res.root_scores
+
+
+def positive_terms(params: PSParams, ex: Examples, config: PSConfig):
+    """(S(y_gt), max_y S(y) + Delta) of one positive example."""
+    un, pw, mask = potentials(params, ex.cand, config)
+    s_gt = jnp.max(_best(un, pw, ex.gt_mask & mask))
+    s_aug = jnp.max(_best(un + ex.delta, pw, ex.aug_mask & mask))
+    return s_gt, s_aug
+
+
+def negative_roots(params: PSParams, ex: Examples, config: PSConfig, num_roots: int):
+    """The ``num_roots`` best root max-marginals of one negative region."""
+    un, pw, mask = potentials(params, ex.cand, config)
+    roots = _best(un, pw, ex.aug_mask & mask)
+    return jax.lax.top_k(roots, min(num_roots, roots.shape[0]))[0]
+
+
+def _finite(x):
+    return jnp.where(jnp.isfinite(x), x, 0.0)
+
+
+def loss_terms(params: PSParams, pos: Examples, neg: Examples, config: PSConfig, num_neg_roots: int):
+    """Mean positive hinge, mean structured hinge and mean negative hinge."""
+    s_gt, s_aug = jax.vmap(positive_terms, (None, 0, None))(params, pos, config)
+    wp = pos.weight
+    npos = jnp.maximum(jnp.sum(wp), 1.0)
+    ok = jnp.isfinite(s_gt)
+    hinge_det = jnp.sum(wp * jnp.where(ok, jax.nn.relu(1.0 - _finite(s_gt)), 0.0)) / npos
+    hinge_str = jnp.sum(wp * jnp.where(ok & jnp.isfinite(s_aug),
+                                       jax.nn.relu(_finite(s_aug) - _finite(s_gt)), 0.0)) / npos
+    roots = jax.vmap(negative_roots, (None, 0, None, None))(params, neg, config, num_neg_roots)
+    wn = neg.weight[:, None] * jnp.isfinite(roots)
+    hinge_neg = jnp.sum(wn * jax.nn.relu(1.0 + _finite(roots))) / jnp.maximum(jnp.sum(neg.weight), 1.0)
+    return hinge_det, hinge_str, hinge_neg
+
+
+def margins(params: PSParams, pos: Examples, neg: Examples, config: PSConfig | None = None):
+    """Host-side diagnostics: per positive S(y_gt) - max_y[S + Delta] and S(y_gt), per
+    negative view -(best root score)."""
+    config = config or params.config
+    s_gt, s_aug = jax.vmap(positive_terms, (None, 0, None))(params, pos, config)
+    roots = jax.vmap(negative_roots, (None, 0, None, None))(params, neg, config, 1)[:, 0]
+    keep = np.asarray(neg.weight) > 0
+    return {"structured": np.asarray(s_gt - s_aug), "positive": np.asarray(s_gt),
+            "negative": -np.asarray(roots)[keep]}
+
+
+def _reg(weights, ref):
+    return sum(jnp.sum((a - b) ** 2) for a, b in zip(jax.tree.leaves(weights), jax.tree.leaves(ref)))
+
+
+def fit(views: list[TrainView], config: PSConfig, *, steps: int = 300, learning_rate: float = 0.02,
+        l2: float = 1e-3, neg_weight: float = 1.0, num_neg_roots: int = 8, batch_size: int = 64,
+        seed: int = 0, init: PSParams | None = None, verbose: bool = False):
+    """Fits the weights on annotated views by the structured SVM above.
+
+    Args:
+      views: training views (score maps from the detector to be used at test time).
+      config: model structure and state space ("3dps" or "2dps"; "argmax" has nothing to fit).
+      steps: optimiser steps; each uses ``batch_size`` positives and negatives sampled
+        with ``jax.random`` from ``seed``.
+      learning_rate: Adam step size.
+      l2: weight of 1/2 |theta - theta_0|^2 (theta_0 = :func:`init_params` start).
+      neg_weight: weight of the negative hinge.
+      init: starting parameters (default: neutral start with fitted mixtures and lengths).
+
+    Returns:
+      (params with ``trained=True``, history dict of per-step loss terms).
+    """
+    if config.mode == "argmax":
+        raise ValueError("fit: the argmax baseline has no parameters to learn")
+    if init is None:
+        init = initial_params(views, config, seed=seed)
+    pos, neg = build_examples(views, init, config)
+    if pos is None:
+        raise ValueError("fit: no annotated person with enough joints in the training views")
+    ref = init.weights()
+    tx = optax.adam(learning_rate)
+    weights = ref
+    opt_state = tx.init(weights)
+    npos = pos.weight.shape[0]
+    nneg = neg.weight.shape[0]
+
+    def loss_fn(w, pos_b, neg_b):
+        p = init.with_weights(w)
+        hd, hs, hn = loss_terms(p, pos_b, neg_b, config, num_neg_roots)
+        reg = 0.5 * l2 * _reg(w, ref)
+        return hd + hs + neg_weight * hn + reg, (hd, hs, hn, reg)
+
+    @jax.jit
+    def step(w, state, key):
+        kp, kn = jax.random.split(key)
+        ip = jax.random.randint(kp, (min(batch_size, npos),), 0, npos)
+        inn = jax.random.randint(kn, (min(batch_size, nneg),), 0, nneg)
+        pos_b = jax.tree.map(lambda x: x[ip], pos)
+        neg_b = jax.tree.map(lambda x: x[inn], neg)
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(w, pos_b, neg_b)
+        updates, state = tx.update(g, state, w)
+        return optax.apply_updates(w, updates), state, loss, aux
+
+    key = jax.random.key(seed)
+    hist = {"loss": [], "hinge_det": [], "hinge_struct": [], "hinge_neg": [], "reg": []}
+    t0 = time.time()
+    for it in range(steps):
+        weights, opt_state, loss, aux = step(weights, opt_state, jax.random.fold_in(key, it))
+        hist["loss"].append(float(loss))
+        for name, val in zip(("hinge_det", "hinge_struct", "hinge_neg", "reg"), aux):
+            hist[name].append(float(val))
+        if verbose and (it % 50 == 0 or it == steps - 1):
+            print(f"ssvm step {it:4d} loss {float(loss):.4f} det {float(aux[0]):.3f} "
+                  f"struct {float(aux[1]):.3f} neg {float(aux[2]):.3f} ({time.time() - t0:.1f}s)")
+    hist["num_positives"] = int(npos)
+    hist["num_negative_views"] = int(np.sum(np.asarray(neg.weight) > 0))
+    hist["seconds"] = time.time() - t0
+    return init.with_weights(weights, trained=True), hist
+
+
+def initial_params(views: list[TrainView], config: PSConfig, *, seed: int = 0) -> PSParams:
+    """Neutral start with k-means mixture anchors and median 3D part lengths of ``views``."""
+    kps = [kp for v in views for kp in v.keypoints]
+    if not kps:
+        raise ValueError("initial_params: the training views have no annotated person")
+    kps = np.stack(kps)
+    anchors, root_centres = fit_mixtures(kps, config.num_types, seed=seed)
+    lengths = part_lengths(views, config)
+    return init_params(config, anchors, root_centres, lengths)
+
+
+def part_lengths(views: list[TrainView], config: PSConfig) -> np.ndarray:
+    """(J,) median 3D length (metres) of each part to its parent, from annotated joints
+    back-projected with the depth read like the candidates' (root entry 0)."""
+    from mvpose_jax.pictorial.candidates import depth_at
+
+    samples = [[] for _ in range(NUM_JOINTS)]
+    for v in views:
+        if len(v.keypoints) == 0:
+            continue
+        uv = jnp.asarray(v.keypoints[..., :2], jnp.float32)
+        z = np.asarray(depth_at(jnp.asarray(np.asarray(v.depth, np.float32)), uv, config))
+        xyz = np.asarray(geometry.backproject(v.camera, uv, jnp.asarray(z)))
+        ok = (v.keypoints[..., 2] > 0) & (z > 0)
+        for c in range(NUM_JOINTS):
+            p = PARENTS[c]
+            if p < 0:
+                continue
+            both = ok[:, c] & ok[:, p]
+            samples[c] += list(np.linalg.norm(xyz[both, c] - xyz[both, p], axis=-1) / 1000.0)
+    return np.array([np.median(s) if s else 0.0 for s in samples], np.float32)
