@@ -134,8 +134,14 @@ def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> S
 
 
 _detect_jit = jax.jit(_detect_impl, static_argnames=("config",))
-_detect_views_jit = jax.jit(jax.vmap(_detect_impl, in_axes=(None, 0, 0, 0, None)),
-                            static_argnames=("config",))
+
+
+def _detect_views_impl(params: PSParams, scores, depth, cameras, config: PSConfig) -> Skeletons2D:
+    one = lambda s, d, c: _detect_impl(params, s, d, c, config)
+    return jax.vmap(one)(scores, depth, cameras)
+
+
+_detect_views_jit = jax.jit(_detect_views_impl, static_argnames=("config",))
 
 
 def resolve_config(params: PSParams, config) -> PSConfig:
