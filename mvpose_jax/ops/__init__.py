@@ -8,6 +8,7 @@
 """
 
 from mvpose_jax.ops._tracing import trace_counts
+from mvpose_jax.ops.dt import DENSE_MAX_LENGTH, distance_transform_1d, distance_transform_2d
 from mvpose_jax.ops.sampling import bilinear_sample, nearest_sample
 from mvpose_jax.ops.tree import (
     TreeMaxProduct,
@@ -21,6 +22,9 @@ from mvpose_jax.ops.tree import (
 )
 
 __all__ = [
+    "DENSE_MAX_LENGTH",
+    "distance_transform_1d",
+    "distance_transform_2d",
     "bilinear_sample",
     "nearest_sample",
     "TreeMaxProduct",
