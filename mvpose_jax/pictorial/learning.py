@@ -422,23 +422,34 @@ def initial_params(views: list[TrainView], config: PSConfig, *, seed: int = 0) -
     return init_params(config, anchors, root_centres, lengths)
 
 
+def _lengths_of_view(depth, camera, uv, config):
+    from mvpose_jax.pictorial.candidates import depth_at
+
+    z = depth_at(depth, uv, config)
+    return geometry.backproject(camera, uv, z), z
+
+
+_lengths_jit = jax.jit(_lengths_of_view, static_argnames=("config",))
+
+
 def part_lengths(views: list[TrainView], config: PSConfig) -> np.ndarray:
     """(J,) median 3D length (metres) of each part to its parent, from annotated joints
     back-projected with the depth read like the candidates' (root entry 0)."""
-    from mvpose_jax.pictorial.candidates import depth_at
-
     samples = [[] for _ in range(NUM_JOINTS)]
-    for v in views:
-        if len(v.keypoints) == 0:
+    with_people = [v for v in views if len(v.keypoints)]
+    if not with_people:
+        return np.zeros(NUM_JOINTS, np.float32)
+    kps = np.concatenate([v.keypoints for v in with_people])
+    owner = np.concatenate([np.full(len(v.keypoints), i) for i, v in enumerate(with_people)])
+    depth = jnp.asarray(np.stack([np.asarray(with_people[i].depth, np.float32) for i in owner]))
+    cams = _stack_cameras([with_people[i].camera for i in owner])
+    uv = jnp.asarray(kps[..., :2], jnp.float32)
+    xyz, z = jax.device_get(jax.vmap(_lengths_jit, (0, 0, 0, None))(depth, cams, uv, config))
+    ok = (kps[..., 2] > 0) & (z > 0)
+    for c in range(NUM_JOINTS):
+        p = PARENTS[c]
+        if p < 0:
             continue
-        uv = jnp.asarray(v.keypoints[..., :2], jnp.float32)
-        z = np.asarray(depth_at(jnp.asarray(np.asarray(v.depth, np.float32)), uv, config))
-        xyz = np.asarray(geometry.backproject(v.camera, uv, jnp.asarray(z)))
-        ok = (v.keypoints[..., 2] > 0) & (z > 0)
-        for c in range(NUM_JOINTS):
-            p = PARENTS[c]
-            if p < 0:
-                continue
-            both = ok[:, c] & ok[:, p]
-            samples[c] += list(np.linalg.norm(xyz[both, c] - xyz[both, p], axis=-1) / 1000.0)
+        both = ok[:, c] & ok[:, p]
+        samples[c] += list(np.linalg.norm(xyz[both, c] - xyz[both, p], axis=-1) / 1000.0)
     return np.array([np.median(s) if s else 0.0 for s in samples], np.float32)

@@ -1,0 +1,143 @@
+"""Structured-SVM learning of the pictorial-structures model on tiny toy training sets."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
+from mvpose_jax.pictorial import PSConfig, extract_candidates, init_params, potentials, toy
+from mvpose_jax.pictorial.learning import (
+    TrainView,
+    assign_types,
+    build_examples,
+    fit,
+    fit_mixtures,
+    initial_params,
+    loss_terms,
+    margins,
+)
+from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
+
+CFG = PSConfig(num_types=2, num_candidates=8, max_people=3, num_roots=8)
+
+
+def toy_views(seed, n=6):
+    rng = np.random.default_rng(seed)
+    cam = toy.toy_camera()
+    views = []
+    for i in range(n):
+        k = i % 3
+        people = [toy.toy_person([rng.uniform(-900, 900), rng.uniform(-300, 0), rng.uniform(2600, 3400)],
+                                 rng, 40.0) for _ in range(k)]
+        uv = np.stack([toy.project_np(cam, p) for p in people]) if k else np.zeros((0, NUM_JOINTS, 2))
+        scores = toy.score_maps(uv, (30, 40), clutter=2, rng=rng)
+        kp = np.concatenate([uv, np.full(uv.shape[:2] + (1,), 2.0)], -1)
+        if k:
+            kp[0, 8, 2] = 0  # an unannotated wrist: latent in the positive
+        views.append(TrainView(scores, toy.scene_depth(cam, people), cam, kp))
+    return views
+
+
+def test_mixtures_recover_offset_clusters():
+    rng = np.random.default_rng(0)
+    base = toy.project_np(toy.toy_camera(), toy.toy_person([0, 0, 3000]))
+    kps = []
+    for i in range(40):
+        kp = base.copy()
+        for c in toy_order()[1:]:  # second mode: every child moved by (+25, -10) px
+            p = PARENTS[c]
+            shift = np.array([25.0, -10.0]) * (i % 2)
+            kp[c] = kp[p] + base[c] - base[p] + shift + rng.normal(scale=1.0, size=2)
+        kps.append(np.concatenate([kp, np.full((NUM_JOINTS, 1), 2.0)], -1))
+    kps = np.stack(kps)
+    anchors, root_centres = fit_mixtures(kps, 2, seed=0)
+    types = assign_types(kps, anchors, root_centres)
+    for c in range(NUM_JOINTS):
+        if PARENTS[c] < 0:
+            continue
+        off = kps[:, c, :2] - kps[:, PARENTS[c], :2]
+        # the two anchors are the two cluster means, and types split the samples by mode
+        for t in range(2):
+            np.testing.assert_allclose(anchors[c, t], off[types[:, c] == t].mean(0), atol=1e-3)
+        assert len(set(zip(types[:, c], np.arange(40) % 2))) == 2
+    assert set(types[:, ROOT]) == {0, 1}
+    kps[3, 2, 2] = 0
+    assert assign_types(kps[3:4], anchors, root_centres)[0, 2] == -1
+    with pytest.raises(ValueError, match="at least num_types"):
+        fit_mixtures(kps[:1], 2)
+
+
+def toy_order():
+    order = [ROOT]
+    for node in order:
+        order += [c for c in range(NUM_JOINTS) if PARENTS[c] == node]
+    return order
+
+
+def test_subgradient_of_the_max_is_the_argmax_features():
+    views = toy_views(1, n=6)
+    rng = np.random.default_rng(0)
+    params = initial_params(views, CFG)
+    params = params.with_weights({**params.weights(),  # random biases: no ties in the argmax
+                                  "b_node": jnp.asarray(rng.normal(size=params.b_node.shape), jnp.float32),
+                                  "b_edge": jnp.asarray(rng.normal(size=params.b_edge.shape), jnp.float32)})
+    v = views[1]
+    cand = jax.jit(extract_candidates, static_argnames="config")(
+        jnp.asarray(v.scores), jnp.asarray(v.depth, jnp.float32), v.camera, config=CFG)
+
+    def best(weights):
+        un, pw, mask = potentials(params.with_weights(weights), cand, CFG)
+        return jnp.max(tree_max_product(un, pw, tuple(int(p) for p in PARENTS), state_mask=mask).root_scores)
+
+    g = jax.jit(jax.grad(best))(params.weights())
+    un, pw, mask = potentials(params, cand, CFG)
+    res = tree_max_product(un, pw, tuple(int(p) for p in PARENTS), state_mask=mask)
+    states = np.asarray(tree_backtrack(res, jnp.argmax(res.root_scores)))
+    types = states % CFG.num_types
+    onehot = np.zeros((NUM_JOINTS, CFG.num_types))
+    onehot[np.arange(NUM_JOINTS), types] = 1
+    np.testing.assert_allclose(np.asarray(g["b_node"]), onehot, atol=1e-6)
+    edge = np.zeros((NUM_JOINTS, CFG.num_types, CFG.num_types))
+    for c in range(NUM_JOINTS):
+        if PARENTS[c] >= 0:
+            edge[c, types[PARENTS[c]], types[c]] = 1
+    np.testing.assert_allclose(np.asarray(g["b_edge"]), edge, atol=1e-6)
+
+
+def test_learning_increases_the_margin():
+    views = toy_views(2)
+    init = initial_params(views, CFG)
+    pos, neg = build_examples(views, init, CFG)
+    assert pos.weight.shape[0] == 6 and float(neg.weight.sum()) >= 2
+    before = loss_terms(init, pos, neg, CFG, 8)
+    m0 = margins(init, pos, neg, CFG)
+    params, hist = fit(views, CFG, steps=40, learning_rate=0.05, batch_size=8, seed=0)
+    after = loss_terms(params, pos, neg, CFG, 8)
+    m1 = margins(params, pos, neg, CFG)
+    assert params.trained and not init.trained
+    assert sum(map(float, after)) < 0.5 * sum(map(float, before))
+    assert m1["structured"].mean() > m0["structured"].mean()
+    assert m1["structured"].min() > m0["structured"].min()
+    assert np.all(m1["negative"] > 1.0) and np.all(m1["positive"] > 0.0)
+    assert hist["loss"][-1] < hist["loss"][0] and hist["num_positives"] == 6
+
+
+def test_learning_rejects_bad_setups():
+    views = toy_views(3, n=2)
+    with pytest.raises(ValueError, match="argmax"):
+        fit(views, dataclasses.replace(CFG, mode="argmax"))
+    with pytest.raises(ValueError, match="no training views"):
+        build_examples([], init_params(CFG), CFG)
+    with pytest.raises(ValueError, match="no annotated person"):
+        initial_params([views[0]], CFG)
+    with pytest.raises(ValueError, match="at least num_types"):
+        initial_params(views, CFG)  # a single annotated person for two mixture types
+    bad = views[1].scores.copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        TrainView(bad, views[1].depth, views[1].camera, views[1].keypoints)
+    with pytest.raises(ValueError, match="does not match"):
+        TrainView(views[1].scores, views[1].depth[:10], views[1].camera, views[1].keypoints)
