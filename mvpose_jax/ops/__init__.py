@@ -9,6 +9,8 @@
 
 from mvpose_jax.ops._tracing import trace_counts
 from mvpose_jax.ops.dt import DENSE_MAX_LENGTH, distance_transform_1d, distance_transform_2d
+from mvpose_jax.ops.label_cube import cube_offsets, evaluate_labels
+from mvpose_jax.ops.median import masked_median_filter
 from mvpose_jax.ops.sampling import bilinear_sample, nearest_sample
 from mvpose_jax.ops.tree import (
     TreeMaxProduct,
@@ -22,6 +24,9 @@ from mvpose_jax.ops.tree import (
 )
 
 __all__ = [
+    "cube_offsets",
+    "evaluate_labels",
+    "masked_median_filter",
     "DENSE_MAX_LENGTH",
     "distance_transform_1d",
     "distance_transform_2d",
