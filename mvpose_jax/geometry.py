@@ -142,8 +142,17 @@ def make_rig(cameras: list[Camera], world_from_ref=None) -> Rig:
     return Rig(stacked, jnp.asarray(world_from_ref, jnp.float32))
 
 
+def _check_last(x, n: int, what: str) -> None:
+    """Trace-time shape check: ``x.shape[-1] == n``."""
+    shape = jnp.shape(x)
+    if len(shape) == 0 or shape[-1] != n:
+        raise ValueError(f"{what}: expected a trailing axis of size {n}, got shape {shape}")
+
+
 def invert_rigid(T: jax.Array) -> jax.Array:
     """Inverse of (..., 4, 4) rigid transforms (rotation transposed)."""
+    if jnp.shape(T)[-2:] != (4, 4):
+        raise ValueError(f"invert_rigid: expected (..., 4, 4) transforms, got {jnp.shape(T)}")
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     Rt = jnp.swapaxes(R, -1, -2)
@@ -155,6 +164,10 @@ def invert_rigid(T: jax.Array) -> jax.Array:
 
 def transform_points(T: jax.Array, points: jax.Array) -> jax.Array:
     """Applies a (4, 4) transform to points (..., 3)."""
+    if jnp.shape(T) != (4, 4):
+        raise ValueError(f"transform_points: expected a (4, 4) transform, got {jnp.shape(T)} "
+                         f"(vmap over stacked transforms)")
+    _check_last(points, 3, "transform_points points")
     return jnp.einsum("ij,...j->...i", T[:3, :3], points) + T[:3, 3]
 
 
@@ -180,6 +193,7 @@ def world_to_ref(rig: Rig, points: jax.Array) -> jax.Array:
 
 def distort_normalized(dist: jax.Array, xy: jax.Array) -> jax.Array:
     """Applies (k1, k2, k3, p1, p2) distortion to normalised image coordinates (..., 2)."""
+    _check_last(xy, 2, "distort_normalized xy")
     k1, k2, k3, p1, p2 = (dist[..., i] for i in range(5))
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
@@ -190,16 +204,32 @@ def distort_normalized(dist: jax.Array, xy: jax.Array) -> jax.Array:
 
 
 def undistort_normalized(dist: jax.Array, xy_d: jax.Array, iters: int = 20) -> jax.Array:
-    """Inverts :func:`distort_normalized` by fixed-point iteration (..., 2) → (..., 2)."""
+    """Inverts :func:`distort_normalized` by Newton's method, (..., 2) → (..., 2).
+
+    Newton steps on the 2x2 Jacobian of the distortion converge in a few iterations even
+    for MVOR's strong sixth-order radial terms, where a plain fixed-point iteration
+    diverges near the image corners. Starts from the distorted coordinates; where the
+    Jacobian is singular the point stays where it is.
+    """
+    _check_last(xy_d, 2, "undistort_normalized xy_d")
+    k1, k2, k3, p1, p2 = (dist[..., i] for i in range(5))
 
     def body(_, xy):
-        k1, k2, k3, p1, p2 = (dist[..., i] for i in range(5))
         x, y = xy[..., 0], xy[..., 1]
         r2 = x * x + y * y
         radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        return jnp.stack([(xy_d[..., 0] - dx) / radial, (xy_d[..., 1] - dy) / radial], -1)
+        d_radial = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
+        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xy_d[..., 0]
+        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xy_d[..., 1]
+        jxx = radial + 2 * x * x * d_radial + 2 * p1 * y + 6 * p2 * x
+        jxy = 2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y
+        jyy = radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x
+        det = jxx * jyy - jxy * jxy
+        ok = jnp.abs(det) > 1e-12
+        det = jnp.where(ok, det, 1.0)
+        dx = jnp.where(ok, (jyy * fx - jxy * fy) / det, 0.0)
+        dy = jnp.where(ok, (jxx * fy - jxy * fx) / det, 0.0)
+        return jnp.stack([x - dx, y - dy], -1)
 
     return jax.lax.fori_loop(0, iters, body, xy_d)
 
@@ -216,6 +246,7 @@ def project_camera_points(cam: Camera, points_cam: jax.Array, *, distort: bool =
       uv (..., 2) pixels and z (..., ) mm. Points with z <= 0 get uv = -1e6 (outside every
       image) so they never alias to a valid pixel.
     """
+    _check_last(points_cam, 3, "project points")
     z = points_cam[..., 2]
     safe_z = jnp.where(z > 1e-6, z, 1.0)
     xy = points_cam[..., :2] / safe_z[..., None]
@@ -242,6 +273,10 @@ def backproject(cam: Camera, uv: jax.Array, depth: jax.Array, *, distort: bool =
     Returns:
       (..., 3) camera-frame points, mm.
     """
+    _check_last(uv, 2, "backproject uv")
+    if jnp.shape(depth) != jnp.shape(uv)[:-1]:
+        raise ValueError(f"backproject: depth shape {jnp.shape(depth)} must equal uv shape "
+                         f"without its last axis {jnp.shape(uv)[:-1]}")
     xy = (uv - cam.principal) / cam.focal
     if distort:
         xy = undistort_normalized(cam.dist, xy)
@@ -251,8 +286,56 @@ def backproject(cam: Camera, uv: jax.Array, depth: jax.Array, *, distort: bool =
 
 def undistort_pixels(cam: Camera, uv: jax.Array) -> jax.Array:
     """Distorted pixel coordinates (..., 2) → ideal pinhole pixel coordinates (..., 2)."""
+    _check_last(uv, 2, "undistort_pixels uv")
     xy = undistort_normalized(cam.dist, (uv - cam.principal) / cam.focal)
     return xy * cam.focal + cam.principal
+
+
+def distort_pixels(cam: Camera, uv: jax.Array) -> jax.Array:
+    """Ideal pinhole pixel coordinates (..., 2) → distorted pixel coordinates (..., 2)."""
+    _check_last(uv, 2, "distort_pixels uv")
+    xy = distort_normalized(cam.dist, (uv - cam.principal) / cam.focal)
+    return xy * cam.focal + cam.principal
+
+
+def undistort_image(cam: Camera, image: jax.Array, *, order: int = 1, cval: float = 0.0):
+    """Resamples a distorted image to the ideal pinhole camera with the same intrinsics.
+
+    Output pixel p takes the input value at ``distort_pixels(cam, p)``, so that
+    ``project(cam, X, distort=False)`` of the output equals ``project(cam, X, distort=True)``
+    of the input.
+
+    Args:
+      cam: the camera (its ``dist`` describes ``image``).
+      image: (H, W) or (H, W, C) image of the camera's size.
+      order: 1 bilinear (colour), 0 nearest (depth: never blends readings of different
+        surfaces; zeros stay "no reading").
+      cval: value outside the input image.
+
+    Returns:
+      Image of the same shape and dtype (integer images are rounded and clipped).
+    """
+    image = jnp.asarray(image)
+    if image.ndim not in (2, 3) or image.shape[:2] != (cam.height, cam.width):
+        raise ValueError(f"undistort_image: expected ({cam.height}, {cam.width}) or "
+                         f"({cam.height}, {cam.width}, C) image, got {image.shape}")
+    if order not in (0, 1):
+        raise ValueError(f"undistort_image: order must be 0 or 1, got {order}")
+    h, w = image.shape[:2]
+    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
+                          indexing="ij")
+    src = distort_pixels(cam, jnp.stack([uu, vv], -1))
+    coords = [src[..., 1], src[..., 0]]
+    planes = image[..., None] if image.ndim == 2 else image
+    sample = lambda plane: jax.scipy.ndimage.map_coordinates(
+        plane.astype(jnp.float32), coords, order=order, mode="constant", cval=cval)
+    out = jnp.moveaxis(jax.vmap(sample, in_axes=-1)(planes), 0, -1)
+    if image.ndim == 2:
+        out = out[..., 0]
+    if jnp.issubdtype(image.dtype, jnp.integer):
+        info = jnp.iinfo(image.dtype)
+        out = jnp.clip(jnp.round(out), info.min, info.max)
+    return out.astype(image.dtype)
 
 
 def depth_to_points(cam: Camera, depth: jax.Array):
@@ -264,6 +347,9 @@ def depth_to_points(cam: Camera, depth: jax.Array):
     Returns:
       points (H, W, 3) camera-frame mm, and valid (H, W) bool (depth > 0).
     """
+    if jnp.ndim(depth) != 2:
+        raise ValueError(f"depth_to_points: expected an (H, W) depth image, got shape "
+                         f"{jnp.shape(depth)}")
     h, w = depth.shape
     vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
                           indexing="ij")

@@ -339,7 +339,7 @@ def test_sample_projection_matches_2d(mvor_sample):
                     if p2.person_id == p3.person_id:
                         m = p2.valid & p3.valid
                         assert np.all(np.asarray(z)[m] > 0)
-                        residuals.extend(np.linalg.norm(np.asarray(uv)[m] - p2.keypoints[m, :2], 
+                        residuals.extend(np.linalg.norm(np.asarray(uv)[m] - p2.keypoints[m, :2],
                                                         axis=1))
     assert len(residuals) > 50
     assert np.median(residuals) < 12.0  # MVOR's own projections: median ~8 px on the full file
