@@ -1,0 +1,166 @@
+"""A Kinect-like RGB-D sensor model applied to noise-free renders (JAX, jitted).
+
+Depth (structured-light sensor, after Khoshelham & Elberink 2012):
+
+* axial noise: Gaussian with standard deviation ``noise_coeff * z**2`` (z in mm; the
+  default 1.5e-6 gives about 13 mm at 3 m);
+* disparity quantisation: depth is converted to disparity ``d = f * b / z`` (focal f px,
+  baseline b mm), rounded to ``1 / subpixel`` pixel, and converted back, which makes steps
+  of about ``z**2 / (f * b * subpixel)`` (about 26 mm at 3 m);
+* missing readings (0): at silhouette edges (a jump of more than ``edge_jump_mm`` plus
+  ``edge_jump_rel * z`` to a 4-neighbour, dropped with probability ``edge_prob``), on
+  grazing surfaces (angle to the viewing ray above ``grazing_deg``), on dark or
+  IR-absorbing materials (albedo luminance below ``dark_luma``, or the material's own
+  dropout probability), and outside ``[min_range_mm, max_range_mm]``;
+
+Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, Gaussian
+noise, gamma encoding and 8-bit quantisation.
+
+Each effect is switched by the config (:func:`configs.synthetic.get_config`, ``sensor``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from mvpose_jax.data.synthetic.shade import Surface
+
+_DEPTH_FLAGS = ("noise", "quantize", "edge_holes", "grazing_holes", "dark_holes", "range_limit")
+_COLOR_FLAGS = ("exposure", "blur", "noise")
+
+
+def _hash_uniform(seed, shape, stream: int):
+    """Counter-based uniform numbers in [0, 1): a murmur3 finaliser of (element index, seed,
+    stream). Much cheaper on CPU than ``jax.random`` for image-sized noise; the per-frame
+    ``seed`` is drawn from the frame's ``jax.random`` key."""
+    n = 1
+    for d in shape:
+        n *= d
+    x = jnp.arange(n, dtype=jnp.uint32).reshape(shape)
+    x = x * jnp.uint32(0x9E3779B1) + seed * jnp.uint32(0x85EBCA77) + jnp.uint32(
+        (stream * 0xC2B2AE3D) & 0xFFFFFFFF)
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x85EBCA6B)
+    x = x ^ (x >> 13)
+    x = x * jnp.uint32(0xC2B2AE35)
+    x = x ^ (x >> 16)
+    return (x >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+
+
+def _hash_normal(seed, shape, stream: int):
+    """Standard normal numbers by Box-Muller on two :func:`_hash_uniform` streams."""
+    u1 = 1.0 - _hash_uniform(seed, shape, 2 * stream)
+    u2 = _hash_uniform(seed, shape, 2 * stream + 1)
+    return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * jnp.pi * u2)
+
+
+def _blur(img, sigma):
+    """Separable Gaussian blur of (V, H, W, C) with edge padding; radius 2 sigma."""
+    radius = max(1, int(round(2.0 * sigma)))
+    x = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    k = jnp.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    pad = jnp.pad(img, ((0, 0), (radius, radius), (0, 0), (0, 0)), mode="edge")
+    h = img.shape[1]
+    img = sum(k[i] * pad[:, i:i + h] for i in range(2 * radius + 1))
+    pad = jnp.pad(img, ((0, 0), (0, 0), (radius, radius), (0, 0)), mode="edge")
+    w = img.shape[2]
+    return sum(k[i] * pad[:, :, i:i + w] for i in range(2 * radius + 1))
+
+
+@functools.partial(jax.jit, static_argnames=("flags", "params"))
+def _depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
+    p = dict(params)
+    f = dict(flags)
+    seed = jax.random.bits(key, (), jnp.uint32)
+    z = depth
+    valid = z > 0
+    if f["edge_holes"]:
+        zp = jnp.pad(z, ((0, 0), (1, 1), (1, 1)), mode="edge")
+        h, w = z.shape[1:]
+        jump = jnp.zeros_like(z)
+        for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+            jump = jnp.maximum(jump, jnp.abs(zp[:, dy:dy + h, dx:dx + w] - z))
+        edge = jump > p["edge_jump_mm"] + p["edge_jump_rel"] * z
+        valid &= ~(edge & (_hash_uniform(seed, z.shape, 1) < p["edge_prob"]))
+    if f["grazing_holes"]:
+        cos_max = jnp.cos(jnp.deg2rad(p["grazing_deg"]))
+        valid &= ~((cos_view < cos_max) & (_hash_uniform(seed, z.shape, 2) < p["grazing_prob"]))
+    if f["dark_holes"]:
+        prob = jnp.maximum(jnp.where(luma < p["dark_luma"], p["dark_prob"], 0.0), irp)
+        valid &= ~(_hash_uniform(seed, z.shape, 3) < prob)
+    if f["noise"]:
+        z = z + p["noise_coeff"] * z * z * _hash_normal(seed, z.shape, 4)
+    if f["quantize"]:
+        fb = focal_x[:, None, None] * p["baseline_mm"]
+        disp = fb / jnp.maximum(z, 1.0)
+        disp = jnp.round(disp * p["subpixel"]) / p["subpixel"]
+        z = fb / jnp.maximum(disp, 1e-6)
+    if f["range_limit"]:
+        valid &= (z >= p["min_range_mm"]) & (z <= p["max_range_mm"])
+    z = jnp.where(valid, jnp.round(z), 0.0)
+    return jnp.clip(z, 0, 65535).astype(jnp.uint16)
+
+
+@functools.partial(jax.jit, static_argnames=("flags", "params"))
+def _color_model(key, color, *, flags, params):
+    p = dict(params)
+    f = dict(flags)
+    k_exp, k_wb, k_noise = jax.random.split(key, 3)
+    seed = jax.random.bits(k_noise, (), jnp.uint32)
+    nviews = color.shape[0]
+    if f["exposure"]:
+        gain = jnp.exp(p["exposure_sigma"] * jax.random.normal(k_exp, (nviews, 1, 1, 1)))
+        wb = 1.0 + p["white_balance_sigma"] * jax.random.normal(k_wb, (nviews, 1, 1, 3))
+        color = color * gain * wb
+    if f["blur"] and p["blur_sigma"] > 0:
+        color = _blur(color, p["blur_sigma"])
+    color = jnp.clip(color, 0.0, 1.0) ** (1.0 / 2.2)
+    if f["noise"]:
+        color = color + p["noise_sigma"] * _hash_normal(seed, color.shape, 7)
+    return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
+def _split(cfg: ml_collections.ConfigDict, names):
+    flags = tuple((n, bool(cfg[n])) for n in names)
+    params = tuple(sorted((k, float(v)) for k, v in cfg.items()
+                          if k not in names and not isinstance(v, bool)))
+    return flags, params
+
+
+def apply_sensor(key: jax.Array, surface: Surface, depth: jax.Array, focal_x: jax.Array,
+                 cfg: ml_collections.ConfigDict):
+    """Turns a noise-free render into sensor images.
+
+    Args:
+      key: a ``jax.random.key``.
+      surface: shading of the render.
+      depth: (V, H, W) float32 noise-free depth, mm (0 = nothing hit).
+      focal_x: (V,) focal lengths in pixels (the disparity model uses them).
+      cfg: the ``sensor`` config with ``depth`` and ``color`` sub-dicts (an ``enabled`` flag
+        each, plus the switches and parameters documented in the module).
+
+    Returns:
+      color (V, H, W, 3) uint8 RGB and depth (V, H, W) uint16 mm (0 = no reading).
+    """
+    k_d, k_c = jax.random.split(key)
+    dcfg, ccfg = cfg.depth, cfg.color
+    if dcfg.enabled:
+        dflags, dparams = _split(dcfg, _DEPTH_FLAGS + ("enabled",))
+        dflags = tuple(x for x in dflags if x[0] != "enabled")
+        depth_out = _depth_model(k_d, depth, surface.cos_view, surface.albedo_luma,
+                                 surface.ir_dropout, jnp.asarray(focal_x, jnp.float32),
+                                 flags=dflags, params=dparams)
+    else:
+        depth_out = jnp.clip(jnp.round(depth), 0, 65535).astype(jnp.uint16)
+    if ccfg.enabled:
+        cflags, cparams = _split(ccfg, _COLOR_FLAGS + ("enabled",))
+        cflags = tuple(x for x in cflags if x[0] != "enabled")
+        color_out = _color_model(k_c, surface.color, flags=cflags, params=cparams)
+    else:
+        color_out = jnp.round(jnp.clip(surface.color, 0, 1) ** (1 / 2.2) * 255).astype(jnp.uint8)
+    return color_out, depth_out

@@ -1,0 +1,202 @@
+"""Surface attributes and shading of a ray-cast G-buffer (JAX, jitted).
+
+From the nearest hit of every pixel (:func:`render.cast`) this module recovers the surface
+normal analytically, the room-frame hit point, the albedo with a procedural texture, and a
+shaded linear-RGB colour lit by ambient light plus a few point lights (Lambertian, with a
+distance falloff). No shadows: the ceiling lights of an operating room are many and diffuse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mvpose_jax.data.synthetic.render import (BOX, GBuffer, Scene, _camera_local_maps,
+                                              pad_primitives)
+from mvpose_jax.geometry import Rig
+
+#: the most point lights a scene may have.
+MAX_LIGHTS = 8
+_ROOM_NORMALS = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]],
+                         np.float32)
+
+
+@dataclasses.dataclass
+class Lighting:
+    """Ambient level and point lights (room frame).
+
+    Attributes:
+      ambient: scalar in [0, 1].
+      positions: (K, 3) light positions, mm.
+      intensities: (K,) light intensities (1 = full strength at ``falloff_mm``).
+      falloff_mm: distance at which a light has its nominal intensity; intensity scales as
+        ``1 / (1 + (r / falloff_mm)**2)`` times 2.
+    """
+
+    ambient: float
+    positions: np.ndarray
+    intensities: np.ndarray
+    falloff_mm: float = 3000.0
+
+
+@dataclasses.dataclass
+class Surface:
+    """Per-pixel surface attributes of V views.
+
+    Attributes:
+      color: (V, H, W, 3) float32 linear RGB in [0, 1] (noise-free), 0 where nothing is hit.
+      normal: (V, H, W, 3) float32 unit normals in the camera frame (facing the camera).
+      cos_view: (V, H, W) float32 cosine between the normal and the direction to the camera.
+      albedo_luma: (V, H, W) float32 luminance of the (textured) albedo.
+      ir_dropout: (V, H, W) float32 probability of a missing depth reading of the material.
+      instance: (V, H, W) int32 instance (0 scenery, k >= 1 person k, -1 nothing hit).
+      part: (V, H, W) int32 part code (-1 nothing hit; room faces use the codes given to
+        :func:`shade`).
+    """
+
+    color: jax.Array
+    normal: jax.Array
+    cos_view: jax.Array
+    albedo_luma: jax.Array
+    ir_dropout: jax.Array
+    instance: jax.Array
+    part: jax.Array
+
+
+def _texture(p, amp, period, seed):
+    """Procedural texture factor around 1 at room points p = (x, y, z) arrays, mm.
+
+    Fabric-like folds (three sines of incommensurate directions) plus a fine hash noise.
+    """
+    sx, sy, sz = (c / period for c in p)
+    wr = (jnp.sin(sx * 1.7 + sy * 0.9 + seed) + jnp.sin(sy * 2.3 - sz * 1.3 + 2.0 * seed)
+          + jnp.sin(sz * 3.1 + sx * 0.7 + 3.0 * seed)) / 3.0
+    h = jnp.sin(jnp.floor(sx * 4.0) * 12.9898 + jnp.floor(sy * 4.0) * 78.233
+                + jnp.floor(sz * 4.0) * 37.719 + seed)
+    h = (h * 43758.5453) % 1.0
+    return 1.0 + amp * (0.7 * wr + 0.6 * (h - 0.5))
+
+
+@jax.jit
+def _shade(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
+           half_length, albedo, texture, ir_dropout, instance, part, room_albedo,
+           room_texture, room_part, light_pos, light_int, ambient, falloff):
+    nviews, height, width = depth.shape
+    hit = depth > 0
+    on_prim = prim >= 0
+    pidx = jnp.maximum(prim, 0)
+    vv, uu = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
+                          jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    dx = (uu[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
+    dy = (vv[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
+    px, py, pz = dx * depth, dy * depth, depth
+    # One table row per (view, primitive): M (9), o (3), L, kind, albedo (3), texture (2),
+    # ir dropout, instance, part -> a single gather per pixel.
+    m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
+    nprim = kind.shape[0]
+    per_prim = jnp.concatenate([
+        half_length[:, None], kind[:, None].astype(jnp.float32), albedo, texture,
+        ir_dropout[:, None], instance[:, None].astype(jnp.float32),
+        part[:, None].astype(jnp.float32)], axis=1)
+    table = jnp.concatenate([m.reshape(nviews, nprim, 9), o,
+                             jnp.broadcast_to(per_prim, (nviews,) + per_prim.shape)], axis=2)
+    # Gather every field separately from a small (V * P,) table: per-pixel arrays stay
+    # contiguous (structure of arrays), which XLA vectorises far better than rows.
+    flat = (jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx)
+    fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
+    row = [fields[k][flat] for k in range(table.shape[-1])]
+    mm = row[:9]
+    q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i]
+         for i in range(3)]
+    hl = row[12]
+    is_box = row[13] == BOX
+    # Canonical gradients: capsule = q minus its closest axis point; box = face normal.
+    aq = [jnp.abs(c) for c in q]
+    bx = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
+    by = ~bx & (aq[1] >= aq[2])
+    bz = ~bx & ~by
+    gb = [jnp.where(b, jnp.sign(c), 0.0) for b, c in zip((bx, by, bz), q)]
+    gc = [q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl)]
+    g = [jnp.where(is_box, b, c) for b, c in zip(gb, gc)]
+    n_prim = [mm[i] * g[0] + mm[3 + i] * g[1] + mm[6 + i] * g[2] for i in range(3)]
+    rot = cam_from_world[:, :3, :3]
+    # Room faces are axis-aligned: the camera-frame normal of face f is a column of R.
+    rn = jnp.asarray(_ROOM_NORMALS)
+    n_room_w = [rn[:, j][face] for j in range(3)]
+    n_room = [sum(rot[:, i, j, None, None] * n_room_w[j] for j in range(3)) for i in range(3)]
+    n = [jnp.where(on_prim, a, b) for a, b in zip(n_prim, n_room)]
+    inv = jax.lax.rsqrt(jnp.maximum(n[0] ** 2 + n[1] ** 2 + n[2] ** 2, 1e-24))
+    n = [c * inv for c in n]
+    dinv = jax.lax.rsqrt(dx * dx + dy * dy + 1.0)
+    cos_view = -(n[0] * dx + n[1] * dy + n[2]) * dinv
+    flip = jnp.where(cos_view < 0, -1.0, 1.0)
+    n = [c * flip for c in n]
+    cos_view = jnp.abs(cos_view)
+    # Room-frame hit point and normal (for texture and lights).
+    rt = jnp.swapaxes(rot, -1, -2)
+    eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
+    p_cam = (px, py, pz)
+    pw = [sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
+          for i in range(3)]
+    nw = [sum(rt[:, i, j, None, None] * n[j] for j in range(3)) for i in range(3)]
+    ralb = jnp.moveaxis(room_albedo, -1, 0)
+    rtex = jnp.moveaxis(room_texture, -1, 0)
+    alb = [jnp.where(on_prim, row[14 + c], ralb[c][face]) for c in range(3)]
+    tex = [jnp.where(on_prim, row[17 + c], rtex[c][face]) for c in range(2)]
+    seed = jnp.where(on_prim, pidx.astype(jnp.float32) * 0.37, face.astype(jnp.float32) * 1.3)
+    factor = _texture(pw, tex[0], jnp.maximum(tex[1], 1.0), seed)
+    alb = [jnp.clip(a * factor, 0.0, 1.0) for a in alb]
+    lum = ambient
+    for k in range(light_pos.shape[0]):
+        lx, ly, lz = (light_pos[k, i] - pw[i] for i in range(3))
+        r2 = lx * lx + ly * ly + lz * lz
+        lam = jnp.maximum(lx * nw[0] + ly * nw[1] + lz * nw[2], 0.0) * jax.lax.rsqrt(r2)
+        lum = lum + 2.0 * light_int[k] * lam / (1.0 + r2 / falloff**2)
+    color = jnp.stack([jnp.where(hit, a * lum, 0.0) for a in alb], -1)
+    luma = alb[0] * 0.299 + alb[1] * 0.587 + alb[2] * 0.114
+    irp = jnp.where(on_prim, row[19], 0.0)
+    inst = jnp.where(hit, jnp.where(on_prim, row[20].astype(jnp.int32), 0), -1)
+    prt = jnp.where(hit, jnp.where(on_prim, row[21].astype(jnp.int32), room_part[face]), -1)
+    normal = jnp.stack(n, -1)
+    return color, normal, jnp.where(hit, cos_view, 0.0), luma, irp, inst, prt
+
+
+def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
+          room_parts=(0, 0, 0, 0, 0, 0)) -> Surface:
+    """Computes normals, albedo, shading and id maps of a G-buffer.
+
+    Args:
+      gbuf: the output of :func:`render.cast` for ``scene`` and ``rig``.
+      scene: the scene that was cast.
+      rig: its cameras.
+      lighting: ambient and point lights.
+      room_parts: 6 part codes of the room faces (order :data:`render.ROOM_FACES`).
+
+    Returns:
+      A :class:`Surface`.
+    """
+    prims = pad_primitives(scene.primitives)
+    room = scene.room
+    r_alb = np.full((6, 3), 0.5) if room is None else np.asarray(room.albedo)
+    r_tex = np.zeros((6, 2)) if room is None else np.asarray(room.texture)
+    pos = np.asarray(lighting.positions, np.float64).reshape(-1, 3)
+    inten = np.asarray(lighting.intensities, np.float64).reshape(-1)
+    if pos.shape[0] != inten.shape[0] or not 1 <= pos.shape[0] <= MAX_LIGHTS:
+        raise ValueError(f"shade: need 1 to {MAX_LIGHTS} light positions and intensities, got "
+                         f"{pos.shape} and {inten.shape}")
+    # Pad to MAX_LIGHTS dark lights so the jitted shader compiles once.
+    pad = MAX_LIGHTS - pos.shape[0]
+    pos = np.concatenate([pos, np.tile([[0.0, 0.0, 1e5]], (pad, 1))])
+    inten = np.concatenate([inten, np.zeros(pad)])
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    out = _shade(gbuf.depth, gbuf.prim, gbuf.room_face, rig.cameras.cam_from_world,
+                 rig.cameras.focal, rig.cameras.principal, jnp.asarray(prims.kind, jnp.int32),
+                 f32(prims.center), f32(prims.rotation), f32(prims.scale),
+                 f32(prims.half_length), f32(prims.albedo), f32(prims.texture),
+                 f32(prims.ir_dropout), jnp.asarray(prims.instance, jnp.int32),
+                 jnp.asarray(prims.part, jnp.int32), f32(r_alb), f32(r_tex),
+                 jnp.asarray(room_parts, jnp.int32), f32(pos), f32(inten),
+                 f32(lighting.ambient), f32(lighting.falloff_mm))
+    return Surface(*out)
