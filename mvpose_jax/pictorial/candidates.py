@@ -5,7 +5,7 @@ suppression) of its stride-8 score map, optionally refined to sub-cell precision
 parabola through the neighbouring cells, mapped to pixels of the ORIGINAL image::
 
     detector input pixel  p = stride * cell + offset        (per axis, cell = c or r)
-    original pixel        u = (p + 0.5) / input_scale - 0.5
+    original pixel        u = p / input_scale
 
 Candidates that are not local maxima (fewer than K maxima) or whose score is below
 ``min_score`` (except the ``min_keep`` best) are masked out. Each candidate carries the
@@ -59,16 +59,25 @@ def _window_offsets(size: int, step: int) -> np.ndarray:
 def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Median over the last axis of the entries > 0 (mean of the two middle ones).
 
+    Uses ranks by pairwise comparison (O(n^2) for the small windows used here, much faster
+    than a sort on CPU): rank_i = #{j: v_j < v_i} + #{j < i: v_j == v_i}, invalid entries
+    ranked last.
+
     Returns:
       (median (...), any_valid (...)); median is 0 where no entry is > 0.
     """
     valid = values > 0
     n = jnp.sum(valid, axis=-1)
-    srt = jnp.sort(jnp.where(valid, values, jnp.inf), axis=-1)
-    lo = jnp.maximum((n - 1) // 2, 0)
-    hi = jnp.maximum(n // 2, 0)
-    a = jnp.take_along_axis(srt, lo[..., None], -1)[..., 0]
-    b = jnp.take_along_axis(srt, hi[..., None], -1)[..., 0]
+    v = jnp.where(valid, values, jnp.inf)
+    vi, vj = v[..., :, None], v[..., None, :]
+    size = values.shape[-1]
+    earlier = jnp.arange(size)[None, :] < jnp.arange(size)[:, None]
+    rank = jnp.sum((vj < vi) | ((vj == vi) & earlier), axis=-1)
+    lo = jnp.maximum((n - 1) // 2, 0)[..., None]
+    hi = jnp.maximum(n // 2, 0)[..., None]
+    fin = jnp.where(valid, values, 0.0)
+    a = jnp.sum(jnp.where(rank == lo, fin, 0.0), axis=-1)
+    b = jnp.sum(jnp.where(rank == hi, fin, 0.0), axis=-1)
     med = jnp.where(n > 0, 0.5 * (a + b), 0.0)
     return med, n > 0
 
@@ -92,14 +101,12 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
 
 def cell_to_pixel(cell: jax.Array, config: PSConfig) -> jax.Array:
     """Score-map cell coordinates (..., 2) as (c, r) → original-image pixels (..., 2) (u, v)."""
-    p = config.stride * cell + config.offset
-    return (p + 0.5) / config.input_scale - 0.5
+    return (config.stride * cell + config.offset) / config.input_scale
 
 
 def pixel_to_cell(uv: jax.Array, config: PSConfig) -> jax.Array:
     """Inverse of :func:`cell_to_pixel`."""
-    p = (uv + 0.5) * config.input_scale - 0.5
-    return (p - config.offset) / config.stride
+    return (uv * config.input_scale - config.offset) / config.stride
 
 
 def _subcell(scores: jax.Array, r: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -34,7 +34,8 @@ class PSConfig:
       stride, offset: score cell (r, c) is centred at pixel (stride*c + offset,
         stride*r + offset) of the detector input.
       input_scale: detector input = original image resized by this factor; a detector-input
-        pixel p maps to original pixel (p + 0.5) / input_scale - 0.5.
+        pixel p maps to original pixel p / input_scale (the detector's own convention,
+        :mod:`mvpose_jax.detector.inputs`).
 
     Depth:
       median_size: depth at a candidate is the median of the non-zero depths in this odd

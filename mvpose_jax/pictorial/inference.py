@@ -129,7 +129,7 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
 
 
 def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
-    cand = extract_candidates(scores, depth, camera, config)
+    cand = extract_candidates(scores.astype(jnp.float32), depth.astype(jnp.float32), camera, config)
     return decode(params, cand, config)
 
 
@@ -158,8 +158,17 @@ def resolve_config(params: PSParams, config) -> PSConfig:
     return config
 
 
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+def _host(x):
+    """Concrete inputs as host NumPy arrays (so that their values can be checked); traced
+    inputs (inside a caller's jit / vmap) pass through and get shape checks only."""
+    if isinstance(x, jax.core.Tracer):
+        return x
+    x = np.asarray(x)
+    if x.dtype.kind not in "fiu" and x.dtype != np.bool_:
+        raise ValueError(f"expected a numeric array, got dtype {x.dtype}")
+    if x.dtype == np.float64:
+        x = x.astype(np.float32)
+    return x
 
 
 def check_inputs(params: PSParams, scores, depth, camera: geometry.Camera, config: PSConfig,
@@ -190,15 +199,15 @@ def check_inputs(params: PSParams, scores, depth, camera: geometry.Camera, confi
         raise ValueError(
             f"score maps {h}x{w} do not fit a {hh}x{ww} depth image at stride {config.stride} "
             f"and input_scale {config.input_scale} (expected about {exp_h:.1f}x{exp_w:.1f})")
-    if _is_concrete(scores) and scores.size:
-        s = np.asarray(scores)
+    if isinstance(scores, np.ndarray) and scores.size:
+        s = scores
         if not np.all(np.isfinite(s)):
             raise ValueError(f"scores contain {int(np.sum(~np.isfinite(s)))} NaN/inf values")
         if s.min() < 0 or s.max() > 1:
             raise ValueError(f"scores must lie in [0, 1], got range [{s.min():.3g}, {s.max():.3g}]")
-    if _is_concrete(depth) and depth.size:
-        d = np.asarray(depth)
-        if not np.all(np.isfinite(d)) or d.min() < 0:
+    if isinstance(depth, np.ndarray) and depth.size:
+        d = depth
+        if (d.dtype.kind == "f" and not np.all(np.isfinite(d))) or d.min() < 0:
             raise ValueError("depth must be finite and >= 0 (mm, 0 = no reading)")
 
 
@@ -221,10 +230,9 @@ def detect(params: PSParams, scores, depth, camera: geometry.Camera, *,
         incompatible sizes, NaN or out-of-range scores, negative depth.
     """
     config = resolve_config(params, config)
-    scores = jnp.asarray(scores, jnp.float32) if _is_concrete(scores) else scores
-    depth = jnp.asarray(depth) if _is_concrete(depth) else depth
+    scores, depth = _host(scores), _host(depth)
     check_inputs(params, scores, depth, camera, config, batched=False)
-    return _detect_jit(params, scores, depth.astype(jnp.float32), camera, config=config)
+    return _detect_jit(params, scores, depth, camera, config=config)
 
 
 def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geometry.Rig, *,
@@ -241,8 +249,7 @@ def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geo
     config = resolve_config(params, config)
     if isinstance(cameras, geometry.Rig):
         cameras = cameras.cameras
-    scores = jnp.asarray(scores, jnp.float32) if _is_concrete(scores) else scores
-    depth = jnp.asarray(depth) if _is_concrete(depth) else depth
+    scores, depth = _host(scores), _host(depth)
     check_inputs(params, scores, depth, cameras, config, batched=True)
     v = scores.shape[0]
     if cameras.focal.shape[0] != v:
@@ -253,7 +260,7 @@ def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geo
         return Skeletons2D(jnp.zeros((0, p, j, 2)), jnp.zeros((0, p, j, 3)),
                            jnp.zeros((0, p, j), bool), jnp.zeros((0, p, j), jnp.int32),
                            jnp.zeros((0, p, j)), jnp.zeros((0, p)), jnp.zeros((0, p), bool))
-    return _detect_views_jit(params, scores, depth.astype(jnp.float32), cameras, config=config)
+    return _detect_views_jit(params, scores, depth, cameras, config=config)
 
 
 def to_coco_results(skeletons: Skeletons2D, image_id: int) -> list[dict]:

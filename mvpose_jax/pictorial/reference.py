@@ -77,8 +77,7 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
                     if den < -1e-8:
                         dr[n] = np.clip(0.5 * (sm - sp) / den, -0.5, 0.5)
         cell = np.stack([c + dc, r + dr], -1)
-        p = config.stride * cell + config.offset
-        out["uv"].append((p + 0.5) / config.input_scale - 0.5)
+        out["uv"].append((config.stride * cell + config.offset) / config.input_scale)
         out["score"].append(np.maximum(vals, 0.0))
         out["valid"].append((vals >= 0) & ((vals >= config.min_score) | (np.arange(k) < config.min_keep)))
     cand = {n: np.stack(v) for n, v in out.items()}
