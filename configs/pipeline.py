@@ -56,7 +56,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.refine.max_skeletons = 8  # skeletons per frame per device program (padded)
 
     c.runner = ml_collections.ConfigDict()
-    c.runner.batch_frames = 4  # frames per device call (split over the devices)
+    c.runner.batch_frames = 4  # frames loaded and written together (a multiple of the devices)
+    c.runner.frames_per_device = 1  # frames per device per program call (1: results exact
+    #                                  whatever the batching or device count)
     c.runner.resume = True  # continue an interrupted run from its results.jsonl
     c.runner.progress = True
 

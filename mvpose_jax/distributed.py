@@ -5,12 +5,13 @@ communicated between devices during inference):
 
 * **Devices.** :class:`ShardedMap` turns a function of one example into a function of a
   batch whose leading axis is split over a 1-D device mesh (``jax.make_mesh``, axis
-  ``"data"``) with ``jax.shard_map``; each device runs ``jax.vmap`` of the function on its
-  block. Batches are padded (by repeating the last example) to a bucketed size that is a
-  multiple of the device count, so a stream of batches of varying size compiles once per
-  bucket, and the padding is cut off before the results come back to the host. Because
-  every example is computed by the same per-example program, results do not depend on the
-  number of devices (the tests compare 4 forced CPU devices with 1).
+  ``"data"``) with ``jax.shard_map``; each device runs ``jax.vmap`` of the function on a
+  fixed-size block of examples. Batches are cut into calls of (devices × block) examples,
+  the last padded by repeating an example; the padding is cut off before the results come
+  back to the host. Because every example goes through a program of one fixed shape,
+  results depend neither on the number of devices nor on how frames were batched (the
+  tests compare 4 forced CPU devices with 1, and resumed runs with uninterrupted ones), and
+  one compilation serves every batch.
 * **Hosts.** :func:`initialize_distributed` calls ``jax.distributed.initialize`` when the
   config asks for it; :func:`process_shard` gives each process its own slice of the frame
   list, each process runs on a mesh of its *local* devices and writes its own results file;
@@ -21,7 +22,6 @@ communicated between devices during inference):
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -97,18 +97,6 @@ def data_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
     return jax.make_mesh((len(devices),), (DATA_AXIS,), devices=devices)
 
 
-def bucket_size(n: int, multiple: int, *, min_size: int = 1) -> int:
-    """The smallest size >= max(n, min_size) of the form multiple * 2**k.
-
-    Batches padded to these sizes compile at most log2(max batch) times per function.
-    """
-    if n < 0 or multiple < 1:
-        raise ValueError(f"bucket_size: bad n={n} or multiple={multiple}")
-    n = max(n, min_size, 1)
-    per = -(-n // multiple)
-    return multiple * (1 << max(0, math.ceil(math.log2(per))))
-
-
 def pad_batch(tree: Any, size: int) -> Any:
     """Pads every leaf of ``tree`` along axis 0 to ``size`` by repeating the last row.
 
@@ -141,6 +129,12 @@ def pad_batch(tree: Any, size: int) -> Any:
 class ShardedMap:
     """``jax.vmap(fn)`` over a batch whose leading axis is split across a device mesh.
 
+    The batch is cut into calls of ``num_devices * per_device`` examples (the last one padded
+    by repeating its final example); in each call every device runs the same program on its
+    ``per_device`` examples. Every example therefore goes through a program of one fixed
+    shape whatever the number of devices, the batch size or the example's neighbours, so the
+    results are the same on 1 device as on many, and one compilation serves every batch.
+
     Args:
       fn: a pure, jittable function of one example. Its positional arguments are pytrees of
         arrays; those marked 0 in ``in_axes`` carry a leading batch axis in the call, those
@@ -148,7 +142,8 @@ class ShardedMap:
         parameters, a rig). Outputs are pytrees of arrays; each gets the batch axis.
       in_axes: per positional argument, 0 (batched) or None (shared).
       mesh: the device mesh (default: :func:`data_mesh` over this process's devices).
-      min_bucket: smallest padded batch (examples per call before the power-of-two buckets).
+      per_device: examples per device per call. 1 makes results exactly independent of the
+        batch composition; larger values amortise dispatch for small examples.
 
     Calling it with host or device arrays returns host NumPy arrays of the true batch size.
     """
@@ -156,25 +151,24 @@ class ShardedMap:
     fn: Callable
     in_axes: tuple
     mesh: jax.sharding.Mesh | None = None
-    min_bucket: int = 1
+    per_device: int = 1
 
     def __post_init__(self):
         if any(a not in (0, None) for a in self.in_axes):
             raise ValueError(f"ShardedMap: in_axes must be 0 or None, got {self.in_axes}")
         if all(a is None for a in self.in_axes):
             raise ValueError("ShardedMap: at least one argument must be batched (in_axes 0)")
+        if int(self.per_device) < 1:
+            raise ValueError(f"ShardedMap: per_device must be >= 1, got {self.per_device}")
         if self.mesh is None:
             self.mesh = data_mesh()
         self.num_devices = int(self.mesh.devices.size)
+        self.call_size = self.num_devices * int(self.per_device)
         specs = tuple(P(DATA_AXIS) if a == 0 else P() for a in self.in_axes)
         self._in_shardings = tuple(NamedSharding(self.mesh, s) for s in specs)
         vm = jax.vmap(self.fn, in_axes=self.in_axes)
         self._mapped = jax.jit(jax.shard_map(vm, mesh=self.mesh, in_specs=specs,
                                              out_specs=P(DATA_AXIS), check_vma=False))
-
-    def padded_size(self, n: int) -> int:
-        """The bucketed batch size used for a batch of ``n`` examples."""
-        return bucket_size(n, self.num_devices, min_size=self.min_bucket)
 
     def __call__(self, *args):
         if len(args) != len(self.in_axes):
@@ -188,14 +182,25 @@ class ShardedMap:
         (n,) = sizes
         if n == 0:
             raise ValueError("ShardedMap: empty batch")
-        size = self.padded_size(n)
-        placed = []
-        for a, ax, sh in zip(args, self.in_axes, self._in_shardings):
-            if ax == 0:
-                a = pad_batch(jax.device_get(a), size)
-            placed.append(jax.device_put(a, sh))
-        out = self._mapped(*placed)
-        return jax.tree.map(lambda x: np.asarray(jax.device_get(x))[:n], out)
+        host = [jax.device_get(a) if ax == 0 else None for a, ax in zip(args, self.in_axes)]
+        shared = [jax.device_put(a, sh) if ax is None else None
+                  for a, ax, sh in zip(args, self.in_axes, self._in_shardings)]
+        outs = []
+        for start in range(0, n, self.call_size):
+            stop = min(n, start + self.call_size)
+            placed = []
+            for a, ax, sh, rep in zip(host, self.in_axes, self._in_shardings, shared):
+                if ax == 0:
+                    chunk = jax.tree.map(lambda x: np.asarray(x)[start:stop], a)
+                    placed.append(jax.device_put(pad_batch(chunk, self.call_size), sh))
+                else:
+                    placed.append(rep)
+            out = self._mapped(*placed)
+            outs.append(jax.tree.map(lambda x, m=stop - start: np.asarray(jax.device_get(x))[:m],
+                                     out))
+        if len(outs) == 1:
+            return outs[0]
+        return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
 
 
 def stack_trees(trees: Sequence[Any]) -> Any:
@@ -216,6 +221,6 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
 
 
 __all__ = [
-    "DATA_AXIS", "ShardedMap", "barrier", "bucket_size", "data_mesh", "initialize_distributed",
+    "DATA_AXIS", "ShardedMap", "barrier", "data_mesh", "initialize_distributed",
     "pad_batch", "process_shard", "replicate", "stack_trees", "unstack_tree",
 ]

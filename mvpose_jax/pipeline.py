@@ -64,11 +64,14 @@ RESULTS_NAME = "results.jsonl"
 # --------------------------------------------------------------------------- stage discovery
 
 _STAGE_IMPORTS = {
-    "detector": ("mvpose_jax.detector", ("load_detector", "predict_scores", "prepare_inputs")),
-    "pictorial": ("mvpose_jax.pictorial", ("detect",)),
-    "prior": ("mvpose_jax.prior", ("skeleton_features", "AutoContextForest")),
-    "fuse": ("mvpose_jax.multiview.fuse", ("fuse",)),
-    "refine": ("mvpose_jax.multiview.refine", ("refine",)),
+    "detector": (("mvpose_jax.detector", ("load_detector", "prepare_inputs",
+                                          "scores_from_logits")),),
+    "pictorial": (("mvpose_jax.pictorial", ("detect", "load_params")),
+                  ("mvpose_jax.ops", ("tree_max_product", "tree_backtrack"))),
+    "prior": (("mvpose_jax.prior", ("skeleton_features", "AutoContextForest")),),
+    "fuse": (("mvpose_jax.multiview.fuse", ("fuse",)),),
+    "refine": (("mvpose_jax.multiview.refine", ("refine_batch", "prepare_maps")),
+               ("mvpose_jax.ops", ("distance_transform_2d", "masked_median_filter"))),
 }
 
 
@@ -76,18 +79,23 @@ def available_stages() -> dict[str, str | None]:
     """Which stages the installed package provides.
 
     Returns:
-      stage name → None when it imports with all the names the pipeline uses, else the
-      reason it does not (the import error or the missing names).
+      stage name → None when its modules import with all the names the pipeline uses, else
+      the reason it does not (the import error or the missing names).
     """
     out = {}
-    for stage, (module, names) in _STAGE_IMPORTS.items():
-        try:
-            mod = importlib.import_module(module)
-        except Exception as exc:  # noqa: BLE001 - reported, not hidden
-            out[stage] = f"{type(exc).__name__}: {exc}"
-            continue
-        missing = [n for n in names if not hasattr(mod, n)]
-        out[stage] = f"{module} lacks {missing}" if missing else None
+    for stage, deps in _STAGE_IMPORTS.items():
+        reason = None
+        for module, names in deps:
+            try:
+                mod = importlib.import_module(module)
+            except Exception as exc:  # noqa: BLE001 - reported, not hidden
+                reason = f"{module}: {type(exc).__name__}: {exc}"
+                break
+            missing = [n for n in names if not hasattr(mod, n)]
+            if missing:
+                reason = f"{module} lacks {missing}"
+                break
+        out[stage] = reason
     return out
 
 
@@ -270,6 +278,7 @@ class Pipeline:
         if not config.stages.refine:
             self.skipped["refine"] = "disabled by config.stages.refine"
         self.mesh = distributed.data_mesh() if mesh is None else mesh
+        self.per_device = int(config.runner.get("frames_per_device", 1))
         self.times = StageTimes()
         self._load_models(detector, pictorial_params, forest, part_lengths)
         self._detect = None
@@ -348,7 +357,8 @@ class Pipeline:
         ps_config = self.pictorial_config
 
         def skeletons_of(ps_params, scores, depth, cameras):
-            return ps_mod.detect_views(ps_params, scores, depth, cameras, config=ps_config)
+            one = lambda s, d, c: ps_mod.detect(ps_params, s, d, c, config=ps_config)
+            return jax.vmap(one)(scores, depth, cameras)
 
         return skeletons_of
 
@@ -411,14 +421,15 @@ class Pipeline:
 
         t0 = time.perf_counter()
         if self._detect is None:
-            self._detect = distributed.ShardedMap(self._detector_fn(), (None, 0), mesh=self.mesh)
+            self._detect = distributed.ShardedMap(self._detector_fn(), (None, 0), mesh=self.mesh,
+                                                  per_device=self.per_device)
         scores = self._detect(self._det_state, images)
         self.times.add("detector", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._pictorial is None:
             self._pictorial = distributed.ShardedMap(self._pictorial_fn(), (None, 0, 0, 0),
-                                                     mesh=self.mesh)
+                                                     mesh=self.mesh, per_device=self.per_device)
         sk = self._pictorial(self.pictorial_params, scores, depth, cameras)
         self.times.add("pictorial", time.perf_counter() - t0)
 
@@ -503,7 +514,8 @@ class Pipeline:
         """Refines the fused skeletons of every frame of a group (one sharded program)."""
         n_max = int(self.config.refine.max_skeletons)
         if self._back is None:
-            self._back = distributed.ShardedMap(self._refine_fn(), (0, 0, 0, 0, 0), mesh=self.mesh)
+            self._back = distributed.ShardedMap(self._refine_fn(), (0, 0, 0, 0, 0), mesh=self.mesh,
+                                                per_device=self.per_device)
         todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
         if not todo:
             return
@@ -575,6 +587,26 @@ def _cfg_get(cfg, dotted: str, default):
         except (KeyError, TypeError, AttributeError):
             return default
     return cur
+
+
+def load_config(path, variant: str | None = None):
+    """Loads ``get_config(variant)`` of a config file (``configs/<name>.py``).
+
+    The experiments use absl's ``config_flags``; this is the same for notebooks and tests.
+    ``path`` may carry the variant after a colon (``"configs/pipeline.py:smoke"``).
+    """
+    import importlib.util
+
+    path = str(path)
+    if variant is None and ":" in pathlib.Path(path).name:
+        path, variant = path.rsplit(":", 1)
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"config file not found: {p}")
+    spec = importlib.util.spec_from_file_location(f"_mvpose_config_{p.stem}", p)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config(variant)
 
 
 def resolve_asset(path: str) -> str:

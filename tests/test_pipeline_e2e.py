@@ -1,0 +1,205 @@
+"""The pipeline end to end on tiny frames: every stage runs, results are well-formed, the
+evaluation CLI reads the predictions, and a resumed dataset run equals an uninterrupted one.
+
+The models here are tiny and untrained (a one-block ResNet of width 8, neutral pictorial
+parameters, a 4-tree forest on random features): these tests check the composition, not
+accuracy. Accuracy of the shipped models is measured by ``make demo``.
+"""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from mvpose_jax import geometry, pipeline
+from mvpose_jax.data.types import MultiViewFrame, Person3D
+from mvpose_jax.skeleton import NUM_JOINTS
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+W, H = 80, 64
+
+
+def tiny_rig(num_views=3):
+    cams = [geometry.make_camera((70.0, 70.0), (39.5, 31.5),
+                                 geometry.look_at((3000 * np.cos(a), 3000 * np.sin(a), 2400),
+                                                  (0, 0, 1000)), width=W, height=H)
+            for a in np.linspace(0.3, 0.3 + 2 * np.pi, num_views, endpoint=False)]
+    return geometry.make_rig(cams)
+
+
+def tiny_frames(n, num_views=3, seed=0, day=1):
+    frames = []
+    for i in range(n):
+        r = np.random.default_rng(seed + i)
+        ids = tuple(day * 10**10 + (v + 1) * 10**7 + i for v in range(num_views))
+        gt = Person3D(frame_id="_".join(map(str, ids)), person_id=0,
+                      keypoints=r.normal(0, 300, (NUM_JOINTS, 3)) + [0, 0, 3000],
+                      visibility=np.full(NUM_JOINTS, 2))
+        frames.append(MultiViewFrame(
+            frame_id="_".join(map(str, ids)), image_ids=ids, day=day, rig=tiny_rig(num_views),
+            color=r.integers(0, 255, (num_views, H, W, 3), dtype=np.uint8),
+            depth=(2500 + r.integers(0, 500, (num_views, H, W))).astype(np.uint16),
+            persons2d=[[] for _ in range(num_views)], persons3d=[gt]))
+    return frames
+
+
+def tiny_detector(det_cfg, seed=0):
+    """The detector of ``det_cfg`` with NumPy-drawn weights (He-normal kernels, identity
+    batch norm, head bias from the config), in eval mode.
+
+    Drawing the weights on the host avoids compiling one XLA random-number program per
+    layer, which dominates a test's run time on a loaded 2-core machine.
+    """
+    from flax import nnx
+
+    from mvpose_jax import detector
+
+    abstract = nnx.eval_shape(lambda: detector.create_detector(det_cfg))
+    graph, state = nnx.split(abstract)
+    rng = np.random.default_rng(seed)
+    bias = float(det_cfg.model.head_bias_init)
+
+    def fill(path, leaf):
+        keys = [str(getattr(k, "key", k)) for k in path]
+        name = keys[-1]
+        shape, dtype = leaf.shape, leaf.dtype
+        if name == "kernel":
+            fan_in = int(np.prod(shape[:-1]))
+            return rng.normal(0.0, np.sqrt(2.0 / fan_in), shape).astype(dtype)
+        if name in ("scale", "var"):
+            return np.ones(shape, dtype)
+        if name == "bias" and keys[0] == "head":
+            return np.full(shape, bias, dtype)
+        return np.zeros(shape, dtype)
+
+    state = nnx.State(jax.tree_util.tree_map_with_path(fill, state.to_pure_dict()))
+    model = nnx.merge(graph, state)
+    model.eval()
+    return model
+
+
+def tiny_pipeline(mesh=None, **overrides):
+    """The shipped pipeline config with tiny untrained models (for tests only)."""
+    from mvpose_jax import detector, pictorial
+    from mvpose_jax.prior import NUM_FEATURES, AutoContextForest
+
+    cfg = pipeline.load_config(REPO / "configs" / "pipeline.py", "smoke")
+    cfg.pictorial.threshold = -1e9  # decode every root state the NMS leaves
+    cfg.prior.threshold = 0.0
+    cfg.prior.layer = 0
+    for k, v in overrides.items():
+        node = cfg
+        *head, last = k.split(".")
+        for h in head:
+            node = node[h]
+        node[last] = v
+    det_cfg = ml_collections.ConfigDict({
+        "model": {"arch": "tiny", "width": 8, "locref": False, "head_bias_init": 1.0},
+        "data": {"modality": "rgbd", "scale": 1.0}, "seed": 0})
+    model = tiny_detector(det_cfg)
+    ps = pictorial.init_params(pictorial.PSConfig(num_candidates=6, max_people=3, num_roots=6,
+                                                  search_size=5, median_size=3), trained=True)
+    rng = np.random.default_rng(0)
+    forest = AutoContextForest(n_layers=2, n_estimators=4, max_depth=3, seed=0,
+                               flip_augment=False, n_folds=2)
+    forest.fit(rng.normal(size=(40, NUM_FEATURES)), rng.random(40) > 0.5)
+    return pipeline.Pipeline(cfg, detector=(model, det_cfg), pictorial_params=ps, forest=forest,
+                             mesh=mesh)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return tiny_pipeline()
+
+
+def test_frame_results_are_well_formed(tiny):
+    frames = tiny_frames(2)
+    res = tiny.run(frames)
+    assert [r["frame_id"] for r in res] == [f.frame_id for f in frames]
+    total = 0
+    for f, r in zip(frames, res):
+        assert r["stages"][:2] == ["detector", "pictorial"] and "fuse" in r["stages"]
+        assert r["missing_views"] == [] and r["views"] == [0, 1, 2]
+        dets = r["detections2d"]
+        assert {d["image_id"] for d in dets} <= set(f.image_ids)
+        for d in dets:
+            kp = np.asarray(d["keypoints"]).reshape(NUM_JOINTS, 3)
+            assert np.all((kp[:, 2] >= 0) & (kp[:, 2] <= 1))
+            assert d["prior"] is not None and 0 <= d["prior"] <= 1
+        kept = sum(d["kept"] for d in dets)
+        # Fusion never creates support out of nothing: supports sum to the kept detections.
+        assert sum(s["support"] for s in r["skeletons"]) == kept
+        for s in r["skeletons"]:
+            room = np.asarray(s["keypoints3D_room"]).reshape(NUM_JOINTS, 3)
+            ref = np.asarray(s["keypoints3D"]).reshape(NUM_JOINTS, 3)
+            valid = np.asarray(s["valid"])
+            back = np.asarray(geometry.ref_to_world(f.rig, ref.astype(np.float32)))
+            np.testing.assert_allclose(back[valid], room[valid], atol=0.05)
+            assert s["support"] == len(s["views"]) and set(s["views"]) <= {0, 1, 2}
+        total += len(r["skeletons"])
+    assert total > 0, "the tiny setting is meant to produce skeletons"
+    # Same frames again: same results (no state leaks between calls).
+    assert tiny.run(frames) == res
+
+
+def test_missing_view_runs_with_present_views(tiny):
+    (f,) = tiny_frames(1, seed=5)
+    color = [f.color[0], None, f.color[2]]
+    fi = pipeline.check_frame(f, color=color)
+    (r,) = tiny.run([fi])
+    assert r["missing_views"] == [1] and r["views"] == [0, 2]
+    assert all(d["view"] in (0, 2) for d in r["detections2d"])
+    assert all(set(s["views"]) <= {0, 2} for s in r["skeletons"])
+    assert r["image_ids"] == [f.image_ids[0], f.image_ids[2]]
+
+
+def _write_dataset(root, frames):
+    from mvpose_jax.data.mvor import MVORWriter
+
+    with MVORWriter(root) as w:
+        for f in frames:
+            w.add(f)
+    return root / "annotations" / "mvor.json"
+
+
+def test_dataset_run_resumes_and_predictions_are_read_by_the_cli(tiny, tmp_path):
+    frames = tiny_frames(3, seed=10)
+    ann = _write_dataset(tmp_path / "ds", frames)
+    ds = pipeline.open_dataset(str(ann))
+    full = tmp_path / "full"
+    pipeline.run_dataset(tiny, ds, full, progress=False)
+    part = tmp_path / "part"
+    s1 = pipeline.run_dataset(tiny, ds, part, progress=False, max_frames=1)
+    assert s1.frames_run == 1
+    s2 = pipeline.run_dataset(tiny, ds, part, progress=False)
+    assert s2.frames_done_before == 1 and s2.frames_run == 2
+    assert pipeline.collect_results(part) == pipeline.collect_results(full)
+    s3 = pipeline.run_dataset(tiny, ds, part, progress=False)
+    assert s3.frames_run == 0
+    paths = pipeline.export_predictions(pipeline.collect_results(full), tmp_path / "export")
+    pred = json.loads(pathlib.Path(paths["predictions3d"]).read_text())
+    assert {p["image_ids"] for p in pred} <= {f.frame_id for f in frames}
+    evaluate = pytest.importorskip("mvpose_jax.evaluate")
+    del evaluate
+    for cmd, key in (("errors3d", "predictions3d"), ("detect3d", "predictions3d"),
+                     ("pck2d", "detections2d")):
+        args = [sys.executable, "-m", "mvpose_jax.evaluate", cmd, "--gt", str(ann)]
+        args += ["--dt" if cmd == "pck2d" else "--pred", paths[key]]
+        out = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=120)
+        assert out.returncode == 0, out.stderr[-2000:]
+
+
+def test_pipeline_config_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown variant"):
+        pipeline.load_config(REPO / "configs" / "pipeline.py", "nope")
+    with pytest.raises(FileNotFoundError, match="config file not found"):
+        pipeline.load_config(tmp_path / "none.py")
+    if pipeline.available_stages()["refine"] is not None:
+        pytest.skip("refinement stage not available")
+    with pytest.raises(ValueError, match="part_lengths must have 9"):
+        tiny_pipeline(**{"refine.part_lengths": (1.0, 2.0)})
