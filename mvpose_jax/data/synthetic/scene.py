@@ -349,7 +349,8 @@ def _table_edge_point(rng, length, width, dist):
 
 def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
                  num_people: int | None = None, room: Room | None = None,
-                 cameras: np.ndarray | None = None) -> SceneSample:
+                 cameras: np.ndarray | None = None,
+                 avoid: list[Primitives] | None = None) -> SceneSample:
     """Draws one operating-room scene.
 
     Args:
@@ -358,6 +359,7 @@ def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
       num_people: clinicians to place (drawn from ``cfg.people.count_probs`` when None).
       room: a fixed room shell (drawn when None).
       cameras: (V, 3) camera centres a drawn room must enclose.
+      avoid: primitives (e.g. given people) that equipment must not interpenetrate.
 
     Raises:
       ValueError: when the requested people do not fit in the room.
@@ -432,7 +434,8 @@ def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
             p = stack_primitives(build())
             inside = np.all((p.center[:, :2] > room.lo[:2] + 150)
                             & (p.center[:, :2] < room.hi[:2] - 150))
-            if inside and not collides(p, scenery + person_prims, margin=30.0):
+            if inside and not collides(p, scenery + person_prims + list(avoid or []),
+                                       margin=30.0):
                 scenery.append(p)
                 break
     # Clinicians.
