@@ -10,10 +10,11 @@ the columns index x (each row), then along y (each column), with per-axis coeffi
 Two exact methods are implemented and picked per line length:
 
 - ``"dense"``: all (p, q) pairs in one fused add-and-max, O(n^2) per line but a single
-  vectorised reduction; fastest on CPU for the line lengths of score and depth maps here.
+  vectorised reduction; fastest on CPU for short lines (stride-8 score maps, n <= 80).
 - ``"envelope"``: the lower-envelope algorithm (linear time per line) written as one
   ``lax.fori_loop`` of 2n push/pop steps shared by all lines, followed by a vectorised
-  evaluation. Used for long lines (n > ``DENSE_MAX_LENGTH``), where O(n^2) stops paying.
+  evaluation. ``"auto"`` uses it for long lines (n > ``DENSE_MAX_LENGTH``; faster at
+  n = 480, 640) and whenever the argmax is requested.
 
 Either way the returned value is recomputed from the definition at the chosen argmax, so
 on integer inputs (e.g. a binary 0 / -inf mask with a = 1, b = 0) the result is exact.
@@ -34,7 +35,7 @@ from mvpose_jax.ops._tracing import count_trace
 __all__ = ["DENSE_MAX_LENGTH", "distance_transform_1d", "distance_transform_2d"]
 
 #: lines up to this length use the dense method under ``method="auto"``.
-DENSE_MAX_LENGTH = 1024
+DENSE_MAX_LENGTH = 256
 
 _METHODS = ("auto", "dense", "envelope")
 
@@ -60,22 +61,22 @@ def _value_at(f, arg, a, b):
 def _envelope_lines(f, a, b):
     lines, n = f.shape
     lanes = jnp.arange(lines)
-    qf = jnp.arange(n, dtype=jnp.float32)
-    # Parabola q in min form: key(q) = -f(q) + a q^2; +inf for f(q) = -inf (never on the
-    # envelope). A sentinel column at n lets finished lanes idle.
-    key = -f + a * qf * qf
-    key_pad = jnp.concatenate([key, jnp.full((lines, 1), jnp.inf, jnp.float32)], axis=1)
+    # A sentinel column at n (score -inf) lets finished lanes idle.
+    f_pad = jnp.concatenate([f, jnp.full((lines, 1), -jnp.inf, jnp.float32)], axis=1)
 
     def step(_, carry):
         # One push-or-pop per lane and step: at most n pushes and n pops per line, so 2n
         # steps finish every lane without a nested data-dependent loop.
         v, z, k, q = carry
-        key_q = key_pad[lanes, q]
-        live = (q < n) & (key_q < jnp.inf)
+        f_q = f_pad[lanes, q]
+        live = (q < n) & (f_q > -jnp.inf)
         kc = jnp.maximum(k, 0)
         vk = v[lanes, kc]
-        # Abscissa where parabola q overtakes the envelope's last parabola v[k].
-        s = (key_q - key[lanes, vk]) / (2.0 * a * (q - vk).astype(jnp.float32))
+        # Abscissa where parabola q overtakes the envelope's last parabola v[k], written
+        # as a midpoint plus a correction so no a*q^2 terms are formed (they would cost
+        # float32 precision on long lines).
+        gap = (q - vk).astype(jnp.float32)
+        s = 0.5 * (q + vk).astype(jnp.float32) - (f_q - f[lanes, vk]) / (2.0 * a * gap)
         pop = live & (k >= 0) & (s <= z[lanes, kc])
         push = live & ~pop
         s = jnp.where(k >= 0, s, -jnp.inf)
@@ -118,11 +119,13 @@ def _lines_impl(f, a, b, *, method: str, return_argmax: bool):
     return val, (arg if return_argmax else None)
 
 
-def _resolve_method(method: str, n: int) -> str:
+def _resolve_method(method: str, n: int, return_argmax: bool) -> str:
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     if method == "auto":
-        return "dense" if n <= DENSE_MAX_LENGTH else "envelope"
+        # A dense argmax is a variadic reduction that XLA's CPU backend does not
+        # vectorise (about 20x slower than the dense max), so argmaxes use the envelope.
+        return "dense" if n <= DENSE_MAX_LENGTH and not return_argmax else "envelope"
     return method
 
 
@@ -157,7 +160,7 @@ _lines = jax.jit(_lines_impl, static_argnames=("method", "return_argmax"))
 
 def _transform_last(f, a, b, method: str, return_argmax: bool):
     lead, n = f.shape[:-1], f.shape[-1]
-    val, arg = _lines(f.reshape(-1, n), a, b, method=_resolve_method(method, n), return_argmax=return_argmax)
+    val, arg = _lines(f.reshape(-1, n), a, b, method=_resolve_method(method, n, return_argmax), return_argmax=return_argmax)
     val = val.reshape(*lead, n)
     return val, (None if arg is None else arg.reshape(*lead, n))
 
@@ -172,8 +175,10 @@ def distance_transform_1d(f, a, b, *, return_argmax: bool = False, method: str =
       a: scalar > 0, quadratic coefficient (per squared index step).
       b: scalar, linear coefficient (a preferred displacement p - q = -b / (2a)).
       return_argmax: also return the maximising source index q for every p.
-      method: ``"auto"`` (dense up to ``DENSE_MAX_LENGTH``, else envelope), ``"dense"``
-        or ``"envelope"``; all are exact.
+      method: ``"auto"`` (dense up to ``DENSE_MAX_LENGTH`` without argmax, else
+        envelope), ``"dense"`` or ``"envelope"``. Both are exact on integer-valued
+        inputs; on general floats the envelope may pick a source whose score is within
+        float32 rounding (~1e-6 relative) of the best one.
 
     Returns:
       D (..., n) float32, and if ``return_argmax`` also (..., n) int32 argmax q (some

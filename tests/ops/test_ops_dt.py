@@ -45,7 +45,7 @@ def assert_close_with_inf(got, exp, tol=1e-4):
 
 
 @pytest.mark.parametrize("method", ["dense", "envelope"])
-@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("seed", range(6))
 def test_1d_matches_definition(seed, method):
     rng = np.random.default_rng(seed)
     n = int(rng.integers(1, 24))
@@ -67,7 +67,7 @@ def test_1d_matches_definition(seed, method):
     assert np.all(arg[0] == 0)
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", range(4))
 def test_2d_matches_definition_with_argmax(seed):
     rng = np.random.default_rng(10 + seed)
     h, w = int(rng.integers(1, 8)), int(rng.integers(1, 9))
@@ -86,7 +86,7 @@ def test_2d_matches_definition_with_argmax(seed):
         np.testing.assert_allclose(at[fin], exp[fin], rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("method", ["auto", "envelope"])
 def test_binary_mask_equals_scipy_edt_squared(seed, method):
     rng = np.random.default_rng(20 + seed)

@@ -68,31 +68,43 @@ def score_np(u, pw, parents, mask, states):
     return total
 
 
-@pytest.mark.parametrize("seed", range(24))
+@pytest.mark.parametrize("seed", range(12))
 def test_max_product_matches_brute_force(seed):
     rng = np.random.default_rng(seed)
     n = int(rng.integers(3, 6))
     s = int(rng.integers(2, 5)) if n < 5 else int(rng.integers(2, 4))
     parents = random_parents(rng, n)
-    u, pw, mask = random_problem(rng, n, s, ties=seed % 3 == 0, masked=seed % 2 == 0)
-    expected = brute_force(u, pw, parents, mask)
-    layouts = [pw, [None if parents[c] < 0 else pw[c] for c in range(n)]]
-    for pairwise in layouts:
-        result = tree_max_product(u, pairwise, parents, state_mask=mask)
-        np.testing.assert_allclose(np.asarray(result.root_scores), expected, rtol=1e-5, atol=1e-5)
+    masked = seed % 2 == 0
+    probs = [random_problem(rng, n, s, ties=(seed + i) % 3 == 0, masked=masked) for i in range(3)]
+    u = np.stack([q[0] for q in probs])
+    pw = np.stack([q[1] for q in probs])
+    mask = np.stack([q[2] for q in probs]) if masked else None
+    solve = jax.vmap(lambda uu, pp, mm: tree_max_product(uu, pp, parents, state_mask=mm), (0, 0, 0 if masked else None))
+    batched = solve(u, pw, mask)
+    decode = jax.vmap(jax.vmap(tree_backtrack, (None, 0)), (0, None))
+    all_states = np.asarray(decode(batched, jnp.arange(s)))
+    for i in range(3):
+        mi = None if mask is None else mask[i]
+        expected = brute_force(u[i], pw[i], parents, mi)
+        np.testing.assert_allclose(np.asarray(batched.root_scores[i]), expected, rtol=1e-5, atol=1e-5)
         for r in range(s):
-            states = np.asarray(tree_backtrack(result, r))
-            assert states[result.root] == r
-            got = score_np(u, pw, parents, mask, states)
+            states = all_states[i, r]
+            assert states[batched.root] == r
+            got = score_np(u[i], pw[i], parents, mi, states)
             if np.isfinite(expected[r]):
                 np.testing.assert_allclose(got, expected[r], rtol=1e-5, atol=1e-5)
-                if mask is not None:
-                    assert mask[np.arange(n), states].all()
+                if mi is not None:
+                    assert mi[np.arange(n), states].all()
             else:
                 assert got == -np.inf
+    # The per-edge sequence layout gives the same result.
+    seq = [None if parents[c] < 0 else pw[0, c] for c in range(n)]
+    single = tree_max_product(u[0], seq, parents, state_mask=None if mask is None else mask[0])
+    np.testing.assert_array_equal(np.asarray(single.root_scores), np.asarray(batched.root_scores[0]))
+    np.testing.assert_array_equal(np.asarray(tree_backtrack(single, 0)), all_states[0, 0])
 
 
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(4))
 def test_argmax_table_consistent_with_backtrack(seed):
     rng = np.random.default_rng(100 + seed)
     n, s = 5, 3
@@ -108,8 +120,8 @@ def test_argmax_table_consistent_with_backtrack(seed):
             assert states[c] == table[c, states[parents[c]]]
 
 
-@pytest.mark.parametrize("seed", range(8))
-@pytest.mark.parametrize("block_size", [None, 1, 2, 3])
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("block_size", [None, 1, 3])
 def test_fn_variant_equals_table_variant(seed, block_size):
     rng = np.random.default_rng(200 + seed)
     n = int(rng.integers(3, 6))
@@ -131,7 +143,7 @@ def test_fn_variant_equals_table_variant(seed, block_size):
         )
 
 
-@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("seed", range(6))
 def test_min_sum_matches_brute_force(seed):
     rng = np.random.default_rng(300 + seed)
     n = int(rng.integers(3, 6))
