@@ -105,7 +105,7 @@ def run_setting(params, views: list[ViewData], config: PSConfig, *, batch: int =
 
 
 def pck_row(report: dict) -> dict:
-    """Table-1 groups (Head, Shld, Elbow, Wrist, Hip, Avg) from a pck2d report, in %."""
+    """Table-1 groups (Head, Shld, Elbow, Wrist, Hip, Avg) from a pck2d report (already in %)."""
     groups = report.get("groups", report)
     aliases = {"Head": ("Head",), "Shld": ("Shld", "Shou"), "Elbow": ("Elbow", "Elbo"),
                "Wrist": ("Wrist", "Wris"), "Hip": ("Hip",)}
@@ -114,8 +114,7 @@ def pck_row(report: dict) -> dict:
         val = next((groups[k] for k in keys if k in groups), None)
         if val is None:
             raise ValueError(f"pck2d report has no group {name} (keys {sorted(groups)})")
-        val = float(val)
-        row[name] = 100.0 * val if val <= 1.0 else val
+        row[name] = float(val)
     row["Avg"] = float(np.mean([row[g] for g in TABLE_GROUPS]))
     return row
 
