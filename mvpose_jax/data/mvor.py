@@ -39,6 +39,7 @@ frame only when that frame is requested.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import tempfile
@@ -516,15 +517,16 @@ class MVORDataset:
         return self._frame_of_image.get(int(image_id))
 
     def persons2d(self, image_id: int) -> list[Person2D]:
-        """The 2D annotations of an image, in file order."""
+        """The 2D annotations of an image, in file order (copies: editing them leaves the
+        dataset as it is)."""
         if int(image_id) not in self._persons2d:
             raise KeyError(f"{self.source}: no image {image_id}")
-        return list(self._persons2d[int(image_id)])
+        return copy.deepcopy(self._persons2d[int(image_id)])
 
     def persons3d(self, frame_id: str) -> list[Person3D]:
-        """The 3D annotations of a frame (camera-1 frame, mm), in file order."""
+        """The 3D annotations of a frame (camera-1 frame, mm), in file order (copies)."""
         self.image_ids_of(frame_id)
-        return list(self._persons3d[frame_id])
+        return copy.deepcopy(self._persons3d[frame_id])
 
     def rig_for(self, frame_id: str) -> Rig:
         """The calibrated rig of a frame (the calibration of its day)."""
