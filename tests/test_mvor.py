@@ -424,3 +424,17 @@ def test_zero_3d_joints_are_missing(tmp_path):
     d["annotations3D"][0]["keypoints3D"] = pts.reshape(-1).tolist()
     p = MVORDataset(d).persons3d(d["annotations3D"][0]["image_ids"])[0]
     assert p.visibility[4] == 0 and (p.visibility[np.arange(10) != 4] == 2).all()
+
+
+def test_box_only_entries_may_omit_keypoints(tmp_path):
+    d = _sample_like(tmp_path)
+    box_only = [e for e in d["annotations"] if e["only_bbox"]]
+    assert box_only
+    box_only[0].pop("keypoints")
+    ds = MVORDataset(d)
+    p = [q for q in ds.persons2d(box_only[0]["image_id"]) if q.only_bbox][0]
+    assert not p.valid.any() and p.keypoints.shape == (NUM_JOINTS, 3)
+    keyed = [e for e in d["annotations"] if not e["only_bbox"]][0]
+    keyed.pop("keypoints")
+    with pytest.raises(ValueError, match="missing key 'keypoints'"):
+        MVORDataset(d)

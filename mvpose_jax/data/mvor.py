@@ -431,7 +431,11 @@ class MVORDataset:
         iid = int(_key(e, "image_id", where))
         if iid not in self.images:
             raise ValueError(f"{where}: image_id {iid} is not in 'images'")
-        kp = np.asarray(_key(e, "keypoints", where), np.float64).reshape(-1)
+        only_bbox = bool(e.get("only_bbox", 0))
+        if only_bbox and not e.get("keypoints"):  # box-only entries may omit keypoints
+            kp = np.zeros(NUM_JOINTS * 3)
+        else:
+            kp = np.asarray(_key(e, "keypoints", where), np.float64).reshape(-1)
         if kp.size != NUM_JOINTS * 3:
             raise ValueError(f"{where}: 'keypoints' must have {NUM_JOINTS * 3} values "
                              f"({NUM_JOINTS} x (x, y, v)), got {kp.size}")
@@ -442,8 +446,7 @@ class MVORDataset:
             raise ValueError(f"{where}: non-finite keypoints or bbox")
         return Person2D(image_id=iid, person_id=int(e.get("person_id", -1)),
                         role=str(e.get("person_role", "clinician")), keypoints=kp, bbox=bbox,
-                        only_bbox=bool(e.get("only_bbox", 0)),
-                        annotation_id=int(e.get("id", -1)),
+                        only_bbox=only_bbox, annotation_id=int(e.get("id", -1)),
                         face_blurred=bool(e.get("face_blurred", 0)))
 
     def _parse_person3d(self, e: dict, where: str) -> Person3D:
