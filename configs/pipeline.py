@@ -2,9 +2,13 @@
 
     python -m experiments.run_pipeline --config=configs/pipeline.py \
         --config.data.annotations=/data/mvor/annotations/camma_mvor_2018.json \
-        --config.data.root=/data/mvor --config.output=outputs/pipeline
+        --config.data.root=/data/mvor --config.data.train_days=1,2,3 \
+        --config.output=outputs/pipeline
+    python -m experiments.crossval --config=configs/pipeline.py [--config.data.annotations=...]
 
-Variants: ``configs/pipeline.py:smoke`` (a few frames, small refinement schedule).
+``data.train_days`` fits the prior and the part lengths on those days and tests on the
+others (or on ``data.days``); without it ``models.prior`` must name a forest file.
+Variants: ``configs/pipeline.py:smoke`` (a few frames, small refinement schedule and forest).
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data = ml_collections.ConfigDict()
     c.data.annotations = ""  # path of the annotation JSON
     c.data.root = ""  # folder holding dayN/camM/{color,depth}; "" = two levels above the JSON
-    c.data.days = ()  # restrict to these recording days; () = all
+    c.data.days = ()  # test days; () = every day not in train_days
+    c.data.train_days = ()  # fit the prior and part lengths on these days; () = shipped models
     c.data.max_frames = 0  # 0 = all frames
     c.output = "outputs/pipeline"
 
@@ -27,7 +32,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.models = ml_collections.ConfigDict()
     c.models.detector = "assets/detector_rgbd"
     c.models.pictorial = "assets/pictorial"
-    c.models.prior = "assets/prior/forest.skops"
+    c.models.prior = ""  # a forest file (AutoContextForest.save); "" = fit on data.train_days
 
     c.stages = ml_collections.ConfigDict()
     c.stages.prior = True
@@ -43,6 +48,16 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.prior = ml_collections.ConfigDict()
     c.prior.threshold = 0.5  # keep a skeleton when P(real) >= threshold
     c.prior.layer = 4  # auto-context layer used at test time (0 = the forest's default)
+    # The forest fitted when an experiment trains the prior (paper: 100 trees, depth <= 10,
+    # 4 auto-context layers, flip augmentation, the 4th layer at test time).
+    c.prior.forest = ml_collections.ConfigDict()
+    c.prior.forest.n_layers = 4
+    c.prior.forest.test_layer = 4
+    c.prior.forest.n_estimators = 100
+    c.prior.forest.max_depth = 10
+    c.prior.forest.n_folds = 3
+    c.prior.forest.flip_augment = True
+    c.prior.forest.seed = 0
 
     c.fuse = ml_collections.ConfigDict()
     c.fuse.threshold_mm = 300.0  # T_s: heads and necks closer than this merge
@@ -70,14 +85,32 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.distributed.num_processes = 0
     c.distributed.process_id = -1
 
+    # Synthetic data for experiments without data.annotations (experiments/crossval.py).
+    c.synthetic = ml_collections.ConfigDict()
+    c.synthetic.out = "outputs/synthetic_or_cv"  # generated once, then reused
+    c.synthetic.frames = 48
+    c.synthetic.days = 4
+    c.synthetic.seed = 1
+    c.synthetic.variant = ""  # configs/synthetic.py variant
+    c.crossval = ml_collections.ConfigDict()
+    c.crossval.max_frames_per_day = 0  # 0 = every frame of each day
+
     c.figures = ml_collections.ConfigDict()
     c.figures.num_frames = 3  # frames drawn (projections into every view, 3D plot)
 
     if arg == "smoke":
         c.data.max_frames = 2
+        c.prior.layer = 2
+        c.prior.forest.n_layers = 2
+        c.prior.forest.test_layer = 2
+        c.prior.forest.n_estimators = 10
         c.refine.schedule = ((3, 500.0), (3, 100.0))
         c.runner.batch_frames = 2
         c.figures.num_frames = 1
+        c.synthetic.out = "outputs/synthetic_or_cv_smoke"
+        c.synthetic.frames = 8
+        c.synthetic.variant = "smoke"
+        c.crossval.max_frames_per_day = 2
     elif arg:
         raise ValueError(f"configs/pipeline.py: unknown variant {arg!r} (known: smoke)")
     return c

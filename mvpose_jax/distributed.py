@@ -191,7 +191,7 @@ class ShardedMap:
             placed = []
             for a, ax, sh, rep in zip(host, self.in_axes, self._in_shardings, shared):
                 if ax == 0:
-                    chunk = jax.tree.map(lambda x: np.asarray(x)[start:stop], a)
+                    chunk = jax.tree.map(lambda x, i=start, j=stop: np.asarray(x)[i:j], a)
                     placed.append(jax.device_put(pad_batch(chunk, self.call_size), sh))
                 else:
                     placed.append(rep)

@@ -35,8 +35,9 @@ Outputs per frame (a JSON-serialisable dict, one line of ``results.jsonl``; see
   ``initial3D`` / ``initial3D_room`` (after fusion, before refinement), ``valid`` (10 bools),
   ``score``, ``support`` (number of supporting views) and ``views`` (0-based view indices).
 * ``detections2d``: every single-view skeleton with ``view``, ``image_id``, ``keypoints``
-  (10 × (u, v, s) in pixels with s the part score, 0 where the joint is not placed),
-  ``score``, ``prior`` (probability, None when the prior did not run) and ``kept``.
+  (10 × (u, v, s) in pixels with s the part score), ``score``, ``keypoints3D_room``
+  (10 × 3, mm, zeros where ``joint_valid`` is False: no depth at the joint), ``prior``
+  (probability, None when the prior did not run) and ``kept`` (passed the prior).
 """
 
 from __future__ import annotations
@@ -310,9 +311,9 @@ class Pipeline:
         overrides = {"input_scale": self.scale, **dict(cfg.pictorial)}
         self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
         if self.use_refine:
-            from mvpose_jax.multiview import refine as refine_mod
             from mvpose_jax.detector.inputs import CELL_OFFSET
             from mvpose_jax.detector.model import OUTPUT_STRIDE
+            from mvpose_jax.multiview import refine as refine_mod
 
             # Score cell (r, c) is centred at original pixel ((8c + 3.5) / scale, ...).
             self.energy_config = refine_mod.EnergyConfig(
@@ -327,14 +328,17 @@ class Pipeline:
                                  f" values (mm, one per tree edge), got {self.part_lengths.shape}")
         self.forest = None
         if self.use_prior:
-            if forest is None:
-                if not cfg.models.prior:
-                    raise ValueError("Pipeline: stages.prior is on but models.prior names no "
-                                     "forest file (set it, or stages.prior=False)")
+            if forest is None and cfg.models.prior:
                 from mvpose_jax.prior import AutoContextForest
 
                 forest = AutoContextForest.load(resolve_asset(cfg.models.prior))
             self.forest = forest
+
+    def set_forest(self, forest) -> None:
+        """Replaces the prior's forest (e.g. one fitted on the training days of a fold)."""
+        if forest is not None and not forest.is_fitted:
+            raise ValueError("set_forest: the forest is not fitted")
+        self.forest = forest
 
     # ------------------------------------------------------------------ device programs
     def _detector_fn(self):
@@ -370,10 +374,9 @@ class Pipeline:
         lambdas = jnp.asarray(tuple(rc.lambdas), jnp.float32)
         schedule = tuple((int(k), float(step)) for k, step in rc.schedule)
         energy_cfg = self.energy_config
-        mu = self.part_lengths
         polish = int(rc.polish_steps)
 
-        def refined(joints, valid, scores, depth, rig):
+        def refined(mu, joints, valid, scores, depth, rig):
             maps = refine_mod.prepare_maps(scores, depth, energy_cfg)
             res = refine_mod.refine_batch(joints, valid, maps, rig, lambdas, part_lengths=mu,
                                           schedule=schedule, config=energy_cfg,
@@ -387,15 +390,36 @@ class Pipeline:
         """Runs the pipeline on one frame; see :meth:`run`."""
         return self.run([frame], **kw)[0]
 
-    def run(self, frames: Sequence) -> list[dict]:
+    def run(self, frames: Sequence, *, prior: bool | None = None,
+            refine: bool | None = None) -> list[dict]:
         """Runs the pipeline on frames (batched over devices where shapes agree).
 
         Args:
           frames: :class:`MultiViewFrame` or :class:`FrameInput` objects with images.
+          prior, refine: switch those stages off (False) for this call; None keeps the
+            config's choice. (They cannot be switched on when the config or the installed
+            package leaves them out.)
 
         Returns:
           One result dict per frame, in order (format in the module docstring).
+
+        Raises:
+          ValueError: the prior is on but no forest was loaded or set.
         """
+        saved = (self.use_prior, self.use_refine)
+        if prior is not None:
+            self.use_prior = self.use_prior and bool(prior)
+        if refine is not None:
+            self.use_refine = self.use_refine and bool(refine)
+        try:
+            if self.use_prior and self.forest is None:
+                raise ValueError("Pipeline: the prior is on but has no forest (set "
+                                 "models.prior, call set_forest, or run with prior=False)")
+            return self._run(frames)
+        finally:
+            self.use_prior, self.use_refine = saved
+
+    def _run(self, frames: Sequence) -> list[dict]:
         t0 = time.perf_counter()
         inputs = [f if isinstance(f, FrameInput) else check_frame(f) for f in frames]
         self.times.add("inputs", time.perf_counter() - t0)
@@ -490,12 +514,13 @@ class Pipeline:
 
         det_records = []
         for k, (v, p) in enumerate(dets):
-            kp = np.concatenate([uv[v, p], np.where(jvalid[v, p], part_scores[v, p], 0.0)[:, None]],
-                                axis=1)
-            kp[~jvalid[v, p], :2] = 0.0
+            kp = np.concatenate([uv[v, p], part_scores[v, p][:, None]], axis=1)
             det_records.append({
                 "view": int(fi.views[v]), "image_id": int(fi.image_ids[v]),
                 "keypoints": _tolist(kp.reshape(-1)), "score": float(score[v, p]),
+                "keypoints3D_room": _tolist(np.where(jvalid[v, p][:, None], room[v, p],
+                                                     0.0).reshape(-1)),
+                "joint_valid": [bool(x) for x in jvalid[v, p]],
                 "prior": None if np.isnan(prob[k]) else float(prob[k]), "kept": bool(keep[k]),
             })
         fused_j = np.array([np.asarray(f.joints, np.float64) for f in fused]).reshape(-1,
@@ -514,7 +539,8 @@ class Pipeline:
         """Refines the fused skeletons of every frame of a group (one sharded program)."""
         n_max = int(self.config.refine.max_skeletons)
         if self._back is None:
-            self._back = distributed.ShardedMap(self._refine_fn(), (0, 0, 0, 0, 0), mesh=self.mesh,
+            self._back = distributed.ShardedMap(self._refine_fn(), (None, 0, 0, 0, 0, 0),
+                                                mesh=self.mesh,
                                                 per_device=self.per_device)
         todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
         if not todo:
@@ -535,7 +561,8 @@ class Pipeline:
             M[r, e - s:] = per_frame[b]["valid"][s]
         rb = [b for b, _, _ in rows]
         rigs = distributed.stack_trees([inputs[b].rig for b in rb])
-        out_j, out_e, _ = self._back(J, M, np.asarray(scores)[rb], depth[rb], rigs)
+        out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M,
+                                     np.asarray(scores)[rb], depth[rb], rigs)
         for b in todo:
             per_frame[b]["refined_room"] = np.zeros_like(per_frame[b]["initial_room"])
             per_frame[b]["energy"] = np.zeros(len(per_frame[b]["fused"]))
@@ -919,7 +946,8 @@ def collect_results(out_dir) -> list[dict]:
 
 def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str] | None = None,
                 resume: bool = True, progress: bool = True, batch_frames: int | None = None,
-                max_frames: int | None = None, on_error: str = "record") -> RunSummary:
+                max_frames: int | None = None, on_error: str = "record",
+                **run_kwargs) -> RunSummary:
     """Runs the pipeline over a dataset's frames, durably and resumably.
 
     Each process (``jax.process_count()`` > 1 under ``jax.distributed``) takes every
@@ -935,6 +963,7 @@ def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str
       max_frames: stop after this many newly processed frames.
       on_error: "record" writes an error line for a frame that cannot be loaded (every view
         missing, unreadable PNG) and goes on; "raise" stops.
+      run_kwargs: passed to :meth:`Pipeline.run` (``prior=False``, ``refine=False``).
 
     Returns:
       The :class:`RunSummary` of this process.
@@ -947,6 +976,7 @@ def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str
     if not resume and path.exists():
         path.unlink()
     bs = int(batch_frames or pipeline.config.runner.batch_frames)
-    return run_batch(pipeline.run, ids, lambda fid: load_frame(dataset, fid), path,
+    process = (lambda frames: pipeline.run(frames, **run_kwargs)) if run_kwargs else pipeline.run
+    return run_batch(process, ids, lambda fid: load_frame(dataset, fid), path,
                      batch_size=bs, progress=progress, max_frames=max_frames,
                      on_error=on_error, desc="pipeline")

@@ -85,7 +85,7 @@ def tiny_detector(det_cfg, seed=0):
 
 def tiny_pipeline(mesh=None, **overrides):
     """The shipped pipeline config with tiny untrained models (for tests only)."""
-    from mvpose_jax import detector, pictorial
+    from mvpose_jax import pictorial
     from mvpose_jax.prior import NUM_FEATURES, AutoContextForest
 
     cfg = pipeline.load_config(REPO / "configs" / "pipeline.py", "smoke")
