@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import pathlib
 import platform
 import time
@@ -124,10 +125,12 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
         for case, f in (("binary", binary), ("scores", scores)):
             fj = jnp.asarray(f)
             entry = {}
-            for method in ("auto", "envelope"):
+            outs = {}
+            for method in ("auto", "dense", "envelope"):
                 fn = jax.jit(functools.partial(ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), method=method))
-                out = np.asarray(fn(fj))
+                outs[method] = np.asarray(fn(fj))
                 entry[f"ops_{method}_s"] = _best_time(lambda: fn(fj), repeats)
+            out = outs["auto"]
             fn_arg = jax.jit(
                 functools.partial(ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), return_argmax=True)
             )
@@ -136,8 +139,14 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
             t0 = time.perf_counter()
             ref_dense = numpy_dt_2d(f, dense_np)
             entry["numpy_dense_s"] = time.perf_counter() - t0
-            entry["equal_numpy_dense"] = bool(np.array_equal(out, ref_dense))
-            if envelope_numpy:
+            # Integer-valued inputs must match bit for bit; float scores up to rounding.
+            if case == "binary":
+                entry["equal_numpy_dense"] = bool(np.array_equal(out, ref_dense))
+            else:
+                entry["equal_numpy_dense"] = bool(np.allclose(out, ref_dense, rtol=1e-6, atol=1e-5))
+                entry["max_abs_diff_numpy_dense"] = float(np.max(np.abs(out - ref_dense)))
+            # The Python-loop envelope takes seconds per 480 x 640 map: run it once there.
+            if envelope_numpy and (shape[0] > 1 or case == "binary"):
                 t0 = time.perf_counter()
                 ref_env = numpy_dt_2d(f, env_np)
                 entry["numpy_envelope_s"] = time.perf_counter() - t0
@@ -340,7 +349,7 @@ def _ratio(a, b) -> str:
 
 def print_tables(res: dict) -> None:
     print("\n== ops: distance transform 2-D (seconds per batch of maps; ratio = peer / ops auto) ==")
-    print(f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops env':>10}{'ops +arg':>10}{'np dense':>10}"
+    print(f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops dense':>10}{'ops env':>10}{'ops +arg':>10}{'np dense':>10}"
           f"{'np env':>10}{'scipy EDT':>11}{'vs np':>8}{'vs EDT':>8}  exact")
     for name, row in res["distance_transform"].items():
         for case in ("binary", "scores"):
@@ -349,7 +358,7 @@ def print_tables(res: dict) -> None:
             env = e.get("numpy_envelope_s", "skipped")
             checks = [k for k in e if k.startswith("equal_")]
             exact = all(e[k] for k in checks)
-            print(f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_envelope_s']):>10}"
+            print(f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}{_fmt(e['ops_envelope_s']):>10}"
                   f"{_fmt(e['ops_auto_argmax_s']):>10}{_fmt(e['numpy_dense_s']):>10}{_fmt(env):>10}"
                   f"{_fmt(edt):>11}{_ratio(e['numpy_dense_s'], e['ops_auto_s']):>8}"
                   f"{_ratio(edt, e['ops_auto_s']) if case == 'binary' else '-':>8}  {exact}")
@@ -375,17 +384,23 @@ def print_tables(res: dict) -> None:
 def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
     rng = np.random.default_rng(0)
     repeats = 2 if quick else 3
     res = {
-        "machine": {"platform": platform.platform(), "cpu_count": __import__("os").cpu_count(),
-                    "jax": jax.__version__, "device": str(jax.devices()[0])},
+        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+                    "jax": jax.__version__, "device": str(jax.devices()[0]),
+                    "load_average_at_start": os.getloadavg()},
         "distance_transform": bench_dt(rng, repeats, envelope_numpy=not quick),
-        "tree": bench_tree(rng, problems=64 if quick else 256, pgmax_problems=4 if quick else 16, repeats=repeats),
+        "tree": bench_tree(rng, problems=64 if quick else 256, pgmax_problems=4 if quick else 8, repeats=repeats),
         "median": bench_median(rng, repeats),
     }
+    res["machine"]["load_average_at_end"] = os.getloadavg()
+    res["machine"]["seconds"] = time.perf_counter() - started
     (out_dir / "ops.json").write_text(json.dumps(res, indent=2))
     print_tables(res)
+    print(f"  (load average {res['machine']['load_average_at_start']} -> {res['machine']['load_average_at_end']}, "
+          f"{res['machine']['seconds']:.0f} s)")
     return res
 
 

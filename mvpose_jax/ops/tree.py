@@ -218,6 +218,12 @@ def _edge_table(pairwise, c: int) -> jax.Array:
     return table.astype(jnp.float32)
 
 
+def _edge_row(pairwise, c: int, sp) -> jax.Array:
+    """(S,) float32 row ``pairwise[c][sp, :]``, gathered without slicing out the table."""
+    row = pairwise[c][sp] if isinstance(pairwise, tuple) else pairwise[c, sp]
+    return row.astype(jnp.float32)
+
+
 def _upward_impl(unaries, pairwise, mask, *, structure: TreeStructure):
     count_trace("tree_max_product")
     n = structure.num_nodes
@@ -403,9 +409,7 @@ def _backtrack_impl(result: TreeMaxProduct, root_state):
         if result.best_child is not None:
             best = result.best_child[idx, sp]
         else:
-            rows = jnp.stack(
-                [_edge_table(result.pairwise, int(c))[sp[k]] for k, c in enumerate(idx)]
-            )
+            rows = jnp.stack([_edge_row(result.pairwise, int(c), sp[k]) for k, c in enumerate(idx)])
             best = jnp.argmax(rows + result.beliefs[idx], axis=-1).astype(jnp.int32)
         states = states.at[idx].set(best)
     return states
