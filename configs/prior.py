@@ -47,12 +47,12 @@ def base_config() -> ml_collections.ConfigDict:
     n = c.noise = ml_collections.ConfigDict()
     n.jitter = 0.03  # per-joint Gaussian pixel noise
     n.p_missed = 0.10  # person not detected in a view
-    n.p_gross = 0.15  # whole skeleton misplaced by gross_shift
+    n.p_gross = 0.10  # whole skeleton misplaced by gross_shift
     n.gross_shift = (0.3, 0.9)
-    n.p_outlier_joint = 0.08  # a joint placed on another part / background
+    n.p_outlier_joint = 0.04  # a joint placed on another part / background
     n.outlier_shift = (0.2, 0.6)
     n.p_side_swap = 0.30  # left and right exchanged
-    n.p_drop_joint = 0.03
+    n.p_drop_joint = 0.02
     n.spurious_rate = 1.0  # Poisson mean of spurious skeletons per view
     n.score_real = 0.70
     n.score_gross = 0.50
@@ -62,7 +62,7 @@ def base_config() -> ml_collections.ConfigDict:
     f = c.forest = ml_collections.ConfigDict()
     f.n_estimators = 100  # the paper: 100 shallow trees
     f.max_depth = 10
-    f.n_folds = 5  # inner folds for the out-of-fold auto-context column
+    f.n_folds = 3  # inner folds for the out-of-fold auto-context column (cost: 1 + 3 per layer)
     f.min_samples_leaf = 1
     f.n_jobs = 1
     f.seed = 0

@@ -11,8 +11,9 @@
   the skeletons it keeps (probability >= ``threshold``) are fused per frame, and so are all
   skeletons for the "no prior" curve. A fused skeleton is a true positive when its head and
   its neck are both within ``tp_mm`` of a not yet matched ground-truth person of its frame
-  (greedy by descending score over the whole test set, as in VOC/COCO detection); ground
-  truth without a head or neck position cannot be matched and is not counted.
+  (greedy by descending score over the whole test set, as in VOC/COCO detection); a fused
+  skeleton without a head or neck position is a false positive; ground truth without a
+  head or neck position cannot be matched and is not counted.
 
 The fused skeletons are ranked by their score: the highest single-view detection score of
 their supporting skeletons ("no prior" and "prior"), or the highest prior probability of
@@ -187,8 +188,7 @@ def detection_pr(frames, fused, *, tp_mm: float = 300.0, score_key: str = "score
       ``precision``, ``recall`` (arrays over the ranked detections), ``ap``,
       ``num_gt``, ``num_det``, ``num_tp``, ``max_recall`` and ``precision_at_max_recall``.
     """
-    dets = [(fi, k, d[score_key]) for fi, ds in enumerate(fused) for k, d in enumerate(ds)
-            if d["valid"][HEAD] and d["valid"][NECK]]
+    dets = [(fi, k, d[score_key]) for fi, ds in enumerate(fused) for k, d in enumerate(ds)]
     dets.sort(key=lambda t: (-t[2], t[0], t[1]))
     gt_ok = [fr.gt_valid[:, HEAD] & fr.gt_valid[:, NECK] for fr in frames]
     num_gt = int(sum(g.sum() for g in gt_ok))
@@ -196,8 +196,8 @@ def detection_pr(frames, fused, *, tp_mm: float = 300.0, score_key: str = "score
     tp = np.zeros(len(dets), bool)
     for r, (fi, k, _) in enumerate(dets):
         fr, d = frames[fi], fused[fi][k]
-        if len(used[fi]) == 0:
-            continue
+        if len(used[fi]) == 0 or not (d["valid"][HEAD] and d["valid"][NECK]):
+            continue  # a detection without head or neck can only be a false positive
         dh = np.linalg.norm(fr.gt_room[:, HEAD] - d["joints"][HEAD], axis=1)
         dn = np.linalg.norm(fr.gt_room[:, NECK] - d["joints"][NECK], axis=1)
         ok = gt_ok[fi] & ~used[fi] & (dh < tp_mm) & (dn < tp_mm)
@@ -218,8 +218,9 @@ def detection_pr(frames, fused, *, tp_mm: float = 300.0, score_key: str = "score
 
 def average_precision(precision, recall) -> float:
     """Area under the PR curve, VOC all-point interpolation (precision made monotone)."""
+    recall = np.asarray(recall, np.float64)
     p = np.concatenate([[0.0], np.asarray(precision, np.float64), [0.0]])
-    r = np.concatenate([[0.0], np.asarray(recall, np.float64), [recall[-1] if len(recall) else 0.0]])
+    r = np.concatenate([[0.0], recall, recall[-1:] if len(recall) else [0.0]])
     for i in range(len(p) - 2, -1, -1):
         p[i] = max(p[i], p[i + 1])
     return float(np.sum((r[1:] - r[:-1]) * p[1:]))

@@ -19,7 +19,7 @@ from mvpose_jax.prior.sources import (
     depth_at_pixels,
     gt_noisy_frame,
 )
-from mvpose_jax.skeleton import NECK, NUM_JOINTS
+from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 H, W = 240, 320
 TEMPLATE = np.array([
@@ -188,9 +188,12 @@ def test_average_precision_and_pr_by_definition():
         {"joints": TEMPLATE + [2000, 350, 0], "valid": ok, "score": 0.7},  # 35 cm: FP
         {"joints": TEMPLATE + [2000, 100, 0], "valid": ok, "score": 0.6},  # TP
     ]]
+    no_head = ok.copy()
+    no_head[HEAD] = False
+    dets[0].append({"joints": TEMPLATE, "valid": no_head, "score": 0.5})  # no head: FP
     pr = crossval.detection_pr([frame], dets, tp_mm=300.0)
-    np.testing.assert_allclose(pr["precision"], [1, 0.5, 1 / 3, 0.5])
-    np.testing.assert_allclose(pr["recall"], [0.5, 0.5, 0.5, 1.0])
+    np.testing.assert_allclose(pr["precision"], [1, 0.5, 1 / 3, 0.5, 0.4])
+    np.testing.assert_allclose(pr["recall"], [0.5, 0.5, 0.5, 1.0, 1.0])
     assert pr["num_tp"] == 2 and pr["ap"] == pytest.approx(0.5 + 0.5 * 0.5)
     assert crossval.precision_at_recall(pr, 0.9) == pytest.approx(0.5)
 
