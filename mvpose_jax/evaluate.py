@@ -77,6 +77,7 @@ from mvpose_jax.skeleton import (
     NUM_JOINTS,
     PCK_GROUPS,
     RHIP,
+    coco17_to_mvor10,
 )
 
 __all__ = [
@@ -163,21 +164,8 @@ def coco17_to_mvor10_eval(coco: np.ndarray) -> np.ndarray:
     if coco.shape != (17, 2):
         raise ValueError(f"coco17_to_mvor10_eval: expected (17, 2), got {coco.shape}")
     ok = ~np.isnan(coco).any(1)
-    out = np.full((NUM_JOINTS, 2), np.nan)
-    nose, leye, reye, lear, rear = range(5)
-    lsho, rsho, lelb, relb, lwri, rwri, lhip, rhip = 5, 6, 7, 8, 9, 10, 11, 12
-    for rule in ((leye, reye), (lear, rear), (nose,), (reye,), (leye,), (rear,), (lear,)):
-        if all(ok[i] for i in rule):
-            out[HEAD] = coco[list(rule)].mean(0)
-            break
-    for rule in ((lsho, rsho), (rsho,), (lsho,)):
-        if all(ok[i] for i in rule):
-            out[NECK] = coco[list(rule)].mean(0)
-            break
-    for j, c in zip(range(2, 10), (lsho, rsho, lhip, rhip, lelb, relb, lwri, rwri)):
-        if ok[c]:
-            out[j] = coco[c]
-    return out
+    mvor = coco17_to_mvor10(np.concatenate([np.nan_to_num(coco), ok[:, None] * 1.0], 1))
+    return np.where(mvor[:, 2:] > 0, mvor[:, :2], np.nan)
 
 
 def keypoint_box(points: np.ndarray) -> np.ndarray | None:

@@ -97,9 +97,9 @@ def flip_keypoints(kpts: np.ndarray) -> np.ndarray:
 def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
     """Converts COCO-17 keypoints to the 10 MVOR joints, as MVOR's evaluation does.
 
-    Head: the mean of both eyes, else both ears, else the nose, else the single eye, else the
-    single ear. Neck: the mid-point of both shoulders, else the one shoulder present. A joint
-    is present when its visibility is > 0.
+    Head: the mean of both eyes, else both ears, else the nose, else the right eye, the left
+    eye, the right ear, the left ear (MVOR's order). Neck: the mid-point of both shoulders,
+    else the right shoulder, else the left one. A joint is present when its visibility is > 0.
 
     Args:
       coco: (17, 3) or (N, 17, 3) array of (x, y, v).
@@ -134,15 +134,15 @@ def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
                 out[n, j] = (*person[ci, :2], 1.0)
         head_rules = (
             (c["left_eye"], c["right_eye"]), (c["left_ear"], c["right_ear"]), (c["nose"],),
-            (c["left_eye"],), (c["right_eye"],), (c["left_ear"],), (c["right_ear"],),
+            (c["right_eye"],), (c["left_eye"],), (c["right_ear"],), (c["left_ear"],),
         )
         for rule in head_rules:
             h = mean_of(*rule)
             if h is not None:
                 out[n, HEAD] = h
                 break
-        for rule in ((c["left_shoulder"], c["right_shoulder"]), (c["left_shoulder"],),
-                     (c["right_shoulder"],)):
+        for rule in ((c["left_shoulder"], c["right_shoulder"]), (c["right_shoulder"],),
+                     (c["left_shoulder"],)):
             nk = mean_of(*rule)
             if nk is not None:
                 out[n, NECK] = nk

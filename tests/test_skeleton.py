@@ -63,6 +63,12 @@ def test_coco_head_rules_in_order():
     np.testing.assert_allclose(sk.coco17_to_mvor10(nose)[sk.HEAD], (3, 9, 1))
     one_eye = _coco(right_eye=(31, 32), left_ear=(1, 1))
     np.testing.assert_allclose(sk.coco17_to_mvor10(one_eye)[sk.HEAD], (31, 32, 1))
+    both_single_eyes_missing_pair = _coco(left_eye=(1, 1), right_ear=(5, 5))
+    np.testing.assert_allclose(sk.coco17_to_mvor10(both_single_eyes_missing_pair)[sk.HEAD],
+                               (1, 1, 1))
+    right_before_left = _coco(right_ear=(4, 4), left_ear=(0, 0))
+    right_before_left[sk.COCO_NAMES.index("left_ear"), 2] = 0
+    np.testing.assert_allclose(sk.coco17_to_mvor10(right_before_left)[sk.HEAD], (4, 4, 1))
     one_ear = _coco(left_ear=(8, 9))
     np.testing.assert_allclose(sk.coco17_to_mvor10(one_ear)[sk.HEAD], (8, 9, 1))
     assert sk.coco17_to_mvor10(np.zeros((17, 3)))[sk.HEAD, 2] == 0
@@ -79,6 +85,8 @@ def test_coco_neck_and_limbs():
     assert m[sk.LHIP, 2] == 0 and m[sk.RWRI, 2] == 0
     single = sk.coco17_to_mvor10(_coco(right_shoulder=(7, 8)))
     np.testing.assert_allclose(single[sk.NECK], (7, 8, 1))
+    left_only = sk.coco17_to_mvor10(_coco(left_shoulder=(3, 4)))
+    np.testing.assert_allclose(left_only[sk.NECK], (3, 4, 1))
     batch = sk.coco17_to_mvor10(np.stack([c, np.zeros((17, 3))]))
     assert batch.shape == (2, 10, 3) and batch[1, :, 2].sum() == 0
     with pytest.raises(ValueError, match="17, 3"):
