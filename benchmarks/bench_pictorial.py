@@ -4,7 +4,8 @@ Both run the same exact algorithm (top-K candidates with depth, Eq. 1 potentials
 max-product, multi-root backtracking, part-box NMS) at the default state space
 (K = 24 candidates x m = 3 types = 72 states per part) on 640 x 480 views with 80 x 60
 score maps of three people plus clutter. Throughput is views per second on this machine,
-one view per call and 3 views per vmapped call; the outputs are checked to agree.
+one view per call and 3 views per vmapped call, each the best of N repetitions (the machine
+is shared, so the minimum is the least disturbed time); the outputs are checked to agree.
 
     python -m benchmarks.run_all --only bench_pictorial
 """
@@ -25,8 +26,10 @@ from mvpose_jax.skeleton import NUM_JOINTS
 def _scene(seed: int):
     rng = np.random.default_rng(seed)
     cam = toy.toy_camera(640, 480, focal=525.0)
-    people = [toy.toy_person([x, rng.uniform(-300, 0), rng.uniform(2800, 3600)], rng, 30.0)
-              for x in (-1100.0, 0.0, 1000.0)]
+    people = [
+        toy.toy_person([x, rng.uniform(-300, 0), rng.uniform(2800, 3600)], rng, 30.0)
+        for x in (-1100.0, 0.0, 1000.0)
+    ]
     uv = np.stack([toy.project_np(cam, p) for p in people])
     scores = toy.score_maps(uv, (60, 80), clutter=4, rng=rng)
     depth = toy.scene_depth(cam, people)
@@ -47,8 +50,12 @@ def main(out_dir: pathlib.Path) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     config = PSConfig()
     rng = np.random.default_rng(0)
-    params = init_params(config, anchors=rng.normal(scale=10.0, size=(NUM_JOINTS, 3, 2)),
-                         lengths=np.full(NUM_JOINTS, 0.3), trained=True)
+    params = init_params(
+        config,
+        anchors=rng.normal(scale=10.0, size=(NUM_JOINTS, 3, 2)),
+        lengths=np.full(NUM_JOINTS, 0.3),
+        trained=True,
+    )
     cam, scores, depth = _scene(0)
     focal, principal = np.asarray(cam.focal), np.asarray(cam.principal)
 
@@ -56,23 +63,30 @@ def main(out_dir: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     out = jax.device_get(run_jax())
     compile_s = time.perf_counter() - t0
-    jax_s = _timeit(run_jax, 30)
+    jax_s = _timeit(run_jax, 50)
 
     cams = jax.tree.map(lambda x: np.stack([x] * 3), cam)
     sv, dv = np.stack([scores] * 3), np.stack([depth] * 3)
     run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams))
     run_views()
-    views_s = _timeit(run_views, 10) / 3
+    views_s = _timeit(run_views, 20) / 3
 
     run_ref = lambda: reference.detect(params, scores, depth, focal, principal, config)
     ref = run_ref()
-    ref_s = _timeit(run_ref, 3)
+    ref_s = _timeit(run_ref, 5)
 
-    agree = bool(np.array_equal(out.valid, ref["valid"]) and np.allclose(
-        out.uv[out.valid], ref["uv"][ref["valid"]], atol=1e-2))
+    agree = bool(
+        np.array_equal(out.valid, ref["valid"])
+        and np.allclose(out.uv[out.valid], ref["uv"][ref["valid"]], atol=1e-2)
+    )
     result = {
-        "state_space": {"K": config.num_candidates, "m": config.num_types,
-                        "states_per_part": config.num_states, "maps": [60, 80], "image": [480, 640]},
+        "state_space": {
+            "K": config.num_candidates,
+            "m": config.num_types,
+            "states_per_part": config.num_states,
+            "maps": [60, 80],
+            "image": [480, 640],
+        },
         "people_found": int(np.sum(out.valid)),
         "outputs_agree": agree,
         "jax_compile_s": compile_s,
@@ -87,12 +101,17 @@ def main(out_dir: pathlib.Path) -> dict:
         "device": str(jax.devices()[0]),
     }
     (out_dir / "pictorial.json").write_text(json.dumps(result, indent=2))
-    print(f"pictorial inference, K={config.num_candidates} x m={config.num_types} states/part, "
-          f"640x480, {result['people_found']} people, outputs agree: {agree}")
+    print(
+        f"pictorial inference, K={config.num_candidates} x m={config.num_types} states/part, "
+        f"640x480, {result['people_found']} people, outputs agree: {agree}"
+    )
     print(f"{'':24s}{'ms/view':>10s}{'views/s':>10s}{'ratio':>8s}")
     print(f"{'numpy reference':24s}{1e3 * ref_s:10.2f}{1 / ref_s:10.1f}{1.0:8.1f}")
     print(f"{'jax detect (1 view)':24s}{1e3 * jax_s:10.2f}{1 / jax_s:10.1f}{ref_s / jax_s:8.1f}")
-    print(f"{'jax detect_views (3)':24s}{1e3 * views_s:10.2f}{1 / views_s:10.1f}{ref_s / views_s:8.1f}")
+    print(
+        f"{'jax detect_views (3)':24s}{1e3 * views_s:10.2f}{1 / views_s:10.1f}"
+        f"{ref_s / views_s:8.1f}"
+    )
     return result
 
 

@@ -1,4 +1,4 @@
-"""Table 1: single-view PCK of the pictorial-structures settings (3DPS RGB-D/RGB/Depth, 2DPS, argmax).
+"""Table 1: single-view PCK of 3DPS (RGB-D / RGB / Depth), 2DPS and detector-argmax settings.
 
     python -m experiments.single_view --config=configs/single_view.py
     python -m experiments.single_view --config=configs/single_view.py:smoke   # minutes
@@ -24,8 +24,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     smoke = arg == "smoke"
     c = ml_collections.ConfigDict()
     c.data = ml_collections.ConfigDict()
-    c.data.annotations = ""   # MVOR-layout JSON; "" = synthetic
-    c.data.root = ""          # its image root (holds dayN/)
+    c.data.annotations = ""  # MVOR-layout JSON; "" = synthetic
+    c.data.root = ""  # its image root (holds dayN/)
     c.data.train_days = (1,)
     c.data.test_days = (2,)
     c.data.synthetic = synthetic.get_config("smoke" if smoke else None)
@@ -33,30 +33,48 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.synthetic.days = 2
     c.data.synthetic.seed = 1
 
-    c.detectors = ml_collections.ConfigDict(dict(
-        rgbd="mvpose_jax/assets/detector_rgbd",
-        rgb="mvpose_jax/assets/detector_rgb",
-        depth="mvpose_jax/assets/detector_depth",
-    ))
-    c.detector_scale = 0.0    # 0 = the detector checkpoint's own input scale
+    c.detectors = ml_collections.ConfigDict(
+        dict(
+            rgbd="mvpose_jax/assets/detector_rgbd",
+            rgb="mvpose_jax/assets/detector_rgb",
+            depth="mvpose_jax/assets/detector_depth",
+        )
+    )
+    c.detector_scale = 0.0  # 0 = the detector checkpoint's own input scale
     c.settings = ("3dps:rgbd", "3dps:rgb", "3dps:depth", "2dps:rgbd", "argmax:rgbd")
     if smoke:
         c.settings = ("3dps:rgbd", "2dps:rgbd", "argmax:rgbd")
 
     # mvpose_jax.pictorial.PSConfig fields (mode and input_scale are set per setting).
-    c.pictorial = ml_collections.ConfigDict(dict(
-        num_types=3, num_candidates=24, max_people=8, num_roots=32, threshold=0.0,
-        disp_scale_px=32.0, missing_depth_m=0.3, nms_overlap=0.3, part_box_px=32.0,
-    ))
+    c.pictorial = ml_collections.ConfigDict(
+        dict(
+            num_types=3,
+            num_candidates=24,
+            max_people=8,
+            num_roots=32,
+            threshold=0.0,
+            disp_scale_px=32.0,
+            missing_depth_m=0.3,
+            nms_overlap=0.3,
+            part_box_px=32.0,
+        )
+    )
     if smoke:
         c.pictorial.num_types = 2
         c.pictorial.num_candidates = 12
         c.pictorial.disp_scale_px = 8.0
         c.pictorial.part_box_px = 8.0
 
-    c.train = ml_collections.ConfigDict(dict(
-        steps=30 if smoke else 300, learning_rate=0.02, l2=1e-3, batch_size=64,
-        neg_weight=1.0, seed=0))
+    c.train = ml_collections.ConfigDict(
+        dict(
+            steps=30 if smoke else 300,
+            learning_rate=0.02,
+            l2=1e-3,
+            batch_size=64,
+            neg_weight=1.0,
+            seed=0,
+        )
+    )
     c.eval = ml_collections.ConfigDict(dict(pck_thresh=0.2))
     c.figure = ml_collections.ConfigDict(dict(num_views=4 if not smoke else 2))
     # Further MVOR-layout datasets to evaluate on: list of {name, annotations, root}.

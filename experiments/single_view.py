@@ -10,8 +10,9 @@ from ml_collections import config_flags
 from mvpose_jax.pictorial.experiment import run_table1
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/single_view.py", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", "outputs/single_view", "where metrics.json, table.txt "
-                               "and detections.png go")
+_WORKDIR = flags.DEFINE_string(
+    "workdir", "outputs/single_view", "where metrics.json, table.txt and detections.png go"
+)
 
 
 def main(argv):

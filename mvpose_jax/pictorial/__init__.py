@@ -28,7 +28,19 @@ from mvpose_jax.pictorial.model import (
 )
 
 __all__ = [
-    "Candidates", "PSConfig", "PSParams", "Skeletons2D", "argmax_params",
-    "configuration_score", "decode", "detect", "detect_views", "extract_candidates",
-    "init_params", "load_params", "potentials", "save_params", "to_coco_results",
+    "Candidates",
+    "PSConfig",
+    "PSParams",
+    "Skeletons2D",
+    "argmax_params",
+    "configuration_score",
+    "decode",
+    "detect",
+    "detect_views",
+    "extract_candidates",
+    "init_params",
+    "load_params",
+    "potentials",
+    "save_params",
+    "to_coco_results",
 ]

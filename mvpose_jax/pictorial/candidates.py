@@ -95,8 +95,14 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
         return masked_median(jnp.where(inside, vals, 0.0))
 
     near, ok = window(_window_offsets(config.median_size, 1))
-    far, ok_far = window(_window_offsets(config.search_size, config.search_step))
-    return jnp.where(ok, near, jnp.where(ok_far, far, 0.0))
+    # The sparse fallback window only matters where the near window is empty; skip it when
+    # no point needs it (under vmap both branches run, with the same result).
+    far = jax.lax.cond(
+        jnp.all(ok),
+        lambda: jnp.zeros_like(near),
+        lambda: window(_window_offsets(config.search_size, config.search_step))[0],
+    )
+    return jnp.where(ok, near, far)
 
 
 def cell_to_pixel(cell: jax.Array, config: PSConfig) -> jax.Array:
@@ -129,8 +135,9 @@ def _subcell(scores: jax.Array, r: jax.Array, c: jax.Array) -> tuple[jax.Array, 
     return dc, dr
 
 
-def extract_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.Camera,
-                       config: PSConfig) -> Candidates:
+def extract_candidates(
+    scores: jax.Array, depth: jax.Array, camera: geometry.Camera, config: PSConfig
+) -> Candidates:
     """Top-K local maxima of every part's map, their pixels, depth and 3D points.
 
     Args:
@@ -164,8 +171,14 @@ def extract_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.Cam
     return Candidates(uv, jnp.maximum(vals, 0.0), z, xyz, valid, dvalid)
 
 
-def points_as_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.Camera,
-                         uv: jax.Array, present: jax.Array, config: PSConfig) -> Candidates:
+def points_as_candidates(
+    scores: jax.Array,
+    depth: jax.Array,
+    camera: geometry.Camera,
+    uv: jax.Array,
+    present: jax.Array,
+    config: PSConfig,
+) -> Candidates:
     """Candidates at given pixels (e.g. ground-truth joints), one per part.
 
     Args:
@@ -187,13 +200,20 @@ def points_as_candidates(scores: jax.Array, depth: jax.Array, camera: geometry.C
     y1 = jnp.minimum(y0 + 1, h - 1)
     fx, fy = x - x0, y - y0
     j = jnp.arange(nj)
-    s = ((1 - fy) * ((1 - fx) * scores[j, y0, x0] + fx * scores[j, y0, x1])
-         + fy * ((1 - fx) * scores[j, y1, x0] + fx * scores[j, y1, x1]))
+    s = (1 - fy) * ((1 - fx) * scores[j, y0, x0] + fx * scores[j, y0, x1]) + fy * (
+        (1 - fx) * scores[j, y1, x0] + fx * scores[j, y1, x1]
+    )
     z = depth_at(depth, uv, config)
     dvalid = (z > 0) & present
     xyz = jnp.where(dvalid[:, None], geometry.backproject(camera, uv, z), 0.0)
-    return Candidates(uv[:, None], s[:, None].astype(jnp.float32), jnp.where(dvalid, z, 0.0)[:, None],
-                      xyz[:, None], present[:, None], dvalid[:, None])
+    return Candidates(
+        uv[:, None],
+        s[:, None].astype(jnp.float32),
+        jnp.where(dvalid, z, 0.0)[:, None],
+        xyz[:, None],
+        present[:, None],
+        dvalid[:, None],
+    )
 
 
 def concat_candidates(a: Candidates, b: Candidates) -> Candidates:

@@ -80,16 +80,27 @@ class PSConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"PSConfig.mode must be one of {MODES}, got {self.mode!r}")
-        for name in ("num_types", "num_candidates", "max_people", "num_roots", "stride",
-                     "median_size", "search_size", "search_step"):
+        for name in (
+            "num_types",
+            "num_candidates",
+            "max_people",
+            "num_roots",
+            "stride",
+            "median_size",
+            "search_size",
+            "search_step",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"PSConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.median_size % 2 == 0 or self.search_size % 2 == 0:
-            raise ValueError(f"PSConfig: median_size and search_size must be odd, got "
-                             f"{self.median_size} and {self.search_size}")
+            raise ValueError(
+                f"PSConfig: median_size and search_size must be odd, got "
+                f"{self.median_size} and {self.search_size}"
+            )
         if self.num_roots < self.max_people:
-            raise ValueError(f"PSConfig.num_roots ({self.num_roots}) must be >= max_people "
-                             f"({self.max_people})")
+            raise ValueError(
+                f"PSConfig.num_roots ({self.num_roots}) must be >= max_people ({self.max_people})"
+            )
         if not 0 < self.score_eps < 0.5:
             raise ValueError(f"PSConfig.score_eps must be in (0, 0.5), got {self.score_eps}")
         if self.input_scale <= 0 or self.disp_scale_px <= 0 or self.part_box_px <= 0:

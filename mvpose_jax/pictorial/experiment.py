@@ -41,7 +41,7 @@ class ViewData:
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
-    """"3dps:rgbd" → ("3dps", "rgbd") with checks."""
+    """ "3dps:rgbd" → ("3dps", "rgbd") with checks."""
     if ":" not in setting:
         raise ValueError(f"setting {setting!r} must be '<mode>:<modality>'")
     mode, modality = setting.split(":", 1)
@@ -65,8 +65,15 @@ def keypoints_of(persons) -> np.ndarray:
     return np.stack(kps) if kps else np.zeros((0, NUM_JOINTS, 3))
 
 
-def collect_views(dataset, model, modality: str, scale: float, *, keep_color: bool = False,
-                  frames: list[int] | None = None) -> list[ViewData]:
+def collect_views(
+    dataset,
+    model,
+    modality: str,
+    scale: float,
+    *,
+    keep_color: bool = False,
+    frames: list[int] | None = None,
+) -> list[ViewData]:
     """Runs the detector over frames of an MVOR-layout dataset (images loaded lazily)."""
     from mvpose_jax import detector
 
@@ -79,10 +86,12 @@ def collect_views(dataset, model, modality: str, scale: float, *, keep_color: bo
         inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale)
         scores = np.asarray(jax.device_get(detector.predict_scores(model, inputs)))
         for v in range(frame.num_views):
-            tv = TrainView(scores[v], frame.depth[v], frame.rig.camera(v),
-                           keypoints_of(frame.persons2d[v]))
-            out.append(ViewData(int(frame.image_ids[v]), fi, v, tv,
-                                frame.color[v] if keep_color else None))
+            tv = TrainView(
+                scores[v], frame.depth[v], frame.rig.camera(v), keypoints_of(frame.persons2d[v])
+            )
+            out.append(
+                ViewData(int(frame.image_ids[v]), fi, v, tv, frame.color[v] if keep_color else None)
+            )
     return out
 
 
@@ -90,14 +99,14 @@ def run_setting(params, views: list[ViewData], config: PSConfig, *, batch: int =
     """Detections of every view (vmapped over batches of views) → (COCO results, skeletons)."""
     results, skeletons = [], []
     for start in range(0, len(views), batch):
-        chunk = views[start:start + batch]
+        chunk = views[start : start + batch]
         if len(chunk) < batch:  # pad to keep one compiled shape
             chunk = chunk + [chunk[-1]] * (batch - len(chunk))
         scores = np.stack([v.train.scores for v in chunk])
         depth = np.stack([np.asarray(v.train.depth) for v in chunk])
         cams = jax.tree.map(lambda *x: np.stack(x), *[v.train.camera for v in chunk])
         sk = jax.device_get(detect_views(params, scores, depth, cams, config=config))
-        for i, v in enumerate(views[start:start + batch]):
+        for i, v in enumerate(views[start : start + batch]):
             one = jax.tree.map(lambda x, i=i: x[i], sk)
             skeletons.append(one)
             results += to_coco_results(one, v.image_id)
@@ -107,8 +116,13 @@ def run_setting(params, views: list[ViewData], config: PSConfig, *, batch: int =
 def pck_row(report: dict) -> dict:
     """Table-1 groups (Head, Shld, Elbow, Wrist, Hip, Avg) from a pck2d report (already in %)."""
     groups = report.get("groups", report)
-    aliases = {"Head": ("Head",), "Shld": ("Shld", "Shou"), "Elbow": ("Elbow", "Elbo"),
-               "Wrist": ("Wrist", "Wris"), "Hip": ("Hip",)}
+    aliases = {
+        "Head": ("Head",),
+        "Shld": ("Shld", "Shou"),
+        "Elbow": ("Elbow", "Elbo"),
+        "Wrist": ("Wrist", "Wris"),
+        "Hip": ("Hip",),
+    }
     row = {}
     for name, keys in aliases.items():
         val = next((groups[k] for k in keys if k in groups), None)
@@ -136,8 +150,12 @@ def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], lis
     from mvpose_jax.skeleton import DRAW_EDGES
 
     names = list(samples[0][1]) if samples else []
-    fig, axes = plt.subplots(len(samples), max(len(names), 1), squeeze=False,
-                             figsize=(3.2 * max(len(names), 1), 2.5 * len(samples)))
+    fig, axes = plt.subplots(
+        len(samples),
+        max(len(names), 1),
+        squeeze=False,
+        figsize=(3.2 * max(len(names), 1), 2.5 * len(samples)),
+    )
     colors = plt.cm.tab10.colors
     for r, (img, by_setting, gt) in enumerate(samples):
         for c, name in enumerate(names):
@@ -180,7 +198,9 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         data_dir = workdir / "data"
         ann_file = data_dir / "annotations" / "mvor.json"
         if not ann_file.exists():
-            print(f"generating {scfg.frames} synthetic frames over {scfg.days} days into {data_dir}")
+            print(
+                f"generating {scfg.frames} synthetic frames over {scfg.days} days into {data_dir}"
+            )
             ann = str(synthetic.generate_dataset(data_dir, scfg))
         ann, root = str(ann_file), str(data_dir)
     dataset = mvor.load_mvor(ann, root)
@@ -188,9 +208,13 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     test_days = [int(d) for d in config.data.test_days]
     train_ds, test_ds = dataset.split(train_days), dataset.split(test_days)
     if len(train_ds) == 0 or len(test_ds) == 0:
-        raise ValueError(f"single_view: empty split (train days {train_days}: {len(train_ds)} "
-                         f"frames, test days {test_days}: {len(test_ds)}; dataset days {dataset.days})")
-    extra = [(str(e.annotations), str(e.root) or None, str(e.name)) for e in config.get("extra", [])]
+        raise ValueError(
+            f"single_view: empty split (train days {train_days}: {len(train_ds)} "
+            f"frames, test days {test_days}: {len(test_ds)}; dataset days {dataset.days})"
+        )
+    extra = [
+        (str(e.annotations), str(e.root) or None, str(e.name)) for e in config.get("extra", [])
+    ]
 
     settings = list(config.settings)
     modalities = sorted({parse_setting(s)[1] for s in settings})
@@ -205,18 +229,30 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         t0 = time.time()
         train_views = collect_views(train_ds, model, modality, scale)
         test_views = collect_views(test_ds, model, modality, scale, keep_color=True)
-        print(f"[{modality}] detector on {len(train_views)} train + {len(test_views)} test views "
-              f"({time.time() - t0:.0f}s)")
+        print(
+            f"[{modality}] detector on {len(train_views)} train + {len(test_views)} test views "
+            f"({time.time() - t0:.0f}s)"
+        )
         if sample_ids is None:
             with_people = [i for i, v in enumerate(test_views) if len(v.train.keypoints)]
             rng = np.random.default_rng(0)
-            pick = rng.choice(with_people, size=min(int(config.figure.num_views), len(with_people)),
-                              replace=False) if with_people else []
+            pick = (
+                rng.choice(
+                    with_people,
+                    size=min(int(config.figure.num_views), len(with_people)),
+                    replace=False,
+                )
+                if with_people
+                else []
+            )
             sample_ids = [test_views[i].image_id for i in sorted(pick)]
         extra_views = {}
         for e_ann, e_root, e_name in extra:
-            extra_views[e_name] = (collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale),
-                                   e_ann, e_root)
+            extra_views[e_name] = (
+                collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale),
+                e_ann,
+                e_root,
+            )
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             mode = parse_setting(setting)[0]
             cfg = dataclasses.replace(base, mode=mode, input_scale=scale)
@@ -225,41 +261,74 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                 params = argmax_params(cfg)
                 hist = {}
             else:
-                params, hist = fit([v.train for v in train_views], cfg, steps=int(tc.steps),
-                                   learning_rate=float(tc.learning_rate), l2=float(tc.l2),
-                                   batch_size=int(tc.batch_size), seed=int(tc.seed),
-                                   neg_weight=float(tc.neg_weight), verbose=True)
+                params, hist = fit(
+                    [v.train for v in train_views],
+                    cfg,
+                    steps=int(tc.steps),
+                    learning_rate=float(tc.learning_rate),
+                    l2=float(tc.l2),
+                    batch_size=int(tc.batch_size),
+                    seed=int(tc.seed),
+                    neg_weight=float(tc.neg_weight),
+                    verbose=True,
+                )
                 if config.ship_dir:
-                    out = pathlib.Path(str(config.ship_dir)) / f"pictorial_{modality}" \
-                        if mode == "3dps" else pathlib.Path(str(config.ship_dir)) / f"pictorial_{mode}_{modality}"
-                    save_params(params, out, metadata={
-                        "setting": setting, "detector": det_dir, "annotations": ann,
-                        "train_days": train_days, "train_views": len(train_views),
-                        "steps": int(tc.steps), "final_loss": hist["loss"][-1]})
+                    out = (
+                        pathlib.Path(str(config.ship_dir)) / f"pictorial_{modality}"
+                        if mode == "3dps"
+                        else pathlib.Path(str(config.ship_dir)) / f"pictorial_{mode}_{modality}"
+                    )
+                    save_params(
+                        params,
+                        out,
+                        metadata={
+                            "setting": setting,
+                            "detector": det_dir,
+                            "annotations": ann,
+                            "train_days": train_days,
+                            "train_views": len(train_views),
+                            "steps": int(tc.steps),
+                            "final_loss": hist["loss"][-1],
+                        },
+                    )
             fit_s = time.time() - t0
             t0 = time.time()
             results, skels = run_setting(params, test_views, params.config)
             report = evaluate.pck2d(test_ds, results, thresh=float(config.eval.pck_thresh))
             name = setting_name(setting)
             rows[name] = pck_row(report)
-            fits[name] = {"setting": setting, "fit_seconds": fit_s, "test_seconds": time.time() - t0,
-                          "detections": len(results), "final_loss": hist.get("loss", [None])[-1],
-                          "num_positives": hist.get("num_positives"), "pck_report": _jsonable(report)}
+            fits[name] = {
+                "setting": setting,
+                "fit_seconds": fit_s,
+                "test_seconds": time.time() - t0,
+                "detections": len(results),
+                "final_loss": hist.get("loss", [None])[-1],
+                "num_positives": hist.get("num_positives"),
+                "pck_report": _jsonable(report),
+            }
             print(format_table({name: rows[name]}, f"[{setting}] PCK@{config.eval.pck_thresh}"))
-            figure_samples[name] = {v.image_id: (v.color, s, v.train.keypoints)
-                                    for v, s in zip(test_views, skels) if v.image_id in sample_ids}
+            figure_samples[name] = {
+                v.image_id: (v.color, s, v.train.keypoints)
+                for v, s in zip(test_views, skels)
+                if v.image_id in sample_ids
+            }
             for e_name, (e_views, e_ann, e_root) in extra_views.items():
                 e_res, _ = run_setting(params, e_views, params.config)
-                e_rep = evaluate.pck2d(mvor.load_mvor(e_ann, e_root), e_res,
-                                       thresh=float(config.eval.pck_thresh))
+                e_rep = evaluate.pck2d(
+                    mvor.load_mvor(e_ann, e_root), e_res, thresh=float(config.eval.pck_thresh)
+                )
                 extra_rows[e_name][name] = pck_row(e_rep)
     order = [setting_name(s) for s in settings]
     rows = {n: rows[n] for n in order}
-    title = (f"Table 1 (single-view PCK@{config.eval.pck_thresh}, %), test days {test_days} of "
-             f"{ann} ({len(test_ds)} frames, {len(test_ds) * test_ds[0].num_views} views)")
+    title = (
+        f"Table 1 (single-view PCK@{config.eval.pck_thresh}, %), test days {test_days} of "
+        f"{ann} ({len(test_ds)} frames, {len(test_ds) * test_ds[0].num_views} views)"
+    )
     table = format_table(rows, title)
     for e_name, e_rows in extra_rows.items():
-        table += "\n\n" + format_table({n: e_rows[n] for n in order if n in e_rows}, f"Table 1 on {e_name}")
+        table += "\n\n" + format_table(
+            {n: e_rows[n] for n in order if n in e_rows}, f"Table 1 on {e_name}"
+        )
     print(table)
     (workdir / "table.txt").write_text(table + "\n")
     if sample_ids:
@@ -269,10 +338,20 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             first = figure_samples[order[0]][iid]
             samples.append((first[0], by, list(first[2])))
         draw_detections(workdir / "detections.png", samples)
-    metrics = {"table1": rows, "extra": extra_rows, "settings": fits,
-               "data": {"annotations": ann, "train_days": train_days, "test_days": test_days,
-                        "train_frames": len(train_ds), "test_frames": len(test_ds)},
-               "pictorial_config": base.to_dict(), "seconds": time.time() - t_start}
+    metrics = {
+        "table1": rows,
+        "extra": extra_rows,
+        "settings": fits,
+        "data": {
+            "annotations": ann,
+            "train_days": train_days,
+            "test_days": test_days,
+            "train_frames": len(train_ds),
+            "test_frames": len(test_ds),
+        },
+        "pictorial_config": base.to_dict(),
+        "seconds": time.time() - t_start,
+    }
     (workdir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
     return metrics
 

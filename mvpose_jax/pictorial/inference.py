@@ -101,7 +101,7 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     r = min(config.num_roots, num_states)
     top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
     ok = jnp.isfinite(top_vals) & (top_vals > config.threshold)
-    states = jax.vmap(tree_backtrack, (None, 0))(result, top_idx)          # (R, J)
+    states = jax.vmap(tree_backtrack, (None, 0))(result, top_idx)  # (R, J)
     k_idx, types = states // m, states % m
     j = jnp.arange(NUM_JOINTS)[None, :]
     uv = cand.uv[j, k_idx]
@@ -154,7 +154,8 @@ def resolve_config(params: PSParams, config) -> PSConfig:
     if config.structure() != params.config.structure():
         raise ValueError(
             "config does not match the parameters' model structure (mode, num_types, "
-            f"length_anchor, disp_scale_px): {config.structure()} vs {params.config.structure()}")
+            f"length_anchor, disp_scale_px): {config.structure()} vs {params.config.structure()}"
+        )
     return config
 
 
@@ -171,34 +172,43 @@ def _host(x):
     return x
 
 
-def check_inputs(params: PSParams, scores, depth, camera: geometry.Camera, config: PSConfig,
-                 *, batched: bool) -> None:
+def check_inputs(
+    params: PSParams, scores, depth, camera: geometry.Camera, config: PSConfig, *, batched: bool
+) -> None:
     """Raises ValueError for inputs inference cannot interpret (see :func:`detect`)."""
     if not params.trained and config.mode != "argmax":
-        raise ValueError("params are untrained: fit them (pictorial.fit) or load shipped ones "
-                         "(pictorial.load_params); init_params(..., trained=True) to force")
+        raise ValueError(
+            "params are untrained: fit them (pictorial.fit) or load shipped ones "
+            "(pictorial.load_params); init_params(..., trained=True) to force"
+        )
     if params.b_node.shape != (NUM_JOINTS, config.num_types):
-        raise ValueError(f"params have b_node {params.b_node.shape}, config wants "
-                         f"{(NUM_JOINTS, config.num_types)}")
+        raise ValueError(
+            f"params have b_node {params.b_node.shape}, config wants "
+            f"{(NUM_JOINTS, config.num_types)}"
+        )
     lead = 1 if batched else 0
     if scores.ndim != 3 + lead or scores.shape[lead] != NUM_JOINTS:
-        raise ValueError(f"scores must be {'(V, ' if batched else '('}{NUM_JOINTS}, h, w), "
-                         f"got shape {scores.shape}")
+        raise ValueError(
+            f"scores must be {'(V, ' if batched else '('}{NUM_JOINTS}, h, w), "
+            f"got shape {scores.shape}"
+        )
     if depth.ndim != 2 + lead:
         raise ValueError(f"depth must be {'(V, H, W)' if batched else '(H, W)'}, got {depth.shape}")
     if batched and scores.shape[0] != depth.shape[0]:
         raise ValueError(f"scores have {scores.shape[0]} views but depth has {depth.shape[0]}")
     hh, ww = depth.shape[-2:]
     if (hh, ww) != (camera.height, camera.width):
-        raise ValueError(f"depth is {hh}x{ww} (H x W) but the camera is "
-                         f"{camera.height}x{camera.width}")
+        raise ValueError(
+            f"depth is {hh}x{ww} (H x W) but the camera is {camera.height}x{camera.width}"
+        )
     h, w = scores.shape[-2:]
     exp_h = hh * config.input_scale / config.stride
     exp_w = ww * config.input_scale / config.stride
     if abs(h - exp_h) > 1 or abs(w - exp_w) > 1:
         raise ValueError(
             f"score maps {h}x{w} do not fit a {hh}x{ww} depth image at stride {config.stride} "
-            f"and input_scale {config.input_scale} (expected about {exp_h:.1f}x{exp_w:.1f})")
+            f"and input_scale {config.input_scale} (expected about {exp_h:.1f}x{exp_w:.1f})"
+        )
     if isinstance(scores, np.ndarray) and scores.size:
         s = scores
         if not np.all(np.isfinite(s)):
@@ -211,8 +221,14 @@ def check_inputs(params: PSParams, scores, depth, camera: geometry.Camera, confi
             raise ValueError("depth must be finite and >= 0 (mm, 0 = no reading)")
 
 
-def detect(params: PSParams, scores, depth, camera: geometry.Camera, *,
-           config: PSConfig | dict | None = None) -> Skeletons2D:
+def detect(
+    params: PSParams,
+    scores,
+    depth,
+    camera: geometry.Camera,
+    *,
+    config: PSConfig | dict | None = None,
+) -> Skeletons2D:
     """Detects the skeletons of an unknown number of people in one view.
 
     Args:
@@ -235,8 +251,14 @@ def detect(params: PSParams, scores, depth, camera: geometry.Camera, *,
     return _detect_jit(params, scores, depth, camera, config=config)
 
 
-def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geometry.Rig, *,
-                 config: PSConfig | dict | None = None) -> Skeletons2D:
+def detect_views(
+    params: PSParams,
+    scores,
+    depth,
+    cameras: geometry.Camera | geometry.Rig,
+    *,
+    config: PSConfig | dict | None = None,
+) -> Skeletons2D:
     """:func:`detect` vmapped over the V views of a frame.
 
     Args:
@@ -257,9 +279,15 @@ def detect_views(params: PSParams, scores, depth, cameras: geometry.Camera | geo
     if v == 0:
         p = config.max_people
         j = NUM_JOINTS
-        return Skeletons2D(jnp.zeros((0, p, j, 2)), jnp.zeros((0, p, j, 3)),
-                           jnp.zeros((0, p, j), bool), jnp.zeros((0, p, j), jnp.int32),
-                           jnp.zeros((0, p, j)), jnp.zeros((0, p)), jnp.zeros((0, p), bool))
+        return Skeletons2D(
+            jnp.zeros((0, p, j, 2)),
+            jnp.zeros((0, p, j, 3)),
+            jnp.zeros((0, p, j), bool),
+            jnp.zeros((0, p, j), jnp.int32),
+            jnp.zeros((0, p, j)),
+            jnp.zeros((0, p)),
+            jnp.zeros((0, p), bool),
+        )
     return _detect_views_jit(params, scores, depth, cameras, config=config)
 
 
@@ -269,6 +297,12 @@ def to_coco_results(skeletons: Skeletons2D, image_id: int) -> list[dict]:
     out = []
     for i in np.flatnonzero(np.asarray(s.valid)):
         kp = np.concatenate([np.asarray(s.uv[i]), np.ones((NUM_JOINTS, 1))], axis=1)
-        out.append({"image_id": int(image_id), "category_id": 1, "score": float(s.score[i]),
-                    "keypoints": [float(x) for x in kp.ravel()]})
+        out.append(
+            {
+                "image_id": int(image_id),
+                "category_id": 1,
+                "score": float(s.score[i]),
+                "keypoints": [float(x) for x in kp.ravel()],
+            }
+        )
     return out

@@ -73,10 +73,14 @@ class TrainView:
         self.scores = np.asarray(self.scores, np.float32)
         self.keypoints = np.asarray(self.keypoints, np.float64).reshape(-1, NUM_JOINTS, 3)
         if self.scores.ndim != 3 or self.scores.shape[0] != NUM_JOINTS:
-            raise ValueError(f"TrainView.scores must be ({NUM_JOINTS}, h, w), got {self.scores.shape}")
+            raise ValueError(
+                f"TrainView.scores must be ({NUM_JOINTS}, h, w), got {self.scores.shape}"
+            )
         if np.asarray(self.depth).shape != (self.camera.height, self.camera.width):
-            raise ValueError(f"TrainView.depth {np.asarray(self.depth).shape} does not match the "
-                             f"camera {self.camera.height}x{self.camera.width}")
+            raise ValueError(
+                f"TrainView.depth {np.asarray(self.depth).shape} does not match the "
+                f"camera {self.camera.height}x{self.camera.width}"
+            )
         if not np.all(np.isfinite(self.scores)):
             raise ValueError("TrainView.scores contain NaN/inf")
 
@@ -119,12 +123,19 @@ def fit_mixtures(keypoints: np.ndarray, num_types: int, *, seed: int = 0):
         both = vis[:, c] & vis[:, p]
         anchors[c] = _kmeans(kp[both, c, :2] - kp[both, p, :2], num_types, seed)
     full = vis[:, ROOT] & np.all(vis[:, list(ROOT_CHILDREN)], axis=1)
-    root = _kmeans(np.stack([_root_vector(k) for k in kp[full]]) if full.any()
-                   else np.zeros((0, 2 * len(ROOT_CHILDREN))), num_types, seed)
+    root = _kmeans(
+        np.stack([_root_vector(k) for k in kp[full]])
+        if full.any()
+        else np.zeros((0, 2 * len(ROOT_CHILDREN))),
+        num_types,
+        seed,
+    )
     return anchors.astype(np.float32), root.astype(np.float32)
 
 
-def assign_types(keypoints: np.ndarray, anchors: np.ndarray, root_centres: np.ndarray) -> np.ndarray:
+def assign_types(
+    keypoints: np.ndarray, anchors: np.ndarray, root_centres: np.ndarray
+) -> np.ndarray:
     """Mixture type of every annotated joint: (N, J) int, -1 where it is latent."""
     kp = np.asarray(keypoints, np.float64).reshape(-1, NUM_JOINTS, 3)
     vis = kp[..., 2] > 0
@@ -182,18 +193,28 @@ def _radius(kp: np.ndarray, radius_frac: float, min_radius_px: float) -> float:
     return 2.0 * min_radius_px
 
 
-_extract = jax.jit(jax.vmap(extract_candidates, in_axes=(0, 0, 0, None)), static_argnames=("config",))
-_points = jax.jit(jax.vmap(points_as_candidates, in_axes=(0, 0, 0, 0, 0, None)),
-                  static_argnames=("config",))
+_extract = jax.jit(
+    jax.vmap(extract_candidates, in_axes=(0, 0, 0, None)), static_argnames=("config",)
+)
+_points = jax.jit(
+    jax.vmap(points_as_candidates, in_axes=(0, 0, 0, 0, 0, None)), static_argnames=("config",)
+)
 
 
 def _stack_cameras(cams):
     return jax.tree.map(lambda *x: jnp.stack(x), *cams)
 
 
-def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *,
-                   radius_frac: float = 0.5, min_radius_px: float = 6.0, box_pad_px: float = 16.0,
-                   min_joints: int = 4):
+def build_examples(
+    views: list[TrainView],
+    params: PSParams,
+    config: PSConfig,
+    *,
+    radius_frac: float = 0.5,
+    min_radius_px: float = 6.0,
+    box_pad_px: float = 16.0,
+    min_joints: int = 4,
+):
     """Positive (per annotated person) and negative (per view) examples.
 
     Returns:
@@ -204,7 +225,9 @@ def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *
         raise ValueError("build_examples: no training views")
     shapes = {(v.scores.shape, np.asarray(v.depth).shape) for v in views}
     if len(shapes) != 1:
-        raise ValueError(f"build_examples: views must share score/depth shapes, got {sorted(shapes)}")
+        raise ValueError(
+            f"build_examples: views must share score/depth shapes, got {sorted(shapes)}"
+        )
     m = config.num_types
     scores = jnp.asarray(np.stack([v.scores for v in views]))
     depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
@@ -219,15 +242,25 @@ def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *
             if np.sum(kp[:, 2] > 0) >= min_joints and kp[ROOT, 2] > 0:
                 pos_view.append(vi)
                 pos_kp.append(kp)
-    types = (assign_types(np.stack(pos_kp), params.anchors, params.root_centres)
-             if pos_kp else np.zeros((0, NUM_JOINTS), np.int64))
+    types = (
+        assign_types(np.stack(pos_kp), params.anchors, params.root_centres)
+        if pos_kp
+        else np.zeros((0, NUM_JOINTS), np.int64)
+    )
     pos = None
     if pos_kp:
         pv = np.asarray(pos_view)
         kps = np.stack(pos_kp)
-        gt = jax.device_get(_points(scores[pv], depth[pv], jax.tree.map(lambda x: x[pv], cams),
-                                    jnp.asarray(kps[..., :2], jnp.float32),
-                                    jnp.asarray(kps[..., 2] > 0), config))
+        gt = jax.device_get(
+            _points(
+                scores[pv],
+                depth[pv],
+                jax.tree.map(lambda x: x[pv], cams),
+                jnp.asarray(kps[..., :2], jnp.float32),
+                jnp.asarray(kps[..., 2] > 0),
+                config,
+            )
+        )
         base = jax.tree.map(lambda x: x[pv], cand)
         full = jax.device_get(jax.vmap(concat_candidates)(base, gt))
         n = len(pos_kp)
@@ -239,7 +272,7 @@ def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *
             kp = kps[i]
             others = views[pv[i]].keypoints
             r = _radius(kp, radius_frac, min_radius_px)
-            valid = full.valid[i]                                  # (J, K+1)
+            valid = full.valid[i]  # (J, K+1)
             uv = full.uv[i]
             for j in range(NUM_JOINTS):
                 allowed = valid[j].copy()
@@ -260,9 +293,13 @@ def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *
                     gt_mask[i, j, :k, :] = valid[j, :k, None]
                     allowed[k] = False
                 aug_mask[i, j] = allowed[:, None]
-        pos = Examples(full, jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
-                       jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
-                       jnp.asarray(delta.reshape(n, NUM_JOINTS, s)), jnp.ones((n,), jnp.float32))
+        pos = Examples(
+            full,
+            jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
+            jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
+            jnp.asarray(delta.reshape(n, NUM_JOINTS, s)),
+            jnp.ones((n,), jnp.float32),
+        )
 
     # negatives: candidates outside all annotated boxes
     nv = len(views)
@@ -281,9 +318,13 @@ def build_examples(views: list[TrainView], params: PSParams, config: PSConfig, *
             free &= ~inside
         neg_mask[vi] = free[..., None]
         weight[vi] = float(np.all(free.any(axis=1)))
-    neg = Examples(cand, jnp.zeros((nv, NUM_JOINTS, k * m), bool),
-                   jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
-                   jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32), jnp.asarray(weight))
+    neg = Examples(
+        cand,
+        jnp.zeros((nv, NUM_JOINTS, k * m), bool),
+        jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
+        jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32),
+        jnp.asarray(weight),
+    )
     as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
     return as_jnp(pos), as_jnp(neg)
 
@@ -315,18 +356,27 @@ def _finite(x):
     return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
-def loss_terms(params: PSParams, pos: Examples, neg: Examples, config: PSConfig, num_neg_roots: int):
+def loss_terms(
+    params: PSParams, pos: Examples, neg: Examples, config: PSConfig, num_neg_roots: int
+):
     """Mean positive hinge, mean structured hinge and mean negative hinge."""
     s_gt, s_aug = jax.vmap(positive_terms, (None, 0, None))(params, pos, config)
     wp = pos.weight
     npos = jnp.maximum(jnp.sum(wp), 1.0)
     ok = jnp.isfinite(s_gt)
     hinge_det = jnp.sum(wp * jnp.where(ok, jax.nn.relu(1.0 - _finite(s_gt)), 0.0)) / npos
-    hinge_str = jnp.sum(wp * jnp.where(ok & jnp.isfinite(s_aug),
-                                       jax.nn.relu(_finite(s_aug) - _finite(s_gt)), 0.0)) / npos
+    hinge_str = (
+        jnp.sum(
+            wp
+            * jnp.where(ok & jnp.isfinite(s_aug), jax.nn.relu(_finite(s_aug) - _finite(s_gt)), 0.0)
+        )
+        / npos
+    )
     roots = jax.vmap(negative_roots, (None, 0, None, None))(params, neg, config, num_neg_roots)
     wn = neg.weight[:, None] * jnp.isfinite(roots)
-    hinge_neg = jnp.sum(wn * jax.nn.relu(1.0 + _finite(roots))) / jnp.maximum(jnp.sum(neg.weight), 1.0)
+    hinge_neg = jnp.sum(wn * jax.nn.relu(1.0 + _finite(roots))) / jnp.maximum(
+        jnp.sum(neg.weight), 1.0
+    )
     return hinge_det, hinge_str, hinge_neg
 
 
@@ -337,17 +387,33 @@ def margins(params: PSParams, pos: Examples, neg: Examples, config: PSConfig | N
     s_gt, s_aug = jax.vmap(positive_terms, (None, 0, None))(params, pos, config)
     roots = jax.vmap(negative_roots, (None, 0, None, None))(params, neg, config, 1)[:, 0]
     keep = np.asarray(neg.weight) > 0
-    return {"structured": np.asarray(s_gt - s_aug), "positive": np.asarray(s_gt),
-            "negative": -np.asarray(roots)[keep]}
+    return {
+        "structured": np.asarray(s_gt - s_aug),
+        "positive": np.asarray(s_gt),
+        "negative": -np.asarray(roots)[keep],
+    }
 
 
 def _reg(weights, ref):
-    return sum(jnp.sum((a - b) ** 2) for a, b in zip(jax.tree.leaves(weights), jax.tree.leaves(ref)))
+    return sum(
+        jnp.sum((a - b) ** 2) for a, b in zip(jax.tree.leaves(weights), jax.tree.leaves(ref))
+    )
 
 
-def fit(views: list[TrainView], config: PSConfig, *, steps: int = 300, learning_rate: float = 0.02,
-        l2: float = 1e-3, neg_weight: float = 1.0, num_neg_roots: int = 8, batch_size: int = 64,
-        seed: int = 0, init: PSParams | None = None, verbose: bool = False):
+def fit(
+    views: list[TrainView],
+    config: PSConfig,
+    *,
+    steps: int = 300,
+    learning_rate: float = 0.02,
+    l2: float = 1e-3,
+    neg_weight: float = 1.0,
+    num_neg_roots: int = 8,
+    batch_size: int = 64,
+    seed: int = 0,
+    init: PSParams | None = None,
+    verbose: bool = False,
+):
     """Fits the weights on annotated views by the structured SVM above.
 
     Args:
@@ -403,8 +469,10 @@ def fit(views: list[TrainView], config: PSConfig, *, steps: int = 300, learning_
         for name, val in zip(("hinge_det", "hinge_struct", "hinge_neg", "reg"), aux):
             hist[name].append(float(val))
         if verbose and (it % 50 == 0 or it == steps - 1):
-            print(f"ssvm step {it:4d} loss {float(loss):.4f} det {float(aux[0]):.3f} "
-                  f"struct {float(aux[1]):.3f} neg {float(aux[2]):.3f} ({time.time() - t0:.1f}s)")
+            print(
+                f"ssvm step {it:4d} loss {float(loss):.4f} det {float(aux[0]):.3f} "
+                f"struct {float(aux[1]):.3f} neg {float(aux[2]):.3f} ({time.time() - t0:.1f}s)"
+            )
     hist["num_positives"] = int(npos)
     hist["num_negative_views"] = int(np.sum(np.asarray(neg.weight) > 0))
     hist["seconds"] = time.time() - t0

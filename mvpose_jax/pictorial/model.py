@@ -88,8 +88,9 @@ class PSParams:
 ROOT_CHILDREN = tuple(int(c) for c in np.flatnonzero(PARENTS == ROOT))
 
 
-def init_params(config: PSConfig, anchors=None, root_centres=None, lengths=None,
-                *, trained: bool = False) -> PSParams:
+def init_params(
+    config: PSConfig, anchors=None, root_centres=None, lengths=None, *, trained: bool = False
+) -> PSParams:
     """Parameters with a neutral start: alpha = 1, quadratic displacement and 3D penalties.
 
     Args:
@@ -106,7 +107,9 @@ def init_params(config: PSConfig, anchors=None, root_centres=None, lengths=None,
     w[..., 2] = -1.0
     w[..., 4] = -1.0
     w *= _EDGE_MASK[:, None, None, None]
-    anchors = np.zeros((j, m, 2), np.float32) if anchors is None else np.asarray(anchors, np.float32)
+    anchors = (
+        np.zeros((j, m, 2), np.float32) if anchors is None else np.asarray(anchors, np.float32)
+    )
     if root_centres is None:
         root_centres = np.zeros((m, 2 * len(ROOT_CHILDREN)), np.float32)
     lengths = np.zeros(j, np.float32) if lengths is None else np.asarray(lengths, np.float32)
@@ -116,18 +119,29 @@ def init_params(config: PSConfig, anchors=None, root_centres=None, lengths=None,
         raise ValueError(f"init_params: lengths must be ({j},), got {lengths.shape}")
     root_centres = np.asarray(root_centres, np.float32)
     if root_centres.shape != (m, 2 * len(ROOT_CHILDREN)):
-        raise ValueError(f"init_params: root_centres must be {(m, 2 * len(ROOT_CHILDREN))}, "
-                         f"got {root_centres.shape}")
+        raise ValueError(
+            f"init_params: root_centres must be {(m, 2 * len(ROOT_CHILDREN))}, "
+            f"got {root_centres.shape}"
+        )
     f = lambda x: jnp.asarray(x, jnp.float32)
-    return PSParams(alpha=f(np.ones(j)), w=f(w), b_node=f(np.zeros((j, m))),
-                    b_edge=f(np.zeros((j, m, m))), anchors=f(anchors), root_centres=f(root_centres),
-                    lengths=f(lengths), config=config, trained=trained)
+    return PSParams(
+        alpha=f(np.ones(j)),
+        w=f(w),
+        b_node=f(np.zeros((j, m))),
+        b_edge=f(np.zeros((j, m, m))),
+        anchors=f(anchors),
+        root_centres=f(root_centres),
+        lengths=f(lengths),
+        config=config,
+        trained=trained,
+    )
 
 
 def argmax_params(config: PSConfig | None = None) -> PSParams:
     """Parameters of the "argmax" baseline (nothing is learned; usable as is)."""
-    config = dataclasses.replace(config or PSConfig(), mode="argmax", threshold=float("-inf"),
-                                 max_people=1, num_roots=1)
+    config = dataclasses.replace(
+        config or PSConfig(), mode="argmax", threshold=float("-inf"), max_people=1, num_roots=1
+    )
     return init_params(config, trained=True)
 
 
@@ -143,11 +157,11 @@ def edge_features(params: PSParams, cand: Candidates, config: PSConfig) -> jax.A
     The root's row is meaningless (the caller zeroes its scores).
     """
     par = jnp.asarray(_SAFE_PARENTS)
-    uv_c = cand.uv[:, None, :, :]          # (J, 1, K, 2)
-    uv_p = cand.uv[par][:, :, None, :]     # (J, K, 1, 2)
-    disp = uv_c - uv_p                     # (J, Kp, Kc, 2)
+    uv_c = cand.uv[:, None, :, :]  # (J, 1, K, 2)
+    uv_p = cand.uv[par][:, :, None, :]  # (J, K, 1, 2)
+    disp = uv_c - uv_p  # (J, Kp, Kc, 2)
     rel = (disp[:, :, :, None, :] - params.anchors[:, None, None, :, :]) / config.disp_scale_px
-    dc, dr = rel[..., 0], rel[..., 1]      # (J, Kp, Kc, m)
+    dc, dr = rel[..., 0], rel[..., 1]  # (J, Kp, Kc, m)
     if config.use_3d:
         d = jnp.linalg.norm(cand.xyz[:, None] - cand.xyz[par][:, :, None] + 1e-9, axis=-1) / 1000.0
         length = params.lengths[:, None, None] if config.length_anchor else 0.0
@@ -174,10 +188,11 @@ def potentials(params: PSParams, cand: Candidates, config: PSConfig):
     if config.mode == "argmax":
         unaries = jnp.repeat(phi, m, axis=1)
         return unaries, jnp.zeros((nj, k * m, k * m), jnp.float32), mask
-    unaries = (params.alpha[:, None, None] * phi[:, :, None]
-               + params.b_node[:, None, :]).reshape(nj, k * m)
-    psi = edge_features(params, cand, config)                          # (J, Kp, Kc, mc, 5)
-    e = jnp.einsum("jpcuf,jtuf->jptcu", psi, params.w)                 # (J, Kp, mp, Kc, mc)
+    unaries = (params.alpha[:, None, None] * phi[:, :, None] + params.b_node[:, None, :]).reshape(
+        nj, k * m
+    )
+    psi = edge_features(params, cand, config)  # (J, Kp, Kc, mc, 5)
+    e = jnp.einsum("jpcuf,jtuf->jptcu", psi, params.w)  # (J, Kp, mp, Kc, mc)
     e = e + params.b_edge[:, None, :, None, :]
     e = e * jnp.asarray(_EDGE_MASK)[:, None, None, None, None]
     return unaries, e.reshape(nj, k * m, k * m), mask
@@ -230,11 +245,17 @@ def configuration_score(params: PSParams, cand: Candidates, cand_idx, types, con
 def save_params(params: PSParams, path: str | os.PathLike, *, metadata: dict | None = None) -> None:
     """Writes ``path/params.npz`` (arrays) and ``path/params.json`` (config, metadata)."""
     os.makedirs(path, exist_ok=True)
-    arrays = {f.name: np.asarray(getattr(params, f.name)) for f in dataclasses.fields(params)
-              if f.name not in ("config", "trained")}
+    arrays = {
+        f.name: np.asarray(getattr(params, f.name))
+        for f in dataclasses.fields(params)
+        if f.name not in ("config", "trained")
+    }
     np.savez(os.path.join(path, "params.npz"), **arrays)
-    info = {"config": params.config.to_dict(), "trained": bool(params.trained),
-            "metadata": metadata or {}}
+    info = {
+        "config": params.config.to_dict(),
+        "trained": bool(params.trained),
+        "metadata": metadata or {},
+    }
     with open(os.path.join(path, "params.json"), "w") as fh:
         json.dump(info, fh, indent=2, default=float)
 
@@ -255,9 +276,13 @@ def load_params(path: str | os.PathLike) -> tuple[PSParams, dict]:
         arrays = {k: jnp.asarray(data[k], jnp.float32) for k in data.files}
     expected = {f.name for f in dataclasses.fields(PSParams)} - {"config", "trained"}
     if set(arrays) != expected:
-        raise ValueError(f"load_params: {npz} has arrays {sorted(arrays)}, expected {sorted(expected)}")
+        raise ValueError(
+            f"load_params: {npz} has arrays {sorted(arrays)}, expected {sorted(expected)}"
+        )
     params = PSParams(**arrays, config=config, trained=bool(info["trained"]))
     if params.b_node.shape != (NUM_JOINTS, config.num_types):
-        raise ValueError(f"load_params: b_node shape {params.b_node.shape} does not match "
-                         f"num_types={config.num_types}")
+        raise ValueError(
+            f"load_params: b_node shape {params.b_node.shape} does not match "
+            f"num_types={config.num_types}"
+        )
     return params, info.get("metadata", {})

@@ -40,7 +40,11 @@ def depth_at(depth: np.ndarray, uv: np.ndarray, config: PSConfig) -> np.ndarray:
             ys, xs = pv + r, pu + r
             ys = ys[(ys >= 0) & (ys < h)]
             xs = xs[(xs >= 0) & (xs < w)]
-            med = _masked_median(depth[np.ix_(ys, xs)].astype(np.float64)) if ys.size and xs.size else 0.0
+            med = (
+                _masked_median(depth[np.ix_(ys, xs)].astype(np.float64))
+                if ys.size and xs.size
+                else 0.0
+            )
             if med > 0:
                 out[n] = med
                 break
@@ -53,8 +57,14 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
     nj, h, w = scores.shape
     k = min(config.num_candidates, h * w)
     padded = np.pad(scores, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
-    pooled = np.max([padded[:, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-                     for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
+    pooled = np.max(
+        [
+            padded[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+        ],
+        axis=0,
+    )
     peak = np.where(scores >= pooled, scores, -1.0).reshape(nj, -1)
     out = {n: [] for n in ("uv", "score", "valid")}
     for j in range(nj):
@@ -79,13 +89,17 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
         cell = np.stack([c + dc, r + dr], -1)
         out["uv"].append((config.stride * cell + config.offset) / config.input_scale)
         out["score"].append(np.maximum(vals, 0.0))
-        out["valid"].append((vals >= 0) & ((vals >= config.min_score) | (np.arange(k) < config.min_keep)))
+        out["valid"].append(
+            (vals >= 0) & ((vals >= config.min_score) | (np.arange(k) < config.min_keep))
+        )
     cand = {n: np.stack(v) for n, v in out.items()}
     z = depth_at(np.asarray(depth), cand["uv"].reshape(-1, 2), config).reshape(nj, k)
     xy = (cand["uv"] - np.asarray(principal, np.float64)) / np.asarray(focal, np.float64)
     cand["depth"] = z
     cand["depth_valid"] = z > 0
-    cand["xyz"] = np.where((z > 0)[..., None], np.concatenate([xy * z[..., None], z[..., None]], -1), 0.0)
+    cand["xyz"] = np.where(
+        (z > 0)[..., None], np.concatenate([xy * z[..., None], z[..., None]], -1), 0.0
+    )
     return cand
 
 
@@ -111,7 +125,7 @@ def potentials(params, cand: dict, config: PSConfig):
         if p < 0:
             continue
         table = np.zeros((k, m, k, m))
-        disp = cand["uv"][c][None, :, :] - cand["uv"][p][:, None, :]          # (Kp, Kc, 2)
+        disp = cand["uv"][c][None, :, :] - cand["uv"][p][:, None, :]  # (Kp, Kc, 2)
         if config.use_3d:
             d = np.linalg.norm(cand["xyz"][c][None] - cand["xyz"][p][:, None], axis=-1) / 1000.0
             d3 = np.abs(d - (lengths[c] if config.length_anchor else 0.0))
@@ -170,16 +184,28 @@ def detect(params, scores, depth, focal, principal, config: PSConfig) -> dict:
             continue
         j = np.arange(NUM_JOINTS)
         dv = cand["depth_valid"][j, kk]
-        kept.append({"uv": uv, "xyz_cam": np.where(dv[:, None], cand["xyz"][j, kk], 0.0),
-                     "joint_valid": dv, "types": states % m, "part_scores": cand["score"][j, kk],
-                     "score": float(val)})
+        kept.append(
+            {
+                "uv": uv,
+                "xyz_cam": np.where(dv[:, None], cand["xyz"][j, kk], 0.0),
+                "joint_valid": dv,
+                "types": states % m,
+                "part_scores": cand["score"][j, kk],
+                "score": float(val),
+            }
+        )
         if len(kept) == config.max_people:
             break
     p = config.max_people
-    out = {"uv": np.zeros((p, NUM_JOINTS, 2)), "xyz_cam": np.zeros((p, NUM_JOINTS, 3)),
-           "joint_valid": np.zeros((p, NUM_JOINTS), bool), "types": np.zeros((p, NUM_JOINTS), np.int64),
-           "part_scores": np.zeros((p, NUM_JOINTS)), "score": np.full(p, -np.inf),
-           "valid": np.zeros(p, bool)}
+    out = {
+        "uv": np.zeros((p, NUM_JOINTS, 2)),
+        "xyz_cam": np.zeros((p, NUM_JOINTS, 3)),
+        "joint_valid": np.zeros((p, NUM_JOINTS), bool),
+        "types": np.zeros((p, NUM_JOINTS), np.int64),
+        "part_scores": np.zeros((p, NUM_JOINTS)),
+        "score": np.full(p, -np.inf),
+        "valid": np.zeros(p, bool),
+    }
     for i, sk in enumerate(kept):
         for name, val in sk.items():
             out[name][i] = val

@@ -13,24 +13,27 @@ from mvpose_jax.skeleton import NUM_JOINTS
 
 #: an upright person facing the camera, camera frame offsets (mm) from the neck (x right,
 #: y down); joint order of :data:`mvpose_jax.skeleton.JOINT_NAMES`.
-_UPRIGHT = np.array([
-    [0.0, -230.0, 0.0],     # head
-    [0.0, 0.0, 0.0],        # neck
-    [190.0, 20.0, 0.0],     # left shoulder (image right when facing the camera)
-    [-190.0, 20.0, 0.0],    # right shoulder
-    [140.0, 520.0, 0.0],    # left hip
-    [-140.0, 520.0, 0.0],   # right hip
-    [240.0, 300.0, -40.0],  # left elbow
-    [-240.0, 300.0, -40.0],  # right elbow
-    [260.0, 560.0, -120.0],  # left wrist
-    [-260.0, 560.0, -120.0],  # right wrist
-])
+_UPRIGHT = np.array(
+    [
+        [0.0, -230.0, 0.0],  # head
+        [0.0, 0.0, 0.0],  # neck
+        [190.0, 20.0, 0.0],  # left shoulder (image right when facing the camera)
+        [-190.0, 20.0, 0.0],  # right shoulder
+        [140.0, 520.0, 0.0],  # left hip
+        [-140.0, 520.0, 0.0],  # right hip
+        [240.0, 300.0, -40.0],  # left elbow
+        [-240.0, 300.0, -40.0],  # right elbow
+        [260.0, 560.0, -120.0],  # left wrist
+        [-260.0, 560.0, -120.0],  # right wrist
+    ]
+)
 
 
 def toy_camera(width: int = 320, height: int = 240, focal: float = 300.0) -> geometry.Camera:
     """A camera at the world origin (cam_from_world = identity)."""
-    return geometry.make_camera((focal, focal), ((width - 1) / 2, (height - 1) / 2), np.eye(4),
-                                width=width, height=height)
+    return geometry.make_camera(
+        (focal, focal), ((width - 1) / 2, (height - 1) / 2), np.eye(4), width=width, height=height
+    )
 
 
 def toy_person(neck_cam_mm, rng: np.random.Generator | None = None, jitter_mm: float = 0.0):
@@ -49,9 +52,17 @@ def project_np(camera: geometry.Camera, xyz) -> np.ndarray:
     return xyz[..., :2] / xyz[..., 2:3] * f + c
 
 
-def score_maps(people_uv, shape_hw, *, stride: int = 8, offset: float = 3.5,
-               sigma_px: float = 8.0, peak: float = 0.95, clutter: int = 0,
-               rng: np.random.Generator | None = None) -> np.ndarray:
+def score_maps(
+    people_uv,
+    shape_hw,
+    *,
+    stride: int = 8,
+    offset: float = 3.5,
+    sigma_px: float = 8.0,
+    peak: float = 0.95,
+    clutter: int = 0,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """(J, h, w) float32 score maps: a Gaussian per joint of every person, plus clutter.
 
     Args:
@@ -66,7 +77,7 @@ def score_maps(people_uv, shape_hw, *, stride: int = 8, offset: float = 3.5,
     people_uv = np.asarray(people_uv, np.float64).reshape(-1, NUM_JOINTS, 2)
 
     def blob(j, u, v, amp):
-        g = np.exp(-((cx[None, :] - u) ** 2 + (cy[:, None] - v) ** 2) / (2 * sigma_px ** 2))
+        g = np.exp(-((cx[None, :] - u) ** 2 + (cy[:, None] - v) ** 2) / (2 * sigma_px**2))
         maps[j] = np.maximum(maps[j], amp * g)
 
     for person in people_uv:
@@ -75,12 +86,19 @@ def score_maps(people_uv, shape_hw, *, stride: int = 8, offset: float = 3.5,
     if clutter:
         for j in range(NUM_JOINTS):
             for _ in range(clutter):
-                blob(j, rng.uniform(0, stride * w), rng.uniform(0, stride * h), rng.uniform(0.2, 0.7))
+                blob(
+                    j, rng.uniform(0, stride * w), rng.uniform(0, stride * h), rng.uniform(0.2, 0.7)
+                )
     return maps.astype(np.float32)
 
 
-def scene_depth(camera: geometry.Camera, people_xyz=(), *, background_mm: float = 4000.0,
-                body_radius_px: float = 14.0) -> np.ndarray:
+def scene_depth(
+    camera: geometry.Camera,
+    people_xyz=(),
+    *,
+    background_mm: float = 4000.0,
+    body_radius_px: float = 14.0,
+) -> np.ndarray:
     """(H, W) uint16 depth: a fronto-parallel wall plus a disc of person depth at every joint
     and along every tree edge of every person."""
     from mvpose_jax.skeleton import TREE_EDGES
@@ -95,6 +113,6 @@ def scene_depth(camera: geometry.Camera, people_xyz=(), *, background_mm: float 
             for t in np.linspace(0.0, 1.0, 9):
                 p = (1 - t) * uv[a] + t * uv[b]
                 z = (1 - t) * person[a, 2] + t * person[b, 2]
-                disc = (uu - p[0]) ** 2 + (vv - p[1]) ** 2 <= body_radius_px ** 2
+                disc = (uu - p[0]) ** 2 + (vv - p[1]) ** 2 <= body_radius_px**2
                 depth = np.where(disc, np.minimum(depth, z), depth)
     return np.round(depth).astype(np.uint16)

@@ -26,20 +26,40 @@ from mvpose_jax.pictorial.candidates import depth_at
 from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
 
 PARENTS_T = tuple(int(p) for p in PARENTS)
-TINY = PSConfig(num_types=2, num_candidates=2, min_keep=1, min_score=0.35, threshold=float("-inf"),
-                median_size=3, search_size=5, search_step=2, max_people=4, num_roots=8)
+TINY = PSConfig(
+    num_types=2,
+    num_candidates=2,
+    min_keep=1,
+    min_score=0.35,
+    threshold=float("-inf"),
+    median_size=3,
+    search_size=5,
+    search_step=2,
+    max_people=4,
+    num_roots=8,
+)
 SMALL = PSConfig(num_types=2, num_candidates=10, threshold=-15.0, max_people=4, num_roots=16)
 
 
 def random_params(config, rng, trained=True):
     m = config.num_types
-    p = init_params(config, anchors=rng.normal(scale=15.0, size=(NUM_JOINTS, m, 2)),
-                    lengths=rng.uniform(0.1, 0.5, NUM_JOINTS), trained=trained)
+    p = init_params(
+        config,
+        anchors=rng.normal(scale=15.0, size=(NUM_JOINTS, m, 2)),
+        lengths=rng.uniform(0.1, 0.5, NUM_JOINTS),
+        trained=trained,
+    )
     f = lambda x: jnp.asarray(x, jnp.float32)
     return dataclasses.replace(
-        p, alpha=f(rng.uniform(0.5, 1.5, NUM_JOINTS)),
-        w=f(np.asarray(p.w) + rng.normal(scale=0.5, size=p.w.shape) * (PARENTS >= 0)[:, None, None, None]),
-        b_node=f(rng.normal(size=p.b_node.shape)), b_edge=f(rng.normal(size=p.b_edge.shape)))
+        p,
+        alpha=f(rng.uniform(0.5, 1.5, NUM_JOINTS)),
+        w=f(
+            np.asarray(p.w)
+            + rng.normal(scale=0.5, size=p.w.shape) * (PARENTS >= 0)[:, None, None, None]
+        ),
+        b_node=f(rng.normal(size=p.b_node.shape)),
+        b_edge=f(rng.normal(size=p.b_edge.shape)),
+    )
 
 
 def random_view(rng, cam, hw, hole_frac=0.3):
@@ -120,13 +140,13 @@ def test_depth_at_is_masked_median_with_fallback():
     rng = np.random.default_rng(3)
     depth = rng.uniform(1000, 2000, size=(40, 50))
     depth[rng.uniform(size=depth.shape) < 0.5] = 0
-    depth[5:25, 5:25] = 0                          # a hole larger than the 7x7 window
+    depth[5:25, 5:25] = 0  # a hole larger than the 7x7 window
     cfg = PSConfig(search_size=31, search_step=3)
     uv = np.array([[30.2, 30.7], [15.0, 15.0], [0.0, 0.0], [49.0, 39.0], [10.0, 12.0]])
     got = np.asarray(depth_at(jnp.asarray(depth, jnp.float32), jnp.asarray(uv, jnp.float32), cfg))
     for (u, v), g in zip(uv, got):
         pu, pv = int(round(u)), int(round(v))
-        win = depth[max(pv - 3, 0):pv + 4, max(pu - 3, 0):pu + 4]
+        win = depth[max(pv - 3, 0) : pv + 4, max(pu - 3, 0) : pu + 4]
         if np.any(win > 0):
             assert g == pytest.approx(np.median(win[win > 0]), rel=1e-5)
         else:
@@ -173,7 +193,9 @@ def test_no_person_gives_no_skeleton(seed):
     depth = toy.scene_depth(cam, [])
     out = detect(init_params(SMALL, trained=True), scores, depth, cam)
     assert out.num_valid == 0
-    zero = detect(init_params(SMALL, trained=True), np.zeros_like(scores), np.zeros_like(depth), cam)
+    zero = detect(
+        init_params(SMALL, trained=True), np.zeros_like(scores), np.zeros_like(depth), cam
+    )
     assert zero.num_valid == 0
 
 
@@ -183,15 +205,20 @@ def test_detect_views_matches_per_view_and_empty_frames():
     empty_scores = np.zeros_like(scores)
     params = init_params(SMALL, trained=True)
     cams = jax.tree.map(lambda x: jnp.stack([x, x]), cam)
-    out = jax.device_get(detect_views(params, np.stack([scores, empty_scores]),
-                                      np.stack([depth, depth]), cams))
+    out = jax.device_get(
+        detect_views(params, np.stack([scores, empty_scores]), np.stack([depth, depth]), cams)
+    )
     one = jax.device_get(detect(params, scores, depth, cam))
     assert out.valid.shape == (2, SMALL.max_people)
     np.testing.assert_array_equal(out.valid[0], one.valid)
     np.testing.assert_allclose(out.uv[0], one.uv, atol=1e-4)
     assert not out.valid[1].any()
-    none = detect_views(params, np.zeros((0,) + scores.shape, np.float32),
-                        np.zeros((0,) + depth.shape), jax.tree.map(lambda x: x[:0], cams))
+    none = detect_views(
+        params,
+        np.zeros((0,) + scores.shape, np.float32),
+        np.zeros((0,) + depth.shape),
+        jax.tree.map(lambda x: x[:0], cams),
+    )
     assert none.uv.shape == (0, SMALL.max_people, NUM_JOINTS, 2) and none.valid.shape == (0, 4)
 
 

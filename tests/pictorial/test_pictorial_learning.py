@@ -30,9 +30,17 @@ def toy_views(seed, n=6):
     views = []
     for i in range(n):
         k = i % 3
-        people = [toy.toy_person([rng.uniform(-900, 900), rng.uniform(-300, 0), rng.uniform(2600, 3400)],
-                                 rng, 40.0) for _ in range(k)]
-        uv = np.stack([toy.project_np(cam, p) for p in people]) if k else np.zeros((0, NUM_JOINTS, 2))
+        people = [
+            toy.toy_person(
+                [rng.uniform(-900, 900), rng.uniform(-300, 0), rng.uniform(2600, 3400)], rng, 40.0
+            )
+            for _ in range(k)
+        ]
+        uv = (
+            np.stack([toy.project_np(cam, p) for p in people])
+            if k
+            else np.zeros((0, NUM_JOINTS, 2))
+        )
         scores = toy.score_maps(uv, (30, 40), clutter=2, rng=rng)
         kp = np.concatenate([uv, np.full(uv.shape[:2] + (1,), 2.0)], -1)
         if k:
@@ -81,16 +89,23 @@ def test_subgradient_of_the_max_is_the_argmax_features():
     views = toy_views(1, n=6)
     rng = np.random.default_rng(0)
     params = initial_params(views, CFG)
-    params = params.with_weights({**params.weights(),  # random biases: no ties in the argmax
-                                  "b_node": jnp.asarray(rng.normal(size=params.b_node.shape), jnp.float32),
-                                  "b_edge": jnp.asarray(rng.normal(size=params.b_edge.shape), jnp.float32)})
+    params = params.with_weights(
+        {
+            **params.weights(),  # random biases: no ties in the argmax
+            "b_node": jnp.asarray(rng.normal(size=params.b_node.shape), jnp.float32),
+            "b_edge": jnp.asarray(rng.normal(size=params.b_edge.shape), jnp.float32),
+        }
+    )
     v = views[1]
     cand = jax.jit(extract_candidates, static_argnames="config")(
-        jnp.asarray(v.scores), jnp.asarray(v.depth, jnp.float32), v.camera, config=CFG)
+        jnp.asarray(v.scores), jnp.asarray(v.depth, jnp.float32), v.camera, config=CFG
+    )
 
     def best(weights):
         un, pw, mask = potentials(params.with_weights(weights), cand, CFG)
-        return jnp.max(tree_max_product(un, pw, tuple(int(p) for p in PARENTS), state_mask=mask).root_scores)
+        return jnp.max(
+            tree_max_product(un, pw, tuple(int(p) for p in PARENTS), state_mask=mask).root_scores
+        )
 
     g = jax.jit(jax.grad(best))(params.weights())
     un, pw, mask = potentials(params, cand, CFG)
