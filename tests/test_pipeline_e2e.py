@@ -8,7 +8,6 @@ accuracy. Accuracy of the shipped models is measured by ``make demo``.
 
 import json
 import pathlib
-import subprocess
 import sys
 
 import jax
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 
 from mvpose_jax import geometry, pipeline
-from mvpose_jax.data.types import MultiViewFrame, Person3D
+from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.skeleton import NUM_JOINTS
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -37,14 +36,26 @@ def tiny_frames(n, num_views=3, seed=0, day=1):
     for i in range(n):
         r = np.random.default_rng(seed + i)
         ids = tuple(day * 10**10 + (v + 1) * 10**7 + i for v in range(num_views))
-        gt = Person3D(frame_id="_".join(map(str, ids)), person_id=0,
-                      keypoints=r.normal(0, 300, (NUM_JOINTS, 3)) + [0, 0, 3000],
+        rig = tiny_rig(num_views)
+        fid = "_".join(map(str, ids))
+        room = r.normal(0, 150, (NUM_JOINTS, 3)) + [0, 0, 1000]
+        ref = np.asarray(geometry.world_to_ref(rig, room.astype(np.float32)), np.float64)
+        gt = Person3D(frame_id=fid, person_id=0, keypoints=ref,
                       visibility=np.full(NUM_JOINTS, 2))
+        persons2d = []
+        for v in range(num_views):
+            uv, _ = geometry.project(rig.camera(v), room.astype(np.float32))
+            uv = np.asarray(uv, np.float64)
+            lo, hi = uv.min(0), uv.max(0)
+            persons2d.append([Person2D(image_id=ids[v], person_id=0, role="clinician",
+                                       keypoints=np.concatenate([uv, np.full((NUM_JOINTS, 1),
+                                                                             2.0)], 1),
+                                       bbox=[*lo, *(hi - lo)])])
         frames.append(MultiViewFrame(
-            frame_id="_".join(map(str, ids)), image_ids=ids, day=day, rig=tiny_rig(num_views),
+            frame_id=fid, image_ids=ids, day=day, rig=rig,
             color=r.integers(0, 255, (num_views, H, W, 3), dtype=np.uint8),
             depth=(2500 + r.integers(0, 500, (num_views, H, W))).astype(np.uint16),
-            persons2d=[[] for _ in range(num_views)], persons3d=[gt]))
+            persons2d=persons2d, persons3d=[gt]))
     return frames
 
 
@@ -77,7 +88,8 @@ def tiny_detector(det_cfg, seed=0):
             return np.full(shape, bias, dtype)
         return np.zeros(shape, dtype)
 
-    state = nnx.State(jax.tree_util.tree_map_with_path(fill, state.to_pure_dict()))
+    filled = jax.tree_util.tree_map_with_path(fill, nnx.to_pure_dict(state))
+    nnx.replace_by_pure_dict(state, filled)
     model = nnx.merge(graph, state)
     model.eval()
     return model
@@ -184,14 +196,19 @@ def test_dataset_run_resumes_and_predictions_are_read_by_the_cli(tiny, tmp_path)
     paths = pipeline.export_predictions(pipeline.collect_results(full), tmp_path / "export")
     pred = json.loads(pathlib.Path(paths["predictions3d"]).read_text())
     assert {p["image_ids"] for p in pred} <= {f.frame_id for f in frames}
-    evaluate = pytest.importorskip("mvpose_jax.evaluate")
-    del evaluate
-    for cmd, key in (("errors3d", "predictions3d"), ("detect3d", "predictions3d"),
-                     ("pck2d", "detections2d")):
-        args = [sys.executable, "-m", "mvpose_jax.evaluate", cmd, "--gt", str(ann)]
-        args += ["--dt" if cmd == "pck2d" else "--pred", paths[key]]
-        out = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=120)
-        assert out.returncode == 0, out.stderr[-2000:]
+    from mvpose_jax import evaluate
+
+    for cmd, key in (("errors3d", "predictions3d"), ("errors3d", "predictions3d_initial"),
+                     ("detect3d", "predictions3d"), ("pck2d", "detections2d")):
+        out_json = tmp_path / f"{cmd}_{key}.json"
+        args = [cmd, "--gt", str(ann), "--dt" if cmd == "pck2d" else "--pred", paths[key],
+                "--json", str(out_json)]
+        assert evaluate.main(args) == 0  # the CLI's entry point, in this process
+        res = json.loads(out_json.read_text())
+        if cmd == "detect3d":
+            assert res["num_predictions"] == len(pred) and res["num_gt"] == 3
+        if cmd == "pck2d":
+            assert res["num_persons"] == 9  # 3 frames x 3 views, one person each
 
 
 def test_pipeline_config_errors(tmp_path):
