@@ -1,0 +1,54 @@
+"""End-to-end run of the Table-1 experiment on a tiny synthetic dataset (slow: minutes)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from configs import detector as detector_configs
+from configs import single_view
+from mvpose_jax.pictorial.experiment import format_table, parse_setting, pck_row, setting_name
+
+
+def test_setting_names_and_rows():
+    assert parse_setting("3dps:rgb") == ("3dps", "rgb")
+    assert setting_name("2dps:depth") == "Deep2DPS (Depth)"
+    with pytest.raises(ValueError, match="mode"):
+        parse_setting("4dps:rgb")
+    with pytest.raises(ValueError, match="modality"):
+        parse_setting("3dps:ir")
+    with pytest.raises(ValueError, match="<mode>:<modality>"):
+        parse_setting("3dps")
+    row = pck_row({"Head": 90.0, "Shou": 80.0, "Elbo": 70.0, "Wris": 60.0, "Hip": 50.0})
+    assert row["Avg"] == pytest.approx(70.0) and row["Shld"] == 80.0
+    assert "Deep3DPS" in format_table({"Deep3DPS (RGB)": row}, "t")
+    with pytest.raises(ValueError, match="no group Hip"):
+        pck_row({"Head": 1.0, "Shou": 1.0, "Elbo": 1.0, "Wris": 1.0})
+
+
+@pytest.mark.slow
+def test_table1_smoke_end_to_end(tmp_path):
+    from mvpose_jax import detector
+    from mvpose_jax.pictorial import load_params
+    from mvpose_jax.pictorial.experiment import run_table1
+
+    dcfg = detector_configs.get_config("smoke")
+    model = detector.create_detector(dcfg)
+    model.eval()
+    detector.export_detector(model, dcfg, tmp_path / "det")
+    cfg = single_view.get_config("smoke")
+    cfg.data.synthetic.frames = 4
+    cfg.detectors.rgbd = str(tmp_path / "det")
+    cfg.settings = ("3dps:rgbd", "argmax:rgbd")
+    cfg.train.steps = 3
+    cfg.ship_dir = str(tmp_path / "ship")
+    metrics = run_table1(cfg, tmp_path / "work")
+    assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)"}
+    for row in metrics["table1"].values():
+        assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
+    saved = json.loads((tmp_path / "work" / "metrics.json").read_text())
+    assert saved["data"]["test_days"] == [2]
+    assert (tmp_path / "work" / "table.txt").exists()
+    params, meta = load_params(tmp_path / "ship" / "pictorial_rgbd")
+    assert params.trained and meta["setting"] == "3dps:rgbd"
+    assert np.all(np.isfinite(np.asarray(params.w)))
