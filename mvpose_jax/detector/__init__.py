@@ -19,12 +19,29 @@ import numpy as np
 from flax import nnx
 
 from mvpose_jax.detector.checkpoint import export_detector, load_detector
-from mvpose_jax.detector.inputs import (CELL_OFFSET, DEPTH_SCALE, RGB_MEAN, RGB_STD,
-                                        cell_to_pixel, pixel_to_cell, prepare_inputs)
-from mvpose_jax.detector.model import (ARCHITECTURES, MODALITY_CHANNELS, OUTPUT_STRIDE,
-                                       ResNet18, ResNet34, ResNet50, ResNet101, ResNetDetector,
-                                       ResNetTiny, create_detector, output_shape,
-                                       scores_from_logits)
+from mvpose_jax.detector.inputs import (
+    CELL_OFFSET,
+    DEPTH_SCALE,
+    RGB_MEAN,
+    RGB_STD,
+    cell_to_pixel,
+    pixel_to_cell,
+    prepare_inputs,
+)
+from mvpose_jax.detector.model import (
+    ARCHITECTURES,
+    MODALITY_CHANNELS,
+    OUTPUT_STRIDE,
+    ResNet18,
+    ResNet34,
+    ResNet50,
+    ResNet101,
+    ResNetDetector,
+    ResNetTiny,
+    create_detector,
+    output_shape,
+    scores_from_logits,
+)
 
 __all__ = [
     "ARCHITECTURES", "CELL_OFFSET", "DEPTH_SCALE", "MODALITY_CHANNELS", "OUTPUT_STRIDE",

@@ -215,7 +215,8 @@ def load_detector(checkpoint_dir, config=None):
             graphdef, abs_params, abs_bs = abstract_model_state(stored)
             from mvpose_jax.detector.train import abstract_train_state  # avoid an import cycle
 
-            full = mgr.restore(step, abstract_train_state(stored), stored)
+            stored_cfg = ml_collections.ConfigDict(stored)
+            full = mgr.restore(step, abstract_train_state(stored_cfg), stored_cfg)
         finally:
             mgr.close()
         params, batch_stats = full["params"], full["batch_stats"]

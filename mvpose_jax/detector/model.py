@@ -229,10 +229,54 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
     if seed is None:
         seed = int(config.get("seed", 0))
     stages, block = ARCHITECTURES[arch]
-    return ResNetDetector(stages, block, in_channels=MODALITY_CHANNELS[modality],
-                          width=int(model_cfg["width"]), locref=bool(model_cfg.get("locref", False)),
-                          head_bias_init=float(model_cfg.get("head_bias_init", -4.0)),
-                          rngs=nnx.Rngs(seed))
+    head_bias = float(model_cfg.get("head_bias_init", -4.0))
+    abstract = nnx.eval_shape(lambda: ResNetDetector(
+        stages, block, in_channels=MODALITY_CHANNELS[modality], width=int(model_cfg["width"]),
+        locref=bool(model_cfg.get("locref", False)), head_bias_init=head_bias,
+        rngs=nnx.Rngs(seed)))
+    return host_initialize(abstract, seed, block, head_bias)
+
+
+def host_initialize(abstract: ResNetDetector, seed: int, block: str,
+                    head_bias_init: float) -> ResNetDetector:
+    """Fills an abstract detector (from ``nnx.eval_shape``) with initial weights on the host.
+
+    The distributions are those of the module's own initialisers — He-normal (fan-out)
+    convolution kernels, N(0, 0.01^2) head kernels, the head bias at ``head_bias_init``,
+    BatchNorm as the identity except a zero scale on the last BatchNorm of every residual
+    branch — but drawn with ``np.random.default_rng(seed)``, so building a model compiles no
+    XLA program (eager initialisation compiles one random kernel per parameter shape, which
+    dominates the start-up time of small runs on the CPU).
+    """
+    graphdef, state = nnx.split(abstract)
+    rng = np.random.default_rng(seed)
+    last_bn = "bn2" if block == "basic" else "bn3"
+
+    def fill(path, var):
+        names = [str(p) for p in path]
+        shape, dtype = var.shape, var.dtype
+        leaf, owner = names[-1], names[-2] if len(names) > 1 else ""
+        is_head = names[0] in ("head", "locref_head")
+        if leaf == "kernel":
+            if is_head:
+                value = rng.normal(0.0, 0.01, shape)
+            else:
+                fan_out = shape[0] * shape[1] * shape[3]
+                value = rng.normal(0.0, np.sqrt(2.0 / fan_out), shape)
+        elif leaf == "bias" and names[0] == "head":
+            value = np.full(shape, head_bias_init)
+        elif leaf == "scale":
+            value = np.zeros(shape) if owner == last_bn else np.ones(shape)
+        elif leaf == "var":
+            value = np.ones(shape)
+        elif leaf in ("bias", "mean"):
+            value = np.zeros(shape)
+        else:
+            raise ValueError(f"host_initialize: unexpected variable {'/'.join(names)}")
+        return jnp.asarray(value, dtype)
+
+    flat = [(path, var.replace(fill(path, var))) for path, var in nnx.to_flat_state(state)]
+    return nnx.merge(graphdef, nnx.from_flat_state(flat))
 
 
 def output_shape(height: int, width: int) -> tuple[int, int]:

@@ -30,9 +30,13 @@ from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from mvpose_jax.detector.checkpoint import (TrainCheckpoints, abstract_model_state,
-                                            export_detector)
-from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample
+from mvpose_jax.detector.checkpoint import (
+    TrainCheckpoints,
+    abstract_model_state,
+    config_to_dict,
+    export_detector,
+)
+from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample, data_from_mvor
 from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, output_shape
 from mvpose_jax.detector.targets import batch_targets, detector_loss, sample_negatives
@@ -119,14 +123,23 @@ def make_mesh(devices=None) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.array(devices), ("data",))
 
 
+_STEP_CACHE: dict = {}
+
+
 def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
-    """The jitted step ``(state, images, keypoints) -> (state, metrics)``.
+    """The jitted step (cached per graphdef, config and mesh, so it compiles once).
+
+    The jitted step ``(state, images, keypoints) -> (state, metrics)``.
 
     ``images`` (B, H, W, C) float32 normalised inputs and ``keypoints`` (B, P, J, 3) in
     network-input pixels are sharded over the mesh's "data" axis; B must be a multiple of
     the number of devices. The negative-sampling key of step ``t`` is
     ``fold_in(key(rng), t)``.
     """
+    cache_key = (graphdef, json.dumps(config_to_dict(config), sort_keys=True),
+                 tuple(d.id for d in mesh.devices.flat))
+    if cache_key in _STEP_CACHE:
+        return _STEP_CACHE[cache_key]
     tx = make_optimizer(config)
     radius, neg_ratio = float(config.train.radius), float(config.train.neg_ratio)
     locref_weight = float(config.train.locref_weight)
@@ -150,7 +163,7 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
         params = optax.apply_updates(state["params"], updates)
         new_state = dict(state, params=params, batch_stats=new_bs, opt_state=opt_state,
                          step=state["step"] + 1, data=data_state)
-        metrics = dict(metrics, loss=loss, grad_norm=optax.global_norm(grads))
+        metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
         return new_state, metrics
 
     jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(repl, repl))
@@ -176,6 +189,7 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
 
     step.replicated = repl
     step.jitted = jitted
+    _STEP_CACHE[cache_key] = step
     return step
 
 
@@ -354,3 +368,94 @@ def read_metrics(workdir) -> list[dict]:
     """The records of ``<workdir>/metrics.jsonl``."""
     path = pathlib.Path(workdir) / "metrics.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def frame_day(frame_id: str) -> int:
+    """Recording day of an MVOR multi-view id (image id = day * 10**10 + cam * 10**7 + n)."""
+    return int(str(frame_id).split("_")[0]) // 10**10
+
+
+def split_frames(frame_ids, val_days, val_fraction: float) -> tuple[list[int], list[int]]:
+    """(train indices, validation indices) of frames: by day, or by a final fraction when the
+    dataset has a single day. ``val_days`` may use -1 for the last day."""
+    days = [frame_day(f) for f in frame_ids]
+    uniq = sorted(set(days))
+    if not uniq:
+        raise ValueError("split_frames: no frames")
+    if len(uniq) == 1:
+        n_val = max(1, int(round(len(days) * float(val_fraction))))
+        if n_val >= len(days):
+            raise ValueError(f"split_frames: {len(days)} frames cannot give a validation fraction "
+                             f"of {val_fraction} and a training set")
+        idx = list(range(len(days)))
+        return idx[:-n_val], idx[-n_val:]
+    val = {uniq[d] if d < 0 else d for d in val_days}
+    unknown = val - set(uniq)
+    if unknown:
+        raise ValueError(f"split_frames: validation days {sorted(unknown)} not in the dataset's "
+                         f"days {uniq}")
+    tr = [i for i, d in enumerate(days) if d not in val]
+    va = [i for i, d in enumerate(days) if d in val]
+    if not tr:
+        raise ValueError(f"split_frames: every day {uniq} is a validation day")
+    return tr, va
+
+
+class _Subset:
+    def __init__(self, ds, indices):
+        self.ds, self.indices = ds, list(indices)
+
+    def __len__(self):
+        return len(self.indices)
+
+    def __getitem__(self, i):
+        return self.ds[self.indices[i]]
+
+
+def format_pck_table(rows: dict[str, dict]) -> str:
+    """A paper-style PCK table (percent), one row per model."""
+    cols = list(PCK_GROUPS) + ["mean"]
+    lines = [f"{'model':<16}" + "".join(f"{c:>8}" for c in cols)]
+    for name, pck in rows.items():
+        lines.append(f"{name:<16}" + "".join(f"{100 * pck[c]:8.1f}" for c in cols))
+    return "\n".join(lines)
+
+
+def train_and_evaluate(config, workdir, *, stop_at_step: int | None = None,
+                       progress: bool = True) -> dict:
+    """Trains a detector on an MVOR-layout dataset and evaluates it on the validation days.
+
+    Reads ``config.data.annotations`` / ``config.data.root`` with
+    :func:`mvpose_jax.data.mvor.load_mvor`, uses each view's ``persons2d`` keypoints,
+    splits frames by day (``data.val_days``), optionally starts from torchvision weights
+    (``model.init_torchvision``), trains with :func:`train` and writes
+    ``<workdir>/metrics.json`` (validation per-part peak PCK, last training metrics, config).
+    """
+    from mvpose_jax.data.mvor import load_mvor
+
+    if not config.data.annotations:
+        raise ValueError("train_and_evaluate: set config.data.annotations (an MVOR-layout JSON)")
+    ds = load_mvor(config.data.annotations, root=config.data.root or None)
+    tr, va = split_frames(ds.frame_ids, tuple(config.data.val_days), config.data.val_fraction)
+    if config.data.max_frames > 0:
+        tr = tr[:int(config.data.max_frames)]
+        va = va[:max(1, int(config.data.max_frames) // 2)]
+    kw = dict(scale=float(config.data.scale), modality=config.data.modality,
+              max_persons=int(config.data.max_persons))
+    train_data = data_from_mvor(_Subset(ds, tr), **kw)
+    val_data = data_from_mvor(_Subset(ds, va), **kw)
+    logging.info("detector data: %d training and %d validation images", len(train_data),
+                 len(val_data))
+    init_model = None
+    if config.model.init_torchvision:
+        from mvpose_jax.detector.torch_import import load_torchvision_weights
+
+        init_model = load_torchvision_weights(create_detector(config),
+                                              config.model.init_torchvision)
+    out = train(config, workdir, train_data, val_data, stop_at_step=stop_at_step,
+                init_model=init_model, progress=progress)
+    result = {"val_pck": out["val"], "train": out["train"], "step": out["step"],
+              "num_train_images": len(train_data), "num_val_images": len(val_data),
+              "config": config_to_dict(config)}
+    pathlib.Path(workdir, "metrics.json").write_text(json.dumps(result, indent=2))
+    return result

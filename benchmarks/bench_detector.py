@@ -1,0 +1,203 @@
+"""Detector speed: the Flax NNX model vs the same architecture in plain torch.nn (CPU).
+
+    python -m benchmarks.run_all --only bench_detector     # or: make bench
+
+ResNet-18 (output stride 8, dilated last stages) at 408 x 544 RGB-D input (the paper's 85 %
+of 480 x 640), batch 2, at full width (64) and at the shipped width (16). Measured per
+framework: forward throughput in eval mode (images / s) and the time of one training step
+(forward, sigmoid cross-entropy, backward, SGD-momentum update). The Flax step is the
+library's jitted step (``make_train_step``, which also builds targets and samples negatives
+on the fly); the torch step gets precomputed targets and weights. Both see identical
+weights, and the forward outputs are compared (max abs difference reported). Timings are
+medians of a few repetitions after a warm-up (compilation excluded, reported apart).
+Without torch the torch columns are empty.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from configs.detector import get_config
+from mvpose_jax.detector import predict_scores
+from mvpose_jax.detector.model import create_detector
+from mvpose_jax.detector.targets import batch_targets, sample_negatives
+from mvpose_jax.detector.train import init_train_state, make_mesh, make_train_step, replicate
+
+H, W, B = 408, 544, 2
+WIDTHS = (64, 16)
+REPS = 3
+
+
+def _median_time(fn, reps=REPS):
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _config(width):
+    c = get_config("shipped")
+    c.model.width = width
+    c.data.scale = 0.85
+    c.optim.name, c.optim.schedule, c.optim.lr = "sgd", "constant", 1e-4
+    c.optim.grad_clip = 0.0
+    c.train.radius = 15.0
+    c.train.batch_size = B
+    return c
+
+
+def _inputs(seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(B, H, W, 4)).astype(np.float32)
+    kp = np.zeros((B, 3, 10, 3), np.float32)
+    kp[..., 0] = rng.uniform(0, W, kp.shape[:-1])
+    kp[..., 1] = rng.uniform(0, H, kp.shape[:-1])
+    kp[..., 2] = 2
+    return x, kp
+
+
+def bench_flax(width):
+    c = _config(width)
+    x, kp = _inputs()
+    model = create_detector(c)
+    model.eval()
+    t = time.perf_counter()
+    predict_scores(model, x).block_until_ready()
+    compile_fwd = time.perf_counter() - t
+    fwd = _median_time(lambda: predict_scores(model, x).block_until_ready())
+    mesh = make_mesh(jax.devices()[:1])
+    graphdef, state = init_train_state(c, create_detector(c))
+    state = replicate(state, mesh)
+    step = make_train_step(graphdef, c, mesh)
+    t = time.perf_counter()
+    state, m = step(state, x, kp)
+    jax.block_until_ready(m["loss"])
+    compile_step = time.perf_counter() - t
+    holder = {"state": state}
+
+    def one():
+        holder["state"], mm = step(holder["state"], x, kp)
+        jax.block_until_ready(mm["loss"])
+
+    train = _median_time(one)
+    return {"forward_s": fwd, "images_per_s": B / fwd, "train_step_s": train,
+            "compile_forward_s": compile_fwd, "compile_train_step_s": compile_step}, model, c
+
+
+def bench_torch(width, flax_model, config):
+    import torch
+
+    from mvpose_jax.detector.torch_reference import torch_detector
+
+    torch.manual_seed(0)
+    tm = torch_detector("resnet18", in_channels=4, width=width)
+    x, kp = _inputs()
+    # identical weights: flax -> torch
+    _copy_flax_to_torch(flax_model, tm)
+    tm.eval()
+    xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
+    with torch.inference_mode():
+        ref = tm(xt).numpy().transpose(0, 2, 3, 1)
+        fwd = _median_time(lambda: tm(xt))
+    got = np.asarray(nnx.jit(lambda m, v: m(v)["logits"])(flax_model, jnp.asarray(x)))
+    max_diff = float(np.abs(got - ref).max())
+    out_hw = (-(-H // 8), -(-W // 8))
+    tgt, _ = batch_targets(jnp.asarray(kp), out_hw, float(config.train.radius))
+    wts = sample_negatives(jax.random.key(0), tgt, 3.0)
+    tgt_t = torch.from_numpy(np.asarray(tgt).transpose(0, 3, 1, 2).copy())
+    w_t = torch.from_numpy(np.asarray(wts).transpose(0, 3, 1, 2).copy())
+    tm.train()
+    opt = torch.optim.SGD(tm.parameters(), lr=1e-4, momentum=0.9, weight_decay=1e-4)
+
+    def one():
+        opt.zero_grad(set_to_none=True)
+        logits = tm(xt)
+        ce = torch.nn.functional.binary_cross_entropy_with_logits(logits, tgt_t, reduction="none")
+        loss = (ce * w_t).sum() / w_t.sum().clamp_min(1.0)
+        loss.backward()
+        opt.step()
+
+    one()
+    train = _median_time(one)
+    return {"forward_s": fwd, "images_per_s": B / fwd, "train_step_s": train,
+            "max_abs_logit_diff": max_diff, "threads": torch.get_num_threads()}
+
+
+def _copy_flax_to_torch(fm, tm):
+    import torch
+
+    def conv(src, dst):
+        k = np.asarray(src.kernel[...])
+        dst.weight.copy_(torch.from_numpy(np.transpose(k, (3, 2, 0, 1)).copy()))
+
+    def bn(src, dst):
+        dst.weight.copy_(torch.from_numpy(np.array(src.scale[...])))
+        dst.bias.copy_(torch.from_numpy(np.array(src.bias[...])))
+        dst.running_mean.copy_(torch.from_numpy(np.array(src.mean[...])))
+        dst.running_var.copy_(torch.from_numpy(np.array(src.var[...])))
+
+    with torch.no_grad():
+        conv(fm.stem_conv, tm.conv1)
+        bn(fm.stem_bn, tm.bn1)
+        for k, stage in enumerate(fm.stages):
+            for i, blk in enumerate(stage):
+                tb = getattr(tm, f"layer{k + 1}")[i]
+                for n in (1, 2, 3):
+                    if hasattr(blk, f"conv{n}"):
+                        conv(getattr(blk, f"conv{n}"), getattr(tb, f"conv{n}"))
+                        bn(getattr(blk, f"bn{n}"), getattr(tb, f"bn{n}"))
+                if blk.downsample_conv is not None:
+                    conv(blk.downsample_conv, tb.downsample[0])
+                    bn(blk.downsample_bn, tb.downsample[1])
+        k = np.asarray(fm.head.kernel[...])
+        tm.head.weight.copy_(torch.from_numpy(np.transpose(k, (3, 2, 0, 1)).copy()))
+        tm.head.bias.copy_(torch.from_numpy(np.array(fm.head.bias[...])))
+
+
+def main(out_dir: pathlib.Path):
+    out_dir = pathlib.Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        import torch  # noqa: F401
+
+        have_torch = True
+    except ImportError:
+        have_torch = False
+    results = {"input": [B, H, W, 4], "arch": "resnet18", "devices": str(jax.devices()),
+               "rows": []}
+    for width in WIDTHS:
+        fl, model, cfg = bench_flax(width)
+        row = {"width": width, "flax": fl}
+        if have_torch:
+            row["torch"] = bench_torch(width, model, cfg)
+            row["forward_speedup"] = row["torch"]["forward_s"] / fl["forward_s"]
+            row["train_speedup"] = row["torch"]["train_step_s"] / fl["train_step_s"]
+        results["rows"].append(row)
+    (out_dir / "detector.json").write_text(json.dumps(results, indent=2))
+    print(f"detector ResNet-18 stride 8, input {B}x{H}x{W}x4, CPU ({jax.device_count()} device)")
+    print(f"{'width':>6} {'flax fwd img/s':>15} {'torch fwd img/s':>16} {'ratio':>6} "
+          f"{'flax step s':>12} {'torch step s':>13} {'ratio':>6} {'max|dlogit|':>12}")
+    for r in results["rows"]:
+        t = r.get("torch")
+        print(f"{r['width']:>6} {r['flax']['images_per_s']:15.2f} "
+              f"{(t['images_per_s'] if t else float('nan')):16.2f} "
+              f"{r.get('forward_speedup', float('nan')):6.2f} {r['flax']['train_step_s']:12.3f} "
+              f"{(t['train_step_s'] if t else float('nan')):13.3f} "
+              f"{r.get('train_speedup', float('nan')):6.2f} "
+              f"{(t['max_abs_logit_diff'] if t else float('nan')):12.2e}")
+    print("ratio = torch time / flax time (> 1: flax faster)")
+    return results
+
+
+if __name__ == "__main__":
+    main(pathlib.Path("outputs/bench"))
