@@ -42,12 +42,12 @@ except ImportError:  # pragma: no cover - scipy is a project dependency
     ndi = None
 
 
-def _best_time(fn, repeats: int) -> float:
-    """Best wall time in seconds of ``fn()`` over ``repeats`` runs (results blocked on)."""
+def _best_time(fn, repeats: int, *args) -> float:
+    """Best wall time in seconds of ``fn(*args)`` over ``repeats`` runs (results blocked on)."""
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn())
+        jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - t0)
     return best
 
@@ -127,15 +127,21 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
             entry = {}
             outs = {}
             for method in ("auto", "dense", "envelope"):
-                fn = jax.jit(functools.partial(ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), method=method))
+                fn = jax.jit(
+                    functools.partial(
+                        ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), method=method
+                    )
+                )
                 outs[method] = np.asarray(fn(fj))
-                entry[f"ops_{method}_s"] = _best_time(lambda: fn(fj), repeats)
+                entry[f"ops_{method}_s"] = _best_time(fn, repeats, fj)
             out = outs["auto"]
             fn_arg = jax.jit(
-                functools.partial(ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), return_argmax=True)
+                functools.partial(
+                    ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), return_argmax=True
+                )
             )
             fn_arg(fj)
-            entry["ops_auto_argmax_s"] = _best_time(lambda: fn_arg(fj), repeats)
+            entry["ops_auto_argmax_s"] = _best_time(fn_arg, repeats, fj)
             t0 = time.perf_counter()
             ref_dense = numpy_dt_2d(f, dense_np)
             entry["numpy_dense_s"] = time.perf_counter() - t0
@@ -150,7 +156,9 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
                 t0 = time.perf_counter()
                 ref_env = numpy_dt_2d(f, env_np)
                 entry["numpy_envelope_s"] = time.perf_counter() - t0
-                entry["equal_numpy_envelope"] = bool(np.allclose(out, ref_env, rtol=1e-6, atol=1e-4))
+                entry["equal_numpy_envelope"] = bool(
+                    np.allclose(out, ref_env, rtol=1e-6, atol=1e-4)
+                )
             if case == "binary":
                 if ndi is None:
                     entry["scipy_edt_s"] = "not installed"
@@ -186,7 +194,9 @@ def numpy_tree_solve(unaries: np.ndarray, tables: list, parents: np.ndarray, chu
         for c in level:
             msg = np.empty((p_count, s), np.float32)
             for k in range(0, p_count, chunk):
-                msg[k : k + chunk] = np.max(tables[c][k : k + chunk] + beliefs[k : k + chunk, c, None, :], axis=-1)
+                msg[k : k + chunk] = np.max(
+                    tables[c][k : k + chunk] + beliefs[k : k + chunk, c, None, :], axis=-1
+                )
             beliefs[:, structure.parents[c]] += msg
     root_scores = beliefs[:, structure.root]
     states = np.zeros((p_count, n), np.int64)
@@ -244,8 +254,16 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     n, s = len(parents), 343
     root = int(np.flatnonzero(parents == -1)[0])
     unaries = rng.standard_normal((problems, n, s), dtype=np.float32)
-    tables = [None if c == root else rng.standard_normal((problems, s, s), dtype=np.float32) for c in range(n)]
-    out = {"nodes": n, "states": s, "problems": problems, "table_bytes_per_problem": 4 * (n - 1) * s * s}
+    tables = [
+        None if c == root else rng.standard_normal((problems, s, s), dtype=np.float32)
+        for c in range(n)
+    ]
+    out = {
+        "nodes": n,
+        "states": s,
+        "problems": problems,
+        "table_bytes_per_problem": 4 * (n - 1) * s * s,
+    }
 
     def solve(u, pw):
         res = ops.tree_max_product(u, pw, parents)
@@ -256,17 +274,20 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     uj = jnp.asarray(unaries)
     tj = [None if t is None else jnp.asarray(t) for t in tables]
     scores_ops, states_ops = solve_batched(uj, tj)
-    t = _best_time(lambda: solve_batched(uj, tj), repeats)
+    t = _best_time(solve_batched, repeats, uj, tj)
     out["ops_per_edge_tables_problems_per_s"] = problems / t
 
     t0 = time.perf_counter()
     scores_np, states_np = numpy_tree_solve(unaries, tables, parents)
     out["numpy_problems_per_s"] = problems / (time.perf_counter() - t0)
-    out["equal_numpy_root_scores"] = bool(np.allclose(np.asarray(scores_ops), scores_np, rtol=1e-5, atol=1e-4))
+    out["equal_numpy_root_scores"] = bool(
+        np.allclose(np.asarray(scores_ops), scores_np, rtol=1e-5, atol=1e-4)
+    )
     out["equal_numpy_states"] = bool(np.array_equal(np.asarray(states_ops), states_np))
-    best_np = config_scores(unaries, tables, parents, states_np)
     best_ops = config_scores(unaries, tables, parents, np.asarray(states_ops))
-    out["ops_config_score_is_max"] = bool(np.allclose(best_ops, np.asarray(scores_ops).max(-1), rtol=1e-5, atol=1e-3))
+    out["ops_config_score_is_max"] = bool(
+        np.allclose(best_ops, np.asarray(scores_ops).max(-1), rtol=1e-5, atol=1e-3)
+    )
     del tj
 
     # The stacked (N, S, S) layout: XLA copies each edge slice before reducing it.
@@ -279,8 +300,10 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     del stacked
     us = uj[:stacked_count]
     got = solve_batched(us, sj)
-    out["equal_stacked_layout"] = bool(np.array_equal(np.asarray(got[0]), np.asarray(scores_ops[:stacked_count])))
-    t = _best_time(lambda: solve_batched(us, sj), repeats)
+    out["equal_stacked_layout"] = bool(
+        np.array_equal(np.asarray(got[0]), np.asarray(scores_ops[:stacked_count]))
+    )
+    t = _best_time(solve_batched, repeats, us, sj)
     out["ops_stacked_table_problems_per_s"] = stacked_count / t
     del sj
 
@@ -292,16 +315,25 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
         k = pgmax_problems
         pg_tables = jnp.asarray(np.stack([tables[c][:k] for c in kids], axis=1))
         beliefs, pg_states = pg_solve(uj[:k], pg_tables)
-        t = _best_time(lambda: pg_solve(uj[:k], pg_tables), max(1, repeats - 1))
+        t = _best_time(pg_solve, max(1, repeats - 1), uj[:k], pg_tables)
         out["pgmax_problems"] = k
         out["pgmax_problems_per_s"] = k / t
         rb = np.asarray(beliefs)[:, root]
         ours = np.asarray(scores_ops[:k])
         out["pgmax_root_max_marginals_match"] = bool(
-            np.allclose(rb - rb.max(-1, keepdims=True), ours - ours.max(-1, keepdims=True), atol=1e-3)
+            np.allclose(
+                rb - rb.max(-1, keepdims=True), ours - ours.max(-1, keepdims=True), atol=1e-3
+            )
         )
-        pg_scores = config_scores(unaries[:k], [None if t is None else t[:k] for t in tables], parents, np.asarray(pg_states))
-        out["pgmax_map_score_matches"] = bool(np.allclose(pg_scores, ours.max(-1), rtol=1e-5, atol=1e-3))
+        pg_scores = config_scores(
+            unaries[:k],
+            [None if t is None else t[:k] for t in tables],
+            parents,
+            np.asarray(pg_states),
+        )
+        out["pgmax_map_score_matches"] = bool(
+            np.allclose(pg_scores, ours.max(-1), rtol=1e-5, atol=1e-3)
+        )
     return out
 
 
@@ -314,7 +346,7 @@ def bench_median(rng, repeats: int) -> dict:
     dj = jnp.asarray(depth)
     fn = jax.jit(ops.masked_median_filter)
     fn(dj)
-    out = {"ops_480x640_s": _best_time(lambda: fn(dj), repeats)}
+    out = {"ops_480x640_s": _best_time(fn, repeats, dj)}
     if ndi is None:
         out["scipy_generic_filter_60x80_s"] = "not installed"
         return out
@@ -325,11 +357,13 @@ def bench_median(rng, repeats: int) -> dict:
         return 0.0 if v.size == 0 else v[(v.size - 1) // 2]
 
     t0 = time.perf_counter()
-    ref = ndi.generic_filter(crop.astype(np.float64), lower_median, size=7, mode="constant", cval=0.0)
+    ref = ndi.generic_filter(
+        crop.astype(np.float64), lower_median, size=7, mode="constant", cval=0.0
+    )
     out["scipy_generic_filter_60x80_s"] = time.perf_counter() - t0
     cj = jnp.asarray(crop)
     got = fn(cj)
-    out["ops_60x80_s"] = _best_time(lambda: fn(cj), repeats)
+    out["ops_60x80_s"] = _best_time(fn, repeats, cj)
     out["equal_scipy_60x80"] = bool(np.array_equal(np.asarray(got), ref.astype(np.uint16)))
     return out
 
@@ -348,9 +382,14 @@ def _ratio(a, b) -> str:
 
 
 def print_tables(res: dict) -> None:
-    print("\n== ops: distance transform 2-D (seconds per batch of maps; ratio = peer / ops auto) ==")
-    print(f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops dense':>10}{'ops env':>10}{'ops +arg':>10}{'np dense':>10}"
-          f"{'np env':>10}{'scipy EDT':>11}{'vs np':>8}{'vs EDT':>8}  exact")
+    print(
+        "\n== ops: distance transform 2-D (seconds per batch of maps; ratio = peer / ops auto) =="
+    )
+    print(
+        f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops dense':>10}{'ops env':>10}"
+        f"{'ops +arg':>10}{'np dense':>10}{'np env':>10}{'scipy EDT':>11}"
+        f"{'vs np':>8}{'vs EDT':>8}  exact"
+    )
     for name, row in res["distance_transform"].items():
         for case in ("binary", "scores"):
             e = row[case]
@@ -358,13 +397,17 @@ def print_tables(res: dict) -> None:
             env = e.get("numpy_envelope_s", "skipped")
             checks = [k for k in e if k.startswith("equal_")]
             exact = all(e[k] for k in checks)
-            print(f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}{_fmt(e['ops_envelope_s']):>10}"
-                  f"{_fmt(e['ops_auto_argmax_s']):>10}{_fmt(e['numpy_dense_s']):>10}{_fmt(env):>10}"
-                  f"{_fmt(edt):>11}{_ratio(e['numpy_dense_s'], e['ops_auto_s']):>8}"
-                  f"{_ratio(edt, e['ops_auto_s']) if case == 'binary' else '-':>8}  {exact}")
+            print(
+                f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}{_fmt(e['ops_envelope_s']):>10}"
+                f"{_fmt(e['ops_auto_argmax_s']):>10}{_fmt(e['numpy_dense_s']):>10}{_fmt(env):>10}"
+                f"{_fmt(edt):>11}{_ratio(e['numpy_dense_s'], e['ops_auto_s']):>8}"
+                f"{_ratio(edt, e['ops_auto_s']) if case == 'binary' else '-':>8}  {exact}"
+            )
     t = res["tree"]
-    print(f"\n== ops: tree max-product, {t['nodes']} nodes x {t['states']} states, dense f32 "
-          f"(problems/s; ratio = ops / peer) ==")
+    print(
+        f"\n== ops: tree max-product, {t['nodes']} nodes x {t['states']} states, dense f32 "
+        f"(problems/s; ratio = ops / peer) =="
+    )
     ops_rate = t["ops_per_edge_tables_problems_per_s"]
     rows = [
         ("ops, per-edge tables", ops_rate, t["problems"]),
@@ -373,12 +416,25 @@ def print_tables(res: dict) -> None:
         ("pgmax (10 it, T=0)", t["pgmax_problems_per_s"], t.get("pgmax_problems", "-")),
     ]
     for label, rate, count in rows:
-        print(f"  {label:<24}{_fmt(rate):>12} problems/s  on {count:>4} problems   ops/peer {_ratio(ops_rate, rate)}")
-    print("  checks: " + ", ".join(f"{k}={v}" for k, v in t.items() if k.startswith(("equal", "pgmax_root", "pgmax_map", "ops_config"))))
+        print(
+            f"  {label:<24}{_fmt(rate):>12} problems/s  on {count:>4} problems   "
+            f"ops/peer {_ratio(ops_rate, rate)}"
+        )
+    print(
+        "  checks: "
+        + ", ".join(
+            f"{k}={v}"
+            for k, v in t.items()
+            if k.startswith(("equal", "pgmax_root", "pgmax_map", "ops_config"))
+        )
+    )
     m = res["median"]
     print("\n== ops: masked median 7x7 (seconds) ==")
-    print(f"  ops 480x640 {_fmt(m['ops_480x640_s'])}   ops 60x80 {_fmt(m.get('ops_60x80_s', '-'))}   "
-          f"scipy generic_filter 60x80 {_fmt(m['scipy_generic_filter_60x80_s'])}   equal={m.get('equal_scipy_60x80', '-')}")
+    print(
+        f"  ops 480x640 {_fmt(m['ops_480x640_s'])}   ops 60x80 {_fmt(m.get('ops_60x80_s', '-'))}   "
+        f"scipy generic_filter 60x80 {_fmt(m['scipy_generic_filter_60x80_s'])}   "
+        f"equal={m.get('equal_scipy_60x80', '-')}"
+    )
 
 
 def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
@@ -388,19 +444,28 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     rng = np.random.default_rng(0)
     repeats = 2 if quick else 3
     res = {
-        "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                    "jax": jax.__version__, "device": str(jax.devices()[0]),
-                    "load_average_at_start": os.getloadavg()},
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "device": str(jax.devices()[0]),
+            "load_average_at_start": os.getloadavg(),
+        },
         "distance_transform": bench_dt(rng, repeats, envelope_numpy=not quick),
-        "tree": bench_tree(rng, problems=64 if quick else 256, pgmax_problems=4 if quick else 8, repeats=repeats),
+        "tree": bench_tree(
+            rng, problems=64 if quick else 256, pgmax_problems=4 if quick else 8, repeats=repeats
+        ),
         "median": bench_median(rng, repeats),
     }
     res["machine"]["load_average_at_end"] = os.getloadavg()
     res["machine"]["seconds"] = time.perf_counter() - started
     (out_dir / "ops.json").write_text(json.dumps(res, indent=2))
     print_tables(res)
-    print(f"  (load average {res['machine']['load_average_at_start']} -> {res['machine']['load_average_at_end']}, "
-          f"{res['machine']['seconds']:.0f} s)")
+    machine = res["machine"]
+    print(
+        f"  (load average {machine['load_average_at_start']} -> {machine['load_average_at_end']}, "
+        f"{machine['seconds']:.0f} s)"
+    )
     return res
 
 

@@ -101,9 +101,21 @@ def _envelope_lines(f, a, b):
     first = jnp.where(used, jnp.clip(jnp.ceil(z - shift), 0, n), n).astype(jnp.int32)
     hist = jnp.zeros((lines, n + 1), jnp.int32).at[lanes[:, None], first].add(1)
     owner = jnp.cumsum(hist, axis=1)[:, :n]
-    arg = jnp.take_along_axis(v, jnp.clip(owner, 0, n), axis=1)
-    arg = jnp.where(k[:, None] >= 0, arg, 0)
-    return arg
+    # Breakpoints carry float32 rounding, so a p next to one may be assigned to the
+    # neighbouring parabola; scoring the owner and both envelope neighbours from the
+    # definition removes that error.
+    top = jnp.maximum(k, 0)[:, None]
+    best_arg = None
+    for delta in (0, -1, 1):
+        cand = jnp.take_along_axis(v, jnp.clip(owner + delta, 0, top), axis=1)
+        val = _value_at(f, cand, a, b)
+        if best_arg is None:
+            best_arg, best_val = cand, val
+        else:
+            better = val > best_val
+            best_arg = jnp.where(better, cand, best_arg)
+            best_val = jnp.where(better, val, best_val)
+    return jnp.where(k[:, None] >= 0, best_arg, 0)
 
 
 def _lines_impl(f, a, b, *, method: str, return_argmax: bool):
@@ -160,7 +172,13 @@ _lines = jax.jit(_lines_impl, static_argnames=("method", "return_argmax"))
 
 def _transform_last(f, a, b, method: str, return_argmax: bool):
     lead, n = f.shape[:-1], f.shape[-1]
-    val, arg = _lines(f.reshape(-1, n), a, b, method=_resolve_method(method, n, return_argmax), return_argmax=return_argmax)
+    val, arg = _lines(
+        f.reshape(-1, n),
+        a,
+        b,
+        method=_resolve_method(method, n, return_argmax),
+        return_argmax=return_argmax,
+    )
     val = val.reshape(*lead, n)
     return val, (None if arg is None else arg.reshape(*lead, n))
 
@@ -208,10 +226,14 @@ def _pair(name: str, x):
     arr = np.asarray(x) if not isinstance(x, jax.core.Tracer) else x
     if arr.shape == (2,):
         return (arr[0], arr[1])
-    raise ValueError(f"{name} must be a scalar or a pair ({name}y, {name}x), got shape {np.shape(x)}")
+    raise ValueError(
+        f"{name} must be a scalar or a pair ({name}y, {name}x), got shape {np.shape(x)}"
+    )
 
 
-def distance_transform_2d(f, a=(1.0, 1.0), b=(0.0, 0.0), *, return_argmax: bool = False, method: str = "auto"):
+def distance_transform_2d(
+    f, a=(1.0, 1.0), b=(0.0, 0.0), *, return_argmax: bool = False, method: str = "auto"
+):
     """Separable 2-D generalized distance transform over the last two axes.
 
     Computes D(y, x) = max_{y', x'} f(y', x') - ay (y - y')^2 - by (y - y')

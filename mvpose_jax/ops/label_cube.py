@@ -72,8 +72,12 @@ def evaluate_labels(fn: Callable[[jax.Array], jax.Array], centers, offsets) -> j
     elif offsets.ndim == 3 and offsets.shape[0] == j and offsets.shape[-1] == 3:
         points = centers[:, None, :] + offsets
     else:
-        raise ValueError(f"offsets must have shape (L, 3) or (J, L, 3) with J = {j}, got {offsets.shape}")
+        raise ValueError(
+            f"offsets must have shape (L, 3) or (J, L, 3) with J = {j}, got {offsets.shape}"
+        )
     out = jnp.asarray(fn(points))
     if out.shape != points.shape[:2]:
-        raise ValueError(f"fn must map points {points.shape} to scores {points.shape[:2]}, got {out.shape}")
+        raise ValueError(
+            f"fn must map points {points.shape} to scores {points.shape[:2]}, got {out.shape}"
+        )
     return out

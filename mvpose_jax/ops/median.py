@@ -40,7 +40,7 @@ def _batcher_pairs(n: int) -> list[tuple[int, int]]:
     return pairs
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _network(count: int, ranks: int) -> tuple[tuple[tuple[int, int], ...], tuple[int, ...]]:
     """A sorting network on ``count`` real wires whose first ``ranks`` outputs are sorted.
 
@@ -96,8 +96,8 @@ def _median_impl(depth, *, size: int):
     k = 0
     for dy in range(size):
         for dx in range(size):
-            win = padded[..., dy:dy + h, dx:dx + w]
-            ok = padded_valid[..., dy:dy + h, dx:dx + w]
+            win = padded[..., dy : dy + h, dx : dx + w]
+            ok = padded_valid[..., dy : dy + h, dx : dx + w]
             wires[k] = jnp.where(ok, win, missing_fill)
             count = count + ok.astype(jnp.int32)
             k += 1
@@ -134,7 +134,12 @@ def masked_median_filter(depth, size: int = 7):
       ValueError: for an even or non-positive ``size``, fewer than 2 dims, a boolean or
         complex dtype, or NaN-capable float input containing NaN (checked when concrete).
     """
-    if not isinstance(size, (int, np.integer)) or isinstance(size, bool) or size < 1 or size % 2 == 0:
+    if (
+        not isinstance(size, (int, np.integer))
+        or isinstance(size, bool)
+        or size < 1
+        or size % 2 == 0
+    ):
         raise ValueError(f"size must be an odd int >= 1, got {size!r}")
     depth = jnp.asarray(depth)
     if depth.ndim < 2:

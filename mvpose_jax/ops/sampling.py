@@ -7,7 +7,6 @@ and the valid sampling domain is [0, W - 1] x [0, H - 1] (inclusive).
 
 from __future__ import annotations
 
-import functools
 import numbers
 
 import jax
@@ -28,12 +27,16 @@ def _check(image, points, invalid_value):
         raise ValueError(f"image must be non-empty, got shape {image.shape}")
     if points.ndim < 1 or points.shape[-1] != 2:
         raise ValueError(f"points must have shape (..., 2) as (u, v), got {points.shape}")
-    if not jnp.issubdtype(points.dtype, jnp.floating) and not jnp.issubdtype(points.dtype, jnp.integer):
+    if not jnp.issubdtype(points.dtype, jnp.floating) and not jnp.issubdtype(
+        points.dtype, jnp.integer
+    ):
         raise ValueError(f"points must be numeric, got dtype {points.dtype}")
     if invalid_value is not None:
         if isinstance(invalid_value, (jax.Array, np.ndarray)) and np.ndim(invalid_value) == 0:
             if isinstance(invalid_value, jax.core.Tracer):
-                raise ValueError("invalid_value must be a concrete number or None, not a traced value")
+                raise ValueError(
+                    "invalid_value must be a concrete number or None, not a traced value"
+                )
             invalid_value = np.asarray(invalid_value).item()
         if not isinstance(invalid_value, numbers.Number) or isinstance(invalid_value, bool):
             raise ValueError(f"invalid_value must be a number or None, got {invalid_value!r}")
@@ -67,8 +70,12 @@ def _bilinear_impl(image, points, *, invalid_value):
     y1 = jnp.minimum(y0 + 1, h - 1)
     fx = u - x0.astype(jnp.float32)
     fy = v - y0.astype(jnp.float32)
-    corners = ((y0, x0, (1 - fy) * (1 - fx)), (y0, x1, (1 - fy) * fx),
-               (y1, x0, fy * (1 - fx)), (y1, x1, fy * fx))
+    corners = (
+        (y0, x0, (1 - fy) * (1 - fx)),
+        (y0, x1, (1 - fy) * fx),
+        (y1, x0, fy * (1 - fx)),
+        (y1, x1, fy * fx),
+    )
     total = 0.0
     for yy, xx, wt in corners:
         pix = image[yy, xx]

@@ -26,7 +26,7 @@ Typical use, batched over problems::
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -103,7 +103,9 @@ def tree_structure(parents, num_nodes: int | None = None) -> TreeStructure:
         raise ValueError(f"parents entries must lie in [-1, {n}), got {p.tolist()}")
     roots = np.flatnonzero(p == -1)
     if roots.size != 1:
-        raise ValueError(f"parents must contain exactly one root (-1), got {roots.size}: {p.tolist()}")
+        raise ValueError(
+            f"parents must contain exactly one root (-1), got {roots.size}: {p.tolist()}"
+        )
     if np.any(p == np.arange(n)):
         raise ValueError(f"parents has a self-loop (parents[c] == c): {p.tolist()}")
     root = int(roots[0])
@@ -123,9 +125,13 @@ def tree_structure(parents, num_nodes: int | None = None) -> TreeStructure:
             order.append(c)
     if len(order) != n:
         missing = sorted(set(range(n)) - set(order))
-        raise ValueError(f"parents is not a tree: nodes {missing} do not reach the root ({p.tolist()})")
+        raise ValueError(
+            f"parents is not a tree: nodes {missing} do not reach the root ({p.tolist()})"
+        )
     max_depth = int(depth.max())
-    levels = tuple(tuple(int(c) for c in np.flatnonzero(depth == d)) for d in range(1, max_depth + 1))
+    levels = tuple(
+        tuple(int(c) for c in np.flatnonzero(depth == d)) for d in range(1, max_depth + 1)
+    )
     return TreeStructure(tuple(int(x) for x in p), root, levels, tuple(order))
 
 
@@ -172,7 +178,11 @@ class TreeMaxProduct:
             if c == self.root:
                 rows.append(jnp.zeros(self.beliefs.shape[:-2] + self.beliefs.shape[-1:], jnp.int32))
                 continue
-            table = jnp.asarray(self.pairwise[c] if isinstance(self.pairwise, tuple) else self.pairwise[..., c, :, :])
+            table = jnp.asarray(
+                self.pairwise[c]
+                if isinstance(self.pairwise, tuple)
+                else self.pairwise[..., c, :, :]
+            )
             scores = table.astype(jnp.float32) + self.beliefs[..., c, None, :]
             rows.append(jnp.argmax(scores, axis=-1).astype(jnp.int32))
         return jnp.stack(rows, axis=-2)
@@ -312,7 +322,9 @@ def _upward_fn_impl(unaries, mask, *, structure: TreeStructure, pairwise_fn, blo
     num_blocks = -(-s // block_size)
     padded = num_blocks * block_size
     # Parent-state blocks; the tail of the last block repeats state S-1 and is cut off.
-    sp_blocks = jnp.minimum(jnp.arange(padded, dtype=jnp.int32), s - 1).reshape(num_blocks, block_size)
+    sp_blocks = jnp.minimum(jnp.arange(padded, dtype=jnp.int32), s - 1).reshape(
+        num_blocks, block_size
+    )
     sc_idx = jnp.arange(s, dtype=jnp.int32)
     for c in reversed(structure.order[1:]):
         parent = structure.parents[c]
@@ -379,7 +391,11 @@ def tree_max_product_fn(
     structure = tree_structure(parents, n)
     if block_size is None:
         block_size = s
-    if not isinstance(block_size, (int, np.integer)) or isinstance(block_size, bool) or block_size < 1:
+    if (
+        not isinstance(block_size, (int, np.integer))
+        or isinstance(block_size, bool)
+        or block_size < 1
+    ):
         raise ValueError(f"block_size must be a positive int or None, got {block_size!r}")
     block_size = int(min(block_size, s))
     if not callable(pairwise_fn):

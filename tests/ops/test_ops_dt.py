@@ -80,7 +80,9 @@ def test_2d_matches_definition_with_argmax(seed):
         assert_close_with_inf(val, exp)
         yy, xx = np.mgrid[0:h, 0:w]
         dy, dx = (yy - np.asarray(iy)).astype(np.float64), (xx - np.asarray(ix)).astype(np.float64)
-        src = np.take_along_axis(f.reshape(2, -1), (np.asarray(iy) * w + np.asarray(ix)).reshape(2, -1), -1)
+        src = np.take_along_axis(
+            f.reshape(2, -1), (np.asarray(iy) * w + np.asarray(ix)).reshape(2, -1), -1
+        )
         at = src.reshape(2, h, w) - a[0] * dy * dy - b[0] * dy - a[1] * dx * dx - b[1] * dx
         fin = np.isfinite(exp)
         np.testing.assert_allclose(at[fin], exp[fin], rtol=1e-4, atol=1e-4)

@@ -100,10 +100,14 @@ def test_evaluate_labels_matches_loop_and_calls_once():
     for j in range(4):
         for l in range(27):
             p = centers[j] + np.asarray(offsets)[l]
-            np.testing.assert_allclose(got[j, l], -np.sum((p - np.asarray(target[j])) ** 2), rtol=1e-5)
+            np.testing.assert_allclose(
+                got[j, l], -np.sum((p - np.asarray(target[j])) ** 2), rtol=1e-5
+            )
     per_joint = np.stack([np.asarray(offsets) * (j + 1) for j in range(4)])
     got2 = np.asarray(jax.jit(lambda c, o: evaluate_labels(fn, c, o))(centers, per_joint))
-    np.testing.assert_allclose(got2[2], np.asarray(fn(jnp.asarray(centers[:, None] + per_joint)))[2], rtol=1e-6)
+    np.testing.assert_allclose(
+        got2[2], np.asarray(fn(jnp.asarray(centers[:, None] + per_joint)))[2], rtol=1e-6
+    )
 
 
 def test_label_cube_bad_input():

@@ -79,14 +79,19 @@ def test_max_product_matches_brute_force(seed):
     u = np.stack([q[0] for q in probs])
     pw = np.stack([q[1] for q in probs])
     mask = np.stack([q[2] for q in probs]) if masked else None
-    solve = jax.vmap(lambda uu, pp, mm: tree_max_product(uu, pp, parents, state_mask=mm), (0, 0, 0 if masked else None))
+    solve = jax.vmap(
+        lambda uu, pp, mm: tree_max_product(uu, pp, parents, state_mask=mm),
+        (0, 0, 0 if masked else None),
+    )
     batched = solve(u, pw, mask)
     decode = jax.vmap(jax.vmap(tree_backtrack, (None, 0)), (0, None))
     all_states = np.asarray(decode(batched, jnp.arange(s)))
     for i in range(3):
         mi = None if mask is None else mask[i]
         expected = brute_force(u[i], pw[i], parents, mi)
-        np.testing.assert_allclose(np.asarray(batched.root_scores[i]), expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(batched.root_scores[i]), expected, rtol=1e-5, atol=1e-5
+        )
         for r in range(s):
             states = all_states[i, r]
             assert states[batched.root] == r
@@ -100,7 +105,9 @@ def test_max_product_matches_brute_force(seed):
     # The per-edge sequence layout gives the same result.
     seq = [None if parents[c] < 0 else pw[0, c] for c in range(n)]
     single = tree_max_product(u[0], seq, parents, state_mask=None if mask is None else mask[0])
-    np.testing.assert_array_equal(np.asarray(single.root_scores), np.asarray(batched.root_scores[0]))
+    np.testing.assert_array_equal(
+        np.asarray(single.root_scores), np.asarray(batched.root_scores[0])
+    )
     np.testing.assert_array_equal(np.asarray(tree_backtrack(single, 0)), all_states[0, 0])
 
 
@@ -157,9 +164,13 @@ def test_min_sum_matches_brute_force(seed):
     energy, states = tree_min_sum(e_u, e_pw, parents, state_mask=mask)
     np.testing.assert_allclose(float(energy), best, rtol=1e-5)
     if np.isfinite(best):
-        np.testing.assert_allclose(-score_np(-e_u, -e_pw, parents, mask, np.asarray(states)), best, rtol=1e-5)
         np.testing.assert_allclose(
-            -float(configuration_score(-e_u, -e_pw, parents, states, state_mask=mask)), best, rtol=1e-5
+            -score_np(-e_u, -e_pw, parents, mask, np.asarray(states)), best, rtol=1e-5
+        )
+        np.testing.assert_allclose(
+            -float(configuration_score(-e_u, -e_pw, parents, states, state_mask=mask)),
+            best,
+            rtol=1e-5,
         )
 
 
@@ -171,7 +182,9 @@ def test_all_neg_inf_and_single_node():
     assert np.all(np.asarray(result.root_scores) == -np.inf)
     states = tree_backtrack(result, 1)
     assert states.shape == (3,) and int(states[0]) == 1
-    single = tree_max_product(np.array([[1.0, 3.0]], np.float32), np.zeros((1, 2, 2), np.float32), [-1])
+    single = tree_max_product(
+        np.array([[1.0, 3.0]], np.float32), np.zeros((1, 2, 2), np.float32), [-1]
+    )
     np.testing.assert_array_equal(np.asarray(single.root_scores), [1.0, 3.0])
     np.testing.assert_array_equal(np.asarray(tree_backtrack(single, 1)), [1])
 
@@ -194,7 +207,9 @@ def test_vmap_over_problems_and_root_states():
         np.testing.assert_allclose(np.asarray(res.root_scores[i]), exp, rtol=1e-5, atol=1e-5)
         for r in range(s):
             if np.isfinite(exp[r]):
-                np.testing.assert_allclose(score_np(u[i], pw[i], parents, None, states[i, r]), exp[r], rtol=1e-5)
+                np.testing.assert_allclose(
+                    score_np(u[i], pw[i], parents, None, states[i, r]), exp[r], rtol=1e-5
+                )
 
 
 def test_no_retrace_for_same_shapes():
