@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax import geometry
+from mvpose_jax.ops._tracing import count_trace
 from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
 from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
 from mvpose_jax.pictorial.config import PSConfig
@@ -129,6 +130,7 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
 
 
 def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
+    count_trace("pictorial.detect")
     cand = extract_candidates(scores.astype(jnp.float32), depth.astype(jnp.float32), camera, config)
     return decode(params, cand, config)
 

@@ -271,3 +271,20 @@ def test_save_load_roundtrip(tmp_path):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="params.npz"):
         load_params(tmp_path / "nothing")
+
+
+def test_repeated_calls_do_not_retrace():
+    from mvpose_jax.ops._tracing import trace_counts
+
+    rng = np.random.default_rng(4)
+    cam = toy.toy_camera()
+    params = init_params(SMALL, trained=True)
+    scores, depth = random_view(rng, cam, (30, 40))
+    detect(params, scores, depth, cam)
+    before = trace_counts()["pictorial.detect"]
+    for seed in range(3):
+        scores, depth = random_view(np.random.default_rng(seed), cam, (30, 40))
+        detect(params, scores, depth, cam)
+    assert trace_counts()["pictorial.detect"] == before
+    detect(params, scores[:, :29], depth, cam)  # a new shape traces once more
+    assert trace_counts()["pictorial.detect"] == before + 1
