@@ -334,6 +334,12 @@ class Pipeline:
                 forest = AutoContextForest.load(resolve_asset(cfg.models.prior))
             self.forest = forest
 
+    def detector_model(self):
+        """The detector as an ``nnx.Module`` (eval mode), e.g. for ``predict_scores``."""
+        from flax import nnx
+
+        return nnx.merge(self._det_graph, self._det_state)
+
     def set_forest(self, forest) -> None:
         """Replaces the prior's forest (e.g. one fitted on the training days of a fold)."""
         if forest is not None and not forest.is_fitted:
