@@ -8,10 +8,12 @@ Stages (paper Sections 3.1–3.3), in order::
     fuse       greedy cross-view merging → initial 3D skeletons + support        [host]
     refine     label-cube energy, exact tree min-sum, coarse to fine             [jit, vmap N]
 
-The jitted stages run as three device programs, each a function of one frame mapped over a
-batch of frames and split over all devices with :class:`mvpose_jax.distributed.ShardedMap`:
-the detector, the pictorial structures (vmapped over the views of the frame) and the
-refinement of a fixed number of padded skeletons (vmapped over them). The
+The jitted stages run as three device programs, each mapped over a batch and split over all
+devices with :class:`mvpose_jax.distributed.ShardedMap`: the detector and the pictorial
+structures are functions of one view (batched over the views of all frames of a batch), the
+refinement a function of one frame (its fused skeletons padded to a fixed number and
+vmapped). Every program has one fixed shape, so results do not depend on the number of
+devices or on how frames were batched. The
 prior and the fusion are host code between them (scikit-learn, data-dependent lists).
 
 Which stages run is decided by the config (``stages.prior``, ``stages.refine``) and by
@@ -348,27 +350,27 @@ class Pipeline:
 
     # ------------------------------------------------------------------ device programs
     def _detector_fn(self):
-        """Per frame: network inputs (V, h, w, C) → part scores (V, J, h/8, w/8)."""
+        """Per view: network input (h, w, C) → part scores (J, h/8, w/8)."""
         from flax import nnx
 
         from mvpose_jax.detector.model import scores_from_logits
 
         graph = self._det_graph
 
-        def scores_of(det_state, images):
-            return scores_from_logits(nnx.merge(graph, det_state)(images)["logits"])
+        def scores_of(det_state, image):
+            logits = nnx.merge(graph, det_state)(image[None])["logits"]
+            return scores_from_logits(logits)[0]
 
         return scores_of
 
     def _pictorial_fn(self):
-        """Per frame: scores (V, J, h, w), depth (V, H, W), cameras (V,) → Skeletons2D (V, ...)."""
+        """Per view: scores (J, h, w), depth (H, W), camera → Skeletons2D (P, ...)."""
         from mvpose_jax import pictorial as ps_mod
 
         ps_config = self.pictorial_config
 
-        def skeletons_of(ps_params, scores, depth, cameras):
-            one = lambda s, d, c: ps_mod.detect(ps_params, s, d, c, config=ps_config)
-            return jax.vmap(one)(scores, depth, cameras)
+        def skeletons_of(ps_params, scores, depth, camera):
+            return ps_mod.detect(ps_params, scores, depth, camera, config=ps_config)
 
         return skeletons_of
 
@@ -442,26 +444,35 @@ class Pipeline:
     def _run_group(self, inputs: list[FrameInput]) -> list[dict]:
         from mvpose_jax import detector as det_mod
 
+        # The detector and the pictorial structures work view by view: their device programs
+        # take one view each, so their shapes do not depend on the number of views.
         t0 = time.perf_counter()
-        images = np.stack([det_mod.prepare_inputs(fi.color, fi.depth, self.modality, self.scale)
-                           for fi in inputs])
-        depth = np.stack([fi.depth for fi in inputs])
-        cameras = distributed.stack_trees([fi.rig.cameras for fi in inputs])
+        nv = len(inputs[0].views)
+        images = np.concatenate([det_mod.prepare_inputs(fi.color, fi.depth, self.modality,
+                                                        self.scale) for fi in inputs])
+        depth_views = np.concatenate([fi.depth for fi in inputs])
+        cameras = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+                               *[fi.rig.cameras for fi in inputs])
         self.times.add("inputs", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._detect is None:
             self._detect = distributed.ShardedMap(self._detector_fn(), (None, 0), mesh=self.mesh,
                                                   per_device=self.per_device)
-        scores = self._detect(self._det_state, images)
+        scores_views = self._detect(self._det_state, images)
         self.times.add("detector", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._pictorial is None:
             self._pictorial = distributed.ShardedMap(self._pictorial_fn(), (None, 0, 0, 0),
                                                      mesh=self.mesh, per_device=self.per_device)
-        sk = self._pictorial(self.pictorial_params, scores, depth, cameras)
+        sk_views = self._pictorial(self.pictorial_params, scores_views, depth_views, cameras)
         self.times.add("pictorial", time.perf_counter() - t0)
+
+        nf = len(inputs)
+        scores = scores_views.reshape((nf, nv) + scores_views.shape[1:])
+        depth = depth_views.reshape((nf, nv) + depth_views.shape[1:])
+        sk = jax.tree.map(lambda x: x.reshape((nf, nv) + x.shape[1:]), sk_views)
 
         per_frame = []
         for b, fi in enumerate(inputs):
