@@ -27,6 +27,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval.tp_mm = 300.0
     if arg == "smoke":
         c.data.synthetic.out = "outputs/synthetic_or_smoke"
+        c.data.synthetic.variant = "smoke"  # 160 x 120 images
         c.data.synthetic.frames = 16
         c.forest.n_estimators = 10
         c.forest.n_folds = 3

@@ -164,7 +164,7 @@ def run_detection3d(config, workdir) -> dict:
         summary[name] = {k: c[k] for k in ("ap", "num_gt", "num_det", "num_tp", "max_recall",
                                            "precision_at_max_recall")}
     common = min(curves["no_prior"]["max_recall"], curves["prior"]["max_recall"])
-    for r in (0.5, 0.7, 0.9, common):
+    for r in (0.3, 0.5, 0.7, 0.9, common):
         key = f"precision_at_recall_{r:.3f}"
         for name, c in curves.items():
             summary[name][key] = crossval.precision_at_recall(c, r)
@@ -216,11 +216,11 @@ def format_figure4b(metrics: dict) -> str:
              f"prior keeps {100 * p['kept_fraction']:.1f}% of {d['num_skeletons']} skeletons "
              f"(accuracy {100 * p['accuracy']:.1f}%)",
              f"  {'setting':30s} {'AP':>6s} {'#det':>6s} {'#TP':>5s} {'max R':>6s} "
-             f"{'P@R=.5':>7s} {'P@R=.7':>7s} {f'P@R={common:.2f}':>8s}"]
+             f"{'P@R=.3':>7s} {'P@R=.5':>7s} {f'P@R={common:.2f}':>8s}"]
     for name, v in s.items():
         lines.append(f"  {name:30s} {100 * v['ap']:6.1f} {v['num_det']:6d} {v['num_tp']:5d} "
                      f"{100 * v['max_recall']:6.1f} "
+                     f"{100 * v['precision_at_recall_0.300']:7.1f} "
                      f"{100 * v['precision_at_recall_0.500']:7.1f} "
-                     f"{100 * v['precision_at_recall_0.700']:7.1f} "
                      f"{100 * v[f'precision_at_recall_{common:.3f}']:8.1f}")
     return "\n".join(lines)
