@@ -217,3 +217,33 @@ def test_load_frame_drops_a_view_whose_png_is_missing(tmp_path):
         ds.depth_path(ids[v]).unlink()
     with pytest.raises(ValueError, match="no view has both"):
         pipeline.load_frame(ds, frame.frame_id)
+
+
+def test_bench_driver_reports_failures_without_stopping(tmp_path, monkeypatch, capsys):
+    from benchmarks import run_all
+
+    pkg = tmp_path / "fakebench"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "bench_a.py").write_text(
+        "import json\ndef main(out_dir):\n    (out_dir / 'a.json').write_text(json.dumps(1))\n")
+    (pkg / "bench_b.py").write_text("def main(out_dir):\n    raise RuntimeError('boom')\n")
+    (pkg / "bench_c.py").write_text("x = 1\n")
+    (pkg / "bench_d.py").write_text(
+        "import json\ndef main(out_dir):\n    (out_dir / 'd.json').write_text('{}')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "out"
+    recs = run_all.run_all(out, package="fakebench", bench_dir=pkg)
+    status = {r["name"]: r["status"] for r in recs}
+    assert status == {"a": "ok", "b": "failed", "c": "failed", "d": "ok"}
+    errors = {r["name"]: r.get("error", "") for r in recs}
+    assert "RuntimeError: boom" in errors["b"] and "no callable main" in errors["c"]
+    assert recs[0]["json"].endswith("a.json") and (out / "d.json").exists()
+    run_all.print_summary(recs)
+    text = capsys.readouterr().out
+    assert "2/4 benchmarks ran; failed: b, c" in text
+    with pytest.raises(ValueError, match="unknown benchmark"):
+        run_all.run_all(out, only=["zzz"], package="fakebench", bench_dir=pkg)
+    assert [r["name"] for r in run_all.run_all(out, only=["a"], package="fakebench",
+                                               bench_dir=pkg)] == ["a"]
+    assert set(run_all.discover()) >= {"bench_pipeline"}
