@@ -13,8 +13,19 @@ from mvpose_jax.data.synthetic import poses as P
 from mvpose_jax.data.synthetic import render as R
 from mvpose_jax.data.synthetic import scene as S
 from mvpose_jax.data.synthetic.cameras import sample_rig
-from mvpose_jax.skeleton import (HEAD, LELB, LHIP, LSHO, LWRI, NECK, NUM_JOINTS, RELB, RHIP,
-                                 RSHO, RWRI)
+from mvpose_jax.skeleton import (
+    HEAD,
+    LELB,
+    LHIP,
+    LSHO,
+    LWRI,
+    NECK,
+    NUM_JOINTS,
+    RELB,
+    RHIP,
+    RSHO,
+    RWRI,
+)
 
 
 def _angle(a, b):

@@ -19,9 +19,26 @@ import dataclasses
 
 import numpy as np
 
-from mvpose_jax.data.synthetic.render import Primitives, capsule, ellipsoid, stack_primitives
-from mvpose_jax.skeleton import (HEAD, LELB, LHIP, LSHO, LWRI, NECK, NUM_JOINTS, RELB, RHIP,
-                                 RSHO, RWRI)
+from mvpose_jax.data.synthetic.render import (
+    Primitives,
+    capsule,
+    cross3,
+    ellipsoid,
+    stack_primitives,
+)
+from mvpose_jax.skeleton import (
+    HEAD,
+    LELB,
+    LHIP,
+    LSHO,
+    LWRI,
+    NECK,
+    NUM_JOINTS,
+    RELB,
+    RHIP,
+    RSHO,
+    RWRI,
+)
 
 #: part codes of the id maps (0 is reserved for scenery without a finer code).
 PARTS: dict[str, int] = {
@@ -60,8 +77,8 @@ def body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     sho_c = (joints[LSHO] + joints[RSHO]) / 2
     up = _unit(sho_c - hip_c)
     left = joints[LSHO] - joints[RSHO] + joints[LHIP] - joints[RHIP]
-    left = _unit(left - np.dot(left, up) * up, np.cross(up, [1.0, 0, 0]))
-    forward = np.cross(left, up)
+    left = _unit(left - np.dot(left, up) * up, cross3(up, [1.0, 0, 0]))
+    forward = cross3(left, up)
     return forward, left, up
 
 
@@ -189,7 +206,7 @@ def generate_legs(joints: np.ndarray, floor_z: float, height: float | None = Non
     h = estimate_height(joints) if height is None else height
     forward, left, _ = body_frame(joints)
     fwd = _unit(forward - np.dot(forward, _UP) * _UP, [1.0, 0, 0])
-    lat = _unit(np.cross(_UP, fwd))
+    lat = _unit(cross3(_UP, fwd))
     thigh, shin, ankle_h = 0.245 * h, 0.246 * h, 0.039 * h
     out = []
     for hip, side in ((joints[LHIP], 1.0), (joints[RHIP], -1.0)):
@@ -218,8 +235,8 @@ def head_geometry(joints: np.ndarray, height: float):
     """(centre (3,), rotation (3, 3), radii (3,)) of the head ellipsoid."""
     forward, left, up = body_frame(joints)
     hd = _unit(joints[HEAD] - joints[NECK], up)
-    fwd = _unit(forward - np.dot(forward, hd) * hd, np.cross(left, hd))
-    lat = np.cross(hd, fwd)
+    fwd = _unit(forward - np.dot(forward, hd) * hd, cross3(left, hd))
+    lat = cross3(hd, fwd)
     rot = np.stack([lat, fwd, hd], axis=1)
     radii = np.array([0.044, 0.052, 0.064]) * height
     centre = joints[HEAD] + 0.03 * height * hd
@@ -288,7 +305,7 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
     # Torso: an elliptic capsule between hips and shoulders, plus a shoulder bar.
     half_w = max(np.linalg.norm(j[LSHO] - j[RSHO]), np.linalg.norm(j[LHIP] - j[RHIP])) / 2
     lat = _unit(left - np.dot(left, up) * up)
-    fwd = np.cross(lat, up)
+    fwd = cross3(lat, up)
     rot = np.stack([lat, fwd, up], axis=1)
     depth_r = 0.062 * h + gown_extra
     top = sho_c - 0.035 * h * up
@@ -300,7 +317,7 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
     add(capsule(j[LSHO], j[RSHO], 0.032 * h + gown_extra), "shoulders", ap.gown)
     pel_lat = _unit(j[LHIP] - j[RHIP])
     pel_up = _unit(up - np.dot(up, pel_lat) * pel_lat)
-    prot = np.stack([pel_lat, np.cross(pel_up, pel_lat), pel_up], axis=1)
+    prot = np.stack([pel_lat, cross3(pel_up, pel_lat), pel_up], axis=1)
     lower = ap.gown if ap.sterile_gown else ap.trousers
     add(ellipsoid(hip_c, prot, np.array([half_w * 0.95 + gown_extra, 0.06 * h + gown_extra,
                                          0.06 * h])), "pelvis", lower)
@@ -313,8 +330,8 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
             "forearm", fore)
         hand_dir = _unit(j[w_] - j[e], -up)
         hand_len = 0.1 * h
-        hrot2 = np.stack([_unit(np.cross(hand_dir, up), lat),
-                          np.cross(hand_dir, _unit(np.cross(hand_dir, up), lat)), hand_dir], 1)
+        hrot2 = np.stack([_unit(cross3(hand_dir, up), lat),
+                          cross3(hand_dir, _unit(cross3(hand_dir, up), lat)), hand_dir], 1)
         add(ellipsoid(j[w_] + hand_dir * 0.4 * hand_len, hrot2,
                       np.array([0.026 * h, 0.013 * h, 0.5 * hand_len])), "hand", ap.gloves,
             (0.02, 30.0))
@@ -330,8 +347,8 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
         else:
             foot_dir = _unit(fwd - np.dot(fwd, _UP) * _UP, [1.0, 0, 0])
         fc = ankle + foot_dir * 0.045 * h - (0 if lying else 1) * 0.02 * h * _UP
-        frot = np.stack([_unit(np.cross(foot_dir, _UP), lat), np.cross(foot_dir, _unit(
-            np.cross(foot_dir, _UP), lat)), foot_dir], 1)
+        frot = np.stack([_unit(cross3(foot_dir, _UP), lat), cross3(foot_dir, _unit(
+            cross3(foot_dir, _UP), lat)), foot_dir], 1)
         add(ellipsoid(fc, frot, np.array([0.028 * h, 0.022 * h, 0.07 * h])), "foot", ap.shoes,
             (0.02, 30.0), ir=0.2)
     if ap.sterile_gown and not lying:
@@ -340,7 +357,7 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
         skirt_bot = knee_c - 0.03 * h * _UP
         sdir = _unit(skirt_top - skirt_bot)
         slat = _unit(pel_lat - np.dot(pel_lat, sdir) * sdir)
-        srot = np.stack([slat, np.cross(sdir, slat), sdir], axis=1)
+        srot = np.stack([slat, cross3(sdir, slat), sdir], axis=1)
         rr = np.array([half_w * 0.95 + gown_extra, 0.07 * h + gown_extra, 0.07 * h])
         sl = np.linalg.norm(skirt_top - skirt_bot)
         add(dict(kind=0, center=(skirt_top + skirt_bot) / 2, rotation=srot, scale=rr,

@@ -18,12 +18,14 @@ Ground truth of a rendered frame:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from tqdm import tqdm
@@ -32,9 +34,9 @@ from mvpose_jax.data.mvor import MVORWriter, image_id_of, multiview_id
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import cameras as cameras_lib
 from mvpose_jax.data.synthetic import scene as scene_lib
-from mvpose_jax.data.synthetic.render import cast, check_rig_for_room
-from mvpose_jax.data.synthetic.sensor import apply_sensor
-from mvpose_jax.data.synthetic.shade import shade
+from mvpose_jax.data.synthetic.render import _cast_impl, cast_inputs, check_rig_for_room
+from mvpose_jax.data.synthetic.sensor import sense, sensor_statics
+from mvpose_jax.data.synthetic.shade import _surface, shade_inputs
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.geometry import Rig
 
@@ -64,13 +66,25 @@ class RenderedFrame:
 def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
                  cfg: ml_collections.ConfigDict) -> RenderedFrame:
     """Ray-casts, shades and applies the sensor model to one scene seen by ``rig``."""
-    gbuf = cast(sample.scene, rig, tile=int(cfg.render.tile))
-    surf = shade(gbuf, sample.scene, rig, sample.lighting, room_parts=scene_lib.ROOM_PARTS)
-    color, depth = apply_sensor(key, surf, gbuf.depth, rig.cameras.focal[:, 0], cfg.sensor)
-    color, depth, dclean, inst, part = jax.device_get(
-        (color, depth, gbuf.depth, surf.instance, surf.part))
-    return RenderedFrame(np.asarray(color), np.asarray(depth), np.asarray(dclean),
-                         np.asarray(inst), np.asarray(part))
+    cast_args, cast_static = cast_inputs(sample.scene, rig, int(cfg.render.tile))
+    shade_args = shade_inputs(sample.scene, rig, sample.lighting, scene_lib.ROOM_PARTS)
+    out = _render_all(key, cast_args, shade_args, cast_static=tuple(sorted(cast_static.items())),
+                      sensor_static=tuple(sorted(sensor_statics(cfg.sensor).items())))
+    return RenderedFrame(*(np.asarray(x) for x in jax.device_get(out)))
+
+
+@functools.partial(jax.jit, static_argnames=("cast_static", "sensor_static"))
+def _render_all(key, cast_args, shade_args, *, cast_static, sensor_static):
+    """Ray cast, shading and sensor model in one compiled function."""
+    depth, ids, face = _cast_impl(*cast_args, **dict(cast_static))
+    prim = jnp.where(ids > 0, ids - 1, -1)
+    # Materialise the G-buffer once; without the barrier XLA fuses the tile-to-image
+    # shuffle into every consumer and recomputes it.
+    depth, prim, face = jax.lax.optimization_barrier((depth, prim, face))
+    color, _, cos_view, luma, irp, inst, part = _surface(depth, prim, face, *shade_args)
+    color_u8, depth_u16 = sense(key, color, depth, cos_view, luma, irp, shade_args[1][:, 0],
+                                **dict(sensor_static))
+    return color_u8, depth_u16, depth, inst, part
 
 
 def project_points(rig: Rig, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -33,8 +33,12 @@ from mvpose_jax.data.mvor import MVORWriter, load_mvor
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import cameras as cameras_lib
 from mvpose_jax.data.synthetic import scene as scene_lib
-from mvpose_jax.data.synthetic.generate import (annotate_frame, frame_keys, render_scene,
-                                                write_json_atomic)
+from mvpose_jax.data.synthetic.generate import (
+    annotate_frame,
+    frame_keys,
+    render_scene,
+    write_json_atomic,
+)
 from mvpose_jax.data.synthetic.render import Primitives, Scene, check_rig_for_room
 from mvpose_jax.data.types import MultiViewFrame, Person3D
 from mvpose_jax.geometry import Rig

@@ -18,7 +18,20 @@ import dataclasses
 
 import numpy as np
 
-from mvpose_jax.skeleton import HEAD, LELB, LHIP, LSHO, LWRI, NECK, NUM_JOINTS, RELB, RHIP, RSHO, RWRI
+from mvpose_jax.data.synthetic.render import cross3
+from mvpose_jax.skeleton import (
+    HEAD,
+    LELB,
+    LHIP,
+    LSHO,
+    LWRI,
+    NECK,
+    NUM_JOINTS,
+    RELB,
+    RHIP,
+    RSHO,
+    RWRI,
+)
 
 POSE_KINDS = ("standing", "leaning", "reaching", "arms_raised", "arms_crossed", "bending",
               "walking")
@@ -61,7 +74,7 @@ class PoseParams:
 def _rot(v, axis, deg):
     """Rodrigues rotation of v about the unit ``axis`` by ``deg`` degrees."""
     t = np.deg2rad(deg)
-    return v * np.cos(t) + np.cross(axis, v) * np.sin(t) + axis * np.dot(axis, v) * (1 - np.cos(t))
+    return v * np.cos(t) + cross3(axis, v) * np.sin(t) + axis * np.dot(axis, v) * (1 - np.cos(t))
 
 
 def _unit(v, fallback=_UP):
@@ -177,7 +190,7 @@ def pose_skeleton(params: PoseParams, *, height: float, position, yaw_deg: float
     ut = _rot(_UP, l, p.trunk_pitch)  # about +l, a positive angle tilts up toward +f
     ft = _rot(f, l, p.trunk_pitch)
     ut = _rot(ut, ft, p.trunk_roll)
-    lt = np.cross(ut, ft)
+    lt = cross3(ut, ft)
     ft = _rot(ft, ut, p.trunk_twist)
     lt = _rot(lt, ut, p.trunk_twist)
     j[NECK] = pelvis + ut * 0.31 * h
@@ -232,7 +245,7 @@ def lying_skeleton(*, height: float, head_at, direction, up, top_z: float) -> Po
     h = float(height)
     dvec = _unit(np.asarray(direction, np.float64))
     upv = _unit(np.asarray(up, np.float64))
-    lat = np.cross(upv, dvec)  # body left = body up (toward the head) x body forward
+    lat = cross3(upv, dvec)  # body left = body up (toward the head) x body forward
     back_z = top_z + 0.06 * h
     origin = np.array([head_at[0], head_at[1], back_z])
     along = lambda frac: origin + dvec * frac * h

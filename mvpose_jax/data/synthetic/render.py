@@ -29,7 +29,6 @@ is evaluated densely for every pixel and takes id 0.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -179,14 +178,20 @@ def stack_primitives(items: list[dict], *, albedo=(0.5, 0.5, 0.5), instance: int
     )
 
 
+def cross3(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (much cheaper than ``np.cross`` for single vectors)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]], np.float64)
+
+
 def frame_from_axis(axis) -> np.ndarray:
     """A rotation (3, 3) whose third column is ``axis`` normalised."""
     z = np.asarray(axis, np.float64)
     z = z / np.linalg.norm(z)
     helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
+    x = cross3(helper, z)
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    y = cross3(z, x)
     return np.stack([x, y, z], axis=1)
 
 
@@ -286,7 +291,7 @@ def build_pairs(prims: Primitives, rig: Rig, tile: int) -> np.ndarray:
       (N, 3) int32 rows (view, tile index within the view = ty * ntx + tx, primitive index).
     """
     h, w = rig.image_size
-    ntx, nty = -(-w // tile), -(-h // tile)
+    ntx = -(-w // tile)
     cfw = np.asarray(rig.cameras.cam_from_world, np.float64)
     focal = np.asarray(rig.cameras.focal, np.float64)
     principal = np.asarray(rig.cameras.principal, np.float64)
@@ -432,8 +437,7 @@ def _room_hits(cam_from_world, focal, principal, lo, hi, u, v):
     return t, face.astype(jnp.int32)
 
 
-@functools.partial(jax.jit, static_argnames=("height", "width", "tile", "has_room"))
-def _cast(cam_from_world, focal, principal, kind, center, rotation, scale, half_length,
+def _cast_impl(cam_from_world, focal, principal, kind, center, rotation, scale, half_length,
           pair_view, pair_tile, pair_prim, room_lo, room_hi, *, height, width, tile, has_room):
     """Nearest-hit G-buffer. Returns depth (V,H,W) f32 mm (0 = none), ids (V,H,W) int32
     (-1 none, 0 room, k = primitive k-1), room face (V,H,W) int32."""
@@ -481,6 +485,9 @@ def _cast(cam_from_world, focal, principal, kind, center, rotation, scale, half_
     return depth, ids, face
 
 
+_cast = jax.jit(_cast_impl, static_argnames=("height", "width", "tile", "has_room"))
+
+
 @dataclasses.dataclass
 class GBuffer:
     """Noise-free per-pixel render of V views.
@@ -508,6 +515,13 @@ def cast(scene: Scene, rig: Rig, *, tile: int = 16) -> GBuffer:
     Returns:
       A :class:`GBuffer`.
     """
+    args, static = cast_inputs(scene, rig, tile)
+    depth, ids, face = _cast(*args, **static)
+    return GBuffer(depth=depth, prim=jnp.where(ids > 0, ids - 1, -1), room_face=face)
+
+
+def cast_inputs(scene: Scene, rig: Rig, tile: int):
+    """Validated, padded device inputs of the ray caster: (positional args, static kwargs)."""
     scene.validate()
     check_rig_for_room(rig, scene.room)
     if tile <= 0:
@@ -523,15 +537,12 @@ def cast(scene: Scene, rig: Rig, *, tile: int = 16) -> GBuffer:
     tile_idx = np.concatenate([pairs[:, 1], np.full(pad, ntx * nty)]).astype(np.int32)
     prim = np.concatenate([pairs[:, 2], np.zeros(pad)]).astype(np.int32)
     padded = pad_primitives(prims)
-    kinds, center, rotation = padded.kind, padded.center, padded.rotation
-    scale, half = padded.scale, padded.half_length
     room = scene.room
     lo = np.zeros(3) if room is None else np.asarray(room.lo)
     hi = np.ones(3) if room is None else np.asarray(room.hi)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    depth, ids, face = _cast(
-        rig.cameras.cam_from_world, rig.cameras.focal, rig.cameras.principal,
-        jnp.asarray(kinds, jnp.int32), f32(center), f32(rotation), f32(scale), f32(half),
-        jnp.asarray(view), jnp.asarray(tile_idx), jnp.asarray(prim), f32(lo), f32(hi),
-        height=h, width=w, tile=tile, has_room=room is not None)
-    return GBuffer(depth=depth, prim=jnp.where(ids > 0, ids - 1, -1), room_face=face)
+    args = (rig.cameras.cam_from_world, rig.cameras.focal, rig.cameras.principal,
+            jnp.asarray(padded.kind, jnp.int32), f32(padded.center), f32(padded.rotation),
+            f32(padded.scale), f32(padded.half_length), jnp.asarray(view),
+            jnp.asarray(tile_idx), jnp.asarray(prim), f32(lo), f32(hi))
+    return args, dict(height=h, width=w, tile=tile, has_room=room is not None)

@@ -17,8 +17,17 @@ import numpy as np
 
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import poses as poses_lib
-from mvpose_jax.data.synthetic.render import (BOX, Primitives, Room, Scene, box, capsule,
-                                              ellipsoid, frame_from_axis, stack_primitives)
+from mvpose_jax.data.synthetic.render import (
+    BOX,
+    Primitives,
+    Room,
+    Scene,
+    box,
+    capsule,
+    ellipsoid,
+    frame_from_axis,
+    stack_primitives,
+)
 from mvpose_jax.data.synthetic.shade import MAX_LIGHTS, Lighting
 
 #: scenery part codes (people use :data:`body.PARTS`).
@@ -249,51 +258,78 @@ def surgical_lamp(rng, cfg, at):
 
 
 def _obstacle_spheres(prims: Primitives) -> np.ndarray:
-    """Inner spheres (K, 4) = (x, y, z, r) approximating capsule-type primitives."""
-    out = []
-    for k in range(len(prims)):
-        if prims.kind[k] == BOX:
-            continue
-        r = float(prims.scale[k].min())
-        ax = prims.rotation[k][:, 2]
-        half = prims.half_length[k] * prims.scale[k, 2] + prims.scale[k, 2] - r
-        n = max(1, int(np.ceil(2 * half / max(r, 1.0))) + 1)
-        for s in np.linspace(-half, half, n):
-            out.append([*(prims.center[k] + ax * s), r])
-    return np.asarray(out, np.float64).reshape(-1, 4)
+    """Inner spheres (K, 4) = (x, y, z, r) approximating the capsule-type primitives."""
+    idx = np.nonzero(prims.kind != BOX)[0]
+    if idx.size == 0:
+        return np.zeros((0, 4))
+    r = prims.scale[idx].min(axis=1)
+    sz = prims.scale[idx, 2]
+    half = np.maximum(prims.half_length[idx] * sz + sz - r, 0.0)
+    n = np.ceil(2 * half / np.maximum(r, 1.0)).astype(int) + 1
+    rep = np.repeat(np.arange(idx.size), n)
+    start = np.repeat(np.cumsum(n) - n, n)
+    frac = np.where(n[rep] > 1, (np.arange(rep.size) - start) / np.maximum(n[rep] - 1, 1), 0.5)
+    s = (2 * frac - 1) * half[rep]
+    centres = prims.center[idx][rep] + prims.rotation[idx][rep][:, :, 2] * s[:, None]
+    return np.concatenate([centres, r[rep][:, None]], axis=1)
 
 
-def _sphere_box_overlap(spheres: np.ndarray, prims: Primitives, margin: float = 0.0) -> bool:
-    for k in np.nonzero(prims.kind == BOX)[0]:
-        local = (spheres[:, :3] - prims.center[k]) @ prims.rotation[k]
-        q = np.clip(local, -prims.scale[k], prims.scale[k])
-        if np.any(np.linalg.norm(local - q, axis=1) < spheres[:, 3] + margin):
-            return True
-    return False
+def _sphere_box_overlap(spheres: np.ndarray, boxes, margin: float = 0.0) -> bool:
+    """Whether any sphere (K, 4) comes within ``margin`` of any box (centre, rotation, half)."""
+    centre, rot, half = boxes
+    if len(spheres) == 0 or len(centre) == 0:
+        return False
+    local = np.einsum("bnj,bjk->bnk", spheres[None, :, :3] - centre[:, None, :], rot)
+    q = np.clip(local, -half[:, None, :], half[:, None, :])
+    return bool(np.any(np.linalg.norm(local - q, axis=-1) < spheres[None, :, 3] + margin))
 
 
 def _spheres_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
     if len(a) == 0 or len(b) == 0:
         return False
-    d = np.linalg.norm(a[:, None, :3] - b[None, :, :3], axis=-1)
-    return bool(np.any(d < a[:, None, 3] + b[None, :, 3] + margin))
+    # Keep only the spheres of b near a's bounding box before the pairwise test.
+    reach = a[:, 3].max() + b[:, 3].max() + margin
+    lo, hi = a[:, :3].min(0) - reach, a[:, :3].max(0) + reach
+    b = b[np.all((b[:, :3] >= lo) & (b[:, :3] <= hi), axis=1)]
+    if len(b) == 0:
+        return False
+    d2 = ((a[:, None, :3] - b[None, :, :3]) ** 2).sum(-1)
+    return bool(np.any(d2 < (a[:, None, 3] + b[None, :, 3] + margin) ** 2))
+
+
+def _boxes(prims: Primitives):
+    m = prims.kind == BOX
+    return prims.center[m], prims.rotation[m], prims.scale[m]
+
+
+class Obstacles:
+    """Accumulated obstacles (inner spheres and exact boxes) for interpenetration tests."""
+
+    def __init__(self, items: list[Primitives] = ()):
+        self.spheres = np.zeros((0, 4))
+        self.boxes = (np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)))
+        for p in items:
+            self.add(p)
+
+    def add(self, prims: Primitives) -> None:
+        self.spheres = np.concatenate([self.spheres, _obstacle_spheres(prims)])
+        self.boxes = tuple(np.concatenate([a, b]) for a, b in zip(self.boxes, _boxes(prims)))
+
+    def hit_by(self, prims: Primitives, margin: float = 10.0) -> bool:
+        """Whether ``prims`` interpenetrate the obstacles.
+
+        Capsules and ellipsoids are approximated by chains of inscribed spheres and boxes are
+        exact, so a reported contact is real and thin overlaps of surfaces may go unreported.
+        """
+        mine = _obstacle_spheres(prims)
+        return (_spheres_overlap(mine, self.spheres, margin)
+                or _sphere_box_overlap(mine, self.boxes, margin)
+                or _sphere_box_overlap(self.spheres, _boxes(prims), margin))
 
 
 def collides(prims: Primitives, others: list[Primitives], margin: float = 10.0) -> bool:
-    """Whether ``prims`` interpenetrate any of ``others`` (inner-sphere approximation).
-
-    Capsules and ellipsoids are approximated by chains of inscribed spheres and boxes are
-    exact, so a reported contact is real and thin overlaps of surfaces may go unreported.
-    """
-    mine = _obstacle_spheres(prims)
-    for o in others:
-        if _spheres_overlap(mine, _obstacle_spheres(o), margin):
-            return True
-        if _sphere_box_overlap(mine, o, margin):
-            return True
-        if np.any(prims.kind == BOX) and _sphere_box_overlap(_obstacle_spheres(o), prims, margin):
-            return True
-    return False
+    """Whether ``prims`` interpenetrate any of ``others`` (see :meth:`Obstacles.hit_by`)."""
+    return Obstacles(others).hit_by(prims, margin)
 
 
 # --------------------------------------------------------------------------------------
@@ -429,15 +465,17 @@ def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
     for _ in range(rng.integers(eq.lamps[0], eq.lamps[1] + 1)):
         builders.append(lambda: surgical_lamp(rng, cfg, (rng.uniform(-L / 2, L / 2),
                                                          rng.uniform(-W, W))))
+    obstacles = Obstacles(scenery + person_prims + list(avoid or []))
     for build in builders:
         for _ in range(20):
             p = stack_primitives(build())
             inside = np.all((p.center[:, :2] > room.lo[:2] + 150)
                             & (p.center[:, :2] < room.hi[:2] - 150))
-            if inside and not collides(p, scenery + person_prims + list(avoid or []),
-                                       margin=30.0):
+            if inside and not obstacles.hit_by(p, margin=30.0):
                 scenery.append(p)
+                obstacles.add(p)
                 break
+    people_obstacles = Obstacles(scenery + person_prims)
     # Clinicians.
     kinds = list(cfg.people.pose_probs.keys())
     kp = np.array([cfg.people.pose_probs[k] for k in kinds], np.float64)
@@ -469,8 +507,9 @@ def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
         ap = sample_appearance(rng, cfg)
         bp = body_lib.build_body(skel.joints, ap, instance=instance, floor_z=floor, height=h,
                                  legs=skel.legs)
-        if collides(bp, scenery + person_prims, margin=15.0):
+        if people_obstacles.hit_by(bp, margin=15.0):
             continue
+        people_obstacles.add(bp)
         person_prims.append(bp)
         persons.append(PersonSample(skel.joints, skel.legs, h, "clinician", instance, placed, kind))
         instance += 1

@@ -21,8 +21,6 @@ Each effect is switched by the config (:func:`configs.synthetic.get_config`, ``s
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -72,8 +70,7 @@ def _blur(img, sigma):
     return sum(k[i] * pad[:, :, i:i + w] for i in range(2 * radius + 1))
 
 
-@functools.partial(jax.jit, static_argnames=("flags", "params"))
-def _depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
+def depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
     p = dict(params)
     f = dict(flags)
     seed = jax.random.bits(key, (), jnp.uint32)
@@ -106,8 +103,7 @@ def _depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
     return jnp.clip(z, 0, 65535).astype(jnp.uint16)
 
 
-@functools.partial(jax.jit, static_argnames=("flags", "params"))
-def _color_model(key, color, *, flags, params):
+def color_model(key, color, *, flags, params):
     p = dict(params)
     f = dict(flags)
     k_exp, k_wb, k_noise = jax.random.split(key, 3)
@@ -123,6 +119,35 @@ def _color_model(key, color, *, flags, params):
     if f["noise"]:
         color = color + p["noise_sigma"] * _hash_normal(seed, color.shape, 7)
     return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
+_depth_model = jax.jit(depth_model, static_argnames=("flags", "params"))
+_color_model = jax.jit(color_model, static_argnames=("flags", "params"))
+
+
+def sensor_statics(cfg: ml_collections.ConfigDict) -> dict:
+    """Hashable static arguments of :func:`depth_model` / :func:`color_model` from a config."""
+    dflags, dparams = _split(cfg.depth, _DEPTH_FLAGS + ("enabled",))
+    cflags, cparams = _split(cfg.color, _COLOR_FLAGS + ("enabled",))
+    return dict(depth_enabled=bool(cfg.depth.enabled), color_enabled=bool(cfg.color.enabled),
+                dflags=tuple(x for x in dflags if x[0] != "enabled"), dparams=dparams,
+                cflags=tuple(x for x in cflags if x[0] != "enabled"), cparams=cparams)
+
+
+def sense(key, color, depth, cos_view, luma, irp, focal_x, *, depth_enabled, color_enabled,
+          dflags, dparams, cflags, cparams):
+    """Traceable sensor model (see :func:`apply_sensor`); ``color`` (V, H, W, 3) linear RGB."""
+    k_d, k_c = jax.random.split(key)
+    if depth_enabled:
+        depth_out = depth_model(k_d, depth, cos_view, luma, irp, focal_x, flags=dflags,
+                                params=dparams)
+    else:
+        depth_out = jnp.clip(jnp.round(depth), 0, 65535).astype(jnp.uint16)
+    if color_enabled:
+        color_out = color_model(k_c, color, flags=cflags, params=cparams)
+    else:
+        color_out = jnp.round(jnp.clip(color, 0, 1) ** (1 / 2.2) * 255).astype(jnp.uint8)
+    return color_out, depth_out
 
 
 def _split(cfg: ml_collections.ConfigDict, names):
@@ -147,20 +172,9 @@ def apply_sensor(key: jax.Array, surface: Surface, depth: jax.Array, focal_x: ja
     Returns:
       color (V, H, W, 3) uint8 RGB and depth (V, H, W) uint16 mm (0 = no reading).
     """
-    k_d, k_c = jax.random.split(key)
-    dcfg, ccfg = cfg.depth, cfg.color
-    if dcfg.enabled:
-        dflags, dparams = _split(dcfg, _DEPTH_FLAGS + ("enabled",))
-        dflags = tuple(x for x in dflags if x[0] != "enabled")
-        depth_out = _depth_model(k_d, depth, surface.cos_view, surface.albedo_luma,
-                                 surface.ir_dropout, jnp.asarray(focal_x, jnp.float32),
-                                 flags=dflags, params=dparams)
-    else:
-        depth_out = jnp.clip(jnp.round(depth), 0, 65535).astype(jnp.uint16)
-    if ccfg.enabled:
-        cflags, cparams = _split(ccfg, _COLOR_FLAGS + ("enabled",))
-        cflags = tuple(x for x in cflags if x[0] != "enabled")
-        color_out = _color_model(k_c, surface.color, flags=cflags, params=cparams)
-    else:
-        color_out = jnp.round(jnp.clip(surface.color, 0, 1) ** (1 / 2.2) * 255).astype(jnp.uint8)
-    return color_out, depth_out
+    return _sense(key, surface.color, depth, surface.cos_view, surface.albedo_luma,
+                  surface.ir_dropout, jnp.asarray(focal_x, jnp.float32), **sensor_statics(cfg))
+
+
+_sense = jax.jit(sense, static_argnames=("depth_enabled", "color_enabled", "dflags", "dparams",
+                                          "cflags", "cparams"))

@@ -2,19 +2,22 @@
 
 From the nearest hit of every pixel (:func:`render.cast`) this module recovers the surface
 normal analytically, the room-frame hit point, the albedo with a procedural texture, and a
-shaded linear-RGB colour lit by ambient light plus a few point lights (Lambertian, with a
-distance falloff). No shadows: the ceiling lights of an operating room are many and diffuse.
+shaded linear-RGB colour: ambient light plus a few lights, each treated as a directional
+(Lambertian) light arriving from its position toward the lighting's focus point (the
+table), with intensity ``2 I / (1 + (r / falloff_mm)**2)`` for its distance r to that point.
+Directional lights keep shading cheap per pixel; no shadows (an operating room's ceiling
+lights are many and diffuse).
 """
 
 from __future__ import annotations
 
 import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mvpose_jax.data.synthetic.render import (BOX, GBuffer, Scene, _camera_local_maps,
-                                              pad_primitives)
+from mvpose_jax.data.synthetic.render import BOX, GBuffer, Scene, _camera_local_maps, pad_primitives
 from mvpose_jax.geometry import Rig
 
 #: the most point lights a scene may have.
@@ -30,15 +33,16 @@ class Lighting:
     Attributes:
       ambient: scalar in [0, 1].
       positions: (K, 3) light positions, mm.
-      intensities: (K,) light intensities (1 = full strength at ``falloff_mm``).
-      falloff_mm: distance at which a light has its nominal intensity; intensity scales as
-        ``1 / (1 + (r / falloff_mm)**2)`` times 2.
+      intensities: (K,) light intensities.
+      falloff_mm: distance scale of the intensity falloff (see the module docstring).
+      focus: (3,) room point the lights are aimed at, mm.
     """
 
     ambient: float
     positions: np.ndarray
     intensities: np.ndarray
     falloff_mm: float = 3000.0
+    focus: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclasses.dataclass
@@ -68,21 +72,20 @@ class Surface:
 def _texture(p, amp, period, seed):
     """Procedural texture factor around 1 at room points p = (x, y, z) arrays, mm.
 
-    Fabric-like folds (three sines of incommensurate directions) plus a fine hash noise.
+    Fabric-like folds (two sines of incommensurate directions) plus a fine hash noise.
     """
     sx, sy, sz = (c / period for c in p)
-    wr = (jnp.sin(sx * 1.7 + sy * 0.9 + seed) + jnp.sin(sy * 2.3 - sz * 1.3 + 2.0 * seed)
-          + jnp.sin(sz * 3.1 + sx * 0.7 + 3.0 * seed)) / 3.0
+    wr = 0.5 * (jnp.sin(sx * 1.7 + sy * 0.9 - sz * 0.6 + seed)
+                + jnp.sin(sy * 2.3 - sz * 1.3 + sx * 0.4 + 2.0 * seed))
     h = jnp.sin(jnp.floor(sx * 4.0) * 12.9898 + jnp.floor(sy * 4.0) * 78.233
-                + jnp.floor(sz * 4.0) * 37.719 + seed)
-    h = (h * 43758.5453) % 1.0
+                + jnp.floor(sz * 4.0) * 37.719 + seed) * 43758.5453
+    h = h - jnp.floor(h)
     return 1.0 + amp * (0.7 * wr + 0.6 * (h - 0.5))
 
 
-@jax.jit
-def _shade(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
+def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
            half_length, albedo, texture, ir_dropout, instance, part, room_albedo,
-           room_texture, room_part, light_pos, light_int, ambient, falloff):
+           room_texture, room_part, light_dir, light_int, ambient):
     nviews, height, width = depth.shape
     hit = depth > 0
     on_prim = prim >= 0
@@ -106,7 +109,7 @@ def _shade(depth, prim, face, cam_from_world, focal, principal, kind, center, ro
     # contiguous (structure of arrays), which XLA vectorises far better than rows.
     flat = (jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx)
     fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
-    row = [fields[k][flat] for k in range(table.shape[-1])]
+    row = jax.lax.optimization_barrier([fields[k][flat] for k in range(table.shape[-1])])
     mm = row[:9]
     q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i]
          for i in range(3)]
@@ -134,33 +137,40 @@ def _shade(depth, prim, face, cam_from_world, focal, principal, kind, center, ro
     flip = jnp.where(cos_view < 0, -1.0, 1.0)
     n = [c * flip for c in n]
     cos_view = jnp.abs(cos_view)
+    # Barriers make XLA materialise values used by several outputs once, instead of
+    # fusing (and recomputing) their whole producer chain into every consumer.
+    n, cos_view = jax.lax.optimization_barrier((n, cos_view))
     # Room-frame hit point and normal (for texture and lights).
     rt = jnp.swapaxes(rot, -1, -2)
     eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
     p_cam = (px, py, pz)
     pw = [sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
           for i in range(3)]
-    nw = [sum(rt[:, i, j, None, None] * n[j] for j in range(3)) for i in range(3)]
+    pw = jax.lax.optimization_barrier(pw)
     ralb = jnp.moveaxis(room_albedo, -1, 0)
     rtex = jnp.moveaxis(room_texture, -1, 0)
     alb = [jnp.where(on_prim, row[14 + c], ralb[c][face]) for c in range(3)]
     tex = [jnp.where(on_prim, row[17 + c], rtex[c][face]) for c in range(2)]
     seed = jnp.where(on_prim, pidx.astype(jnp.float32) * 0.37, face.astype(jnp.float32) * 1.3)
     factor = _texture(pw, tex[0], jnp.maximum(tex[1], 1.0), seed)
-    alb = [jnp.clip(a * factor, 0.0, 1.0) for a in alb]
+    alb = jax.lax.optimization_barrier([jnp.clip(a * factor, 0.0, 1.0) for a in alb])
     lum = ambient
-    for k in range(light_pos.shape[0]):
-        lx, ly, lz = (light_pos[k, i] - pw[i] for i in range(3))
-        r2 = lx * lx + ly * ly + lz * lz
-        lam = jnp.maximum(lx * nw[0] + ly * nw[1] + lz * nw[2], 0.0) * jax.lax.rsqrt(r2)
-        lum = lum + 2.0 * light_int[k] * lam / (1.0 + r2 / falloff**2)
+    for k in range(light_dir.shape[1]):
+        lam = (n[0] * light_dir[:, k, 0, None, None] + n[1] * light_dir[:, k, 1, None, None]
+               + n[2] * light_dir[:, k, 2, None, None])
+        lum = lum + light_int[k] * jnp.maximum(lam, 0.0)
     color = jnp.stack([jnp.where(hit, a * lum, 0.0) for a in alb], -1)
     luma = alb[0] * 0.299 + alb[1] * 0.587 + alb[2] * 0.114
     irp = jnp.where(on_prim, row[19], 0.0)
     inst = jnp.where(hit, jnp.where(on_prim, row[20].astype(jnp.int32), 0), -1)
     prt = jnp.where(hit, jnp.where(on_prim, row[21].astype(jnp.int32), room_part[face]), -1)
-    normal = jnp.stack(n, -1)
-    return color, normal, jnp.where(hit, cos_view, 0.0), luma, irp, inst, prt
+    return color, n, jnp.where(hit, cos_view, 0.0), luma, irp, inst, prt
+
+
+@jax.jit
+def _shade(*args):
+    color, n, cos_view, luma, irp, inst, prt = _surface(*args)
+    return color, jnp.stack(n, -1), cos_view, luma, irp, inst, prt
 
 
 def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
@@ -177,6 +187,12 @@ def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
     Returns:
       A :class:`Surface`.
     """
+    return Surface(*_shade(gbuf.depth, gbuf.prim, gbuf.room_face,
+                           *shade_inputs(scene, rig, lighting, room_parts)))
+
+
+def shade_inputs(scene: Scene, rig: Rig, lighting: Lighting, room_parts=(0, 0, 0, 0, 0, 0)):
+    """Device inputs of the shader after the G-buffer (cameras, primitives, room, lights)."""
     prims = pad_primitives(scene.primitives)
     room = scene.room
     r_alb = np.full((6, 3), 0.5) if room is None else np.asarray(room.albedo)
@@ -186,17 +202,21 @@ def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
     if pos.shape[0] != inten.shape[0] or not 1 <= pos.shape[0] <= MAX_LIGHTS:
         raise ValueError(f"shade: need 1 to {MAX_LIGHTS} light positions and intensities, got "
                          f"{pos.shape} and {inten.shape}")
-    # Pad to MAX_LIGHTS dark lights so the jitted shader compiles once.
+    # Directional equivalents, in every camera's frame, padded to MAX_LIGHTS dark lights
+    # so the jitted shader compiles once.
+    to_light = pos - np.asarray(lighting.focus, np.float64)
+    dist = np.linalg.norm(to_light, axis=1)
+    dirs = np.where(dist[:, None] > 1.0, to_light / np.maximum(dist, 1.0)[:, None], [0, 0, 1.0])
+    eff = 2.0 * inten / (1.0 + (dist / float(lighting.falloff_mm)) ** 2)
     pad = MAX_LIGHTS - pos.shape[0]
-    pos = np.concatenate([pos, np.tile([[0.0, 0.0, 1e5]], (pad, 1))])
-    inten = np.concatenate([inten, np.zeros(pad)])
+    dirs = np.concatenate([dirs, np.tile([[0.0, 0.0, 1.0]], (pad, 1))])
+    eff = np.concatenate([eff, np.zeros(pad)])
+    rot = np.asarray(rig.cameras.cam_from_world, np.float64)[:, :3, :3]
+    dirs_cam = np.einsum("vij,kj->vki", rot, dirs)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    out = _shade(gbuf.depth, gbuf.prim, gbuf.room_face, rig.cameras.cam_from_world,
-                 rig.cameras.focal, rig.cameras.principal, jnp.asarray(prims.kind, jnp.int32),
-                 f32(prims.center), f32(prims.rotation), f32(prims.scale),
-                 f32(prims.half_length), f32(prims.albedo), f32(prims.texture),
-                 f32(prims.ir_dropout), jnp.asarray(prims.instance, jnp.int32),
-                 jnp.asarray(prims.part, jnp.int32), f32(r_alb), f32(r_tex),
-                 jnp.asarray(room_parts, jnp.int32), f32(pos), f32(inten),
-                 f32(lighting.ambient), f32(lighting.falloff_mm))
-    return Surface(*out)
+    return (rig.cameras.cam_from_world, rig.cameras.focal, rig.cameras.principal,
+            jnp.asarray(prims.kind, jnp.int32), f32(prims.center), f32(prims.rotation),
+            f32(prims.scale), f32(prims.half_length), f32(prims.albedo), f32(prims.texture),
+            f32(prims.ir_dropout), jnp.asarray(prims.instance, jnp.int32),
+            jnp.asarray(prims.part, jnp.int32), f32(r_alb), f32(r_tex),
+            jnp.asarray(room_parts, jnp.int32), f32(dirs_cam), f32(eff), f32(lighting.ambient))
