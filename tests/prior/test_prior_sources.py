@@ -253,3 +253,20 @@ def test_cross_validation_needs_two_days(tmp_path):
         crossval.figure4a(table, fc, max_layers=2)
     assert np.all(table.day == 1) and table.features.shape[0] == len(table)
     assert table.features.shape[1] == 176 and np.all(table.frame < 2)
+
+
+def test_configs_and_variants():
+    for get in (prior_config, det_config):
+        full, smoke = get(), get("smoke")
+        assert full.forest.n_estimators == 100 and full.forest.max_depth == 10
+        assert smoke.forest.n_estimators < full.forest.n_estimators
+        assert full.skeletons in ("gt_noisy", "pictorial")
+        with pytest.raises(ValueError, match="unknown variant"):
+            get("large")
+    assert det_config().prior.test_layer == 4 and det_config().fuse.threshold_mm == 300.0
+    assert det_config().eval.tp_mm == 300.0
+    cfg = prior_config()
+    cfg.skeletons = "oracle"
+    from mvpose_jax.prior.sources import collect_skeletons
+    with pytest.raises(ValueError, match="must be one of"):
+        collect_skeletons([], cfg)
