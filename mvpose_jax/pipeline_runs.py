@@ -31,7 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mvpose_jax import geometry, pipeline, viz
+from mvpose_jax import distributed, geometry, pipeline, viz
 from mvpose_jax.skeleton import NUM_JOINTS
 
 # --------------------------------------------------------------------------- training
@@ -300,6 +300,7 @@ def train_and_test(pl, train_ds, test_ds, workdir, config, *, progress: bool = T
     if train_ds is not None and pl.use_prior:
         pipeline.run_dataset(pl, train_ds, train_dir, progress=progress,
                              prior=False, refine=False)
+        distributed.barrier("train_skeletons")  # every process's share is on disk
         wanted = set(train_ds.frame_ids)
         train_recs = [r for r in pipeline.collect_results(train_dir) if r["frame_id"] in wanted]
         try:
@@ -320,6 +321,7 @@ def train_and_test(pl, train_ds, test_ds, workdir, config, *, progress: bool = T
     extra = {} if prior_ok else {"prior": False}
     summary = pipeline.run_dataset(pl, test_ds, workdir, progress=progress,
                                    resume=bool(config.runner.resume), **extra)
+    distributed.barrier("test_frames")
     info["seconds_test"] = time.perf_counter() - t0
     info["frames_run"] = summary.frames_run
     info["frames_resumed"] = summary.frames_done_before
@@ -341,8 +343,6 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     models are used as they are (``models.prior`` must then name a forest, or the prior is
     skipped when ``stages.prior`` is False).
     """
-    from mvpose_jax import distributed
-
     distributed.initialize_distributed(config.distributed)
     workdir = pathlib.Path(workdir or config.output)
     ds = pipeline.open_dataset(config.data.annotations, config.data.root)
@@ -360,7 +360,6 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     pl = build_pipeline(config)
     metrics = train_and_test(pl, train_ds, test_ds, workdir, config,
                              progress=bool(config.runner.progress))
-    distributed.barrier("pipeline_done")
     if _is_main():
         metrics["dataset"] = {"annotations": str(config.data.annotations),
                               "test_days": test_days, "train_days": train_days}

@@ -220,3 +220,58 @@ def test_pipeline_config_errors(tmp_path):
         pytest.skip("refinement stage not available")
     with pytest.raises(ValueError, match="part_lengths must have 9"):
         tiny_pipeline(**{"refine.part_lengths": (1.0, 2.0)})
+
+
+def test_prior_training_labels_and_fit(tmp_path):
+    from mvpose_jax import pipeline_runs
+
+    frames = tiny_frames(4, seed=30)
+    ann = _write_dataset(tmp_path / "ds", frames)
+    ds = pipeline.open_dataset(str(ann))
+    rng = np.random.default_rng(0)
+    records = []
+    for f in frames:
+        dets = []
+        for v in range(3):
+            gt = f.persons2d[v][0].keypoints
+            for good in (True, False):
+                uv = gt[:, :2] + (rng.normal(0, 0.5, (NUM_JOINTS, 2)) if good else 60.0)
+                kp = np.concatenate([uv, np.full((NUM_JOINTS, 1), 0.9)], 1)
+                dets.append({"view": v, "image_id": f.image_ids[v],
+                             "keypoints": kp.ravel().tolist(), "score": 1.0 if good else 0.2,
+                             "keypoints3D_room": rng.normal(0, 500, 30).tolist(),
+                             "joint_valid": [True] * NUM_JOINTS})
+        records.append({"frame_id": f.frame_id, "detections2d": dets})
+    x, y, groups = pipeline_runs.prior_training_set(records, ds)
+    assert x.shape[0] == 24 and y.tolist() == [True, False] * 12
+    assert groups.tolist() == sorted(groups.tolist()) and len(set(groups.tolist())) == 4
+    cfg = pipeline.load_config(REPO / "configs" / "pipeline.py", "smoke")
+    forest, counts = pipeline_runs.fit_prior(records, ds, cfg.prior.forest)
+    assert forest.is_fitted and counts["positive_rate"] == 0.5 and counts["num_frames"] == 4
+    p = forest.predict_proba(x[:2], layer=None)
+    assert p.shape == (2,)
+    for d in (r for rec in records for r in rec["detections2d"]):
+        d["keypoints"] = (np.asarray(d["keypoints"]) + 500.0).tolist()
+    with pytest.raises(ValueError, match="all negative"):
+        pipeline_runs.fit_prior(records, ds, cfg.prior.forest)
+    with pytest.raises(ValueError, match="no single-view skeletons"):
+        pipeline_runs.prior_training_set([{"frame_id": "x", "detections2d": []}], ds)
+
+
+def test_evaluate_records_report_and_figures(tiny, tmp_path):
+    from mvpose_jax import pipeline_runs
+
+    frames = tiny_frames(2, seed=40)
+    ann = _write_dataset(tmp_path / "ds", frames)
+    ds = pipeline.open_dataset(str(ann))
+    pipeline.run_dataset(tiny, ds, tmp_path / "run", progress=False)
+    recs = pipeline.collect_results(tmp_path / "run")
+    m = pipeline_runs.evaluate_records(ds, recs, tmp_path / "run")
+    assert m["num_frames"] == 2 and m["pck2d"]["num_persons"] == 6
+    assert m["detect3d"]["num_gt"] == 2
+    assert m["stages"][:2] == ["detector", "pictorial"]
+    text = pipeline_runs.format_report(m, "tiny")
+    assert "Single-view PCK" in text and "3D detection" in text
+    assert ("After multi-view refinement" in text) == ("refine" in m["stages"])
+    paths = pipeline_runs.make_figures(ds, recs, tmp_path / "fig", m, num_frames=1)
+    assert paths and all(pathlib.Path(p).stat().st_size > 0 for p in paths)
