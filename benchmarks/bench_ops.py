@@ -42,13 +42,22 @@ except ImportError:  # pragma: no cover - scipy is a project dependency
     ndi = None
 
 
+#: process CPU seconds of the best-wall-time run of every timing, by call order; on a
+#: shared machine CPU time is far less sensitive to other users' load than wall time.
+CPU_SECONDS: list[float] = []
+
+
 def _best_time(fn, repeats: int, *args) -> float:
     """Best wall time in seconds of ``fn(*args)`` over ``repeats`` runs (results blocked on)."""
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, best_cpu = wall, time.process_time() - c0
+    CPU_SECONDS.append(best_cpu)
     return best
 
 
@@ -134,6 +143,7 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
                 )
                 outs[method] = np.asarray(fn(fj))
                 entry[f"ops_{method}_s"] = _best_time(fn, repeats, fj)
+                entry[f"ops_{method}_cpu_s"] = CPU_SECONDS[-1]
             out = outs["auto"]
             fn_arg = jax.jit(
                 functools.partial(
@@ -163,11 +173,14 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
                 if ndi is None:
                     entry["scipy_edt_s"] = "not installed"
                 else:
-                    best = float("inf")
+                    best, best_cpu = float("inf"), float("inf")
                     for _ in range(repeats):
-                        t0 = time.perf_counter()
+                        c0, t0 = time.process_time(), time.perf_counter()
                         edt = np.stack([ndi.distance_transform_edt(~m) ** 2 for m in inside])
-                        best = min(best, time.perf_counter() - t0)
+                        wall = time.perf_counter() - t0
+                        if wall < best:
+                            best, best_cpu = wall, time.process_time() - c0
+                    entry["scipy_edt_cpu_s"] = best_cpu
                     entry["scipy_edt_s"] = best
                     entry["equal_scipy_edt"] = bool(np.array_equal(-out, np.round(edt)))
             row[case] = entry
@@ -276,10 +289,12 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     scores_ops, states_ops = solve_batched(uj, tj)
     t = _best_time(solve_batched, repeats, uj, tj)
     out["ops_per_edge_tables_problems_per_s"] = problems / t
+    out["ops_per_edge_tables_problems_per_cpu_s"] = problems / CPU_SECONDS[-1]
 
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     scores_np, states_np = numpy_tree_solve(unaries, tables, parents)
     out["numpy_problems_per_s"] = problems / (time.perf_counter() - t0)
+    out["numpy_problems_per_cpu_s"] = problems / (time.process_time() - c0)
     out["equal_numpy_root_scores"] = bool(
         np.allclose(np.asarray(scores_ops), scores_np, rtol=1e-5, atol=1e-4)
     )
@@ -318,6 +333,7 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
         t = _best_time(pg_solve, max(1, repeats - 1), uj[:k], pg_tables)
         out["pgmax_problems"] = k
         out["pgmax_problems_per_s"] = k / t
+        out["pgmax_problems_per_cpu_s"] = k / CPU_SECONDS[-1]
         rb = np.asarray(beliefs)[:, root]
         ours = np.asarray(scores_ops[:k])
         out["pgmax_root_max_marginals_match"] = bool(

@@ -10,11 +10,13 @@ the columns index x (each row), then along y (each column), with per-axis coeffi
 Two exact methods are implemented and picked per line length:
 
 - ``"dense"``: all (p, q) pairs in one fused add-and-max, O(n^2) per line but a single
-  vectorised reduction; fastest on CPU for short lines (stride-8 score maps, n <= 80).
+  vectorised reduction. On the 2-core CPU it used about half the CPU time of the
+  envelope even at 480 x 640 (bench_ops), so ``"auto"`` uses it for lines of up to
+  ``DENSE_MAX_LENGTH`` when no argmax is requested.
 - ``"envelope"``: the lower-envelope algorithm (linear time per line) written as one
   ``lax.fori_loop`` of 2n push/pop steps shared by all lines, followed by a vectorised
-  evaluation. ``"auto"`` uses it for long lines (n > ``DENSE_MAX_LENGTH``; faster at
-  n = 480, 640) and whenever the argmax is requested.
+  evaluation. ``"auto"`` uses it for longer lines and whenever the argmax is requested
+  (a dense argmax is a variadic reduction that XLA:CPU does not vectorise).
 
 Either way the returned value is recomputed from the definition at the chosen argmax, so
 on integer inputs (e.g. a binary 0 / -inf mask with a = 1, b = 0) the result is exact.
@@ -35,7 +37,7 @@ from mvpose_jax.ops._tracing import count_trace
 __all__ = ["DENSE_MAX_LENGTH", "distance_transform_1d", "distance_transform_2d"]
 
 #: lines up to this length use the dense method under ``method="auto"``.
-DENSE_MAX_LENGTH = 256
+DENSE_MAX_LENGTH = 1024
 
 _METHODS = ("auto", "dense", "envelope")
 
