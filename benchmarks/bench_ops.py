@@ -232,7 +232,12 @@ def config_scores(unaries, tables, parents, states) -> np.ndarray:
 
 
 def pgmax_solver(parents: np.ndarray, num_states: int):
-    """Builds a jitted, vmapped PGMax max-product solver, or returns None if unavailable."""
+    """Builds a jitted, vmapped PGMax max-product solver.
+
+    Returns:
+      ``(solve, kids)``; None when PGMax is not installed; a message string when it is
+      installed but fails to import.
+    """
     try:
         import jax.extend
 
@@ -242,6 +247,8 @@ def pgmax_solver(parents: np.ndarray, num_states: int):
         from pgmax import fgraph, fgroup, infer, vgroup
     except ImportError:
         return None
+    except Exception as exc:  # noqa: BLE001 - an incompatible peer must not stop the bench
+        return f"unavailable ({type(exc).__name__}: {exc})"
     n = len(parents)
     variables = vgroup.NDVarArray(num_states=num_states, shape=(n,))
     graph = fgraph.FactorGraph(variable_groups=[variables])
@@ -323,8 +330,8 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     del sj
 
     built = pgmax_solver(parents, s)
-    if built is None:
-        out["pgmax_problems_per_s"] = "not installed"
+    if built is None or isinstance(built, str):
+        out["pgmax_problems_per_s"] = "not installed" if built is None else built
     else:
         pg_solve, kids = built
         k = pgmax_problems
