@@ -264,3 +264,28 @@ def test_bad_input():
     res = tree_max_product(u, pw, [-1, 0, 0])
     with pytest.raises(ValueError, match="scalar"):
         tree_backtrack(res, jnp.array([0, 1]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_gradient_of_max_is_map_indicator(seed):
+    """Danskin: d max_y S(y) / d(unaries, pairwise) is the indicator of the (unique) argmax."""
+    rng = np.random.default_rng(400 + seed)
+    n, s = 4, 3
+    parents = random_parents(rng, n)
+    u, pw, _ = random_problem(rng, n, s, neg_inf=False, masked=False)
+    seq = [None if parents[c] < 0 else jnp.asarray(pw[c]) for c in range(n)]
+
+    def best(uu, tables):
+        return jnp.max(tree_max_product(uu, tables, parents).root_scores)
+
+    gu, gpw = jax.jit(jax.grad(best, argnums=(0, 1)))(jnp.asarray(u), seq)
+    res = tree_max_product(u, pw, parents)
+    states = np.asarray(tree_backtrack(res, jnp.argmax(res.root_scores)))
+    expected_u = np.zeros((n, s))
+    expected_u[np.arange(n), states] = 1.0
+    np.testing.assert_allclose(np.asarray(gu), expected_u, atol=1e-6)
+    for c in range(n):
+        if parents[c] >= 0:
+            expected = np.zeros((s, s))
+            expected[states[parents[c]], states[c]] = 1.0
+            np.testing.assert_allclose(np.asarray(gpw[c]), expected, atol=1e-6)
