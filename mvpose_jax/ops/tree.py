@@ -5,10 +5,14 @@ node ``c``, ``-1`` at the single root; any root, any node order). Every node has
 (padded states are masked). Scores live in the log domain: higher is better, ``-inf`` means
 "impossible". Entries must be finite or ``-inf`` (``+inf`` or NaN would poison the sums).
 
-The upward pass processes the tree level by level from the deepest level to the root; all
-edges of one depth are handled by a single fused add-and-max over their stacked tables, so
-the only Python loop is a static loop over depth levels. Per problem the work is one read
-of every pairwise table, which is the memory-traffic lower bound for dense tables.
+The upward pass processes the tree level by level from the deepest level to the root, with
+one fused add-and-max per edge (a static, trace-time loop over the N - 1 edges; no Python
+loop runs over data). Per problem the work is one read of every pairwise table, the
+memory-traffic lower bound for dense tables. Stacking the tables of one depth into a
+single reduction was measured slower on CPU: XLA materialises the gathered (E, S, S)
+tables before reducing them, which triples the memory traffic. For the same reason the
+pairwise tables are best passed as a sequence of separate (S, S) arrays; a stacked
+(N, S, S) array works too but its per-edge slices are copied first.
 
 Backtracking does not need the full (N, S) table of per-parent-state argmaxes: for a chosen
 root state it recomputes the best child state only along the decoded path (one row of S
@@ -18,7 +22,7 @@ full table is still available as :attr:`TreeMaxProduct.argmax`.
 Typical use, batched over problems::
 
     solve = functools.partial(tree_max_product, parents=parents)
-    result = jax.vmap(solve)(unaries, pairwise)           # (P, N, S), (P, N, S, S)
+    result = jax.vmap(solve)(unaries, tables)             # (P, N, S), N x (P, S, S)
     best_root = jnp.argmax(result.root_scores, axis=-1)   # (P,)
     states = jax.vmap(tree_backtrack)(result, best_root)  # (P, N)
 """
