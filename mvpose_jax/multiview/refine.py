@@ -287,28 +287,6 @@ def prepare_maps(score_maps, depth, config: EnergyConfig = EnergyConfig()) -> Pr
 # --------------------------------------------------------------------------- sampling
 
 
-def _corners(img: jax.Array, r0: jax.Array, c0: jax.Array) -> jax.Array:
-    """2 x 2 neighbourhoods of ``img`` (H, W) at integer corners (M,) → (M, 2, 2)."""
-    return jax.vmap(lambda r, c: jax.lax.dynamic_slice(img, (r, c), (2, 2)))(r0, c0)
-
-
-def _bilinear_clamped(img: jax.Array, x: jax.Array, y: jax.Array):
-    """Bilinear sample of ``img`` (H, W) at (x, y) (M,), coordinates clamped to the grid.
-
-    Returns the (M, 2, 2) corner values and (M, 2, 2) bilinear weights.
-    """
-    h, w = img.shape
-    x = jnp.clip(x, 0.0, w - 1.0)
-    y = jnp.clip(y, 0.0, h - 1.0)
-    c0 = jnp.clip(jnp.floor(x), 0, w - 2).astype(jnp.int32)
-    r0 = jnp.clip(jnp.floor(y), 0, h - 2).astype(jnp.int32)
-    fx = x - c0
-    fy = y - r0
-    wy = jnp.stack([1.0 - fy, fy], -1)
-    wx = jnp.stack([1.0 - fx, fx], -1)
-    return _corners(img, r0, c0), wy[:, :, None] * wx[:, None, :]
-
-
 def _project_views(rig: geometry.Rig, points: jax.Array):
     """Room points (..., 3) → uv (V, ..., 2), z (V, ...) and inside (V, ...) bool."""
     cams = rig.cameras
@@ -324,9 +302,72 @@ def _project_views(rig: geometry.Rig, points: jax.Array):
     return uv, z, inside
 
 
+def _bilinear_take(flat: jax.Array, base, x, y, h: int, w: int):
+    """Bilinear lookup in a flattened stack of (h, w) images with coordinates clamped.
+
+    Args:
+      flat: (n * h * w,) images, C order.
+      base: int offset(s) of the image(s) in ``flat``, broadcastable to ``x``.
+      x, y: column and row coordinates (...), any real values (clamped to the grid).
+
+    Returns:
+      the four corner values and their weights, each a list of 4 arrays (...).
+    """
+    x = jnp.clip(x, 0.0, w - 1.0)
+    y = jnp.clip(y, 0.0, h - 1.0)
+    c0 = jnp.clip(jnp.floor(x), 0, w - 2)
+    r0 = jnp.clip(jnp.floor(y), 0, h - 2)
+    fx, fy = x - c0, y - r0
+    i00 = base + r0.astype(jnp.int32) * w + c0.astype(jnp.int32)
+    vals = [jnp.take(flat, i, mode="clip") for i in (i00, i00 + 1, i00 + w, i00 + w + 1)]
+    wts = [(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx]
+    return vals, wts
+
+
+def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: geometry.Rig,
+                     config: EnergyConfig):
+    """:func:`_unary_costs` on coordinate arrays x, y, z (Js, ...) (structure of arrays)."""
+    joints = np.asarray(tuple(int(j) for j in joints), np.int32)
+    Js = len(joints)
+    V, J, h, w = maps.conf.shape
+    H, W = rig.image_size
+    conf_flat = maps.conf.reshape(-1)
+    depth_flat = maps.depth.reshape(-1)
+    bshape = (Js,) + (1,) * (x.ndim - 1)
+    T = rig.cameras.cam_from_world
+    f = rig.cameras.focal
+    c = rig.cameras.principal
+    conf_cost = jnp.zeros(x.shape, jnp.float32)
+    depth_cost = jnp.zeros(x.shape, jnp.float32)
+    for v in range(V):
+        xc = T[v, 0, 0] * x + T[v, 0, 1] * y + T[v, 0, 2] * z + T[v, 0, 3]
+        yc = T[v, 1, 0] * x + T[v, 1, 1] * y + T[v, 1, 2] * z + T[v, 1, 3]
+        zc = T[v, 2, 0] * x + T[v, 2, 1] * y + T[v, 2, 2] * z + T[v, 2, 3]
+        front = zc > config.near_mm
+        inv = 1.0 / jnp.where(front, zc, 1.0)
+        u = f[v, 0] * xc * inv + c[v, 0]
+        vv = f[v, 1] * yc * inv + c[v, 1]
+        inside = front & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
+        # Confidence of the joint's own part, bilinear in score cells.
+        base = jnp.asarray(((v * J + joints) * h * w).reshape(bshape))
+        vals, wts = _bilinear_take(conf_flat, base, (u - config.offset) / config.stride,
+                                   (vv - config.offset) / config.stride, h, w)
+        conf = sum(a * b for a, b in zip(vals, wts))
+        conf_cost = conf_cost + 1.0 - jnp.where(inside, conf, 0.0)
+        # Depth over the neighbouring pixels that have a reading.
+        vals, wts = _bilinear_take(depth_flat, v * H * W, u, vv, H, W)
+        wsum = sum(jnp.where(a > 0, b, 0.0) for a, b in zip(vals, wts))
+        dsum = sum(a * b for a, b in zip(vals, wts))  # missing pixels hold 0
+        has = inside & (wsum > 1e-6)
+        d = dsum / jnp.where(has, wsum, 1.0)
+        resid = jnp.minimum(jnp.abs(d - zc) * 1e-3, config.tau_m)
+        depth_cost = depth_cost + jnp.where(has, resid, config.tau_m)
+    return conf_cost, depth_cost
+
+
 def _unary_costs(points: jax.Array, joints: Sequence[int], maps: PreparedMaps,
                  rig: geometry.Rig, config: EnergyConfig):
-    """Per-joint unary costs summed over views.
+    """Per-joint unary costs summed over views (projection without lens distortion).
 
     Args:
       points: (Js, ..., 3) room-frame mm, axis 0 indexes ``joints``.
@@ -335,42 +376,9 @@ def _unary_costs(points: jax.Array, joints: Sequence[int], maps: PreparedMaps,
     Returns:
       conf_cost (Js, ...) = sum_v (1 - conf), depth_cost (Js, ...) metres.
     """
-    joints = tuple(int(j) for j in joints)
-    Js = len(joints)
-    batch_shape = points.shape[1:-1]
-    pts = points.reshape(Js, -1, 3)
-    M = pts.shape[1]
-    uv, z, inside = _project_views(rig, pts)  # (V, Js, M, 2), (V, Js, M)
-    inside = inside & (z > config.near_mm)
-    # Confidence: bilinear in score-cell coordinates.
-    conf_sel = maps.conf[:, np.array(joints)]  # (V, Js, h, w)
-    cx = (uv[..., 0] - config.offset) / config.stride
-    cy = (uv[..., 1] - config.offset) / config.stride
-
-    def conf_one(img, x, y):
-        vals, wts = _bilinear_clamped(img, x, y)
-        return jnp.sum(vals * wts, axis=(-1, -2))
-
-    conf = jax.vmap(jax.vmap(conf_one))(conf_sel, cx, cy)  # (V, Js, M)
-    conf = jnp.where(inside, conf, 0.0)
-    conf_cost = jnp.sum(1.0 - conf, axis=0)
-
-    # Depth: bilinear over the neighbours that have a reading.
-    def depth_one(img, x, y):
-        vals, wts = _bilinear_clamped(img, x, y)
-        ok = vals > 0
-        wsum = jnp.sum(jnp.where(ok, wts, 0.0), axis=(-1, -2))
-        dsum = jnp.sum(jnp.where(ok, wts * vals, 0.0), axis=(-1, -2))
-        has = wsum > 1e-6
-        return jnp.where(has, dsum / jnp.where(has, wsum, 1.0), 0.0), has
-
-    d, has = jax.vmap(depth_one)(maps.depth, uv[..., 0].reshape(uv.shape[0], -1),
-                                 uv[..., 1].reshape(uv.shape[0], -1))
-    d = d.reshape(z.shape)
-    has = has.reshape(z.shape) & inside
-    resid = jnp.minimum(jnp.abs(d - z) * 1e-3, config.tau_m)
-    depth_cost = jnp.sum(jnp.where(has, resid, config.tau_m), axis=0)
-    return conf_cost.reshape((Js,) + batch_shape), depth_cost.reshape((Js,) + batch_shape)
+    points = jnp.asarray(points, jnp.float32)
+    return _unary_costs_xyz(points[..., 0], points[..., 1], points[..., 2], joints, maps, rig,
+                            config)
 
 
 def _pair_cost(a: jax.Array, b: jax.Array, mu: jax.Array) -> jax.Array:
@@ -513,7 +521,8 @@ def _fixed_constant(X, lam, mu, maps, rig, tree: _Tree, config):
     const = jnp.zeros((B,), jnp.float32)
     if tree.fixed:
         fixed = np.array(tree.fixed)
-        fconf, fdepth = _unary_costs(jnp.moveaxis(X[fixed], 1, -1), tree.fixed, maps, rig, config)
+        fconf, fdepth = _unary_costs_xyz(X[fixed, 0], X[fixed, 1], X[fixed, 2], tree.fixed, maps,
+                                         rig, config)
         const = const + jnp.sum(lam[0] * fconf + lam[1] * fdepth, axis=0)
     for e in tree.const_edges:
         p, c = TREE_EDGES[e]
@@ -541,21 +550,28 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
     disp = jnp.asarray(_label_grid(k) - (k - 1) / 2.0, jnp.float32) * step  # (L, 3)
     free = np.array(tree.free)
     Jf = len(free)
-    pos = X[free][:, None, :, :] + disp[None, :, :, None]  # (Jf, L, 3, B)
-    pts = jnp.moveaxis(pos, 2, -1)  # (Jf, L, B, 3)
-    cconf, cdepth = _unary_costs(pts, tree.free, maps, rig, config)  # (Jf, L, B)
-    U = lam[0] * cconf + lam[1] * cdepth
+    X = jax.lax.optimization_barrier(X)
+    px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
+    cconf, cdepth = jax.lax.optimization_barrier(
+        _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config))  # (Jf, L, B)
+    # Materialise the unaries: without the barrier XLA fuses (and recomputes) the sampling
+    # into each of their many consumers.
+    U = jax.lax.optimization_barrier(lam[0] * cconf + lam[1] * cdepth)
     slot = {j: n for n, j in enumerate(tree.free)}
     U = [U[n] for n in range(Jf)]
     for e, fj, j in tree.folded:
-        U[slot[j]] = U[slot[j]] + _pair_cost(pts[slot[j]], X[fj].T[None], mu[e])
+        n = slot[j]
+        dist = jnp.sqrt(jnp.square(px[n] - X[fj, 0]) + jnp.square(py[n] - X[fj, 1])
+                        + jnp.square(pz[n] - X[fj, 2]))
+        U[n] = U[n] + jnp.abs(dist - mu[e]) * 1e-3
     # Pair tables over label differences, per free edge: (K**3, B).
     dgrid = jnp.asarray(_label_grid(K) - (k - 1), jnp.float32) * step  # (K**3, 3)
     tables = []
     for e, p, c in tree.free_edges:
         base = (X[p] - X[c])  # (3, B)
-        vec = base[None, :, :] + dgrid[:, :, None]  # (K**3, 3, B)
-        tables.append(jnp.abs(jnp.sqrt(jnp.sum(vec * vec, axis=1)) - mu[e]) * 1e-3)
+        sq = sum(jnp.square(base[a][None, :] + dgrid[:, a, None]) for a in range(3))  # (K**3, B)
+        tables.append(jnp.abs(jnp.sqrt(sq) - mu[e]) * 1e-3)
+    tables = jax.lax.optimization_barrier(tables)
 
     # Upward pass, one fori_loop per level with the level's edges stacked on the batch axis.
     total = list(U)  # child cost = unary + incoming messages, (L, B) each
@@ -572,7 +588,7 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
     labels = [None] * Jf
     emin = const
     for r in tree.roots:
-        labels[slot[r]] = jnp.argmin(total[slot[r]], axis=0).astype(jnp.int32)
+        labels[slot[r]] = _argmin0(total[slot[r]])
         emin = emin + jnp.min(total[slot[r]], axis=0)
     for i in tree.topdown:
         _, p, c = tree.free_edges[i]
@@ -580,10 +596,17 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
         diff = a.T[None, :, :] - jnp.asarray(grid)[:, :, None] + (k - 1)  # (L, 3, B)
         idx = (diff[:, 0] * K + diff[:, 1]) * K + diff[:, 2]  # (L, B)
         cand = total[slot[c]] + jnp.take_along_axis(tables[i], idx, axis=0)
-        labels[slot[c]] = jnp.argmin(cand, axis=0).astype(jnp.int32)
+        labels[slot[c]] = _argmin0(cand)
     lab = jnp.stack(labels)  # (Jf, B)
     new_free = X[free] + jnp.moveaxis(disp[lab], -1, 1)  # (Jf, 3, B)
     return X.at[free].set(new_free), emin
+
+
+def _argmin0(x: jax.Array) -> jax.Array:
+    """First index of the minimum along axis 0 of (L, B), as two plain reductions (CPU-fast)."""
+    m = jnp.min(x, axis=0, keepdims=True)
+    ids = jnp.arange(x.shape[0], dtype=jnp.int32)[:, None]
+    return jnp.min(jnp.where(x == m, ids, x.shape[0]), axis=0)
 
 
 def _runs(schedule):
