@@ -29,9 +29,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.train_days = (1,)
     c.data.test_days = (2,)
     c.data.synthetic = synthetic.get_config("smoke" if smoke else None)
-    c.data.synthetic.frames = 6 if smoke else 60
+    c.data.synthetic.frames = 6 if smoke else 80
     c.data.synthetic.days = 2
-    c.data.synthetic.seed = 1
+    c.data.synthetic.seed = 101
 
     c.detectors = ml_collections.ConfigDict(
         dict(
@@ -65,17 +65,22 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.pictorial.disp_scale_px = 8.0
         c.pictorial.part_box_px = 8.0
 
+    # Structured SVM (mvpose_jax.pictorial.learning.fit); candidates = K during training.
     c.train = ml_collections.ConfigDict(
         dict(
-            steps=30 if smoke else 300,
+            steps=30 if smoke else 200,
             learning_rate=0.02,
             l2=1e-3,
-            batch_size=64,
+            batch_size=32,
             neg_weight=1.0,
+            candidates=8 if smoke else 12,
             seed=0,
         )
     )
-    c.eval = ml_collections.ConfigDict(dict(pck_thresh=0.2))
+    # PCK scores each annotated person by its best-scoring overlapping detection, so every
+    # decoded skeleton (after NMS, up to max_people) is submitted: threshold -1e9; set it to
+    # pictorial.threshold (0, the SSVM margin) to score the operating point instead.
+    c.eval = ml_collections.ConfigDict(dict(pck_thresh=0.2, threshold=-1e9))
     c.figure = ml_collections.ConfigDict(dict(num_views=4 if not smoke else 2))
     # Further MVOR-layout datasets to evaluate on: list of {name, annotations, root}.
     c.extra = []

@@ -44,6 +44,9 @@ class PSConfig:
         depths on a sparse window of search_size pixels sampled every search_step pixels.
       missing_depth_m: when either joint of an edge still has no depth, the 3D feature takes
         this fixed value (metres), i.e. a fixed penalty learned through w[..., 0].
+      max_d3_m: the 3D feature is truncated at this value (metres), so a joint whose depth
+        reading falls on the background behind a silhouette edge costs a bounded penalty.
+        Set it very large for the untruncated feature.
 
     Decoding:
       max_people: P, skeletons returned per view (validity mask for the rest).
@@ -70,6 +73,7 @@ class PSConfig:
     search_size: int = 25
     search_step: int = 4
     missing_depth_m: float = 0.3
+    max_d3_m: float = 1.0
     max_people: int = 8
     num_roots: int = 32
     threshold: float = 0.0
@@ -133,4 +137,11 @@ class PSConfig:
 
     def structure(self) -> tuple:
         """The fields that must agree between parameters and the config used with them."""
-        return (self.mode, self.num_types, self.length_anchor, self.disp_scale_px)
+        return (
+            self.mode,
+            self.num_types,
+            self.length_anchor,
+            self.disp_scale_px,
+            self.max_d3_m,
+            self.missing_depth_m,
+        )

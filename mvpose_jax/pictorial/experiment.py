@@ -270,6 +270,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                     batch_size=int(tc.batch_size),
                     seed=int(tc.seed),
                     neg_weight=float(tc.neg_weight),
+                    train_candidates=int(tc.candidates) or None,
                     verbose=True,
                 )
                 if config.ship_dir:
@@ -293,7 +294,10 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                     )
             fit_s = time.time() - t0
             t0 = time.time()
-            results, skels = run_setting(params, test_views, params.config)
+            eval_cfg = params.config
+            if config.eval.threshold is not None and mode != "argmax":
+                eval_cfg = dataclasses.replace(eval_cfg, threshold=float(config.eval.threshold))
+            results, skels = run_setting(params, test_views, eval_cfg)
             report = evaluate.pck2d(test_ds, results, thresh=float(config.eval.pck_thresh))
             name = setting_name(setting)
             rows[name] = pck_row(report)
@@ -313,7 +317,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                 if v.image_id in sample_ids
             }
             for e_name, (e_views, e_ann, e_root) in extra_views.items():
-                e_res, _ = run_setting(params, e_views, params.config)
+                e_res, _ = run_setting(params, e_views, eval_cfg)
                 e_rep = evaluate.pck2d(
                     mvor.load_mvor(e_ann, e_root), e_res, thresh=float(config.eval.pck_thresh)
                 )

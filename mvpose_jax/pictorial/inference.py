@@ -156,7 +156,8 @@ def resolve_config(params: PSParams, config) -> PSConfig:
     if config.structure() != params.config.structure():
         raise ValueError(
             "config does not match the parameters' model structure (mode, num_types, "
-            f"length_anchor, disp_scale_px): {config.structure()} vs {params.config.structure()}"
+            "length_anchor, disp_scale_px, max_d3_m, missing_depth_m): "
+            f"{config.structure()} vs {params.config.structure()}"
         )
     return config
 

@@ -412,6 +412,7 @@ def fit(
     batch_size: int = 64,
     seed: int = 0,
     init: PSParams | None = None,
+    train_candidates: int | None = None,
     verbose: bool = False,
 ):
     """Fits the weights on annotated views by the structured SVM above.
@@ -425,6 +426,9 @@ def fit(
       l2: weight of 1/2 |theta - theta_0|^2 (theta_0 = :func:`init_params` start).
       neg_weight: weight of the negative hinge.
       init: starting parameters (default: neutral start with fitted mixtures and lengths).
+      train_candidates: candidates per part during training (default: config's K). The
+        weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
+        shrink quadratically) at the price of fewer hard negatives per view.
 
     Returns:
       (params with ``trained=True``, history dict of per-step loss terms).
@@ -433,7 +437,10 @@ def fit(
         raise ValueError("fit: the argmax baseline has no parameters to learn")
     if init is None:
         init = initial_params(views, config, seed=seed)
-    pos, neg = build_examples(views, init, config)
+    train_config = config
+    if train_candidates is not None:
+        train_config = dataclasses.replace(config, num_candidates=int(train_candidates))
+    pos, neg = build_examples(views, init, train_config)
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
     ref = init.weights()
@@ -445,7 +452,7 @@ def fit(
 
     def loss_fn(w, pos_b, neg_b):
         p = init.with_weights(w)
-        hd, hs, hn = loss_terms(p, pos_b, neg_b, config, num_neg_roots)
+        hd, hs, hn = loss_terms(p, pos_b, neg_b, train_config, num_neg_roots)
         reg = 0.5 * l2 * _reg(w, ref)
         return hd + hs + neg_weight * hn + reg, (hd, hs, hn, reg)
 

@@ -165,7 +165,7 @@ def edge_features(params: PSParams, cand: Candidates, config: PSConfig) -> jax.A
     if config.use_3d:
         d = jnp.linalg.norm(cand.xyz[:, None] - cand.xyz[par][:, :, None] + 1e-9, axis=-1) / 1000.0
         length = params.lengths[:, None, None] if config.length_anchor else 0.0
-        d3 = jnp.abs(d - length)
+        d3 = jnp.minimum(jnp.abs(d - length), config.max_d3_m)
         both = cand.depth_valid[:, None, :] & cand.depth_valid[par][:, :, None]
         d3 = jnp.where(both, d3, config.missing_depth_m)
     else:
@@ -231,6 +231,7 @@ def configuration_score(params: PSParams, cand: Candidates, cand_idx, types, con
             if dv[i] and dv[p]:
                 d = np.linalg.norm(xyz[i] - xyz[p]) / 1000.0
                 d3 = abs(d - (float(params.lengths[i]) if config.length_anchor else 0.0))
+                d3 = min(d3, config.max_d3_m)
             else:
                 d3 = config.missing_depth_m
         else:

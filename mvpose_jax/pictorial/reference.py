@@ -129,6 +129,7 @@ def potentials(params, cand: dict, config: PSConfig):
         if config.use_3d:
             d = np.linalg.norm(cand["xyz"][c][None] - cand["xyz"][p][:, None], axis=-1) / 1000.0
             d3 = np.abs(d - (lengths[c] if config.length_anchor else 0.0))
+            d3 = np.minimum(d3, config.max_d3_m)
             both = cand["depth_valid"][c][None, :] & cand["depth_valid"][p][:, None]
             d3 = np.where(both, d3, config.missing_depth_m)
         else:
