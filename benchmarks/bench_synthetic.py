@@ -11,8 +11,8 @@ Measures, on pre-sampled scenes (default config, 3 views):
 
 Target: >= 5 frames/s for 3 views at 640 x 480 with up to 6 people on the 2-core machine.
 Each timing is the median over scenes after one warm-up render per scene (compilation is
-excluded and reported separately). The machine's load average is recorded, since the
-2 cores are shared.
+excluded and reported separately). The machine's load average and the process CPU time
+per frame are recorded too, since the 2 cores are shared with other work.
 
     python -m benchmarks.run_all --only bench_synthetic
 """
@@ -36,7 +36,7 @@ from mvpose_jax.data.synthetic.cameras import scale_rig
 
 PEOPLE = (0, 1, 2, 4, 6)
 SIZES = ((160, 120), (320, 240), (640, 480))
-SCENES_PER_POINT = 3
+SCENES_PER_POINT = 2
 TARGET_FPS = 5.0
 
 
@@ -55,13 +55,14 @@ def _time_render(samples, rig, cfg, reps=2):
     for s in samples:  # warm-up: compiles every pair-bucket size used below
         G.render_scene(s, rig, key, cfg)
     warm = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(reps):
         for s in samples:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             G.render_scene(s, rig, key, cfg)
             times.append(time.perf_counter() - t)
-    return float(np.median(times)), warm
+            cpu.append(time.process_time() - c)
+    return float(np.median(times)), warm, float(np.median(cpu))
 
 
 def _dense_depth(scene, rig):
@@ -107,21 +108,22 @@ def main(out_dir: pathlib.Path) -> dict:
     rows = []
     for n in PEOPLE:
         samples = _scenes(cfg, rig, n, SCENES_PER_POINT, 1)
-        t, warm = _time_render(samples, rig, cfg)
+        t, warm, cpu = _time_render(samples, rig, cfg)
         prims = np.mean([len(s.scene.primitives) for s in samples])
         pairs = np.mean([len(R.build_pairs(s.scene.primitives, rig, cfg.render.tile))
                          for s in samples])
         rows.append(dict(axis="people", people=n, width=640, height=480, primitives=float(prims),
                          pairs=float(pairs), seconds_per_frame=t, fps=1.0 / t,
-                         warmup_seconds=warm))
+                         cpu_seconds_per_frame=cpu, warmup_seconds=warm))
     six = _scenes(cfg, rig, 6, SCENES_PER_POINT, 2)
     for (w, h) in SIZES:
         c = get_config()
         c.image.width, c.image.height = w, h
         r = scale_rig(rig, w, h)
-        t, warm = _time_render(six, r, c)
+        t, warm, cpu = _time_render(six, r, c)
         rows.append(dict(axis="resolution", people=6, width=w, height=h,
-                         seconds_per_frame=t, fps=1.0 / t, warmup_seconds=warm))
+                         seconds_per_frame=t, fps=1.0 / t, cpu_seconds_per_frame=cpu,
+                         warmup_seconds=warm))
     # Whole generator (sampling + render + annotation), 640 x 480.
     times = []
     for i in range(SCENES_PER_POINT + 1):
@@ -138,31 +140,35 @@ def main(out_dir: pathlib.Path) -> dict:
     g.depth.block_until_ready()
     cast_t = time.perf_counter() - t
     culled = np.asarray(g.depth)
-    room_hit = np.asarray(g.prim) < 0
-    agree = np.abs(np.where(np.isfinite(dense_depth), dense_depth, 0) - culled)[~room_hit]
+    on_prim = np.asarray(g.prim) >= 0
+    dense_on = np.isfinite(dense_depth)
+    # Pixels where the two disagree by more than 1 mm (rays tangent to a silhouette can
+    # flip between hit and miss with the two evaluation orders of float32 arithmetic).
+    differ = (on_prim != dense_on) | (on_prim & dense_on & (np.abs(dense_depth - culled) > 1.0))
     result = dict(
         machine=dict(cpus=os.cpu_count(), load_average_before=load_before,
                      load_average_after=os.getloadavg()[0], jax=jax.__version__),
         target_fps=TARGET_FPS, rows=rows, generator_seconds_per_frame=gen_t,
         dense_peer=dict(width=320, height=240, people=6, dense_seconds=dense_t,
                         culled_cast_seconds=cast_t, speedup=dense_t / cast_t,
-                        max_abs_depth_difference_mm=float(agree.max()) if agree.size else 0.0),
+                        pixels_differing=int(differ.sum()), pixels=int(differ.size)),
     )
     (out_dir / "synthetic.json").write_text(json.dumps(result, indent=2))
     print(f"synthetic renderer, 3 views (load average {load_before:.1f} on "
           f"{os.cpu_count()} cores)")
     print(f"{'axis':<11}{'people':>7}{'size':>10}{'prims':>7}{'pairs':>8}{'ms/frame':>10}"
-          f"{'fps':>7}{'fps/target':>11}")
+          f"{'cpu ms':>8}{'fps':>7}{'fps/target':>11}")
     for r in rows:
         print(f"{r['axis']:<11}{r['people']:>7}{r['width']:>5}x{r['height']:<4}"
               f"{r.get('primitives', float('nan')):>7.0f}{r.get('pairs', float('nan')):>8.0f}"
-              f"{1e3 * r['seconds_per_frame']:>10.1f}{r['fps']:>7.2f}"
+              f"{1e3 * r['seconds_per_frame']:>10.1f}{1e3 * r['cpu_seconds_per_frame']:>8.0f}"
+              f"{r['fps']:>7.2f}"
               f"{r['fps'] / TARGET_FPS:>11.2f}")
     print(f"whole generator (sample + render + GT) 640x480: {1e3 * gen_t:.0f} ms/frame")
     d = result["dense_peer"]
     print(f"dense peer 320x240, 6 people: dense {1e3 * d['dense_seconds']:.0f} ms vs culled cast "
-          f"{1e3 * d['culled_cast_seconds']:.0f} ms (x{d['speedup']:.1f}); max depth difference "
-          f"{d['max_abs_depth_difference_mm']:.3f} mm")
+          f"{1e3 * d['culled_cast_seconds']:.0f} ms (x{d['speedup']:.1f}); pixels differing by "
+          f"> 1 mm: {d['pixels_differing']} of {d['pixels']}")
     return result
 
 

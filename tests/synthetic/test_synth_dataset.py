@@ -136,7 +136,8 @@ def _person_scene(occluder: bool):
                       width=64, height=48)
     rig = make_rig([cam, far])
     sample = S.SceneSample(R.Scene(R.Primitives.concatenate(prims)),
-                           [S.PersonSample(sk.joints, sk.legs, 1750.0, "clinician", 1, 0, "standing")],
+                           [S.PersonSample(sk.joints, sk.legs, 1750.0, "clinician", 1, 0,
+                                           "standing")],
                            S.Lighting(0.3, np.array([[0, -2000.0, 1500]]), np.array([0.5])))
     return sample, rig
 

@@ -225,7 +225,8 @@ def test_bad_input():
     with pytest.raises(ValueError, match="below the floor"):
         R.cast(R.Scene(R.Primitives.empty(), room), rig)
     bad = make_rig([make_camera([60, 60], [31.5, 23.5], np.eye(4), width=W, height=H)])
-    cam = dataclasses.replace(bad.cameras, cam_from_world=bad.cameras.cam_from_world.at[0, 0, 3].set(np.nan))
+    nan_t = bad.cameras.cam_from_world.at[0, 0, 3].set(np.nan)
+    cam = dataclasses.replace(bad.cameras, cam_from_world=nan_t)
     with pytest.raises(ValueError, match="non-finite"):
         R.cast(R.Scene(R.Primitives.empty()), dataclasses.replace(bad, cameras=cam))
     prims = R.stack_primitives([R.ellipsoid([0, 0, np.nan], np.eye(3), [1, 1, 1])])

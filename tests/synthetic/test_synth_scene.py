@@ -29,7 +29,8 @@ from mvpose_jax.skeleton import (
 
 
 def _angle(a, b):
-    return np.rad2deg(np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+    c = np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b)
+    return np.rad2deg(np.arccos(np.clip(c, -1, 1)))
 
 
 @pytest.mark.parametrize("kind", P.POSE_KINDS)
@@ -49,7 +50,8 @@ def test_pose_kinematics(kind):
         hip_c = (j[LHIP] + j[RHIP]) / 2
         np.testing.assert_allclose(np.linalg.norm(j[NECK] - hip_c), 0.31 * h, rtol=1e-6)
         # Elbow angles respect the limits: the angle between upper arm and forearm.
-        for s, e, w, arm in ((LSHO, LELB, LWRI, params.left_arm), (RSHO, RELB, RWRI, params.right_arm)):
+        for s, e, w, arm in ((LSHO, LELB, LWRI, params.left_arm),
+                             (RSHO, RELB, RWRI, params.right_arm)):
             bend = _angle(j[e] - j[s], j[w] - j[e])
             assert P.LIMITS["elbow_flex"][0] - 1e-6 <= bend <= P.LIMITS["elbow_flex"][1] + 1e-6
             assert abs(bend - arm[2]) < 1e-3
@@ -85,10 +87,12 @@ def test_body_builder_and_missing_joints():
     prims = B.build_body(sk.joints, ap, instance=4, floor_z=-1000.0, height=sk.height)
     prims.validate()
     assert np.all(prims.instance == 4)
-    assert set(np.unique(prims.part)) >= {B.PARTS[k] for k in ("head", "cap", "torso", "thigh", "foot")}
+    want = {B.PARTS[k] for k in ("head", "cap", "torso", "thigh", "foot")}
+    assert set(np.unique(prims.part)) >= want
     # Legs generated to the floor: the lowest body point touches the floor.
-    lowest = min((prims.center[k] - np.abs(prims.rotation[k]) @ (prims.scale[k] * [1, 1, 1 + prims.half_length[k]]))[2]
-                 for k in range(len(prims)))
+    ext = [np.abs(prims.rotation[k]) @ (prims.scale[k] * [1, 1, 1 + prims.half_length[k]])
+           for k in range(len(prims))]
+    lowest = min((prims.center[k] - ext[k])[2] for k in range(len(prims)))
     assert -1040 < lowest < -960
     gen = B.build_body(sk.joints, ap, instance=1, floor_z=-1000.0)  # legs generated
     assert len(gen) == len(prims)
@@ -213,7 +217,8 @@ def test_rig_defaults_and_bad_cameras():
     rig = sample_rig(np.random.default_rng(0), cfg)
     assert rig.num_views == 3 and rig.image_size == (480, 640)
     c = np.asarray(rig.cameras.center)
-    assert np.all(c[:, 2] - cfg.room.floor_z >= 2400 - 1) and np.all(c[:, 2] - cfg.room.floor_z <= 2800 + 1)
+    above = c[:, 2] - cfg.room.floor_z
+    assert np.all(above >= 2400 - 1) and np.all(above <= 2800 + 1)
     f = np.asarray(rig.cameras.focal)
     assert np.all((f > 534) & (f < 541))
     assert np.all(np.abs(np.asarray(rig.cameras.principal) - [319.5, 239.5]) < 25)

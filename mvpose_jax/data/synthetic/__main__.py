@@ -32,8 +32,8 @@ _COMMANDS = ("generate", "render-mvor")
 
 def main(argv):
     if len(argv) != 2 or argv[1] not in _COMMANDS:
-        raise app.UsageError(f"usage: python -m mvpose_jax.data.synthetic {{{','.join(_COMMANDS)}}} "
-                             "--out DIR [...]")
+        raise app.UsageError("usage: python -m mvpose_jax.data.synthetic "
+                             f"{{{','.join(_COMMANDS)}}} --out DIR [...]")
     if not _OUT.value:
         raise app.UsageError("--out is required")
     cfg = _CONFIG.value

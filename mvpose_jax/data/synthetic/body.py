@@ -156,7 +156,8 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
                 other = (LHIP, RHIP) if a == LSHO else (LSHO, RSHO)
                 if valid[other[0]] and valid[other[1]]:
                     lat = _unit(j[other[0]] - j[other[1]])
-                    centre = j[NECK] if valid[NECK] and a == LSHO else (j[other[0]] + j[other[1]]) / 2
+                    pair_mid = (j[other[0]] + j[other[1]]) / 2
+                    centre = j[NECK] if valid[NECK] and a == LSHO else pair_mid
                 else:
                     lat = np.array([1.0, 0.0, 0.0])
                     centre = j[NECK] if valid[NECK] else j[src]

@@ -42,7 +42,8 @@ def sample_rig(rng: np.random.Generator, cfg: ml_collections.ConfigDict) -> Rig:
         target = np.array([rng.normal(0, c.target_jitter), rng.normal(0, c.target_jitter),
                            c.target_z])
         f = rng.uniform(*c.focal) * scale
-        pp = np.array([(width - 1) / 2, (height - 1) / 2]) + rng.normal(0, c.principal_jitter, 2) * scale
+        pp = (np.array([(width - 1) / 2, (height - 1) / 2])
+              + rng.normal(0, c.principal_jitter, 2) * scale)
         cams.append(make_camera([f, f * (1 + rng.normal(0, 5e-4))], pp, look_at(eye, target),
                                 width=width, height=height))
     return make_rig(cams)

@@ -34,8 +34,8 @@ from mvpose_jax.data.mvor import MVORWriter, image_id_of, multiview_id
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import cameras as cameras_lib
 from mvpose_jax.data.synthetic import scene as scene_lib
-from mvpose_jax.data.synthetic.render import _cast_impl, cast_inputs, check_rig_for_room
-from mvpose_jax.data.synthetic.sensor import sense, sensor_statics
+from mvpose_jax.data.synthetic.render import _cast, cast_inputs, check_rig_for_room
+from mvpose_jax.data.synthetic.sensor import _sense, sensor_statics
 from mvpose_jax.data.synthetic.shade import _surface, shade_inputs
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.geometry import Rig
@@ -68,27 +68,29 @@ def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
     """Ray-casts, shades and applies the sensor model to one scene seen by ``rig``."""
     cast_args, cast_static = cast_inputs(sample.scene, rig, int(cfg.render.tile))
     shade_args = shade_inputs(sample.scene, rig, sample.lighting, scene_lib.ROOM_PARTS)
-    out = _render_all(key, cast_args, shade_args, cast_static=tuple(sorted(cast_static.items())),
-                      sensor_static=tuple(sorted(sensor_statics(cfg.sensor).items())))
+    # Three compiled stages: fused into one, XLA's layout and fusion choices slow the
+    # per-pixel work down (about 2x on CPU).
+    depth, ids, face = _cast(*cast_args, **cast_static)
+    color, cos_view, luma, irp, inst, part = _shade_stage(depth, ids, face, shade_args)
+    color_u8, depth_u16 = _sense(key, color, depth, cos_view, luma, irp, shade_args[1][:, 0],
+                                 **sensor_statics(cfg.sensor))
+    out = (color_u8, depth_u16, depth, inst, part)
     return RenderedFrame(*(np.asarray(x) for x in jax.device_get(out)))
 
 
-@functools.partial(jax.jit, static_argnames=("cast_static", "sensor_static"))
-def _render_all(key, cast_args, shade_args, *, cast_static, sensor_static):
-    """Ray cast, shading and sensor model in one compiled function."""
-    depth, ids, face = _cast_impl(*cast_args, **dict(cast_static))
+@jax.jit
+def _shade_stage(depth, ids, face, shade_args):
     prim = jnp.where(ids > 0, ids - 1, -1)
-    # Materialise the G-buffer once; without the barrier XLA fuses the tile-to-image
-    # shuffle into every consumer and recomputes it.
-    depth, prim, face = jax.lax.optimization_barrier((depth, prim, face))
     color, _, cos_view, luma, irp, inst, part = _surface(depth, prim, face, *shade_args)
-    color_u8, depth_u16 = sense(key, color, depth, cos_view, luma, irp, shade_args[1][:, 0],
-                                **dict(sensor_static))
-    return color_u8, depth_u16, depth, inst, part
+    return color, cos_view, luma, irp, inst, part
 
 
 def project_points(rig: Rig, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pinhole projection (no distortion) of (N, 3) room points into every view: uv (V, N, 2), z (V, N)."""
+    """Pinhole projection (no distortion) of room points (N, 3) into every view.
+
+    Returns:
+      uv (V, N, 2) pixels (-1e6 behind a camera) and z (V, N) mm.
+    """
     cfw = np.asarray(rig.cameras.cam_from_world, np.float64)
     pc = np.einsum("vij,nj->vni", cfw[:, :3, :3], points_world) + cfw[:, None, :3, 3]
     z = pc[..., 2]

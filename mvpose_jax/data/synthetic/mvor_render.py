@@ -171,8 +171,9 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
             centres = np.asarray(rig.cameras.center, np.float64)
             for v, c in enumerate(centres):
                 if c[2] <= floor + 300.0:
-                    raise ValueError(f"render-mvor: frame {fid}: camera {v + 1} (z = {c[2]:.0f} mm) "
-                                     f"is not above the floor (z = {floor:.0f} mm)")
+                    raise ValueError(f"render-mvor: frame {fid}: camera {v + 1} "
+                                     f"(z = {c[2]:.0f} mm) is not above the floor "
+                                     f"(z = {floor:.0f} mm)")
             rng, key = frame_keys(cfg.seed, i)
             people = [(s, v, p.person_id, p.role) for s, v, p in zip(skels, valid, p3d)]
             sample, filled = scene_from_skeletons(rng, cfg, rig, people, floor)
@@ -207,7 +208,7 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
 
 
 def _add_filled_fields(path: Path, filled: dict[tuple[str, int], list[str]]) -> None:
-    """Adds ``filled_joints`` (possibly empty) to every 3D entry and the 2D entries of its person."""
+    """Adds ``filled_joints`` (possibly empty) to every 3D entry and its person's 2D entries."""
     with open(path) as f:
         data = json.load(f)
     image_to_frame = {int(i["id"]): mv["id"] for mv in data["multiview_images"]

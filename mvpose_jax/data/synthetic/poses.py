@@ -233,7 +233,7 @@ def _two_bone(root, end, l1, l2, bend_dir):
 
 
 def lying_skeleton(*, height: float, head_at, direction, up, top_z: float) -> PosedSkeleton:
-    """A supine body (the patient) lying along ``direction`` (feet side) with its front facing ``up``.
+    """A supine body (the patient) along ``direction`` (toward the feet), front facing ``up``.
 
     Args:
       height: body height, mm.

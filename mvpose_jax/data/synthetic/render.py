@@ -157,7 +157,7 @@ def box(center, rotation, half_extents, **attrs) -> dict:
 
 def stack_primitives(items: list[dict], *, albedo=(0.5, 0.5, 0.5), instance: int = 0,
                      part: int = 0, texture=(0.0, 100.0), ir_dropout: float = 0.0) -> Primitives:
-    """Builds :class:`Primitives` from dicts made by :func:`capsule`, :func:`ellipsoid`, :func:`box`.
+    """Builds :class:`Primitives` from :func:`capsule`, :func:`ellipsoid` and :func:`box` dicts.
 
     Attributes missing from a dict take the keyword defaults.
     """
@@ -401,7 +401,8 @@ def _canonical_hits(ox, oy, oz, dx, dy, dz, kind, half_length):
 def _camera_local_maps(cam_from_world, center, rotation, scale):
     """Per view and primitive: M = diag(1/s) R_cam^T (3, 3) and canonical origin (3,)."""
     rot_c = jnp.einsum("vij,pjk->vpik", cam_from_world[:, :3, :3], rotation)
-    c_cam = jnp.einsum("vij,pj->vpi", cam_from_world[:, :3, :3], center) + cam_from_world[:, None, :3, 3]
+    c_cam = (jnp.einsum("vij,pj->vpi", cam_from_world[:, :3, :3], center)
+             + cam_from_world[:, None, :3, 3])
     m = jnp.swapaxes(rot_c, -1, -2) / scale[None, :, :, None]
     o = -jnp.einsum("vpij,vpj->vpi", m, c_cam)
     return m, o

@@ -118,7 +118,8 @@ def room_around(rig_centres: np.ndarray, floor_z: float, height: float, margin: 
     """A room shell enclosing given camera centres (V, 3) and the origin, for any rig."""
     pts = np.concatenate([rig_centres[:, :2], np.array([[-2500.0, -2500.0], [2500.0, 2500.0]])])
     lo = np.concatenate([pts.min(0) - margin, [floor_z]])
-    hi = np.concatenate([pts.max(0) + margin, [max(floor_z + height, rig_centres[:, 2].max() + 300)]])
+    top = max(floor_z + height, rig_centres[:, 2].max() + 300)
+    hi = np.concatenate([pts.max(0) + margin, [top]])
     rng = rng or np.random.default_rng(0)
     wall = _pick(rng, WALL_PALETTE, 0.05)
     albedo = np.stack([_pick(rng, FLOOR_PALETTE, 0.05), np.clip(wall * 1.25, 0, 1)] + [wall] * 4)
@@ -433,7 +434,7 @@ def sample_scene(rng: np.random.Generator, cfg: ml_collections.ConfigDict,
         end_x = -head_end * top["length"] / 2 - head_end * 80
         cx = (chest_x + end_x) / 2
         half_x = abs(end_x - chest_x) / 2
-        dz_top = top["top_z"] + 0.16 * ph
+        dz_top = top["top_z"] + 0.13 * ph
         dz_bot = top["top_z"] - cfg.table.drape_drop
         scenery.append(stack_primitives([box(
             [cx, 0.0, (dz_top + dz_bot) / 2], np.eye(3),

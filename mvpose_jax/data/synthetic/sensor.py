@@ -13,8 +13,9 @@ Depth (structured-light sensor, after Khoshelham & Elberink 2012):
   IR-absorbing materials (albedo luminance below ``dark_luma``, or the material's own
   dropout probability), and outside ``[min_range_mm, max_range_mm]``;
 
-Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, Gaussian
-noise, gamma encoding and 8-bit quantisation.
+Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, gamma
+encoding (:func:`gamma_encode`), additive noise of standard deviation ``noise_sigma``
+(triangular distribution) and 8-bit quantisation.
 
 Each effect is switched by the config (:func:`configs.synthetic.get_config`, ``sensor``).
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from mvpose_jax.data.synthetic.shade import Surface
 
@@ -54,6 +56,20 @@ def _hash_normal(seed, shape, stream: int):
     u1 = 1.0 - _hash_uniform(seed, shape, 2 * stream)
     u2 = _hash_uniform(seed, shape, 2 * stream + 1)
     return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * jnp.pi * u2)
+
+
+def _triangular(seed, shape, stream: int):
+    """Zero-mean unit-variance noise from two uniforms (triangular; cheaper than normal)."""
+    u = _hash_uniform(seed, shape, 2 * stream) + _hash_uniform(seed, shape, 2 * stream + 1)
+    return (u - 1.0) * jnp.float32(np.sqrt(6.0))
+
+
+def gamma_encode(x):
+    """Display encoding ``x ** (1 / 2.2)`` approximated as ``1.138 sqrt(x) - 0.138 x``
+    (within 0.011 of the power law above x = 0.03; a square root is far cheaper than a
+    power on CPU)."""
+    x = jnp.clip(x, 0.0, 1.0)
+    return jnp.clip(1.138 * jnp.sqrt(x) - 0.138 * x, 0.0, 1.0)
 
 
 def _blur(img, sigma):
@@ -115,9 +131,9 @@ def color_model(key, color, *, flags, params):
         color = color * gain * wb
     if f["blur"] and p["blur_sigma"] > 0:
         color = _blur(color, p["blur_sigma"])
-    color = jnp.clip(color, 0.0, 1.0) ** (1.0 / 2.2)
+    color = gamma_encode(color)
     if f["noise"]:
-        color = color + p["noise_sigma"] * _hash_normal(seed, color.shape, 7)
+        color = color + p["noise_sigma"] * _triangular(seed, color.shape, 7)
     return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
 
@@ -146,7 +162,7 @@ def sense(key, color, depth, cos_view, luma, irp, focal_x, *, depth_enabled, col
     if color_enabled:
         color_out = color_model(k_c, color, flags=cflags, params=cparams)
     else:
-        color_out = jnp.round(jnp.clip(color, 0, 1) ** (1 / 2.2) * 255).astype(jnp.uint8)
+        color_out = jnp.round(gamma_encode(color) * 255).astype(jnp.uint8)
     return color_out, depth_out
 
 

@@ -69,18 +69,30 @@ class Surface:
     part: jax.Array
 
 
+def _wave(x):
+    """A smooth periodic wave in [-1, 1] with period 1 (a parabolic stand-in for a sine)."""
+    f = x - jnp.floor(x)
+    return 8.0 * f * (1.0 - f) - 1.0
+
+
 def _texture(p, amp, period, seed):
     """Procedural texture factor around 1 at room points p = (x, y, z) arrays, mm.
 
-    Fabric-like folds (two sines of incommensurate directions) plus a fine hash noise.
+    Fabric-like folds (two waves of incommensurate directions) plus a fine hash noise on a
+    grid of ``period / 4``; ``seed`` (per primitive) shifts both. Built from floors,
+    multiplies and an integer hash, which vectorise far better on CPU than sines.
     """
     sx, sy, sz = (c / period for c in p)
-    wr = 0.5 * (jnp.sin(sx * 1.7 + sy * 0.9 - sz * 0.6 + seed)
-                + jnp.sin(sy * 2.3 - sz * 1.3 + sx * 0.4 + 2.0 * seed))
-    h = jnp.sin(jnp.floor(sx * 4.0) * 12.9898 + jnp.floor(sy * 4.0) * 78.233
-                + jnp.floor(sz * 4.0) * 37.719 + seed) * 43758.5453
-    h = h - jnp.floor(h)
-    return 1.0 + amp * (0.7 * wr + 0.6 * (h - 0.5))
+    wr = 0.5 * (_wave(0.27 * sx + 0.14 * sy - 0.1 * sz + 0.16 * seed)
+                + _wave(0.37 * sy - 0.21 * sz + 0.06 * sx + 0.32 * seed))
+    cell = [jnp.floor(c * 4.0).astype(jnp.int32).astype(jnp.uint32) for c in (sx, sy, sz)]
+    h = (cell[0] * jnp.uint32(73856093)) ^ (cell[1] * jnp.uint32(19349663)) ^ (
+        cell[2] * jnp.uint32(83492791)) ^ (seed * 1000.0).astype(jnp.uint32)
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    noise = (h >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+    return 1.0 + amp * (0.7 * wr + 0.6 * (noise - 0.5))
 
 
 def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
