@@ -75,11 +75,17 @@ def get_config(arg=None):
         c.optim.weight_decay = 1e-4
         c.train.batch_size = 2
         c.train.steps = 50000
-    if "shipped" in args:  # the small models in mvpose_jax/assets/detector_*
+    if "shipped" in args:  # the small CPU-trained models in mvpose_jax/assets/detector_*
         c.model.arch = "resnet18"
         c.model.width = 16
-        c.data.scale = 0.5
-        c.train.radius = 15.0 * 0.5 / 0.85
+        c.data.scale = 0.4  # 192 x 256 network input for 480 x 640 images
+        c.train.radius = 15.0 * 0.4 / 0.85  # the paper's 15 px at 0.85, rescaled
+        c.train.batch_size = 8
+        c.train.steps = 300  # sized for about 10 minutes per model on 2 shared CPU cores
+        c.optim.lr = 2e-3
+        c.optim.warmup_steps = 30
+        c.train.eval_every = 100000  # evaluate at the end only
+        c.train.ckpt_every = 100
     if "smoke" in args:
         c.model.arch = "tiny"
         c.model.width = 8

@@ -13,6 +13,8 @@ Public API:
 
 from __future__ import annotations
 
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,7 +50,26 @@ __all__ = [
     "RGB_MEAN", "RGB_STD", "ResNet18", "ResNet34", "ResNet50", "ResNet101", "ResNetDetector",
     "ResNetTiny", "cell_to_pixel", "create_detector", "export_detector", "load_detector",
     "output_shape", "pixel_to_cell", "predict_scores", "prepare_inputs", "scores_from_logits",
+    "shipped_detector_path", "load_shipped_detector",
 ]
+
+ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
+
+
+def shipped_detector_path(modality: str = "rgbd") -> pathlib.Path:
+    """Directory of the shipped weights-only detector for a modality ("rgbd", "rgb", "depth")."""
+    if modality not in MODALITY_CHANNELS:
+        raise ValueError(f"shipped_detector_path: modality must be one of "
+                         f"{sorted(MODALITY_CHANNELS)}, got {modality!r}")
+    return ASSETS / f"detector_{modality}"
+
+
+def load_shipped_detector(modality: str = "rgbd"):
+    """(model in eval mode, config) of the shipped detector of a modality."""
+    path = shipped_detector_path(modality)
+    if not (path / "config.json").exists():
+        raise ValueError(f"load_shipped_detector: no shipped {modality} detector at {path}")
+    return load_detector(path)
 
 
 @jax.jit(static_argnums=0)

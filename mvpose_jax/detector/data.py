@@ -163,7 +163,8 @@ def augment_sample(data: DetectorData, index: int, rng: np.random.Generator | No
         vis = kp[..., 2] > 0
         uv1 = np.concatenate([kp[..., :2], np.ones_like(kp[..., :1])], -1)
         kp[..., :2] = uv1 @ m.T
-        inside = (kp[..., 0] >= 0) & (kp[..., 0] <= w - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= h - 1)
+        inside = ((kp[..., 0] >= 0) & (kp[..., 0] <= w - 1)
+                  & (kp[..., 1] >= 0) & (kp[..., 1] <= h - 1))
         kp[~(vis & inside)] = 0.0
         if flip:
             kp = kp[:, FLIP_PERM]

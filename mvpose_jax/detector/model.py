@@ -128,11 +128,13 @@ class ResNetDetector(nnx.Module):
                  width: int = 64, num_joints: int = NUM_JOINTS, locref: bool = False,
                  head_bias_init: float = -4.0, rngs: nnx.Rngs):
         if block not in _BLOCKS:
-            raise ValueError(f"ResNetDetector: block must be one of {sorted(_BLOCKS)}, got {block!r}")
+            raise ValueError(f"ResNetDetector: block must be one of {sorted(_BLOCKS)}, "
+                             f"got {block!r}")
         if in_channels not in (1, 3, 4):
             raise ValueError(f"ResNetDetector: in_channels must be 1, 3 or 4, got {in_channels}")
         if len(stage_sizes) != 4 or min(stage_sizes) < 1:
-            raise ValueError(f"ResNetDetector: stage_sizes must be 4 positive ints, got {stage_sizes}")
+            raise ValueError(f"ResNetDetector: stage_sizes must be 4 positive ints, "
+                             f"got {stage_sizes}")
         if width < 1:
             raise ValueError(f"ResNetDetector: width must be >= 1, got {width}")
         self.in_channels = in_channels
@@ -225,7 +227,8 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
                          f"got {modality!r}")
     arch = model_cfg["arch"]
     if arch not in ARCHITECTURES:
-        raise ValueError(f"create_detector: arch must be one of {sorted(ARCHITECTURES)}, got {arch!r}")
+        raise ValueError(f"create_detector: arch must be one of {sorted(ARCHITECTURES)}, "
+                         f"got {arch!r}")
     if seed is None:
         seed = int(config.get("seed", 0))
     stages, block = ARCHITECTURES[arch]

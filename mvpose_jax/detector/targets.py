@@ -59,7 +59,10 @@ def make_targets(keypoints: jax.Array, out_hw: tuple[int, int], radius: float = 
 
 
 def batch_targets(keypoints: jax.Array, out_hw: tuple[int, int], radius: float = 15.0):
-    """:func:`make_targets` over a batch: keypoints (B, P, J, 3) -> (B, h, w, J), (B, h, w, J, 2)."""
+    """:func:`make_targets` over a batch.
+
+    keypoints (B, P, J, 3) -> targets (B, h, w, J), locref (B, h, w, J, 2).
+    """
     return jax.vmap(lambda k: make_targets(k, out_hw, radius))(keypoints)
 
 

@@ -64,7 +64,8 @@ def learning_rate_schedule(optim, total_steps: int, base_lr: float):
         return optax.warmup_cosine_decay_schedule(
             0.0, base_lr, warmup_steps=max(warm, 1), decay_steps=max(total_steps, warm + 1),
             end_value=base_lr * optim.end_lr_fraction)
-    raise ValueError(f"optim.schedule must be 'constant' or 'warmup_cosine', got {optim.schedule!r}")
+    raise ValueError("optim.schedule must be 'constant' or 'warmup_cosine', "
+                     f"got {optim.schedule!r}")
 
 
 def make_optimizer(config) -> optax.GradientTransformation:

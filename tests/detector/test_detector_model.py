@@ -106,7 +106,8 @@ def test_bad_inputs(tiny_rgbd):
     with pytest.raises(ValueError, match="expected images"):
         predict_scores(model, np.zeros((1, 64, 64, 1), np.float32))
     with pytest.raises(ValueError, match="one size"):
-        predict_scores(model, [np.zeros((64, 64, 4), np.float32), np.zeros((32, 64, 4), np.float32)])
+        predict_scores(model, [np.zeros((64, 64, 4), np.float32),
+                               np.zeros((32, 64, 4), np.float32)])
     with pytest.raises(ValueError, match="uint8"):
         predict_scores(model, np.zeros((1, 64, 64, 4), np.uint8))
     with pytest.raises(ValueError, match="modality"):
@@ -127,7 +128,8 @@ def test_prepare_inputs_normalisation(seed):
     depth[:, :3] = 0
     x = prepare_inputs(color, depth, "rgbd", 1.0)
     assert x.shape == (2, 16, 24, 4) and x.dtype == np.float32
-    np.testing.assert_allclose(x[..., :3], (color / 255.0 - RGB_MEAN) / RGB_STD, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(x[..., :3], (color / 255.0 - RGB_MEAN) / RGB_STD, rtol=1e-5,
+                               atol=1e-6)
     np.testing.assert_allclose(x[..., 3], depth / 1000.0, rtol=1e-6)
     assert np.all(x[:, :3, :, 3] == 0)
     np.testing.assert_array_equal(prepare_inputs(color, None, "rgb"), x[..., :3])

@@ -105,7 +105,8 @@ def test_negative_sampling_follows_the_key():
     assert np.any(a != c)
     # uniform: over many keys every negative cell gets picked with about the same frequency
     keys = jax.random.split(jax.random.key(2), 200)
-    freq = np.asarray(jax.vmap(lambda k: sample_negatives(k, jnp.asarray(t))[0, ..., 0])(keys)).mean(0)
+    picks = jax.vmap(lambda k: sample_negatives(k, jnp.asarray(t))[0, ..., 0])(keys)
+    freq = np.asarray(picks).mean(0)
     neg = t[0, ..., 0] == 0
     np.testing.assert_allclose(freq[neg].mean(), 12 / 252, rtol=1e-6)
     assert freq[neg].max() < 0.16 and freq[neg].min() >= 0.0
@@ -135,8 +136,8 @@ def test_loss_matches_numpy(seed):
 
 def test_loss_and_target_errors():
     with pytest.raises(ValueError, match="must match"):
-        detector_loss({"logits": jnp.zeros((1, 4, 4, NUM_JOINTS))}, jnp.zeros((1, 4, 5, NUM_JOINTS)),
-                      None, jnp.zeros((1, 4, 5, NUM_JOINTS)))
+        detector_loss({"logits": jnp.zeros((1, 4, 4, NUM_JOINTS))},
+                      jnp.zeros((1, 4, 5, NUM_JOINTS)), None, jnp.zeros((1, 4, 5, NUM_JOINTS)))
     with pytest.raises(ValueError, match=r"\(P, J, 3\)"):
         make_targets(jnp.zeros((NUM_JOINTS, 3)), (4, 4))
     with pytest.raises(ValueError, match=r"\(B, h, w, J\)"):
