@@ -95,6 +95,8 @@ def main(out_dir: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     ids = _render(tmp)
     render_s = time.perf_counter() - t0
+    print(f"[bench_pipeline] rendered {sum(map(len, ids.values()))} frames in {render_s:.0f} s",
+          flush=True)
     ds = pipeline.open_dataset(str(tmp / "annotations" / "mvor.json"))
     frames = {fid: pipeline.load_frame(ds, fid) for fid in ds.frame_ids}
 
@@ -113,6 +115,7 @@ def main(out_dir: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     pl.run(e2e[:1], prior=False)  # warm-up: compiles detector, pictorial, refinement
     compile_s = time.perf_counter() - t0
+    print(f"[bench_pipeline] warm-up (compilation) {compile_s:.0f} s", flush=True)
     recs = pl.run(e2e, prior=False, refine=False)
     prior_note = "fitted on the end-to-end frames"
     try:
@@ -122,6 +125,7 @@ def main(out_dir: pathlib.Path) -> dict:
         prior_note = f"not run: {exc}"
     use_prior = pl.forest is not None
 
+    print(f"[bench_pipeline] prior {prior_note}", flush=True)
     wall, stages, nsk = _timed(pl, e2e, prior=use_prior)
     n = len(e2e)
     total = sum(stages.values())
@@ -140,6 +144,7 @@ def main(out_dir: pathlib.Path) -> dict:
         people["seconds_per_frame"].append(wall / len(fr))
         people["stage_seconds_per_frame"].append({k: v / len(fr) for k, v in stages.items()})
         people["skeletons_refined_per_frame"].append(nsk / len(fr))
+        print(f"[bench_pipeline] {p} people: {wall / len(fr):.2f} s/frame", flush=True)
 
     views = {"x": list(VIEWS), "seconds_per_frame": [], "stage_seconds_per_frame": [],
              "skeletons_refined_per_frame": [], "compile_seconds": []}
@@ -152,6 +157,7 @@ def main(out_dir: pathlib.Path) -> dict:
         views["seconds_per_frame"].append(wall / len(fr))
         views["stage_seconds_per_frame"].append({k: v / len(fr) for k, v in stages.items()})
         views["skeletons_refined_per_frame"].append(nsk / len(fr))
+        print(f"[bench_pipeline] {nv} views: {wall / len(fr):.2f} s/frame", flush=True)
 
     result = {
         "benchmark": "pipeline", "device": str(jax.devices()[0].device_kind),

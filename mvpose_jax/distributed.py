@@ -39,7 +39,8 @@ def initialize_distributed(config=None) -> bool:
     Args:
       config: a mapping (e.g. ``config.distributed`` of ``configs/pipeline.py``) with
         ``enabled`` (bool) and optionally ``coordinator_address`` ("host:port"),
-        ``num_processes``, ``process_id`` and ``local_device_ids``. Empty or zero values are
+        ``num_processes``, ``process_id``, ``local_device_ids`` and ``cpu_collectives``
+        (the CPU collectives backend, "gloo" by default). Empty or zero values are
         left to ``jax.distributed.initialize``'s cluster auto-detection (SLURM, TPU pods, ...).
         None or ``enabled = False`` does nothing.
 
@@ -62,6 +63,9 @@ def initialize_distributed(config=None) -> bool:
         raise ValueError(f"distributed.process_id {pid} is outside [0, {nproc})")
     if jax.distributed.is_initialized():
         return True
+    # CPU processes need a collectives backend for the barrier; harmless on accelerators.
+    jax.config.update("jax_cpu_collectives_implementation",
+                      config.get("cpu_collectives", "gloo") or "gloo")
     jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid,
                                local_device_ids=local)
     return True

@@ -122,3 +122,60 @@ def test_initialize_distributed_config_checks():
                                             "num_processes": 2, "process_id": 5})
     with pytest.raises(ValueError, match="num_processes must be >= 1"):
         distributed.initialize_distributed({"enabled": True, "num_processes": -1})
+
+
+_WORKER = r"""
+import json, sys
+sys.path.insert(0, {here!r})
+from mvpose_jax import distributed, pipeline
+rank = int(sys.argv[1])
+distributed.initialize_distributed({{"enabled": True, "coordinator_address": {addr!r},
+                                     "num_processes": 2, "process_id": rank}})
+import jax
+assert jax.process_count() == 2 and jax.process_index() == rank
+import test_pipeline_e2e as T
+pl = T.tiny_pipeline()
+ds = pipeline.open_dataset({ann!r})
+s = pipeline.run_dataset(pl, ds, {out!r}, progress=False)
+print("PROCESS", rank, "FRAMES_RUN", s.frames_run, flush=True)
+distributed.barrier("done")
+if rank == 0:
+    with open({out!r} + "/merged.json", "w") as f:
+        json.dump(pipeline.collect_results({out!r}), f)
+"""
+
+
+@pytest.mark.slow
+def test_two_processes_with_jax_distributed_equal_one(tmp_path):
+    import json
+    import socket
+
+    import test_pipeline_e2e as T
+
+    frames = T.tiny_frames(5, seed=50)
+    ann = T._write_dataset(tmp_path / "ds", frames)
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    out = tmp_path / "mp"
+    script = _WORKER.format(here=str(HERE), addr=f"127.0.0.1:{port}", ann=str(ann),
+                            out=str(out))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(r)], cwd=REPO, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for r in range(2)]
+    logs = [p.communicate(timeout=900) for p in procs]
+    for p, (o, e) in zip(procs, logs):
+        assert p.returncode == 0, o[-2000:] + e[-3000:]
+    assert sorted(p.name for p in out.glob("results*.jsonl")) == ["results.p0.jsonl",
+                                                                  "results.p1.jsonl"]
+    ran = sorted(int(o.split("FRAMES_RUN")[1].split()[0]) for o, _ in logs)
+    assert ran == [2, 3]
+    merged = json.loads((out / "merged.json").read_text())
+    single = T.tiny_pipeline()
+    pipeline_single = tmp_path / "single"
+    from mvpose_jax import pipeline
+
+    pipeline.run_dataset(single, pipeline.open_dataset(str(ann)), pipeline_single,
+                         progress=False)
+    assert merged == pipeline.collect_results(pipeline_single)
