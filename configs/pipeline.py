@@ -31,7 +31,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Shipped models (paths relative to the package when not found as given).
     c.models = ml_collections.ConfigDict()
     c.models.detector = "assets/detector_rgbd"
-    c.models.pictorial = "assets/pictorial"
+    c.models.pictorial = "assets/pictorial_rgbd"
     c.models.prior = ""  # a forest file (AutoContextForest.save); "" = fit on data.train_days
 
     c.stages = ml_collections.ConfigDict()

@@ -433,7 +433,14 @@ def run_demo(config, workdir: str | None = None) -> dict:
     test_ds = ds.split([int(d) for d in config.test_days])
     print(f"[demo] 2/4 loading the shipped models; train days {list(config.train_days)} "
           f"({len(train_ds)} frames), test days {list(config.test_days)} ({len(test_ds)} frames)")
-    pl = build_pipeline(config.pipeline)
+    try:
+        pl = build_pipeline(config.pipeline)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(
+            f"{exc}. The demo uses the models shipped in mvpose_jax/assets (detector: "
+            "experiments/train_detector.py with configs/detector.py:shipped; pictorial "
+            "parameters: experiments/single_view.py); point --config.pipeline.models.detector "
+            "/ .pictorial at your own to use others") from None
     print("[demo] 3/4 fitting the prior on the training day, then running the test day")
     metrics = train_and_test(pl, train_ds, test_ds, workdir, config.pipeline,
                              progress=bool(config.pipeline.runner.progress))
