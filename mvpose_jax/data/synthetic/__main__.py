@@ -25,6 +25,9 @@ _SEED = flags.DEFINE_integer("seed", None, "random seed (default the config's)")
 _DAYS = flags.DEFINE_integer("days", None, "recording days to split the frames over")
 _ANN = flags.DEFINE_string("annotations", None, "render-mvor: input MVOR annotation JSON")
 _PREVIEW = flags.DEFINE_string("preview", None, "write a contact sheet PNG of the first frames")
+_PREVIEW_WIDTH = flags.DEFINE_integer("preview_width", 320, "width of each image in the "
+                                      "contact sheet, pixels")
+_PREVIEW_FRAMES = flags.DEFINE_integer("preview_frames", 3, "frames (rows) in the contact sheet")
 _QUIET = flags.DEFINE_bool("quiet", False, "no progress bar")
 
 _COMMANDS = ("generate", "render-mvor")
@@ -49,14 +52,16 @@ def main(argv):
         from mvpose_jax.data.synthetic.generate import generate_dataset
 
         path = generate_dataset(_OUT.value, cfg, preview=_PREVIEW.value,
-                                progress=not _QUIET.value)
+                                preview_width=_PREVIEW_WIDTH.value,
+                                preview_frames=_PREVIEW_FRAMES.value, progress=not _QUIET.value)
     else:
         if not _ANN.value:
             raise app.UsageError("render-mvor needs --annotations ANN.json")
         from mvpose_jax.data.synthetic.mvor_render import render_mvor
 
         path = render_mvor(_ANN.value, _OUT.value, cfg, frames=_FRAMES.value,
-                           preview=_PREVIEW.value, progress=not _QUIET.value)
+                           preview=_PREVIEW.value, preview_width=_PREVIEW_WIDTH.value,
+                           preview_frames=_PREVIEW_FRAMES.value, progress=not _QUIET.value)
     print(f"wrote {path}")
 
 

@@ -18,7 +18,6 @@ Ground truth of a rendered frame:
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import tempfile
@@ -234,7 +233,8 @@ def day_schedule(frames: int, days: int) -> list[tuple[int, int]]:
 
 
 def generate_dataset(out_dir: str | os.PathLike, config: ml_collections.ConfigDict, *,
-                     preview: str | os.PathLike | None = None, progress: bool = True) -> Path:
+                     preview: str | os.PathLike | None = None, preview_width: int = 320,
+                     preview_frames: int = 3, progress: bool = True) -> Path:
     """Writes ``config.frames`` synthetic frames as an MVOR-layout dataset.
 
     Args:
@@ -242,6 +242,7 @@ def generate_dataset(out_dir: str | os.PathLike, config: ml_collections.ConfigDi
         ``annotations/mvor.json``).
       config: the synthetic config (``configs/synthetic.py``).
       preview: optional PNG path of a contact sheet of the first frames.
+      preview_width, preview_frames: width of each sheet image (pixels) and rows.
       progress: show a tqdm progress bar.
 
     Returns:
@@ -263,12 +264,12 @@ def generate_dataset(out_dir: str | os.PathLike, config: ml_collections.ConfigDi
                                             desc="synthetic frames", disable=not progress)):
             frame, sample, rendered = synth_frame(cfg, rig, i, day, idx)
             writer.add(frame)
-            if preview is not None and len(sheet) < 3:
+            if preview is not None and len(sheet) < preview_frames:
                 sheet.append(frame)
     finally:
         path = writer.close()
     if preview is not None:
-        contact_sheet(sheet, preview)
+        contact_sheet(sheet, preview, tile_width=preview_width)
     return path
 
 

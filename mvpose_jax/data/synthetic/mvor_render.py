@@ -119,7 +119,8 @@ def scene_from_skeletons(rng: np.random.Generator, cfg: ml_collections.ConfigDic
 
 def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
                 config: ml_collections.ConfigDict, *, frames: int | None = None,
-                preview: str | os.PathLike | None = None, progress: bool = True) -> Path:
+                preview: str | os.PathLike | None = None, preview_width: int = 320,
+                preview_frames: int = 3, progress: bool = True) -> Path:
     """Renders the annotated frames of an MVOR annotation file (see the module docstring).
 
     Args:
@@ -129,6 +130,7 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
         cameras are rescaled when it differs from theirs), ``config.seed`` the appearance.
       frames: render at most this many annotated frames (all when None).
       preview: optional contact-sheet PNG of the first frames.
+      preview_width, preview_frames: width of each sheet image (pixels) and rows.
 
     Returns:
       The output annotation JSON path.
@@ -197,13 +199,13 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
             if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
                 frame.images = []
             writer.add(frame)
-            if preview is not None and len(sheet) < 3:
+            if preview is not None and len(sheet) < preview_frames:
                 sheet.append(frame)
     finally:
         path = writer.close()
     _add_filled_fields(path, filled_records)
     if preview is not None:
-        contact_sheet(sheet, preview)
+        contact_sheet(sheet, preview, tile_width=preview_width)
     return path
 
 

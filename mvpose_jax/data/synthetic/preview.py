@@ -81,7 +81,7 @@ def contact_sheet(frames: list[MultiViewFrame], path: str | os.PathLike, *,
     sheet = np.concatenate(rows[:-1], axis=0)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), sheet[..., ::-1]):
+    if not cv2.imwrite(str(path), sheet[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9]):
         raise ValueError(f"contact_sheet: could not write {path}")
     return path
 

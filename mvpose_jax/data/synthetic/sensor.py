@@ -15,7 +15,7 @@ Depth (structured-light sensor, after Khoshelham & Elberink 2012):
 
 Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, gamma
 encoding (:func:`gamma_encode`), additive noise of standard deviation ``noise_sigma``
-(triangular distribution) and 8-bit quantisation.
+(triangular distribution, :func:`_triangular_rgb`) and 8-bit quantisation.
 
 Each effect is switched by the config (:func:`configs.synthetic.get_config`, ``sensor``).
 """
@@ -33,10 +33,12 @@ _DEPTH_FLAGS = ("noise", "quantize", "edge_holes", "grazing_holes", "dark_holes"
 _COLOR_FLAGS = ("exposure", "blur", "noise")
 
 
-def _hash_uniform(seed, shape, stream: int):
-    """Counter-based uniform numbers in [0, 1): a murmur3 finaliser of (element index, seed,
-    stream). Much cheaper on CPU than ``jax.random`` for image-sized noise; the per-frame
-    ``seed`` is drawn from the frame's ``jax.random`` key."""
+def _hash_bits(seed, shape, stream: int):
+    """Counter-based random uint32 words: a murmur3 finaliser of (element index, seed, stream).
+
+    Much cheaper on CPU than ``jax.random`` for image-sized noise; the per-frame ``seed``
+    is drawn from the frame's ``jax.random`` key.
+    """
     n = 1
     for d in shape:
         n *= d
@@ -47,8 +49,12 @@ def _hash_uniform(seed, shape, stream: int):
     x = x * jnp.uint32(0x85EBCA6B)
     x = x ^ (x >> 13)
     x = x * jnp.uint32(0xC2B2AE35)
-    x = x ^ (x >> 16)
-    return (x >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+    return x ^ (x >> 16)
+
+
+def _hash_uniform(seed, shape, stream: int):
+    """Uniform numbers in [0, 1) from :func:`_hash_bits` (24 bits of resolution)."""
+    return (_hash_bits(seed, shape, stream) >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
 def _hash_normal(seed, shape, stream: int):
@@ -58,10 +64,16 @@ def _hash_normal(seed, shape, stream: int):
     return jnp.sqrt(-2.0 * jnp.log(u1)) * jnp.cos(2.0 * jnp.pi * u2)
 
 
-def _triangular(seed, shape, stream: int):
-    """Zero-mean unit-variance noise from two uniforms (triangular; cheaper than normal)."""
-    u = _hash_uniform(seed, shape, 2 * stream) + _hash_uniform(seed, shape, 2 * stream + 1)
-    return (u - 1.0) * jnp.float32(np.sqrt(6.0))
+def _triangular_rgb(seed, shape, stream: int):
+    """Zero-mean unit-variance noise (V, H, W, 3) for shape (V, H, W): per channel the sum
+    of two 10-bit uniforms (a triangular distribution), taken from the bit fields of two
+    hash words per pixel."""
+    a = _hash_bits(seed, shape, 2 * stream)
+    b = _hash_bits(seed, shape, 2 * stream + 1)
+    scale = jnp.float32(1.0 / 1024.0)
+    chans = [(((a >> (10 * c)) & 1023) + ((b >> (10 * c)) & 1023)).astype(jnp.float32) * scale
+             for c in range(3)]
+    return (jnp.stack(chans, -1) - 1.0 + scale) * jnp.float32(np.sqrt(6.0))
 
 
 def gamma_encode(x):
@@ -133,7 +145,7 @@ def color_model(key, color, *, flags, params):
         color = _blur(color, p["blur_sigma"])
     color = gamma_encode(color)
     if f["noise"]:
-        color = color + p["noise_sigma"] * _triangular(seed, color.shape, 7)
+        color = color + p["noise_sigma"] * _triangular_rgb(seed, color.shape[:3], 7)
     return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
 
