@@ -336,6 +336,27 @@ class Pipeline:
                 forest = AutoContextForest.load(resolve_asset(cfg.models.prior))
             self.forest = forest
 
+    def fingerprint(self, **run_kwargs) -> str:
+        """A digest of everything that determines results: the settings of every stage, the
+        model parameters, the forest and part lengths, and per-call stage switches."""
+        import hashlib
+        import pickle
+
+        h = hashlib.sha256()
+        cfg = {k: v for k, v in self.config.to_dict().items()
+               if k in ("models", "stages", "detector", "pictorial", "prior", "fuse", "refine")}
+        cfg["runner.frames_per_device"] = self.per_device
+        h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
+        h.update(json.dumps(sorted(run_kwargs.items()), default=str).encode())
+        h.update(repr(self.pictorial_config).encode())
+        for leaf in jax.tree.leaves((self._det_state, self.pictorial_params)):
+            h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+        if self.use_refine:
+            h.update(np.asarray(self.part_lengths, np.float32).tobytes())
+        if self.forest is not None and run_kwargs.get("prior", True):
+            h.update(pickle.dumps(self.forest.layers_))
+        return h.hexdigest()
+
     def detector_model(self):
         """The detector as an ``nnx.Module`` (eval mode), e.g. for ``predict_scores``."""
         from flax import nnx
@@ -992,6 +1013,19 @@ def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str
     path = results_path(out_dir)
     if not resume and path.exists():
         path.unlink()
+    # Results of other models or settings are never mixed into a resumed run: a results file
+    # written under another fingerprint is moved aside and the run starts afresh.
+    fp = pipeline.fingerprint(**run_kwargs)
+    info_path = path.with_name(path.stem + ".info.json")
+    if path.exists():
+        old = json.loads(info_path.read_text()).get("fingerprint") if info_path.exists() else None
+        if old != fp:
+            stale = path.with_name(f"{path.stem}.stale-{(old or 'unknown')[:8]}.jsonl.old")
+            os.replace(path, stale)
+            print(f"[pipeline] {path} was written by other models or settings; moved to "
+                  f"{stale.name}, starting afresh")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    info_path.write_text(json.dumps({"fingerprint": fp, "run": run_kwargs}))
     bs = int(batch_frames or pipeline.config.runner.batch_frames)
     process = (lambda frames: pipeline.run(frames, **run_kwargs)) if run_kwargs else pipeline.run
     return run_batch(process, ids, lambda fid: load_frame(dataset, fid), path,

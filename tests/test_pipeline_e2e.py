@@ -8,7 +8,6 @@ accuracy. Accuracy of the shipped models is measured by ``make demo``.
 
 import json
 import pathlib
-import sys
 
 import jax
 import ml_collections
@@ -275,3 +274,23 @@ def test_evaluate_records_report_and_figures(tiny, tmp_path):
     assert ("After multi-view refinement" in text) == ("refine" in m["stages"])
     paths = pipeline_runs.make_figures(ds, recs, tmp_path / "fig", m, num_frames=1)
     assert paths and all(pathlib.Path(p).stat().st_size > 0 for p in paths)
+
+
+def test_resume_never_mixes_results_of_other_settings(tiny, tmp_path):
+    frames = tiny_frames(2, seed=60)
+    ds = pipeline.open_dataset(str(_write_dataset(tmp_path / "ds", frames)))
+    out = tmp_path / "run"
+    assert pipeline.run_dataset(tiny, ds, out, progress=False).frames_run == 2
+    assert pipeline.run_dataset(tiny, ds, out, progress=False).frames_run == 0
+    fp = tiny.fingerprint()
+    old = tiny.config.fuse.threshold_mm
+    try:
+        tiny.config.fuse.threshold_mm = old - 50.0
+        assert tiny.fingerprint() != fp
+        s = pipeline.run_dataset(tiny, ds, out, progress=False)
+        assert s.frames_done_before == 0 and s.frames_run == 2
+        assert len(list(out.glob("results.stale-*.jsonl.old"))) == 1
+    finally:
+        tiny.config.fuse.threshold_mm = old
+    assert tiny.fingerprint() == fp
+    assert tiny.fingerprint(prior=False) != fp
