@@ -3,9 +3,10 @@
 Both run the same exact algorithm (top-K candidates with depth, Eq. 1 potentials, tree
 max-product, multi-root backtracking, part-box NMS) at the default state space
 (K = 24 candidates x m = 3 types = 72 states per part) on 640 x 480 views with 80 x 60
-score maps of three people plus clutter. Throughput is views per second on this machine,
-one view per call and 3 views per vmapped call, each the best of N repetitions (the machine
-is shared, so the minimum is the least disturbed time); the outputs are checked to agree.
+score maps of three people plus clutter. Throughput is views per second on this machine:
+one view per call, and 3 views per call (lax.map and vmap batching). Each timing is the
+best of N repetitions (the machine is shared, so the minimum is the least disturbed time);
+the outputs are checked to agree.
 
     python -m benchmarks.run_all --only bench_pictorial
 """
@@ -70,6 +71,9 @@ def main(out_dir: pathlib.Path) -> dict:
     run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams))
     run_views()
     views_s = _timeit(run_views, 20) / 3
+    run_vmap = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="vmap"))
+    run_vmap()
+    vmap_s = _timeit(run_vmap, 20) / 3
 
     run_ref = lambda: reference.detect(params, scores, depth, focal, principal, config)
     ref = run_ref()
@@ -91,13 +95,16 @@ def main(out_dir: pathlib.Path) -> dict:
         "outputs_agree": agree,
         "jax_compile_s": compile_s,
         "jax_ms_per_view": 1e3 * jax_s,
-        "jax_vmapped_ms_per_view": 1e3 * views_s,
+        "jax_views_map_ms_per_view": 1e3 * views_s,
+        "jax_views_vmap_ms_per_view": 1e3 * vmap_s,
         "numpy_ms_per_view": 1e3 * ref_s,
         "jax_views_per_s": 1.0 / jax_s,
-        "jax_vmapped_views_per_s": 1.0 / views_s,
+        "jax_views_map_views_per_s": 1.0 / views_s,
+        "jax_views_vmap_views_per_s": 1.0 / vmap_s,
         "numpy_views_per_s": 1.0 / ref_s,
         "speedup": ref_s / jax_s,
-        "speedup_vmapped": ref_s / views_s,
+        "speedup_views_map": ref_s / views_s,
+        "speedup_views_vmap": ref_s / vmap_s,
         "device": str(jax.devices()[0]),
     }
     (out_dir / "pictorial.json").write_text(json.dumps(result, indent=2))
@@ -108,10 +115,8 @@ def main(out_dir: pathlib.Path) -> dict:
     print(f"{'':24s}{'ms/view':>10s}{'views/s':>10s}{'ratio':>8s}")
     print(f"{'numpy reference':24s}{1e3 * ref_s:10.2f}{1 / ref_s:10.1f}{1.0:8.1f}")
     print(f"{'jax detect (1 view)':24s}{1e3 * jax_s:10.2f}{1 / jax_s:10.1f}{ref_s / jax_s:8.1f}")
-    print(
-        f"{'jax detect_views (3)':24s}{1e3 * views_s:10.2f}{1 / views_s:10.1f}"
-        f"{ref_s / views_s:8.1f}"
-    )
+    for label, t in (("detect_views (3, map)", views_s), ("detect_views (3, vmap)", vmap_s)):
+        print(f"{label:24s}{1e3 * t:10.2f}{1 / t:10.1f}{ref_s / t:8.1f}")
     return result
 
 

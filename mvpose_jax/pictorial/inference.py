@@ -138,12 +138,16 @@ def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> S
 _detect_jit = jax.jit(_detect_impl, static_argnames=("config",))
 
 
-def _detect_views_impl(params: PSParams, scores, depth, cameras, config: PSConfig) -> Skeletons2D:
+def _detect_views_impl(
+    params: PSParams, scores, depth, cameras, config: PSConfig, batching: str
+) -> Skeletons2D:
     one = lambda s, d, c: _detect_impl(params, s, d, c, config)
-    return jax.vmap(one)(scores, depth, cameras)
+    if batching == "vmap":
+        return jax.vmap(one)(scores, depth, cameras)
+    return jax.lax.map(lambda a: one(*a), (scores, depth, cameras))
 
 
-_detect_views_jit = jax.jit(_detect_views_impl, static_argnames=("config",))
+_detect_views_jit = jax.jit(_detect_views_impl, static_argnames=("config", "batching"))
 
 
 def resolve_config(params: PSParams, config) -> PSConfig:
@@ -261,12 +265,17 @@ def detect_views(
     cameras: geometry.Camera | geometry.Rig,
     *,
     config: PSConfig | dict | None = None,
+    batching: str = "map",
 ) -> Skeletons2D:
-    """:func:`detect` vmapped over the V views of a frame.
+    """:func:`detect` over the V views of a frame, in one compiled program.
 
     Args:
       scores: (V, J, h, w); depth: (V, H, W); cameras: a Camera with arrays stacked over V
         or a :class:`~mvpose_jax.geometry.Rig`.
+      batching: "map" (``lax.map``: the single-view program once per view) or "vmap"
+        (``jax.vmap`` of :func:`detect`'s kernel). Both give the same skeletons. On CPU
+        "map" is about 2x faster: under vmap, the data-dependent skip of the sparse depth
+        window becomes a select, and the greedy NMS loop is batched.
 
     Returns:
       :class:`Skeletons2D` with a leading V axis (V = 0 gives empty arrays).
@@ -291,7 +300,9 @@ def detect_views(
             jnp.zeros((0, p)),
             jnp.zeros((0, p), bool),
         )
-    return _detect_views_jit(params, scores, depth, cameras, config=config)
+    if batching not in ("map", "vmap"):
+        raise ValueError(f"batching must be 'map' or 'vmap', got {batching!r}")
+    return _detect_views_jit(params, scores, depth, cameras, config=config, batching=batching)
 
 
 def to_coco_results(skeletons: Skeletons2D, image_id: int) -> list[dict]:
