@@ -141,7 +141,8 @@ def format_table(rows: dict[str, dict], title: str) -> str:
 
 
 def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], list]], dpi: int = 90):
-    """Figure: rows = sample views, columns = settings; skeletons drawn over the image."""
+    """Figure: rows = sample views, columns = settings; skeletons drawn over the image
+    (valid ones), annotated joints as white crosses."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -311,9 +312,17 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                 "pck_report": _jsonable(report),
             }
             print(format_table({name: rows[name]}, f"[{setting}] PCK@{config.eval.pck_thresh}"))
+            # The figure shows the operating point: skeletons above the model's threshold.
+            op = params.config.threshold
             figure_samples[name] = {
-                v.image_id: (v.color, s, v.train.keypoints)
-                for v, s in zip(test_views, skels)
+                v.image_id: (
+                    v.color,
+                    dataclasses.replace(
+                        sk, valid=np.asarray(sk.valid) & (np.asarray(sk.score) > op)
+                    ),
+                    v.train.keypoints,
+                )
+                for v, sk in zip(test_views, skels)
                 if v.image_id in sample_ids
             }
             for e_name, (e_views, e_ann, e_root) in extra_views.items():
