@@ -244,3 +244,20 @@ def test_bad_inputs(tmp_path, mvor_sample):
         G.generate_dataset(tmp_path / "o3", _cfg(frames=0), progress=False)
     with pytest.raises(ValueError, match="no annotated joints"):
         estimate_floor([np.zeros((10, 3))], [np.zeros(10, bool)])
+
+
+def test_rendering_other_scenes_does_not_recompile():
+    cfg = _cfg()
+    rig = G.dataset_rig(cfg)
+    key = G.frame_keys(0, 0)[1]
+    centres = np.asarray(rig.cameras.center, np.float64)
+    scenes = [S.sample_scene(np.random.default_rng(s), cfg, num_people=n, cameras=centres)
+              for s, n in ((0, 1), (1, 3), (2, 2))]
+    G.render_scene(scenes[0], rig, key, cfg)
+    sizes = (G._shade_stage._cache_size(), R._cast._cache_size())
+    for s in scenes[1:]:
+        G.render_scene(s, rig, key, cfg)
+    assert G._shade_stage._cache_size() == sizes[0]
+    # The caster compiles once per pair-list bucket, not per scene.
+    assert R._cast._cache_size() <= sizes[1] + 2
+    assert len({len(s.scene.primitives) for s in scenes}) > 1
