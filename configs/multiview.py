@@ -1,0 +1,60 @@
+"""Table 2: 3D part errors by supporting views, initial / after opt. / opt. without Phi_depth.
+
+    python -m experiments.multiview --config=configs/multiview.py [--workdir=outputs/multiview]
+    python -m experiments.multiview --config=configs/multiview.py:smoke
+
+Without ``data.annotations`` the synthetic operating room (``outputs/synthetic_or``, 4 days)
+is generated once; the test split is ``data.test_days`` and the part lengths come from
+``data.train_days``. ``init`` and ``scores`` name the sources of the refinement's inputs
+(see ``mvpose_jax/multiview/refine_experiment.py``).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def data_config() -> ml_collections.ConfigDict:
+    d = ml_collections.ConfigDict()
+    d.annotations = ""  # an MVOR-layout annotation JSON; "" = synthetic data
+    d.root = ""
+    d.days = ()
+    d.train_days = (1, 2, 3)
+    d.test_days = (4,)
+    d.synthetic = ml_collections.ConfigDict(dict(out="outputs/synthetic_or", variant="",
+                                                 frames=160, days=4, seed=0))
+    return d
+
+
+def source_config(c: ml_collections.ConfigDict) -> None:
+    c.seed = 0
+    c.init = "perturbed_gt"
+    c.scores = "gt_blobs"
+    c.support_share = (0.30, 0.43, 0.27)  # the paper's distribution of supporting views
+    c.init_sigma_mm = (180.0, 150.0, 110.0)  # per support 1, 2, 3 (free joints)
+    c.head_neck_sigma_mm = (40.0, 30.0, 25.0)
+    c.blob_peak = 0.95
+    c.blob_sigma_cells = 1.0
+    c.blob_jitter_cells = 0.5
+    c.blob_miss = 0.1
+    c.clutter_blobs = 2
+    c.max_people = 8  # skeletons per frame are padded to this (one compilation)
+    c.schedule = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))  # (k, step mm)
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.data = data_config()
+    source_config(c)
+    c.lambdas = (2.0, 0.5)
+    c.polish_steps = 30
+    c.max_frames = 0  # 0 = every test frame
+    c.num_figures = 2
+    if arg == "smoke":
+        c.max_frames = 3
+        c.num_figures = 1
+        c.polish_steps = 5
+        c.schedule = ((3, 500.0), (3, 100.0))
+    elif arg not in (None, ""):
+        raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke')")
+    return c

@@ -1,0 +1,30 @@
+"""Grid search of (lambda1, lambda2) on 50 frames by vmap, chosen by mean 3D error.
+
+    python -m experiments.sweep_lambdas --config=configs/sweep_lambdas.py
+    python -m experiments.sweep_lambdas --config=configs/sweep_lambdas.py:smoke
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs.multiview import data_config, source_config
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.data = data_config()
+    source_config(c)
+    c.seed = 1
+    c.sweep_days = (1, 2, 3)  # the grid is chosen on training frames
+    c.max_frames = 50  # the paper's 50 frames
+    c.lambda1_values = tuple(float(x) for x in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0))
+    c.lambda2_values = tuple(float(x) for x in (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5))
+    if arg == "smoke":
+        c.max_frames = 2
+        c.lambda1_values = (0.0, 2.0)
+        c.lambda2_values = (0.0, 0.5)
+        c.schedule = ((3, 500.0), (3, 100.0))
+    elif arg not in (None, ""):
+        raise ValueError(f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke')")
+    return c
