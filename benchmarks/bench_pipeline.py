@@ -61,7 +61,7 @@ def _render(out: pathlib.Path) -> dict[str, list[str]]:
 
 def _models():
     assets = REPO / "mvpose_jax" / "assets"
-    if (assets / "detector_rgbd").is_dir() and (assets / "pictorial").is_dir():
+    if (assets / "detector_rgbd").is_dir() and (assets / "pictorial_rgbd").is_dir():
         return {}, "shipped (mvpose_jax/assets)"
     import ml_collections
 

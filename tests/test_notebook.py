@@ -14,7 +14,7 @@ NOTEBOOK = REPO / "notebooks" / "walkthrough.py"
 def _models(tmp_path) -> dict:
     """Shipped models when the package has them, else tiny untrained ones (plumbing only)."""
     assets = REPO / "mvpose_jax" / "assets"
-    if (assets / "detector_rgbd").is_dir() and (assets / "pictorial").is_dir():
+    if (assets / "detector_rgbd").is_dir() and (assets / "pictorial_rgbd").is_dir():
         return {}
     sys.path.insert(0, str(REPO / "tests"))
     try:
