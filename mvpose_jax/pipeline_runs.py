@@ -213,6 +213,7 @@ def make_figures(dataset, records: Sequence[dict], out_dir, metrics: dict | None
         fig = viz.overlay_views(images, uv, valid=vis, titles=titles)
         fig.suptitle(f"frame {fid}: {len(sk)} skeletons (support "
                      f"{[s['support'] for s in rec['skeletons']]})", fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 0.92))
         short = fid.split("_")[0]
         paths.append(viz.save_figure(fig, out_dir / f"views_{short}.png"))
         gt, gt_valid = _gt_room(dataset, fid)
