@@ -67,7 +67,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         ambient=(0.12, 0.22), num_ceiling=3, intensity=(0.12, 0.25), lamp_intensity=0.2,
         falloff_mm=3000.0))
 
-    c.render = ml_collections.ConfigDict(dict(tile=16))
+    c.render = ml_collections.ConfigDict(dict(
+        tile=16,
+        # False: shading normals from depth-image gradients (about a third cheaper per
+        # pixel, wrong only across depth edges); True: analytic normals of the primitives.
+        exact_normals=False,
+    ))
 
     c.sensor = ml_collections.ConfigDict()
     c.sensor.depth = ml_collections.ConfigDict(dict(

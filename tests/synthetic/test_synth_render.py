@@ -241,3 +241,37 @@ def test_bad_input():
     with pytest.raises(ValueError, match="tile"):
         R.cast(R.Scene(R.Primitives.empty()), bad, tile=0)
     assert isinstance(bad.cameras, Camera)
+
+
+def test_depth_gradient_normals_match_analytic_inside_surfaces():
+    import functools
+
+    import jax
+
+    rng = np.random.default_rng(12)
+    rig = _rig(rng)
+    c = np.array([0.0, 0.0, 2000.0])
+    prims = R.stack_primitives([R.ellipsoid(c, np.eye(3), [700, 700, 700]),
+                                R.box([0, 0, 3500], np.eye(3), [5000, 5000, 100])])
+    scene = R.Scene(prims)
+    g = R.cast(scene, rig)
+    light = SH.Lighting(ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]),
+                        intensities=np.array([0.5]))
+    args = (g.depth, g.prim, g.room_face) + SH.shade_inputs(scene, rig, light)
+    fast = jax.jit(functools.partial(SH._surface, exact_normals=False))(*args)
+    exact = SH._surface(*args)
+    depth = np.asarray(g.depth)[0]
+    # Interior pixels: the 3x3 neighbourhood hits the same primitive.
+    prim = np.asarray(g.prim)[0]
+    same = np.ones_like(prim, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            same &= np.roll(np.roll(prim, dy, 0), dx, 1) == prim
+    same[[0, -1]] = False
+    same[:, [0, -1]] = False
+    inner = same & (depth > 0)
+    assert inner.sum() > 500
+    cos_fast = np.asarray(fast[2])[0]
+    cos_exact = np.asarray(exact[2])[0]
+    np.testing.assert_allclose(cos_fast[inner], cos_exact[inner], atol=0.05)
+    assert np.median(np.abs(cos_fast[inner] - cos_exact[inner])) < 0.005

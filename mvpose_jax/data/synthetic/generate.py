@@ -18,6 +18,7 @@ Ground truth of a rendered frame:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import tempfile
@@ -70,17 +71,19 @@ def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
     # Three compiled stages: fused into one, XLA's layout and fusion choices slow the
     # per-pixel work down (about 2x on CPU).
     depth, ids, face = _cast(*cast_args, **cast_static)
-    color, cos_view, luma, irp, inst, part = _shade_stage(depth, ids, face, shade_args)
+    color, cos_view, luma, irp, inst, part = _shade_stage(
+        depth, ids, face, shade_args, exact_normals=bool(cfg.render.exact_normals))
     color_u8, depth_u16 = _sense(key, color, depth, cos_view, luma, irp, shade_args[1][:, 0],
                                  **sensor_statics(cfg.sensor))
     out = (color_u8, depth_u16, depth, inst, part)
     return RenderedFrame(*(np.asarray(x) for x in jax.device_get(out)))
 
 
-@jax.jit
-def _shade_stage(depth, ids, face, shade_args):
+@functools.partial(jax.jit, static_argnames=("exact_normals",))
+def _shade_stage(depth, ids, face, shade_args, *, exact_normals):
     prim = jnp.where(ids > 0, ids - 1, -1)
-    color, _, cos_view, luma, irp, inst, part = _surface(depth, prim, face, *shade_args)
+    color, _, cos_view, luma, irp, inst, part = _surface(depth, prim, face, *shade_args,
+                                                         exact_normals=exact_normals)
     return color, cos_view, luma, irp, inst, part
 
 

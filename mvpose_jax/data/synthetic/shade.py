@@ -97,7 +97,7 @@ def _texture(p, amp, period, seed):
 
 def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
            half_length, albedo, texture, ir_dropout, instance, part, room_albedo,
-           room_texture, room_part, light_dir, light_int, ambient):
+           room_texture, room_part, light_dir, light_int, ambient, *, exact_normals=True):
     nviews, height, width = depth.shape
     hit = depth > 0
     on_prim = prim >= 0
@@ -107,40 +107,62 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
     dx = (uu[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
     dy = (vv[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
     px, py, pz = dx * depth, dy * depth, depth
-    # One table row per (view, primitive): M (9), o (3), L, kind, albedo (3), texture (2),
-    # ir dropout, instance, part -> a single gather per pixel.
-    m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
+    # Per (view, primitive) fields: with exact normals M (9) and o (3) of the canonical
+    # map, then L, kind; always albedo (3), texture (2), ir dropout, instance, part.
     nprim = kind.shape[0]
-    per_prim = jnp.concatenate([
-        half_length[:, None], kind[:, None].astype(jnp.float32), albedo, texture,
-        ir_dropout[:, None], instance[:, None].astype(jnp.float32),
-        part[:, None].astype(jnp.float32)], axis=1)
-    table = jnp.concatenate([m.reshape(nviews, nprim, 9), o,
-                             jnp.broadcast_to(per_prim, (nviews,) + per_prim.shape)], axis=2)
+    per_prim = [albedo, texture, ir_dropout[:, None], instance[:, None].astype(jnp.float32),
+                part[:, None].astype(jnp.float32)]
+    if exact_normals:
+        per_prim = [half_length[:, None], kind[:, None].astype(jnp.float32)] + per_prim
+    per_prim = jnp.broadcast_to(jnp.concatenate(per_prim, axis=1)[None],
+                                (nviews, nprim, sum(x.shape[1] for x in per_prim)))
+    if exact_normals:
+        m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
+        table = jnp.concatenate([m.reshape(nviews, nprim, 9), o, per_prim], axis=2)
+    else:
+        table = per_prim
     # Gather every field separately from a small (V * P,) table: per-pixel arrays stay
     # contiguous (structure of arrays), which XLA vectorises far better than rows.
     flat = (jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx)
     fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
     row = jax.lax.optimization_barrier([fields[k][flat] for k in range(table.shape[-1])])
-    mm = row[:9]
-    q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i]
-         for i in range(3)]
-    hl = row[12]
-    is_box = row[13] == BOX
-    # Canonical gradients: capsule = q minus its closest axis point; box = face normal.
-    aq = [jnp.abs(c) for c in q]
-    bx = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
-    by = ~bx & (aq[1] >= aq[2])
-    bz = ~bx & ~by
-    gb = [jnp.where(b, jnp.sign(c), 0.0) for b, c in zip((bx, by, bz), q)]
-    gc = [q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl)]
-    g = [jnp.where(is_box, b, c) for b, c in zip(gb, gc)]
-    n_prim = [mm[i] * g[0] + mm[3 + i] * g[1] + mm[6 + i] * g[2] for i in range(3)]
+    if exact_normals:
+        mm = row[:9]
+        q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i]
+             for i in range(3)]
+        hl = row[12]
+        is_box = row[13] == BOX
+        row = row[14:]
+        # Canonical gradients: capsule = q minus its closest axis point; box = face normal.
+        aq = [jnp.abs(c) for c in q]
+        bx = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
+        by = ~bx & (aq[1] >= aq[2])
+        bz = ~bx & ~by
+        gb = [jnp.where(b, jnp.sign(c), 0.0) for b, c in zip((bx, by, bz), q)]
+        gc = [q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl)]
+        g = [jnp.where(is_box, b, c) for b, c in zip(gb, gc)]
+        n_prim = [mm[i] * g[0] + mm[3 + i] * g[1] + mm[6 + i] * g[2] for i in range(3)]
+    else:
+        # Normals from the depth image: the cross product of central differences of the
+        # back-projected points (wrong only across depth discontinuities).
+        def diff(c, axis):
+            pad = [(0, 0)] * 3
+            pad[axis] = (1, 1)
+            cp = jnp.pad(c, pad, mode="edge")
+            hi = jax.lax.slice_in_dim(cp, 2, cp.shape[axis], axis=axis)
+            lo = jax.lax.slice_in_dim(cp, 0, cp.shape[axis] - 2, axis=axis)
+            return hi - lo
+        du = [diff(c, 2) for c in (px, py, pz)]
+        dv = [diff(c, 1) for c in (px, py, pz)]
+        n_prim = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2],
+                  du[0] * dv[1] - du[1] * dv[0]]
     rot = cam_from_world[:, :3, :3]
     # Room faces are axis-aligned: the camera-frame normal of face f is a column of R.
     rn = jnp.asarray(_ROOM_NORMALS)
     n_room_w = [rn[:, j][face] for j in range(3)]
     n_room = [sum(rot[:, i, j, None, None] * n_room_w[j] for j in range(3)) for i in range(3)]
+    if not exact_normals:
+        n_room = n_prim
     n = [jnp.where(on_prim, a, b) for a, b in zip(n_prim, n_room)]
     inv = jax.lax.rsqrt(jnp.maximum(n[0] ** 2 + n[1] ** 2 + n[2] ** 2, 1e-24))
     n = [c * inv for c in n]
@@ -161,8 +183,8 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
     pw = jax.lax.optimization_barrier(pw)
     ralb = jnp.moveaxis(room_albedo, -1, 0)
     rtex = jnp.moveaxis(room_texture, -1, 0)
-    alb = [jnp.where(on_prim, row[14 + c], ralb[c][face]) for c in range(3)]
-    tex = [jnp.where(on_prim, row[17 + c], rtex[c][face]) for c in range(2)]
+    alb = [jnp.where(on_prim, row[c], ralb[c][face]) for c in range(3)]
+    tex = [jnp.where(on_prim, row[3 + c], rtex[c][face]) for c in range(2)]
     seed = jnp.where(on_prim, pidx.astype(jnp.float32) * 0.37, face.astype(jnp.float32) * 1.3)
     factor = _texture(pw, tex[0], jnp.maximum(tex[1], 1.0), seed)
     alb = jax.lax.optimization_barrier([jnp.clip(a * factor, 0.0, 1.0) for a in alb])
@@ -173,9 +195,9 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
         lum = lum + light_int[k] * jnp.maximum(lam, 0.0)
     color = jnp.stack([jnp.where(hit, a * lum, 0.0) for a in alb], -1)
     luma = alb[0] * 0.299 + alb[1] * 0.587 + alb[2] * 0.114
-    irp = jnp.where(on_prim, row[19], 0.0)
-    inst = jnp.where(hit, jnp.where(on_prim, row[20].astype(jnp.int32), 0), -1)
-    prt = jnp.where(hit, jnp.where(on_prim, row[21].astype(jnp.int32), room_part[face]), -1)
+    irp = jnp.where(on_prim, row[5], 0.0)
+    inst = jnp.where(hit, jnp.where(on_prim, row[6].astype(jnp.int32), 0), -1)
+    prt = jnp.where(hit, jnp.where(on_prim, row[7].astype(jnp.int32), room_part[face]), -1)
     return color, n, jnp.where(hit, cos_view, 0.0), luma, irp, inst, prt
 
 
