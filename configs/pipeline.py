@@ -25,7 +25,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.root = ""  # folder holding dayN/camM/{color,depth}; "" = two levels above the JSON
     c.data.days = ()  # test days; () = every day not in train_days
     c.data.train_days = ()  # fit the prior and part lengths on these days; () = shipped models
-    c.data.max_frames = 0  # 0 = all frames
+    c.data.max_frames = 0  # test frames to run (the first ones); 0 = all
     c.output = "outputs/pipeline"
 
     # Shipped models (paths relative to the package when not found as given).
