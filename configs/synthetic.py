@@ -76,11 +76,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     c.sensor = ml_collections.ConfigDict()
     c.sensor.depth = ml_collections.ConfigDict(dict(
-        enabled=True, noise=True, quantize=True, edge_holes=True, grazing_holes=True,
+        enabled=True, noise=True, quantize=True, edge_holes=True, shadow_holes=True,
+        grazing_holes=True,
         dark_holes=True, range_limit=True,
         noise_coeff=1.5e-6,         # sigma = noise_coeff * z^2, z in mm
         baseline_mm=75.0, subpixel=8.0,
-        edge_jump_mm=40.0, edge_jump_rel=0.02, edge_prob=0.7,
+        edge_jump_mm=40.0, edge_jump_rel=0.02, edge_prob=0.7, shadow_max_px=10.0,
         grazing_deg=78.0, grazing_prob=0.8,
         dark_luma=0.05, dark_prob=0.7,
         min_range_mm=500.0, max_range_mm=6500.0,

@@ -8,7 +8,9 @@ Depth (structured-light sensor, after Khoshelham & Elberink 2012):
   baseline b mm), rounded to ``1 / subpixel`` pixel, and converted back, which makes steps
   of about ``z**2 / (f * b * subpixel)`` (about 26 mm at 3 m);
 * missing readings (0): at silhouette edges (a jump of more than ``edge_jump_mm`` plus
-  ``edge_jump_rel * z`` to a 4-neighbour, dropped with probability ``edge_prob``), on
+  ``edge_jump_rel * z`` to a 4-neighbour, dropped with probability ``edge_prob``), in the
+  projector's shadow (a band left of every foreground edge, as wide as the disparity
+  jump, up to ``shadow_max_px``), on
   grazing surfaces (angle to the viewing ray above ``grazing_deg``), on dark or
   IR-absorbing materials (albedo luminance below ``dark_luma``, or the material's own
   dropout probability), and outside ``[min_range_mm, max_range_mm]``;
@@ -29,7 +31,8 @@ import numpy as np
 
 from mvpose_jax.data.synthetic.shade import Surface
 
-_DEPTH_FLAGS = ("noise", "quantize", "edge_holes", "grazing_holes", "dark_holes", "range_limit")
+_DEPTH_FLAGS = ("noise", "quantize", "edge_holes", "shadow_holes", "grazing_holes",
+                "dark_holes", "range_limit")
 _COLOR_FLAGS = ("exposure", "blur", "noise")
 
 
@@ -118,6 +121,20 @@ def depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
     if f["dark_holes"]:
         prob = jnp.maximum(jnp.where(luma < p["dark_luma"], p["dark_prob"], 0.0), irp)
         valid &= ~(_hash_uniform(seed, z.shape, 3) < prob)
+    if f["shadow_holes"]:
+        # The IR projector sits ``baseline_mm`` to the right (+x) of the depth camera: a
+        # surface is unlit where a nearer one up to shadow_max_px pixels to its right
+        # covers it from the projector, i.e. f b (1 / z_near - 1 / z) >= the pixel offset.
+        fb = focal_x[:, None, None] * p["baseline_mm"]
+        inv = jnp.where(z > 0, 1.0 / jnp.maximum(z, 1.0), 0.0)
+        shadow = jnp.zeros(z.shape, bool)
+        smax = int(p["shadow_max_px"])
+        padded = jnp.pad(inv, ((0, 0), (0, 0), (0, smax)))
+        w = z.shape[2]
+        for sft in range(1, smax + 1):
+            near = padded[:, :, sft:sft + w]
+            shadow |= fb * (near - inv) >= sft
+        valid &= ~shadow
     if f["noise"]:
         z = z + p["noise_coeff"] * z * z * _hash_normal(seed, z.shape, 4)
     if f["quantize"]:
