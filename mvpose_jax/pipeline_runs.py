@@ -434,8 +434,20 @@ def run_demo(config, workdir: str | None = None) -> dict:
     test_ds = ds.split([int(d) for d in config.test_days])
     print(f"[demo] 2/4 loading the shipped models; train days {list(config.train_days)} "
           f"({len(train_ds)} frames), test days {list(config.test_days)} ({len(test_ds)} frames)")
+    models, notes = {}, []
     try:
-        pl = build_pipeline(config.pipeline)
+        pipeline.resolve_asset(config.pipeline.models.pictorial)
+    except FileNotFoundError as exc:
+        from mvpose_jax import pictorial
+
+        # Documented degradation: without trained pictorial-structures parameters the
+        # single-view stage is the per-part argmax baseline (one skeleton per view).
+        models["pictorial_params"] = pictorial.argmax_params()
+        notes.append(f"{exc}: single-view skeletons come from the per-part argmax baseline "
+                     "(one skeleton per view), NOT the trained 3D pictorial structures")
+        print(f"[demo] {notes[-1]}")
+    try:
+        pl = build_pipeline(config.pipeline, **models)
     except FileNotFoundError as exc:
         raise FileNotFoundError(
             f"{exc}. The demo uses the models shipped in mvpose_jax/assets (detector: "
@@ -449,11 +461,14 @@ def run_demo(config, workdir: str | None = None) -> dict:
     metrics["figures"] = make_figures(test_ds, pipeline.collect_results(workdir), workdir,
                                       metrics, num_frames=int(config.figures.num_frames))
     metrics["seconds_total"] = time.perf_counter() - t_all
+    metrics["notes"] = notes
     metrics["config"] = config.to_dict()
     _write_json(workdir / "metrics.json", _short_metrics(metrics))
     print()
     print(format_report(metrics, "mvpose_jax demo: synthetic OR, test day "
                                  f"{list(config.test_days)}"))
+    for note in notes:
+        print(f"NOTE: {note}")
     print(f"\nfigures: {', '.join(metrics['figures'])}")
     print(f"metrics: {workdir / 'metrics.json'}   total {metrics['seconds_total']:.0f} s")
     return metrics
