@@ -194,7 +194,7 @@ def test_host_initialisation_matches_the_module_initialisers():
         name = "/".join(map(str, path))
         assert var.shape == b[path].shape and type(var) is type(b[path]), name
         v = np.asarray(var[...])
-        if path[-1] == "kernel" and path[0] == "head":
+        if path[-1] == "kernel" and path[0] in ("head", "locref_head"):
             assert abs(v.std() - 0.01) < 0.002, name
         elif path[-1] == "kernel":
             fan_out = v.shape[0] * v.shape[1] * v.shape[3]
@@ -206,3 +206,22 @@ def test_host_initialisation_matches_the_module_initialisers():
     again = create_detector(_cfg(arch="resnet18", width=16, locref=True), seed=3)
     np.testing.assert_array_equal(np.asarray(again.stem_conv.kernel[...]),
                                   np.asarray(fast.stem_conv.kernel[...]))
+
+
+@pytest.mark.parametrize("modality", ["rgbd", "rgb", "depth"])
+def test_shipped_detectors_load_and_run(modality):
+    from mvpose_jax.detector import load_shipped_detector, shipped_detector_path
+
+    path = shipped_detector_path(modality)
+    assert (path / "config.json").exists(), f"shipped detector missing at {path}"
+    model, cfg = load_shipped_detector(modality)
+    assert cfg.data.modality == modality and model.in_channels == {"rgbd": 4, "rgb": 3,
+                                                                    "depth": 1}[modality]
+    rng = np.random.default_rng(0)
+    color = rng.integers(0, 256, (1, 48, 64, 3), dtype=np.uint8)
+    depth = rng.integers(0, 5000, (1, 48, 64), dtype=np.uint16)
+    s = predict_scores(model, prepare_inputs(color, depth, modality, 1.0))
+    assert s.shape == (1, NUM_JOINTS, 6, 8)
+    assert np.all((np.asarray(s) >= 0) & (np.asarray(s) <= 1))
+    with pytest.raises(ValueError, match="modality"):
+        shipped_detector_path("thermal")
