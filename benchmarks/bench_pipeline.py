@@ -12,9 +12,9 @@ Measured (after one untimed warm-up per shape, which compiles the device program
 * views: 1 to 6 cameras (2 clinicians; the first V cameras of the rig).
 
 The prior is fitted on the end-to-end frames' own single-view skeletons (paper-size forest),
-so its cost is the real one. Models: the shipped ones (``mvpose_jax/assets``); when they
-are missing, an untrained tiny detector and neutral pictorial parameters stand in and the
-JSON says so (timings then measure the machinery, not the shipped network).
+so its cost is the real one. Models: the shipped ones (``mvpose_jax/assets``); a missing
+detector is replaced by an untrained tiny one and missing pictorial parameters by the
+per-part argmax baseline, and the JSON says so.
 Sized for ~2-4 minutes on 2 cores: 6 + 12 + 12 timed frames.
 """
 
@@ -60,21 +60,29 @@ def _render(out: pathlib.Path) -> dict[str, list[str]]:
 
 
 def _models():
-    assets = REPO / "mvpose_jax" / "assets"
-    if (assets / "detector_rgbd").is_dir() and (assets / "pictorial_rgbd").is_dir():
-        return {}, "shipped (mvpose_jax/assets)"
+    """The shipped models; stand-ins (said so in the JSON) for any that are missing."""
     import ml_collections
 
     from mvpose_jax import detector, pictorial
 
-    det_cfg = ml_collections.ConfigDict({
-        "model": {"arch": "tiny", "width": 16, "locref": False, "head_bias_init": 0.0},
-        "data": {"modality": "rgbd", "scale": 0.85}, "seed": 0})
-    model = detector.create_detector(det_cfg)
-    model.eval()
-    ps = pictorial.init_params(pictorial.PSConfig(threshold=-1e9), trained=True)
-    return ({"detector": (model, det_cfg), "pictorial_params": ps},
-            "UNTRAINED stand-ins (assets missing): tiny detector, neutral pictorial parameters")
+    assets = REPO / "mvpose_jax" / "assets"
+    models, notes = {}, []
+    if (assets / "detector_rgbd").is_dir():
+        notes.append("detector: shipped rgbd")
+    else:
+        det_cfg = ml_collections.ConfigDict({
+            "model": {"arch": "tiny", "width": 16, "locref": False, "head_bias_init": 0.0},
+            "data": {"modality": "rgbd", "scale": 0.4}, "seed": 0})
+        model = detector.create_detector(det_cfg)
+        model.eval()
+        models["detector"] = (model, det_cfg)
+        notes.append("detector: UNTRAINED tiny stand-in (assets missing)")
+    if (assets / "pictorial_rgbd").is_dir():
+        notes.append("pictorial: shipped rgbd")
+    else:
+        models["pictorial_params"] = pictorial.argmax_params()
+        notes.append("pictorial: per-part argmax baseline (trained parameters missing)")
+    return models, "; ".join(notes)
 
 
 def _timed(pl, frames, **kw) -> tuple[float, dict, int]:
