@@ -99,8 +99,7 @@ def predict_scores(model: ResNetDetector, images) -> jax.Array:
     if np.ndim(images) != 4 or np.shape(images)[-1] != model.in_channels:
         raise ValueError(f"predict_scores: expected images (B, H, W, {model.in_channels}) for this "
                          f"model, got shape {np.shape(images)}")
-    if np.asarray(images).dtype == np.uint8 if isinstance(images, np.ndarray) else \
-            images.dtype == jnp.uint8:
+    if np.dtype(images.dtype) == np.uint8:
         raise ValueError("predict_scores: images must be normalised float32 (use prepare_inputs), "
                          "got uint8")
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
