@@ -595,7 +595,8 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
         a = jnp.asarray(grid)[labels[slot[p]]]  # (B, 3)
         diff = a.T[None, :, :] - jnp.asarray(grid)[:, :, None] + (k - 1)  # (L, 3, B)
         idx = (diff[:, 0] * K + diff[:, 1]) * K + diff[:, 2]  # (L, B)
-        cand = total[slot[c]] + jnp.take_along_axis(tables[i], idx, axis=0)
+        flat_idx = idx * B + jnp.arange(B, dtype=jnp.int32)[None, :]
+        cand = total[slot[c]] + jnp.take(tables[i].reshape(-1), flat_idx)
         labels[slot[c]] = _argmin0(cand)
     lab = jnp.stack(labels)  # (Jf, B)
     new_free = X[free] + jnp.moveaxis(disp[lab], -1, 1)  # (Jf, 3, B)
@@ -603,21 +604,15 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
 
 
 def _argmin0(x: jax.Array) -> jax.Array:
-    """First index of the minimum along axis 0 of (L, B), as two plain reductions (CPU-fast)."""
+    """First index of the minimum along axis 0 of (L, B), as two plain reductions (CPU-fast).
+
+    ``x`` is materialised first: if XLA fused its computation into both reductions, the two
+    copies could differ in the last bit (FMA contraction) and no element would equal the min.
+    """
+    x = jax.lax.optimization_barrier(x)
     m = jnp.min(x, axis=0, keepdims=True)
     ids = jnp.arange(x.shape[0], dtype=jnp.int32)[:, None]
-    return jnp.min(jnp.where(x == m, ids, x.shape[0]), axis=0)
-
-
-def _runs(schedule):
-    """Groups consecutive stages of equal k: [(k, [step, ...]), ...]."""
-    out = []
-    for k, step in schedule:
-        if out and out[-1][0] == k:
-            out[-1][1].append(step)
-        else:
-            out.append((k, [step]))
-    return out
+    return jnp.minimum(jnp.min(jnp.where(x == m, ids, x.shape[0]), axis=0), x.shape[0] - 1)
 
 
 def _initialise(joints: jax.Array, valid: jax.Array):
@@ -639,6 +634,14 @@ def _initialise(joints: jax.Array, valid: jax.Array):
 def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fixed,
                  polish_steps, polish_lr):
     """Batched refinement. joints (B, J, 3), valid (B, J), lambdas (B, 2)."""
+    if joints.shape[0] == 1:
+        # A batch of one is run as two copies: with a size-1 minor axis the compiled
+        # backtracking picked wrong labels on CPU (jax 0.10.2; the minimum itself was right).
+        two = lambda a: jnp.concatenate([a, a])
+        out = _refine_core(two(joints), two(valid), maps, rig, two(lambdas), mu,
+                           schedule=schedule, config=config, fixed=fixed,
+                           polish_steps=polish_steps, polish_lr=polish_lr)
+        return jax.tree.map(lambda a: a[:1], out)
     tree = _build_tree(fixed)
     B = joints.shape[0]
     X0, initialized, any_valid = _initialise(jnp.asarray(joints, jnp.float32), valid)
@@ -654,15 +657,11 @@ def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fix
     lam = lambdas.T  # (2, B)
     const = _fixed_constant(X, lam, mu, maps, rig, tree, config)
     stage_e = []
-    # Consecutive stages with the same k share one traced body (a scan over their steps).
-    for k, run in _runs(schedule):
-        if len(run) == 1:
-            X, e = _stage(X, lam, mu, maps, rig, k, run[0], tree, config, const)
-            stage_e.append(e)
-        else:
-            body = lambda x, step, k=k: _stage(x, lam, mu, maps, rig, k, step, tree, config, const)
-            X, es = jax.lax.scan(body, X, jnp.asarray(run, jnp.float32))
-            stage_e.extend(list(es))
+    # Stages are unrolled: a lax.scan over equal-k stages (one traced body, faster to
+    # compile) gave wrong backtracking under an outer jax.vmap in jax 0.10.2.
+    for k, step in schedule:
+        X, e = _stage(X, lam, mu, maps, rig, k, step, tree, config, const)
+        stage_e.append(e)
     Xd = jnp.moveaxis(X, -1, 0)
     e_disc = stage_e[-1]
 
