@@ -36,7 +36,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.skeletons = "gt_noisy"  # "pictorial" | "gt_noisy"
     c.models = ml_collections.ConfigDict()
     c.models.detector = "mvpose_jax/assets/detector_rgbd"
-    c.models.pictorial = "mvpose_jax/assets/pictorial"
+    c.models.pictorial = "mvpose_jax/assets/pictorial_rgbd"
     c.detector = ml_collections.ConfigDict()
     c.detector.modality = ""  # "" = the checkpoint's
     c.detector.scale = 0.0  # 0 = the checkpoint's
