@@ -5,7 +5,7 @@ and views.
 
 Frames are rendered by the synthetic operating room at 640 x 480 with a six-camera rig and
 written as an MVOR-layout dataset, so the pipeline reads them exactly as it reads MVOR.
-Measured (after one untimed warm-up per shape, which compiles the device programs):
+Measured after an untimed pass over the same frames (which compiles the device programs):
 
 * end to end: 3 views, MVOR's distribution of people, frames/s and the share of each stage;
 * people: 1, 2, 3, 4, 6, 8 clinicians (3 views), seconds per frame by stage;
@@ -121,7 +121,7 @@ def main(out_dir: pathlib.Path) -> dict:
 
     e2e = [views_of(f, 3) for f in ids["e2e"]]
     t0 = time.perf_counter()
-    pl.run(e2e[:1], prior=False)  # warm-up: compiles detector, pictorial, refinement
+    pl.run(e2e, prior=False)  # untimed: compiles the detector, pictorial and refinement
     compile_s = time.perf_counter() - t0
     print(f"[bench_pipeline] warm-up (compilation) {compile_s:.0f} s", flush=True)
     recs = pl.run(e2e, prior=False, refine=False)
@@ -159,7 +159,9 @@ def main(out_dir: pathlib.Path) -> dict:
     for nv in VIEWS:
         fr = [views_of(f, nv) for f in ids["people_2"]]
         t0 = time.perf_counter()
-        pl.run(fr[:1], prior=use_prior)  # warm-up: the refinement compiles once per view count
+        # Untimed pass over the same frames: the refinement compiles once per view count (a
+        # frame without fused skeletons would not trigger it).
+        pl.run(fr, prior=use_prior)
         views["compile_seconds"].append(time.perf_counter() - t0)
         wall, stages, nsk = _timed(pl, fr, prior=use_prior)
         views["seconds_per_frame"].append(wall / len(fr))
