@@ -147,7 +147,8 @@ def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
     Xs, e_ours = stage(X, lam)
     # Our stage energy includes the fixed joints' constant (0 here) and nothing else.
     out.update(pgmax_problems=problems, pgmax_problems_per_s=problems / t,
-               pgmax_energy_minus_exact=[float(e_pg[i] - float(e_ours[i])) for i in range(problems)])
+               pgmax_energy_minus_exact=[float(e_pg[i] - float(e_ours[i]))
+                                         for i in range(problems)])
     return out
 
 
@@ -162,7 +163,7 @@ def bench_grid(maps_list, scenes, mu, grid_side, frames_loop):
     jax.block_until_ready(run_v(0))
     t0 = time.perf_counter()
     for i in range(len(scenes)):
-        res_v = jax.block_until_ready(run_v(i))
+        jax.block_until_ready(run_v(i))
     t_vmap = (time.perf_counter() - t0) / len(scenes)
     # Python loop over lambda on the first frames.
     run_l = lambda i, g: R.refine_batch(per[i][0], per[i][1], maps_list[i], scenes[i].rig, g,

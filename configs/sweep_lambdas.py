@@ -18,8 +18,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.seed = 1
     c.sweep_days = (1, 2, 3)  # the grid is chosen on training frames
     c.max_frames = 50  # the paper's 50 frames
-    c.lambda1_values = tuple(float(x) for x in (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0))
-    c.lambda2_values = tuple(float(x) for x in (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5))
+    c.lambda1_values = tuple(0.5 * i for i in range(11))  # 0 .. 5
+    c.lambda2_values = tuple(0.25 * i for i in range(11))  # 0 .. 2.5
     if arg == "smoke":
         c.max_frames = 2
         c.lambda1_values = (0.0, 2.0)

@@ -1,6 +1,7 @@
 """Table 2 of the paper: multi-view RGB-D refinement, errors by number of supporting views.
 
-    python -m experiments.multiview --config=configs/multiview.py[:smoke] [--workdir=outputs/multiview]
+    python -m experiments.multiview --config=configs/multiview.py[:smoke] \
+        [--workdir=outputs/multiview]
 
 Writes ``metrics.json``, ``table2.txt``, ``skeletons3d_*.png`` (before / after / truth) and
 ``projections_*.png`` (every view) under the workdir.
@@ -62,8 +63,9 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
                                         np.concatenate([inp["valid"]] * 2))
         cols = [(0.6, 0.6, 0.6)] * P + [viz.person_color(p) for p in range(P)]
         fig = viz.overlay_views(frame.color if frame.color is not None else frame.depth, uv,
-                                valid=vis, colors=cols, titles=[f"view {v + 1}: grey initial, colour "
-                                                     f"refined" for v in range(frame.num_views)])
+                                valid=vis, colors=cols,
+                                titles=[f"view {v + 1}: grey initial, colour refined"
+                                        for v in range(frame.num_views)])
         paths.append(viz.save_figure(fig, workdir / f"projections_{n}.png"))
     return paths
 

@@ -63,7 +63,7 @@ best iterate only where it lowers the energy of the discrete solution.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -71,7 +71,7 @@ import numpy as np
 import optax
 
 from mvpose_jax import geometry
-from mvpose_jax.skeleton import HEAD, LSHO, NECK, NUM_JOINTS, PARENTS, RSHO, TREE_EDGES
+from mvpose_jax.skeleton import HEAD, LSHO, NECK, NUM_JOINTS, RSHO, TREE_EDGES
 
 #: the paper's label schedule, (k, step in mm): (3, 50 cm), (5, 10 cm), (7, 2 cm), (7, 1 cm).
 PAPER_SCHEDULE: tuple[tuple[int, float], ...] = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))
@@ -155,7 +155,8 @@ def _check_schedule(schedule) -> tuple[tuple[int, float], ...]:
     try:
         sched = tuple((int(k), float(s)) for k, s in schedule)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"refine: schedule must be a sequence of (k, step_mm), got {schedule!r}") from e
+        raise ValueError(f"refine: schedule must be a sequence of (k, step_mm), got "
+                         f"{schedule!r}") from e
     if not sched:
         raise ValueError("refine: schedule is empty")
     for k, s in sched:
@@ -226,7 +227,8 @@ def mean_part_lengths(data, valid=None) -> np.ndarray:
     if isinstance(data, np.ndarray | jax.Array):
         joints = np.asarray(data, np.float64)
         if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3):
-            raise ValueError(f"mean_part_lengths: expected (N, {NUM_JOINTS}, 3), got {joints.shape}")
+            raise ValueError(f"mean_part_lengths: expected (N, {NUM_JOINTS}, 3), got "
+                             f"{joints.shape}")
         ok = np.all(np.isfinite(joints), -1)
         if valid is not None:
             valid = np.asarray(valid, bool)
@@ -241,7 +243,8 @@ def mean_part_lengths(data, valid=None) -> np.ndarray:
         if not people:
             raise ValueError("mean_part_lengths: no skeletons in the data")
         joints = np.stack([np.asarray(p.keypoints, np.float64) for p in people])
-        ok = np.stack([np.asarray(p.visibility) > 0 for p in people]) & np.all(np.isfinite(joints), -1)
+        ok = np.stack([np.asarray(p.visibility) > 0 for p in people])
+        ok &= np.all(np.isfinite(joints), -1)
     out = np.zeros(NUM_EDGES, np.float32)
     for e, (i, j) in enumerate(TREE_EDGES):
         both = ok[:, i] & ok[:, j]
@@ -622,7 +625,8 @@ def _initialise(joints: jax.Array, valid: jax.Array):
     any_valid = jnp.any(valid, -1)
     mean_all = jnp.sum(X, 1) / jnp.maximum(jnp.sum(valid, -1), 1)[:, None]
     sh = valid[:, [LSHO, RSHO]]
-    sh_mean = jnp.sum(X[:, [LSHO, RSHO]] * sh[..., None], 1) / jnp.maximum(jnp.sum(sh, -1), 1)[:, None]
+    sh_mean = (jnp.sum(X[:, [LSHO, RSHO]] * sh[..., None], 1)
+               / jnp.maximum(jnp.sum(sh, -1), 1)[:, None])
     neck_fill = jnp.where(jnp.any(sh, -1)[:, None], sh_mean,
                           jnp.where(valid[:, HEAD, None], X[:, HEAD], mean_all))
     X = X.at[:, NECK].set(jnp.where(valid[:, NECK, None], X[:, NECK], neck_fill))
@@ -649,7 +653,8 @@ def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fix
     e_init = jax.vmap(energy_fn)(X0, lambdas)
     # Seen by a view: a valid joint projecting inside some image.
     _, z, inside = _project_views(rig, X0)  # (V, B, J)
-    seen = jnp.any(inside & (z > config.near_mm) & (valid & jnp.all(jnp.isfinite(joints), -1))[None],
+    ok_joint = valid & jnp.all(jnp.isfinite(joints), -1)
+    seen = jnp.any(inside & (z > config.near_mm) & ok_joint[None],
                    axis=(0, 2))
     active = any_valid & seen
 

@@ -58,7 +58,7 @@ def toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) ->
     rng = np.random.default_rng(seed)
     out = []
     placed = []
-    for p in range(num_people):
+    for _ in range(num_people):
         th = rng.uniform(-np.pi, np.pi)
         R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
         for _ in range(1000):
@@ -90,8 +90,7 @@ def render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0)
         d_world = d_cam @ R  # rows: R^T d
         o = -R.T @ t
         best = np.full((H, W), np.inf)  # ray parameter s, z_cam = s for d_cam with z = 1
-        for n, axis, level in ((0, 2, 0.0), (1, 0, 4000.0), (2, 0, -4000.0), (3, 1, 4000.0),
-                               (4, 1, -4000.0)):
+        for axis, level in ((2, 0.0), (0, 4000.0), (0, -4000.0), (1, 4000.0), (1, -4000.0)):
             den = d_world[..., axis]
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = (level - o[axis]) / den

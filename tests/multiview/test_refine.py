@@ -20,10 +20,8 @@ from mvpose_jax.skeleton import (
     LWRI,
     NECK,
     NUM_JOINTS,
-    RELB,
     RHIP,
     RSHO,
-    RWRI,
     TREE_EDGES,
 )
 
@@ -124,7 +122,8 @@ def test_full_schedule_matches_numpy_reference(scene, seed):
     e = RR.energy_np(np.asarray(out.joints), np.asarray(maps.conf), np.asarray(maps.depth),
                      sc.rig, lam, mu, CFG)
     np.testing.assert_allclose(float(out.energy), e, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(float(out.energy), float(R.energy(out.joints, maps, sc.rig, lam, mu)),
+    e_jax = float(R.energy(out.joints, maps, sc.rig, lam, mu))
+    np.testing.assert_allclose(float(out.energy), e_jax,
                                rtol=1e-5, atol=1e-5)
     # Stages never increase the energy (every cube contains the zero displacement).
     es_all = np.concatenate([[float(out.initial_energy)], np.asarray(out.stage_energies)])

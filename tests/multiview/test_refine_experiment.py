@@ -40,8 +40,8 @@ def test_blob_scores_peak_at_projections():
     valid = np.ones((1, NUM_JOINTS), bool)
     valid[0, 5] = False
     s = E.blob_scores(sc.rig, sc.people, valid, np.random.default_rng(0), _cfg())
-    np.testing.assert_allclose(s[:, np.arange(NUM_JOINTS) != 5],
-                               0.95 * toy.render_scores(sc.rig, sc.people)[:, np.arange(NUM_JOINTS) != 5],
+    other = np.arange(NUM_JOINTS) != 5
+    np.testing.assert_allclose(s[:, other], 0.95 * toy.render_scores(sc.rig, sc.people)[:, other],
                                atol=1e-5)
     assert np.all(s[:, 5] == 0)
 
