@@ -182,6 +182,7 @@ def test_displaced_skeleton_moves_back(scene):
     assert np.all(np.asarray(out.energy) < np.asarray(out.initial_energy))
 
 
+@pytest.mark.slow  # its own compilation (~20 s CPU); run with -m slow
 def test_polish_never_raises_energy(scene):
     sc, maps, mu = scene
     x0 = np.stack([_perturbed(sc.people[0], s, 80.0) for s in range(N4)])
