@@ -42,8 +42,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.detector.modality = ""  # "" = the checkpoint's modality
     c.detector.scale = 0.0  # 0 = the checkpoint's input scale
 
-    # Keyword arguments of mvpose_jax.pictorial.detect.
+    # Inference settings overriding the pictorial parameters' own (None = keep theirs).
+    ph = ml_collections.config_dict.placeholder
     c.pictorial = ml_collections.ConfigDict()
+    c.pictorial.threshold = ph(float)  # root max-marginal a skeleton must exceed
+    c.pictorial.max_people = ph(int)  # skeletons per view
+    c.pictorial.num_candidates = ph(int)  # candidates per part (state space K x types)
+    c.pictorial.nms_overlap = ph(float)  # part-box IoU of suppression
 
     c.prior = ml_collections.ConfigDict()
     c.prior.threshold = 0.5  # keep a skeleton when P(real) >= threshold

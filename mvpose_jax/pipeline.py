@@ -310,7 +310,8 @@ class Pipeline:
         self.pictorial_params = pictorial_params
         # The score maps' geometry is the detector's: override the input scale, keep the
         # rest of the parameters' own inference settings unless the config changes them.
-        overrides = {"input_scale": self.scale, **dict(cfg.pictorial)}
+        overrides = {"input_scale": self.scale,
+                     **{k: v for k, v in dict(cfg.pictorial).items() if v is not None}}
         self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
         if self.use_refine:
             from mvpose_jax.detector.inputs import CELL_OFFSET
