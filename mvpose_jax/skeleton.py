@@ -90,7 +90,8 @@ def flip_keypoints(kpts: np.ndarray) -> np.ndarray:
     """Exchanges left and right joints along the joint axis (-2 of ``(..., J, D)``)."""
     kpts = np.asarray(kpts)
     if kpts.shape[-2] != NUM_JOINTS:
-        raise ValueError(f"flip_keypoints: expected {NUM_JOINTS} joints on axis -2, got shape {kpts.shape}")
+        raise ValueError(
+            f"flip_keypoints: expected {NUM_JOINTS} joints on axis -2, got shape {kpts.shape}")
     return kpts[..., FLIP_PERM, :]
 
 
