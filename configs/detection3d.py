@@ -29,6 +29,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.synthetic.out = "outputs/synthetic_or_smoke"
         c.data.synthetic.variant = "smoke"  # 160 x 120 images
         c.data.synthetic.frames = 16
+        c.skeletons = "gt_noisy"  # seconds, and independent of the shipped models
         c.forest.n_estimators = 10
         c.forest.n_folds = 3
         c.prior.n_layers = 2

@@ -9,8 +9,8 @@
 Without ``data.annotations`` the synthetic operating room is generated once into
 ``data.synthetic.out`` (4 days, so the 4 folds are the 4 days as in the paper).
 ``skeletons`` picks the single-view skeleton source (``mvpose_jax.prior.sources``):
-"pictorial" (the real detector + 3DPS) or "gt_noisy" (a simulated detector for development;
-its numbers are not the paper's).
+"pictorial" (the shipped detector + 3DPS; the default) or "gt_noisy" (a simulated detector
+for development and the ``smoke`` variant; its numbers are not the method's).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.synthetic.days = 4
     c.data.synthetic.seed = 0
 
-    c.skeletons = "gt_noisy"  # "pictorial" | "gt_noisy"
+    c.skeletons = "pictorial"  # "pictorial" (shipped detector + 3DPS) | "gt_noisy" (simulated)
     c.models = ml_collections.ConfigDict()
     c.models.detector = "mvpose_jax/assets/detector_rgbd"
     c.models.pictorial = "mvpose_jax/assets/pictorial_rgbd"
@@ -81,6 +81,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.synthetic.out = "outputs/synthetic_or_smoke"
         c.data.synthetic.variant = "smoke"  # 160 x 120 images
         c.data.synthetic.frames = 16
+        c.skeletons = "gt_noisy"  # seconds, and independent of the shipped models
         c.forest.n_estimators = 10
         c.forest.n_folds = 3
         c.max_layers = 3
