@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs.prior import base_config
+from configs.prior import base_config, shrink_for_smoke
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -26,12 +26,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict()
     c.eval.tp_mm = 300.0
     if arg == "smoke":
-        c.data.synthetic.out = "outputs/synthetic_or_smoke"
-        c.data.synthetic.variant = "smoke"  # 160 x 120 images
-        c.data.synthetic.frames = 16
-        c.skeletons = "gt_noisy"  # seconds, and independent of the shipped models
-        c.forest.n_estimators = 10
-        c.forest.n_folds = 3
+        shrink_for_smoke(c)
         c.prior.n_layers = 2
         c.prior.test_layer = 2
     elif arg:

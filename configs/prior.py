@@ -69,6 +69,16 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def shrink_for_smoke(c: ml_collections.ConfigDict) -> None:
+    """The shared part of the ``smoke`` variants: tiny synthetic data, simulated skeletons."""
+    c.data.synthetic.out = "outputs/synthetic_or_smoke"
+    c.data.synthetic.variant = "smoke"  # 160 x 120 images
+    c.data.synthetic.frames = 16
+    c.skeletons = "gt_noisy"  # seconds, and independent of the shipped models
+    c.forest.n_estimators = 10
+    c.forest.n_folds = 3
+
+
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = base_config()
     c.max_layers = 6  # layers evaluated (the paper shows the 4th as best)
@@ -78,12 +88,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.final.n_layers = 4
     c.final.test_layer = 4
     if arg == "smoke":
-        c.data.synthetic.out = "outputs/synthetic_or_smoke"
-        c.data.synthetic.variant = "smoke"  # 160 x 120 images
-        c.data.synthetic.frames = 16
-        c.skeletons = "gt_noisy"  # seconds, and independent of the shipped models
-        c.forest.n_estimators = 10
-        c.forest.n_folds = 3
+        shrink_for_smoke(c)
         c.max_layers = 3
         c.final.n_layers = 2
         c.final.test_layer = 2
