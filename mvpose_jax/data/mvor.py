@@ -229,6 +229,21 @@ def _rigs_equal(a: Rig, b: Rig) -> bool:
 # ----------------------------------------------------------------------------- images
 
 
+def _read_png(path, kind: str, dtype, channels: int, expected: str) -> np.ndarray:
+    """Reads a PNG unchanged and checks its dtype and channel count (1 = a 2-D image)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"MVOR {kind} image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(f"cannot decode {kind} image {path}")
+    ok_shape = img.ndim == 2 if channels == 1 else (img.ndim == 3 and img.shape[2] == channels)
+    if img.dtype != dtype or not ok_shape:
+        raise ValueError(f"{kind} image {path}: expected {expected}, got dtype {img.dtype} "
+                         f"shape {img.shape}")
+    return img
+
+
 def read_color(path: str | os.PathLike) -> np.ndarray:
     """Reads an 8-bit colour PNG as (H, W, 3) uint8 RGB.
 
@@ -236,15 +251,7 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
       FileNotFoundError: naming the file when it does not exist.
       ValueError: naming the file when it cannot be decoded or is not 8-bit 3-channel.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"MVOR colour image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"cannot decode colour image {path}")
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        raise ValueError(f"colour image {path}: expected 8-bit 3-channel, got dtype {img.dtype} "
-                         f"shape {img.shape}")
+    img = _read_png(path, "colour", np.uint8, 3, "8-bit 3-channel")
     return np.ascontiguousarray(img[..., ::-1])
 
 
@@ -255,16 +262,7 @@ def read_depth(path: str | os.PathLike) -> np.ndarray:
       FileNotFoundError: naming the file when it does not exist.
       ValueError: naming the file when it cannot be decoded or is not 16-bit 1-channel.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"MVOR depth image not found: {path}")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError(f"cannot decode depth image {path}")
-    if img.dtype != np.uint16 or img.ndim != 2:
-        raise ValueError(f"depth image {path}: expected 16-bit single-channel, got dtype "
-                         f"{img.dtype} shape {img.shape}")
-    return img
+    return _read_png(path, "depth", np.uint16, 1, "16-bit single-channel")
 
 
 def _png_atomic(path: Path, image: np.ndarray) -> None:
