@@ -45,7 +45,9 @@ solved by min-sum dynamic programming over all ``k**3`` labels of every free joi
 Pair costs depend on the two labels only through their difference, so each edge's cost is a
 table over the ``(2k - 1)**3`` label differences (2197 square roots instead of 117,649 for
 k = 7), and a message is the min-plus correlation of that table with the child's costs,
-computed as a loop over child labels with the skeleton batch as the minor (vectorised) axis.
+computed as a loop over child labels with the skeleton batch as the minor (vectorised) axis:
+:func:`mvpose_jax.ops.lattice_tree_min_sum`, checked against the dense tree kernel
+:func:`mvpose_jax.ops.tree_min_sum` and brute force in the tests.
 
 Missing joints (``valid`` False, or non-finite coordinates) are initialised before the
 first stage: the neck at the mean of the valid shoulders (else the head, else the mean of
@@ -70,7 +72,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mvpose_jax import geometry
+from mvpose_jax import geometry, ops
 from mvpose_jax.skeleton import HEAD, LSHO, NECK, NUM_JOINTS, RSHO, TREE_EDGES
 
 #: the paper's label schedule, (k, step in mm): (3, 50 cm), (5, 10 cm), (7, 2 cm), (7, 1 cm).
@@ -330,8 +332,11 @@ def _bilinear_take(flat: jax.Array, base, x, y, h: int, w: int):
 def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: geometry.Rig,
                      config: EnergyConfig):
     """:func:`_unary_costs` on coordinate arrays x, y, z (Js, ...) (structure of arrays)."""
-    joints = np.asarray(tuple(int(j) for j in joints), np.int32)
-    Js = len(joints)
+    if isinstance(joints, jax.Array):
+        joints = joints.astype(jnp.int32)  # traced joint ids (e.g. inside lax.map)
+    else:
+        joints = np.asarray(tuple(int(j) for j in joints), np.int32)
+    Js = joints.shape[0]
     V, J, h, w = maps.conf.shape
     H, W = rig.image_size
     conf_flat = maps.conf.reshape(-1)
@@ -340,9 +345,8 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
     T = rig.cameras.cam_from_world
     f = rig.cameras.focal
     c = rig.cameras.principal
-    conf_cost = jnp.zeros(x.shape, jnp.float32)
-    depth_cost = jnp.zeros(x.shape, jnp.float32)
-    for v in range(V):
+    def view(v, costs):
+        conf_cost, depth_cost = costs
         xc = T[v, 0, 0] * x + T[v, 0, 1] * y + T[v, 0, 2] * z + T[v, 0, 3]
         yc = T[v, 1, 0] * x + T[v, 1, 1] * y + T[v, 1, 2] * z + T[v, 1, 3]
         zc = T[v, 2, 0] * x + T[v, 2, 1] * y + T[v, 2, 2] * z + T[v, 2, 3]
@@ -352,7 +356,7 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
         vv = f[v, 1] * yc * inv + c[v, 1]
         inside = front & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
         # Confidence of the joint's own part, bilinear in score cells.
-        base = jnp.asarray(((v * J + joints) * h * w).reshape(bshape))
+        base = ((v * J + joints) * h * w).reshape(bshape)
         vals, wts = _bilinear_take(conf_flat, base, (u - config.offset) / config.stride,
                                    (vv - config.offset) / config.stride, h, w)
         conf = sum(a * b for a, b in zip(vals, wts))
@@ -364,7 +368,12 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
         has = inside & (wsum > 1e-6)
         d = dsum / jnp.where(has, wsum, 1.0)
         resid = jnp.minimum(jnp.abs(d - zc) * 1e-3, config.tau_m)
-        depth_cost = depth_cost + jnp.where(has, resid, config.tau_m)
+        return conf_cost, depth_cost + jnp.where(has, resid, config.tau_m)
+
+    # A loop over views (not unrolled): its carry is materialised, so consumers of the
+    # costs never re-run the sampling (XLA:CPU would otherwise fuse it into each of them).
+    zeros = jnp.zeros(jnp.broadcast_shapes(x.shape, y.shape, z.shape), jnp.float32)
+    conf_cost, depth_cost = jax.lax.fori_loop(0, V, view, (zeros, zeros))
     return conf_cost, depth_cost
 
 
@@ -425,16 +434,19 @@ def energy(joints: jax.Array, maps: PreparedMaps, rig: geometry.Rig, lambdas=(2.
 
 @dataclasses.dataclass(frozen=True)
 class _Tree:
-    """Host-side (static) structure of the free-joint forest."""
+    """Host-side (static) structure of the free-joint forest.
+
+    Free joints are indexed by their slot (position in ``free``); ``slot_parents`` is the
+    forest over slots handed to :func:`ops.lattice_tree_min_sum`.
+    """
 
     free: tuple[int, ...]  # free joint ids
     fixed: tuple[int, ...]
     free_edges: tuple[tuple[int, int, int], ...]  # (edge id, parent, child), both free
     folded: tuple[tuple[int, int, int], ...]  # (edge id, fixed joint, free joint)
     const_edges: tuple[int, ...]  # both ends fixed
-    levels: tuple[tuple[int, ...], ...]  # free-edge indices grouped by child subtree height
-    roots: tuple[int, ...]  # free joints without a free parent
-    topdown: tuple[int, ...]  # free-edge indices, parents before children
+    slot_parents: tuple[int, ...]  # per slot: slot of its free parent, or -1
+    slot_edges: tuple[int, ...]  # per slot: the edge to its free parent, or -1
 
 
 def _build_tree(fixed: tuple[int, ...]) -> _Tree:
@@ -450,36 +462,13 @@ def _build_tree(fixed: tuple[int, ...]) -> _Tree:
             folded.append((e, c, p))
         else:
             free_edges.append((e, p, c))
-    children = {j: [] for j in free}
-    has_parent = set()
-    for idx, (_, p, c) in enumerate(free_edges):
-        children[p].append(idx)
-        has_parent.add(c)
-    height = {}
-
-    def h(j):
-        if j not in height:
-            height[j] = 1 + max((h(free_edges[i][2]) for i in children[j]), default=-1)
-        return height[j]
-
-    by_level: dict[int, list[int]] = {}
-    for idx, (_, _, c) in enumerate(free_edges):
-        by_level.setdefault(h(c), []).append(idx)
-    levels = tuple(tuple(by_level[k]) for k in sorted(by_level))
-    roots = tuple(j for j in free if j not in has_parent)
-    depth = {r: 0 for r in roots}
-    order = []
-    frontier = list(roots)
-    while frontier:
-        nxt = []
-        for j in frontier:
-            for i in children[j]:
-                order.append(i)
-                depth[free_edges[i][2]] = depth[j] + 1
-                nxt.append(free_edges[i][2])
-        frontier = nxt
-    return _Tree(free, fixed, tuple(free_edges), tuple(folded), tuple(const_edges), levels,
-                 roots, tuple(order))
+    slot = {j: n for n, j in enumerate(free)}
+    slot_parents, slot_edges = [-1] * len(free), [-1] * len(free)
+    for e, p, c in free_edges:
+        slot_parents[slot[c]] = slot[p]
+        slot_edges[slot[c]] = e
+    return _Tree(free, fixed, tuple(free_edges), tuple(folded), tuple(const_edges),
+                 tuple(slot_parents), tuple(slot_edges))
 
 
 def _label_grid(k: int) -> np.ndarray:
@@ -493,29 +482,7 @@ def label_offsets(k: int, step: float) -> np.ndarray:
     return ((_label_grid(k) - (k - 1) / 2.0) * step).astype(np.float32)
 
 
-# --------------------------------------------------------------------------- kernels
-
-
-def _minplus_messages(table: jax.Array, cost: jax.Array, k: int) -> jax.Array:
-    """out[a] = min_b cost[b] + table[a - b + (k - 1)] over a k x k x k label cube.
-
-    Args:
-      table: (K, K, K, B) pair costs over label differences, K = 2k - 1; batch minor.
-      cost: (k, k, k, B) child costs (unary plus incoming messages).
-
-    Returns:
-      (k, k, k, B) message to the parent for every parent label.
-    """
-    B = cost.shape[-1]
-    c = k - 1
-
-    def body(i, out):
-        bx, by, bz = i // (k * k), (i // k) % k, i % k
-        win = jax.lax.dynamic_slice(table, (c - bx, c - by, c - bz, 0), (k, k, k, B))
-        return jnp.minimum(out, win + cost[bx, by, bz])
-
-    init = jnp.full((k, k, k, B), jnp.inf, jnp.float32)
-    return jax.lax.fori_loop(0, k ** 3, body, init)
+# --------------------------------------------------------------------------- stages
 
 
 def _fixed_constant(X, lam, mu, maps, rig, tree: _Tree, config):
@@ -533,9 +500,45 @@ def _fixed_constant(X, lam, mu, maps, rig, tree: _Tree, config):
     return const
 
 
+def _free_unaries(X, lam, mu, disp, maps, rig, tree: _Tree, config):
+    """Unary costs (Jf, L, B) of every label of every free joint, folded edges included."""
+    free = np.array(tree.free)
+    px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
+    conf, depth = _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config)
+    U = lam[0] * conf + lam[1] * depth
+    slot = {j: n for n, j in enumerate(tree.free)}
+    for e, fj, j in tree.folded:
+        n = slot[j]
+        dist = jnp.sqrt(jnp.square(px[n] - X[fj, 0]) + jnp.square(py[n] - X[fj, 1])
+                        + jnp.square(pz[n] - X[fj, 2]))
+        U = U.at[n].add(jnp.abs(dist - mu[e]) * 1e-3)
+    return U
+
+
+def _pair_tables(X, mu, k: int, step, tree: _Tree):
+    """Pair costs (Jf, (2k-1)**3, B) over label differences for every free slot's edge.
+
+    Row c is | ||(X_p - X_c) + d * step|| - mu_e | / 1000 for every per-axis label difference
+    d = (parent - child) in [-(k-1), k-1]**3 (C order); rows of roots are zeros.
+    """
+    K = 2 * k - 1
+    free = np.array(tree.free)
+    par = np.array([free[p] if p >= 0 else free[c] for c, p in enumerate(tree.slot_parents)])
+    is_edge = np.array([e >= 0 for e in tree.slot_edges])
+    mu_slot = mu[np.maximum(np.array(tree.slot_edges), 0)] * jnp.asarray(is_edge, jnp.float32)
+    dgrid = jnp.asarray(_label_grid(K) - (k - 1), jnp.float32) * step  # (K**3, 3)
+    base = X[par] - X[free]  # (Jf, 3, B)
+    sq = sum(jnp.square(base[:, a, None, :] + dgrid[None, :, a, None]) for a in range(3))
+    tables = jnp.abs(jnp.sqrt(sq) - mu_slot[:, None, None]) * 1e-3
+    return jnp.where(jnp.asarray(is_edge)[:, None, None], tables, 0.0)
+
+
 def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig: geometry.Rig,
            k: int, step, tree: _Tree, config: EnergyConfig, const: jax.Array):
     """One exact label-cube stage for a batch.
+
+    The free joints form a forest (the fixed neck's edges fold into the shoulders'
+    unaries); :func:`ops.lattice_tree_min_sum` solves it exactly over all ``k**3`` labels.
 
     Args:
       X: (J, 3, B) current joints, mm, batch minor.
@@ -546,76 +549,13 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
     Returns:
       new X (J, 3, B) and the stage's minimum energy (B,).
     """
-    J, _, B = X.shape
-    L = k ** 3
-    K = 2 * k - 1
-    grid = _label_grid(k)
     disp = jnp.asarray(_label_grid(k) - (k - 1) / 2.0, jnp.float32) * step  # (L, 3)
     free = np.array(tree.free)
-    Jf = len(free)
-    X = jax.lax.optimization_barrier(X)
-    px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
-    cconf, cdepth = jax.lax.optimization_barrier(
-        _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config))  # (Jf, L, B)
-    # Materialise the unaries: without the barrier XLA fuses (and recomputes) the sampling
-    # into each of their many consumers.
-    U = jax.lax.optimization_barrier(lam[0] * cconf + lam[1] * cdepth)
-    slot = {j: n for n, j in enumerate(tree.free)}
-    U = [U[n] for n in range(Jf)]
-    for e, fj, j in tree.folded:
-        n = slot[j]
-        dist = jnp.sqrt(jnp.square(px[n] - X[fj, 0]) + jnp.square(py[n] - X[fj, 1])
-                        + jnp.square(pz[n] - X[fj, 2]))
-        U[n] = U[n] + jnp.abs(dist - mu[e]) * 1e-3
-    # Pair tables over label differences, per free edge: (K**3, B).
-    dgrid = jnp.asarray(_label_grid(K) - (k - 1), jnp.float32) * step  # (K**3, 3)
-    tables = []
-    for e, p, c in tree.free_edges:
-        base = (X[p] - X[c])  # (3, B)
-        sq = sum(jnp.square(base[a][None, :] + dgrid[:, a, None]) for a in range(3))  # (K**3, B)
-        tables.append(jnp.abs(jnp.sqrt(sq) - mu[e]) * 1e-3)
-    tables = jax.lax.optimization_barrier(tables)
-
-    # Upward pass, one fori_loop per level with the level's edges stacked on the batch axis.
-    total = list(U)  # child cost = unary + incoming messages, (L, B) each
-    for level in tree.levels:
-        tab = jnp.concatenate([tables[i].reshape(K, K, K, B) for i in level], axis=-1)
-        cst = jnp.concatenate([total[slot[tree.free_edges[i][2]]].reshape(k, k, k, B)
-                               for i in level], axis=-1)
-        msg = _minplus_messages(tab, cst, k).reshape(L, len(level), B)
-        for n, i in enumerate(level):
-            p = tree.free_edges[i][1]
-            total[slot[p]] = total[slot[p]] + msg[:, n]
-
-    # Roots, then top-down backtracking (recomputing each child's best label).
-    labels = [None] * Jf
-    emin = const
-    for r in tree.roots:
-        labels[slot[r]] = _argmin0(total[slot[r]])
-        emin = emin + jnp.min(total[slot[r]], axis=0)
-    for i in tree.topdown:
-        _, p, c = tree.free_edges[i]
-        a = jnp.asarray(grid)[labels[slot[p]]]  # (B, 3)
-        diff = a.T[None, :, :] - jnp.asarray(grid)[:, :, None] + (k - 1)  # (L, 3, B)
-        idx = (diff[:, 0] * K + diff[:, 1]) * K + diff[:, 2]  # (L, B)
-        flat_idx = idx * B + jnp.arange(B, dtype=jnp.int32)[None, :]
-        cand = total[slot[c]] + jnp.take(tables[i].reshape(-1), flat_idx)
-        labels[slot[c]] = _argmin0(cand)
-    lab = jnp.stack(labels)  # (Jf, B)
+    U = _free_unaries(X, lam, mu, disp, maps, rig, tree, config)  # (Jf, L, B)
+    tables = _pair_tables(X, mu, k, step, tree)
+    emin, lab = ops.lattice_tree_min_sum(U, tables, tree.slot_parents, k)
     new_free = X[free] + jnp.moveaxis(disp[lab], -1, 1)  # (Jf, 3, B)
-    return X.at[free].set(new_free), emin
-
-
-def _argmin0(x: jax.Array) -> jax.Array:
-    """First index of the minimum along axis 0 of (L, B), as two plain reductions (CPU-fast).
-
-    ``x`` is materialised first: if XLA fused its computation into both reductions, the two
-    copies could differ in the last bit (FMA contraction) and no element would equal the min.
-    """
-    x = jax.lax.optimization_barrier(x)
-    m = jnp.min(x, axis=0, keepdims=True)
-    ids = jnp.arange(x.shape[0], dtype=jnp.int32)[:, None]
-    return jnp.minimum(jnp.min(jnp.where(x == m, ids, x.shape[0]), axis=0), x.shape[0] - 1)
+    return X.at[free].set(new_free), const + emin
 
 
 def _initialise(joints: jax.Array, valid: jax.Array):
@@ -638,14 +578,6 @@ def _initialise(joints: jax.Array, valid: jax.Array):
 def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fixed,
                  polish_steps, polish_lr):
     """Batched refinement. joints (B, J, 3), valid (B, J), lambdas (B, 2)."""
-    if joints.shape[0] == 1:
-        # A batch of one is run as two copies: with a size-1 minor axis the compiled
-        # backtracking picked wrong labels on CPU (jax 0.10.2; the minimum itself was right).
-        two = lambda a: jnp.concatenate([a, a])
-        out = _refine_core(two(joints), two(valid), maps, rig, two(lambdas), mu,
-                           schedule=schedule, config=config, fixed=fixed,
-                           polish_steps=polish_steps, polish_lr=polish_lr)
-        return jax.tree.map(lambda a: a[:1], out)
     tree = _build_tree(fixed)
     B = joints.shape[0]
     X0, initialized, any_valid = _initialise(jnp.asarray(joints, jnp.float32), valid)
