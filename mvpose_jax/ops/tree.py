@@ -240,19 +240,20 @@ def _edge_row(pairwise, c: int, sp) -> jax.Array:
 
 def _upward_impl(unaries, pairwise, mask, *, structure: TreeStructure):
     count_trace("tree_max_product")
-    n = structure.num_nodes
-    masked = _masked_unaries(unaries, mask)
-    beliefs = [masked[c] for c in range(n)]
-    # One fused add-and-max per edge, deepest level first. Per-edge tables that are
-    # separate buffers are read in place; slices of a stacked (N, S, S) table are copied
-    # by XLA on CPU first, which is why the per-edge sequence layout is the fast one.
+    beliefs = _masked_unaries(unaries, mask)  # (N, S), updated level by level
     for level in reversed(structure.levels):
-        for c in level:
-            message = jnp.max(_edge_table(pairwise, c) + beliefs[c][None, :], axis=-1)
-            parent = structure.parents[c]
-            beliefs[parent] = beliefs[parent] + message
-    stacked = jnp.stack(beliefs)
-    return stacked[structure.root], stacked
+        # All messages of one depth read the beliefs as they stand before this depth, so
+        # they are independent and XLA may run them concurrently. Each message is its own
+        # add-and-max over one (S, S) table; adding it into the parent row with a scatter
+        # keeps XLA:CPU from merging the reductions of several edges into one fusion,
+        # which costs about 1.7x the CPU time of separate per-edge reductions.
+        messages = [
+            jnp.max(_edge_table(pairwise, c) + beliefs[c][None, :], axis=-1) for c in level
+        ]
+        # Children of one parent are added in increasing node order (deterministic sums).
+        for c, message in zip(level, messages):
+            beliefs = beliefs.at[structure.parents[c]].add(message)
+    return beliefs[structure.root], beliefs
 
 
 _upward = jax.jit(_upward_impl, static_argnames=("structure",))
