@@ -191,11 +191,14 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
 # ----------------------------------------------------------------------- tree kernel
 
 
-def numpy_tree_solve(unaries: np.ndarray, tables: list, parents: np.ndarray, chunk: int = 8):
+def numpy_tree_solve(unaries: np.ndarray, tables: list, parents: np.ndarray, chunk: int = 1):
     """NumPy reference of the same upward pass + backtrack, batched over problems.
 
     Args:
       unaries: (P, N, S); tables: list of N entries, (P, S, S) arrays (None at the root).
+      chunk: problems per vectorised add-and-max. One problem at a time keeps the
+        (S, S) temporary in cache; at S = 343 that was measured about 1.25x faster (in
+        CPU seconds) than chunks of 8, and faster than every larger chunk.
 
     Returns:
       (root_scores (P, S), states (P, N)) for the best root state of every problem.
@@ -291,17 +294,29 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
         return res.root_scores, ops.tree_backtrack(res, best)
 
     solve_batched = jax.jit(jax.vmap(solve))
-    uj = jnp.asarray(unaries)
-    tj = [None if t is None else jnp.asarray(t) for t in tables]
+    # Tables are put on the device once, outside every timed call; NumPy reads its own arrays.
+    uj = jax.device_put(unaries)
+    tj = [None if t is None else jax.device_put(t) for t in tables]
     scores_ops, states_ops = solve_batched(uj, tj)
-    t = _best_time(solve_batched, repeats, uj, tj)
-    out["ops_per_edge_tables_problems_per_s"] = problems / t
-    out["ops_per_edge_tables_problems_per_cpu_s"] = problems / CPU_SECONDS[-1]
-
-    c0, t0 = time.process_time(), time.perf_counter()
     scores_np, states_np = numpy_tree_solve(unaries, tables, parents)
-    out["numpy_problems_per_s"] = problems / (time.perf_counter() - t0)
-    out["numpy_problems_per_cpu_s"] = problems / (time.process_time() - c0)
+    # Ours and the NumPy reference (also with its former chunk of 8 problems) interleaved
+    # in one loop, best wall time of each, so a change in the machine's load hits all alike.
+    peers = {
+        "ops_per_edge_tables": lambda: solve_batched(uj, tj),
+        "numpy": lambda: numpy_tree_solve(unaries, tables, parents),
+        "numpy_chunk8": lambda: numpy_tree_solve(unaries, tables, parents, chunk=8),
+    }
+    best = {name: (float("inf"), float("inf")) for name in peers}
+    for _ in range(max(repeats, 5)):
+        for name, fn in peers.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            jax.block_until_ready(fn())
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            if wall < best[name][0]:
+                best[name] = (wall, cpu)
+    for name, (wall, cpu) in best.items():
+        out[f"{name}_problems_per_s"] = problems / wall
+        out[f"{name}_problems_per_cpu_s"] = problems / cpu
     out["equal_numpy_root_scores"] = bool(
         np.allclose(np.asarray(scores_ops), scores_np, rtol=1e-5, atol=1e-4)
     )
@@ -436,6 +451,7 @@ def print_tables(res: dict) -> None:
         ("ops, per-edge tables", ops_rate, t["problems"]),
         ("ops, stacked (N,S,S)", t["ops_stacked_table_problems_per_s"], min(t["problems"], 128)),
         ("numpy reference", t["numpy_problems_per_s"], t["problems"]),
+        ("numpy, chunks of 8", t["numpy_chunk8_problems_per_s"], t["problems"]),
         ("pgmax (10 it, T=0)", t["pgmax_problems_per_s"], t.get("pgmax_problems", "-")),
     ]
     for label, rate, count in rows:
