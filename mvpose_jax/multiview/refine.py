@@ -711,7 +711,9 @@ def refine_batch(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(
 
 def refine_grid(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambda_grid, **kwargs
                 ) -> RefineResult:
-    """Refines N skeletons for every (lambda1, lambda2) of a grid (G, 2) by ``jax.vmap``.
+    """Refines N skeletons for every (lambda1, lambda2) of a grid (G, 2) in one jitted call.
+
+    The G x N problems are solved as one batch (equal to ``jax.vmap`` over the grid).
 
     Returns a :class:`RefineResult` with leading axes (G, N). Keyword arguments as in
     :func:`refine_batch`.
@@ -732,9 +734,13 @@ def refine_grid(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambda_gri
 
 
 def _grid_core(joints, valid, maps, rig, grid, mu, **static):
-    N = joints.shape[0]
-    return jax.vmap(lambda l: _refine_core(joints, valid, maps, rig,
-                                           jnp.broadcast_to(l, (N, 2)), mu, **static))(grid)
+    # The grid is folded into the skeleton batch, the solver's vectorised (minor) axis: the
+    # same result as jax.vmap over lambda (tested), but every min-plus step then works on
+    # G * N problems at once instead of G stacked copies of N.
+    G, N = grid.shape[0], joints.shape[0]
+    out = _refine_core(jnp.tile(joints, (G, 1, 1)), jnp.tile(valid, (G, 1)), maps, rig,
+                       jnp.repeat(grid, N, axis=0), mu, **static)
+    return jax.tree.map(lambda a: a.reshape((G, N) + a.shape[1:]), out)
 
 
 _refine_grid_jit = jax.jit(_grid_core, static_argnames=_STATIC)

@@ -242,6 +242,13 @@ def test_vmap_and_batch_equal_loop(scene):
         for i in range(N4):
             assert same_solution(g.joints[a, i], b.joints[i], grid[a]), (a, i)
         np.testing.assert_allclose(np.asarray(g.energy[a]), np.asarray(b.energy), rtol=1e-5)
+    # The folded grid equals jax.vmap over the grid.
+    vg = jax.vmap(lambda lam: R.refine_batch(x0, valid, maps, sc.rig, lam, **kw))(
+        jnp.asarray(grid))
+    for a in range(3):
+        for i in range(N4):
+            assert same_solution(g.joints[a, i], vg.joints[a, i], grid[a]), (a, i)
+    np.testing.assert_allclose(np.asarray(g.energy), np.asarray(vg.energy), rtol=1e-5)
 
 
 def test_no_recompilation_between_frames(scene):
