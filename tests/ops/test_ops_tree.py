@@ -289,3 +289,47 @@ def test_gradient_of_max_is_map_indicator(seed):
             expected = np.zeros((s, s))
             expected[states[parents[c]], states[c]] = 1.0
             np.testing.assert_allclose(np.asarray(gpw[c]), expected, atol=1e-6)
+
+
+def upward_np(u, pw, parents, mask):
+    """Sequential float32 upward pass: deepest level first, children in increasing order."""
+    st = tree_structure(parents)
+    bel = (u if mask is None else np.where(mask, u, -np.inf)).astype(np.float32)
+    for level in reversed(st.levels):
+        msgs = {c: np.max(pw[c] + bel[c][None, :], axis=-1) for c in level}
+        for c in level:
+            bel[parents[c]] = bel[parents[c]] + msgs[c]
+    return bel
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_upward_beliefs_bitwise_equal_sequential_numpy(seed):
+    # Larger, bushier trees than brute force allows (several children per parent on
+    # several levels, random root and node order): every belief, not just the root's,
+    # must equal the sequential pass bit for bit, batched and in both layouts.
+    rng = np.random.default_rng(300 + seed)
+    n = int(rng.integers(6, 11))
+    s = int(rng.integers(1, 40))
+    parents = random_parents(rng, n)
+    masked = seed % 2 == 1
+    probs = [random_problem(rng, n, s, ties=seed % 3 == 0, masked=masked) for _ in range(3)]
+    u = np.stack([q[0] for q in probs])
+    pw = np.stack([q[1] for q in probs])
+    mask = np.stack([q[2] for q in probs]) if masked else None
+    expected = np.stack(
+        [upward_np(u[i], pw[i], parents, None if mask is None else mask[i]) for i in range(3)]
+    )
+    root = int(np.flatnonzero(parents == -1)[0])
+    seq = [None if c == root else pw[:, c] for c in range(n)]
+
+    @jax.jit
+    def solve(uu, pp, mm):
+        return jax.vmap(
+            lambda a, b, m: tree_max_product(a, b, parents, state_mask=m),
+            (0, 0, 0 if masked else None),
+        )(uu, pp, mm)
+
+    for layout in (pw, seq):
+        res = solve(u, layout, mask)
+        np.testing.assert_array_equal(np.asarray(res.beliefs), expected)
+        np.testing.assert_array_equal(np.asarray(res.root_scores), expected[:, root])
