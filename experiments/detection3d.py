@@ -4,7 +4,7 @@
         [--workdir=outputs/detection3d]
 """
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from mvpose_jax.prior.experiment import run_detection3d
@@ -17,6 +17,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "outputs/detection3d",
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
     run_detection3d(_CONFIG.value, _WORKDIR.value)
 
 

@@ -3,7 +3,7 @@
     python -m experiments.prior --config=configs/prior.py[:smoke] [--workdir=outputs/prior]
 """
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from mvpose_jax.prior.experiment import run_prior
@@ -15,6 +15,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "outputs/prior", "where metrics.json a
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
     run_prior(_CONFIG.value, _WORKDIR.value)
 
 

@@ -4,7 +4,7 @@
         [--workdir=outputs/single_view]
 """
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from mvpose_jax.pictorial.experiment import run_table1
@@ -18,6 +18,7 @@ _WORKDIR = flags.DEFINE_string(
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
     run_table1(_CONFIG.value, _WORKDIR.value)
 
 
