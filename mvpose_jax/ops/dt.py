@@ -5,18 +5,28 @@ For a score line f (higher is better, -inf allowed) and coefficients a > 0, b re
     D(p) = max_q  f(q) - a (p - q)^2 - b (p - q)
 
 with p, q integer positions along the line. The 2-D transform is separable: first along
-the columns index x (each row), then along y (each column), with per-axis coefficients.
+y (each column), then along x (each row), with per-axis coefficients.
 
-Two exact methods are implemented and picked per line length:
+Three exact methods are implemented and picked per line length:
 
 - ``"dense"``: all (p, q) pairs in one fused add-and-max, O(n^2) per line but a single
-  vectorised reduction. On the 2-core CPU it used about half the CPU time of the
-  envelope even at 480 x 640 (bench_ops), so ``"auto"`` uses it for lines of up to
-  ``DENSE_MAX_LENGTH`` when no argmax is requested.
+  vectorised reduction; ``"auto"`` uses it for lines shorter than ``HYBRID_MIN_LENGTH``
+  when no argmax is requested.
 - ``"envelope"``: the lower-envelope algorithm (linear time per line) written as one
   ``lax.fori_loop`` of 2n push/pop steps shared by all lines, followed by a vectorised
-  evaluation. ``"auto"`` uses it for longer lines and whenever the argmax is requested
-  (a dense argmax is a variadic reduction that XLA:CPU does not vectorise).
+  evaluation. ``"auto"`` uses it for short lines when the argmax is requested (a dense
+  argmax is a variadic reduction that XLA:CPU does not vectorise).
+- ``"hybrid"``: O(n) per line with run-time certificates, each branch of a ``lax.switch``
+  exact on its own. (1) When no line has more than ``k`` finite entries (k = 8, 16 or
+  32, the smallest that fits), those entries are gathered by pointer chasing and every p
+  is scored against all of them. (2) Otherwise every p is scored against the sources
+  within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]``; a result is kept when it provably dominates every
+  source outside the window (its line maximum minus the least outside cost, with a
+  relative margin far above float32 rounding). (3) Otherwise the line is solved by the
+  dense method (up to ``DENSE_MAX_LENGTH``) or the envelope. ``"auto"`` uses it for
+  lines of at least ``HYBRID_MIN_LENGTH``. Every branch scores candidates with the same
+  expression as the dense method and returns the argmax as a by-product of an unrolled
+  select chain, so the argmax costs little extra.
 
 Either way the returned value is recomputed from the definition at the chosen argmax, so
 on integer inputs (e.g. a binary 0 / -inf mask with a = 1, b = 0) the result is exact.
@@ -31,15 +41,32 @@ import numbers
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from mvpose_jax.ops._tracing import count_trace
 
-__all__ = ["DENSE_MAX_LENGTH", "distance_transform_1d", "distance_transform_2d"]
+__all__ = [
+    "DENSE_MAX_LENGTH",
+    "HYBRID_MIN_LENGTH",
+    "HYBRID_WINDOWS",
+    "distance_transform_1d",
+    "distance_transform_2d",
+]
 
-#: lines up to this length use the dense method under ``method="auto"``.
+#: the hybrid method falls back to the dense method (not the envelope) for lines up to
+#: this length when no argmax is requested.
 DENSE_MAX_LENGTH = 1024
 
-_METHODS = ("auto", "dense", "envelope")
+#: ``method="auto"`` uses the hybrid method for lines at least this long.
+HYBRID_MIN_LENGTH = 128
+
+#: half-widths of the hybrid method's windows of candidate sources, tried in turn.
+HYBRID_WINDOWS = (16, 48)
+
+#: the hybrid method's sparse branch sizes (finite entries per line).
+_SPARSE_SIZES = (8, 16, 32)
+
+_METHODS = ("auto", "dense", "envelope", "hybrid")
 
 
 def _dense_lines(f, a, b, return_argmax: bool):
@@ -133,13 +160,139 @@ def _lines_impl(f, a, b, *, method: str, return_argmax: bool):
     return val, (arg if return_argmax else None)
 
 
+def _keep_better(best, arg, val, cand):
+    """Running max of scores with their source; ties keep the earlier candidate."""
+    if best is None:
+        return val, cand
+    better = val > best
+    return jnp.where(better, val, best), jnp.where(better, cand, arg)
+
+
+def _window_lines(f, a, b, axis: int, half: int):
+    """Best source within ``half`` positions of every p along ``axis``."""
+    n = f.shape[axis]
+    pad = [(0, 0)] * f.ndim
+    pad[axis] = (half, half)
+    f_pad = jnp.pad(f, pad, constant_values=-jnp.inf)
+    p = lax.broadcasted_iota(jnp.int32, f.shape, axis)
+    best = arg = None
+    for d in range(-half, half + 1):  # source q = p + d, so p - q = -d
+        src = lax.slice_in_dim(f_pad, half + d, half + d + n, axis=axis)
+        dist = jnp.float32(-d)
+        best, arg = _keep_better(best, arg, src - (a * dist * dist + b * dist), p + d)
+    return best, arg
+
+
+def _window_certified(f, best, a, b, axis: int, half: int):
+    """True when no source outside the window of half-width ``half`` can beat ``best``.
+
+    A source q with |p - q| > half scores at most max(f) - c_out on its line,
+    c_out being the least cost a(p - q)^2 + b(p - q) over such offsets (at the window edge
+    or at the integer offsets next to the vertex -b / (2a), whichever lie outside). The
+    margin 2^-16 (|max f| + |best| + |c_out|) is far above the float32 rounding of the
+    scores, so a certified window maximum equals the maximum over the whole line.
+    """
+    m = jnp.max(f, axis=axis, keepdims=True)
+    vertex = -b / (2.0 * a)
+    edge = jnp.float32(half + 1)
+    lo, hi = jnp.floor(vertex), jnp.ceil(vertex)
+    offsets = jnp.stack(
+        [jnp.maximum(edge, lo), jnp.maximum(edge, hi), jnp.minimum(-edge, lo), jnp.minimum(-edge, hi)]
+    )
+    c_out = jnp.min(a * offsets * offsets + b * offsets)
+    margin = 2.0**-16 * (jnp.abs(m) + jnp.abs(best) + jnp.abs(c_out))
+    return jnp.all((m == -jnp.inf) | (best >= m - c_out + margin))
+
+
+def _sparse_lines(f, a, b, axis: int, k: int):
+    """Exact transform along ``axis`` when no line has more than k finite entries."""
+    n = f.shape[axis]
+    q = lax.broadcasted_iota(jnp.int32, f.shape, axis)
+    # next_fin[i] = first finite index >= i (n when none); two n entries pad the end.
+    next_fin = lax.associative_scan(
+        jnp.minimum, jnp.where(f > -jnp.inf, q, n), axis=axis, reverse=True
+    )
+    end_shape = list(f.shape)
+    end_shape[axis] = 2
+    next_fin = jnp.concatenate([next_fin, jnp.full(end_shape, n, jnp.int32)], axis=axis)
+    end_shape[axis] = 1
+    f_pad = jnp.concatenate([f, jnp.full(end_shape, -jnp.inf, f.dtype)], axis=axis)
+
+    def chase(cur, _):
+        # The scan materialises the k sources, so the gathers are not re-run per pixel.
+        val = jnp.take_along_axis(f_pad, cur, axis=axis)
+        nxt = jnp.take_along_axis(next_fin, jnp.minimum(cur + 1, n + 1), axis=axis)
+        return nxt, (cur, val)
+
+    first = lax.slice_in_dim(next_fin, 0, 1, axis=axis)
+    _, (src, vals) = lax.scan(chase, first, None, length=k)
+    p = q.astype(jnp.float32)
+    best = arg = None
+    for i in range(k):
+        dist = p - src[i].astype(jnp.float32)
+        best, arg = _keep_better(best, arg, vals[i] - (a * dist * dist + b * dist), src[i])
+    return best, jnp.broadcast_to(arg, f.shape)
+
+
+def _fallback_lines(f, a, b, axis: int, return_argmax: bool):
+    """Dense (short lines, no argmax) or envelope transform along ``axis``."""
+    moved = jnp.moveaxis(f, axis, -1)
+    n = moved.shape[-1]
+    lines = moved.reshape(-1, n)
+    if n <= DENSE_MAX_LENGTH and not return_argmax:
+        val, arg = _dense_lines(lines, a, b, False)
+    else:
+        arg = _envelope_lines(lines, a, b)
+        val = _value_at(lines, arg, a, b)
+        arg = jnp.moveaxis(arg.reshape(moved.shape), -1, axis)
+    val = jnp.moveaxis(val.reshape(moved.shape), -1, axis)
+    return (val, arg) if return_argmax else (val,)
+
+
+def _hybrid_impl(f, a, b, *, axis: int, return_argmax: bool):
+    count_trace("distance_transform_hybrid")
+    f = f.astype(jnp.float32)
+    a = jnp.asarray(a, jnp.float32)
+    b = jnp.asarray(b, jnp.float32)
+    axis = axis % f.ndim
+
+    def pack(best, arg):
+        return (best, arg) if return_argmax else (best,)
+
+    def sparse(k):
+        return lambda g: pack(*_sparse_lines(g, a, b, axis, k))
+
+    def windowed(g, halves=HYBRID_WINDOWS):
+        if not halves:
+            return _fallback_lines(g, a, b, axis, return_argmax)
+        best, arg = _window_lines(g, a, b, axis, halves[0])
+        return lax.cond(
+            _window_certified(g, best, a, b, axis, halves[0]),
+            lambda: pack(best, arg),
+            lambda: windowed(g, halves[1:]),
+        )
+
+    most = jnp.max(jnp.sum(f > -jnp.inf, axis=axis))
+    branch = jnp.sum(most > jnp.asarray(_SPARSE_SIZES))
+    out = lax.switch(branch, [sparse(k) for k in _SPARSE_SIZES] + [windowed], f)
+    val = jnp.where(jnp.any(f > -jnp.inf, axis=axis, keepdims=True), out[0], -jnp.inf)
+    if not return_argmax:
+        return val, None
+    return val, jnp.where(val > -jnp.inf, out[1], 0).astype(jnp.int32)
+
+
+_hybrid = jax.jit(_hybrid_impl, static_argnames=("axis", "return_argmax"))
+
+
 def _resolve_method(method: str, n: int, return_argmax: bool) -> str:
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     if method == "auto":
+        if n >= HYBRID_MIN_LENGTH:
+            return "hybrid"
         # A dense argmax is a variadic reduction that XLA's CPU backend does not
         # vectorise (about 20x slower than the dense max), so argmaxes use the envelope.
-        return "dense" if n <= DENSE_MAX_LENGTH and not return_argmax else "envelope"
+        return "envelope" if return_argmax else "dense"
     return method
 
 
@@ -172,17 +325,16 @@ def _check_map(f, min_ndim: int):
 _lines = jax.jit(_lines_impl, static_argnames=("method", "return_argmax"))
 
 
-def _transform_last(f, a, b, method: str, return_argmax: bool):
-    lead, n = f.shape[:-1], f.shape[-1]
-    val, arg = _lines(
-        f.reshape(-1, n),
-        a,
-        b,
-        method=_resolve_method(method, n, return_argmax),
-        return_argmax=return_argmax,
-    )
-    val = val.reshape(*lead, n)
-    return val, (None if arg is None else arg.reshape(*lead, n))
+def _transform_axis(f, a, b, method: str, return_argmax: bool, axis: int):
+    """Transform along ``axis`` (-1 or -2) of f with the method resolved for its length."""
+    n = f.shape[axis]
+    method = _resolve_method(method, n, return_argmax)
+    if method == "hybrid":
+        return _hybrid(f, a, b, axis=axis, return_argmax=return_argmax)
+    moved = jnp.swapaxes(f, axis, -1)
+    val, arg = _lines(moved.reshape(-1, n), a, b, method=method, return_argmax=return_argmax)
+    val = jnp.swapaxes(val.reshape(moved.shape), axis, -1)
+    return val, (None if arg is None else jnp.swapaxes(arg.reshape(moved.shape), axis, -1))
 
 
 def distance_transform_1d(f, a, b, *, return_argmax: bool = False, method: str = "auto"):
@@ -195,10 +347,13 @@ def distance_transform_1d(f, a, b, *, return_argmax: bool = False, method: str =
       a: scalar > 0, quadratic coefficient (per squared index step).
       b: scalar, linear coefficient (a preferred displacement p - q = -b / (2a)).
       return_argmax: also return the maximising source index q for every p.
-      method: ``"auto"`` (dense up to ``DENSE_MAX_LENGTH`` without argmax, else
-        envelope), ``"dense"`` or ``"envelope"``. Both are exact on integer-valued
-        inputs; on general floats the envelope may pick a source whose score is within
-        float32 rounding (~1e-6 relative) of the best one.
+      method: ``"auto"`` (hybrid for lines of at least ``HYBRID_MIN_LENGTH``; below
+        that dense without argmax, envelope with it), ``"dense"``, ``"envelope"`` or
+        ``"hybrid"``. All are exact on integer-valued inputs; on general floats the
+        envelope may pick a source whose score is within float32 rounding (~1e-6
+        relative) of the best one. Under ``jax.vmap`` of this function the hybrid's
+        run-time branches become selects that evaluate every branch: still exact, but
+        slower; batching through the leading axes of ``f`` keeps one branch per call.
 
     Returns:
       D (..., n) float32, and if ``return_argmax`` also (..., n) int32 argmax q (some
@@ -214,7 +369,7 @@ def distance_transform_1d(f, a, b, *, return_argmax: bool = False, method: str =
     b = _check_coeff("b", b)
     if not isinstance(a, jax.core.Tracer) and a <= 0:
         raise ValueError(f"a must be > 0, got {a}")
-    val, arg = _transform_last(f, a, b, method, return_argmax)
+    val, arg = _transform_axis(f, a, b, method, return_argmax, -1)
     return (val, arg) if return_argmax else val
 
 
@@ -262,12 +417,11 @@ def distance_transform_2d(
     for name, c in (("ay", ay), ("ax", ax)):
         if not isinstance(c, jax.core.Tracer) and c <= 0:
             raise ValueError(f"a must be > 0, got {name} = {c}")
-    g, arg_x = _transform_last(f, ax, bx, method, return_argmax)
-    gt = jnp.swapaxes(g, -1, -2)
-    dt, arg_y = _transform_last(gt, ay, by, method, return_argmax)
-    dt = jnp.swapaxes(dt, -1, -2)
+    # Columns first: the hybrid's sparse branch scans along the major axis, which XLA:CPU
+    # does several times faster than along the minor one.
+    g, arg_y = _transform_axis(f, ay, by, method, return_argmax, -2)
+    dt, ix = _transform_axis(g, ax, bx, method, return_argmax, -1)
     if not return_argmax:
         return dt
-    iy = jnp.swapaxes(arg_y, -1, -2)
-    ix = jnp.take_along_axis(arg_x, iy, axis=-2)
+    iy = jnp.take_along_axis(arg_y, ix, axis=-1)
     return dt, (iy, ix)
