@@ -5,14 +5,18 @@ node ``c``, ``-1`` at the single root; any root, any node order). Every node has
 (padded states are masked). Scores live in the log domain: higher is better, ``-inf`` means
 "impossible". Entries must be finite or ``-inf`` (``+inf`` or NaN would poison the sums).
 
-The upward pass processes the tree level by level from the deepest level to the root, with
-one fused add-and-max per edge (a static, trace-time loop over the N - 1 edges; no Python
-loop runs over data). Per problem the work is one read of every pairwise table, the
-memory-traffic lower bound for dense tables. Stacking the tables of one depth into a
-single reduction was measured slower on CPU: XLA materialises the gathered (E, S, S)
-tables before reducing them, which triples the memory traffic. For the same reason the
-pairwise tables are best passed as a sequence of separate (S, S) arrays; a stacked
-(N, S, S) array works too but its per-edge slices are copied first.
+The upward pass processes the tree level by level from the deepest level to the root.
+Each edge is one add-and-max over its (S, S) table (a static, trace-time loop over the
+N - 1 edges; no Python loop runs over data); the messages of one depth are independent
+and are added into their parents' rows of an (N, S) belief table with scatters. Per
+problem the work is one read of every pairwise table, the memory-traffic lower bound for
+dense tables. On XLA:CPU each such reduction becomes its own multi-threaded library
+fusion; adding the messages with plain adds instead lets XLA merge the reductions of
+several edges (and of a whole subtree) into one fusion, which was measured to cost about
+1.7x the CPU time. Stacking the tables of one depth into a single reduction is slower
+too: XLA materialises the gathered (E, S, S) tables before reducing them. For the same
+reason the pairwise tables are best passed as a sequence of separate (S, S) arrays; a
+stacked (N, S, S) array works too but its per-edge slices are copied first.
 
 Backtracking does not need the full (N, S) table of per-parent-state argmaxes: for a chosen
 root state it recomputes the best child state only along the decoded path (one row of S
@@ -242,11 +246,9 @@ def _upward_impl(unaries, pairwise, mask, *, structure: TreeStructure):
     count_trace("tree_max_product")
     beliefs = _masked_unaries(unaries, mask)  # (N, S), updated level by level
     for level in reversed(structure.levels):
-        # All messages of one depth read the beliefs as they stand before this depth, so
-        # they are independent and XLA may run them concurrently. Each message is its own
-        # add-and-max over one (S, S) table; adding it into the parent row with a scatter
-        # keeps XLA:CPU from merging the reductions of several edges into one fusion,
-        # which costs about 1.7x the CPU time of separate per-edge reductions.
+        # The messages of one depth read the beliefs as they stand before this depth, so
+        # they are independent. The scatter into the parent row (rather than a plain add)
+        # keeps every edge's reduction a fusion of its own on XLA:CPU (see module doc).
         messages = [
             jnp.max(_edge_table(pairwise, c) + beliefs[c][None, :], axis=-1) for c in level
         ]
@@ -290,8 +292,9 @@ def tree_max_product(unaries, pairwise, parents, *, state_mask=None) -> TreeMaxP
       pairwise: (N, S, S) float, or a sequence of N per-edge (S, S) tables (the root's
         entry may be None); ``pairwise[c][sp, sc]`` is the score of node c in state sc
         with its parent ``parents[c]`` in state sp. The root's table is ignored. The
-        sequence layout is about 3x faster on CPU for large S: XLA copies every slice of
-        a stacked table before reducing it, while separate buffers are read in place.
+        sequence layout is several times faster on CPU for large S: XLA copies every
+        slice of a stacked table before reducing it, while separate buffers are read in
+        place.
       parents: host sequence / numpy array of N ints, exactly one -1 (the root).
       state_mask: optional (N, S) bool, False marks a padded state (score -inf).
 
