@@ -59,50 +59,72 @@ def _window_offsets(size: int, step: int) -> np.ndarray:
 def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Median over the last axis of the entries > 0 (mean of the two middle ones).
 
-    Uses ranks by pairwise comparison (O(n^2) for the small windows used here, much faster
-    than a sort on CPU): rank_i = #{j: v_j < v_i} + #{j < i: v_j == v_i}, invalid entries
-    ranked last.
+    The ``n // 2 + 1`` smallest valid entries come out in increasing order from one
+    ``lax.top_k`` of the negated values (invalid entries at -inf, hence last); the median is
+    read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one-hot sums (no gather). On CPU
+    this is several times faster than a sort or a pairwise-rank count of the window.
+
+    Args:
+      values: (..., n) window values; entries <= 0 are missing readings.
 
     Returns:
       (median (...), any_valid (...)); median is 0 where no entry is > 0.
     """
-    valid = values > 0
-    n = jnp.sum(valid, axis=-1)
-    v = jnp.where(valid, values, jnp.inf)
-    vi, vj = v[..., :, None], v[..., None, :]
     size = values.shape[-1]
-    earlier = jnp.arange(size)[None, :] < jnp.arange(size)[:, None]
-    rank = jnp.sum((vj < vi) | ((vj == vi) & earlier), axis=-1)
-    lo = jnp.maximum((n - 1) // 2, 0)[..., None]
-    hi = jnp.maximum(n // 2, 0)[..., None]
-    fin = jnp.where(valid, values, 0.0)
-    a = jnp.sum(jnp.where(rank == lo, fin, 0.0), axis=-1)
-    b = jnp.sum(jnp.where(rank == hi, fin, 0.0), axis=-1)
+    valid = values > 0
+    smallest, _ = jax.lax.top_k(jnp.where(valid, -values, -jnp.inf), size // 2 + 1)
+    n = jnp.sum(valid.astype(jnp.int32), axis=-1, keepdims=True)
+    rank = jnp.arange(size // 2 + 1, dtype=jnp.int32)
+    fin = jnp.where(rank < n, -smallest, 0.0)
+    a = jnp.sum(jnp.where(rank == (n - 1) // 2, fin, 0.0), axis=-1)
+    b = jnp.sum(jnp.where(rank == n // 2, fin, 0.0), axis=-1)
+    n = n[..., 0]
     med = jnp.where(n > 0, 0.5 * (a + b), 0.0)
     return med, n > 0
 
 
 def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
-    """Depth (mm, 0 = none) at pixels ``uv`` (..., 2) of ``depth`` (H, W), as documented above."""
+    """Depth (mm, 0 = none) at pixels ``uv`` of ``depth``, as documented above.
+
+    The windows are tried in order (the ``median_size`` one, then the sparse ``search_size``
+    one) in a ``lax.while_loop`` that stops as soon as every point has a reading, so the
+    fallback costs nothing when it is not needed. The loop is also what keeps XLA from
+    fusing the computation of ``uv`` into the window gather, which would recompute it
+    once per window pixel.
+
+    Args:
+      depth: (H, W) mm (any real dtype, e.g. uint16), 0 where the sensor gave no reading.
+      uv: (..., 2) pixels (u = column, v = row).
+      config: ``median_size``, ``search_size`` and ``search_step``.
+
+    Returns:
+      (...) float32 depth, 0 where neither window has a reading.
+    """
     h, w = depth.shape
-    depth = depth.astype(jnp.float32)
     pix = jnp.round(uv).astype(jnp.int32)
+    near = _window_offsets(config.median_size, 1)
+    far = _window_offsets(config.search_size, config.search_step)
+    size = max(len(near), len(far))
+    # Pad the smaller window with offsets that land outside any image (missing readings).
+    outside = np.int32(-4 * (h + w + 1))
+    pad = lambda o: np.concatenate([o, np.full((size - len(o), 2), outside, np.int32)])
+    windows = jnp.asarray(np.stack([pad(near), pad(far)]))  # (2, size, 2)
 
-    def window(offsets):
-        q = pix[..., None, :] + jnp.asarray(offsets)
+    def body(state):
+        i, z, found = state
+        q = pix[..., None, :] + windows[i]
         inside = (q[..., 0] >= 0) & (q[..., 0] < w) & (q[..., 1] >= 0) & (q[..., 1] < h)
+        # Only the gathered readings are converted (not the whole image).
         vals = depth[jnp.clip(q[..., 1], 0, h - 1), jnp.clip(q[..., 0], 0, w - 1)]
-        return masked_median(jnp.where(inside, vals, 0.0))
+        med, ok = masked_median(jnp.where(inside, vals.astype(jnp.float32), 0.0))
+        return i + 1, jnp.where(found, z, med), found | ok
 
-    near, ok = window(_window_offsets(config.median_size, 1))
-    # The sparse fallback window only matters where the near window is empty; skip it when
-    # no point needs it (under vmap both branches run, with the same result).
-    far = jax.lax.cond(
-        jnp.all(ok),
-        lambda: jnp.zeros_like(near),
-        lambda: window(_window_offsets(config.search_size, config.search_step))[0],
-    )
-    return jnp.where(ok, near, far)
+    def cond(state):
+        i, _, found = state
+        return (i < 2) & ~jnp.all(found)
+
+    init = (jnp.int32(0), jnp.zeros(pix.shape[:-1], jnp.float32), jnp.zeros(pix.shape[:-1], bool))
+    return jax.lax.while_loop(cond, body, init)[1]
 
 
 def cell_to_pixel(cell: jax.Array, config: PSConfig) -> jax.Array:
@@ -135,6 +157,37 @@ def _subcell(scores: jax.Array, r: jax.Array, c: jax.Array) -> tuple[jax.Array, 
     return dc, dr
 
 
+def _max3(x: jax.Array, axis: int) -> jax.Array:
+    """Max of every entry and its two neighbours along ``axis`` (edges: the existing ones)."""
+    n = x.shape[axis]
+    lo = lambda a, i, j: jax.lax.slice_in_dim(a, i, j, axis=axis)
+    if n == 1:
+        return x
+    pair = jnp.maximum(lo(x, 0, n - 1), lo(x, 1, n))  # max(x[i], x[i + 1]), n - 1 entries
+    right = jnp.concatenate([pair, lo(x, n - 1, n)], axis=axis)  # max(x[i], x[i + 1])
+    return jnp.concatenate(
+        [lo(right, 0, 1), jnp.maximum(lo(right, 0, n - 1), lo(right, 1, n))], axis=axis
+    )
+
+
+def local_peaks(scores: jax.Array) -> jax.Array:
+    """Scores at 3x3 local maxima (ties included), -1 elsewhere.
+
+    A cell is a local maximum when it is >= its (up to) 8 neighbours, i.e. equal to the 3x3
+    max-pool of the map (cells outside the map do not count). The pool is separable (rows,
+    then columns) and built from shifted slices, which XLA:CPU fuses; ``reduce_window`` is
+    several times slower there.
+
+    Args:
+      scores: (J, h, w) float32.
+
+    Returns:
+      (J, h, w) float32.
+    """
+    pooled = _max3(_max3(scores, 2), 1)
+    return jnp.where(scores >= pooled, scores, -1.0)
+
+
 def extract_candidates(
     scores: jax.Array, depth: jax.Array, camera: geometry.Camera, config: PSConfig
 ) -> Candidates:
@@ -152,8 +205,7 @@ def extract_candidates(
     nj, h, w = scores.shape
     k = min(config.num_candidates, h * w)
     scores = scores.astype(jnp.float32)
-    pooled = jax.lax.reduce_window(scores, -jnp.inf, jax.lax.max, (1, 3, 3), (1, 1, 1), "SAME")
-    peak = jnp.where(scores >= pooled, scores, -1.0)
+    peak = local_peaks(scores)
     vals, idx = jax.lax.top_k(peak.reshape(nj, h * w), k)
     r, c = idx // w, idx % w
     rank = jnp.arange(k)[None, :]

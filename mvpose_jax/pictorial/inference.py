@@ -23,7 +23,7 @@ from mvpose_jax.ops._tracing import count_trace
 from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
 from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
 from mvpose_jax.pictorial.config import PSConfig
-from mvpose_jax.pictorial.model import PSParams, potentials
+from mvpose_jax.pictorial.model import PSParams, appearance
 from mvpose_jax.skeleton import NUM_JOINTS, PARENTS
 
 _PARENTS = tuple(int(p) for p in PARENTS)
@@ -75,6 +75,13 @@ def part_box_overlap(uv_a: jax.Array, uv_b: jax.Array, box: float) -> jax.Array:
 def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: float) -> jax.Array:
     """Greedy suppression of items given in decreasing score order.
 
+    Item i is kept when it is ``ok`` and no kept item before it overlaps it by more than
+    ``thresh``. That keep vector is the unique fixed point of
+    ``keep_i = ok_i & ~any_{j < i}(keep_j & overlap_ij > thresh)``; iterating the map from
+    ``keep = ok`` makes entries 0..t exact after t + 1 steps, so a ``while_loop`` until
+    nothing changes returns it exactly, typically after a few vectorised steps instead of
+    one step per item.
+
     Args:
       scores: (R,) unused for ordering (items must already be sorted); kept for clarity.
       ok: (R,) bool candidates.
@@ -85,19 +92,88 @@ def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: flo
     """
     del scores
     r = ok.shape[0]
+    conflict = (overlap > thresh) & (jnp.arange(r)[None, :] < jnp.arange(r)[:, None])
 
-    def body(i, keep):
-        suppressed = jnp.any(keep & (overlap[i] > thresh))
-        return keep.at[i].set(ok[i] & ~suppressed)
+    def step(keep):
+        return ok & ~jnp.any(conflict & keep[None, :], axis=1)
 
-    return jax.lax.fori_loop(0, r, body, jnp.zeros((r,), bool))
+    def cond(state):
+        keep, prev = state
+        return jnp.any(keep != prev)
+
+    first = step(ok)
+    keep, _ = jax.lax.while_loop(cond, lambda st: (step(st[0]), st[0]), (first, ok))
+    return keep
+
+
+_CHILDREN = tuple(c for c in range(NUM_JOINTS) if _PARENTS[c] >= 0)
+_EDGE_PARENTS = tuple(_PARENTS[c] for c in _CHILDREN)
+
+
+def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
+    """Pairwise tables of Eq. (1), one (S, S) array per edge, for the tree kernel.
+
+    Entry ``[kp * m + tp, kc * m + tc]`` of child c's table is
+    ``w_c^{tp,tc} . psi(l_p[kp], l_c[kc], tc) + b_c^{tp,tc}``, the same scores as
+    :func:`~mvpose_jax.pictorial.model.potentials`. All edges are built together as one
+    elementwise expression over (E, Kp, mp, Kc, mc) with the 5-feature dot product and the
+    3D norm written out term by term: on CPU a single fusion, where the einsum and the norm
+    reduction of the model's formulation become several small library calls.
+
+    Args:
+      params: model parameters (m types).
+      cand: candidates with K per part.
+      config: the model's config.
+
+    Returns:
+      tuple of J entries: None at the root, else (K * m, K * m) float32.
+    """
+    k = cand.score.shape[1]
+    m = params.num_types
+    if config.mode == "argmax":
+        zero = jnp.zeros((k * m, k * m), jnp.float32)
+        return tuple(None if p < 0 else zero for p in _PARENTS)
+    ch, pa = np.asarray(_CHILDREN), np.asarray(_EDGE_PARENTS)
+    uc, up = cand.uv[ch][:, None, None, :, None, :], cand.uv[pa][:, :, None, None, None, :]
+    anchor = params.anchors[ch][:, None, None, None, :, :]  # (E, 1, 1, 1, mc, 2)
+    w = params.w[ch][:, None, :, None, :, :]  # (E, 1, mp, 1, mc, 5)
+    rel = ((uc - up) - anchor) / config.disp_scale_px  # (E, Kp, 1, Kc, mc, 2)
+    dc, dr = rel[..., 0], rel[..., 1]
+    e = w[..., 1] * dc + w[..., 2] * (dc * dc) + w[..., 3] * dr + w[..., 4] * (dr * dr)
+    if config.use_3d:
+        diff = cand.xyz[ch][:, None, :, :] - cand.xyz[pa][:, :, None, :] + 1e-9  # (E, Kp, Kc, 3)
+        sq = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
+        d = jnp.sqrt(sq) / 1000.0
+        length = params.lengths[ch][:, None, None] if config.length_anchor else 0.0
+        d3 = jnp.minimum(jnp.abs(d - length), config.max_d3_m)
+        both = cand.depth_valid[ch][:, None, :] & cand.depth_valid[pa][:, :, None]
+        d3 = jnp.where(both, d3, config.missing_depth_m)
+        e = e + w[..., 0] * d3[:, :, None, :, None]
+    e = e + params.b_edge[ch][:, None, :, None, :]
+    stacked = e.reshape(len(_CHILDREN), k * m, k * m)
+    tables = [None] * NUM_JOINTS
+    for i, c in enumerate(_CHILDREN):
+        tables[c] = stacked[i]
+    return tuple(tables)
+
+
+def _unaries(params: PSParams, cand: Candidates, config: PSConfig):
+    """(J, S) unary scores and (J, S) state mask, as in :func:`.model.potentials`."""
+    nj, k = cand.score.shape
+    m = params.num_types
+    phi = appearance(cand.score, config)
+    mask = jnp.repeat(cand.valid, m, axis=1)
+    if config.mode == "argmax":
+        return jnp.repeat(phi, m, axis=1), mask
+    unaries = params.alpha[:, None, None] * phi[:, :, None] + params.b_node[:, None, :]
+    return unaries.reshape(nj, k * m), mask
 
 
 def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     """Max-product, multi-root backtracking and NMS for one view's candidates."""
     m = params.num_types
-    unaries, pairwise, mask = potentials(params, cand, config)
-    result = tree_max_product(unaries, pairwise, _PARENTS, state_mask=mask)
+    unaries, mask = _unaries(params, cand, config)
+    result = tree_max_product(unaries, edge_tables(params, cand, config), _PARENTS, state_mask=mask)
     num_states = unaries.shape[1]
     r = min(config.num_roots, num_states)
     top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
@@ -108,30 +184,37 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     uv = cand.uv[j, k_idx]
     overlap = part_box_overlap(uv[:, None], uv[None, :], config.part_box_px)
     keep = greedy_nms(top_vals, ok, overlap, config.nms_overlap)
+    # The first P kept items (already in score order): one top_k of their negated positions.
     p = config.max_people
-    rank = jnp.cumsum(keep) - 1
-    slot = jnp.where(keep & (rank < p), rank, p)
+    order = jnp.where(keep, -jnp.arange(r), -(r + jnp.arange(r)))
+    if r >= p:
+        _, pick = jax.lax.top_k(order, p)
+    else:
+        pick = jnp.concatenate([jax.lax.top_k(order, r)[1], jnp.zeros((p - r,), jnp.int32)])
+    slot_ok = keep[pick] & (jnp.arange(p) < r)
+    sel_k = k_idx[pick]  # (P, J)
+    jj = jnp.arange(NUM_JOINTS)[None, :]
+    dvalid = cand.depth_valid[jj, sel_k] & slot_ok[:, None]
 
-    def place(x, fill):
-        out = jnp.full((p + 1,) + x.shape[1:], fill, x.dtype)
-        return out.at[slot].set(x)[:p]
+    def put(x, fill):
+        shape = (p,) + (1,) * (x.ndim - 1)
+        return jnp.where(slot_ok.reshape(shape), x, jnp.asarray(fill, x.dtype))
 
-    dvalid = cand.depth_valid[j, k_idx]
-    skel = Skeletons2D(
-        uv=place(uv, 0.0),
-        xyz_cam=place(jnp.where(dvalid[..., None], cand.xyz[j, k_idx], 0.0), 0.0),
-        joint_valid=place(dvalid, False),
-        types=place(types.astype(jnp.int32), 0),
-        part_scores=place(cand.score[j, k_idx], 0.0),
-        score=place(jnp.where(ok, top_vals, -jnp.inf), -jnp.inf),
-        valid=place(keep, False),
+    return Skeletons2D(
+        uv=put(uv[pick], 0.0),
+        xyz_cam=jnp.where(dvalid[..., None], cand.xyz[jj, sel_k], 0.0),
+        joint_valid=dvalid,
+        types=put(types[pick].astype(jnp.int32), 0),
+        part_scores=put(cand.score[jj, sel_k], 0.0),
+        score=put(top_vals[pick], -jnp.inf),
+        valid=slot_ok,
     )
-    return skel
 
 
 def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
     count_trace("pictorial.detect")
-    cand = extract_candidates(scores.astype(jnp.float32), depth.astype(jnp.float32), camera, config)
+    # depth keeps its dtype (e.g. uint16): only the window readings are converted.
+    cand = extract_candidates(scores.astype(jnp.float32), depth, camera, config)
     return decode(params, cand, config)
 
 
