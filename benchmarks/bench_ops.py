@@ -302,7 +302,7 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     # Ours and the NumPy reference (also with its former chunk of 8 problems) interleaved
     # in one loop, best wall time of each, so a change in the machine's load hits all alike.
     peers = {
-        "ops_per_edge_tables": lambda: solve_batched(uj, tj),
+        "ops_per_edge_tables": lambda tj=tj: solve_batched(uj, tj),
         "numpy": lambda: numpy_tree_solve(unaries, tables, parents),
         "numpy_chunk8": lambda: numpy_tree_solve(unaries, tables, parents, chunk=8),
     }
@@ -325,7 +325,7 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     out["ops_config_score_is_max"] = bool(
         np.allclose(best_ops, np.asarray(scores_ops).max(-1), rtol=1e-5, atol=1e-3)
     )
-    del tj
+    del peers, tj
 
     # The stacked (N, S, S) layout: XLA copies each edge slice before reducing it.
     stacked_count = min(problems, 128)

@@ -249,9 +249,7 @@ def _upward_impl(unaries, pairwise, mask, *, structure: TreeStructure):
         # The messages of one depth read the beliefs as they stand before this depth, so
         # they are independent. The scatter into the parent row (rather than a plain add)
         # keeps every edge's reduction a fusion of its own on XLA:CPU (see module doc).
-        messages = [
-            jnp.max(_edge_table(pairwise, c) + beliefs[c][None, :], axis=-1) for c in level
-        ]
+        messages = [jnp.max(_edge_table(pairwise, c) + beliefs[c][None, :], axis=-1) for c in level]
         # Children of one parent are added in increasing node order (deterministic sums).
         for c, message in zip(level, messages):
             beliefs = beliefs.at[structure.parents[c]].add(message)
