@@ -16,20 +16,21 @@ Three exact methods are implemented and picked per line length:
   ``lax.fori_loop`` of 2n push/pop steps shared by all lines, followed by a vectorised
   evaluation. ``"auto"`` uses it for short lines when the argmax is requested (a dense
   argmax is a variadic reduction that XLA:CPU does not vectorise).
-- ``"hybrid"``: O(n) per line with run-time certificates, each branch of a ``lax.switch``
-  exact on its own. (1) When no line has more than ``k`` finite entries (k = 8, 16 or
-  32, the smallest that fits), those entries are gathered by pointer chasing and every p
-  is scored against all of them. (2) Otherwise every p is scored against the sources
-  within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]``; a result is kept when it provably dominates every
-  source outside the window (its line maximum minus the least outside cost, with a
-  relative margin far above float32 rounding). (3) Otherwise the line is solved by the
-  dense method (up to ``DENSE_MAX_LENGTH``) or the envelope. ``"auto"`` uses it for
-  lines of at least ``HYBRID_MIN_LENGTH``. Every branch scores candidates with the same
-  expression as the dense method and returns the argmax as a by-product of an unrolled
-  select chain, so the argmax costs little extra.
+- ``"hybrid"``: O(n) per line, with run-time branches (``lax.switch`` / ``lax.cond`` on
+  the data), each exact on its own. (1) When no line has more than k finite entries
+  (k = 8 or 24, the smallest that fits), those entries are gathered by pointer chasing
+  and every p is scored against all of them. (2) Otherwise every p is scored against the
+  sources within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]``; a window
+  result is kept when it provably dominates every source outside the window (the line
+  maximum minus the least outside cost, with a relative margin far above float32
+  rounding). (3) Otherwise the line is solved by the dense method (lines up to
+  ``DENSE_MAX_LENGTH``, no argmax) or the envelope. ``"auto"`` uses the hybrid for lines
+  of at least ``HYBRID_MIN_LENGTH``. Its branches return the argmax as a by-product of an
+  unrolled compare-and-select chain, so the argmax costs little extra.
 
-Either way the returned value is recomputed from the definition at the chosen argmax, so
-on integer inputs (e.g. a binary 0 / -inf mask with a = 1, b = 0) the result is exact.
+The dense and hybrid methods score every candidate with the definition's expression and
+the envelope recomputes the value from the definition at its argmax, so on integer inputs
+(e.g. a binary 0 / -inf mask with a = 1, b = 0) every method is exact.
 Inputs must be finite or -inf; a line that is entirely -inf gives -inf (argmax 0).
 """
 
@@ -58,13 +59,13 @@ __all__ = [
 DENSE_MAX_LENGTH = 1024
 
 #: ``method="auto"`` uses the hybrid method for lines at least this long.
-HYBRID_MIN_LENGTH = 128
+HYBRID_MIN_LENGTH = 48
 
 #: half-widths of the hybrid method's windows of candidate sources, tried in turn.
-HYBRID_WINDOWS = (16, 48)
+HYBRID_WINDOWS = (24, 64)
 
 #: the hybrid method's sparse branch sizes (finite entries per line).
-_SPARSE_SIZES = (8, 16, 32)
+_SPARSE_SIZES = (8, 24)
 
 _METHODS = ("auto", "dense", "envelope", "hybrid")
 
