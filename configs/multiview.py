@@ -2,6 +2,8 @@
 
     python -m experiments.multiview --config=configs/multiview.py [--workdir=outputs/multiview]
     python -m experiments.multiview --config=configs/multiview.py:smoke
+    python -m experiments.multiview --config=configs/multiview.py:chain \
+        --workdir=outputs/multiview_chain     # the real chain (:chain_smoke: 1 frame)
 
 Without ``data.annotations`` the synthetic operating room (``outputs/synthetic_or``, 4 days)
 is generated once; the test split is ``data.test_days`` and the part lengths come from
@@ -30,6 +32,9 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.seed = 0
     c.init = "perturbed_gt"
     c.scores = "gt_blobs"
+    # Supporting views: "visible" = the views that see the person's head and neck (people
+    # seen by none are left out); "drawn" = drawn with the paper's shares, support_share.
+    c.support_from = "visible"
     c.support_share = (0.30, 0.43, 0.27)  # the paper's distribution of supporting views
     c.init_sigma_mm = (180.0, 150.0, 110.0)  # per support 1, 2, 3 (free joints)
     c.head_neck_sigma_mm = (40.0, 30.0, 25.0)
@@ -40,6 +45,14 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.clutter_blobs = 2
     c.max_people = 8  # skeletons per frame are padded to this (one compilation)
     c.schedule = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))  # (k, step mm)
+    # The real chain (init = "pipeline", scores = "detector"): shipped models, optional prior.
+    c.chain = ml_collections.ConfigDict()
+    c.chain.detector = "assets/detector_rgbd"
+    c.chain.pictorial = "assets/pictorial_rgbd"
+    c.chain.prior = ""  # a forest file fitted on the training days; "" = no prior
+    c.chain.prior_threshold = 0.5
+    c.chain.fuse_threshold_mm = 300.0  # T_s
+    c.chain.pictorial_threshold = ml_collections.config_dict.placeholder(float)  # None = shipped
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -50,11 +63,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.polish_steps = 30
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
-    if arg == "smoke":
-        c.max_frames = 3
+    variants = (arg or "").split("_")
+    if "chain" in variants:  # the real chain: detector score maps, pipeline skeletons
+        c.init = "pipeline"
+        c.scores = "detector"
+        c.max_frames = 16
+    if "smoke" in variants:
+        c.max_frames = 1 if "chain" in variants else 3
         c.num_figures = 1
         c.polish_steps = 5
         c.schedule = ((3, 500.0), (3, 100.0))
-    elif arg not in (None, ""):
-        raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke')")
+    if any(v not in ("", "chain", "smoke") for v in variants):
+        raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
+                         f"'chain' or 'chain_smoke')")
     return c

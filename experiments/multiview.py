@@ -2,6 +2,8 @@
 
     python -m experiments.multiview --config=configs/multiview.py[:smoke] \
         [--workdir=outputs/multiview]
+    python -m experiments.multiview --config=configs/multiview.py:chain \
+        --workdir=outputs/multiview_chain   # real chain; :chain_smoke runs one frame
 
 Writes ``metrics.json``, ``table2.txt``, ``skeletons3d_*.png`` (before / after / truth) and
 ``projections_*.png`` (every view) under the workdir.
@@ -47,21 +49,22 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
     paths = []
     for n, ex in enumerate(examples):
         frame, inp, out = ex["frame"], ex["inp"], ex["out"]
-        P = len(inp["gt"])
+        P, N = len(inp["gt"]), len(inp["init"])
         joints = np.concatenate([inp["gt"], out["initial"], out["after_opt"]])
-        valid = np.concatenate([inp["valid"]] * 3)
-        colors = [viz.person_color(p) for p in range(P)] * 3
-        styles = ["--"] * P + [":"] * P + ["-"] * P
-        labels = ([f"truth {p}" for p in range(P)] + [f"initial {p}" for p in range(P)]
-                  + [f"refined {p}" for p in range(P)])
+        valid = np.concatenate([inp["valid"], inp["init_valid"], inp["init_valid"]])
+        colors = ([viz.person_color(p) for p in range(P)]
+                  + [viz.person_color(p) for p in range(N)] * 2)
+        styles = ["--"] * P + [":"] * N + ["-"] * N
+        labels = ([f"truth {p}" for p in range(P)] + [f"initial {p}" for p in range(N)]
+                  + [f"refined {p}" for p in range(N)])
         fig = viz.plot_skeletons_3d(joints, valid, colors=colors, styles=styles, labels=labels,
                                     rig=frame.rig, title=f"{frame.frame_id}: -- truth, "
                                     ": initial, - refined")
         paths.append(viz.save_figure(fig, workdir / f"skeletons3d_{n}.png"))
         uv, vis = viz.project_skeletons(frame.rig,
                                         np.concatenate([out["initial"], out["after_opt"]]),
-                                        np.concatenate([inp["valid"]] * 2))
-        cols = [(0.6, 0.6, 0.6)] * P + [viz.person_color(p) for p in range(P)]
+                                        np.concatenate([inp["init_valid"]] * 2))
+        cols = [(0.6, 0.6, 0.6)] * N + [viz.person_color(p) for p in range(N)]
         fig = viz.overlay_views(frame.color if frame.color is not None else frame.depth, uv,
                                 valid=vis, colors=cols,
                                 titles=[f"view {v + 1}: grey initial, colour refined"
@@ -94,7 +97,9 @@ def main(argv):
     figs = figures(examples, workdir)
     out = dict(columns=columns, errors3d=metrics, part_lengths_mm=mu.tolist(),
                seconds=seconds, figures=figs,
-               sources=dict(init=config.init, scores=config.scores, depth="dataset depth"),
+               sources=dict(init=config.init, scores=config.scores, depth="dataset depth",
+                            prior=(config.chain.prior or "none") if config.init == "pipeline"
+                            else None),
                config=config.to_dict())
     (workdir / "metrics.json").write_text(json.dumps(out, indent=2, default=str))
     print(f"wrote {workdir / 'metrics.json'} ({seconds:.0f} s)")

@@ -1,10 +1,14 @@
-"""Tests of the experiment inputs (perturbed ground truth, blob score maps) and the bench."""
+"""Tests of the experiment inputs: perturbed ground truth, blob score maps, supporting views
+from visibility, and the real chain (shipped detector → pictorial → fusion) on one frame."""
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
+
+from mvpose_jax import geometry
 
 from mvpose_jax.multiview import refine_experiment as E
 from mvpose_jax.multiview import refine_toy as toy
@@ -16,7 +20,7 @@ def _cfg(**kw):
         support_share=(0.3, 0.43, 0.27), init_sigma_mm=(180.0, 150.0, 110.0),
         head_neck_sigma_mm=(40.0, 30.0, 25.0), blob_peak=0.95, blob_sigma_cells=1.0,
         blob_jitter_cells=0.0, blob_miss=0.0, clutter_blobs=0, init="perturbed_gt",
-        scores="gt_blobs", max_people=4))
+        scores="gt_blobs", max_people=4, support_from="drawn"))
     c.update(kw)
     return c
 
@@ -55,3 +59,125 @@ def test_pad_and_unknown_sources():
         persons3d = []
 
     assert E.frame_inputs(Frame(), np.random.default_rng(0), _cfg()) is None
+
+
+def test_views_seeing_counts_views_with_head_and_neck():
+    sc = toy.make_toy_scene(3, seed=1, width=320, height=240)
+    gt = np.asarray(sc.people, np.float64)
+    valid = np.ones(gt.shape[:2], bool)
+    seen = E.views_seeing(sc.rig, gt, valid)
+    H, W = sc.rig.image_size
+    want = np.zeros(len(gt), int)
+    for v in range(sc.rig.num_views):
+        for p in range(len(gt)):
+            uv, z = geometry.project(sc.rig.camera(v), jnp.asarray(gt[p], jnp.float32))
+            uv, z = np.asarray(uv)[[HEAD, NECK]], np.asarray(z)[[HEAD, NECK]]
+            want[p] += bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0)
+                                   & (uv[:, 1] <= H - 1) & (z > 100)))
+    np.testing.assert_array_equal(seen, want)
+    assert seen.max() == sc.rig.num_views
+    far = gt.copy()
+    far[0] += 1e5  # far outside every image
+    assert E.views_seeing(sc.rig, far, valid)[0] == 0
+    no_neck = valid.copy()
+    no_neck[1, NECK] = False
+    assert E.views_seeing(sc.rig, gt, no_neck)[1] == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_perturbed_init_visible_support(seed):
+    rng = np.random.default_rng(seed)
+    gt = rng.normal(size=(50, NUM_JOINTS, 3)) * 300
+    valid = np.ones((50, NUM_JOINTS), bool)
+    seen = rng.integers(1, 4, size=50)
+    x, v, s = E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen)
+    np.testing.assert_array_equal(s, seen)
+    assert x.shape == gt.shape and np.all(np.isfinite(x))
+    with pytest.raises(ValueError, match="seen"):
+        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), np.zeros(50, int))
+    with pytest.raises(ValueError, match="seen"):
+        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"))
+    with pytest.raises(ValueError, match="support_from"):
+        E.perturbed_init(gt, valid, rng, _cfg(support_from="paper"), seen)
+    # more than three views that see a person still count as the largest support group
+    np.testing.assert_array_equal(
+        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen + 2)[2],
+        np.minimum(seen + 2, 3))
+
+
+def test_source_pairings():
+    E.check_sources(_cfg())
+    E.check_sources(_cfg(init="pipeline", scores="detector"))
+    for init, scores in (("pipeline", "gt_blobs"), ("perturbed_gt", "detector"), ("x", "y")):
+        with pytest.raises(ValueError, match="source pairing"):
+            E.check_sources(_cfg(init=init, scores=scores))
+
+
+def test_multiview_config_variants():
+    from configs.multiview import get_config
+
+    c = get_config("chain")
+    assert (c.init, c.scores) == ("pipeline", "detector")
+    s = get_config("chain_smoke")
+    assert (s.init, s.scores, s.max_frames) == ("pipeline", "detector", 1)
+    assert get_config("smoke").init == "perturbed_gt"
+    with pytest.raises(ValueError, match="unknown variant"):
+        get_config("chian")
+
+
+@pytest.fixture(scope="module")
+def one_frame_dataset(tmp_path_factory):
+    from configs.synthetic import get_config as synth_config
+    from mvpose_jax.data.mvor import load_mvor
+    from mvpose_jax.data.synthetic import generate_dataset
+
+    cfg = synth_config("smoke")
+    cfg.frames, cfg.days, cfg.seed = 1, 1, 0
+    out = tmp_path_factory.mktemp("chain")
+    ann = generate_dataset(out, cfg, progress=False)
+    return load_mvor(ann, root=out)
+
+
+def test_chain_smoke(one_frame_dataset):
+    """The real chain on one tiny frame: wiring, shapes, and the table's bookkeeping."""
+    from configs.multiview import get_config
+    from mvpose_jax import pipeline
+    from mvpose_jax.multiview import refine as R
+
+    ds = one_frame_dataset
+    cfg = get_config("chain_smoke")
+    cfg.schedule = ((2, 100.0),)
+    cfg.polish_steps = 0
+    cfg.num_figures = 1
+    cfg.chain.pictorial_threshold = -1e9  # decode every root state: people in a tiny frame
+    chain = E.ChainSource(cfg)
+    assert not chain.uses_prior
+    frame = ds.frame(ds.frame_ids[0])
+    inp = chain.frame_inputs(frame)
+    rec = chain.pipeline.run([pipeline.check_frame(frame)])[0]
+    assert inp is not None and rec["skeletons"]
+    V = frame.rig.num_views
+    H, W = frame.rig.image_size
+    n = len(rec["skeletons"])
+    assert inp["init"].shape == (n, NUM_JOINTS, 3) and inp["support"].shape == (n,)
+    np.testing.assert_allclose(inp["init"], np.array(
+        [np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]))
+    assert set(inp["support"]) <= {1, 2, 3}
+    assert inp["scores"].shape[:2] == (V, NUM_JOINTS)
+    assert np.all((inp["scores"] >= 0) & (inp["scores"] <= 1))
+    ec = inp["energy_config"]
+    assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
+    mu = R.DEFAULT_PART_LENGTHS_MM
+    metrics, preds, examples, _ = E.run_table2(ds, mu, cfg, progress=None, chain=chain)
+    assert set(metrics) == {"initial", "after_opt", "opt_no_depth"}
+    assert len(preds["initial"]) == n and len(examples) == 1
+    m0 = metrics["initial"]
+    assert m0["num_predictions"] == n
+    assert m0["num_gt"] == len(ds.persons3d(ds.frame_ids[0]))
+    assert m0["chain"]["prior"] is False
+    # refined skeletons stay finite and move only the free joints
+    out = examples[0]["out"]
+    assert np.all(np.isfinite(out["after_opt"]))
+    iv = inp["init_valid"]
+    np.testing.assert_allclose(out["after_opt"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
+                               inp["init"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]], atol=1e-3)
