@@ -170,6 +170,59 @@ def _nnx_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=No
     return conv2d(lhs, rhs, strides[0], pads[0][0], dil[0])
 
 
+def _max_pool_taps(xp, k, stride, ho, wo):
+    b, _, _, c = xp.shape
+    return [jax.lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1,
+                                             j + stride * (wo - 1) + 1, c), (1, stride, stride, 1))
+            for i in range(k) for j in range(k)]
+
+
+def _max_pool_forward(x, k, stride, padding):
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, k, k, 1), (1, stride, stride, 1),
+                                 ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
+def max_pool(x: jax.Array, k: int, stride: int, padding: int) -> jax.Array:
+    """k x k max pooling with -inf padding, (B, H, W, C) -> (B, ho, wo, C).
+
+    The same function and gradient as ``nnx.max_pool`` (``lax.reduce_window`` with ``max``):
+    the gradient of each window goes to the first maximal element in row-major window order,
+    as XLA's select-and-scatter does. The gradient is computed as k * k masked strided
+    copies summed together, which XLA:CPU evaluates much faster than its generic
+    select-and-scatter lowering.
+    """
+    return _max_pool_forward(x, k, stride, padding)
+
+
+def _max_pool_fwd(x, k, stride, padding):
+    y = _max_pool_forward(x, k, stride, padding)
+    return y, (x, y)
+
+
+def _max_pool_bwd(k, stride, padding, residuals, g):
+    x, y = residuals
+    b, h, w, c = x.shape
+    ho, wo = y.shape[1:3]
+    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)),
+                 constant_values=-jnp.inf)
+    hp, wp = xp.shape[1:3]
+    taken = jnp.zeros(y.shape, bool)
+    dxp = jnp.zeros(xp.shape, g.dtype)
+    for t, tap in enumerate(_max_pool_taps(xp, k, stride, ho, wo)):
+        i, j = divmod(t, k)
+        sel = (tap == y) & ~taken
+        taken = taken | sel
+        hi_h, hi_w = hp - i - stride * (ho - 1) - 1, wp - j - stride * (wo - 1) - 1
+        dxp = dxp + jax.lax.pad(jnp.where(sel, g, 0.0), jnp.zeros((), g.dtype),
+                                ((0, 0, 0), (i, hi_h, stride - 1), (j, hi_w, stride - 1),
+                                 (0, 0, 0)))
+    return (dxp[:, padding:padding + h, padding:padding + w],)
+
+
+max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
 def _conv(cin, cout, k, stride=1, dilation=1, *, rngs):
     pad = dilation * (k - 1) // 2
     return nnx.Conv(cin, cout, (k, k), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
@@ -298,11 +351,14 @@ class ResNetDetector(nnx.Module):
             stages.append(nnx.List(blocks))
         self.stages = nnx.List(stages)
         self.feature_channels = cin
-        self.head = nnx.Conv(cin, num_joints, (1, 1),
+        self.head = nnx.Conv(cin, num_joints, (1, 1), padding=((0, 0), (0, 0)),
+                             conv_general_dilated=_nnx_conv_general_dilated,
                              kernel_init=nnx.initializers.normal(0.01),
                              bias_init=nnx.initializers.constant(head_bias_init), rngs=rngs)
         if locref:
             self.locref_head = nnx.data(nnx.Conv(cin, 2 * num_joints, (1, 1),
+                                                 padding=((0, 0), (0, 0)),
+                                                 conv_general_dilated=_nnx_conv_general_dilated,
                                                  kernel_init=nnx.initializers.normal(0.01),
                                                  rngs=rngs))
         else:
@@ -314,7 +370,7 @@ class ResNetDetector(nnx.Module):
             raise ValueError(f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
                              f"got shape {tuple(x.shape)}")
         x = jax.nn.relu(self.stem_bn(self.stem_conv(x)))
-        x = nnx.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool(x, 3, 2, 1)
         for stage in self.stages:
             for blk in stage:
                 x = blk(x)

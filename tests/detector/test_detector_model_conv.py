@@ -62,3 +62,27 @@ def test_conv2d_bad_input():
         M.conv2d(x[0], jnp.zeros((3, 3, 4, 8)))
     with pytest.raises(ValueError, match="stride"):
         M.conv2d(x, jnp.zeros((3, 3, 4, 8)), stride=0)
+
+
+def _nnx_pool(x, k, s, p):
+    from flax import nnx
+
+    return nnx.max_pool(x, (k, k), strides=(s, s), padding=((p, p), (p, p)))
+
+
+@pytest.mark.parametrize("shape,k,s,p", [((2, 13, 16, 3), 3, 2, 1), ((1, 12, 9, 5), 3, 2, 1),
+                                         ((2, 8, 8, 2), 2, 2, 0), ((1, 10, 11, 2), 3, 1, 1)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("ties", [False, True])
+def test_max_pool_matches_nnx_values_and_gradient(shape, k, s, p, seed, ties):
+    rng = np.random.default_rng(seed)
+    # with ties: few distinct values (and ReLU-like zeros), so windows hold equal maxima
+    x = rng.integers(0, 3, size=shape).astype(np.float32) if ties else rng.normal(size=shape)
+    x = jnp.asarray(x, jnp.float32)
+    want = _nnx_pool(x, k, s, p)
+    got = jax.jit(M.max_pool, static_argnums=(1, 2, 3))(x, k, s, p)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+    gw = jax.jit(lambda x, g: jax.vjp(lambda v: _nnx_pool(v, k, s, p), x)[1](g)[0])(x, g)
+    gg = jax.jit(lambda x, g: jax.vjp(lambda v: M.max_pool(v, k, s, p), x)[1](g)[0])(x, g)
+    np.testing.assert_allclose(np.asarray(gg), np.asarray(gw), rtol=1e-6, atol=1e-6)
