@@ -135,7 +135,7 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
             fj = jnp.asarray(f)
             entry = {}
             outs = {}
-            for method in ("auto", "dense", "envelope"):
+            for method in ("auto", "dense", "envelope", "hybrid"):
                 fn = jax.jit(
                     functools.partial(
                         ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0), method=method
@@ -425,7 +425,7 @@ def print_tables(res: dict) -> None:
     )
     print(
         f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops dense':>10}{'ops env':>10}"
-        f"{'ops +arg':>10}{'np dense':>10}{'np env':>10}{'scipy EDT':>11}"
+        f"{'ops hyb':>10}{'ops +arg':>10}{'np dense':>10}{'np env':>10}{'scipy EDT':>11}"
         f"{'vs np':>8}{'vs EDT':>8}  exact"
     )
     for name, row in res["distance_transform"].items():
@@ -436,7 +436,8 @@ def print_tables(res: dict) -> None:
             checks = [k for k in e if k.startswith("equal_")]
             exact = all(e[k] for k in checks)
             print(
-                f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}{_fmt(e['ops_envelope_s']):>10}"
+                f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}"
+                f"{_fmt(e['ops_envelope_s']):>10}{_fmt(e['ops_hybrid_s']):>10}"
                 f"{_fmt(e['ops_auto_argmax_s']):>10}{_fmt(e['numpy_dense_s']):>10}{_fmt(env):>10}"
                 f"{_fmt(edt):>11}{_ratio(e['numpy_dense_s'], e['ops_auto_s']):>8}"
                 f"{_ratio(edt, e['ops_auto_s']) if case == 'binary' else '-':>8}  {exact}"
