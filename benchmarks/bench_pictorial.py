@@ -4,9 +4,11 @@ Both run the same exact algorithm (top-K candidates with depth, Eq. 1 potentials
 max-product, multi-root backtracking, part-box NMS) at the default state space
 (K = 24 candidates x m = 3 types = 72 states per part) on 640 x 480 views with 80 x 60
 score maps of three people plus clutter. Throughput is views per second on this machine:
-one view per call, and 3 views per call (lax.map and vmap batching). Each timing is the
-best of N repetitions (the machine is shared, so the minimum is the least disturbed time);
-the outputs are checked to agree.
+one view per call, and 3 views per call (lax.map and vmap batching). The four programs are
+timed interleaved: every round calls each of them 3 times back to back (the steady state of
+a stream of views), and each timing is the best call over 20 rounds (the machine is shared:
+the minimum is the least disturbed time, and interleaving exposes every program to the
+same load). The outputs are checked to agree.
 
     python -m benchmarks.run_all --only bench_pictorial
 """
@@ -14,6 +16,7 @@ the outputs are checked to agree.
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import time
 
@@ -22,6 +25,9 @@ import numpy as np
 
 from mvpose_jax.pictorial import PSConfig, detect, detect_views, init_params, reference, toy
 from mvpose_jax.skeleton import NUM_JOINTS
+
+ROUNDS = 20
+CALLS = 3
 
 
 def _scene(seed: int):
@@ -37,13 +43,27 @@ def _scene(seed: int):
     return cam, scores, depth
 
 
-def _timeit(fn, reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.min(times))
+def _timeit_interleaved(fns: dict, rounds: int, calls: int) -> dict:
+    """Best wall time (s) of one call of each callable.
+
+    Every round runs each callable ``calls`` times back to back (the steady state of a
+    stream of views), the callables one after the other, so all of them see the same load.
+    """
+    best = {name: float("inf") for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(calls):
+                t0 = time.perf_counter()
+                fn()
+                best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+def _load_average() -> float | None:
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:
+        return None
 
 
 def main(out_dir: pathlib.Path) -> dict:
@@ -64,24 +84,35 @@ def main(out_dir: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     out = jax.device_get(run_jax())
     compile_s = time.perf_counter() - t0
-    jax_s = _timeit(run_jax, 50)
 
     cams = jax.tree.map(lambda x: np.stack([x] * 3), cam)
     sv, dv = np.stack([scores] * 3), np.stack([depth] * 3)
-    run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams))
-    run_views()
-    views_s = _timeit(run_views, 20) / 3
+    run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="map"))
     run_vmap = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="vmap"))
-    run_vmap()
-    vmap_s = _timeit(run_vmap, 20) / 3
+    views_out = jax.device_get(run_views())
+    vmap_out = jax.device_get(run_vmap())
 
     run_ref = lambda: reference.detect(params, scores, depth, focal, principal, config)
     ref = run_ref()
-    ref_s = _timeit(run_ref, 5)
+    load_before = _load_average()
+    best = _timeit_interleaved(
+        {"ref": run_ref, "jax": run_jax, "map": run_views, "vmap": run_vmap},
+        rounds=ROUNDS,
+        calls=CALLS,
+    )
+    load_after = _load_average()
+    ref_s, jax_s = best["ref"], best["jax"]
+    views_s, vmap_s = best["map"] / 3, best["vmap"] / 3
 
     agree = bool(
         np.array_equal(out.valid, ref["valid"])
         and np.allclose(out.uv[out.valid], ref["uv"][ref["valid"]], atol=1e-2)
+        and np.array_equal(out.types[out.valid], ref["types"][ref["valid"]])
+        and all(
+            np.array_equal(o.valid[i], out.valid) and np.allclose(o.uv[i], out.uv, atol=1e-4)
+            for o in (views_out, vmap_out)
+            for i in range(3)
+        )
     )
     result = {
         "state_space": {
@@ -106,6 +137,8 @@ def main(out_dir: pathlib.Path) -> dict:
         "speedup_views_map": ref_s / views_s,
         "speedup_views_vmap": ref_s / vmap_s,
         "device": str(jax.devices()[0]),
+        "timing": f"interleaved: {ROUNDS} rounds x {CALLS} back-to-back calls of each, best call",
+        "load_average_1min": [load_before, load_after],
     }
     (out_dir / "pictorial.json").write_text(json.dumps(result, indent=2))
     print(

@@ -76,10 +76,10 @@ def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
     n = jnp.sum(valid.astype(jnp.int32), axis=-1, keepdims=True)
     rank = jnp.arange(size // 2 + 1, dtype=jnp.int32)
     fin = jnp.where(rank < n, -smallest, 0.0)
-    a = jnp.sum(jnp.where(rank == (n - 1) // 2, fin, 0.0), axis=-1)
-    b = jnp.sum(jnp.where(rank == n // 2, fin, 0.0), axis=-1)
+    # One reduction gives a + b exactly: every other term is zero.
+    pair = jnp.where(rank == (n - 1) // 2, fin, 0.0) + jnp.where(rank == n // 2, fin, 0.0)
     n = n[..., 0]
-    med = jnp.where(n > 0, 0.5 * (a + b), 0.0)
+    med = jnp.where(n > 0, 0.5 * jnp.sum(pair, axis=-1), 0.0)
     return med, n > 0
 
 

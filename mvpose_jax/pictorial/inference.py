@@ -67,9 +67,15 @@ def part_box_overlap(uv_a: jax.Array, uv_b: jax.Array, box: float) -> jax.Array:
       (...) mean IoU in [0, 1].
     """
     d = jnp.abs(uv_a - uv_b)
-    inter = jnp.prod(jnp.maximum(box - d, 0.0), axis=-1)
+    side = jnp.maximum(box - d, 0.0)
+    inter = side[..., 0] * side[..., 1]
     iou = inter / (2.0 * box * box - inter)
-    return jnp.mean(iou, axis=-1)
+    # The mean over the (few) joints written out: one elementwise fusion on CPU, where a
+    # reduction over a short minor axis becomes a separate library call.
+    total = iou[..., 0]
+    for i in range(1, iou.shape[-1]):
+        total = total + iou[..., i]
+    return total / iou.shape[-1]
 
 
 def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: float) -> jax.Array:
@@ -348,17 +354,16 @@ def detect_views(
     cameras: geometry.Camera | geometry.Rig,
     *,
     config: PSConfig | dict | None = None,
-    batching: str = "map",
+    batching: str = "vmap",
 ) -> Skeletons2D:
     """:func:`detect` over the V views of a frame, in one compiled program.
 
     Args:
       scores: (V, J, h, w); depth: (V, H, W); cameras: a Camera with arrays stacked over V
         or a :class:`~mvpose_jax.geometry.Rig`.
-      batching: "map" (``lax.map``: the single-view program once per view) or "vmap"
-        (``jax.vmap`` of :func:`detect`'s kernel). Both give the same skeletons. On CPU
-        "map" is about 2x faster: under vmap, the data-dependent skip of the sparse depth
-        window becomes a select, and the greedy NMS loop is batched.
+      batching: "vmap" (``jax.vmap`` of :func:`detect`'s kernel, the default: one program
+        over all views, the fastest on CPU) or "map" (``lax.map``: the single-view program
+        once per view). Both give the same skeletons.
 
     Returns:
       :class:`Skeletons2D` with a leading V axis (V = 0 gives empty arrays).

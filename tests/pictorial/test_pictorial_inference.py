@@ -206,7 +206,13 @@ def test_detect_views_matches_per_view_and_empty_frames():
     params = init_params(SMALL, trained=True)
     cams = jax.tree.map(lambda x: jnp.stack([x, x]), cam)
     out = jax.device_get(
-        detect_views(params, np.stack([scores, empty_scores]), np.stack([depth, depth]), cams)
+        detect_views(
+            params,
+            np.stack([scores, empty_scores]),
+            np.stack([depth, depth]),
+            cams,
+            batching="map",
+        )
     )
     one = jax.device_get(detect(params, scores, depth, cam))
     assert out.valid.shape == (2, SMALL.max_people)
