@@ -15,7 +15,7 @@ import pytest
 import scipy.ndimage as ndi
 
 from mvpose_jax import ops
-from mvpose_jax.ops import dt, distance_transform_1d, distance_transform_2d
+from mvpose_jax.ops import distance_transform_1d, distance_transform_2d, dt
 
 LINES, N = 6, 160
 
