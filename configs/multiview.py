@@ -61,18 +61,24 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     source_config(c)
     c.lambdas = (2.0, 0.5)
     c.polish_steps = 30
+    # Extra columns: the paper's schedule without its first, +-50 cm stage (a diagnosis of
+    # the outliers, not the paper's method).
+    c.diagnostic_schedules = ml_collections.ConfigDict(
+        dict(opt_no_50cm_stage=((5, 100.0), (7, 20.0), (7, 10.0))))
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
     variants = (arg or "").split("_")
     if "chain" in variants:  # the real chain: detector score maps, pipeline skeletons
         c.init = "pipeline"
         c.scores = "detector"
-        c.max_frames = 16
+        c.max_frames = 0  # every test frame (40 on the synthetic day 4)
     if "smoke" in variants:
         c.max_frames = 1 if "chain" in variants else 3
         c.num_figures = 1
         c.polish_steps = 5
         c.schedule = ((3, 500.0), (3, 100.0))
+        c.diagnostic_schedules = ml_collections.ConfigDict(
+            dict(opt_no_50cm_stage=((3, 100.0),)))
     if any(v not in ("", "chain", "smoke") for v in variants):
         raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
                          f"'chain' or 'chain_smoke')")

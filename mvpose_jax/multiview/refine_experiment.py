@@ -236,8 +236,10 @@ def pad(x, n, fill):
     return np.concatenate([x, np.full((n - len(x),) + x.shape[1:], fill, x.dtype)])
 
 
-def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0):
+def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None):
     """Refines a frame's skeletons in padded chunks of ``config.max_people``.
+
+    ``schedule`` overrides ``config.schedule`` (a diagnostic column).
 
     Returns:
       (N, J, 3) room mm (unpadded) and the last chunk's :class:`refine.RefineResult`.
@@ -250,7 +252,7 @@ def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0):
         x = pad(inp["init"][start:start + m].astype(np.float32), m, 0.0)
         v = pad(inp["init_valid"][start:start + m], m, False)
         res = R.refine_batch(x, v, maps, rig, lambdas, part_lengths=mu, config=ecfg,
-                             schedule=tuple(tuple(s) for s in config.schedule),
+                             schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
                              polish_steps=polish_steps)
         out.append(np.asarray(res.joints)[:min(m, len(inp["init"]) - start)])
     return np.concatenate(out), res
@@ -304,6 +306,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
                 "opt_no_depth": ((config.lambdas[0], 0.0), 0)}
     if config.polish_steps > 0:
         variants["after_opt_polish"] = (config.lambdas, config.polish_steps)
+    for name, sched in dict(config.get("diagnostic_schedules", {})).items():
+        variants[name] = (config.lambdas, 0, sched)
     preds = {k: [] for k in variants}
     examples = []
     t0 = time.perf_counter()
@@ -319,7 +323,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
                 joints = inp["init"]
             else:
                 joints, _ = refine_frame(inp, inp["rig"], np.asarray(spec[0], np.float32), mu,
-                                         config, polish_steps=spec[1])
+                                         config, polish_steps=spec[1],
+                                         schedule=spec[2] if len(spec) > 2 else None)
             out[name] = joints
             preds[name] += to_predictions(frame, joints, inp["init_valid"], inp["support"],
                                           inp.get("score"))

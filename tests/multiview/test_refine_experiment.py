@@ -169,7 +169,7 @@ def test_chain_smoke(one_frame_dataset):
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
     metrics, preds, examples, _ = E.run_table2(ds, mu, cfg, progress=None, chain=chain)
-    assert set(metrics) == {"initial", "after_opt", "opt_no_depth"}
+    assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "opt_no_50cm_stage"}
     assert len(preds["initial"]) == n and len(examples) == 1
     m0 = metrics["initial"]
     assert m0["num_predictions"] == n
