@@ -61,8 +61,9 @@ def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
 
     The ``n // 2 + 1`` smallest valid entries come out in increasing order from one
     ``lax.top_k`` of the negated values (invalid entries at -inf, hence last); the median is
-    read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one-hot sums (no gather). On CPU
-    this is several times faster than a sort or a pairwise-rank count of the window.
+    read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one one-hot sum (no gather). On
+    CPU this is faster than a full sort; at n = 49 it costs about the same as counting ranks
+    by pairwise comparison, and it grows as n log n instead of n**2 for larger windows.
 
     Args:
       values: (..., n) window values; entries <= 0 are missing readings.

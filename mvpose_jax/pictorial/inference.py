@@ -1,7 +1,8 @@
 """Exact multi-person inference of the single-view model, jitted and vmapped over views.
 
 Per view: candidates (top-K local maxima x m types, see :mod:`.candidates`) → potentials
-of Eq. (1) (:mod:`.model`) → exact max-product on the tree with
+of Eq. (1) (unaries as in :mod:`.model`, pairwise tables from :func:`edge_tables`, the
+same scores built per edge for the tree kernel) → exact max-product on the tree with
 :func:`mvpose_jax.ops.tree.tree_max_product` → the ``num_roots`` best root states (neck
 candidate x type) whose max-marginal exceeds ``threshold`` are each decoded by backtracking
 (vmapped :func:`~mvpose_jax.ops.tree.tree_backtrack`) → greedy non-maximum suppression in
