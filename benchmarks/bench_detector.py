@@ -8,14 +8,18 @@ framework: forward throughput in eval mode (images / s) and the time of one trai
 (forward, sigmoid cross-entropy, backward, SGD-momentum update). The Flax step is the
 library's jitted step (``make_train_step``, which also builds targets and samples negatives
 on the fly); the torch step gets precomputed targets and weights. Both see identical
-weights, and the forward outputs are compared (max abs difference reported). Timings are
-medians of a few repetitions after a warm-up (compilation excluded, reported apart).
-Without torch the torch columns are empty.
+weights, and the forward outputs are compared (max abs difference reported). torch runs
+with its defaults (intra-op threads = the machine's cores, like XLA's pool). After a
+warm-up (compilation excluded, reported apart) the Flax and torch repetitions alternate,
+so both see the same machine load; the reported time is the best of the repetitions (the
+least disturbed by other processes), the median is kept beside it, and the load average
+before and after the run is recorded. Without torch the torch columns are empty.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import statistics
 import time
@@ -36,13 +40,15 @@ WIDTHS = (64, 16)
 REPS = 3
 
 
-def _median_time(fn, reps=REPS):
-    times = []
+def _interleaved_times(fns: dict, reps=REPS) -> dict:
+    """{name: (best, median)} seconds of each callable, repetitions alternating between them."""
+    times = {k: [] for k in fns}
     for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+    return {k: (min(v), statistics.median(v)) for k, v in times.items()}
 
 
 def _config(width):
@@ -67,6 +73,7 @@ def _inputs(seed=0):
 
 
 def bench_flax(width):
+    """Warm (compiled) Flax forward and training-step callables, compile times and the model."""
     c = _config(width)
     x, kp = _inputs()
     model = create_detector(c)
@@ -74,7 +81,6 @@ def bench_flax(width):
     t = time.perf_counter()
     predict_scores(model, x).block_until_ready()
     compile_fwd = time.perf_counter() - t
-    fwd = _median_time(lambda: predict_scores(model, x).block_until_ready())
     mesh = make_mesh(jax.devices()[:1])
     graphdef, state = init_train_state(c, create_detector(c))
     state = replicate(state, mesh)
@@ -89,12 +95,13 @@ def bench_flax(width):
         holder["state"], mm = step(holder["state"], x, kp)
         jax.block_until_ready(mm["loss"])
 
-    train = _median_time(one)
-    return {"forward_s": fwd, "images_per_s": B / fwd, "train_step_s": train,
-            "compile_forward_s": compile_fwd, "compile_train_step_s": compile_step}, model, c
+    fns = {"forward": lambda: predict_scores(model, x).block_until_ready(), "train_step": one}
+    info = {"compile_forward_s": compile_fwd, "compile_train_step_s": compile_step}
+    return fns, info, model, c
 
 
 def bench_torch(width, flax_model, config):
+    """Warm torch forward and training-step callables and the forward's max |logit| difference."""
     import torch
 
     from mvpose_jax.detector.torch_reference import torch_detector
@@ -108,7 +115,6 @@ def bench_torch(width, flax_model, config):
     xt = torch.from_numpy(x.transpose(0, 3, 1, 2).copy())
     with torch.inference_mode():
         ref = tm(xt).numpy().transpose(0, 2, 3, 1)
-        fwd = _median_time(lambda: tm(xt))
     got = np.asarray(nnx.jit(lambda m, v: m(v)["logits"])(flax_model, jnp.asarray(x)))
     max_diff = float(np.abs(got - ref).max())
     out_hw = (-(-H // 8), -(-W // 8))
@@ -116,10 +122,15 @@ def bench_torch(width, flax_model, config):
     wts = sample_negatives(jax.random.key(0), tgt, 3.0)
     tgt_t = torch.from_numpy(np.asarray(tgt).transpose(0, 3, 1, 2).copy())
     w_t = torch.from_numpy(np.asarray(wts).transpose(0, 3, 1, 2).copy())
-    tm.train()
     opt = torch.optim.SGD(tm.parameters(), lr=1e-4, momentum=0.9, weight_decay=1e-4)
 
+    def forward():
+        tm.eval()
+        with torch.inference_mode():
+            tm(xt)
+
     def one():
+        tm.train()
         opt.zero_grad(set_to_none=True)
         logits = tm(xt)
         ce = torch.nn.functional.binary_cross_entropy_with_logits(logits, tgt_t, reduction="none")
@@ -127,10 +138,16 @@ def bench_torch(width, flax_model, config):
         loss.backward()
         opt.step()
 
+    forward()
     one()
-    train = _median_time(one)
-    return {"forward_s": fwd, "images_per_s": B / fwd, "train_step_s": train,
-            "max_abs_logit_diff": max_diff, "threads": torch.get_num_threads()}
+    info = {"max_abs_logit_diff": max_diff, "threads": torch.get_num_threads()}
+    return {"forward": forward, "train_step": one}, info
+
+
+def _summary(times, prefix):
+    fwd, step = times[prefix + "forward"], times[prefix + "train_step"]
+    return {"forward_s": fwd[0], "forward_median_s": fwd[1], "images_per_s": B / fwd[0],
+            "train_step_s": step[0], "train_step_median_s": step[1]}
 
 
 def _copy_flax_to_torch(fm, tm):
@@ -174,15 +191,21 @@ def main(out_dir: pathlib.Path):
     except ImportError:
         have_torch = False
     results = {"input": [B, H, W, 4], "arch": "resnet18", "devices": str(jax.devices()),
-               "rows": []}
+               "reps": REPS, "loadavg_before": os.getloadavg(), "rows": []}
     for width in WIDTHS:
-        fl, model, cfg = bench_flax(width)
-        row = {"width": width, "flax": fl}
+        flax_fns, flax_info, model, cfg = bench_flax(width)
+        fns = {"flax_" + k: f for k, f in flax_fns.items()}
         if have_torch:
-            row["torch"] = bench_torch(width, model, cfg)
-            row["forward_speedup"] = row["torch"]["forward_s"] / fl["forward_s"]
-            row["train_speedup"] = row["torch"]["train_step_s"] / fl["train_step_s"]
+            torch_fns, torch_info = bench_torch(width, model, cfg)
+            fns.update({"torch_" + k: f for k, f in torch_fns.items()})
+        times = _interleaved_times(fns)
+        row = {"width": width, "flax": dict(_summary(times, "flax_"), **flax_info)}
+        if have_torch:
+            row["torch"] = dict(_summary(times, "torch_"), **torch_info)
+            row["forward_speedup"] = row["torch"]["forward_s"] / row["flax"]["forward_s"]
+            row["train_speedup"] = row["torch"]["train_step_s"] / row["flax"]["train_step_s"]
         results["rows"].append(row)
+    results["loadavg_after"] = os.getloadavg()
     (out_dir / "detector.json").write_text(json.dumps(results, indent=2))
     print(f"detector ResNet-18 stride 8, input {B}x{H}x{W}x4, CPU ({jax.device_count()} device)")
     print(f"{'width':>6} {'flax fwd img/s':>15} {'torch fwd img/s':>16} {'ratio':>6} "
@@ -195,7 +218,9 @@ def main(out_dir: pathlib.Path):
               f"{(t['train_step_s'] if t else float('nan')):13.3f} "
               f"{r.get('train_speedup', float('nan')):6.2f} "
               f"{(t['max_abs_logit_diff'] if t else float('nan')):12.2e}")
-    print("ratio = torch time / flax time (> 1: flax faster)")
+    print("ratio = torch time / flax time (> 1: flax faster); best of "
+          f"{REPS} interleaved repetitions; load average {results['loadavg_before'][0]:.1f} "
+          f"before, {results['loadavg_after'][0]:.1f} after")
     return results
 
 

@@ -10,6 +10,13 @@ paper found it did not help).
 Layout is NHWC throughout. Paddings are those of torchvision's ResNet (7x7/2 pad 3, 3x3
 max-pool/2 pad 1, 3x3 pad = dilation), so weights imported from a torchvision state dict
 compute the same function, and an input of H x W gives ``ceil(H/8) x ceil(W/8)`` cells.
+
+Evaluation on the CPU: every convolution goes through :func:`conv2d` and the max pooling
+through :func:`max_pool`, which compute the functions (and gradients) of
+``lax.conv_general_dilated`` and ``nnx.max_pool`` in forms that XLA:CPU runs faster (the
+stem on space-to-depth blocks, kernel gradients of the wide and of the 1 x 1 convolutions
+as per-tap GEMMs, the pooling gradient as masked strided copies); parameters and outputs
+are those of the plain layers.
 """
 
 from __future__ import annotations
@@ -158,7 +165,7 @@ def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0,
 def _nnx_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
                               rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
                               precision=None, **kwargs):
-    """The ``conv_general_dilated`` hook of the detector's ``nnx.Conv`` layers (-> :func:`conv2d`)."""
+    """The ``conv_general_dilated`` hook of the detector's ``nnx.Conv`` layers (calls conv2d)."""
     del dimension_numbers, precision, kwargs  # nnx.Conv passes NHWC/HWIO and the defaults
     strides, dil = tuple(window_strides), tuple(rhs_dilation or (1, 1))
     pads = tuple(tuple(p) for p in padding) if not isinstance(padding, str) else None
