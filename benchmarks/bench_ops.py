@@ -173,8 +173,16 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
                 if ndi is None:
                     entry["scipy_edt_s"] = "not installed"
                 else:
-                    best, best_cpu = float("inf"), float("inf")
-                    for _ in range(repeats):
+                    # ops auto and EDT alternate, best of 10 each, so both see the same
+                    # load on a shared machine.
+                    fn_auto = jax.jit(
+                        functools.partial(ops.distance_transform_2d, a=(1.0, 1.0), b=(0.0, 0.0))
+                    )
+                    best, best_cpu, best_ops = float("inf"), float("inf"), float("inf")
+                    for _ in range(max(repeats, 10)):
+                        t0 = time.perf_counter()
+                        jax.block_until_ready(fn_auto(fj))
+                        best_ops = min(best_ops, time.perf_counter() - t0)
                         c0, t0 = time.process_time(), time.perf_counter()
                         edt = np.stack([ndi.distance_transform_edt(~m) ** 2 for m in inside])
                         wall = time.perf_counter() - t0
@@ -182,6 +190,7 @@ def bench_dt(rng, repeats: int, envelope_numpy: bool) -> dict:
                             best, best_cpu = wall, time.process_time() - c0
                     entry["scipy_edt_cpu_s"] = best_cpu
                     entry["scipy_edt_s"] = best
+                    entry["ops_auto_beside_edt_s"] = best_ops
                     entry["equal_scipy_edt"] = bool(np.array_equal(-out, np.round(edt)))
             row[case] = entry
         results[name] = row
@@ -421,7 +430,8 @@ def _ratio(a, b) -> str:
 
 def print_tables(res: dict) -> None:
     print(
-        "\n== ops: distance transform 2-D (seconds per batch of maps; ratio = peer / ops auto) =="
+        "\n== ops: distance transform 2-D (seconds per batch of maps; ratio = peer / ops auto;"
+        " vs EDT: both alternating, best of 10) =="
     )
     print(
         f"{'maps':<11}{'case':<8}{'ops auto':>10}{'ops dense':>10}{'ops env':>10}"
@@ -435,12 +445,13 @@ def print_tables(res: dict) -> None:
             env = e.get("numpy_envelope_s", "skipped")
             checks = [k for k in e if k.startswith("equal_")]
             exact = all(e[k] for k in checks)
+            vs_edt = _ratio(edt, e.get("ops_auto_beside_edt_s", e["ops_auto_s"]))
             print(
                 f"{name:<11}{case:<8}{_fmt(e['ops_auto_s']):>10}{_fmt(e['ops_dense_s']):>10}"
                 f"{_fmt(e['ops_envelope_s']):>10}{_fmt(e['ops_hybrid_s']):>10}"
                 f"{_fmt(e['ops_auto_argmax_s']):>10}{_fmt(e['numpy_dense_s']):>10}{_fmt(env):>10}"
                 f"{_fmt(edt):>11}{_ratio(e['numpy_dense_s'], e['ops_auto_s']):>8}"
-                f"{_ratio(edt, e['ops_auto_s']) if case == 'binary' else '-':>8}  {exact}"
+                f"{vs_edt if case == 'binary' else '-':>8}  {exact}"
             )
     t = res["tree"]
     print(
