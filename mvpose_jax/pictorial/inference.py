@@ -141,22 +141,37 @@ def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
         zero = jnp.zeros((k * m, k * m), jnp.float32)
         return tuple(None if p < 0 else zero for p in _PARENTS)
     ch, pa = np.asarray(_CHILDREN), np.asarray(_EDGE_PARENTS)
-    uc, up = cand.uv[ch][:, None, None, :, None, :], cand.uv[pa][:, :, None, None, None, :]
-    anchor = params.anchors[ch][:, None, None, None, :, :]  # (E, 1, 1, 1, mc, 2)
-    w = params.w[ch][:, None, :, None, :, :]  # (E, 1, mp, 1, mc, 5)
-    rel = ((uc - up) - anchor) / config.disp_scale_px  # (E, Kp, 1, Kc, mc, 2)
-    dc, dr = rel[..., 0], rel[..., 1]
+    # Child quantities expanded to the child's S = K * m states (column s = kc * m + tc) by
+    # products with constant one-hot matrices: exact (one term of 1 * x, the rest 0 * y),
+    # and a dot is never fused into its consumer, so the table expression below indexes
+    # every operand by plain loop indices (the long column axis is the minor one) instead
+    # of dividing state indices by m per element.
+    by_cand = jnp.asarray(np.repeat(np.eye(k, dtype=np.float32), m, axis=0))  # (S, K)
+    by_type = jnp.asarray(np.tile(np.eye(m, dtype=np.float32), (k, 1)))  # (S, m)
+    hi = jax.lax.Precision.HIGHEST
+    col_uv = jnp.einsum("sk,ekd->esd", by_cand, cand.uv[ch], precision=hi)  # (E, S, 2)
+    col_anchor = jnp.einsum("st,etd->esd", by_type, params.anchors[ch], precision=hi)
+    col_w = jnp.einsum("st,eptf->epsf", by_type, params.w[ch], precision=hi)  # (E, mp, S, 5)
+    col_b = jnp.einsum("st,ept->eps", by_type, params.b_edge[ch], precision=hi)  # (E, mp, S)
+    up = cand.uv[pa][:, :, None, None, :]  # (E, Kp, 1, 1, 2)
+    rel = ((col_uv[:, None, None] - up) - col_anchor[:, None, None]) / config.disp_scale_px
+    dc, dr = rel[..., 0], rel[..., 1]  # (E, Kp, 1, S)
+    w = col_w[:, None]  # (E, 1, mp, S, 5)
     e = w[..., 1] * dc + w[..., 2] * (dc * dc) + w[..., 3] * dr + w[..., 4] * (dr * dr)
     if config.use_3d:
-        diff = cand.xyz[ch][:, None, :, :] - cand.xyz[pa][:, :, None, :] + 1e-9  # (E, Kp, Kc, 3)
+        col_xyz = jnp.einsum("sk,ekd->esd", by_cand, cand.xyz[ch], precision=hi)  # (E, S, 3)
+        col_dv = jnp.einsum(
+            "sk,ek->es", by_cand, cand.depth_valid[ch].astype(jnp.float32), precision=hi
+        )
+        diff = col_xyz[:, None, :, :] - cand.xyz[pa][:, :, None, :] + 1e-9  # (E, Kp, S, 3)
         sq = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
         d = jnp.sqrt(sq) / 1000.0
         length = params.lengths[ch][:, None, None] if config.length_anchor else 0.0
         d3 = jnp.minimum(jnp.abs(d - length), config.max_d3_m)
-        both = cand.depth_valid[ch][:, None, :] & cand.depth_valid[pa][:, :, None]
+        both = (col_dv[:, None, :] > 0.5) & cand.depth_valid[pa][:, :, None]
         d3 = jnp.where(both, d3, config.missing_depth_m)
-        e = e + w[..., 0] * d3[:, :, None, :, None]
-    e = e + params.b_edge[ch][:, None, :, None, :]
+        e = e + w[..., 0] * d3[:, :, None, :]
+    e = e + col_b[:, None]
     stacked = e.reshape(len(_CHILDREN), k * m, k * m)
     tables = [None] * NUM_JOINTS
     for i, c in enumerate(_CHILDREN):
