@@ -207,8 +207,14 @@ class ChainSource:
         return R.EnergyConfig(stride=OUTPUT_STRIDE / s, offset=CELL_OFFSET / s)
 
     def frame_inputs(self, frame):
-        """The chain's inputs for one frame (keys as :func:`frame_inputs`), or None when the
-        chain finds no skeleton; ``views`` are the views that had both images."""
+        """The chain's inputs for one frame, or None when the chain finds no skeleton.
+
+        Returns:
+          dict with the keys of :func:`frame_inputs` (``init`` (N, J, 3) the fused
+          skeletons, ``support`` (N,) their supporting views, ``gt`` (P, J, 3) every
+          annotated person; ``scores``, ``depth`` and ``rig`` of the views that had both
+          images) and ``score`` (N,) the fused skeletons' scores.
+        """
         from mvpose_jax import detector as det
         from mvpose_jax import pipeline
 
