@@ -214,14 +214,14 @@ def _max_pool_bwd(k, stride, padding, residuals, g):
     xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)),
                  constant_values=-jnp.inf)
     hp, wp = xp.shape[1:3]
-    taken = jnp.zeros(y.shape, bool)
+    # one variadic reduction picks the first maximal tap; comparing taps with ``y`` instead
+    # could match nothing where XLA recomputes a fused producer of x with other rounding.
+    first = jnp.argmax(jnp.stack(_max_pool_taps(xp, k, stride, ho, wo), axis=-1), axis=-1)
     dxp = jnp.zeros(xp.shape, g.dtype)
-    for t, tap in enumerate(_max_pool_taps(xp, k, stride, ho, wo)):
+    for t in range(k * k):
         i, j = divmod(t, k)
-        sel = (tap == y) & ~taken
-        taken = taken | sel
         hi_h, hi_w = hp - i - stride * (ho - 1) - 1, wp - j - stride * (wo - 1) - 1
-        dxp = dxp + jax.lax.pad(jnp.where(sel, g, 0.0), jnp.zeros((), g.dtype),
+        dxp = dxp + jax.lax.pad(jnp.where(first == t, g, 0.0), jnp.zeros((), g.dtype),
                                 ((0, 0, 0), (i, hi_h, stride - 1), (j, hi_w, stride - 1),
                                  (0, 0, 0)))
     return (dxp[:, padding:padding + h, padding:padding + w],)

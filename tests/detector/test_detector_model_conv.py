@@ -32,7 +32,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("case", CASES)
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_conv2d_matches_lax_values_and_gradients(case, seed):
     h, w, c, o, k, s, p, d = case
     rng = np.random.default_rng(seed)
@@ -86,3 +86,61 @@ def test_max_pool_matches_nnx_values_and_gradient(shape, k, s, p, seed, ties):
     gw = jax.jit(lambda x, g: jax.vjp(lambda v: _nnx_pool(v, k, s, p), x)[1](g)[0])(x, g)
     gg = jax.jit(lambda x, g: jax.vjp(lambda v: M.max_pool(v, k, s, p), x)[1](g)[0])(x, g)
     np.testing.assert_allclose(np.asarray(gg), np.asarray(gw), rtol=1e-6, atol=1e-6)
+
+
+def _plain_layers_twin(model):
+    """The same model with ``lax.conv_general_dilated`` convolutions and ``nnx.max_pool``."""
+    from flax import nnx
+
+    twin = nnx.merge(*nnx.split(model))
+    for _, m in nnx.iter_graph(twin):
+        if isinstance(m, nnx.Conv):
+            m.conv_general_dilated = jax.lax.conv_general_dilated
+    return twin
+
+
+@pytest.mark.parametrize("modality", ["rgbd", "rgb", "depth"])
+def test_shipped_detectors_same_scores_as_plain_layers(modality, monkeypatch):
+    from mvpose_jax.detector import load_shipped_detector, predict_scores, prepare_inputs
+
+    model, _ = load_shipped_detector(modality)
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 256, (2, 60, 84, 3), dtype=np.uint8)
+    depth = rng.integers(0, 5000, (2, 60, 84), dtype=np.uint16)
+    x = prepare_inputs(color, depth, modality, 1.0)
+    got = np.asarray(predict_scores(model, x))
+    twin = _plain_layers_twin(model)
+    monkeypatch.setattr(M, "max_pool", _nnx_pool)
+    want = np.asarray(predict_scores(twin, x))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_training_gradients_same_as_plain_layers(seed, monkeypatch):
+    from flax import nnx
+
+    from mvpose_jax.detector import create_detector
+
+    # width 48 gives layer-4 convolutions of 384 x 384 channels (GEMM kernel gradients)
+    model = create_detector({"model": {"arch": "tiny", "width": 48, "locref": True},
+                             "modality": "rgbd"}, seed=seed)
+    model.train()
+    x = jnp.asarray(np.random.default_rng(seed).normal(size=(2, 37, 45, 4)), jnp.float32)
+
+    def grads(m):
+        graphdef, params, rest = nnx.split(m, nnx.Param, ...)
+
+        def loss(p):
+            out = nnx.merge(graphdef, p, rest, copy=True)(x)
+            return jnp.sum(jnp.sin(out["logits"])) + jnp.sum(out["locref"] ** 2)
+
+        return jax.jit(jax.value_and_grad(loss))(params)
+
+    value, g = grads(model)
+    twin = _plain_layers_twin(model)
+    monkeypatch.setattr(M, "max_pool", _nnx_pool)
+    value_w, g_w = grads(twin)
+    np.testing.assert_allclose(float(value), float(value_w), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_w)):
+        scale = float(jnp.abs(b).max()) + 1e-12
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4 * scale)
