@@ -65,7 +65,7 @@ HYBRID_MIN_LENGTH = 48
 HYBRID_WINDOWS = (24, 64)
 
 #: the hybrid method's sparse branch sizes (finite entries per line).
-_SPARSE_SIZES = (8, 24)
+_SPARSE_SIZES = (8, 24, 64)
 
 _METHODS = ("auto", "dense", "envelope", "hybrid")
 
