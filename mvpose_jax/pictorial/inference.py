@@ -122,10 +122,11 @@ def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
 
     Entry ``[kp * m + tp, kc * m + tc]`` of child c's table is
     ``w_c^{tp,tc} . psi(l_p[kp], l_c[kc], tc) + b_c^{tp,tc}``, the same scores as
-    :func:`~mvpose_jax.pictorial.model.potentials`. All edges are built together as one
-    elementwise expression over (E, Kp, mp, Kc, mc) with the 5-feature dot product and the
-    3D norm written out term by term: on CPU a single fusion, where the einsum and the norm
-    reduction of the model's formulation become several small library calls.
+    :func:`~mvpose_jax.pictorial.model.potentials`. All E edges are built together as one
+    elementwise expression over (E, Kp, mp, S_child), with the 5-feature dot product and the
+    3D norm written out term by term: on CPU one vectorised fusion, where the einsum and the
+    norm reduction of the model's formulation become several small library calls. Inputs
+    must be finite (the one-hot expansion below multiplies them by zeros).
 
     Args:
       params: model parameters (m types).
