@@ -67,11 +67,12 @@ def _window_passes(f, a, b, half):
 
 def make_case(kind, rng):
     """Lines (LINES, N) and coefficients that exercise one hybrid branch."""
-    if kind in ("sparse8", "sparse24"):
-        k = 8 if kind == "sparse8" else 24
+    if kind.startswith("sparse"):
+        k = int(kind.removeprefix("sparse"))
+        sizes = (0,) + dt._SPARSE_SIZES
         f = np.full((LINES, N), -np.inf, np.float32)
         for line in f:
-            m = int(rng.integers(1 if k == 8 else 9, k + 1))
+            m = int(rng.integers(sizes[sizes.index(k) - 1] + 1, k + 1))
             line[rng.choice(N, m, replace=False)] = rng.standard_normal(m) * 5
         f[0] = -np.inf  # an all -inf line
         a, b = float(rng.uniform(0.01, 2.0)), float(rng.uniform(-3.0, 3.0))
@@ -108,7 +109,9 @@ def check_argmax(f, val, arg, a, b, exp):
     assert np.all(arg[~np.isfinite(exp)] == 0)
 
 
-@pytest.mark.parametrize("kind", ["sparse8", "sparse24", "window24", "window64", "fallback"])
+@pytest.mark.parametrize(
+    "kind", ["sparse8", "sparse24", "sparse64", "window24", "window64", "fallback"]
+)
 @pytest.mark.parametrize("seed", range(3))
 def test_1d_each_branch_matches_definition(kind, seed):
     rng = np.random.default_rng(100 + seed)
