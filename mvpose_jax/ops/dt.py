@@ -18,7 +18,7 @@ Three exact methods are implemented and picked per line length:
   argmax is a variadic reduction that XLA:CPU does not vectorise).
 - ``"hybrid"``: O(n) per line, with run-time branches (``lax.switch`` / ``lax.cond`` on
   the data), each exact on its own. (1) When no line has more than k finite entries
-  (k = 8 or 24, the smallest that fits), those entries are gathered by pointer chasing
+  (k = 8, 24 or 64, the smallest that fits), those entries are gathered by pointer chasing
   and every p is scored against all of them. (2) Otherwise every p is scored against the
   sources within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]``; a window
   result is kept when it provably dominates every source outside the window (the line
