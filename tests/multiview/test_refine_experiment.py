@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from mvpose_jax import geometry
-
 from mvpose_jax.multiview import refine_experiment as E
 from mvpose_jax.multiview import refine_toy as toy
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
