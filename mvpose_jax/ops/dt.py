@@ -18,9 +18,10 @@ Three exact methods are implemented and picked per line length:
   argmax is a variadic reduction that XLA:CPU does not vectorise).
 - ``"hybrid"``: O(n) per line, with run-time branches (``lax.switch`` / ``lax.cond`` on
   the data), each exact on its own. (1) When no line has more than k finite entries
-  (k = 8, 24 or 64, the smallest that fits), those entries are gathered by pointer chasing
+  (k = 8, 24 or 64 up to n / 2, the smallest that fits), they are gathered by pointer chasing
   and every p is scored against all of them. (2) Otherwise every p is scored against the
-  sources within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]``; a window
+  sources within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]`` (windows
+  narrower than the line only); a window
   result is kept when it provably dominates every source outside the window (the line
   maximum minus the least outside cost, with a relative margin far above float32
   rounding). (3) Otherwise the line is solved by the dense method (lines up to
@@ -263,7 +264,13 @@ def _hybrid_impl(f, a, b, *, axis: int, return_argmax: bool):
     def sparse(k):
         return lambda g: pack(*_sparse_lines(g, a, b, axis, k))
 
-    def windowed(g, halves=HYBRID_WINDOWS):
+    n = f.shape[axis]
+    # Static per length: a sparse size above n / 2 or a window as wide as the line costs
+    # more than the branch after it.
+    sizes = [k for k in _SPARSE_SIZES if 2 * k <= n]
+    windows = tuple(h for h in HYBRID_WINDOWS if h < n - 1)
+
+    def windowed(g, halves=windows):
         if not halves:
             return _fallback_lines(g, a, b, axis, return_argmax)
         best, arg = _window_lines(g, a, b, axis, halves[0])
@@ -274,8 +281,8 @@ def _hybrid_impl(f, a, b, *, axis: int, return_argmax: bool):
         )
 
     most = jnp.max(jnp.sum(f > -jnp.inf, axis=axis))
-    branch = jnp.sum(most > jnp.asarray(_SPARSE_SIZES))
-    out = lax.switch(branch, [sparse(k) for k in _SPARSE_SIZES] + [windowed], f)
+    branch = jnp.sum(most > jnp.asarray(sizes, jnp.int32))
+    out = lax.switch(branch, [sparse(k) for k in sizes] + [windowed], f)
     val = jnp.where(jnp.any(f > -jnp.inf, axis=axis, keepdims=True), out[0], -jnp.inf)
     if not return_argmax:
         return val, None
