@@ -11,9 +11,11 @@ on the fly); the torch step gets precomputed targets and weights. Both see ident
 weights, and the forward outputs are compared (max abs difference reported). torch runs
 with its defaults (intra-op threads = the machine's cores, like XLA's pool). After a
 warm-up (compilation excluded, reported apart) the Flax and torch repetitions alternate,
-so both see the same machine load; the reported time is the best of the repetitions (the
-least disturbed by other processes), the median is kept beside it, and the load average
-before and after the run is recorded. Without torch the torch columns are empty.
+so both see the same machine load (with a short pause before each call, so neither
+framework's idle worker threads still spin on the cores); the reported time is the best
+of the repetitions (the least disturbed by other processes), the median is kept beside
+it, and the load average before and after the run is recorded. Without torch the torch
+columns are empty.
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ from mvpose_jax.detector.train import init_train_state, make_mesh, make_train_st
 
 H, W, B = 408, 544, 2
 WIDTHS = (64, 16)
-REPS = 3
+REPS = 5
+#: idle time before each timed call, so the other framework's worker threads (which spin for
+#: a while after their work) have gone to sleep and do not take the cores from this one.
+PAUSE_S = 0.5
 
 
 def _interleaved_times(fns: dict, reps=REPS) -> dict:
@@ -45,6 +50,7 @@ def _interleaved_times(fns: dict, reps=REPS) -> dict:
     times = {k: [] for k in fns}
     for _ in range(reps):
         for k, fn in fns.items():
+            time.sleep(PAUSE_S)
             t = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - t)
