@@ -34,7 +34,7 @@ def _brute(u, t, parents, k):
     g = lattice._grid(k)
     out = []
     for b in range(B):
-        best, arg = np.inf, None
+        best = np.inf
         energies = {}
         for combo in itertools.product(range(L), repeat=n):
             e = sum(float(u[m, combo[m], b]) for m in range(n))
@@ -43,8 +43,7 @@ def _brute(u, t, parents, k):
                     d = g[combo[p]] - g[combo[c]] + (k - 1)
                     e += float(t[c, (d[0] * K + d[1]) * K + d[2], b])
             energies[combo] = e
-            if e < best:
-                best, arg = e, combo
+            best = min(best, e)
         out.append((best, energies))
     return out
 
