@@ -214,9 +214,14 @@ def _max_pool_bwd(k, stride, padding, residuals, g):
     xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)),
                  constant_values=-jnp.inf)
     hp, wp = xp.shape[1:3]
-    # one variadic reduction picks the first maximal tap; comparing taps with ``y`` instead
-    # could match nothing where XLA recomputes a fused producer of x with other rounding.
-    first = jnp.argmax(jnp.stack(_max_pool_taps(xp, k, stride, ho, wo), axis=-1), axis=-1)
+    # the first maximal tap from one running (max, index) pass over the taps; comparing taps
+    # with ``y`` instead could match nothing where XLA recomputes a fused producer of x with
+    # other rounding.
+    taps = _max_pool_taps(xp, k, stride, ho, wo)
+    best, first = taps[0], jnp.zeros(y.shape, jnp.int32)
+    for t, tap in enumerate(taps[1:], start=1):
+        larger = tap > best
+        best, first = jnp.where(larger, tap, best), jnp.where(larger, t, first)
     dxp = jnp.zeros(xp.shape, g.dtype)
     for t in range(k * k):
         i, j = divmod(t, k)
