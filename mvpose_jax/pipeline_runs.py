@@ -357,7 +357,7 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     train_ds = ds.split(train_days) if train_days else None
     if config.data.max_frames:
         keep = set(test_ds.frame_ids[: int(config.data.max_frames)])
-        test_ds = _subset(test_ds, keep)
+        test_ds = test_ds.subset(keep)
     pl = build_pipeline(config)
     metrics = train_and_test(pl, train_ds, test_ds, workdir, config,
                              progress=bool(config.runner.progress))
@@ -377,19 +377,6 @@ def _is_main() -> bool:
     import jax
 
     return jax.process_index() == 0
-
-
-def _subset(dataset, frame_ids: set):
-    """The dataset restricted to some frames (keeps their images and annotations)."""
-    from mvpose_jax.data.mvor import MVORDataset
-
-    d = dict(dataset.json)
-    iids = {i for fid in frame_ids for i in dataset.image_ids_of(fid)}
-    d["images"] = [e for e in d["images"] if int(e["id"]) in iids]
-    d["multiview_images"] = [e for e in d["multiview_images"] if str(e["id"]) in frame_ids]
-    d["annotations"] = [e for e in d["annotations"] if int(e["image_id"]) in iids]
-    d["annotations3D"] = [e for e in d["annotations3D"] if str(e["image_ids"]) in frame_ids]
-    return MVORDataset(d, root=dataset.root, source=f"{dataset.source}[{len(frame_ids)} frames]")
 
 
 def synthetic_dataset(syn_cfg, *, progress: bool = True) -> pathlib.Path:
@@ -503,8 +490,8 @@ def run_crossval(config, workdir: str | None = None) -> dict:
     for d in days:
         train_days = [x for x in days if x != d]
         print(f"[crossval] fold: test day {d}, train days {train_days}")
-        test_ds = _subset(ds, set(by_day[d]))
-        train_ds = _subset(ds, {f for x in train_days for f in by_day[x]})
+        test_ds = ds.subset(by_day[d])
+        train_ds = ds.subset(f for x in train_days for f in by_day[x])
         fold_dir = workdir / f"fold_{d}"
         m = train_and_test(pl, train_ds, test_ds, fold_dir, config, train_dir=workdir / "front",
                            progress=bool(config.runner.progress))
@@ -513,7 +500,7 @@ def run_crossval(config, workdir: str | None = None) -> dict:
         print(format_report(m, f"fold: test day {d}"))
         records += [r for r in pipeline.collect_results(fold_dir)
                     if r["frame_id"] in set(by_day[d])]
-    tested = _subset(ds, {r["frame_id"] for r in records})
+    tested = ds.subset(r["frame_id"] for r in records)
     pooled = evaluate_records(tested, records, workdir)
     pooled["folds"] = folds
     pooled["config"] = config.to_dict()

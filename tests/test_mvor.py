@@ -167,6 +167,13 @@ def test_split_by_day(tmp_path):
     assert ds.split(2).frame_ids == [f.frame_id for f in frames if f.day == 2]
     with pytest.raises(ValueError, match=r"days \[3\]"):
         ds.split([3])
+    keep = {frames[1].frame_id, frames[4].frame_id}
+    part = ds.subset(keep)
+    assert set(part.frame_ids) == keep and len(part.json["images"]) == 2 * 3
+    assert len(part.json["annotations3D"]) == sum(len(frames[i].persons3d) for i in (1, 4))
+    assert {part.frame(f).frame_id for f in part.frame_ids} == keep
+    with pytest.raises(KeyError, match="no frame"):
+        ds.subset(["nope"])
 
 
 def test_lazy_reading_and_missing_image(tmp_path):

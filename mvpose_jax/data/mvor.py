@@ -586,6 +586,21 @@ class MVORDataset:
             raise ValueError(f"{self.source}: split asks for days {sorted(unknown)} but the "
                              f"dataset has days {self.days}")
         fids = {fid for fid in self.frame_ids if self.day_of(fid) in days}
+        return self._restricted(fids, f"{self.source}[days {sorted(days)}]")
+
+    def subset(self, frame_ids: Iterable[str]) -> MVORDataset:
+        """The given frames (same root), as a new dataset whose ``json`` holds only their
+        images and annotations.
+
+        Raises:
+          KeyError: for a frame id the dataset does not have.
+        """
+        fids = {str(f) for f in frame_ids}
+        for fid in sorted(fids):
+            self.image_ids_of(fid)  # raises KeyError naming an unknown frame
+        return self._restricted(fids, f"{self.source}[{len(fids)} frames]")
+
+    def _restricted(self, fids: set, source: str) -> MVORDataset:
         iids = {i for fid in fids for i in self._frames[fid]}
         d = dict(self.json)
         d["images"] = [e for e in self.json["images"] if int(e["id"]) in iids]
@@ -593,7 +608,7 @@ class MVORDataset:
         d["annotations"] = [e for e in self.json["annotations"] if int(e["image_id"]) in iids]
         d["annotations3D"] = [e for e in self.json["annotations3D"]
                               if str(e["image_ids"]) in fids]
-        return MVORDataset(d, root=self.root, source=f"{self.source}[days {sorted(days)}]")
+        return MVORDataset(d, root=self.root, source=source)
 
     def _root_required(self) -> Path:
         if self.root is None:

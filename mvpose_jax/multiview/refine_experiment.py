@@ -273,19 +273,6 @@ def to_predictions(frame, joints_room, valid, support, score=None):
     return predictions3d_from_arrays(frame.frame_id, ref, valid, score, support)
 
 
-def subset(dataset, frame_ids: set):
-    """The dataset restricted to some frames (their images and annotations)."""
-    from mvpose_jax.data.mvor import MVORDataset
-
-    d = dict(dataset.json)
-    iids = {i for fid in frame_ids for i in dataset.image_ids_of(fid)}
-    d["images"] = [e for e in d["images"] if int(e["id"]) in iids]
-    d["multiview_images"] = [e for e in d["multiview_images"] if str(e["id"]) in frame_ids]
-    d["annotations"] = [e for e in d["annotations"] if int(e["image_id"]) in iids]
-    d["annotations3D"] = [e for e in d["annotations3D"] if str(e["image_ids"]) in frame_ids]
-    return MVORDataset(d, root=dataset.root, source=f"{dataset.source}[{len(frame_ids)} frames]")
-
-
 def run_table2(dataset, mu, config, progress=print, chain=None):
     """Initial / after opt. / opt. without Phi_depth (/ + polish) predictions and errors3d.
 
@@ -338,7 +325,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             examples.append(dict(frame=frame, inp=inp, out=out))
         if progress and (i + 1) % 10 == 0:
             progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
-    run = subset(dataset, set(frame_ids))  # missed people counted on the frames run only
+    run = dataset.subset(frame_ids)  # missed people counted on the frames run only
     metrics = {k: errors3d(run, p) for k, p in preds.items()}
     if chain is not None:
         for m in metrics.values():
