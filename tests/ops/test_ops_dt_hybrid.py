@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.ndimage as ndi
+from test_ops_dt import assert_close_with_inf
 
 from mvpose_jax import ops
 from mvpose_jax.ops import distance_transform_1d, distance_transform_2d, dt
@@ -38,13 +39,6 @@ def brute_2d(f, a, b):
             cost = a[0] * dy * dy + b[0] * dy + a[1] * dx * dx + b[1] * dx
             out[..., y, x] = (flat - cost.reshape(-1)).max(-1)
     return out
-
-
-def assert_close_with_inf(got, exp, tol=1e-4):
-    got = np.asarray(got)
-    np.testing.assert_array_equal(np.isneginf(got), np.isneginf(exp))
-    fin = np.isfinite(exp)
-    np.testing.assert_allclose(got[fin], exp[fin], rtol=tol, atol=tol)
 
 
 def branch_of(f, a, b):

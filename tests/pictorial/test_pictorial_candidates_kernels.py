@@ -1,14 +1,14 @@
 """Oracle tests of the building blocks of single-view inference: the peak test, the masked
 median, the depth windows, the edge tables, greedy suppression and slot selection."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_pictorial_inference import random_params
 
-from mvpose_jax.pictorial import PSConfig, detect, init_params, potentials, reference, toy
+from mvpose_jax.pictorial import PSConfig, detect, potentials, reference, toy
 from mvpose_jax.pictorial.candidates import (
     depth_at,
     extract_candidates,
@@ -103,25 +103,6 @@ def test_depth_at_equals_reference_for_window_sizes(seed, windows):
     np.testing.assert_array_equal(np.asarray(empty), 0.0)
 
 
-def _random_params(config, rng):
-    m = config.num_types
-    p = init_params(
-        config,
-        anchors=rng.normal(scale=15.0, size=(NUM_JOINTS, m, 2)),
-        lengths=rng.uniform(0.1, 0.5, NUM_JOINTS),
-        trained=True,
-    )
-    f = lambda x: jnp.asarray(x, jnp.float32)
-    return dataclasses.replace(
-        p,
-        w=f(
-            np.asarray(p.w)
-            + rng.normal(scale=0.5, size=p.w.shape) * (PARENTS >= 0)[:, None, None, None]
-        ),
-        b_edge=f(rng.normal(size=p.b_edge.shape)),
-    )
-
-
 @pytest.mark.parametrize("seed", range(3))
 @pytest.mark.parametrize(
     "cfg",
@@ -138,7 +119,7 @@ def test_edge_tables_equal_model_potentials(seed, cfg):
     depth = rng.uniform(1500, 3500, size=(64, 80))
     depth[rng.uniform(size=depth.shape) < 0.7] = 0
     cand = _extract(jnp.asarray(scores), jnp.asarray(depth, jnp.float32), cam, config=cfg)
-    params = _random_params(cfg, rng)
+    params = random_params(cfg, rng)
     _, pw, _ = _potentials(params, cand, config=cfg)
     tables = _edge_tables(params, cand, config=cfg)
     for c in range(NUM_JOINTS):
@@ -186,7 +167,7 @@ def test_fewer_root_states_than_people_slots(seed):
     cam = toy.toy_camera()
     scores = rng.uniform(size=(NUM_JOINTS, 30, 40)).astype(np.float32) ** 2
     depth = rng.uniform(1500, 3500, size=(cam.height, cam.width)).astype(np.uint16)
-    params = _random_params(cfg, rng)
+    params = random_params(cfg, rng)
     out = jax.device_get(detect(params, scores, depth, cam))
     ref = reference.detect(params, scores, depth, cam.focal, cam.principal, cfg)
     np.testing.assert_array_equal(out.valid, ref["valid"])
