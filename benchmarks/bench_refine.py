@@ -10,7 +10,8 @@ Side by side, on the toy scene of :mod:`mvpose_jax.multiview.refine_toy` at MVOR
 * the (lambda1, lambda2) grid 11 x 11 by ``jax.vmap`` (``refine_grid``) against a Python
   loop over lambda (``refine_batch`` per lambda), per frame.
 
-Sizes are small enough for a shared 2-core machine; the counts actually run are recorded.
+Throughput is the best of 5 timed calls after a warm-up (the shared cores are noisy). Sizes
+are small enough for a shared 2-core machine; the counts actually run are recorded.
 """
 
 from __future__ import annotations
@@ -198,7 +199,7 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     maps = R.prepare_maps(scene.scores, scene.depth)
     res["prepare_maps_seconds"] = _best(lambda: R.prepare_maps(scene.scores, scene.depth), 2)
     batches = (1, 16) if quick else (1, 16, 256)
-    res["jax"] = bench_throughput(scene, maps, mu, batches, 2)
+    res["jax"] = bench_throughput(scene, maps, mu, batches, 5)
     res["numpy"] = bench_numpy(scene, maps, mu, 1 if quick else 3)
     res["pgmax"] = bench_pgmax(scene, maps, mu, 1 if quick else 2, 16 if quick else 64, 2)
     nf = 2 if quick else 3
