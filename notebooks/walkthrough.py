@@ -211,7 +211,7 @@ else:
 # %%
 from mvpose_jax import evaluate  # noqa: E402
 
-one = pipeline_runs._subset(ds, {frame_id})
+one = ds.subset([frame_id])
 paths = pipeline.export_predictions([result], OUT / "predictions")
 before = evaluate.errors3d(one, paths["predictions3d_initial"])
 after = evaluate.errors3d(one, paths["predictions3d"])
