@@ -178,20 +178,14 @@ def main(out_dir: pathlib.Path) -> dict:
     }
     (out_dir / "pipeline.json").write_text(json.dumps(result, indent=1))
 
-    fig = viz.plot_curves(PEOPLE, {
-        "total": people["seconds_per_frame"],
-        **{k: [s[k] for s in people["stage_seconds_per_frame"]]
-           for k in ("detector", "pictorial", "refine", "prior")}},
-        xlabel="clinicians in the frame (3 views)", ylabel="seconds per frame",
-        title="pipeline time vs people")
-    viz.save_figure(fig, out_dir / "pipeline_people.png")
-    fig = viz.plot_curves(VIEWS, {
-        "total": views["seconds_per_frame"],
-        **{k: [s[k] for s in views["stage_seconds_per_frame"]]
-           for k in ("detector", "pictorial", "refine", "prior")}},
-        xlabel="views (2 clinicians)", ylabel="seconds per frame",
-        title="pipeline time vs views")
-    viz.save_figure(fig, out_dir / "pipeline_views.png")
+    for name, xs, sweep, xlabel in (("people", PEOPLE, people, "clinicians in the frame (3 views)"),
+                                    ("views", VIEWS, views, "views (2 clinicians)")):
+        fig = viz.plot_curves(xs, {
+            "total": sweep["seconds_per_frame"],
+            **{k: [s[k] for s in sweep["stage_seconds_per_frame"]]
+               for k in ("detector", "pictorial", "refine", "prior")}},
+            xlabel=xlabel, ylabel="seconds per frame", title=f"pipeline time vs {name}")
+        viz.save_figure(fig, out_dir / f"pipeline_{name}.png")
     shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(result))
     return result

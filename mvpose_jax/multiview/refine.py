@@ -332,10 +332,7 @@ def _bilinear_take(flat: jax.Array, base, x, y, h: int, w: int):
 def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: geometry.Rig,
                      config: EnergyConfig):
     """:func:`_unary_costs` on coordinate arrays x, y, z (Js, ...) (structure of arrays)."""
-    if isinstance(joints, jax.Array):
-        joints = joints.astype(jnp.int32)  # traced joint ids (e.g. inside lax.map)
-    else:
-        joints = np.asarray(tuple(int(j) for j in joints), np.int32)
+    joints = np.asarray(tuple(int(j) for j in joints), np.int32)
     Js = joints.shape[0]
     V, J, h, w = maps.conf.shape
     H, W = rig.image_size
@@ -471,15 +468,9 @@ def _build_tree(fixed: tuple[int, ...]) -> _Tree:
                  tuple(slot_parents), tuple(slot_edges))
 
 
-def _label_grid(k: int) -> np.ndarray:
-    """(k**3, 3) int label coordinates in [0, k-1], x slowest (C order)."""
-    g = np.stack(np.meshgrid(np.arange(k), np.arange(k), np.arange(k), indexing="ij"), -1)
-    return g.reshape(-1, 3).astype(np.int32)
-
-
 def label_offsets(k: int, step: float) -> np.ndarray:
     """(k**3, 3) float32 displacements (mm) of a k x k x k cube centred on 0, C order."""
-    return ((_label_grid(k) - (k - 1) / 2.0) * step).astype(np.float32)
+    return np.asarray(ops.cube_offsets(k, step))
 
 
 # --------------------------------------------------------------------------- stages
@@ -526,7 +517,8 @@ def _pair_tables(X, mu, k: int, step, tree: _Tree):
     par = np.array([free[p] if p >= 0 else free[c] for c, p in enumerate(tree.slot_parents)])
     is_edge = np.array([e >= 0 for e in tree.slot_edges])
     mu_slot = mu[np.maximum(np.array(tree.slot_edges), 0)] * jnp.asarray(is_edge, jnp.float32)
-    dgrid = jnp.asarray(_label_grid(K) - (k - 1), jnp.float32) * step  # (K**3, 3)
+    # Label differences (parent - child) in [-(k-1), k-1]**3: the offsets of a K-cube.
+    dgrid = ops.cube_offsets(K, 1.0) * step  # (K**3, 3)
     base = X[par] - X[free]  # (Jf, 3, B)
     sq = sum(jnp.square(base[:, a, None, :] + dgrid[None, :, a, None]) for a in range(3))
     tables = jnp.abs(jnp.sqrt(sq) - mu_slot[:, None, None]) * 1e-3
@@ -549,7 +541,7 @@ def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig:
     Returns:
       new X (J, 3, B) and the stage's minimum energy (B,).
     """
-    disp = jnp.asarray(_label_grid(k) - (k - 1) / 2.0, jnp.float32) * step  # (L, 3)
+    disp = ops.cube_offsets(k, 1.0) * step  # (L, 3), the label order of ops.lattice
     free = np.array(tree.free)
     U = _free_unaries(X, lam, mu, disp, maps, rig, tree, config)  # (Jf, L, B)
     tables = _pair_tables(X, mu, k, step, tree)
