@@ -112,17 +112,24 @@ def _grid(k: int) -> np.ndarray:
 
 
 def _minplus(table: jax.Array, cost: jax.Array, k: int) -> jax.Array:
-    """(K, K, K, B) table, (k, k, k, B) child costs → (k, k, k, B) messages (no checks)."""
+    """(K, K, K, B) table, (k, k, k, B) child costs → (k, k, k, B) messages (no checks).
+
+    One loop step per (bx, by) child row, the k labels bz of the row unrolled: one fused
+    pass over the messages per row instead of one per label, and k * k loop steps instead
+    of k**3, which is what a small batch pays for.
+    """
     B = cost.shape[-1]
     c = k - 1
 
     def body(i, out):
-        bx, by, bz = i // (k * k), (i // k) % k, i % k
-        win = jax.lax.dynamic_slice(table, (c - bx, c - by, c - bz, 0), (k, k, k, B))
-        return jnp.minimum(out, win + cost[bx, by, bz])
+        bx, by = i // k, i % k
+        for bz in range(k):
+            win = jax.lax.dynamic_slice(table, (c - bx, c - by, c - bz, 0), (k, k, k, B))
+            out = jnp.minimum(out, win + cost[bx, by, bz])
+        return out
 
     init = jnp.full((k, k, k, B), jnp.inf, cost.dtype)
-    return jax.lax.fori_loop(0, k ** 3, body, init)
+    return jax.lax.fori_loop(0, k * k, body, init)
 
 
 def lattice_min_convolution(table, cost, k: int) -> jax.Array:
