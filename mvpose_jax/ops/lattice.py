@@ -112,23 +112,24 @@ def _grid(k: int) -> np.ndarray:
 
 
 def _minplus(table: jax.Array, cost: jax.Array, k: int) -> jax.Array:
-    """(K, K, K, B) table, (k, k, k, B) child costs → (k, k, k, B) messages (no checks).
+    """(n, K, K, K, B) tables, (n, k, k, k, B) child costs → (n, k, k, k, B) messages.
 
-    One loop step per (bx, by) child row, the k labels bz of the row unrolled: one fused
-    pass over the messages per row instead of one per label, and k * k loop steps instead
-    of k**3, which is what a small batch pays for.
+    n independent correlations (no checks). One loop step per (bx, by) child row, the k
+    labels bz of the row unrolled: one fused pass over the messages per row instead of one
+    per label, and k * k loop steps instead of k**3, which is what a small batch pays for.
+    The group axis leads, so the caller's (node, label, batch) arrays need no transpose.
     """
-    B = cost.shape[-1]
+    n, B = cost.shape[0], cost.shape[-1]
     c = k - 1
 
     def body(i, out):
         bx, by = i // k, i % k
         for bz in range(k):
-            win = jax.lax.dynamic_slice(table, (c - bx, c - by, c - bz, 0), (k, k, k, B))
-            out = jnp.minimum(out, win + cost[bx, by, bz])
+            win = jax.lax.dynamic_slice(table, (0, c - bx, c - by, c - bz, 0), (n, k, k, k, B))
+            out = jnp.minimum(out, win + cost[:, bx, by, bz, None, None, None])
         return out
 
-    init = jnp.full((k, k, k, B), jnp.inf, cost.dtype)
+    init = jnp.full((n, k, k, k, B), jnp.inf, cost.dtype)
     return jax.lax.fori_loop(0, k * k, body, init)
 
 
@@ -162,8 +163,8 @@ def lattice_min_convolution(table, cost, k: int) -> jax.Array:
         raise ValueError(f"table must have shape ({K ** 3}, {B}) or ({K}, {K}, {K}, {B}) "
                          f"for k = {k} and cost {cost.shape}, got {table.shape}")
     dtype = jnp.result_type(table.dtype, cost.dtype, jnp.float32)
-    out = _minplus(table.astype(dtype).reshape(K, K, K, B), cost.astype(dtype).reshape(k, k, k, B),
-                   k)
+    out = _minplus(table.astype(dtype).reshape(1, K, K, K, B),
+                   cost.astype(dtype).reshape(1, k, k, k, B), k)
     return out.reshape(k ** 3, B)
 
 
@@ -175,10 +176,10 @@ def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
     for group in forest.upward:
         ch = np.asarray(group)
         n = len(ch)
-        cst = jnp.moveaxis(total[ch], 0, 1).reshape(k, k, k, n * B)
-        tab = jnp.moveaxis(tables[ch], 0, 1).reshape(K, K, K, n * B)
-        msg = _minplus(tab, cst, k).reshape(L, n, B)
-        total = total.at[par[ch]].add(jnp.moveaxis(msg, 1, 0))
+        cst = total[ch].reshape(n, k, k, k, B)
+        tab = tables[ch].reshape(n, K, K, K, B)
+        msg = _minplus(tab, cst, k).reshape(n, L, B)
+        total = total.at[par[ch]].add(msg)
     roots = np.asarray(forest.roots)
     root_total = total[roots]  # (R, L, B)
     emin = jnp.sum(jnp.min(root_total, axis=1), axis=0)
