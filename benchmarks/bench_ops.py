@@ -303,6 +303,14 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
         return res.root_scores, ops.tree_backtrack(res, best)
 
     solve_batched = jax.jit(jax.vmap(solve))
+
+    # The floor of any exact max-product over dense tables: every table read once, its
+    # child belief added and each row reduced, one fused XLA op per edge and nothing else
+    # (no message accumulation, no backtracking). It bounds what the kernel can reach here.
+    @jax.jit
+    def add_max_only(u, pw):
+        return [jnp.max(t + u[:, c, None, :], axis=-1) for c, t in enumerate(pw) if t is not None]
+
     # Tables are put on the device once, outside every timed call; NumPy reads its own arrays.
     uj = jax.device_put(unaries)
     tj = [None if t is None else jax.device_put(t) for t in tables]
@@ -312,6 +320,7 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     # in one loop, best wall time of each, so a change in the machine's load hits all alike.
     peers = {
         "ops_per_edge_tables": lambda tj=tj: solve_batched(uj, tj),
+        "floor_add_max_only": lambda tj=tj: add_max_only(uj, tj),
         "numpy": lambda: numpy_tree_solve(unaries, tables, parents),
         "numpy_chunk8": lambda: numpy_tree_solve(unaries, tables, parents, chunk=8),
     }
@@ -462,6 +471,7 @@ def print_tables(res: dict) -> None:
     rows = [
         ("ops, per-edge tables", ops_rate, t["problems"]),
         ("ops, stacked (N,S,S)", t["ops_stacked_table_problems_per_s"], min(t["problems"], 128)),
+        ("floor: add + max only", t["floor_add_max_only_problems_per_s"], t["problems"]),
         ("numpy reference", t["numpy_problems_per_s"], t["problems"]),
         ("numpy, chunks of 8", t["numpy_chunk8_problems_per_s"], t["problems"]),
         ("pgmax (10 it, T=0)", t["pgmax_problems_per_s"], t.get("pgmax_problems", "-")),
@@ -471,6 +481,11 @@ def print_tables(res: dict) -> None:
             f"  {label:<24}{_fmt(rate):>12} problems/s  on {count:>4} problems   "
             f"ops/peer {_ratio(ops_rate, rate)}"
         )
+    floor = t["floor_add_max_only_problems_per_s"]
+    print(
+        f"  the add + max floor alone is {_ratio(floor, t['numpy_problems_per_s'])} the NumPy "
+        f"reference; the kernel reaches {_ratio(ops_rate, floor)} of that floor"
+    )
     print(
         "  checks: "
         + ", ".join(
