@@ -187,6 +187,63 @@ def _copy_flax_to_torch(fm, tm):
         tm.head.bias.copy_(torch.from_numpy(np.array(fm.head.bias[...])))
 
 
+#: the 3 x 3 convolution of each backbone stage of the full-width ResNet-18 at 408 x 544:
+#: (stage, channels, cells, dilation), batch B.
+CONV_LAYERS = (("layer1", 64, (102, 136), 1), ("layer2", 128, (51, 68), 1),
+               ("layer3", 256, (51, 68), 2), ("layer4", 512, (51, 68), 4))
+
+
+def bench_conv_layers(have_torch: bool) -> list[dict]:
+    """One 3 x 3 stage convolution alone, forward and forward + backward, in both frameworks.
+
+    The Flax side is the detector's own :func:`~mvpose_jax.detector.model.conv2d` (what
+    every backbone layer runs), the torch side ``torch.nn.functional.conv2d``; both get the
+    same input and kernel. This locates the whole-model gap layer by layer.
+    """
+    return [_conv_layer(name, c, cells, d, have_torch) for name, c, cells, d in CONV_LAYERS]
+
+
+def _conv_layer(name: str, c: int, cells: tuple, d: int, have_torch: bool) -> dict:
+    from mvpose_jax.detector.model import conv2d
+
+    h, w = cells
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((B, h, w, c), dtype=np.float32)
+    k = (rng.standard_normal((3, 3, c, c)) / np.sqrt(9 * c)).astype(np.float32)
+    xj, kj = jnp.asarray(x), jnp.asarray(k)
+    fwd = jax.jit(lambda a, b: conv2d(a, b, 1, d, d))
+    grad = jax.jit(jax.grad(lambda a, b: jnp.sum(conv2d(a, b, 1, d, d) ** 2), (0, 1)))
+    fns = {"flax_forward": lambda: jax.block_until_ready(fwd(xj, kj)),
+           "flax_fwd_bwd": lambda: jax.block_until_ready(grad(xj, kj))}
+    row = {"stage": name, "channels": c, "cells": [h, w], "dilation": d}
+    if have_torch:
+        import torch
+
+        tx = torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+        tk = torch.from_numpy(np.ascontiguousarray(k.transpose(3, 2, 0, 1)))
+
+        def t_fwd():
+            with torch.no_grad():
+                return torch.nn.functional.conv2d(tx, tk, padding=d, dilation=d)
+
+        def t_bwd():
+            a, b = tx.clone().requires_grad_(True), tk.clone().requires_grad_(True)
+            (torch.nn.functional.conv2d(a, b, padding=d, dilation=d) ** 2).sum().backward()
+
+        fns.update({"torch_forward": t_fwd, "torch_fwd_bwd": t_bwd})
+        ref = t_fwd().numpy().transpose(0, 2, 3, 1)
+        row["max_abs_diff"] = float(np.max(np.abs(np.asarray(fwd(xj, kj)) - ref)))
+    for f in fns.values():
+        f()
+    for key, (best, _) in _interleaved_times(fns, reps=REPS).items():
+        row[key + "_s"] = best
+    row["forward_gflop"] = 2 * 9 * c * c * h * w * B / 1e9
+    if have_torch:
+        row["forward_ratio"] = row["torch_forward_s"] / row["flax_forward_s"]
+        row["fwd_bwd_ratio"] = row["torch_fwd_bwd_s"] / row["flax_fwd_bwd_s"]
+    return row
+
+
 def main(out_dir: pathlib.Path):
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -211,6 +268,7 @@ def main(out_dir: pathlib.Path):
             row["forward_speedup"] = row["torch"]["forward_s"] / row["flax"]["forward_s"]
             row["train_speedup"] = row["torch"]["train_step_s"] / row["flax"]["train_step_s"]
         results["rows"].append(row)
+    results["conv_layers"] = bench_conv_layers(have_torch)
     results["loadavg_after"] = os.getloadavg()
     (out_dir / "detector.json").write_text(json.dumps(results, indent=2))
     print(f"detector ResNet-18 stride 8, input {B}x{H}x{W}x4, CPU ({jax.device_count()} device)")
@@ -227,6 +285,17 @@ def main(out_dir: pathlib.Path):
     print("ratio = torch time / flax time (> 1: flax faster); best of "
           f"{REPS} interleaved repetitions; load average {results['loadavg_before'][0]:.1f} "
           f"before, {results['loadavg_after'][0]:.1f} after")
+    print(f"\none 3x3 stage convolution of the full-width model, batch {B} (ms; ratio = torch / "
+          "flax)")
+    print(f"{'stage':>7} {'C':>4} {'cells':>8} {'dil':>4} {'flax fwd':>9} {'torch fwd':>10} "
+          f"{'ratio':>6} {'flax f+b':>9} {'torch f+b':>10} {'ratio':>6} {'GFLOP/s flax':>13}")
+    for r in results["conv_layers"]:
+        tf, tb = r.get("torch_forward_s", float("nan")), r.get("torch_fwd_bwd_s", float("nan"))
+        print(f"{r['stage']:>7} {r['channels']:>4} {r['cells'][0]:>3}x{r['cells'][1]:<4} "
+              f"{r['dilation']:>4} {1e3 * r['flax_forward_s']:9.1f} {1e3 * tf:10.1f} "
+              f"{r.get('forward_ratio', float('nan')):6.2f} {1e3 * r['flax_fwd_bwd_s']:9.1f} "
+              f"{1e3 * tb:10.1f} {r.get('fwd_bwd_ratio', float('nan')):6.2f} "
+              f"{r['forward_gflop'] / r['flax_forward_s']:13.1f}")
     return results
 
 
