@@ -16,6 +16,10 @@ framework's idle worker threads still spin on the cores); the reported time is t
 of the repetitions (the least disturbed by other processes), the median is kept beside
 it, and the load average before and after the run is recorded. Without torch the torch
 columns are empty.
+
+A second table times one 3 x 3 convolution of each backbone stage of the full-width model
+alone (the detector's ``conv2d`` against ``torch.nn.functional.conv2d``, same input and
+kernel, forward and forward + backward), which shows where the whole-model gap comes from.
 """
 
 from __future__ import annotations
