@@ -177,3 +177,19 @@ def test_fewer_root_states_than_people_slots(seed):
     np.testing.assert_array_equal(out.types[v], ref["types"][v])
     np.testing.assert_allclose(out.uv[v], ref["uv"][v], atol=1e-3)
     assert np.all(out.uv[~out.valid] == 0) and np.all(np.isneginf(out.score[~out.valid]))
+
+
+@pytest.mark.parametrize("shape", [(5, 4), (7, 7), (8, 30)])
+def test_depth_at_small_images_and_far_points_equal_reference(shape):
+    """Images smaller than the window, windows overhanging every border, points far off."""
+    cfg = PSConfig(median_size=7, search_size=9, search_step=2)
+    rng = np.random.default_rng(1)
+    depth = rng.integers(800, 4000, size=shape).astype(np.uint16)
+    depth[rng.uniform(size=shape) < 0.5] = 0
+    h, w = shape
+    uv = np.concatenate(
+        [rng.uniform([-4, -4], [w + 4, h + 4], size=(30, 2)), [[-50.0, 2.0], [2.0, 90.0]]]
+    ).astype(np.float32)
+    want = reference.depth_at(depth, uv, cfg)
+    got = np.asarray(_depth_at(jnp.asarray(depth), jnp.asarray(uv), config=cfg))
+    np.testing.assert_allclose(got, want, rtol=1e-6)
