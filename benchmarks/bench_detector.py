@@ -19,7 +19,8 @@ columns are empty.
 
 A second table times one 3 x 3 convolution of each backbone stage of the full-width model
 alone (the detector's ``conv2d`` against ``torch.nn.functional.conv2d``, same input and
-kernel, forward and forward + backward), which shows where the whole-model gap comes from.
+kernel, forward and forward + backward), which shows where the whole-model gap comes from,
+and layer 4's convolution as one im2col matrix product in each framework's GEMM.
 """
 
 from __future__ import annotations
@@ -204,7 +205,34 @@ def bench_conv_layers(have_torch: bool) -> list[dict]:
     every backbone layer runs), the torch side ``torch.nn.functional.conv2d``; both get the
     same input and kernel. This locates the whole-model gap layer by layer.
     """
-    return [_conv_layer(name, c, cells, d, have_torch) for name, c, cells, d in CONV_LAYERS]
+    rows = [_conv_layer(name, c, cells, d, have_torch) for name, c, cells, d in CONV_LAYERS]
+    rows.append(_gemm_row(have_torch))
+    return rows
+
+
+def _gemm_row(have_torch: bool) -> dict:
+    """The matrix product of layer 4's 3 x 3 convolution written as im2col (B * 51 * 68 cells
+    x 9 * 512 taps, times 9 * 512 x 512): what the two frameworks' GEMMs reach alone."""
+    m, k, n = B * 51 * 68, 9 * 512, 512
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((m, k), dtype=np.float32)
+    b = rng.standard_normal((k, n), dtype=np.float32)
+    aj, bj = jnp.asarray(a), jnp.asarray(b)
+    mm = jax.jit(jnp.matmul)
+    fns = {"flax_forward": lambda: jax.block_until_ready(mm(aj, bj))}
+    if have_torch:
+        import torch
+
+        ta, tb = torch.from_numpy(a), torch.from_numpy(b)
+        fns["torch_forward"] = lambda: torch.matmul(ta, tb)
+    for f in fns.values():
+        f()
+    row = {"stage": "gemm", "shape": [m, k, n], "forward_gflop": 2 * m * k * n / 1e9}
+    for key, (best, _) in _interleaved_times(fns, reps=REPS).items():
+        row[key + "_s"] = best
+    if have_torch:
+        row["forward_ratio"] = row["torch_forward_s"] / row["flax_forward_s"]
+    return row
 
 
 def _conv_layer(name: str, c: int, cells: tuple, d: int, have_torch: bool) -> dict:
@@ -294,6 +322,13 @@ def main(out_dir: pathlib.Path):
     print(f"{'stage':>7} {'C':>4} {'cells':>8} {'dil':>4} {'flax fwd':>9} {'torch fwd':>10} "
           f"{'ratio':>6} {'flax f+b':>9} {'torch f+b':>10} {'ratio':>6} {'GFLOP/s flax':>13}")
     for r in results["conv_layers"]:
+        if r["stage"] == "gemm":
+            print(f"  im2col GEMM of layer4 {'x'.join(map(str, r['shape']))}: flax "
+                  f"{1e3 * r['flax_forward_s']:.1f} ms, torch "
+                  f"{1e3 * r.get('torch_forward_s', float('nan')):.1f} ms, ratio "
+                  f"{r.get('forward_ratio', float('nan')):.2f}, "
+                  f"{r['forward_gflop'] / r['flax_forward_s']:.1f} GFLOP/s flax")
+            continue
         tf, tb = r.get("torch_forward_s", float("nan")), r.get("torch_fwd_bwd_s", float("nan"))
         print(f"{r['stage']:>7} {r['channels']:>4} {r['cells'][0]:>3}x{r['cells'][1]:<4} "
               f"{r['dilation']:>4} {1e3 * r['flax_forward_s']:9.1f} {1e3 * tf:10.1f} "
