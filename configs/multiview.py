@@ -2,6 +2,8 @@
 
     python -m experiments.multiview --config=configs/multiview.py [--workdir=outputs/multiview]
     python -m experiments.multiview --config=configs/multiview.py:smoke
+    python -m experiments.multiview --config=configs/multiview.py:surface \
+        --workdir=outputs/multiview_surface     # truth on the depth surface, as MVOR's
     python -m experiments.multiview --config=configs/multiview.py:chain \
         --workdir=outputs/multiview_chain     # the real chain (:chain_smoke: 1 frame)
 
@@ -23,6 +25,10 @@ def data_config() -> ml_collections.ConfigDict:
     d.days = ()
     d.train_days = (1, 2, 3)
     d.test_days = (4,)
+    # The 3D truth: "centres" = the dataset's joints as stored (synthetic: joint centres);
+    # "surface" = re-annotated on the depth surface as MVOR's tool placed its joints
+    # (mvpose_jax/data/surface.py).
+    d.truth = "centres"
     d.synthetic = ml_collections.ConfigDict(dict(out="outputs/synthetic_or", variant="",
                                                  frames=160, days=4, seed=0))
     return d
@@ -72,6 +78,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.init = "pipeline"
         c.scores = "detector"
         c.max_frames = 0  # every test frame (40 on the synthetic day 4)
+    if "surface" in variants:
+        c.data.truth = "surface"
     if "smoke" in variants:
         c.max_frames = 1 if "chain" in variants else 3
         c.num_figures = 1
@@ -79,7 +87,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.schedule = ((3, 500.0), (3, 100.0))
         c.diagnostic_schedules = ml_collections.ConfigDict(
             dict(opt_no_50cm_stage=((3, 100.0),)))
-    if any(v not in ("", "chain", "smoke") for v in variants):
+    if any(v not in ("", "chain", "smoke", "surface") for v in variants):
         raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
-                         f"'chain' or 'chain_smoke')")
+                         f"'chain', 'surface' or '_'-joined ones such as 'chain_smoke')")
     return c

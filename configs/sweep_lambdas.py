@@ -2,6 +2,8 @@
 
     python -m experiments.sweep_lambdas --config=configs/sweep_lambdas.py
     python -m experiments.sweep_lambdas --config=configs/sweep_lambdas.py:smoke
+    python -m experiments.sweep_lambdas --config=configs/sweep_lambdas.py:surface \
+        --workdir=outputs/sweep_lambdas_surface   # truth on the depth surface
 """
 
 from __future__ import annotations
@@ -20,11 +22,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.max_frames = 50  # the paper's 50 frames
     c.lambda1_values = tuple(0.5 * i for i in range(11))  # 0 .. 5
     c.lambda2_values = tuple(0.25 * i for i in range(11))  # 0 .. 2.5
-    if arg == "smoke":
+    variants = (arg or "").split("_")
+    if "surface" in variants:
+        c.data.truth = "surface"
+    if "smoke" in variants:
         c.max_frames = 2
         c.lambda1_values = (0.0, 2.0)
         c.lambda2_values = (0.0, 0.5)
         c.schedule = ((3, 500.0), (3, 100.0))
-    elif arg not in (None, ""):
-        raise ValueError(f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke')")
+    if any(v not in ("", "smoke", "surface") for v in variants):
+        raise ValueError(f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke', "
+                         f"'surface' or 'surface_smoke')")
     return c

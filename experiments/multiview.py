@@ -77,13 +77,15 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     from mvpose_jax.multiview import refine as R
-    from mvpose_jax.multiview.refine_experiment import run_table2
+    from mvpose_jax.multiview.refine_experiment import run_table2, with_truth
     from mvpose_jax.prior.experiment import load_dataset
 
     config = _CONFIG.value
     workdir = pathlib.Path(_WORKDIR.value)
     workdir.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(config.data)
+    ds = with_truth(ds.split(list(config.data.train_days) + list(config.data.test_days)),
+                    config.data)
     train = ds.split(list(config.data.train_days))
     mu = R.mean_part_lengths([train.frame(f, load_images=False) for f in train.frame_ids])
     test = ds.split(list(config.data.test_days))
@@ -98,6 +100,7 @@ def main(argv):
     out = dict(columns=columns, errors3d=metrics, part_lengths_mm=mu.tolist(),
                seconds=seconds, figures=figs,
                sources=dict(init=config.init, scores=config.scores, depth="dataset depth",
+                            truth=config.data.get("truth", "centres"),
                             prior=(config.chain.prior or "none") if config.init == "pipeline"
                             else None),
                config=config.to_dict())

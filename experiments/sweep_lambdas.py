@@ -20,13 +20,14 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     from mvpose_jax import viz
     from mvpose_jax.multiview import refine as R
-    from mvpose_jax.multiview.refine_experiment import run_sweep
+    from mvpose_jax.multiview.refine_experiment import run_sweep, with_truth
     from mvpose_jax.prior.experiment import load_dataset
 
     config = _CONFIG.value
     workdir = pathlib.Path(_WORKDIR.value)
     workdir.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(config.data).split(list(config.sweep_days))
+    ds = with_truth(ds, config.data)
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
     mean_cm = np.asarray(res["mean_error_mm"]) / 10.0
@@ -35,7 +36,8 @@ def main(argv):
                            ylabel="lambda1", title="mean 3D error (cm), free joints",
                            mark_min=True)
     res["figure"] = viz.save_figure(fig, workdir / "lambda_heatmap.png")
-    res["sources"] = dict(init=config.init, scores=config.scores, depth="dataset depth")
+    res["sources"] = dict(init=config.init, scores=config.scores, depth="dataset depth",
+                          truth=config.data.get("truth", "centres"))
     res["config"] = config.to_dict()
     (workdir / "metrics.json").write_text(json.dumps(res, indent=2, default=str))
     print("lambda1 \\ lambda2 " + " ".join(f"{x:6g}" for x in res["lambda2"]))

@@ -26,7 +26,10 @@ Inputs of the refinement per frame come from a named source (``config.init``,
 The stand-in ``init`` is only combined with the stand-in ``scores`` and the chain ``init``
 with the detector's ``scores`` (the other pairings raise ValueError).
 Depth is always the dataset's own depth images. The number reported for each run says
-which sources produced it (``metrics.json`` → ``sources``).
+which sources produced it (``metrics.json`` → ``sources``). The 3D truth is the dataset's
+own (``data.truth = "centres"``) or the same joints re-annotated on the depth surface the
+way MVOR's annotation tool placed them (``"surface"``, :func:`with_truth`); every error,
+the part lengths and the stand-in inputs then use that truth.
 """
 
 from __future__ import annotations
@@ -39,6 +42,22 @@ import numpy as np
 from mvpose_jax import geometry
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
+
+
+TRUTHS = ("centres", "surface")
+
+
+def with_truth(dataset, data_config, progress=print):
+    """``dataset`` with the 3D truth ``data_config.truth`` names ("centres": as stored;
+    "surface": re-annotated on the depth surface, :mod:`mvpose_jax.data.surface`)."""
+    truth = data_config.get("truth", "centres")
+    if truth not in TRUTHS:
+        raise ValueError(f"refine_experiment: data.truth must be one of {TRUTHS}, got {truth!r}")
+    if truth == "centres":
+        return dataset
+    from mvpose_jax.data.surface import surface_annotations
+
+    return surface_annotations(dataset, progress=progress)
 
 
 def gt_room(frame):

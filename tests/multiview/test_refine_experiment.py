@@ -120,8 +120,16 @@ def test_multiview_config_variants():
     s = get_config("chain_smoke")
     assert (s.init, s.scores, s.max_frames) == ("pipeline", "detector", 1)
     assert get_config("smoke").init == "perturbed_gt"
+    assert get_config("").data.truth == "centres"
+    assert get_config("chain_surface").data.truth == "surface"
     with pytest.raises(ValueError, match="unknown variant"):
         get_config("chian")
+    from configs.sweep_lambdas import get_config as sweep_config
+
+    assert sweep_config("surface_smoke").data.truth == "surface"
+    assert sweep_config("smoke").max_frames == 2
+    with pytest.raises(ValueError, match="unknown variant"):
+        sweep_config("surfaces")
 
 
 @pytest.fixture(scope="module")
