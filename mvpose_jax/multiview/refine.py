@@ -282,9 +282,15 @@ def prepare_maps(score_maps, depth, config: EnergyConfig = EnergyConfig()) -> Pr
                          f"{depth.shape}")
     conf = ops.distance_transform_2d(jnp.clip(jnp.nan_to_num(score_maps), 0.0, 1.0),
                                      a=config.dt_a, b=config.dt_b)
-    depth = jnp.where(jnp.isfinite(depth.astype(jnp.float32)), depth.astype(jnp.float32), 0.0)
-    depth = jnp.maximum(depth, 0.0)
-    filt = ops.masked_median_filter(depth, size=config.median_size)
+    if jnp.issubdtype(depth.dtype, jnp.integer):
+        # Integer depth (MVOR's uint16 mm) is filtered as it is: the filter returns one of
+        # the window's readings, so the values equal those of filtering it as float32, and
+        # the integer filter is about 3x faster on CPU.
+        filt = ops.masked_median_filter(jnp.maximum(depth, 0), size=config.median_size)
+    else:
+        depth = jnp.where(jnp.isfinite(depth.astype(jnp.float32)), depth.astype(jnp.float32),
+                          0.0)
+        filt = ops.masked_median_filter(jnp.maximum(depth, 0.0), size=config.median_size)
     return PreparedMaps(conf=jnp.clip(conf, 0.0, 1.0).astype(jnp.float32),
                         depth=jnp.asarray(filt, jnp.float32))
 

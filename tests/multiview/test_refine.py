@@ -408,3 +408,21 @@ def test_prepare_maps_uses_distance_transform_and_median():
         win = np.sort(win[win > 0])
         expect = win[(win.size - 1) // 2] if win.size else 0.0  # the lower median
         assert float(m.depth[v, y, x]) == pytest.approx(expect)
+
+
+def test_prepare_maps_integer_and_float_depth_agree():
+    """uint16 / int32 depth is median-filtered as integers; the maps equal the float path."""
+    rng = np.random.default_rng(0)
+    d = rng.integers(0, 5000, (3, 24, 32)).astype(np.uint16)
+    d[rng.random(d.shape) < 0.4] = 0
+    s = rng.random((3, NUM_JOINTS, 6, 8)).astype(np.float32)
+    ref = R.prepare_maps(s, d.astype(np.float32))
+    for depth in (d, d.astype(np.int32)):
+        got = R.prepare_maps(s, depth)
+        assert got.depth.dtype == jnp.float32
+        np.testing.assert_array_equal(np.asarray(got.depth), np.asarray(ref.depth))
+        np.testing.assert_array_equal(np.asarray(got.conf), np.asarray(ref.conf))
+    neg = d.astype(np.int32)
+    neg[0, 0, :5] = -7  # negative readings count as missing, as in the float path
+    np.testing.assert_array_equal(np.asarray(R.prepare_maps(s, neg).depth),
+                                  np.asarray(R.prepare_maps(s, neg.astype(np.float32)).depth))
