@@ -43,7 +43,6 @@ from mvpose_jax import geometry
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
-
 TRUTHS = ("centres", "surface")
 
 

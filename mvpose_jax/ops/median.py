@@ -79,20 +79,30 @@ def _network(count: int, ranks: int) -> tuple[tuple[tuple[int, int], ...], tuple
     return tuple(kept), tuple(outputs)
 
 
-def _median_impl(depth, *, size: int):
-    count_trace("masked_median_filter")
-    *lead, h, w = depth.shape
+def _float_keys(x: jax.Array) -> jax.Array:
+    """Order-preserving int32 keys of float32 values (an involution on the bit patterns):
+    for non-NaN a, b: a < b  <=>  key(a) < key(b), and -0.0 sorts just below +0.0."""
+    i = jax.lax.bitcast_convert_type(x, jnp.int32)
+    return i ^ ((i >> 31) & jnp.int32(0x7FFFFFFF))
+
+
+def _from_float_keys(k: jax.Array) -> jax.Array:
+    return jax.lax.bitcast_convert_type(k ^ ((k >> 31) & jnp.int32(0x7FFFFFFF)), jnp.float32)
+
+
+def _median_network(values, valid, *, size: int):
+    """Lower median of the valid entries of every window; (medians, valid counts)."""
+    *lead, h, w = values.shape
     r = size // 2
-    dtype = depth.dtype
+    dtype = values.dtype
     if jnp.issubdtype(dtype, jnp.floating):
         missing_fill = jnp.asarray(jnp.inf, dtype)
     else:
         missing_fill = jnp.asarray(jnp.iinfo(dtype).max, dtype)
-    valid = depth != 0
-    padded = jnp.pad(depth, [(0, 0)] * len(lead) + [(r, r), (r, r)])
+    padded = jnp.pad(values, [(0, 0)] * len(lead) + [(r, r), (r, r)])
     padded_valid = jnp.pad(valid, [(0, 0)] * len(lead) + [(r, r), (r, r)])
     wires = {}
-    count = jnp.zeros(depth.shape, jnp.int32)
+    count = jnp.zeros(values.shape, jnp.int32)
     k = 0
     for dy in range(size):
         for dx in range(size):
@@ -108,10 +118,23 @@ def _median_impl(depth, *, size: int):
         wires[olo] = jnp.minimum(x, y)
         wires[ohi] = jnp.maximum(x, y)
     rank = jnp.maximum(count - 1, 0) // 2
-    out = jnp.zeros(depth.shape, dtype)
+    out = jnp.zeros(values.shape, dtype)
     for i, wire in enumerate(outputs):
         out = jnp.where(rank == i, wires[wire], out)
-    return jnp.where(count > 0, out, jnp.zeros((), dtype))
+    return out, count
+
+
+def _median_impl(depth, *, size: int):
+    count_trace("masked_median_filter")
+    valid = depth != 0
+    if depth.dtype == jnp.float32:
+        # The network runs on order-preserving int32 keys of the floats: integer min / max
+        # are single instructions, float ones carry NaN handling (about 3x slower on CPU).
+        # Exact for every non-NaN float (NaN input is refused by the caller).
+        keys, count = _median_network(_float_keys(depth), valid, size=size)
+        return jnp.where(count > 0, _from_float_keys(keys), jnp.float32(0))
+    out, count = _median_network(depth, valid, size=size)
+    return jnp.where(count > 0, out, jnp.zeros((), depth.dtype))
 
 
 _median = jax.jit(_median_impl, static_argnames=("size",))

@@ -46,6 +46,21 @@ def test_median_float_and_batched(seed):
         np.testing.assert_array_equal(got[i, j], scipy_reference(depth[i, j], 5))
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_median_float32_signs_infinities_ties(seed):
+    """float32 runs on integer keys of the floats: negatives, -0.0 (missing, like 0), +-inf,
+    tiny values and ties sort as floats do (no subnormals: XLA:CPU flushes them to zero)."""
+    rng = np.random.default_rng(20 + seed)
+    pool = np.array([-3.5, -1e-3, -0.0, 0.0, 1e-30, 2.0, 2.0, 7.25, np.inf, -np.inf, 1e30],
+                    np.float32)
+    depth = rng.choice(pool, size=(9, 11)).astype(np.float32)
+    depth[:4] = rng.uniform(-50, 50, (4, 11)).astype(np.float32)
+    got = np.asarray(masked_median_filter(depth, 3))
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, scipy_reference(depth, 3))
+    assert not np.any(np.signbit(got) & (got == 0))  # windows without readings give +0
+
+
 def test_median_edge_cases_and_traces():
     np.testing.assert_array_equal(np.asarray(masked_median_filter(np.zeros((6, 7), np.uint16))), 0)
     const = np.full((5, 5), 1234, np.uint16)
