@@ -287,6 +287,7 @@ class Pipeline:
         self._detect = None
         self._pictorial = None
         self._back = None
+        self._maps = None
 
     # ------------------------------------------------------------------ models
     def _load_models(self, detector, pictorial_params, forest, part_lengths):
@@ -396,8 +397,19 @@ class Pipeline:
 
         return skeletons_of
 
+    def _maps_fn(self):
+        """Per frame: score maps and depth → the refinement's prepared maps."""
+        from mvpose_jax.multiview import refine as refine_mod
+
+        energy_cfg = self.energy_config
+        return lambda scores, depth: refine_mod.prepare_maps(scores, depth, energy_cfg)
+
     def _refine_fn(self):
-        """Per frame: padded skeletons (N, J, 3), valid (N, J), scores, depth, rig → refined."""
+        """Per frame: padded skeletons (N, J, 3), valid (N, J), prepared maps, rig → refined.
+
+        The maps are prepared by a program of their own (:meth:`_maps_fn`): compiled into
+        one program with the refinement, XLA:CPU ran the pair 1.5-2x slower than apart.
+        """
         from mvpose_jax.multiview import refine as refine_mod
 
         rc = self.config.refine
@@ -406,8 +418,7 @@ class Pipeline:
         energy_cfg = self.energy_config
         polish = int(rc.polish_steps)
 
-        def refined(mu, joints, valid, scores, depth, rig):
-            maps = refine_mod.prepare_maps(scores, depth, energy_cfg)
+        def refined(mu, joints, valid, maps, rig):
             res = refine_mod.refine_batch(joints, valid, maps, rig, lambdas, part_lengths=mu,
                                           schedule=schedule, config=energy_cfg,
                                           polish_steps=polish)
@@ -578,7 +589,9 @@ class Pipeline:
         """Refines the fused skeletons of every frame of a group (one sharded program)."""
         n_max = int(self.config.refine.max_skeletons)
         if self._back is None:
-            self._back = distributed.ShardedMap(self._refine_fn(), (None, 0, 0, 0, 0, 0),
+            self._maps = distributed.ShardedMap(self._maps_fn(), (0, 0), mesh=self.mesh,
+                                                per_device=self.per_device)
+            self._back = distributed.ShardedMap(self._refine_fn(), (None, 0, 0, 0, 0),
                                                 mesh=self.mesh,
                                                 per_device=self.per_device)
         todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
@@ -600,8 +613,8 @@ class Pipeline:
             M[r, e - s:] = per_frame[b]["valid"][s]
         rb = [b for b, _, _ in rows]
         rigs = distributed.stack_trees([inputs[b].rig for b in rb])
-        out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M,
-                                     np.asarray(scores)[rb], depth[rb], rigs)
+        maps = self._maps(np.asarray(scores)[rb], depth[rb])
+        out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M, maps, rigs)
         for b in todo:
             per_frame[b]["refined_room"] = np.zeros_like(per_frame[b]["initial_room"])
             per_frame[b]["energy"] = np.zeros(len(per_frame[b]["fused"]))

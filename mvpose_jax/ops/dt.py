@@ -33,10 +33,18 @@ The dense and hybrid methods score every candidate with the definition's express
 the envelope recomputes the value from the definition at its argmax, so on integer inputs
 (e.g. a binary 0 / -inf mask with a = 1, b = 0) every method is exact.
 Inputs must be finite or -inf; a line that is entirely -inf gives -inf (argmax 0).
+
+Under ``jax.vmap`` the hybrid's run-time branches would become selects that run every
+branch. The hybrid (without argmax) therefore carries its own batching rule: the mapped
+axis joins the maps' leading axes and one call decides the branch for the whole batch
+(every branch is exact, so the values do not depend on it). Coefficients that differ per
+mapped example fall back to the plain batching. Its gradient (``jax.grad``) is the
+max's: each output's cotangent goes to its maximising source.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 
@@ -292,6 +300,50 @@ def _hybrid_impl(f, a, b, *, axis: int, return_argmax: bool):
 _hybrid = jax.jit(_hybrid_impl, static_argnames=("axis", "return_argmax"))
 
 
+@functools.cache
+def _hybrid_values(axis: int):
+    """The hybrid's values along ``axis`` (< 0) as f(f, a, b), with the vmap rule and the
+    gradient of the module docstring."""
+
+    def plain(f, a, b):
+        return _hybrid(f, a, b, axis=axis, return_argmax=False)[0]
+
+    batched = jax.custom_batching.custom_vmap(plain)
+
+    @batched.def_vmap
+    def _rule(axis_size, in_batched, f, a, b):
+        f_b, a_b, b_b = in_batched
+        if a_b or b_b:
+            axes = tuple(0 if x else None for x in in_batched)
+            return jax.vmap(plain, in_axes=axes)(f, a, b), True
+        return batched(f, a, b), True  # the mapped axis leads f: one more map axis
+
+    @jax.custom_vjp
+    def values(f, a, b):
+        return batched(f, a, b)
+
+    def fwd(f, a, b):
+        val, arg = _hybrid(f, a, b, axis=axis, return_argmax=True)
+        return val, (f, val, arg, a, b)
+
+    def bwd(res, g):
+        f, val, arg, a, b = res
+        g = jnp.where(val > -jnp.inf, g, 0.0)
+        n = f.shape[axis]
+        gm, am = jnp.moveaxis(g, axis, -1), jnp.moveaxis(arg, axis, -1)
+        lines = gm.reshape(-1, n)
+        rows = jnp.arange(lines.shape[0])[:, None]
+        df = jnp.zeros_like(lines).at[rows, am.reshape(-1, n)].add(lines)
+        df = jnp.moveaxis(df.reshape(gm.shape), -1, axis)
+        d = (jnp.arange(n, dtype=jnp.float32) - am).astype(jnp.float32)  # p - q
+        da = -jnp.sum(gm * d * d)
+        db = -jnp.sum(gm * d)
+        return df.astype(f.dtype), da.astype(a.dtype), db.astype(b.dtype)
+
+    values.defvjp(fwd, bwd)
+    return values
+
+
 def _resolve_method(method: str, n: int, return_argmax: bool) -> str:
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
@@ -337,6 +389,10 @@ def _transform_axis(f, a, b, method: str, return_argmax: bool, axis: int):
     """Transform along ``axis`` (-1 or -2) of f with the method resolved for its length."""
     n = f.shape[axis]
     method = _resolve_method(method, n, return_argmax)
+    if method == "hybrid" and not return_argmax:
+        f = jnp.asarray(f, jnp.float32)
+        a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+        return _hybrid_values(axis)(f, a, b), None
     if method == "hybrid":
         return _hybrid(f, a, b, axis=axis, return_argmax=return_argmax)
     moved = jnp.swapaxes(f, axis, -1)

@@ -218,3 +218,60 @@ def test_hybrid_does_not_retrace_for_same_shapes():
         f = make_case(["sparse8", "window24", "fallback"][k], rng)[0]
         distance_transform_1d(f, 1.0 + k, 0.1 * k)
     assert ops.trace_counts() == before
+
+
+def _mixed_batch(seed):
+    """Four 60 x 80 maps that would each take another hybrid branch: dense, sparse, medium,
+    empty."""
+    rng = np.random.default_rng(seed)
+    f = rng.random((4, 3, 60, 80)).astype(np.float32)
+    f[1] = np.where(rng.random(f[1].shape) < 0.02, f[1], -np.inf)
+    f[2] = np.where(rng.random(f[2].shape) < 0.3, f[2], -np.inf)
+    f[3] = -np.inf
+    return f
+
+
+_dt_vmapped = jax.jit(jax.vmap(lambda f: distance_transform_2d(f, a=(0.01, 0.02), b=(0.1, -0.2))))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hybrid_under_vmap_matches_the_definition_and_keeps_its_branches(seed):
+    f = _mixed_batch(seed)
+    got = np.asarray(_dt_vmapped(f))
+    for i in range(f.shape[0]):
+        col = brute_1d(np.swapaxes(f[i], -1, -2), 0.01, 0.1)
+        want = brute_1d(np.swapaxes(col, -1, -2), 0.02, -0.2)
+        assert_close_with_inf(got[i], want)
+    # The run-time branches survive vmap (they are not turned into selects of every branch).
+    jaxpr = str(jax.make_jaxpr(jax.vmap(lambda g: distance_transform_2d(g, a=0.01)))(f))
+    assert "cond" in jaxpr
+
+
+def test_hybrid_vmap_with_per_example_coefficients():
+    f = _mixed_batch(7)[:2]
+    a = jnp.asarray([0.01, 0.05], jnp.float32)
+    got = np.asarray(jax.vmap(lambda g, c: distance_transform_1d(g, c, 0.0))(f, a))
+    for i in range(2):
+        assert_close_with_inf(got[i], brute_1d(f[i], float(a[i]), 0.0))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_hybrid_gradient_is_the_max_gradient(batched):
+    """The hybrid's custom gradient equals autodiff through the dense method."""
+    f = _mixed_batch(3)[:2] if batched else _mixed_batch(3)[0]
+    w = jnp.asarray(np.random.default_rng(1).random(f.shape[-2:]), jnp.float32)
+
+    def loss(g, a, b, method):
+        d = distance_transform_2d(g, a=(a, 0.02), b=(b, 0.1), method=method)
+        return jnp.sum(jnp.where(d > -jnp.inf, d, 0.0) * w)
+
+    if batched:
+        def loss_b(g, a, b, method):
+            return jnp.sum(jax.vmap(lambda x: loss(x, a, b, method))(g))
+    else:
+        loss_b = loss
+    grads = jax.grad(loss_b, argnums=(0, 1, 2))
+    got = grads(jnp.asarray(f), 0.01, -0.3, "auto")
+    want = grads(jnp.asarray(f), 0.01, -0.3, "dense")
+    for g1, g2 in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-5, atol=1e-3)
