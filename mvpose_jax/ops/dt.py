@@ -312,7 +312,7 @@ def _hybrid_values(axis: int):
 
     @batched.def_vmap
     def _rule(axis_size, in_batched, f, a, b):
-        f_b, a_b, b_b = in_batched
+        _, a_b, b_b = in_batched
         if a_b or b_b:
             axes = tuple(0 if x else None for x in in_batched)
             return jax.vmap(plain, in_axes=axes)(f, a, b), True

@@ -14,9 +14,10 @@ of any translation-invariant term between displaced points, e.g. a part-length c
 of a dense pairwise table (2,197 instead of 117,649 for k = 7).
 
 A message is the min-plus correlation ``m(a) = min_b cost(b) + table(a - b + k - 1)``,
-computed as a loop over the child labels b, each step a k x k x k window of the table;
-problems are batched on the **last** axis, which every step vectorises over (vmapping a
-single-problem kernel would leave only the short cube axes to vectorise).
+computed as a loop over the k x k child rows (b_x, b_y), each step taking the row's k
+labels b_z in one fused pass over k x k x k windows of the table, for all edges of a tree
+depth at once; problems are batched on the **last** axis, which every step vectorises over
+(vmapping a single-problem kernel would leave only the short cube axes to vectorise).
 
 Exactness: the minimum is the exact minimum over all ``L**N`` configurations; ties in the
 backtracking pick the lowest label. Energies may be +inf (forbidden labels); a node whose
