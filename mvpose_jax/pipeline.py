@@ -613,7 +613,10 @@ class Pipeline:
             M[r, e - s:] = per_frame[b]["valid"][s]
         rb = [b for b, _, _ in rows]
         rigs = distributed.stack_trees([inputs[b].rig for b in rb])
-        maps = self._maps(np.asarray(scores)[rb], depth[rb])
+        # Maps once per frame (a frame of several rows reuses its own).
+        frame_maps = self._maps(np.asarray(scores)[todo], depth[todo])
+        slot = {b: i for i, b in enumerate(todo)}
+        maps = jax.tree.map(lambda x: x[[slot[b] for b in rb]], frame_maps)
         out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M, maps, rigs)
         for b in todo:
             per_frame[b]["refined_room"] = np.zeros_like(per_frame[b]["initial_room"])

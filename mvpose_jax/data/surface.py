@@ -108,7 +108,8 @@ def surface_annotations(dataset: MVORDataset, *, median_size: int = 7,
       (the input dataset is not changed). Its ``source`` names the original file.
 
     Raises:
-      ValueError: if the dataset has no image root, or a frame with people has no depth.
+      ValueError: if the dataset has no image root.
+      FileNotFoundError: naming a depth image that is missing.
     """
     if dataset.root is None:
         raise ValueError(f"surface_annotations: {dataset.source} was loaded without an image "
@@ -118,20 +119,18 @@ def surface_annotations(dataset: MVORDataset, *, median_size: int = 7,
     for entry in data["annotations3D"]:
         by_frame.setdefault(str(entry["image_ids"]), []).append(entry)
     for i, (fid, entries) in enumerate(by_frame.items()):
-        frame = dataset.frame(fid, load_images=True)
-        if frame.depth is None:
-            raise ValueError(f"surface_annotations: frame {fid} of {dataset.source} has no "
-                             f"depth images")
+        rig = dataset.rig_for(fid)
+        depth = np.stack([dataset.load_depth(iid) for iid in dataset.image_ids_of(fid)])
         pts = [np.asarray(e["keypoints3D"], np.float64).reshape(-1, 4) for e in entries]
         ref = np.stack([p[:NUM_JOINTS, :3] for p in pts])
         valid = np.stack([(p[:NUM_JOINTS, 3] > 0) & ~np.all(p[:NUM_JOINTS, :3] == 0, axis=1)
                           for p in pts])
-        room = np.asarray(geometry.ref_to_world(frame.rig, jnp.asarray(ref, jnp.float32)),
+        room = np.asarray(geometry.ref_to_world(rig, jnp.asarray(ref, jnp.float32)),
                           np.float64)
-        moved, count = surface_joints(room, valid, frame.depth, frame.rig,
+        moved, count = surface_joints(room, valid, depth, rig,
                                       median_size=median_size, in_front_mm=in_front_mm,
                                       behind_mm=behind_mm)
-        new_ref = np.asarray(geometry.world_to_ref(frame.rig, jnp.asarray(moved, jnp.float32)),
+        new_ref = np.asarray(geometry.world_to_ref(rig, jnp.asarray(moved, jnp.float32)),
                              np.float64)
         for e, p, r, c in zip(entries, pts, new_ref, count):
             p = p.copy()

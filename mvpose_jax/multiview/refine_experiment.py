@@ -260,16 +260,18 @@ def pad(x, n, fill):
     return np.concatenate([x, np.full((n - len(x),) + x.shape[1:], fill, x.dtype)])
 
 
-def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None):
+def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None):
     """Refines a frame's skeletons in padded chunks of ``config.max_people``.
 
-    ``schedule`` overrides ``config.schedule`` (a diagnostic column).
+    ``schedule`` overrides ``config.schedule`` (a diagnostic column); ``maps`` are the
+    frame's :func:`refine.prepare_maps` when the caller already has them.
 
     Returns:
       (N, J, 3) room mm (unpadded) and the last chunk's :class:`refine.RefineResult`.
     """
     ecfg = inp.get("energy_config", R.EnergyConfig())
-    maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+    if maps is None:
+        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
     m = int(config.max_people)
     out, res = [], None
     for start in range(0, len(inp["init"]), m):
@@ -328,6 +330,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         inp = chain.frame_inputs(frame) if chain else frame_inputs(frame, rng, config)
         if inp is None:
             continue
+        maps = R.prepare_maps(inp["scores"], inp["depth"],
+                              inp.get("energy_config", R.EnergyConfig()))  # once per frame
         out = {}
         for name, spec in variants.items():
             if spec is None:
@@ -335,7 +339,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             else:
                 joints, _ = refine_frame(inp, inp["rig"], np.asarray(spec[0], np.float32), mu,
                                          config, polish_steps=spec[1],
-                                         schedule=spec[2] if len(spec) > 2 else None)
+                                         schedule=spec[2] if len(spec) > 2 else None,
+                                         maps=maps)
             out[name] = joints
             preds[name] += to_predictions(frame, joints, inp["init_valid"], inp["support"],
                                           inp.get("score"))

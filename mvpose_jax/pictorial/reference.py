@@ -51,11 +51,10 @@ def depth_at(depth: np.ndarray, uv: np.ndarray, config: PSConfig) -> np.ndarray:
     return out
 
 
-def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: PSConfig) -> dict:
-    """Top-K local maxima per part: dict of uv (J,K,2), score, depth, xyz, valid, depth_valid."""
-    scores = np.asarray(scores, np.float64)
-    nj, h, w = scores.shape
-    k = min(config.num_candidates, h * w)
+def local_peaks(scores: np.ndarray) -> np.ndarray:
+    """Scores (J, h, w) at 3x3 local maxima (ties included, outside cells ignored), -1
+    elsewhere."""
+    _, h, w = scores.shape
     padded = np.pad(scores, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
     pooled = np.max(
         [
@@ -65,7 +64,15 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
         ],
         axis=0,
     )
-    peak = np.where(scores >= pooled, scores, -1.0).reshape(nj, -1)
+    return np.where(scores >= pooled, scores, -1.0)
+
+
+def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: PSConfig) -> dict:
+    """Top-K local maxima per part: dict of uv (J,K,2), score, depth, xyz, valid, depth_valid."""
+    scores = np.asarray(scores, np.float64)
+    nj, h, w = scores.shape
+    k = min(config.num_candidates, h * w)
+    peak = local_peaks(scores).reshape(nj, -1)
     out = {n: [] for n in ("uv", "score", "valid")}
     for j in range(nj):
         idx = np.argsort(-peak[j], kind="stable")[:k]

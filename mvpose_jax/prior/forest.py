@@ -58,7 +58,7 @@ def _positive_proba(model, x: np.ndarray) -> np.ndarray:
     """P(label = 1) of a fitted forest (or its :class:`PackedForest`), also when it saw only
     one class."""
     proba = model.predict_proba(x)
-    classes = list(model.model.classes_ if isinstance(model, PackedForest) else model.classes_)
+    classes = list(model.classes_)
     if 1 in classes:
         return proba[:, classes.index(1)]
     return np.zeros(x.shape[0])
@@ -82,6 +82,7 @@ class PackedForest:
         m = max(t.node_count for t in trees)
         n_t, n_c = len(trees), int(model.n_classes_)
         self.model = model
+        self.classes_ = model.classes_
         self.feature = np.zeros((n_t, m), np.int64)
         self.threshold = np.zeros((n_t, m), np.float64)
         self.left = np.full((n_t, m), -1, np.int64)
@@ -302,8 +303,7 @@ class AutoContextForest:
             raise ValueError("AutoContextForest: the model is not fitted")
         x = self._check_features(features, "predict_all_layers")
         out = np.empty((self.n_layers, x.shape[0]))
-        packed = getattr(self, "_packed", None)
-        if packed is None or [p.model for p in packed] != self.layers_:
+        if self._packed is None:  # reset by fit and load
             self._packed = [PackedForest(m) for m in self.layers_]
         context = None
         for layer, model in enumerate(self._packed):

@@ -57,28 +57,14 @@ def test_masked_median_keeps_leading_axes_and_float_values():
     np.testing.assert_allclose(med.ravel(), want, rtol=1e-6)
 
 
-def _np_peaks(s):
-    nj, h, w = s.shape
-    padded = np.pad(s, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
-    pooled = np.max(
-        [
-            padded[:, 1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-            for dy in (-1, 0, 1)
-            for dx in (-1, 0, 1)
-        ],
-        axis=0,
-    )
-    return np.where(s >= pooled, s, -1.0)
-
-
 @pytest.mark.parametrize("seed", range(3))
 @pytest.mark.parametrize("shape", [(2, 1, 1), (3, 1, 7), (3, 6, 1), (2, 2, 2), (10, 12, 17)])
 def test_local_peaks_equal_max_pool(seed, shape):
     rng = np.random.default_rng(seed)
     s = (rng.integers(0, 4, size=shape) / 4.0).astype(np.float32)  # plateaus and ties
-    np.testing.assert_array_equal(np.asarray(_peaks(jnp.asarray(s))), _np_peaks(s))
+    np.testing.assert_array_equal(np.asarray(_peaks(jnp.asarray(s))), reference.local_peaks(s))
     s = rng.uniform(size=shape).astype(np.float32)
-    np.testing.assert_array_equal(np.asarray(_peaks(jnp.asarray(s))), _np_peaks(s))
+    np.testing.assert_array_equal(np.asarray(_peaks(jnp.asarray(s))), reference.local_peaks(s))
 
 
 @pytest.mark.parametrize("seed", range(3))

@@ -205,29 +205,23 @@ def test_detect_views_matches_per_view_and_empty_frames():
     empty_scores = np.zeros_like(scores)
     params = init_params(SMALL, trained=True)
     cams = jax.tree.map(lambda x: jnp.stack([x, x]), cam)
-    out = jax.device_get(
-        detect_views(
-            params,
-            np.stack([scores, empty_scores]),
-            np.stack([depth, depth]),
-            cams,
-            batching="map",
+    out, vm = (
+        jax.device_get(
+            detect_views(
+                params,
+                np.stack([scores, empty_scores]),
+                np.stack([depth, depth]),
+                cams,
+                batching=batching,
+            )
         )
+        for batching in ("map", "vmap")
     )
     one = jax.device_get(detect(params, scores, depth, cam))
     assert out.valid.shape == (2, SMALL.max_people)
     np.testing.assert_array_equal(out.valid[0], one.valid)
     np.testing.assert_allclose(out.uv[0], one.uv, atol=1e-4)
     assert not out.valid[1].any()
-    vm = jax.device_get(
-        detect_views(
-            params,
-            np.stack([scores, empty_scores]),
-            np.stack([depth, depth]),
-            cams,
-            batching="vmap",
-        )
-    )
     for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(vm)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
     none = detect_views(
