@@ -419,6 +419,19 @@ def tree_max_product_fn(
     )
 
 
+def _first_argmax(scores: jax.Array) -> jax.Array:
+    """``jnp.argmax(scores, -1)`` for inputs without NaN, as a max and an int min.
+
+    The lowest index attaining the maximum (as ``argmax``; all ``-inf`` gives 0). XLA:CPU
+    lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar loop;
+    a plain max followed by a min over the indices where it is attained are two vectorised
+    reductions, about 1.5x faster in the single-view decoder's backtracking.
+    """
+    s = scores.shape[-1]
+    top = jnp.max(scores, axis=-1, keepdims=True)
+    return jnp.min(jnp.where(scores == top, jnp.arange(s, dtype=jnp.int32), s - 1), axis=-1)
+
+
 def _backtrack_impl(result: TreeMaxProduct, root_state):
     count_trace("tree_backtrack")
     structure = tree_structure(result.parents)
@@ -432,7 +445,7 @@ def _backtrack_impl(result: TreeMaxProduct, root_state):
             best = result.best_child[idx, sp]
         else:
             rows = jnp.stack([_edge_row(result.pairwise, int(c), sp[k]) for k, c in enumerate(idx)])
-            best = jnp.argmax(rows + result.beliefs[idx], axis=-1).astype(jnp.int32)
+            best = _first_argmax(rows + result.beliefs[idx])
         states = states.at[idx].set(best)
     return states
 

@@ -196,7 +196,14 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     """Max-product, multi-root backtracking and NMS for one view's candidates."""
     m = params.num_types
     unaries, mask = _unaries(params, cand, config)
-    result = tree_max_product(unaries, edge_tables(params, cand, config), _PARENTS, state_mask=mask)
+    tables = edge_tables(params, cand, config)
+    # The tables feed both the upward pass and the backtracking. Without the barrier XLA:CPU
+    # fuses the whole table expression into the backtracking's reductions and recomputes
+    # every gathered entry there (it costs more than the upward pass itself).
+    edges = [c for c in range(NUM_JOINTS) if tables[c] is not None]
+    kept = jax.lax.optimization_barrier([tables[c] for c in edges])
+    tables = tuple(kept[edges.index(c)] if c in edges else None for c in range(NUM_JOINTS))
+    result = tree_max_product(unaries, tables, _PARENTS, state_mask=mask)
     num_states = unaries.shape[1]
     r = min(config.num_roots, num_states)
     top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
@@ -322,15 +329,20 @@ def check_inputs(
             f"score maps {h}x{w} do not fit a {hh}x{ww} depth image at stride {config.stride} "
             f"and input_scale {config.input_scale} (expected about {exp_h:.1f}x{exp_w:.1f})"
         )
+    # One min and one max per array: NaN propagates through both, so any NaN, inf or
+    # out-of-range value fails the range test, and only then is it looked at closer.
     if isinstance(scores, np.ndarray) and scores.size:
         s = scores
-        if not np.all(np.isfinite(s)):
-            raise ValueError(f"scores contain {int(np.sum(~np.isfinite(s)))} NaN/inf values")
-        if s.min() < 0 or s.max() > 1:
-            raise ValueError(f"scores must lie in [0, 1], got range [{s.min():.3g}, {s.max():.3g}]")
-    if isinstance(depth, np.ndarray) and depth.size:
+        lo, hi = s.min(), s.max()
+        if not (lo >= 0 and hi <= 1):
+            bad = int(np.sum(~np.isfinite(s)))
+            if bad:
+                raise ValueError(f"scores contain {bad} NaN/inf values")
+            raise ValueError(f"scores must lie in [0, 1], got range [{lo:.3g}, {hi:.3g}]")
+    if isinstance(depth, np.ndarray) and depth.size and depth.dtype.kind != "u":
         d = depth
-        if (d.dtype.kind == "f" and not np.all(np.isfinite(d))) or d.min() < 0:
+        lo, hi = d.min(), d.max()
+        if not (lo >= 0 and np.isfinite(hi)):
             raise ValueError("depth must be finite and >= 0 (mm, 0 = no reading)")
 
 

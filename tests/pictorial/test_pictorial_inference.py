@@ -262,6 +262,17 @@ def test_bad_input_raises():
         detect(params, bad, depth, cam)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         detect(params, scores * 3, depth, cam)
+    bad = scores.copy()
+    bad[0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="NaN/inf"):
+        detect(params, bad, depth, cam)
+    for value in (np.nan, np.inf, -1.0):
+        bad_depth = depth.astype(np.float32)
+        bad_depth[10, 10] = value
+        with pytest.raises(ValueError, match="depth must be finite"):
+            detect(params, scores, bad_depth, cam)
+    with pytest.raises(ValueError, match="depth must be finite"):
+        detect(params, scores, depth.astype(np.int32) - 1, cam)
     with pytest.raises(ValueError, match="scores must be"):
         detect(params, scores[:9], depth, cam)
     with pytest.raises(ValueError, match="structure"):
