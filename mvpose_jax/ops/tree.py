@@ -419,17 +419,31 @@ def tree_max_product_fn(
     )
 
 
-def _first_argmax(scores: jax.Array) -> jax.Array:
-    """``jnp.argmax(scores, -1)`` for inputs without NaN, as a max and an int min.
+#: up to this many states, :func:`_first_argmax` is written out as elementwise steps.
+_UNROLL_ARGMAX = 128
 
-    The lowest index attaining the maximum (as ``argmax``; all ``-inf`` gives 0). XLA:CPU
-    lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar loop;
-    a plain max followed by a min over the indices where it is attained are two vectorised
-    reductions, about 1.5x faster in the single-view decoder's backtracking.
+
+def _first_argmax(scores: jax.Array) -> jax.Array:
+    """``jnp.argmax(scores, -1)`` for inputs without NaN: the lowest index of the maximum.
+
+    XLA:CPU lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar
+    loop, and a plain reduction over a short minor axis becomes a library call with a high
+    fixed cost. For the short rows of backtracking (one row per decoded node) the max and
+    the first index attaining it are written out as elementwise steps over the S columns,
+    one fusion; longer rows use a max and an int min reduction. All ``-inf`` gives 0, as
+    ``argmax`` does.
     """
     s = scores.shape[-1]
-    top = jnp.max(scores, axis=-1, keepdims=True)
-    return jnp.min(jnp.where(scores == top, jnp.arange(s, dtype=jnp.int32), s - 1), axis=-1)
+    if s > _UNROLL_ARGMAX:
+        top = jnp.max(scores, axis=-1, keepdims=True)
+        return jnp.min(jnp.where(scores == top, jnp.arange(s, dtype=jnp.int32), s - 1), axis=-1)
+    top = scores[..., 0]
+    for i in range(1, s):
+        top = jnp.maximum(top, scores[..., i])
+    best = jnp.full(top.shape, s - 1, jnp.int32)
+    for i in reversed(range(s - 1)):
+        best = jnp.where(scores[..., i] == top, jnp.int32(i), best)
+    return best
 
 
 def _backtrack_impl(result: TreeMaxProduct, root_state):
