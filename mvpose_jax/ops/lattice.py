@@ -127,7 +127,11 @@ def _minplus(table: jax.Array, cost: jax.Array, k: int) -> jax.Array:
         bx, by = i // k, i % k
         for bz in range(k):
             win = jax.lax.dynamic_slice(table, (0, c - bx, c - by, c - bz, 0), (n, k, k, k, B))
-            out = jnp.minimum(out, win + cost[:, bx, by, bz, None, None, None])
+            cand = win + cost[:, bx, by, bz, None, None, None]
+            # A compare and select, not jnp.minimum: XLA:CPU lowers the select to one
+            # vector min instruction, while minimum carries NaN propagation (about 1.6x
+            # slower here). A NaN candidate is thus never taken (it acts as +inf).
+            out = jnp.where(cand < out, cand, out)
         return out
 
     init = jnp.full((n, k, k, k, B), jnp.inf, cost.dtype)
@@ -169,6 +173,18 @@ def lattice_min_convolution(table, cost, k: int) -> jax.Array:
     return out.reshape(k ** 3, B)
 
 
+def _first_argmin(x: jax.Array, low: jax.Array | None = None) -> jax.Array:
+    """``jnp.argmin(x, axis=1)`` (lowest label of the minimum; all +inf gives 0) as a min
+    and an int min: XLA:CPU runs argmin's variadic reduction as a scalar loop, these two
+    vectorise over the batch (minor) axis. ``low``, if given, is ``x.min(axis=1)``."""
+    if low is None:
+        low = jnp.min(x, axis=1)
+    labels = jnp.arange(x.shape[1], dtype=jnp.int32).reshape(1, -1, 1)
+    first = jnp.min(jnp.where(x == low[:, None], labels, x.shape[1] - 1), axis=1)
+    # A column of +inf (or NaN) has no label equal to its minimum under ==: label 0.
+    return jnp.where(jnp.isfinite(low), first, 0)
+
+
 def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
     N, L, B = unaries.shape
     K = 2 * k - 1
@@ -183,9 +199,9 @@ def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
         total = total.at[par[ch]].add(msg)
     roots = np.asarray(forest.roots)
     root_total = total[roots]  # (R, L, B)
-    emin = jnp.sum(jnp.min(root_total, axis=1), axis=0)
-    labels = jnp.zeros((N, B), jnp.int32).at[roots].set(
-        jnp.argmin(root_total, axis=1).astype(jnp.int32))
+    root_min = jnp.min(root_total, axis=1)  # (R, B)
+    emin = jnp.sum(root_min, axis=0)
+    labels = jnp.zeros((N, B), jnp.int32).at[roots].set(_first_argmin(root_total, root_min))
     grid = _grid(k)
     gj = jnp.asarray(grid)
     for group in forest.downward:
@@ -194,7 +210,7 @@ def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
         diff = gj[lp][:, None] - gj[None, :, None] + (k - 1)  # (n, L, B, 3)
         idx = (diff[..., 0] * K + diff[..., 1]) * K + diff[..., 2]
         cand = total[ch] + jnp.take_along_axis(tables[ch], idx, axis=1)
-        labels = labels.at[ch].set(jnp.argmin(cand, axis=1).astype(jnp.int32))
+        labels = labels.at[ch].set(_first_argmin(cand))
     return emin, labels
 
 
