@@ -2,15 +2,21 @@
 
 Both run the same exact algorithm (top-K candidates with depth, Eq. 1 potentials, tree
 max-product, multi-root backtracking, part-box NMS) at the default state space
-(K = 24 candidates x m = 3 types = 72 states per part) on 640 x 480 views with 80 x 60
-score maps of three people plus clutter. Throughput is views per second on this machine:
-one view per call, and 3 views per call (lax.map and vmap batching). The four programs are
-timed interleaved: every round calls each of them 3 times back to back (the steady state of
-a stream of views), and each timing is the best call over 20 rounds (the machine is shared:
-the minimum is the least disturbed time, and interleaving exposes every program to the
-same load). The outputs are checked to agree.
+(K = 24 candidates x m = 3 types = 72 states per part) on twelve different 640 x 480 views
+(four frames of a three-camera rig): 80 x 60 score maps of three people plus clutter, and
+uint16 depth with sensor noise (8 mm) and 5 % missing readings. Throughput is views per
+second on this machine, for one view per call, one frame (3 views) per call (lax.map and
+vmap batching; the vmap call also on inputs already in device memory, without the per-call
+copy of the host arrays) and four frames (12 views) per call. The reference's time per
+view is its mean over the three views of the first frame.
 
-    python -m benchmarks.run_all --only bench_pictorial
+The programs are timed interleaved: every round calls each of them 3 times back to back
+(the steady state of a stream of views), and each timing is the best call over 20 rounds
+(the machine is shared: the minimum is the least disturbed time, and interleaving exposes
+every program to the same load). Every view's skeletons are checked against the
+reference's.
+
+    python -m benchmarks.run_all --only pictorial
 """
 
 from __future__ import annotations
@@ -28,9 +34,13 @@ from mvpose_jax.skeleton import NUM_JOINTS
 
 ROUNDS = 20
 CALLS = 3
+BATCH = 12
+DEPTH_NOISE_MM = 8.0
+DEPTH_MISSING = 0.05
 
 
 def _scene(seed: int):
+    """One view: camera, (J, 60, 80) score maps, (480, 640) uint16 depth."""
     rng = np.random.default_rng(seed)
     cam = toy.toy_camera(640, 480, focal=525.0)
     people = [
@@ -39,8 +49,11 @@ def _scene(seed: int):
     ]
     uv = np.stack([toy.project_np(cam, p) for p in people])
     scores = toy.score_maps(uv, (60, 80), clutter=4, rng=rng)
-    depth = toy.scene_depth(cam, people)
-    return cam, scores, depth
+    depth = toy.scene_depth(cam, people).astype(np.float64)
+    # A depth sensor's readings: noise of a few mm and missing pixels (0).
+    depth = depth + rng.normal(0.0, DEPTH_NOISE_MM, size=depth.shape)
+    depth[rng.uniform(size=depth.shape) < DEPTH_MISSING] = 0.0
+    return cam, scores, np.clip(np.round(depth), 0, 65535).astype(np.uint16)
 
 
 def _timeit_interleaved(fns: dict, rounds: int, calls: int) -> dict:
@@ -66,6 +79,22 @@ def _load_average() -> float | None:
         return None
 
 
+def _stack(views):
+    cams = jax.tree.map(lambda *x: np.stack(x), *[v[0] for v in views])
+    return np.stack([v[1] for v in views]), np.stack([v[2] for v in views]), cams
+
+
+def _same(a, b, i=None) -> bool:
+    """JAX skeletons (view i of a batch, or a single view) equal the reference's."""
+    if i is not None:
+        a = jax.tree.map(lambda x: x[i], a)
+    return bool(
+        np.array_equal(a.valid, b["valid"])
+        and np.allclose(a.uv[a.valid], b["uv"][b["valid"]], atol=1e-2)
+        and np.array_equal(a.types[a.valid], b["types"][b["valid"]])
+    )
+
+
 def main(out_dir: pathlib.Path) -> dict:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -77,43 +106,62 @@ def main(out_dir: pathlib.Path) -> dict:
         lengths=np.full(NUM_JOINTS, 0.3),
         trained=True,
     )
-    cam, scores, depth = _scene(0)
-    focal, principal = np.asarray(cam.focal), np.asarray(cam.principal)
+    # Twelve different views: four frames of a three-camera rig.
+    views = [_scene(seed) for seed in range(BATCH)]
+    cam, scores, depth = views[0]
+    refs = [
+        reference.detect(params, s, d, np.asarray(c.focal), np.asarray(c.principal), config)
+        for c, s, d in views
+    ]
 
     run_jax = lambda: jax.block_until_ready(detect(params, scores, depth, cam))
     t0 = time.perf_counter()
     out = jax.device_get(run_jax())
     compile_s = time.perf_counter() - t0
 
-    cams = jax.tree.map(lambda x: np.stack([x] * 3), cam)
-    sv, dv = np.stack([scores] * 3), np.stack([depth] * 3)
+    sv, dv, cams = _stack(views[:3])
+    sv12, dv12, cams12 = _stack(views)
     run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="map"))
     run_vmap = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="vmap"))
-    views_out = jax.device_get(run_views())
-    vmap_out = jax.device_get(run_vmap())
+    # The same call on arrays already in device memory (as in the pipeline, where the score
+    # maps come out of the detector on the device): no host-to-device copy per call.
+    sv_d, dv_d, cams_d = jax.device_put((sv, dv, cams))
+    run_dev = lambda: jax.block_until_ready(
+        detect_views(params, sv_d, dv_d, cams_d, batching="vmap")
+    )
+    # Four frames per call, from host arrays: a sweep over a recorded dataset.
+    run_12 = lambda: jax.block_until_ready(detect_views(params, sv12, dv12, cams12))
+    outs = {
+        "map": jax.device_get(run_views()),
+        "vmap": jax.device_get(run_vmap()),
+        "dev": jax.device_get(run_dev()),
+        "batch": jax.device_get(run_12()),
+    }
 
-    run_ref = lambda: reference.detect(params, scores, depth, focal, principal, config)
-    ref = run_ref()
+    # The reference's time per view, averaged over the three views of a frame.
+    def run_ref():
+        for (c, s, d) in views[:3]:
+            reference.detect(params, s, d, np.asarray(c.focal), np.asarray(c.principal), config)
+
     load_before = _load_average()
     best = _timeit_interleaved(
-        {"ref": run_ref, "jax": run_jax, "map": run_views, "vmap": run_vmap},
+        {"ref": run_ref, "jax": run_jax, "map": run_views, "vmap": run_vmap, "dev": run_dev,
+         "batch": run_12},
         rounds=ROUNDS,
         calls=CALLS,
     )
     load_after = _load_average()
-    ref_s, jax_s = best["ref"], best["jax"]
-    views_s, vmap_s = best["map"] / 3, best["vmap"] / 3
+    ref_s, jax_s = best["ref"] / 3, best["jax"]
+    views_s, vmap_s, dev_s = best["map"] / 3, best["vmap"] / 3, best["dev"] / 3
+    batch_s = best["batch"] / BATCH
 
-    agree = bool(
-        np.array_equal(out.valid, ref["valid"])
-        and np.allclose(out.uv[out.valid], ref["uv"][ref["valid"]], atol=1e-2)
-        and np.array_equal(out.types[out.valid], ref["types"][ref["valid"]])
-        and all(
-            np.array_equal(o.valid[i], out.valid) and np.allclose(o.uv[i], out.uv, atol=1e-4)
-            for o in (views_out, vmap_out)
-            for i in range(3)
-        )
+    agree = _same(out, refs[0]) and all(
+        _same(o, refs[i], i)
+        for name, o in outs.items()
+        for i in range(BATCH if name == "batch" else 3)
     )
+    per_s = {"detect": jax_s, "views_map": views_s, "views_vmap": vmap_s,
+             "views_vmap_device_inputs": dev_s, "views_vmap_12": batch_s}
     result = {
         "state_space": {
             "K": config.num_candidates,
@@ -122,20 +170,15 @@ def main(out_dir: pathlib.Path) -> dict:
             "maps": [60, 80],
             "image": [480, 640],
         },
-        "people_found": int(np.sum(out.valid)),
+        "people_found": [int(np.sum(r["valid"])) for r in refs],
         "outputs_agree": agree,
         "jax_compile_s": compile_s,
-        "jax_ms_per_view": 1e3 * jax_s,
-        "jax_views_map_ms_per_view": 1e3 * views_s,
-        "jax_views_vmap_ms_per_view": 1e3 * vmap_s,
         "numpy_ms_per_view": 1e3 * ref_s,
-        "jax_views_per_s": 1.0 / jax_s,
-        "jax_views_map_views_per_s": 1.0 / views_s,
-        "jax_views_vmap_views_per_s": 1.0 / vmap_s,
         "numpy_views_per_s": 1.0 / ref_s,
-        "speedup": ref_s / jax_s,
-        "speedup_views_map": ref_s / views_s,
-        "speedup_views_vmap": ref_s / vmap_s,
+        **{f"jax_{k}_ms_per_view": 1e3 * t for k, t in per_s.items()},
+        **{f"jax_{k}_views_per_s": 1.0 / t for k, t in per_s.items()},
+        **{f"speedup_{k}": ref_s / t for k, t in per_s.items()},
+        "depth": {"noise_mm": DEPTH_NOISE_MM, "missing_fraction": DEPTH_MISSING},
         "device": str(jax.devices()[0]),
         "timing": f"interleaved: {ROUNDS} rounds x {CALLS} back-to-back calls of each, best call",
         "load_average_1min": [load_before, load_after],
@@ -143,13 +186,19 @@ def main(out_dir: pathlib.Path) -> dict:
     (out_dir / "pictorial.json").write_text(json.dumps(result, indent=2))
     print(
         f"pictorial inference, K={config.num_candidates} x m={config.num_types} states/part, "
-        f"640x480, {result['people_found']} people, outputs agree: {agree}"
+        f"640x480, people found per view {result['people_found']}, outputs agree: {agree}"
     )
-    print(f"{'':24s}{'ms/view':>10s}{'views/s':>10s}{'ratio':>8s}")
-    print(f"{'numpy reference':24s}{1e3 * ref_s:10.2f}{1 / ref_s:10.1f}{1.0:8.1f}")
-    print(f"{'jax detect (1 view)':24s}{1e3 * jax_s:10.2f}{1 / jax_s:10.1f}{ref_s / jax_s:8.1f}")
-    for label, t in (("detect_views (3, map)", views_s), ("detect_views (3, vmap)", vmap_s)):
-        print(f"{label:24s}{1e3 * t:10.2f}{1 / t:10.1f}{ref_s / t:8.1f}")
+    print(f"{'':28s}{'ms/view':>10s}{'views/s':>10s}{'ratio':>8s}")
+    print(f"{'numpy reference':28s}{1e3 * ref_s:10.2f}{1 / ref_s:10.1f}{1.0:8.1f}")
+    rows = (
+        ("jax detect (1 view)", jax_s),
+        ("detect_views (3, map)", views_s),
+        ("detect_views (3, vmap)", vmap_s),
+        ("  same, inputs on device", dev_s),
+        (f"detect_views ({BATCH}, vmap)", batch_s),
+    )
+    for label, t in rows:
+        print(f"{label:28s}{1e3 * t:10.2f}{1 / t:10.1f}{ref_s / t:8.1f}")
     return result
 
 

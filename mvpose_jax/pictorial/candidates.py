@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax import geometry
+from mvpose_jax.ops.median import _float_keys, _from_float_keys
 from mvpose_jax.pictorial.config import PSConfig
 
 
@@ -56,31 +57,73 @@ def _window_offsets(size: int, step: int) -> np.ndarray:
     return np.stack([du.ravel(), dv.ravel()], -1).astype(np.int32)
 
 
-def masked_median(values: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Median over the last axis of the entries > 0 (mean of the two middle ones).
+def _bitonic_sort(x: jax.Array) -> jax.Array:
+    """Ascending sort along axis 0, whose length is a power of two (a bitonic network).
 
-    The ``n // 2 + 1`` smallest valid entries come out in increasing order from one
-    ``lax.top_k`` of the negated values (invalid entries at -inf, hence last); the median is
-    read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one one-hot sum (no gather). On
-    CPU this is faster than a full sort; at n = 49 it costs about the same as counting ranks
-    by pairwise comparison, and it grows as n log n instead of n**2 for larger windows.
+    Each of the log2(n) (log2(n) + 1) / 2 layers is one elementwise min / max over the
+    whole array (a reshape pairs the wires), so the trailing axes are the vectorised ones.
+    """
+    n, rest = x.shape[0], x.shape[1:]
+    size = 2
+    while size <= n:
+        # Merge sorted halves: each wire against its mirror in the block, then half-cleaners.
+        y = x.reshape((n // size, size) + rest)
+        a, b = y[:, : size // 2], jnp.flip(y[:, size // 2 :], 1)
+        lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+        x = jnp.concatenate([lo, jnp.flip(hi, 1)], 1).reshape(x.shape)
+        d = size // 4
+        while d >= 1:
+            y = x.reshape((n // (2 * d), 2, d) + rest)
+            lo, hi = jnp.minimum(y[:, 0], y[:, 1]), jnp.maximum(y[:, 0], y[:, 1])
+            x = jnp.stack([lo, hi], 1).reshape(x.shape)
+            d //= 2
+        size *= 2
+    return x
+
+
+def masked_median(values: jax.Array, axis: int = -1) -> tuple[jax.Array, jax.Array]:
+    """Median over ``axis`` of the entries > 0 (mean of the two middle ones).
+
+    The entries are sorted by a bitonic network on integer keys (missing entries, and the
+    padding to a power of two, as the largest key, hence last), with the window axis
+    leading so that every layer is one vectorised min / max over all windows; the median
+    is read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one masked sum (no gather).
+    Integer readings of up to 16 bits (depth in mm, uint16) are their own uint16 keys;
+    anything else is converted to float32 and keyed by its order-preserving int32 bit
+    pattern (exact for every non-NaN value). ``lax.top_k``, which this replaces, took up
+    to 5x longer on noisy depth than on flat depth on CPU; the network costs the same on
+    any data.
 
     Args:
-      values: (..., n) window values; entries <= 0 are missing readings.
+      values: (..., n, ...) window values (any real dtype); entries <= 0 are missing.
+      axis: the window axis.
 
     Returns:
-      (median (...), any_valid (...)); median is 0 where no entry is > 0.
+      (median, any_valid) without ``axis``, float32 and bool; median is 0 where no entry
+      is > 0.
     """
-    size = values.shape[-1]
+    values = jnp.moveaxis(values, axis, 0)
+    size = values.shape[0]
     valid = values > 0
-    smallest, _ = jax.lax.top_k(jnp.where(valid, -values, -jnp.inf), size // 2 + 1)
-    n = jnp.sum(valid.astype(jnp.int32), axis=-1, keepdims=True)
-    rank = jnp.arange(size // 2 + 1, dtype=jnp.int32)
-    fin = jnp.where(rank < n, -smallest, 0.0)
-    # One reduction gives a + b exactly: every other term is zero.
-    pair = jnp.where(rank == (n - 1) // 2, fin, 0.0) + jnp.where(rank == n // 2, fin, 0.0)
-    n = n[..., 0]
-    med = jnp.where(n > 0, 0.5 * jnp.sum(pair, axis=-1), 0.0)
+    small_int = jnp.issubdtype(values.dtype, jnp.integer) and values.dtype.itemsize <= 2
+    if small_int:
+        # Readings in [1, 65535] are their own uint16 keys (twice the lanes of int32). A
+        # reading of 65535 ties with the sentinel, and either gives the same value.
+        keys = jnp.where(valid, values, 0).astype(jnp.uint16)
+    else:
+        keys = _float_keys(values.astype(jnp.float32))
+    last = jnp.iinfo(keys.dtype).max  # at or above every key of a reading
+    wires = 1 << max(size - 1, 0).bit_length()
+    keys = jnp.where(valid, keys, last)
+    keys = jnp.concatenate([keys, jnp.full((wires - size,) + keys.shape[1:], last, keys.dtype)])
+    low = _bitonic_sort(keys)[: size // 2 + 1]
+    smallest = low.astype(jnp.float32) if small_int else _from_float_keys(low)
+    n = jnp.sum(valid.astype(jnp.int32), axis=0)
+    rank = jnp.arange(size // 2 + 1, dtype=jnp.int32).reshape((-1,) + (1,) * n.ndim)
+    # One sum gives a + b exactly: every other term is zero (where, so that the keys of
+    # missing entries, NaN as floats, never enter the sum).
+    pair = jnp.where(rank == (n - 1) // 2, smallest, 0.0) + jnp.where(rank == n // 2, smallest, 0.0)
+    med = jnp.where(n > 0, 0.5 * jnp.sum(pair, axis=0), 0.0)
     return med, n > 0
 
 
@@ -91,7 +134,8 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
     one) in a ``lax.while_loop`` that stops as soon as every point has a reading, so the
     fallback costs nothing when it is not needed. The loop is also what keeps XLA from
     fusing the computation of ``uv`` into the window gather, which would recompute it
-    once per window pixel.
+    once per window pixel. The readings are gathered window-major (the layout of the
+    median's sorting network) and keep their dtype.
 
     Args:
       depth: (H, W) mm (any real dtype, e.g. uint16), 0 where the sensor gave no reading.
@@ -110,14 +154,14 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
     outside = np.int32(-4 * (h + w + 1))
     pad = lambda o: np.concatenate([o, np.full((size - len(o), 2), outside, np.int32)])
     windows = jnp.asarray(np.stack([pad(near), pad(far)]))  # (2, size, 2)
+    lead = (1,) * (pix.ndim - 1)
 
     def body(state):
         i, z, found = state
-        q = pix[..., None, :] + windows[i]
+        q = windows[i].reshape((size,) + lead + (2,)) + pix[None]  # (size, ..., 2)
         inside = (q[..., 0] >= 0) & (q[..., 0] < w) & (q[..., 1] >= 0) & (q[..., 1] < h)
-        # Only the gathered readings are converted (not the whole image).
         vals = depth[jnp.clip(q[..., 1], 0, h - 1), jnp.clip(q[..., 0], 0, w - 1)]
-        med, ok = masked_median(jnp.where(inside, vals.astype(jnp.float32), 0.0))
+        med, ok = masked_median(jnp.where(inside, vals, jnp.zeros((), vals.dtype)), axis=0)
         return i + 1, jnp.where(found, z, med), found | ok
 
     def cond(state):

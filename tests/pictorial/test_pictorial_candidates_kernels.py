@@ -46,6 +46,24 @@ def test_masked_median_equals_numpy(seed, size):
     np.testing.assert_array_equal(med, want.astype(np.float32))
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint8, np.int16, np.int32, np.float32])
+def test_masked_median_integer_and_float_readings_on_a_window_axis(dtype):
+    rng = np.random.default_rng(5)
+    top = {np.uint16: 65535, np.uint8: 255, np.int16: 32767}.get(dtype, 2**24)
+    vals = rng.integers(-10, top, size=(200, 49), endpoint=True).astype(dtype)
+    vals[rng.uniform(size=vals.shape) < 0.5] = 0
+    vals[3, :] = 0  # no reading
+    vals[4, :] = top  # every reading at the largest value
+    vals[5, :] = vals[5, 0]  # all equal
+    if dtype == np.float32:
+        vals[6] = rng.normal(scale=1e-30, size=49).astype(np.float32)  # tiny, both signs
+        vals[7, :5] = np.inf
+    want, want_ok = _np_masked_median(vals.astype(np.float64))
+    med, ok = jax.device_get(jax.jit(masked_median, static_argnums=1)(jnp.asarray(vals.T), 0))
+    np.testing.assert_array_equal(ok, want_ok)
+    np.testing.assert_array_equal(med, want.astype(np.float32))
+
+
 def test_masked_median_keeps_leading_axes_and_float_values():
     rng = np.random.default_rng(9)
     vals = rng.uniform(500, 4000, size=(3, 5, 49)).astype(np.float32)
