@@ -103,7 +103,10 @@ def masked_median(values: jax.Array, axis: int = -1) -> tuple[jax.Array, jax.Arr
       is > 0.
     """
     values = jnp.moveaxis(values, axis, 0)
-    size = values.shape[0]
+    size, rest = values.shape[0], values.shape[1:]
+    # One flat minor axis of all windows: the network's layers vectorise along it (with a
+    # short minor axis, e.g. (K,) of a (J, K) grid, they run several times slower).
+    values = values.reshape(size, -1)
     valid = values > 0
     small_int = jnp.issubdtype(values.dtype, jnp.integer) and values.dtype.itemsize <= 2
     if small_int:
@@ -124,7 +127,7 @@ def masked_median(values: jax.Array, axis: int = -1) -> tuple[jax.Array, jax.Arr
     # missing entries, NaN as floats, never enter the sum).
     pair = jnp.where(rank == (n - 1) // 2, smallest, 0.0) + jnp.where(rank == n // 2, smallest, 0.0)
     med = jnp.where(n > 0, 0.5 * jnp.sum(pair, axis=0), 0.0)
-    return med, n > 0
+    return med.reshape(rest), (n > 0).reshape(rest)
 
 
 def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
@@ -134,8 +137,8 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
     one) in a ``lax.while_loop`` that stops as soon as every point has a reading, so the
     fallback costs nothing when it is not needed. The loop is also what keeps XLA from
     fusing the computation of ``uv`` into the window gather, which would recompute it
-    once per window pixel. The readings are gathered window-major (the layout of the
-    median's sorting network) and keep their dtype.
+    once per window pixel. The readings are gathered window-major, with all points on one
+    flat axis (the layout of the median's sorting network), and keep their dtype.
 
     Args:
       depth: (H, W) mm (any real dtype, e.g. uint16), 0 where the sensor gave no reading.
@@ -146,7 +149,8 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
       (...) float32 depth, 0 where neither window has a reading.
     """
     h, w = depth.shape
-    pix = jnp.round(uv).astype(jnp.int32)
+    points = uv.shape[:-1]
+    pix = jnp.round(uv).astype(jnp.int32).reshape(-1, 2)  # all points on one flat axis
     near = _window_offsets(config.median_size, 1)
     far = _window_offsets(config.search_size, config.search_step)
     size = max(len(near), len(far))
@@ -154,11 +158,10 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
     outside = np.int32(-4 * (h + w + 1))
     pad = lambda o: np.concatenate([o, np.full((size - len(o), 2), outside, np.int32)])
     windows = jnp.asarray(np.stack([pad(near), pad(far)]))  # (2, size, 2)
-    lead = (1,) * (pix.ndim - 1)
 
     def body(state):
         i, z, found = state
-        q = windows[i].reshape((size,) + lead + (2,)) + pix[None]  # (size, ..., 2)
+        q = windows[i][:, None, :] + pix[None]  # (size, P, 2)
         inside = (q[..., 0] >= 0) & (q[..., 0] < w) & (q[..., 1] >= 0) & (q[..., 1] < h)
         vals = depth[jnp.clip(q[..., 1], 0, h - 1), jnp.clip(q[..., 0], 0, w - 1)]
         med, ok = masked_median(jnp.where(inside, vals, jnp.zeros((), vals.dtype)), axis=0)
@@ -169,7 +172,7 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
         return (i < 2) & ~jnp.all(found)
 
     init = (jnp.int32(0), jnp.zeros(pix.shape[:-1], jnp.float32), jnp.zeros(pix.shape[:-1], bool))
-    return jax.lax.while_loop(cond, body, init)[1]
+    return jax.lax.while_loop(cond, body, init)[1].reshape(points)
 
 
 def cell_to_pixel(cell: jax.Array, config: PSConfig) -> jax.Array:
