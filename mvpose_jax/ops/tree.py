@@ -419,47 +419,52 @@ def tree_max_product_fn(
     )
 
 
-#: up to this many states, :func:`_first_argmax` is written out as elementwise steps.
+#: up to this many states, :func:`_first_argmax0` is written out as elementwise steps.
 _UNROLL_ARGMAX = 128
 
 
-def _first_argmax(scores: jax.Array) -> jax.Array:
-    """``jnp.argmax(scores, -1)`` for inputs without NaN: the lowest index of the maximum.
+def _first_argmax0(scores: jax.Array) -> jax.Array:
+    """``jnp.argmax(scores, 0)`` for inputs without NaN: the lowest index of the maximum.
 
     XLA:CPU lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar
-    loop, and a plain reduction over a short minor axis becomes a library call with a high
-    fixed cost. For the short rows of backtracking (one row per decoded node) the max and
-    the first index attaining it are written out as elementwise steps over the S columns,
-    one fusion; longer rows use a max and an int min reduction. All ``-inf`` gives 0, as
-    ``argmax`` does.
+    loop. Here the reduced axis leads, so for up to ``_UNROLL_ARGMAX`` states the max and
+    the first index attaining it are written out as elementwise steps over the rows (one
+    fusion, vectorised along the other axes); longer axes use a max and an int min
+    reduction. All ``-inf`` gives 0, as ``argmax`` does.
     """
-    s = scores.shape[-1]
+    s = scores.shape[0]
     if s > _UNROLL_ARGMAX:
-        top = jnp.max(scores, axis=-1, keepdims=True)
-        return jnp.min(jnp.where(scores == top, jnp.arange(s, dtype=jnp.int32), s - 1), axis=-1)
-    top = scores[..., 0]
+        top = jnp.max(scores, axis=0)
+        iota = jnp.arange(s, dtype=jnp.int32).reshape((s,) + (1,) * top.ndim)
+        return jnp.min(jnp.where(scores == top, iota, s - 1), axis=0)
+    top = scores[0]
     for i in range(1, s):
-        top = jnp.maximum(top, scores[..., i])
+        top = jnp.maximum(top, scores[i])
     best = jnp.full(top.shape, s - 1, jnp.int32)
     for i in reversed(range(s - 1)):
-        best = jnp.where(scores[..., i] == top, jnp.int32(i), best)
+        best = jnp.where(scores[i] == top, jnp.int32(i), best)
     return best
 
 
-def _backtrack_impl(result: TreeMaxProduct, root_state):
+def _backtrack_impl(result: TreeMaxProduct, root_states):
+    """(R,) root states → (N, R) states, all roots decoded together."""
     count_trace("tree_backtrack")
     structure = tree_structure(result.parents)
     parents = np.asarray(structure.parents)
     n = structure.num_nodes
-    states = jnp.zeros((n,), jnp.int32).at[structure.root].set(jnp.asarray(root_state, jnp.int32))
+    roots = jnp.asarray(root_states, jnp.int32)
+    states = jnp.zeros((n,) + roots.shape, jnp.int32).at[structure.root].set(roots)
     for level in structure.levels:
         idx = np.asarray(level)
-        sp = states[parents[idx]]
+        sp = states[parents[idx]]  # (L, R)
         if result.best_child is not None:
-            best = result.best_child[idx, sp]
+            best = result.best_child[idx[:, None], sp]
         else:
             rows = jnp.stack([_edge_row(result.pairwise, int(c), sp[k]) for k, c in enumerate(idx)])
-            best = _first_argmax(rows + result.beliefs[idx])
+            scores = rows + result.beliefs[idx][:, None, :]  # (L, R, S)
+            # States leading, materialised (the barrier keeps XLA from fusing the transpose
+            # back into the argmax): the argmax then vectorises over the L x R decodes.
+            best = _first_argmax0(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
         states = states.at[idx].set(best)
     return states
 
@@ -468,29 +473,36 @@ _backtrack = jax.jit(_backtrack_impl)
 
 
 def tree_backtrack(result: TreeMaxProduct, root_state) -> jax.Array:
-    """Decodes the best configuration of all nodes for a chosen root state.
+    """Decodes the best configuration of all nodes for chosen root states.
 
     Args:
       result: a single-problem :class:`TreeMaxProduct` (use ``jax.vmap`` for batches).
-      root_state: scalar int, the root's state. Vmappable, e.g. to decode the top-k root
-        states of one model: ``jax.vmap(tree_backtrack, (None, 0))(result, ks)``.
+      root_state: the root's state, a scalar int, or (R,) ints to decode R configurations
+        of one model at once (e.g. the top-k root states). The (R,) form equals
+        ``jax.vmap(tree_backtrack, (None, 0))(result, ks)`` and is faster: all decodes
+        share every step.
 
     Returns:
-      (N,) int32 states; their configuration score equals ``result.root_scores[root_state]``
-      (ties resolved towards the lowest state index).
+      (N,) int32 states, or (R, N) for (R,) root states; each configuration's score equals
+      ``result.root_scores`` at its root state (ties resolved towards the lowest state
+      index).
 
     Raises:
       ValueError: if ``result`` is batched (call it under ``jax.vmap``) or
-        ``root_state`` is not a scalar.
+        ``root_state`` has more than one axis.
     """
     if result.beliefs.ndim != 2:
         raise ValueError(
             f"tree_backtrack takes one problem (beliefs (N, S)), got beliefs of shape "
             f"{result.beliefs.shape}; vmap it over batched results"
         )
-    if jnp.ndim(root_state) != 0:
-        raise ValueError(f"root_state must be a scalar, got shape {jnp.shape(root_state)}")
-    return _backtrack(result, root_state)
+    if jnp.ndim(root_state) > 1:
+        raise ValueError(
+            f"root_state must be a scalar or (R,), got shape {jnp.shape(root_state)}"
+        )
+    if jnp.ndim(root_state) == 0:
+        return _backtrack(result, jnp.reshape(root_state, (1,)))[:, 0]
+    return _backtrack(result, root_state).T
 
 
 def configuration_score(unaries, pairwise, parents, states, *, state_mask=None) -> jax.Array:

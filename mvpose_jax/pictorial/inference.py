@@ -208,7 +208,7 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     r = min(config.num_roots, num_states)
     top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
     ok = jnp.isfinite(top_vals) & (top_vals > config.threshold)
-    states = jax.vmap(tree_backtrack, (None, 0))(result, top_idx)  # (R, J)
+    states = tree_backtrack(result, top_idx)  # (R, J), all roots decoded together
     k_idx, types = states // m, states % m
     j = jnp.arange(NUM_JOINTS)[None, :]
     uv = cand.uv[j, k_idx]

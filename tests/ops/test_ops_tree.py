@@ -263,7 +263,7 @@ def test_bad_input():
         jax.jit(lambda par: tree_max_product(u, pw, par).root_scores)(jnp.array([-1, 0, 0]))
     res = tree_max_product(u, pw, [-1, 0, 0])
     with pytest.raises(ValueError, match="scalar"):
-        tree_backtrack(res, jnp.array([0, 1]))
+        tree_backtrack(res, jnp.array([[0, 1]]))
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -336,15 +336,34 @@ def test_upward_beliefs_bitwise_equal_sequential_numpy(seed):
 
 
 @pytest.mark.parametrize("size", [1, 2, 7, 72, 128, 129, 300])
-def test_first_argmax_equals_numpy_argmax(size):
+def test_first_argmax0_equals_numpy_argmax(size):
     """The backtracking's argmax (written out for short rows, two reductions for long
     ones) equals NumPy's: the lowest index of the maximum, 0 for a row of -inf."""
-    from mvpose_jax.ops.tree import _first_argmax
+    from mvpose_jax.ops.tree import _first_argmax0
 
     rng = np.random.default_rng(size)
-    x = rng.integers(0, 5, size=(6, 4, size)).astype(np.float32)  # many ties
-    x[0, 0] = -np.inf
-    x[1, 1, : size // 2] = -np.inf
-    x[2, 2] = rng.normal(size=size).astype(np.float32)
-    got = np.asarray(jax.jit(_first_argmax)(jnp.asarray(x)))
-    np.testing.assert_array_equal(got, np.argmax(x, axis=-1))
+    x = rng.integers(0, 5, size=(size, 6, 4)).astype(np.float32)  # many ties
+    x[:, 0, 0] = -np.inf
+    x[: size // 2, 1, 1] = -np.inf
+    x[:, 2, 2] = rng.normal(size=size).astype(np.float32)
+    got = np.asarray(jax.jit(_first_argmax0)(jnp.asarray(x)))
+    np.testing.assert_array_equal(got, np.argmax(x, axis=0))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_backtrack_many_roots_equals_vmap(seed):
+    rng = np.random.default_rng(seed)
+    n, s = 7, 5
+    parents = random_parents(rng, n)
+    un = rng.integers(0, 3, size=(n, s)).astype(np.float32)  # ties
+    pw = rng.integers(0, 3, size=(n, s, s)).astype(np.float32)
+    for layout in (jnp.asarray(pw), tuple(jnp.asarray(t) for t in pw)):
+        result = tree_max_product(un, layout, parents)
+        roots = jnp.asarray([0, 3, 3, s - 1], jnp.int32)
+        many = np.asarray(tree_backtrack(result, roots))
+        one_by_one = np.stack([np.asarray(tree_backtrack(result, r)) for r in roots])
+        np.testing.assert_array_equal(many, one_by_one)
+        vm = np.asarray(jax.vmap(tree_backtrack, (None, 0))(result, roots))
+        np.testing.assert_array_equal(many, vm)
+    with pytest.raises(ValueError, match="scalar or"):
+        tree_backtrack(result, jnp.zeros((2, 2), jnp.int32))
