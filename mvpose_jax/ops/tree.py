@@ -453,10 +453,11 @@ def _backtrack_impl(result: TreeMaxProduct, root_states):
     parents = np.asarray(structure.parents)
     n = structure.num_nodes
     roots = jnp.asarray(root_states, jnp.int32)
-    states = jnp.zeros((n,) + roots.shape, jnp.int32).at[structure.root].set(roots)
+    states = [None] * n  # per node, (R,) states: no scatter into a shared array
+    states[structure.root] = roots
     for level in structure.levels:
         idx = np.asarray(level)
-        sp = states[parents[idx]]  # (L, R)
+        sp = jnp.stack([states[parents[c]] for c in idx])  # (L, R)
         if result.best_child is not None:
             best = result.best_child[idx[:, None], sp]
         else:
@@ -465,8 +466,9 @@ def _backtrack_impl(result: TreeMaxProduct, root_states):
             # States leading, materialised (the barrier keeps XLA from fusing the transpose
             # back into the argmax): the argmax then vectorises over the L x R decodes.
             best = _first_argmax0(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
-        states = states.at[idx].set(best)
-    return states
+        for k, c in enumerate(idx):
+            states[c] = best[k]
+    return jnp.stack(states)
 
 
 _backtrack = jax.jit(_backtrack_impl)
