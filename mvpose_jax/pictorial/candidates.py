@@ -236,6 +236,30 @@ def local_peaks(scores: jax.Array) -> jax.Array:
     return jnp.where(scores >= pooled, scores, -1.0)
 
 
+def top_k_chunked(x: jax.Array, k: int, chunk: int = 16) -> tuple[jax.Array, jax.Array]:
+    """``lax.top_k(x, k)`` over the last axis of (R, n), exactly, via chunk maxima.
+
+    The flat axis is cut into contiguous chunks; the ``k`` best chunks by their maximum
+    (ties: the earlier chunk, as ``top_k`` does) hold all of the ``k`` best entries, since
+    every chunk ranked before an entry's own chunk holds a distinct entry ranked before
+    it. One small ``top_k`` over the chunk maxima and one over the ``k * chunk`` entries of
+    the chosen chunks (kept in index order, so that ties still go to the lower index)
+    replace the ``top_k`` over all n entries.
+    """
+    r, n = x.shape
+    num = -(-n // chunk)
+    if num <= k:
+        return jax.lax.top_k(x, k)
+    if num * chunk > n:  # pad with -inf after the last entry: ranked after every entry
+        x = jnp.concatenate([x, jnp.full((r, num * chunk - n), -jnp.inf, x.dtype)], axis=1)
+    best = jnp.max(x.reshape(r, num, chunk), axis=2)
+    _, which = jax.lax.top_k(best, k)
+    which = jnp.sort(which, axis=1)
+    cells = (which[:, :, None] * chunk + jnp.arange(chunk, dtype=which.dtype)).reshape(r, -1)
+    vals, pick = jax.lax.top_k(jnp.take_along_axis(x, cells, axis=1), k)
+    return vals, jnp.take_along_axis(cells, pick, axis=1)
+
+
 def extract_candidates(
     scores: jax.Array, depth: jax.Array, camera: geometry.Camera, config: PSConfig
 ) -> Candidates:
@@ -254,7 +278,7 @@ def extract_candidates(
     k = min(config.num_candidates, h * w)
     scores = scores.astype(jnp.float32)
     peak = local_peaks(scores)
-    vals, idx = jax.lax.top_k(peak.reshape(nj, h * w), k)
+    vals, idx = top_k_chunked(peak.reshape(nj, h * w), k)
     r, c = idx // w, idx % w
     rank = jnp.arange(k)[None, :]
     valid = (vals >= 0) & ((vals >= config.min_score) | (rank < config.min_keep))

@@ -14,6 +14,7 @@ from mvpose_jax.pictorial.candidates import (
     extract_candidates,
     local_peaks,
     masked_median,
+    top_k_chunked,
 )
 from mvpose_jax.pictorial.inference import edge_tables, greedy_nms, part_box_overlap
 from mvpose_jax.skeleton import NUM_JOINTS, PARENTS
@@ -197,3 +198,23 @@ def test_depth_at_small_images_and_far_points_equal_reference(shape):
     want = reference.depth_at(depth, uv, cfg)
     got = np.asarray(_depth_at(jnp.asarray(depth), jnp.asarray(uv), config=cfg))
     np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_top_k_chunked_equals_lax_top_k(seed):
+    """Values and indices equal lax.top_k's, ties (lower index first) and -inf included."""
+    rng = np.random.default_rng(seed)
+    r, n = int(rng.integers(1, 5)), int(rng.integers(1, 2000))
+    if seed % 3 == 0:
+        x = rng.integers(0, 4, size=(r, n)).astype(np.float32)  # plateaus
+    else:
+        x = rng.normal(size=(r, n)).astype(np.float32)
+    if seed % 3 == 2:
+        x[rng.uniform(size=x.shape) < 0.7] = -1.0
+        x[rng.uniform(size=x.shape) < 0.1] = -np.inf
+    k = min(int(rng.integers(1, 40)), n)
+    chunk = int(rng.choice([1, 2, 7, 16, 32]))
+    want = jax.lax.top_k(jnp.asarray(x), k)
+    got = jax.jit(top_k_chunked, static_argnums=(1, 2))(jnp.asarray(x), k, chunk)
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(want[0]))
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
