@@ -191,8 +191,10 @@ class TreeMaxProduct:
                 if isinstance(self.pairwise, tuple)
                 else self.pairwise[..., c, :, :]
             )
-            scores = table.astype(jnp.float32) + self.beliefs[..., c, None, :]
-            rows.append(jnp.argmax(scores, axis=-1).astype(jnp.int32))
+            # Child states leading (..., S_c, S_p), materialised so that XLA does not fuse
+            # the transpose into the argmax: it then vectorises over the parent states.
+            scores = jnp.swapaxes(table.astype(jnp.float32), -1, -2) + self.beliefs[..., c, :, None]
+            rows.append(_first_argmax0(jax.lax.optimization_barrier(scores), axis=-2))
         return jnp.stack(rows, axis=-2)
 
 
@@ -423,26 +425,30 @@ def tree_max_product_fn(
 _UNROLL_ARGMAX = 128
 
 
-def _first_argmax0(scores: jax.Array) -> jax.Array:
-    """``jnp.argmax(scores, 0)`` for inputs without NaN: the lowest index of the maximum.
+def _first_argmax0(scores: jax.Array, axis: int = 0) -> jax.Array:
+    """``jnp.argmax(scores, axis)`` for inputs without NaN: the lowest index of the maximum.
 
     XLA:CPU lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar
-    loop. Here the reduced axis leads, so for up to ``_UNROLL_ARGMAX`` states the max and
-    the first index attaining it are written out as elementwise steps over the rows (one
-    fusion, vectorised along the other axes); longer axes use a max and an int min
-    reduction. All ``-inf`` gives 0, as ``argmax`` does.
+    loop. Here, for up to ``_UNROLL_ARGMAX`` states, the max and the first index attaining
+    it are written out as elementwise steps over the slices along ``axis`` (one fusion,
+    vectorised along the other axes, fastest when ``axis`` is not the minor one); longer
+    axes use a max and an int min reduction. All ``-inf`` gives 0, as ``argmax`` does.
     """
-    s = scores.shape[0]
+    axis = axis % scores.ndim
+    s = scores.shape[axis]
     if s > _UNROLL_ARGMAX:
-        top = jnp.max(scores, axis=0)
-        iota = jnp.arange(s, dtype=jnp.int32).reshape((s,) + (1,) * top.ndim)
-        return jnp.min(jnp.where(scores == top, iota, s - 1), axis=0)
-    top = scores[0]
+        top = jnp.max(scores, axis=axis, keepdims=True)
+        shape = [1] * scores.ndim
+        shape[axis] = s
+        iota = jnp.arange(s, dtype=jnp.int32).reshape(shape)
+        return jnp.min(jnp.where(scores == top, iota, s - 1), axis=axis)
+    row = lambda i: jax.lax.index_in_dim(scores, i, axis, keepdims=False)
+    top = row(0)
     for i in range(1, s):
-        top = jnp.maximum(top, scores[i])
+        top = jnp.maximum(top, row(i))
     best = jnp.full(top.shape, s - 1, jnp.int32)
     for i in reversed(range(s - 1)):
-        best = jnp.where(scores[i] == top, jnp.int32(i), best)
+        best = jnp.where(row(i) == top, jnp.int32(i), best)
     return best
 
 

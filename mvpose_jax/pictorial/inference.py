@@ -204,6 +204,9 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     kept = jax.lax.optimization_barrier([tables[c] for c in edges])
     tables = tuple(kept[edges.index(c)] if c in edges else None for c in range(NUM_JOINTS))
     result = tree_max_product(unaries, tables, _PARENTS, state_mask=mask)
+    # The best child state for every parent state (the full argmax table, built with the
+    # states leading) costs less here than gathering the 32 decodes' rows level by level.
+    result = dataclasses.replace(result, best_child=result.argmax)
     num_states = unaries.shape[1]
     r = min(config.num_roots, num_states)
     top_vals, top_idx = jax.lax.top_k(result.root_scores, r)

@@ -367,3 +367,26 @@ def test_backtrack_many_roots_equals_vmap(seed):
         np.testing.assert_array_equal(many, vm)
     with pytest.raises(ValueError, match="scalar or"):
         tree_backtrack(result, jnp.zeros((2, 2), jnp.int32))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_argmax_table_equals_numpy(batched):
+    """``TreeMaxProduct.argmax`` equals np.argmax over the child states of table + belief,
+    for a single problem and under jax.vmap (ties and -inf included)."""
+    rng = np.random.default_rng(7)
+    n, s, b = 6, 9, 3
+    parents = random_parents(rng, n)
+    u = rng.integers(0, 3, size=(b, n, s)).astype(np.float32)
+    u[:, 1, : s // 2] = -np.inf
+    pw = rng.integers(0, 3, size=(b, n, s, s)).astype(np.float32)
+    solve = lambda uu, pp: tree_max_product(uu, tuple(pp[c] for c in range(n)), parents)
+    if batched:
+        res = jax.vmap(solve)(jnp.asarray(u), jnp.asarray(pw))
+        got = np.asarray(jax.jit(lambda r: r.argmax)(res))
+    else:
+        got = np.stack([np.asarray(solve(u[i], pw[i]).argmax) for i in range(b)])
+    for i in range(b):
+        beliefs = np.asarray(solve(u[i], pw[i]).beliefs)
+        for c in range(n):
+            want = 0 if parents[c] < 0 else np.argmax(pw[i, c] + beliefs[c][None, :], axis=-1)
+            np.testing.assert_array_equal(got[i, c], want)
