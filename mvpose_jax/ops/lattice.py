@@ -181,8 +181,9 @@ def _first_argmin(x: jax.Array, low: jax.Array | None = None) -> jax.Array:
         low = jnp.min(x, axis=1)
     labels = jnp.arange(x.shape[1], dtype=jnp.int32).reshape(1, -1, 1)
     first = jnp.min(jnp.where(x == low[:, None], labels, x.shape[1] - 1), axis=1)
-    # A column of +inf (or NaN) has no label equal to its minimum under ==: label 0.
-    return jnp.where(jnp.isfinite(low), first, 0)
+    # A column of +inf finds label 0 by the comparison itself; one whose minimum is NaN
+    # equals nothing, and gets label 0 here too.
+    return jnp.where(jnp.isnan(low), 0, first)
 
 
 def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):

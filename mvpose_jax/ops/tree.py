@@ -194,7 +194,7 @@ class TreeMaxProduct:
             # Child states leading (..., S_c, S_p), materialised so that XLA does not fuse
             # the transpose into the argmax: it then vectorises over the parent states.
             scores = jnp.swapaxes(table.astype(jnp.float32), -1, -2) + self.beliefs[..., c, :, None]
-            rows.append(_first_argmax0(jax.lax.optimization_barrier(scores), axis=-2))
+            rows.append(_first_argmax(jax.lax.optimization_barrier(scores), axis=-2))
         return jnp.stack(rows, axis=-2)
 
 
@@ -421,11 +421,11 @@ def tree_max_product_fn(
     )
 
 
-#: up to this many states, :func:`_first_argmax0` is written out as elementwise steps.
+#: up to this many states, :func:`_first_argmax` is written out as elementwise steps.
 _UNROLL_ARGMAX = 128
 
 
-def _first_argmax0(scores: jax.Array, axis: int = 0) -> jax.Array:
+def _first_argmax(scores: jax.Array, axis: int = 0) -> jax.Array:
     """``jnp.argmax(scores, axis)`` for inputs without NaN: the lowest index of the maximum.
 
     XLA:CPU lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar
@@ -471,7 +471,7 @@ def _backtrack_impl(result: TreeMaxProduct, root_states):
             scores = rows + result.beliefs[idx][:, None, :]  # (L, R, S)
             # States leading, materialised (the barrier keeps XLA from fusing the transpose
             # back into the argmax): the argmax then vectorises over the L x R decodes.
-            best = _first_argmax0(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
+            best = _first_argmax(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
         for k, c in enumerate(idx):
             states[c] = best[k]
     return jnp.stack(states)

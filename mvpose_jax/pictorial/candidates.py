@@ -90,9 +90,8 @@ def masked_median(values: jax.Array, axis: int = -1) -> tuple[jax.Array, jax.Arr
     is read off at ranks ``(n - 1) // 2`` and ``n // 2`` with one masked sum (no gather).
     Integer readings of up to 16 bits (depth in mm, uint16) are their own uint16 keys;
     anything else is converted to float32 and keyed by its order-preserving int32 bit
-    pattern (exact for every non-NaN value). ``lax.top_k``, which this replaces, took up
-    to 5x longer on noisy depth than on flat depth on CPU; the network costs the same on
-    any data.
+    pattern (exact for every non-NaN value). The network costs the same on any data, where
+    ``lax.top_k`` on CPU takes up to 5x longer on noisy depth than on flat depth.
 
     Args:
       values: (..., n, ...) window values (any real dtype); entries <= 0 are missing.

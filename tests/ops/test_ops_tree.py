@@ -336,17 +336,17 @@ def test_upward_beliefs_bitwise_equal_sequential_numpy(seed):
 
 
 @pytest.mark.parametrize("size", [1, 2, 7, 72, 128, 129, 300])
-def test_first_argmax0_equals_numpy_argmax(size):
+def test_first_argmax_equals_numpy_argmax(size):
     """The backtracking's argmax (written out for short rows, two reductions for long
     ones) equals NumPy's: the lowest index of the maximum, 0 for a row of -inf."""
-    from mvpose_jax.ops.tree import _first_argmax0
+    from mvpose_jax.ops.tree import _first_argmax
 
     rng = np.random.default_rng(size)
     x = rng.integers(0, 5, size=(size, 6, 4)).astype(np.float32)  # many ties
     x[:, 0, 0] = -np.inf
     x[: size // 2, 1, 1] = -np.inf
     x[:, 2, 2] = rng.normal(size=size).astype(np.float32)
-    got = np.asarray(jax.jit(_first_argmax0)(jnp.asarray(x)))
+    got = np.asarray(jax.jit(_first_argmax)(jnp.asarray(x)))
     np.testing.assert_array_equal(got, np.argmax(x, axis=0))
 
 
