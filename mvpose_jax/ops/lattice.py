@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mvpose_jax.ops._argmax import first_argmin
 from mvpose_jax.ops._tracing import count_trace
 
 __all__ = [
@@ -173,19 +174,6 @@ def lattice_min_convolution(table, cost, k: int) -> jax.Array:
     return out.reshape(k ** 3, B)
 
 
-def _first_argmin(x: jax.Array, low: jax.Array | None = None) -> jax.Array:
-    """``jnp.argmin(x, axis=1)`` (lowest label of the minimum; all +inf gives 0) as a min
-    and an int min: XLA:CPU runs argmin's variadic reduction as a scalar loop, these two
-    vectorise over the batch (minor) axis. ``low``, if given, is ``x.min(axis=1)``."""
-    if low is None:
-        low = jnp.min(x, axis=1)
-    labels = jnp.arange(x.shape[1], dtype=jnp.int32).reshape(1, -1, 1)
-    first = jnp.min(jnp.where(x == low[:, None], labels, x.shape[1] - 1), axis=1)
-    # A column of +inf finds label 0 by the comparison itself; one whose minimum is NaN
-    # equals nothing, and gets label 0 here too.
-    return jnp.where(jnp.isnan(low), 0, first)
-
-
 def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
     N, L, B = unaries.shape
     K = 2 * k - 1
@@ -200,9 +188,8 @@ def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
         total = total.at[par[ch]].add(msg)
     roots = np.asarray(forest.roots)
     root_total = total[roots]  # (R, L, B)
-    root_min = jnp.min(root_total, axis=1)  # (R, B)
-    emin = jnp.sum(root_min, axis=0)
-    labels = jnp.zeros((N, B), jnp.int32).at[roots].set(_first_argmin(root_total, root_min))
+    emin = jnp.sum(jnp.min(root_total, axis=1), axis=0)
+    labels = jnp.zeros((N, B), jnp.int32).at[roots].set(first_argmin(root_total, axis=1))
     grid = _grid(k)
     gj = jnp.asarray(grid)
     for group in forest.downward:
@@ -211,7 +198,7 @@ def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
         diff = gj[lp][:, None] - gj[None, :, None] + (k - 1)  # (n, L, B, 3)
         idx = (diff[..., 0] * K + diff[..., 1]) * K + diff[..., 2]
         cand = total[ch] + jnp.take_along_axis(tables[ch], idx, axis=1)
-        labels = labels.at[ch].set(_first_argmin(cand))
+        labels = labels.at[ch].set(first_argmin(cand, axis=1))
     return emin, labels
 
 

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mvpose_jax.ops._argmax import first_argmax
 from mvpose_jax.ops._tracing import count_trace
 
 __all__ = [
@@ -194,7 +195,7 @@ class TreeMaxProduct:
             # Child states leading (..., S_c, S_p), materialised so that XLA does not fuse
             # the transpose into the argmax: it then vectorises over the parent states.
             scores = jnp.swapaxes(table.astype(jnp.float32), -1, -2) + self.beliefs[..., c, :, None]
-            rows.append(_first_argmax(jax.lax.optimization_barrier(scores), axis=-2))
+            rows.append(first_argmax(jax.lax.optimization_barrier(scores), axis=-2))
         return jnp.stack(rows, axis=-2)
 
 
@@ -421,37 +422,6 @@ def tree_max_product_fn(
     )
 
 
-#: up to this many states, :func:`_first_argmax` is written out as elementwise steps.
-_UNROLL_ARGMAX = 128
-
-
-def _first_argmax(scores: jax.Array, axis: int = 0) -> jax.Array:
-    """``jnp.argmax(scores, axis)`` for inputs without NaN: the lowest index of the maximum.
-
-    XLA:CPU lowers ``argmax`` to a variadic (value, index) reduction that runs as a scalar
-    loop. Here, for up to ``_UNROLL_ARGMAX`` states, the max and the first index attaining
-    it are written out as elementwise steps over the slices along ``axis`` (one fusion,
-    vectorised along the other axes, fastest when ``axis`` is not the minor one); longer
-    axes use a max and an int min reduction. All ``-inf`` gives 0, as ``argmax`` does.
-    """
-    axis = axis % scores.ndim
-    s = scores.shape[axis]
-    if s > _UNROLL_ARGMAX:
-        top = jnp.max(scores, axis=axis, keepdims=True)
-        shape = [1] * scores.ndim
-        shape[axis] = s
-        iota = jnp.arange(s, dtype=jnp.int32).reshape(shape)
-        return jnp.min(jnp.where(scores == top, iota, s - 1), axis=axis)
-    row = lambda i: jax.lax.index_in_dim(scores, i, axis, keepdims=False)
-    top = row(0)
-    for i in range(1, s):
-        top = jnp.maximum(top, row(i))
-    best = jnp.full(top.shape, s - 1, jnp.int32)
-    for i in reversed(range(s - 1)):
-        best = jnp.where(row(i) == top, jnp.int32(i), best)
-    return best
-
-
 def _backtrack_impl(result: TreeMaxProduct, root_states):
     """(R,) root states → (N, R) states, all roots decoded together."""
     count_trace("tree_backtrack")
@@ -471,7 +441,7 @@ def _backtrack_impl(result: TreeMaxProduct, root_states):
             scores = rows + result.beliefs[idx][:, None, :]  # (L, R, S)
             # States leading, materialised (the barrier keeps XLA from fusing the transpose
             # back into the argmax): the argmax then vectorises over the L x R decodes.
-            best = _first_argmax(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
+            best = first_argmax(jax.lax.optimization_barrier(jnp.moveaxis(scores, -1, 0)))
         for k, c in enumerate(idx):
             states[c] = best[k]
     return jnp.stack(states)

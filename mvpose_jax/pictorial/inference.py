@@ -197,12 +197,11 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     m = params.num_types
     unaries, mask = _unaries(params, cand, config)
     tables = edge_tables(params, cand, config)
-    # The tables feed both the upward pass and the backtracking. Without the barrier XLA:CPU
-    # fuses the whole table expression into the backtracking's reductions and recomputes
-    # every gathered entry there (it costs more than the upward pass itself).
-    edges = [c for c in range(NUM_JOINTS) if tables[c] is not None]
-    kept = jax.lax.optimization_barrier([tables[c] for c in edges])
-    tables = tuple(kept[edges.index(c)] if c in edges else None for c in range(NUM_JOINTS))
+    # The tables feed both the upward pass and the argmax table below. Without the barrier
+    # XLA:CPU fuses the whole table expression into each of their reductions and computes
+    # it once per consumer.
+    kept = iter(jax.lax.optimization_barrier([t for t in tables if t is not None]))
+    tables = tuple(None if t is None else next(kept) for t in tables)
     result = tree_max_product(unaries, tables, _PARENTS, state_mask=mask)
     # The best child state for every parent state (the full argmax table, built with the
     # states leading) costs less here than gathering the 32 decodes' rows level by level.

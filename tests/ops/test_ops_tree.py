@@ -338,16 +338,21 @@ def test_upward_beliefs_bitwise_equal_sequential_numpy(seed):
 @pytest.mark.parametrize("size", [1, 2, 7, 72, 128, 129, 300])
 def test_first_argmax_equals_numpy_argmax(size):
     """The backtracking's argmax (written out for short rows, two reductions for long
-    ones) equals NumPy's: the lowest index of the maximum, 0 for a row of -inf."""
-    from mvpose_jax.ops.tree import _first_argmax
+    ones) equals NumPy's: the lowest index of the maximum, 0 for a row of -inf; and the
+    argmin likewise."""
+    from mvpose_jax.ops._argmax import first_argmax, first_argmin
 
     rng = np.random.default_rng(size)
     x = rng.integers(0, 5, size=(size, 6, 4)).astype(np.float32)  # many ties
     x[:, 0, 0] = -np.inf
     x[: size // 2, 1, 1] = -np.inf
     x[:, 2, 2] = rng.normal(size=size).astype(np.float32)
-    got = np.asarray(jax.jit(_first_argmax)(jnp.asarray(x)))
+    got = np.asarray(jax.jit(first_argmax)(jnp.asarray(x)))
     np.testing.assert_array_equal(got, np.argmax(x, axis=0))
+    # The lattice kernel's argmin, on the middle axis: a row of +inf gives 0.
+    y = np.moveaxis(-x, 0, 1)
+    got = np.asarray(jax.jit(first_argmin, static_argnums=1)(jnp.asarray(y), 1))
+    np.testing.assert_array_equal(got, np.argmin(y, axis=1))
 
 
 @pytest.mark.parametrize("seed", range(3))
