@@ -25,8 +25,11 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install -q '.[bench]' || echo "benchmark peers (pgmax, torch) not installable: their columns are skipped"
 	$(BIN)/python -m benchmarks.run_all
 
+LINT_PATHS := mvpose_jax experiments configs tests benchmarks notebooks
+
 lint: $(STAMP)
-	$(BIN)/ruff check mvpose_jax experiments configs tests benchmarks
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
 
 clean-venv:
 	rm -rf $(VENV)

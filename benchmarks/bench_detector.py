@@ -157,8 +157,13 @@ def bench_torch(width, flax_model, config):
 
 def _summary(times, prefix):
     fwd, step = times[prefix + "forward"], times[prefix + "train_step"]
-    return {"forward_s": fwd[0], "forward_median_s": fwd[1], "images_per_s": B / fwd[0],
-            "train_step_s": step[0], "train_step_median_s": step[1]}
+    return {
+        "forward_s": fwd[0],
+        "forward_median_s": fwd[1],
+        "images_per_s": B / fwd[0],
+        "train_step_s": step[0],
+        "train_step_median_s": step[1],
+    }
 
 
 def _copy_flax_to_torch(fm, tm):
@@ -194,8 +199,12 @@ def _copy_flax_to_torch(fm, tm):
 
 #: the 3 x 3 convolution of each backbone stage of the full-width ResNet-18 at 408 x 544:
 #: (stage, channels, cells, dilation), batch B.
-CONV_LAYERS = (("layer1", 64, (102, 136), 1), ("layer2", 128, (51, 68), 1),
-               ("layer3", 256, (51, 68), 2), ("layer4", 512, (51, 68), 4))
+CONV_LAYERS = (
+    ("layer1", 64, (102, 136), 1),
+    ("layer2", 128, (51, 68), 1),
+    ("layer3", 256, (51, 68), 2),
+    ("layer4", 512, (51, 68), 4),
+)
 
 
 def bench_conv_layers(have_torch: bool) -> list[dict]:
@@ -245,8 +254,10 @@ def _conv_layer(name: str, c: int, cells: tuple, d: int, have_torch: bool) -> di
     xj, kj = jnp.asarray(x), jnp.asarray(k)
     fwd = jax.jit(lambda a, b: conv2d(a, b, 1, d, d))
     grad = jax.jit(jax.grad(lambda a, b: jnp.sum(conv2d(a, b, 1, d, d) ** 2), (0, 1)))
-    fns = {"flax_forward": lambda: jax.block_until_ready(fwd(xj, kj)),
-           "flax_fwd_bwd": lambda: jax.block_until_ready(grad(xj, kj))}
+    fns = {
+        "flax_forward": lambda: jax.block_until_ready(fwd(xj, kj)),
+        "flax_fwd_bwd": lambda: jax.block_until_ready(grad(xj, kj)),
+    }
     row = {"stage": name, "channels": c, "cells": [h, w], "dilation": d}
     if have_torch:
         import torch
@@ -285,8 +296,14 @@ def main(out_dir: pathlib.Path):
         have_torch = True
     except ImportError:
         have_torch = False
-    results = {"input": [B, H, W, 4], "arch": "resnet18", "devices": str(jax.devices()),
-               "reps": REPS, "loadavg_before": os.getloadavg(), "rows": []}
+    results = {
+        "input": [B, H, W, 4],
+        "arch": "resnet18",
+        "devices": str(jax.devices()),
+        "reps": REPS,
+        "loadavg_before": os.getloadavg(),
+        "rows": [],
+    }
     for width in WIDTHS:
         flax_fns, flax_info, model, cfg = bench_flax(width)
         fns = {"flax_" + k: f for k, f in flax_fns.items()}
@@ -304,37 +321,50 @@ def main(out_dir: pathlib.Path):
     results["loadavg_after"] = os.getloadavg()
     (out_dir / "detector.json").write_text(json.dumps(results, indent=2))
     print(f"detector ResNet-18 stride 8, input {B}x{H}x{W}x4, CPU ({jax.device_count()} device)")
-    print(f"{'width':>6} {'flax fwd img/s':>15} {'torch fwd img/s':>16} {'ratio':>6} "
-          f"{'flax step s':>12} {'torch step s':>13} {'ratio':>6} {'max|dlogit|':>12}")
+    print(
+        f"{'width':>6} {'flax fwd img/s':>15} {'torch fwd img/s':>16} {'ratio':>6} "
+        f"{'flax step s':>12} {'torch step s':>13} {'ratio':>6} {'max|dlogit|':>12}"
+    )
     for r in results["rows"]:
         t = r.get("torch")
-        print(f"{r['width']:>6} {r['flax']['images_per_s']:15.2f} "
-              f"{(t['images_per_s'] if t else float('nan')):16.2f} "
-              f"{r.get('forward_speedup', float('nan')):6.2f} {r['flax']['train_step_s']:12.3f} "
-              f"{(t['train_step_s'] if t else float('nan')):13.3f} "
-              f"{r.get('train_speedup', float('nan')):6.2f} "
-              f"{(t['max_abs_logit_diff'] if t else float('nan')):12.2e}")
-    print("ratio = torch time / flax time (> 1: flax faster); best of "
-          f"{REPS} interleaved repetitions; load average {results['loadavg_before'][0]:.1f} "
-          f"before, {results['loadavg_after'][0]:.1f} after")
-    print(f"\none 3x3 stage convolution of the full-width model, batch {B} (ms; ratio = torch / "
-          "flax)")
-    print(f"{'stage':>7} {'C':>4} {'cells':>8} {'dil':>4} {'flax fwd':>9} {'torch fwd':>10} "
-          f"{'ratio':>6} {'flax f+b':>9} {'torch f+b':>10} {'ratio':>6} {'GFLOP/s flax':>13}")
+        print(
+            f"{r['width']:>6} {r['flax']['images_per_s']:15.2f} "
+            f"{(t['images_per_s'] if t else float('nan')):16.2f} "
+            f"{r.get('forward_speedup', float('nan')):6.2f} {r['flax']['train_step_s']:12.3f} "
+            f"{(t['train_step_s'] if t else float('nan')):13.3f} "
+            f"{r.get('train_speedup', float('nan')):6.2f} "
+            f"{(t['max_abs_logit_diff'] if t else float('nan')):12.2e}"
+        )
+    print(
+        "ratio = torch time / flax time (> 1: flax faster); best of "
+        f"{REPS} interleaved repetitions; load average {results['loadavg_before'][0]:.1f} "
+        f"before, {results['loadavg_after'][0]:.1f} after"
+    )
+    print(
+        f"\none 3x3 stage convolution of the full-width model, batch {B} (ms; ratio = torch / flax)"
+    )
+    print(
+        f"{'stage':>7} {'C':>4} {'cells':>8} {'dil':>4} {'flax fwd':>9} {'torch fwd':>10} "
+        f"{'ratio':>6} {'flax f+b':>9} {'torch f+b':>10} {'ratio':>6} {'GFLOP/s flax':>13}"
+    )
     for r in results["conv_layers"]:
         if r["stage"] == "gemm":
-            print(f"  im2col GEMM of layer4 {'x'.join(map(str, r['shape']))}: flax "
-                  f"{1e3 * r['flax_forward_s']:.1f} ms, torch "
-                  f"{1e3 * r.get('torch_forward_s', float('nan')):.1f} ms, ratio "
-                  f"{r.get('forward_ratio', float('nan')):.2f}, "
-                  f"{r['forward_gflop'] / r['flax_forward_s']:.1f} GFLOP/s flax")
+            print(
+                f"  im2col GEMM of layer4 {'x'.join(map(str, r['shape']))}: flax "
+                f"{1e3 * r['flax_forward_s']:.1f} ms, torch "
+                f"{1e3 * r.get('torch_forward_s', float('nan')):.1f} ms, ratio "
+                f"{r.get('forward_ratio', float('nan')):.2f}, "
+                f"{r['forward_gflop'] / r['flax_forward_s']:.1f} GFLOP/s flax"
+            )
             continue
         tf, tb = r.get("torch_forward_s", float("nan")), r.get("torch_fwd_bwd_s", float("nan"))
-        print(f"{r['stage']:>7} {r['channels']:>4} {r['cells'][0]:>3}x{r['cells'][1]:<4} "
-              f"{r['dilation']:>4} {1e3 * r['flax_forward_s']:9.1f} {1e3 * tf:10.1f} "
-              f"{r.get('forward_ratio', float('nan')):6.2f} {1e3 * r['flax_fwd_bwd_s']:9.1f} "
-              f"{1e3 * tb:10.1f} {r.get('fwd_bwd_ratio', float('nan')):6.2f} "
-              f"{r['forward_gflop'] / r['flax_forward_s']:13.1f}")
+        print(
+            f"{r['stage']:>7} {r['channels']:>4} {r['cells'][0]:>3}x{r['cells'][1]:<4} "
+            f"{r['dilation']:>4} {1e3 * r['flax_forward_s']:9.1f} {1e3 * tf:10.1f} "
+            f"{r.get('forward_ratio', float('nan')):6.2f} {1e3 * r['flax_fwd_bwd_s']:9.1f} "
+            f"{1e3 * tb:10.1f} {r.get('fwd_bwd_ratio', float('nan')):6.2f} "
+            f"{r['forward_gflop'] / r['flax_forward_s']:13.1f}"
+        )
     return results
 
 

@@ -140,13 +140,19 @@ def main(out_dir: pathlib.Path) -> dict:
 
     # The reference's time per view, averaged over the three views of a frame.
     def run_ref():
-        for (c, s, d) in views[:3]:
+        for c, s, d in views[:3]:
             reference.detect(params, s, d, np.asarray(c.focal), np.asarray(c.principal), config)
 
     load_before = _load_average()
     best = _timeit_interleaved(
-        {"ref": run_ref, "jax": run_jax, "map": run_views, "vmap": run_vmap, "dev": run_dev,
-         "batch": run_12},
+        {
+            "ref": run_ref,
+            "jax": run_jax,
+            "map": run_views,
+            "vmap": run_vmap,
+            "dev": run_dev,
+            "batch": run_12,
+        },
         rounds=ROUNDS,
         calls=CALLS,
     )
@@ -160,8 +166,13 @@ def main(out_dir: pathlib.Path) -> dict:
         for name, o in outs.items()
         for i in range(BATCH if name == "batch" else 3)
     )
-    per_s = {"detect": jax_s, "views_map": views_s, "views_vmap": vmap_s,
-             "views_vmap_device_inputs": dev_s, "views_vmap_12": batch_s}
+    per_s = {
+        "detect": jax_s,
+        "views_map": views_s,
+        "views_vmap": vmap_s,
+        "views_vmap_device_inputs": dev_s,
+        "views_vmap_12": batch_s,
+    }
     result = {
         "state_space": {
             "K": config.num_candidates,

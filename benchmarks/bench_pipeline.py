@@ -70,9 +70,13 @@ def _models():
     if (assets / "detector_rgbd").is_dir():
         notes.append("detector: shipped rgbd")
     else:
-        det_cfg = ml_collections.ConfigDict({
-            "model": {"arch": "tiny", "width": 16, "locref": False, "head_bias_init": 0.0},
-            "data": {"modality": "rgbd", "scale": 0.4}, "seed": 0})
+        det_cfg = ml_collections.ConfigDict(
+            {
+                "model": {"arch": "tiny", "width": 16, "locref": False, "head_bias_init": 0.0},
+                "data": {"modality": "rgbd", "scale": 0.4},
+                "seed": 0,
+            }
+        )
         model = detector.create_detector(det_cfg)
         model.eval()
         models["detector"] = (model, det_cfg)
@@ -103,8 +107,10 @@ def main(out_dir: pathlib.Path) -> dict:
     t0 = time.perf_counter()
     ids = _render(tmp)
     render_s = time.perf_counter() - t0
-    print(f"[bench_pipeline] rendered {sum(map(len, ids.values()))} frames in {render_s:.0f} s",
-          flush=True)
+    print(
+        f"[bench_pipeline] rendered {sum(map(len, ids.values()))} frames in {render_s:.0f} s",
+        flush=True,
+    )
     ds = pipeline.open_dataset(str(tmp / "annotations" / "mvor.json"))
     frames = {fid: pipeline.load_frame(ds, fid) for fid in ds.frame_ids}
 
@@ -112,8 +118,14 @@ def main(out_dir: pathlib.Path) -> dict:
         f = frames[fid]
         keep = list(range(nv))
         return pipeline.FrameInput(
-            frame_id=f.frame_id, image_ids=f.image_ids[:nv], views=tuple(keep), num_views=nv,
-            rig=pipeline.sub_rig(f.rig, keep), color=f.color[:nv], depth=f.depth[:nv])
+            frame_id=f.frame_id,
+            image_ids=f.image_ids[:nv],
+            views=tuple(keep),
+            num_views=nv,
+            rig=pipeline.sub_rig(f.rig, keep),
+            color=f.color[:nv],
+            depth=f.depth[:nv],
+        )
 
     models, model_note = _models()
     cfg = pipeline.load_config(REPO / "configs" / "pipeline.py")
@@ -138,14 +150,21 @@ def main(out_dir: pathlib.Path) -> dict:
     n = len(e2e)
     total = sum(stages.values())
     end_to_end = {
-        "frames": n, "views": 3, "seconds_per_frame": wall / n, "frames_per_s": n / wall,
+        "frames": n,
+        "views": 3,
+        "seconds_per_frame": wall / n,
+        "frames_per_s": n / wall,
         "stage_seconds_per_frame": {k: v / n for k, v in stages.items()},
         "stage_share": {k: (v / total if total else 0.0) for k, v in stages.items()},
         "skeletons_refined_per_frame": nsk / n,
     }
 
-    people = {"x": list(PEOPLE), "seconds_per_frame": [], "stage_seconds_per_frame": [],
-              "skeletons_refined_per_frame": []}
+    people = {
+        "x": list(PEOPLE),
+        "seconds_per_frame": [],
+        "stage_seconds_per_frame": [],
+        "skeletons_refined_per_frame": [],
+    }
     for p in PEOPLE:
         fr = [views_of(f, 3) for f in ids[f"people_{p}"]]
         wall, stages, nsk = _timed(pl, fr, prior=use_prior)
@@ -154,8 +173,13 @@ def main(out_dir: pathlib.Path) -> dict:
         people["skeletons_refined_per_frame"].append(nsk / len(fr))
         print(f"[bench_pipeline] {p} people: {wall / len(fr):.2f} s/frame", flush=True)
 
-    views = {"x": list(VIEWS), "seconds_per_frame": [], "stage_seconds_per_frame": [],
-             "skeletons_refined_per_frame": [], "compile_seconds": []}
+    views = {
+        "x": list(VIEWS),
+        "seconds_per_frame": [],
+        "stage_seconds_per_frame": [],
+        "skeletons_refined_per_frame": [],
+        "compile_seconds": [],
+    }
     for nv in VIEWS:
         fr = [views_of(f, nv) for f in ids["people_2"]]
         t0 = time.perf_counter()
@@ -170,21 +194,38 @@ def main(out_dir: pathlib.Path) -> dict:
         print(f"[bench_pipeline] {nv} views: {wall / len(fr):.2f} s/frame", flush=True)
 
     result = {
-        "benchmark": "pipeline", "device": str(jax.devices()[0].device_kind),
-        "num_devices": jax.device_count(), "image": "640x480", "models": model_note,
-        "prior": prior_note, "render_seconds": render_s, "compile_seconds": compile_s,
-        "end_to_end": end_to_end, "people": people, "views": views,
+        "benchmark": "pipeline",
+        "device": str(jax.devices()[0].device_kind),
+        "num_devices": jax.device_count(),
+        "image": "640x480",
+        "models": model_note,
+        "prior": prior_note,
+        "render_seconds": render_s,
+        "compile_seconds": compile_s,
+        "end_to_end": end_to_end,
+        "people": people,
+        "views": views,
         "seconds_total": time.perf_counter() - t_start,
     }
     (out_dir / "pipeline.json").write_text(json.dumps(result, indent=1))
 
-    for name, xs, sweep, xlabel in (("people", PEOPLE, people, "clinicians in the frame (3 views)"),
-                                    ("views", VIEWS, views, "views (2 clinicians)")):
-        fig = viz.plot_curves(xs, {
-            "total": sweep["seconds_per_frame"],
-            **{k: [s[k] for s in sweep["stage_seconds_per_frame"]]
-               for k in ("detector", "pictorial", "refine", "prior")}},
-            xlabel=xlabel, ylabel="seconds per frame", title=f"pipeline time vs {name}")
+    for name, xs, sweep, xlabel in (
+        ("people", PEOPLE, people, "clinicians in the frame (3 views)"),
+        ("views", VIEWS, views, "views (2 clinicians)"),
+    ):
+        fig = viz.plot_curves(
+            xs,
+            {
+                "total": sweep["seconds_per_frame"],
+                **{
+                    k: [s[k] for s in sweep["stage_seconds_per_frame"]]
+                    for k in ("detector", "pictorial", "refine", "prior")
+                },
+            },
+            xlabel=xlabel,
+            ylabel="seconds per frame",
+            title=f"pipeline time vs {name}",
+        )
         viz.save_figure(fig, out_dir / f"pipeline_{name}.png")
     shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(result))
@@ -193,21 +234,30 @@ def main(out_dir: pathlib.Path) -> dict:
 
 def format_table(r: dict) -> str:
     e = r["end_to_end"]
-    lines = [f"pipeline, {r['image']}, {r['num_devices']} x {r['device']}; models: {r['models']}",
-             f"end to end (3 views): {e['frames_per_s']:.2f} frames/s "
-             f"({e['seconds_per_frame']:.2f} s/frame, {e['skeletons_refined_per_frame']:.1f} "
-             f"skeletons refined per frame); compile {r['compile_seconds']:.0f} s",
-             "share of time: " + ", ".join(f"{k} {100 * v:.0f}%"
-                                           for k, v in e["stage_share"].items())]
+    lines = [
+        f"pipeline, {r['image']}, {r['num_devices']} x {r['device']}; models: {r['models']}",
+        f"end to end (3 views): {e['frames_per_s']:.2f} frames/s "
+        f"({e['seconds_per_frame']:.2f} s/frame, {e['skeletons_refined_per_frame']:.1f} "
+        f"skeletons refined per frame); compile {r['compile_seconds']:.0f} s",
+        "share of time: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in e["stage_share"].items()),
+    ]
     for name, unit in (("people", "people"), ("views", "views")):
         d = r[name]
         base = d["seconds_per_frame"][0]
-        lines.append(f"{unit:>7} {'s/frame':>8} {'ratio':>6} {'detector':>9} {'pictorial':>9} "
-                     f"{'refine':>7} {'skel.':>6}")
-        for x, t, st, nsk in zip(d["x"], d["seconds_per_frame"], d["stage_seconds_per_frame"],
-                                 d["skeletons_refined_per_frame"]):
-            lines.append(f"{x:>7} {t:>8.3f} {t / base:>6.2f} {st['detector']:>9.3f} "
-                         f"{st['pictorial']:>9.3f} {st['refine']:>7.3f} {nsk:>6.1f}")
+        lines.append(
+            f"{unit:>7} {'s/frame':>8} {'ratio':>6} {'detector':>9} {'pictorial':>9} "
+            f"{'refine':>7} {'skel.':>6}"
+        )
+        for x, t, st, nsk in zip(
+            d["x"],
+            d["seconds_per_frame"],
+            d["stage_seconds_per_frame"],
+            d["skeletons_refined_per_frame"],
+        ):
+            lines.append(
+                f"{x:>7} {t:>8.3f} {t / base:>6.2f} {st['detector']:>9.3f} "
+                f"{st['pictorial']:>9.3f} {st['refine']:>7.3f} {nsk:>6.1f}"
+            )
     return "\n".join(lines)
 
 

@@ -66,8 +66,12 @@ def bench_numpy(scene, maps, mu, n):
     x, v = _skeletons(scene.people, n, 7)
     conf, depth = np.asarray(maps.conf), np.asarray(maps.depth)
     t0 = time.perf_counter()
-    res = [RR.refine_np(x[i], v[i], conf, depth, scene.rig, (2.0, 0.5), mu, R.PAPER_SCHEDULE,
-                        R.EnergyConfig()) for i in range(n)]
+    res = [
+        RR.refine_np(
+            x[i], v[i], conf, depth, scene.rig, (2.0, 0.5), mu, R.PAPER_SCHEDULE, R.EnergyConfig()
+        )
+        for i in range(n)
+    ]
     t = time.perf_counter() - t0
     ours = R.refine_batch(x, v, maps, scene.rig, part_lengths=mu)
     same = bool(np.allclose(np.stack([r[0] for r in res]), np.asarray(ours.joints), atol=0.05))
@@ -96,15 +100,18 @@ def _stage_mrf(scene, maps, mu, x, k, step):
 
 def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
     k, step = 7, 20.0
-    out = {"k": k, "labels": k ** 3, "free_joints": 8, "edges": 6}
+    out = {"k": k, "labels": k**3, "free_joints": 8, "edges": 6}
     tree = R._build_tree(R.FIXED_JOINTS)
     # Our jitted k = 7 stage alone.
     x, _ = _skeletons(scene.people, ours_batch, 3)
     X = jnp.asarray(np.moveaxis(x, 0, -1))
     lam = jnp.broadcast_to(jnp.asarray([2.0, 0.5], jnp.float32)[:, None], (2, ours_batch))
     const = jnp.zeros((ours_batch,), jnp.float32)
-    stage = jax.jit(lambda X, lam: R._stage(X, lam, jnp.asarray(mu), maps, scene.rig, k, step,
-                                            tree, R.EnergyConfig(), const))
+    stage = jax.jit(
+        lambda X, lam: R._stage(
+            X, lam, jnp.asarray(mu), maps, scene.rig, k, step, tree, R.EnergyConfig(), const
+        )
+    )
     t = _best(lambda: stage(X, lam), repeats)
     out["jax_stage_problems"] = ours_batch
     out["jax_stage_problems_per_s"] = ours_batch / t
@@ -118,14 +125,15 @@ def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
     except Exception as exc:  # noqa: BLE001 - an absent or broken peer is reported, not fatal
         out["pgmax"] = f"unavailable: {type(exc).__name__}: {exc}"
         return out
-    L = k ** 3
+    L = k**3
     mrfs = [_stage_mrf(scene, maps, mu, x[i], k, step) for i in range(problems)]
     edges = mrfs[0][2]
     variables = vgroup.NDVarArray(num_states=L, shape=(8,))
     graph = fgraph.FactorGraph(variable_groups=[variables])
     factor = fgroup.PairwiseFactorGroup(
         variables_for_factors=[[variables[p], variables[c]] for p, c in edges],
-        log_potential_matrix=np.zeros((len(edges), L, L), np.float32))
+        log_potential_matrix=np.zeros((len(edges), L, L), np.float32),
+    )
     graph.add_factors(factor)
     bp = infer.build_inferer(graph.bp_state, backend="bp")
 
@@ -147,9 +155,11 @@ def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
         e_pg.append(e)
     Xs, e_ours = stage(X, lam)
     # Our stage energy includes the fixed joints' constant (0 here) and nothing else.
-    out.update(pgmax_problems=problems, pgmax_problems_per_s=problems / t,
-               pgmax_energy_minus_exact=[float(e_pg[i] - float(e_ours[i]))
-                                         for i in range(problems)])
+    out.update(
+        pgmax_problems=problems,
+        pgmax_problems_per_s=problems / t,
+        pgmax_energy_minus_exact=[float(e_pg[i] - float(e_ours[i])) for i in range(problems)],
+    )
     return out
 
 
@@ -159,16 +169,18 @@ def bench_grid(maps_list, scenes, mu, grid_side, frames_loop):
     grid = np.stack(np.meshgrid(lam1, lam2, indexing="ij"), -1).reshape(-1, 2).astype(np.float32)
     per = [(_skeletons(sc.people, len(sc.people), 11 + i)) for i, sc in enumerate(scenes)]
     # vmap over lambda: one call per frame.
-    run_v = lambda i: R.refine_grid(per[i][0], per[i][1], maps_list[i], scenes[i].rig, grid,
-                                    part_lengths=mu)
+    run_v = lambda i: R.refine_grid(
+        per[i][0], per[i][1], maps_list[i], scenes[i].rig, grid, part_lengths=mu
+    )
     jax.block_until_ready(run_v(0))
     t0 = time.perf_counter()
     for i in range(len(scenes)):
         jax.block_until_ready(run_v(i))
     t_vmap = (time.perf_counter() - t0) / len(scenes)
     # Python loop over lambda on the first frames.
-    run_l = lambda i, g: R.refine_batch(per[i][0], per[i][1], maps_list[i], scenes[i].rig, g,
-                                        part_lengths=mu)
+    run_l = lambda i, g: R.refine_batch(
+        per[i][0], per[i][1], maps_list[i], scenes[i].rig, g, part_lengths=mu
+    )
     jax.block_until_ready(run_l(0, grid[0]))
     t0 = time.perf_counter()
     for i in range(frames_loop):
@@ -176,14 +188,23 @@ def bench_grid(maps_list, scenes, mu, grid_side, frames_loop):
         jax.block_until_ready(loop)
     t_loop = (time.perf_counter() - t0) / frames_loop
     ref = run_v(frames_loop - 1)
-    same = bool(np.allclose(np.stack([np.asarray(r.joints) for r in loop]),
-                            np.asarray(ref.joints), atol=1e-3))
-    return {"grid": [grid_side, grid_side], "frames_vmap": len(scenes), "frames_loop": frames_loop,
-            "skeletons_per_frame": [len(s.people) for s in scenes],
-            "vmap_seconds_per_frame": t_vmap, "loop_seconds_per_frame": t_loop,
-            "speedup": t_loop / t_vmap, "same_results_last_frame": same,
-            "vmap_seconds_50_frames_estimate": 50 * t_vmap,
-            "loop_seconds_50_frames_estimate": 50 * t_loop}
+    same = bool(
+        np.allclose(
+            np.stack([np.asarray(r.joints) for r in loop]), np.asarray(ref.joints), atol=1e-3
+        )
+    )
+    return {
+        "grid": [grid_side, grid_side],
+        "frames_vmap": len(scenes),
+        "frames_loop": frames_loop,
+        "skeletons_per_frame": [len(s.people) for s in scenes],
+        "vmap_seconds_per_frame": t_vmap,
+        "loop_seconds_per_frame": t_loop,
+        "speedup": t_loop / t_vmap,
+        "same_results_last_frame": same,
+        "vmap_seconds_50_frames_estimate": 50 * t_vmap,
+        "loop_seconds_50_frames_estimate": 50 * t_loop,
+    }
 
 
 def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
@@ -191,9 +212,15 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     cpu0 = time.process_time()
-    res = {"machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(),
-                       "jax": jax.__version__, "device": str(jax.devices()[0]),
-                       "load_average_at_start": os.getloadavg()}}
+    res = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "device": str(jax.devices()[0]),
+            "load_average_at_start": os.getloadavg(),
+        }
+    }
     scene = toy.make_toy_scene(4, seed=1)
     mu = R.mean_part_lengths(scene.people)
     maps = R.prepare_maps(scene.scores, scene.depth)
@@ -219,25 +246,38 @@ def print_table(res: dict) -> None:
     print("\nrefine: full four-stage schedule, 3 views 480x640, score maps 60x80 (skeletons/s)")
     print(f"  {'batch':>6} {'jax':>10} {'numpy':>10} {'jax/numpy':>10}")
     for b, r in j.items():
-        print(f"  {b:>6} {r['skeletons_per_s']:10.1f} {n['skeletons_per_s']:10.2f} "
-              f"{r['skeletons_per_s'] / n['skeletons_per_s']:10.1f}")
+        print(
+            f"  {b:>6} {r['skeletons_per_s']:10.1f} {n['skeletons_per_s']:10.2f} "
+            f"{r['skeletons_per_s'] / n['skeletons_per_s']:10.1f}"
+        )
     p = res["pgmax"]
     pg = p.get("pgmax_problems_per_s")
-    print(f"  one k=7 stage: jax {p['jax_stage_problems_per_s']:.1f}/s"
-          + (f", pgmax (10 it) {pg:.2f}/s, ratio {p['jax_stage_problems_per_s'] / pg:.0f}x, "
-             f"pgmax energy - exact {p['pgmax_energy_minus_exact']}" if isinstance(pg, float)
-             else f", pgmax {p.get('pgmax')}"))
+    print(
+        f"  one k=7 stage: jax {p['jax_stage_problems_per_s']:.1f}/s"
+        + (
+            f", pgmax (10 it) {pg:.2f}/s, ratio {p['jax_stage_problems_per_s'] / pg:.0f}x, "
+            f"pgmax energy - exact {p['pgmax_energy_minus_exact']}"
+            if isinstance(pg, float)
+            else f", pgmax {p.get('pgmax')}"
+        )
+    )
     g = res["lambda_grid"]
-    print(f"  lambda grid {g['grid']}: vmap {g['vmap_seconds_per_frame']:.2f} s/frame, loop "
-          f"{g['loop_seconds_per_frame']:.2f} s/frame, speedup {g['speedup']:.1f}x "
-          f"(same results: {g['same_results_last_frame']})")
+    print(
+        f"  lambda grid {g['grid']}: vmap {g['vmap_seconds_per_frame']:.2f} s/frame, loop "
+        f"{g['loop_seconds_per_frame']:.2f} s/frame, speedup {g['speedup']:.1f}x "
+        f"(same results: {g['same_results_last_frame']})"
+    )
     m = res["machine"]
-    print(f"  (load average {m['load_average_at_start']} -> {m['load_average_at_end']}, "
-          f"{m['seconds']:.0f} s wall, {m['cpu_seconds']:.0f} s CPU)")
+    print(
+        f"  (load average {m['load_average_at_start']} -> {m['load_average_at_end']}, "
+        f"{m['seconds']:.0f} s wall, {m['cpu_seconds']:.0f} s CPU)"
+    )
 
 
 if __name__ == "__main__":
     import sys
 
-    main(pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "outputs/bench"),
-         quick="--quick" in sys.argv)
+    main(
+        pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "outputs/bench"),
+        quick="--quick" in sys.argv,
+    )

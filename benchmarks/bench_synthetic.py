@@ -44,8 +44,11 @@ def _scenes(cfg, rig, n_people, count, seed0):
     out = []
     for s in range(count):
         rng = np.random.default_rng([seed0, n_people, s])
-        out.append(S.sample_scene(rng, cfg, num_people=n_people,
-                                  cameras=np.asarray(rig.cameras.center, np.float64)))
+        out.append(
+            S.sample_scene(
+                rng, cfg, num_people=n_people, cameras=np.asarray(rig.cameras.center, np.float64)
+            )
+        )
     return out
 
 
@@ -69,12 +72,16 @@ def _dense_depth(scene, rig):
     """Nearest hit for every pixel and primitive, no culling (lax.map over primitives)."""
     prims = scene.primitives
     h, w = rig.image_size
-    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
-                          indexing="ij")
+    vv, uu = jnp.meshgrid(
+        jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+    )
     cams = rig.cameras
-    m, o = R._camera_local_maps(cams.cam_from_world, jnp.asarray(prims.center, jnp.float32),
-                                jnp.asarray(prims.rotation, jnp.float32),
-                                jnp.asarray(prims.scale, jnp.float32))
+    m, o = R._camera_local_maps(
+        cams.cam_from_world,
+        jnp.asarray(prims.center, jnp.float32),
+        jnp.asarray(prims.rotation, jnp.float32),
+        jnp.asarray(prims.scale, jnp.float32),
+    )
     dx = (uu[None] - cams.principal[:, 0, None, None]) / cams.focal[:, 0, None, None]
     dy = (vv[None] - cams.principal[:, 1, None, None]) / cams.focal[:, 1, None, None]
     kind = jnp.asarray(prims.kind)
@@ -84,10 +91,15 @@ def _dense_depth(scene, rig):
     def run(m, o, kind, half, dx, dy):
         def one(args):
             mk, ok, kk, hk = args  # (V,3,3), (V,3)
-            d = [mk[:, i, 0, None, None] * dx + mk[:, i, 1, None, None] * dy
-                 + mk[:, i, 2, None, None] for i in range(3)]
-            return R._canonical_hits(ok[:, 0, None, None], ok[:, 1, None, None],
-                                     ok[:, 2, None, None], *d, kk, hk)
+            d = [
+                mk[:, i, 0, None, None] * dx
+                + mk[:, i, 1, None, None] * dy
+                + mk[:, i, 2, None, None]
+                for i in range(3)
+            ]
+            return R._canonical_hits(
+                ok[:, 0, None, None], ok[:, 1, None, None], ok[:, 2, None, None], *d, kk, hk
+            )
 
         t = jax.lax.map(one, (jnp.swapaxes(m, 0, 1), jnp.swapaxes(o, 0, 1), kind, half))
         return jnp.min(t, axis=0)
@@ -110,20 +122,41 @@ def main(out_dir: pathlib.Path) -> dict:
         samples = _scenes(cfg, rig, n, SCENES_PER_POINT, 1)
         t, warm, cpu = _time_render(samples, rig, cfg)
         prims = np.mean([len(s.scene.primitives) for s in samples])
-        pairs = np.mean([len(R.build_pairs(s.scene.primitives, rig, cfg.render.tile))
-                         for s in samples])
-        rows.append(dict(axis="people", people=n, width=640, height=480, primitives=float(prims),
-                         pairs=float(pairs), seconds_per_frame=t, fps=1.0 / t,
-                         cpu_seconds_per_frame=cpu, warmup_seconds=warm))
+        pairs = np.mean(
+            [len(R.build_pairs(s.scene.primitives, rig, cfg.render.tile)) for s in samples]
+        )
+        rows.append(
+            dict(
+                axis="people",
+                people=n,
+                width=640,
+                height=480,
+                primitives=float(prims),
+                pairs=float(pairs),
+                seconds_per_frame=t,
+                fps=1.0 / t,
+                cpu_seconds_per_frame=cpu,
+                warmup_seconds=warm,
+            )
+        )
     six = _scenes(cfg, rig, 6, SCENES_PER_POINT, 2)
-    for (w, h) in SIZES:
+    for w, h in SIZES:
         c = get_config()
         c.image.width, c.image.height = w, h
         r = scale_rig(rig, w, h)
         t, warm, cpu = _time_render(six, r, c)
-        rows.append(dict(axis="resolution", people=6, width=w, height=h,
-                         seconds_per_frame=t, fps=1.0 / t, cpu_seconds_per_frame=cpu,
-                         warmup_seconds=warm))
+        rows.append(
+            dict(
+                axis="resolution",
+                people=6,
+                width=w,
+                height=h,
+                seconds_per_frame=t,
+                fps=1.0 / t,
+                cpu_seconds_per_frame=cpu,
+                warmup_seconds=warm,
+            )
+        )
     # Whole generator (sampling + render + annotation), 640 x 480.
     times = []
     for i in range(SCENES_PER_POINT + 1):
@@ -146,29 +179,47 @@ def main(out_dir: pathlib.Path) -> dict:
     # flip between hit and miss with the two evaluation orders of float32 arithmetic).
     differ = (on_prim != dense_on) | (on_prim & dense_on & (np.abs(dense_depth - culled) > 1.0))
     result = dict(
-        machine=dict(cpus=os.cpu_count(), load_average_before=load_before,
-                     load_average_after=os.getloadavg()[0], jax=jax.__version__),
-        target_fps=TARGET_FPS, rows=rows, generator_seconds_per_frame=gen_t,
-        dense_peer=dict(width=320, height=240, people=6, dense_seconds=dense_t,
-                        culled_cast_seconds=cast_t, speedup=dense_t / cast_t,
-                        pixels_differing=int(differ.sum()), pixels=int(differ.size)),
+        machine=dict(
+            cpus=os.cpu_count(),
+            load_average_before=load_before,
+            load_average_after=os.getloadavg()[0],
+            jax=jax.__version__,
+        ),
+        target_fps=TARGET_FPS,
+        rows=rows,
+        generator_seconds_per_frame=gen_t,
+        dense_peer=dict(
+            width=320,
+            height=240,
+            people=6,
+            dense_seconds=dense_t,
+            culled_cast_seconds=cast_t,
+            speedup=dense_t / cast_t,
+            pixels_differing=int(differ.sum()),
+            pixels=int(differ.size),
+        ),
     )
     (out_dir / "synthetic.json").write_text(json.dumps(result, indent=2))
-    print(f"synthetic renderer, 3 views (load average {load_before:.1f} on "
-          f"{os.cpu_count()} cores)")
-    print(f"{'axis':<11}{'people':>7}{'size':>10}{'prims':>7}{'pairs':>8}{'ms/frame':>10}"
-          f"{'cpu ms':>8}{'fps':>7}{'fps/target':>11}")
+    print(f"synthetic renderer, 3 views (load average {load_before:.1f} on {os.cpu_count()} cores)")
+    print(
+        f"{'axis':<11}{'people':>7}{'size':>10}{'prims':>7}{'pairs':>8}{'ms/frame':>10}"
+        f"{'cpu ms':>8}{'fps':>7}{'fps/target':>11}"
+    )
     for r in rows:
-        print(f"{r['axis']:<11}{r['people']:>7}{r['width']:>5}x{r['height']:<4}"
-              f"{r.get('primitives', float('nan')):>7.0f}{r.get('pairs', float('nan')):>8.0f}"
-              f"{1e3 * r['seconds_per_frame']:>10.1f}{1e3 * r['cpu_seconds_per_frame']:>8.0f}"
-              f"{r['fps']:>7.2f}"
-              f"{r['fps'] / TARGET_FPS:>11.2f}")
+        print(
+            f"{r['axis']:<11}{r['people']:>7}{r['width']:>5}x{r['height']:<4}"
+            f"{r.get('primitives', float('nan')):>7.0f}{r.get('pairs', float('nan')):>8.0f}"
+            f"{1e3 * r['seconds_per_frame']:>10.1f}{1e3 * r['cpu_seconds_per_frame']:>8.0f}"
+            f"{r['fps']:>7.2f}"
+            f"{r['fps'] / TARGET_FPS:>11.2f}"
+        )
     print(f"whole generator (sample + render + GT) 640x480: {1e3 * gen_t:.0f} ms/frame")
     d = result["dense_peer"]
-    print(f"dense peer 320x240, 6 people: dense {1e3 * d['dense_seconds']:.0f} ms vs culled cast "
-          f"{1e3 * d['culled_cast_seconds']:.0f} ms (x{d['speedup']:.1f}); pixels differing by "
-          f"> 1 mm: {d['pixels_differing']} of {d['pixels']}")
+    print(
+        f"dense peer 320x240, 6 people: dense {1e3 * d['dense_seconds']:.0f} ms vs culled cast "
+        f"{1e3 * d['culled_cast_seconds']:.0f} ms (x{d['speedup']:.1f}); pixels differing by "
+        f"> 1 mm: {d['pixels_differing']} of {d['pixels']}"
+    )
     return result
 
 

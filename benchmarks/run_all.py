@@ -60,8 +60,12 @@ def run_module(name: str, out_dir: pathlib.Path, package: str = "benchmarks") ->
     return record
 
 
-def run_all(out_dir: pathlib.Path, only: list[str] | None = None,
-            package: str = "benchmarks", bench_dir: pathlib.Path = BENCH_DIR) -> list[dict]:
+def run_all(
+    out_dir: pathlib.Path,
+    only: list[str] | None = None,
+    package: str = "benchmarks",
+    bench_dir: pathlib.Path = BENCH_DIR,
+) -> list[dict]:
     """Runs the selected benchmark modules in name order and returns their records."""
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -70,8 +74,10 @@ def run_all(out_dir: pathlib.Path, only: list[str] | None = None,
         wanted = {n.removeprefix("bench_") for n in only}
         unknown = wanted - {n.removeprefix("bench_") for n in names}
         if unknown:
-            raise ValueError(f"unknown benchmark(s) {sorted(unknown)}; available: "
-                             f"{[n.removeprefix('bench_') for n in names]}")
+            raise ValueError(
+                f"unknown benchmark(s) {sorted(unknown)}; available: "
+                f"{[n.removeprefix('bench_') for n in names]}"
+            )
         names = [n for n in names if n.removeprefix("bench_") in wanted]
     records = []
     for name in names:
@@ -88,8 +94,10 @@ def print_summary(records: list[dict]) -> None:
         detail = r.get("json", "") if r["status"] == "ok" else r.get("error", "")
         print(f"{r['name']:<20} {r['status']:<8} {r['seconds']:>8.1f}  {detail}")
     failed = [r["name"] for r in records if r["status"] != "ok"]
-    print(f"{len(records) - len(failed)}/{len(records)} benchmarks ran"
-          + (f"; failed: {', '.join(failed)}" if failed else ""))
+    print(
+        f"{len(records) - len(failed)}/{len(records)} benchmarks ran"
+        + (f"; failed: {', '.join(failed)}" if failed else "")
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,8 +29,9 @@ def data_config() -> ml_collections.ConfigDict:
     # "surface" = re-annotated on the depth surface as MVOR's tool placed its joints
     # (mvpose_jax/data/surface.py).
     d.truth = "centres"
-    d.synthetic = ml_collections.ConfigDict(dict(out="outputs/synthetic_or", variant="",
-                                                 frames=160, days=4, seed=0))
+    d.synthetic = ml_collections.ConfigDict(
+        dict(out="outputs/synthetic_or", variant="", frames=160, days=4, seed=0)
+    )
     return d
 
 
@@ -70,7 +71,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Extra columns: the paper's schedule without its first, +-50 cm stage (a diagnosis of
     # the outliers, not the paper's method).
     c.diagnostic_schedules = ml_collections.ConfigDict(
-        dict(opt_no_50cm_stage=((5, 100.0), (7, 20.0), (7, 10.0))))
+        dict(opt_no_50cm_stage=((5, 100.0), (7, 20.0), (7, 10.0)))
+    )
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
     variants = (arg or "").split("_")
@@ -85,9 +87,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.num_figures = 1
         c.polish_steps = 5
         c.schedule = ((3, 500.0), (3, 100.0))
-        c.diagnostic_schedules = ml_collections.ConfigDict(
-            dict(opt_no_50cm_stage=((3, 100.0),)))
+        c.diagnostic_schedules = ml_collections.ConfigDict(dict(opt_no_50cm_stage=((3, 100.0),)))
     if any(v not in ("", "chain", "smoke", "surface") for v in variants):
-        raise ValueError(f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
-                         f"'chain', 'surface' or '_'-joined ones such as 'chain_smoke')")
+        raise ValueError(
+            f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
+            f"'chain', 'surface' or '_'-joined ones such as 'chain_smoke')"
+        )
     return c

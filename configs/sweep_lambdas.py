@@ -31,6 +31,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.lambda2_values = (0.0, 0.5)
         c.schedule = ((3, 500.0), (3, 100.0))
     if any(v not in ("", "smoke", "surface") for v in variants):
-        raise ValueError(f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke', "
-                         f"'surface' or 'surface_smoke')")
+        raise ValueError(
+            f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke', "
+            f"'surface' or 'surface_smoke')"
+        )
     return c

@@ -1,6 +1,6 @@
 """`make demo`: synthetic OR → shipped models → pipeline → paper-style tables and figures.
 
-    python -m experiments.demo [--config=configs/demo.py[:smoke]] [--workdir=outputs/demo]
+python -m experiments.demo [--config=configs/demo.py[:smoke]] [--workdir=outputs/demo]
 """
 
 from absl import app, flags, logging

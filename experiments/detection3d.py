@@ -10,8 +10,9 @@ from ml_collections import config_flags
 from mvpose_jax.prior.experiment import run_detection3d
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/detection3d.py", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", "outputs/detection3d",
-                               "where metrics.json and figures go")
+_WORKDIR = flags.DEFINE_string(
+    "workdir", "outputs/detection3d", "where metrics.json and figures go"
+)
 
 
 def main(argv):

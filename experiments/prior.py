@@ -1,6 +1,6 @@
 """Figure 4(a): accuracy of the OR prior against auto-context layers, with/without flipping.
 
-    python -m experiments.prior --config=configs/prior.py[:smoke] [--workdir=outputs/prior]
+python -m experiments.prior --config=configs/prior.py[:smoke] [--workdir=outputs/prior]
 """
 
 from absl import app, flags, logging

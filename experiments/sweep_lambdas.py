@@ -31,21 +31,32 @@ def main(argv):
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
     mean_cm = np.asarray(res["mean_error_mm"]) / 10.0
-    fig = viz.plot_heatmap(mean_cm, row_labels=[f"{x:g}" for x in res["lambda1"]],
-                           col_labels=[f"{x:g}" for x in res["lambda2"]], xlabel="lambda2",
-                           ylabel="lambda1", title="mean 3D error (cm), free joints",
-                           mark_min=True)
+    fig = viz.plot_heatmap(
+        mean_cm,
+        row_labels=[f"{x:g}" for x in res["lambda1"]],
+        col_labels=[f"{x:g}" for x in res["lambda2"]],
+        xlabel="lambda2",
+        ylabel="lambda1",
+        title="mean 3D error (cm), free joints",
+        mark_min=True,
+    )
     res["figure"] = viz.save_figure(fig, workdir / "lambda_heatmap.png")
-    res["sources"] = dict(init=config.init, scores=config.scores, depth="dataset depth",
-                          truth=config.data.get("truth", "centres"))
+    res["sources"] = dict(
+        init=config.init,
+        scores=config.scores,
+        depth="dataset depth",
+        truth=config.data.get("truth", "centres"),
+    )
     res["config"] = config.to_dict()
     (workdir / "metrics.json").write_text(json.dumps(res, indent=2, default=str))
     print("lambda1 \\ lambda2 " + " ".join(f"{x:6g}" for x in res["lambda2"]))
     for a, row in zip(res["lambda1"], mean_cm):
         print(f"{a:17g} " + " ".join(f"{v:6.1f}" for v in row))
     b = res["best"]
-    print(f"best: lambda1={b['lambda1']:g} lambda2={b['lambda2']:g} "
-          f"({b['mean_error_mm'] / 10:.1f} cm) over {res['frames']} frames, {res['seconds']:.0f} s")
+    print(
+        f"best: lambda1={b['lambda1']:g} lambda2={b['lambda2']:g} "
+        f"({b['mean_error_mm'] / 10:.1f} cm) over {res['frames']} frames, {res['seconds']:.0f} s"
+    )
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ from ml_collections import config_flags
 
 from mvpose_jax.detector.train import format_pck_table, train_and_evaluate
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/detector.py",
-                                          "detector config", lock_config=True)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", "configs/detector.py", "detector config", lock_config=True
+)
 _WORKDIR = flags.DEFINE_string("workdir", "outputs/train_detector", "output directory")
 _STOP = flags.DEFINE_integer("stop_at_step", None, "stop early (keeps the schedule)")
 
@@ -26,8 +27,10 @@ def main(argv):
     cfg = _CONFIG.value
     out = train_and_evaluate(cfg, _WORKDIR.value, stop_at_step=_STOP.value)
     if out["val_pck"]:
-        print(f"validation per-part peak PCK (MVOR threshold 0.2), {out['num_val_images']} "
-              f"images, step {out['step']}")
+        print(
+            f"validation per-part peak PCK (MVOR threshold 0.2), {out['num_val_images']} "
+            f"images, step {out['step']}"
+        )
         print(format_pck_table({cfg.data.modality: out["val_pck"]}))
 
 

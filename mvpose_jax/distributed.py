@@ -64,15 +64,18 @@ def initialize_distributed(config=None) -> bool:
     if jax.distributed.is_initialized():
         return True
     # CPU processes need a collectives backend for the barrier; harmless on accelerators.
-    jax.config.update("jax_cpu_collectives_implementation",
-                      config.get("cpu_collectives", "gloo") or "gloo")
-    jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid,
-                               local_device_ids=local)
+    jax.config.update(
+        "jax_cpu_collectives_implementation", config.get("cpu_collectives", "gloo") or "gloo"
+    )
+    jax.distributed.initialize(
+        coordinator_address=addr, num_processes=nproc, process_id=pid, local_device_ids=local
+    )
     return True
 
 
-def process_shard(items: Sequence, process_index: int | None = None,
-                  process_count: int | None = None) -> list:
+def process_shard(
+    items: Sequence, process_index: int | None = None, process_count: int | None = None
+) -> list:
     """The items of this process: ``items[process_index::process_count]``.
 
     Round-robin rather than contiguous blocks so that frames of every day (and hence of
@@ -171,24 +174,29 @@ class ShardedMap:
         specs = tuple(P(DATA_AXIS) if a == 0 else P() for a in self.in_axes)
         self._in_shardings = tuple(NamedSharding(self.mesh, s) for s in specs)
         vm = jax.vmap(self.fn, in_axes=self.in_axes)
-        self._mapped = jax.jit(jax.shard_map(vm, mesh=self.mesh, in_specs=specs,
-                                             out_specs=P(DATA_AXIS), check_vma=False))
+        self._mapped = jax.jit(
+            jax.shard_map(
+                vm, mesh=self.mesh, in_specs=specs, out_specs=P(DATA_AXIS), check_vma=False
+            )
+        )
 
     def __call__(self, *args):
         if len(args) != len(self.in_axes):
-            raise ValueError(f"ShardedMap: expected {len(self.in_axes)} arguments, got "
-                             f"{len(args)}")
+            raise ValueError(f"ShardedMap: expected {len(self.in_axes)} arguments, got {len(args)}")
         batched = [a for a, ax in zip(args, self.in_axes) if ax == 0]
         sizes = {int(np.shape(x)[0]) for a in batched for x in jax.tree.leaves(a)}
         if len(sizes) != 1:
-            raise ValueError(f"ShardedMap: batched arguments disagree on the batch size: "
-                             f"{sorted(sizes)}")
+            raise ValueError(
+                f"ShardedMap: batched arguments disagree on the batch size: {sorted(sizes)}"
+            )
         (n,) = sizes
         if n == 0:
             raise ValueError("ShardedMap: empty batch")
         host = [jax.device_get(a) if ax == 0 else None for a, ax in zip(args, self.in_axes)]
-        shared = [jax.device_put(a, sh) if ax is None else None
-                  for a, ax, sh in zip(args, self.in_axes, self._in_shardings)]
+        shared = [
+            jax.device_put(a, sh) if ax is None else None
+            for a, ax, sh in zip(args, self.in_axes, self._in_shardings)
+        ]
         outs = []
         for start in range(0, n, self.call_size):
             stop = min(n, start + self.call_size)
@@ -200,8 +208,9 @@ class ShardedMap:
                 else:
                     placed.append(rep)
             out = self._mapped(*placed)
-            outs.append(jax.tree.map(lambda x, m=stop - start: np.asarray(jax.device_get(x))[:m],
-                                     out))
+            outs.append(
+                jax.tree.map(lambda x, m=stop - start: np.asarray(jax.device_get(x))[:m], out)
+            )
         if len(outs) == 1:
             return outs[0]
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *outs)
@@ -225,6 +234,14 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
 
 
 __all__ = [
-    "DATA_AXIS", "ShardedMap", "barrier", "data_mesh", "initialize_distributed",
-    "pad_batch", "process_shard", "replicate", "stack_trees", "unstack_tree",
+    "DATA_AXIS",
+    "ShardedMap",
+    "barrier",
+    "data_mesh",
+    "initialize_distributed",
+    "pad_batch",
+    "process_shard",
+    "replicate",
+    "stack_trees",
+    "unstack_tree",
 ]

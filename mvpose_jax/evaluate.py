@@ -100,7 +100,6 @@ MVOR_PARTS = ("Shoulder", "Hip", "Elbow", "Wrist")
 MAX_DIST_MM = 300.0
 
 
-
 def _as_dataset(gt) -> MVORDataset:
     if isinstance(gt, MVORDataset):
         return gt
@@ -108,8 +107,9 @@ def _as_dataset(gt) -> MVORDataset:
         return MVORDataset(gt)
     if isinstance(gt, (str, os.PathLike)):
         return load_mvor(gt)
-    raise ValueError(f"ground truth must be an MVOR json path, dict or MVORDataset, got "
-                     f"{type(gt).__name__}")
+    raise ValueError(
+        f"ground truth must be an MVOR json path, dict or MVORDataset, got {type(gt).__name__}"
+    )
 
 
 def _as_list(items, what: str) -> tuple[list, str]:
@@ -125,8 +125,9 @@ def _as_list(items, what: str) -> tuple[list, str]:
     else:
         data, source = items, f"<{what}>"
     if not isinstance(data, list):
-        raise ValueError(f"{source}: {what} must be a JSON list of objects, got "
-                         f"{type(data).__name__}")
+        raise ValueError(
+            f"{source}: {what} must be a JSON list of objects, got {type(data).__name__}"
+        )
     return data, source
 
 
@@ -199,8 +200,9 @@ def box_coverage(det_boxes: np.ndarray, gt_box: np.ndarray) -> np.ndarray:
     return w * h / area
 
 
-def match_detection(gt_box: np.ndarray, det_boxes: np.ndarray, scores: np.ndarray,
-                    overlap: float = 0.3) -> int:
+def match_detection(
+    gt_box: np.ndarray, det_boxes: np.ndarray, scores: np.ndarray, overlap: float = 0.3
+) -> int:
     """Index of the best detection for one ground-truth person, or -1.
 
     The highest-scoring detection whose box covers more than ``overlap`` of ``gt_box``
@@ -234,8 +236,9 @@ def pck_per_joint(pred_uv: np.ndarray, gt: np.ndarray, thresh: float = 0.2) -> n
     pred = np.asarray(pred_uv, np.float64)
     gt = np.asarray(gt, np.float64)
     if pred.ndim != 2 or pred.shape[1] != 2 or gt.shape != (pred.shape[0], 3):
-        raise ValueError(f"pck_per_joint: expected pred_uv (J, 2) and gt (J, 3), got "
-                         f"{pred.shape} and {gt.shape}")
+        raise ValueError(
+            f"pck_per_joint: expected pred_uv (J, 2) and gt (J, 3), got {pred.shape} and {gt.shape}"
+        )
     if not thresh > 0:
         raise ValueError(f"pck_per_joint: thresh must be > 0, got {thresh}")
     gt_ok = ~((gt[:, 0] == 0) & (gt[:, 1] == 0))
@@ -254,16 +257,19 @@ def _parse_detection(e: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{where}: expected an object, got {type(e).__name__}")
     has10, has17 = "keypoints" in e, "coco_keypoints" in e
     if has10 == has17:
-        raise ValueError(f"{where}: give exactly one of 'keypoints' (10 x (x, y, v), MVOR order) "
-                         f"or 'coco_keypoints' (17 x (x, y, v))")
+        raise ValueError(
+            f"{where}: give exactly one of 'keypoints' (10 x (x, y, v), MVOR order) "
+            f"or 'coco_keypoints' (17 x (x, y, v))"
+        )
     key, n = ("keypoints", NUM_JOINTS) if has10 else ("coco_keypoints", 17)
     try:
         kp = np.asarray(e[key], np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise ValueError(f"{where}: '{key}' is not a list of numbers") from None
     if kp.size != 3 * n:
-        raise ValueError(f"{where}: '{key}' must have {3 * n} values ({n} x (x, y, v)), got "
-                         f"{kp.size}")
+        raise ValueError(
+            f"{where}: '{key}' must have {3 * n} values ({n} x (x, y, v)), got {kp.size}"
+        )
     xy = kp.reshape(n, 3)[:, :2].copy()
     xy[(xy[:, 0] == 0) & (xy[:, 1] == 0)] = np.nan
     if not np.all(np.isfinite(xy) | np.isnan(xy)):
@@ -309,15 +315,20 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
         except (TypeError, ValueError):
             raise ValueError(f"{where}: image_id {e['image_id']!r} is not an integer") from None
         if iid not in ds.images:
-            raise ValueError(f"{where}: image_id {iid} is not an image of the ground truth "
-                             f"{ds.source}")
+            raise ValueError(
+                f"{where}: image_id {iid} is not an image of the ground truth {ds.source}"
+            )
         joints, box_pts = _parse_detection(e, where)
         per_image.setdefault(iid, []).append((joints, box_pts, _score(e, where)))
     rows, matched = [], 0
     for iid in ds.images:
         cand = per_image.get(iid, [])
-        boxes = np.array([keypoint_box(b) if keypoint_box(b) is not None else np.full(4, np.nan)
-                          for _, b, _ in cand]).reshape(-1, 4)
+        boxes = np.array(
+            [
+                keypoint_box(b) if keypoint_box(b) is not None else np.full(4, np.nan)
+                for _, b, _ in cand
+            ]
+        ).reshape(-1, 4)
         scores = np.array([s for _, _, s in cand])
         for person in ds.persons2d(iid):
             if person.only_bbox or not person.valid.any():
@@ -335,8 +346,9 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
     out = {name: 100 * v for name, v in cols.items()}
     out["mean"] = float(np.mean(list(out.values())))
     out["per_joint"] = {n: float(100 * v) for n, v in zip(JOINT_NAMES, per_joint)}
-    out.update(num_persons=len(rows), num_matched=matched, num_detections=len(dets),
-               thresh=float(thresh))
+    out.update(
+        num_persons=len(rows), num_matched=matched, num_detections=len(dets), thresh=float(thresh)
+    )
     return out
 
 
@@ -347,13 +359,16 @@ def _gt_box(person: Person2D) -> np.ndarray:
 def format_pck(result: dict) -> str:
     """MVOR's two-line PCK print: ``[Head Shou  Hip Elbo Wris] [ mean ]``."""
     vals = " ".join(f"{result[c]:4.1f}" for c in PCK_COLUMNS)
-    return (f"  PCK results (thresh {result['thresh']:g}, {result['num_persons']} persons, "
-            f"{result['num_matched']} matched)\n"
-            f"[Head Shou  Hip Elbo Wris] [ mean ]\n[{vals}] [ {result['mean']:.1f} ]")
+    return (
+        f"  PCK results (thresh {result['thresh']:g}, {result['num_persons']} persons, "
+        f"{result['num_matched']} matched)\n"
+        f"[Head Shou  Hip Elbo Wris] [ mean ]\n[{vals}] [ {result['mean']:.1f} ]"
+    )
 
 
-def detections_from_arrays(image_id: int, uv: np.ndarray, valid: np.ndarray,
-                           scores: np.ndarray) -> list[dict]:
+def detections_from_arrays(
+    image_id: int, uv: np.ndarray, valid: np.ndarray, scores: np.ndarray
+) -> list[dict]:
     """2D detections of one image in the results format (MVOR joint order).
 
     Args:
@@ -363,25 +378,37 @@ def detections_from_arrays(image_id: int, uv: np.ndarray, valid: np.ndarray,
       scores: (P,).
     """
     uv, valid, scores = np.asarray(uv, np.float64), np.asarray(valid, bool), np.asarray(scores)
-    if uv.ndim != 3 or uv.shape[1:] != (NUM_JOINTS, 2) or valid.shape != uv.shape[:2] \
-            or scores.shape != uv.shape[:1]:
-        raise ValueError(f"detections_from_arrays: expected uv (P, 10, 2), valid (P, 10), "
-                         f"scores (P,), got {uv.shape}, {valid.shape}, {scores.shape}")
+    if (
+        uv.ndim != 3
+        or uv.shape[1:] != (NUM_JOINTS, 2)
+        or valid.shape != uv.shape[:2]
+        or scores.shape != uv.shape[:1]
+    ):
+        raise ValueError(
+            f"detections_from_arrays: expected uv (P, 10, 2), valid (P, 10), "
+            f"scores (P,), got {uv.shape}, {valid.shape}, {scores.shape}"
+        )
     out = []
     for p in range(uv.shape[0]):
         kp = np.zeros((NUM_JOINTS, 3))
         kp[valid[p], :2] = uv[p][valid[p]]
         kp[valid[p], 2] = 1
-        out.append({"image_id": int(image_id), "score": float(scores[p]),
-                    "keypoints": kp.reshape(-1).tolist()})
+        out.append(
+            {
+                "image_id": int(image_id),
+                "score": float(scores[p]),
+                "keypoints": kp.reshape(-1).tolist(),
+            }
+        )
     return out
 
 
 # ============================================================================= 3D
 
 
-def predictions3d_from_arrays(frame_id: str, joints: np.ndarray, valid: np.ndarray,
-                              scores: np.ndarray, support: np.ndarray) -> list[dict]:
+def predictions3d_from_arrays(
+    frame_id: str, joints: np.ndarray, valid: np.ndarray, scores: np.ndarray, support: np.ndarray
+) -> list[dict]:
     """3D predictions of one frame in the results format.
 
     Args:
@@ -395,17 +422,30 @@ def predictions3d_from_arrays(frame_id: str, joints: np.ndarray, valid: np.ndarr
     joints, valid = np.asarray(joints, np.float64), np.asarray(valid, bool)
     scores, support = np.asarray(scores), np.asarray(support)
     n = joints.shape[0] if joints.ndim == 3 else -1
-    if joints.shape[1:] != (NUM_JOINTS, 3) or valid.shape != (n, NUM_JOINTS) \
-            or scores.shape != (n,) or support.shape != (n,):
-        raise ValueError(f"predictions3d_from_arrays: expected joints (N, 10, 3), valid (N, 10), "
-                         f"scores (N,), support (N,), got {joints.shape}, {valid.shape}, "
-                         f"{scores.shape}, {support.shape}")
+    if (
+        joints.shape[1:] != (NUM_JOINTS, 3)
+        or valid.shape != (n, NUM_JOINTS)
+        or scores.shape != (n,)
+        or support.shape != (n,)
+    ):
+        raise ValueError(
+            f"predictions3d_from_arrays: expected joints (N, 10, 3), valid (N, 10), "
+            f"scores (N,), support (N,), got {joints.shape}, {valid.shape}, "
+            f"{scores.shape}, {support.shape}"
+        )
     out = []
     for i in range(n):
-        flat = [None if not valid[i, j] else float(c) for j in range(NUM_JOINTS)
-                for c in joints[i, j]]
-        out.append({"image_ids": str(frame_id), "keypoints3D": flat, "score": float(scores[i]),
-                    "support": int(support[i])})
+        flat = [
+            None if not valid[i, j] else float(c) for j in range(NUM_JOINTS) for c in joints[i, j]
+        ]
+        out.append(
+            {
+                "image_ids": str(frame_id),
+                "keypoints3D": flat,
+                "score": float(scores[i]),
+                "support": int(support[i]),
+            }
+        )
     return out
 
 
@@ -430,13 +470,16 @@ def _parse_predictions3d(ds: MVORDataset, predictions, need_support: bool) -> li
                 raise ValueError(f"{where}: missing key '{key}'")
         fid = str(e["image_ids"])
         if fid not in frames:
-            raise ValueError(f"{where}: image_ids {fid!r} is not a frame of the ground truth "
-                             f"{ds.source}")
+            raise ValueError(
+                f"{where}: image_ids {fid!r} is not a frame of the ground truth {ds.source}"
+            )
         raw = e["keypoints3D"]
         if not isinstance(raw, list) or len(raw) != 3 * NUM_JOINTS:
             n = len(raw) if isinstance(raw, list) else type(raw).__name__
-            raise ValueError(f"{where}: 'keypoints3D' must have {3 * NUM_JOINTS} values "
-                             f"({NUM_JOINTS} x (X, Y, Z) mm), got {n}")
+            raise ValueError(
+                f"{where}: 'keypoints3D' must have {3 * NUM_JOINTS} values "
+                f"({NUM_JOINTS} x (X, Y, Z) mm), got {n}"
+            )
         try:
             kp = np.array([np.nan if c is None else float(c) for c in raw]).reshape(NUM_JOINTS, 3)
         except (TypeError, ValueError):
@@ -468,9 +511,14 @@ def _head_neck_distances(pred_joints, pred_valid, gt_joints, gt_valid) -> np.nda
     return d
 
 
-def match_frame3d(pred_joints: np.ndarray, pred_valid: np.ndarray, pred_scores: np.ndarray,
-                  gt_joints: np.ndarray, gt_valid: np.ndarray,
-                  max_dist_mm: float = MAX_DIST_MM) -> list[tuple[int, int]]:
+def match_frame3d(
+    pred_joints: np.ndarray,
+    pred_valid: np.ndarray,
+    pred_scores: np.ndarray,
+    gt_joints: np.ndarray,
+    gt_valid: np.ndarray,
+    max_dist_mm: float = MAX_DIST_MM,
+) -> list[tuple[int, int]]:
     """One-to-one matching of a frame's predictions to its ground truth (errors3d's rule).
 
     Greedy by increasing mean of head and neck distances over the pairs whose head and neck
@@ -488,8 +536,12 @@ def match_frame3d(pred_joints: np.ndarray, pred_valid: np.ndarray, pred_scores: 
     gj = np.asarray(gt_joints, np.float64).reshape(-1, NUM_JOINTS, 3)
     if len(pj) == 0 or len(gj) == 0:
         return []
-    d = _head_neck_distances(pj, np.asarray(pred_valid, bool).reshape(-1, NUM_JOINTS), gj,
-                             np.asarray(gt_valid, bool).reshape(-1, NUM_JOINTS))
+    d = _head_neck_distances(
+        pj,
+        np.asarray(pred_valid, bool).reshape(-1, NUM_JOINTS),
+        gj,
+        np.asarray(gt_valid, bool).reshape(-1, NUM_JOINTS),
+    )
     ok = np.all(d <= max_dist_mm, axis=-1)
     cost = d.mean(-1)
     scores = np.asarray(pred_scores, np.float64)
@@ -553,8 +605,13 @@ def errors3d(gt, predictions, *, max_dist_mm: float = MAX_DIST_MM) -> dict:
             both = pv[pi] & gv[gi]
             err = np.where(both, np.linalg.norm(pj[pi] - gj[gi], axis=-1), np.nan)
             hips = both[LHIP] and both[RHIP]
-            hip_c = (np.linalg.norm((pj[pi, LHIP] + pj[pi, RHIP]) / 2
-                                    - (gj[gi, LHIP] + gj[gi, RHIP]) / 2) if hips else np.nan)
+            hip_c = (
+                np.linalg.norm(
+                    (pj[pi, LHIP] + pj[pi, RHIP]) / 2 - (gj[gi, LHIP] + gj[gi, RHIP]) / 2
+                )
+                if hips
+                else np.nan
+            )
             records.append((fp[pi].support, err, hip_c))
 
     def summarize(recs) -> dict:
@@ -574,15 +631,19 @@ def errors3d(gt, predictions, *, max_dist_mm: float = MAX_DIST_MM) -> dict:
             return float(x.mean() / 10) if x.size else None
 
         mvor = {}
-        for name, (l, r) in zip(("Shoulder", "Elbow", "Wrist"), (LR_PAIRS[0], LR_PAIRS[2],
-                                                                   LR_PAIRS[3])):
+        for name, (l, r) in zip(
+            ("Shoulder", "Elbow", "Wrist"), (LR_PAIRS[0], LR_PAIRS[2], LR_PAIRS[3])
+        ):
             ml, mr = mean_cm(errs[:, l]), mean_cm(errs[:, r])
             mvor[name] = None if ml is None or mr is None else (ml + mr) / 2
         mvor["Hip"] = mean_cm(hip_c)
         have = [mvor[k] for k in MVOR_PARTS if mvor[k] is not None]
         mvor["Average"] = float(np.mean(have)) if len(have) == len(MVOR_PARTS) else None
-        return {"count": len(recs), "parts": parts, "mvor": {k: mvor[k] for k in
-                                                             (*MVOR_PARTS, "Average")}}
+        return {
+            "count": len(recs),
+            "parts": parts,
+            "mvor": {k: mvor[k] for k in (*MVOR_PARTS, "Average")},
+        }
 
     groups = {}
     for s in sorted({r[0] for r in records}):
@@ -610,23 +671,33 @@ def _pm(s: dict) -> str:
 def format_errors3d(result: dict) -> str:
     """Paper-style Table 2 plus the MVOR MPJPE variant."""
     keys = list(result["groups"])
-    cols = [(f"{k} view{'s' if k != '1' else ''} ({result['groups'][k]['share']:.0f}%)",
-             result["groups"][k]) for k in keys] + [("all", result["all"])]
+    cols = [
+        (
+            f"{k} view{'s' if k != '1' else ''} ({result['groups'][k]['share']:.0f}%)",
+            result["groups"][k],
+        )
+        for k in keys
+    ] + [("all", result["all"])]
     w = 15
-    lines = ["3D part localisation error (cm), mean ± std, by number of supporting views",
-             f"{'Part':<7}" + "".join(f"{c:>{w}}" for c, _ in cols)]
+    lines = [
+        "3D part localisation error (cm), mean ± std, by number of supporting views",
+        f"{'Part':<7}" + "".join(f"{c:>{w}}" for c, _ in cols),
+    ]
     for name in (*ERROR_PARTS, "avg"):
         label = "avg†" if name == "avg" else name
         lines.append(f"{label:<7}" + "".join(f"{_pm(g['parts'][name]):>{w}}" for _, g in cols))
     lines.append("† all parts but head and neck")
-    lines.append(f"matched {result['num_matched']} of {result['num_predictions']} predictions; "
-                 f"{result['num_gt']} ground-truth skeletons, {result['num_missed_gt']} missed")
+    lines.append(
+        f"matched {result['num_matched']} of {result['num_predictions']} predictions; "
+        f"{result['num_gt']} ground-truth skeletons, {result['num_missed_gt']} missed"
+    )
     lines.append("")
-    lines.append("MVOR MPJPE (cm)" + " " * 3 + "".join(f"{c:>9}" for c in (*MVOR_PARTS,
-                                                                           "Average")))
+    lines.append("MVOR MPJPE (cm)" + " " * 3 + "".join(f"{c:>9}" for c in (*MVOR_PARTS, "Average")))
     for label, g in cols:
-        vals = "".join(f"{'-' if g['mvor'][c] is None else format(g['mvor'][c], '.1f'):>9}"
-                       for c in (*MVOR_PARTS, "Average"))
+        vals = "".join(
+            f"{'-' if g['mvor'][c] is None else format(g['mvor'][c], '.1f'):>9}"
+            for c in (*MVOR_PARTS, "Average")
+        )
         lines.append(f"{label:<18}{vals}")
     return "\n".join(lines)
 
@@ -699,11 +770,13 @@ def average_precision(recall: Sequence[float], precision: Sequence[float]) -> fl
 
 
 def format_detect3d(result: dict) -> str:
-    lines = [f"3D detection (TP: head and neck within {result['max_dist_mm'] / 10:g} cm)",
-             f"AP = {result['ap']:.3f}   predictions {result['num_predictions']}, "
-             f"TP {result['num_tp']}, ground truth {result['num_gt']} "
-             f"(+{result['num_gt_ignored']} without head/neck), "
-             f"max recall {result['max_recall']:.3f}"]
+    lines = [
+        f"3D detection (TP: head and neck within {result['max_dist_mm'] / 10:g} cm)",
+        f"AP = {result['ap']:.3f}   predictions {result['num_predictions']}, "
+        f"TP {result['num_tp']}, ground truth {result['num_gt']} "
+        f"(+{result['num_gt_ignored']} without head/neck), "
+        f"max recall {result['max_recall']:.3f}",
+    ]
     if result["num_predictions"]:
         lines.append(f"{'recall':>8} {'precision':>10}")
         for target in (0.1, 0.3, 0.5, 0.7, 0.9):
@@ -711,7 +784,7 @@ def format_detect3d(result: dict) -> str:
             p = np.asarray(result["precision"])
             hit = np.flatnonzero(r >= target)
             if hit.size:
-                lines.append(f"{target:>8.1f} {p[hit[0]:].max():>10.3f}")
+                lines.append(f"{target:>8.1f} {p[hit[0] :].max():>10.3f}")
     return "\n".join(lines)
 
 
@@ -726,21 +799,25 @@ def _write_json(path: str | None, data: dict) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mvpose_jax.evaluate",
-                                     description="MVOR evaluation protocols")
+    parser = argparse.ArgumentParser(
+        prog="python -m mvpose_jax.evaluate", description="MVOR evaluation protocols"
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("pck2d", help="MVOR 2D PCK of 2D detections")
     p.add_argument("--gt", required=True, help="MVOR annotation JSON")
     p.add_argument("--dt", required=True, help="COCO-style detection results JSON")
     p.add_argument("--thresh", type=float, default=0.2)
     p.add_argument("--json", default=None, help="write the numbers here")
-    for name, text in (("errors3d", "3D part error by supporting views (Table 2)"),
-                       ("detect3d", "3D detection precision-recall and AP")):
+    for name, text in (
+        ("errors3d", "3D part error by supporting views (Table 2)"),
+        ("detect3d", "3D detection precision-recall and AP"),
+    ):
         p = sub.add_parser(name, help=text)
         p.add_argument("--gt", required=True, help="MVOR annotation JSON")
         p.add_argument("--pred", required=True, help="3D predictions JSON")
-        p.add_argument("--max-dist", type=float, default=MAX_DIST_MM,
-                       help="head/neck distance of a match, mm")
+        p.add_argument(
+            "--max-dist", type=float, default=MAX_DIST_MM, help="head/neck distance of a match, mm"
+        )
         p.add_argument("--json", default=None, help="write the numbers here")
     args = parser.parse_args(argv)
     try:

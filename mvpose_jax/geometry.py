@@ -94,8 +94,10 @@ def _check_rigid(T: np.ndarray, what: str) -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise ValueError(f"{what}: transform has non-finite entries")
     if abs(np.linalg.det(T[:3, :3])) < 1e-6 or not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"{what}: transform is not invertible (det of rotation "
-                         f"{np.linalg.det(T[:3, :3]):.3g}, last row {T[3].tolist()})")
+        raise ValueError(
+            f"{what}: transform is not invertible (det of rotation "
+            f"{np.linalg.det(T[:3, :3]):.3g}, last row {T[3].tolist()})"
+        )
     return T
 
 
@@ -106,8 +108,10 @@ def make_camera(
     focal = np.asarray(focal, np.float64).reshape(-1)
     principal = np.asarray(principal, np.float64).reshape(-1)
     if focal.shape != (2,) or principal.shape != (2,):
-        raise ValueError(f"make_camera: focal and principal must have 2 values, got "
-                         f"{focal.shape} and {principal.shape}")
+        raise ValueError(
+            f"make_camera: focal and principal must have 2 values, got "
+            f"{focal.shape} and {principal.shape}"
+        )
     if not (np.all(np.isfinite(focal)) and np.all(focal > 0)):
         raise ValueError(f"make_camera: focal lengths must be finite and > 0, got {focal}")
     if not np.all(np.isfinite(principal)):
@@ -165,8 +169,10 @@ def invert_rigid(T: jax.Array) -> jax.Array:
 def transform_points(T: jax.Array, points: jax.Array) -> jax.Array:
     """Applies a (4, 4) transform to points (..., 3)."""
     if jnp.shape(T) != (4, 4):
-        raise ValueError(f"transform_points: expected a (4, 4) transform, got {jnp.shape(T)} "
-                         f"(vmap over stacked transforms)")
+        raise ValueError(
+            f"transform_points: expected a (4, 4) transform, got {jnp.shape(T)} "
+            f"(vmap over stacked transforms)"
+        )
     _check_last(points, 3, "transform_points points")
     return jnp.einsum("ij,...j->...i", T[:3, :3], points) + T[:3, 3]
 
@@ -275,8 +281,10 @@ def backproject(cam: Camera, uv: jax.Array, depth: jax.Array, *, distort: bool =
     """
     _check_last(uv, 2, "backproject uv")
     if jnp.shape(depth) != jnp.shape(uv)[:-1]:
-        raise ValueError(f"backproject: depth shape {jnp.shape(depth)} must equal uv shape "
-                         f"without its last axis {jnp.shape(uv)[:-1]}")
+        raise ValueError(
+            f"backproject: depth shape {jnp.shape(depth)} must equal uv shape "
+            f"without its last axis {jnp.shape(uv)[:-1]}"
+        )
     xy = (uv - cam.principal) / cam.focal
     if distort:
         xy = undistort_normalized(cam.dist, xy)
@@ -317,18 +325,22 @@ def undistort_image(cam: Camera, image: jax.Array, *, order: int = 1, cval: floa
     """
     image = jnp.asarray(image)
     if image.ndim not in (2, 3) or image.shape[:2] != (cam.height, cam.width):
-        raise ValueError(f"undistort_image: expected ({cam.height}, {cam.width}) or "
-                         f"({cam.height}, {cam.width}, C) image, got {image.shape}")
+        raise ValueError(
+            f"undistort_image: expected ({cam.height}, {cam.width}) or "
+            f"({cam.height}, {cam.width}, C) image, got {image.shape}"
+        )
     if order not in (0, 1):
         raise ValueError(f"undistort_image: order must be 0 or 1, got {order}")
     h, w = image.shape[:2]
-    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
-                          indexing="ij")
+    vv, uu = jnp.meshgrid(
+        jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+    )
     src = distort_pixels(cam, jnp.stack([uu, vv], -1))
     coords = [src[..., 1], src[..., 0]]
     planes = image[..., None] if image.ndim == 2 else image
     sample = lambda plane: jax.scipy.ndimage.map_coordinates(
-        plane.astype(jnp.float32), coords, order=order, mode="constant", cval=cval)
+        plane.astype(jnp.float32), coords, order=order, mode="constant", cval=cval
+    )
     out = jnp.moveaxis(jax.vmap(sample, in_axes=-1)(planes), 0, -1)
     if image.ndim == 2:
         out = out[..., 0]
@@ -348,11 +360,13 @@ def depth_to_points(cam: Camera, depth: jax.Array):
       points (H, W, 3) camera-frame mm, and valid (H, W) bool (depth > 0).
     """
     if jnp.ndim(depth) != 2:
-        raise ValueError(f"depth_to_points: expected an (H, W) depth image, got shape "
-                         f"{jnp.shape(depth)}")
+        raise ValueError(
+            f"depth_to_points: expected an (H, W) depth image, got shape {jnp.shape(depth)}"
+        )
     h, w = depth.shape
-    vv, uu = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32),
-                          indexing="ij")
+    vv, uu = jnp.meshgrid(
+        jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
+    )
     pts = backproject(cam, jnp.stack([uu, vv], -1), depth)
     return pts, depth > 0
 
@@ -360,8 +374,12 @@ def depth_to_points(cam: Camera, depth: jax.Array):
 def in_image(cam: Camera, uv: jax.Array, margin: float = 0.0) -> jax.Array:
     """(...) bool: pixel coordinates inside [0, W-1] x [0, H-1] (shrunk by ``margin``)."""
     u, v = uv[..., 0], uv[..., 1]
-    return ((u >= margin) & (u <= cam.width - 1 - margin)
-            & (v >= margin) & (v <= cam.height - 1 - margin))
+    return (
+        (u >= margin)
+        & (u <= cam.width - 1 - margin)
+        & (v >= margin)
+        & (v <= cam.height - 1 - margin)
+    )
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

@@ -67,14 +67,19 @@ RESULTS_NAME = "results.jsonl"
 # --------------------------------------------------------------------------- stage discovery
 
 _STAGE_IMPORTS = {
-    "detector": (("mvpose_jax.detector", ("load_detector", "prepare_inputs",
-                                          "scores_from_logits")),),
-    "pictorial": (("mvpose_jax.pictorial", ("detect", "load_params")),
-                  ("mvpose_jax.ops", ("tree_max_product", "tree_backtrack"))),
+    "detector": (
+        ("mvpose_jax.detector", ("load_detector", "prepare_inputs", "scores_from_logits")),
+    ),
+    "pictorial": (
+        ("mvpose_jax.pictorial", ("detect", "load_params")),
+        ("mvpose_jax.ops", ("tree_max_product", "tree_backtrack")),
+    ),
     "prior": (("mvpose_jax.prior", ("skeleton_features", "AutoContextForest")),),
     "fuse": (("mvpose_jax.multiview.fuse", ("fuse",)),),
-    "refine": (("mvpose_jax.multiview.refine", ("refine_batch", "prepare_maps")),
-               ("mvpose_jax.ops", ("distance_transform_2d", "masked_median_filter"))),
+    "refine": (
+        ("mvpose_jax.multiview.refine", ("refine_batch", "prepare_maps")),
+        ("mvpose_jax.ops", ("distance_transform_2d", "masked_median_filter")),
+    ),
 }
 
 
@@ -146,8 +151,7 @@ def _per_view(images, nv: int, what: str, frame_id: str) -> list:
         return [None] * nv
     if isinstance(images, np.ndarray):
         if images.shape[0] != nv:
-            raise ValueError(f"frame {frame_id}: {what} has {images.shape[0]} views, the rig "
-                             f"{nv}")
+            raise ValueError(f"frame {frame_id}: {what} has {images.shape[0]} views, the rig {nv}")
         return [images[v] for v in range(nv)]
     images = list(images)
     if len(images) != nv:
@@ -192,30 +196,43 @@ def check_frame(frame, *, color=None, depth=None) -> FrameInput:
         if d.ndim != 2:
             raise ValueError(f"frame {fid} view {v}: depth must be (H, W), got {d.shape}")
         if c.shape[:2] != d.shape:
-            raise ValueError(f"frame {fid} view {v}: color {c.shape[:2]} and depth {d.shape} "
-                             "sizes differ")
+            raise ValueError(
+                f"frame {fid} view {v}: color {c.shape[:2]} and depth {d.shape} sizes differ"
+            )
         if c.dtype != np.uint8:
             raise ValueError(f"frame {fid} view {v}: color must be uint8, got {c.dtype}")
         if d.dtype != np.uint16:
-            raise ValueError(f"frame {fid} view {v}: depth must be uint16 millimetres, got "
-                             f"{d.dtype}")
+            raise ValueError(
+                f"frame {fid} view {v}: depth must be uint16 millimetres, got {d.dtype}"
+            )
         sizes[v] = d.shape
         present.append(v)
     if not present:
         raise ValueError(f"frame {fid}: no view has both a color and a depth image")
     if len(set(sizes.values())) > 1:
-        raise ValueError(f"frame {fid}: views have different image sizes "
-                         + ", ".join(f"view {v}: {h}x{w}" for v, (h, w) in sizes.items()))
+        raise ValueError(
+            f"frame {fid}: views have different image sizes "
+            + ", ".join(f"view {v}: {h}x{w}" for v, (h, w) in sizes.items())
+        )
     (h, w) = next(iter(sizes.values()))
     if (h, w) != tuple(rig.image_size):
-        raise ValueError(f"frame {fid}: images are {h}x{w} but the rig's cameras are "
-                         f"{rig.image_size[0]}x{rig.image_size[1]}")
+        raise ValueError(
+            f"frame {fid}: images are {h}x{w} but the rig's cameras are "
+            f"{rig.image_size[0]}x{rig.image_size[1]}"
+        )
     color_arr = np.stack([np.asarray(colors[v]) for v in present])
     depth_arr = np.stack([np.asarray(depths[v]) for v in present])
     return FrameInput(
-        frame_id=fid, image_ids=tuple(image_ids[v] for v in present), views=tuple(present),
-        num_views=nv, rig=rig if not missing else sub_rig(rig, present), color=color_arr,
-        depth=depth_arr, missing_views=tuple(missing), day=int(getattr(frame, "day", 0) or 0))
+        frame_id=fid,
+        image_ids=tuple(image_ids[v] for v in present),
+        views=tuple(present),
+        num_views=nv,
+        rig=rig if not missing else sub_rig(rig, present),
+        color=color_arr,
+        depth=depth_arr,
+        missing_views=tuple(missing),
+        day=int(getattr(frame, "day", 0) or 0),
+    )
 
 
 # --------------------------------------------------------------------------- the pipeline
@@ -225,8 +242,9 @@ def check_frame(frame, *, color=None, depth=None) -> FrameInput:
 class StageTimes:
     """Wall-clock seconds spent per stage (accumulated over calls)."""
 
-    seconds: dict = dataclasses.field(default_factory=lambda: {s: 0.0 for s in
-                                                              ("inputs",) + STAGES})
+    seconds: dict = dataclasses.field(
+        default_factory=lambda: {s: 0.0 for s in ("inputs",) + STAGES}
+    )
     frames: int = 0
 
     def add(self, stage: str, dt: float) -> None:
@@ -259,14 +277,23 @@ class Pipeline:
     Call :meth:`run` on a list of frames; :meth:`run_one` on one.
     """
 
-    def __init__(self, config, *, detector=None, pictorial_params=None, forest=None,
-                 part_lengths=None, mesh=None):
+    def __init__(
+        self,
+        config,
+        *,
+        detector=None,
+        pictorial_params=None,
+        forest=None,
+        part_lengths=None,
+        mesh=None,
+    ):
         self.config = config
         avail = available_stages()
         for stage in ("detector", "pictorial", "fuse"):
             if avail[stage] is not None:
-                raise ValueError(f"Pipeline: required stage {stage!r} is not available: "
-                                 f"{avail[stage]}")
+                raise ValueError(
+                    f"Pipeline: required stage {stage!r} is not available: {avail[stage]}"
+                )
         self.use_prior = bool(config.stages.prior)
         self.use_refine = bool(config.stages.refine)
         self.skipped = {}
@@ -311,8 +338,10 @@ class Pipeline:
         self.pictorial_params = pictorial_params
         # The score maps' geometry is the detector's: override the input scale, keep the
         # rest of the parameters' own inference settings unless the config changes them.
-        overrides = {"input_scale": self.scale,
-                     **{k: v for k, v in dict(cfg.pictorial).items() if v is not None}}
+        overrides = {
+            "input_scale": self.scale,
+            **{k: v for k, v in dict(cfg.pictorial).items() if v is not None},
+        }
         self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
         if self.use_refine:
             from mvpose_jax.detector.inputs import CELL_OFFSET
@@ -321,15 +350,20 @@ class Pipeline:
 
             # Score cell (r, c) is centred at original pixel ((8c + 3.5) / scale, ...).
             self.energy_config = refine_mod.EnergyConfig(
-                stride=OUTPUT_STRIDE / self.scale, offset=CELL_OFFSET / self.scale)
+                stride=OUTPUT_STRIDE / self.scale, offset=CELL_OFFSET / self.scale
+            )
             if part_lengths is None:
-                part_lengths = (refine_mod.DEFAULT_PART_LENGTHS_MM
-                                if not len(cfg.refine.part_lengths)
-                                else cfg.refine.part_lengths)
+                part_lengths = (
+                    refine_mod.DEFAULT_PART_LENGTHS_MM
+                    if not len(cfg.refine.part_lengths)
+                    else cfg.refine.part_lengths
+                )
             self.part_lengths = np.asarray(part_lengths, np.float32)
             if self.part_lengths.shape != (len(refine_mod.TREE_EDGES),):
-                raise ValueError(f"Pipeline: part_lengths must have {len(refine_mod.TREE_EDGES)}"
-                                 f" values (mm, one per tree edge), got {self.part_lengths.shape}")
+                raise ValueError(
+                    f"Pipeline: part_lengths must have {len(refine_mod.TREE_EDGES)}"
+                    f" values (mm, one per tree edge), got {self.part_lengths.shape}"
+                )
         self.forest = None
         if self.use_prior:
             if forest is None and cfg.models.prior:
@@ -345,8 +379,11 @@ class Pipeline:
         import pickle
 
         h = hashlib.sha256()
-        cfg = {k: v for k, v in self.config.to_dict().items()
-               if k in ("models", "stages", "detector", "pictorial", "prior", "fuse", "refine")}
+        cfg = {
+            k: v
+            for k, v in self.config.to_dict().items()
+            if k in ("models", "stages", "detector", "pictorial", "prior", "fuse", "refine")
+        }
         cfg["runner.frames_per_device"] = self.per_device
         h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
         h.update(json.dumps(sorted(run_kwargs.items()), default=str).encode())
@@ -419,9 +456,17 @@ class Pipeline:
         polish = int(rc.polish_steps)
 
         def refined(mu, joints, valid, maps, rig):
-            res = refine_mod.refine_batch(joints, valid, maps, rig, lambdas, part_lengths=mu,
-                                          schedule=schedule, config=energy_cfg,
-                                          polish_steps=polish)
+            res = refine_mod.refine_batch(
+                joints,
+                valid,
+                maps,
+                rig,
+                lambdas,
+                part_lengths=mu,
+                schedule=schedule,
+                config=energy_cfg,
+                polish_steps=polish,
+            )
             return res.joints, res.energy, res.initial_energy
 
         return refined
@@ -431,8 +476,9 @@ class Pipeline:
         """Runs the pipeline on one frame; see :meth:`run`."""
         return self.run([frame], **kw)[0]
 
-    def run(self, frames: Sequence, *, prior: bool | None = None,
-            refine: bool | None = None) -> list[dict]:
+    def run(
+        self, frames: Sequence, *, prior: bool | None = None, refine: bool | None = None
+    ) -> list[dict]:
         """Runs the pipeline on frames (batched over devices where shapes agree).
 
         Args:
@@ -454,8 +500,10 @@ class Pipeline:
             self.use_refine = self.use_refine and bool(refine)
         try:
             if self.use_prior and self.forest is None:
-                raise ValueError("Pipeline: the prior is on but has no forest (set "
-                                 "models.prior, call set_forest, or run with prior=False)")
+                raise ValueError(
+                    "Pipeline: the prior is on but has no forest (set "
+                    "models.prior, call set_forest, or run with prior=False)"
+                )
             return self._run(frames)
         finally:
             self.use_prior, self.use_refine = saved
@@ -481,24 +529,29 @@ class Pipeline:
         # take one view each, so their shapes do not depend on the number of views.
         t0 = time.perf_counter()
         nv = len(inputs[0].views)
-        images = np.concatenate([det_mod.prepare_inputs(fi.color, fi.depth, self.modality,
-                                                        self.scale) for fi in inputs])
+        images = np.concatenate(
+            [det_mod.prepare_inputs(fi.color, fi.depth, self.modality, self.scale) for fi in inputs]
+        )
         depth_views = np.concatenate([fi.depth for fi in inputs])
-        cameras = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
-                               *[fi.rig.cameras for fi in inputs])
+        cameras = jax.tree.map(
+            lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+            *[fi.rig.cameras for fi in inputs],
+        )
         self.times.add("inputs", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._detect is None:
-            self._detect = distributed.ShardedMap(self._detector_fn(), (None, 0), mesh=self.mesh,
-                                                  per_device=self.per_device)
+            self._detect = distributed.ShardedMap(
+                self._detector_fn(), (None, 0), mesh=self.mesh, per_device=self.per_device
+            )
         scores_views = self._detect(self._det_state, images)
         self.times.add("detector", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._pictorial is None:
-            self._pictorial = distributed.ShardedMap(self._pictorial_fn(), (None, 0, 0, 0),
-                                                     mesh=self.mesh, per_device=self.per_device)
+            self._pictorial = distributed.ShardedMap(
+                self._pictorial_fn(), (None, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
+            )
         sk_views = self._pictorial(self.pictorial_params, scores_views, depth_views, cameras)
         self.times.add("pictorial", time.perf_counter() - t0)
 
@@ -557,24 +610,34 @@ class Pipeline:
         per_view = [[] for _ in fi.views]
         for k, (v, p) in enumerate(dets):
             if keep[k]:
-                per_view[v].append(Skeleton3D(joints=room[v, p], valid=jvalid[v, p],
-                                              score=float(score[v, p]), views=(v,)))
+                per_view[v].append(
+                    Skeleton3D(
+                        joints=room[v, p], valid=jvalid[v, p], score=float(score[v, p]), views=(v,)
+                    )
+                )
         fused = fuse(per_view, threshold_mm=float(self.config.fuse.threshold_mm))
         self.times.add("fuse", time.perf_counter() - t0)
 
         det_records = []
         for k, (v, p) in enumerate(dets):
             kp = np.concatenate([uv[v, p], part_scores[v, p][:, None]], axis=1)
-            det_records.append({
-                "view": int(fi.views[v]), "image_id": int(fi.image_ids[v]),
-                "keypoints": _tolist(kp.reshape(-1)), "score": float(score[v, p]),
-                "keypoints3D_room": _tolist(np.where(jvalid[v, p][:, None], room[v, p],
-                                                     0.0).reshape(-1)),
-                "joint_valid": [bool(x) for x in jvalid[v, p]],
-                "prior": None if np.isnan(prob[k]) else float(prob[k]), "kept": bool(keep[k]),
-            })
-        fused_j = np.array([np.asarray(f.joints, np.float64) for f in fused]).reshape(-1,
-                                                                                      NUM_JOINTS, 3)
+            det_records.append(
+                {
+                    "view": int(fi.views[v]),
+                    "image_id": int(fi.image_ids[v]),
+                    "keypoints": _tolist(kp.reshape(-1)),
+                    "score": float(score[v, p]),
+                    "keypoints3D_room": _tolist(
+                        np.where(jvalid[v, p][:, None], room[v, p], 0.0).reshape(-1)
+                    ),
+                    "joint_valid": [bool(x) for x in jvalid[v, p]],
+                    "prior": None if np.isnan(prob[k]) else float(prob[k]),
+                    "kept": bool(keep[k]),
+                }
+            )
+        fused_j = np.array([np.asarray(f.joints, np.float64) for f in fused]).reshape(
+            -1, NUM_JOINTS, 3
+        )
         fused_v = np.array([np.asarray(f.valid, bool) for f in fused]).reshape(-1, NUM_JOINTS)
         return {
             "detections2d": det_records,
@@ -589,11 +652,12 @@ class Pipeline:
         """Refines the fused skeletons of every frame of a group (one sharded program)."""
         n_max = int(self.config.refine.max_skeletons)
         if self._back is None:
-            self._maps = distributed.ShardedMap(self._maps_fn(), (0, 0), mesh=self.mesh,
-                                                per_device=self.per_device)
-            self._back = distributed.ShardedMap(self._refine_fn(), (None, 0, 0, 0, 0),
-                                                mesh=self.mesh,
-                                                per_device=self.per_device)
+            self._maps = distributed.ShardedMap(
+                self._maps_fn(), (0, 0), mesh=self.mesh, per_device=self.per_device
+            )
+            self._back = distributed.ShardedMap(
+                self._refine_fn(), (None, 0, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
+            )
         todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
         if not todo:
             return
@@ -609,8 +673,8 @@ class Pipeline:
             J[r, : e - s] = per_frame[b]["initial_room"][s:e]
             M[r, : e - s] = per_frame[b]["valid"][s:e]
             # Padding rows repeat the first skeleton so the solver never sees an empty one.
-            J[r, e - s:] = per_frame[b]["initial_room"][s]
-            M[r, e - s:] = per_frame[b]["valid"][s]
+            J[r, e - s :] = per_frame[b]["initial_room"][s]
+            M[r, e - s :] = per_frame[b]["valid"][s]
         rb = [b for b, _, _ in rows]
         rigs = distributed.stack_trees([inputs[b].rig for b in rb])
         # Maps once per frame (a frame of several rows reuses its own).
@@ -635,20 +699,27 @@ class Pipeline:
         for n, f in enumerate(pf["fused"]):
             valid = pf["valid"][n]
             views = tuple(int(fi.views[v]) for v in f.views)
-            skeletons.append({
-                "keypoints3D": _tolist(np.where(valid[:, None], final_ref[n], 0.0).reshape(-1)),
-                "keypoints3D_room": _tolist(np.where(valid[:, None], final[n], 0.0).reshape(-1)),
-                "initial3D": _tolist(np.where(valid[:, None], init_ref[n], 0.0).reshape(-1)),
-                "initial3D_room": _tolist(np.where(valid[:, None], init[n], 0.0).reshape(-1)),
-                "valid": [bool(x) for x in valid],
-                "score": float(f.score),
-                "support": int(f.num_support),
-                "views": list(views),
-                "energy": None if pf["energy"] is None else float(pf["energy"][n]),
-            })
+            skeletons.append(
+                {
+                    "keypoints3D": _tolist(np.where(valid[:, None], final_ref[n], 0.0).reshape(-1)),
+                    "keypoints3D_room": _tolist(
+                        np.where(valid[:, None], final[n], 0.0).reshape(-1)
+                    ),
+                    "initial3D": _tolist(np.where(valid[:, None], init_ref[n], 0.0).reshape(-1)),
+                    "initial3D_room": _tolist(np.where(valid[:, None], init[n], 0.0).reshape(-1)),
+                    "valid": [bool(x) for x in valid],
+                    "score": float(f.score),
+                    "support": int(f.num_support),
+                    "views": list(views),
+                    "energy": None if pf["energy"] is None else float(pf["energy"][n]),
+                }
+            )
         stages = ["detector", "pictorial"] + (["prior"] if self.use_prior else []) + ["fuse"]
-        stages += ["refine"] if pf["refined_room"] is not None or (
-            self.use_refine and not pf["fused"]) else []
+        stages += (
+            ["refine"]
+            if pf["refined_room"] is not None or (self.use_refine and not pf["fused"])
+            else []
+        )
         return {
             "frame_id": fi.frame_id,
             "image_ids": [int(i) for i in fi.image_ids],
@@ -702,8 +773,9 @@ def resolve_asset(path: str) -> str:
     for cand in (pkg / path, pkg.parent / path):
         if cand.exists():
             return str(cand)
-    raise FileNotFoundError(f"model file or folder {path!r} not found (looked in the current "
-                            f"folder and in {pkg})")
+    raise FileNotFoundError(
+        f"model file or folder {path!r} not found (looked in the current folder and in {pkg})"
+    )
 
 
 # --------------------------------------------------------------------------- batch runner
@@ -788,10 +860,18 @@ class RunSummary:
     errors: list = dataclasses.field(default_factory=list)
 
 
-def run_batch(process: Callable[[list[Any]], list[dict]], frame_ids: Sequence[str],
-              load: Callable[[str], Any], results_path, *, batch_size: int = 1,
-              progress: bool = True, desc: str = "frames", max_frames: int | None = None,
-              on_error: str = "raise") -> RunSummary:
+def run_batch(
+    process: Callable[[list[Any]], list[dict]],
+    frame_ids: Sequence[str],
+    load: Callable[[str], Any],
+    results_path,
+    *,
+    batch_size: int = 1,
+    progress: bool = True,
+    desc: str = "frames",
+    max_frames: int | None = None,
+    on_error: str = "raise",
+) -> RunSummary:
     """Runs ``process`` over frames in batches, one durable JSON line per finished frame.
 
     Frames already in ``results_path`` are skipped (resume by frame id); the rest are loaded
@@ -829,12 +909,13 @@ def run_batch(process: Callable[[list[Any]], list[dict]], frame_ids: Sequence[st
         if progress:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=len(frame_ids), initial=before, desc=desc, unit="frame",
-                       dynamic_ncols=True)
+            bar = tqdm(
+                total=len(frame_ids), initial=before, desc=desc, unit="frame", dynamic_ncols=True
+            )
         run = 0
         try:
             for start in range(0, len(todo), batch_size):
-                ids = todo[start:start + batch_size]
+                ids = todo[start : start + batch_size]
                 frames, ok_ids = [], []
                 for fid in ids:
                     try:
@@ -848,12 +929,15 @@ def run_batch(process: Callable[[list[Any]], list[dict]], frame_ids: Sequence[st
                         writer.write({"frame_id": fid, "error": err})
                 out = process(frames) if frames else []
                 if len(out) != len(frames):
-                    raise RuntimeError(f"run_batch: process returned {len(out)} results for "
-                                       f"{len(frames)} frames")
+                    raise RuntimeError(
+                        f"run_batch: process returned {len(out)} results for {len(frames)} frames"
+                    )
                 for fid, rec in zip(ok_ids, out):
                     if str(rec.get("frame_id")) != fid:
-                        raise RuntimeError(f"run_batch: result for {rec.get('frame_id')!r} "
-                                           f"where {fid!r} was expected")
+                        raise RuntimeError(
+                            f"run_batch: result for {rec.get('frame_id')!r} "
+                            f"where {fid!r} was expected"
+                        )
                     writer.write(rec)
                 run += len(ids)
                 if bar is not None:
@@ -861,8 +945,9 @@ def run_batch(process: Callable[[list[Any]], list[dict]], frame_ids: Sequence[st
         finally:
             if bar is not None:
                 bar.close()
-    return RunSummary(str(results_path), len(frame_ids), before, run,
-                      time.perf_counter() - t0, errors)
+    return RunSummary(
+        str(results_path), len(frame_ids), before, run, time.perf_counter() - t0, errors
+    )
 
 
 # --------------------------------------------------------------------------- exports
@@ -893,22 +978,49 @@ def export_predictions(records: Iterable[dict], out_dir) -> dict[str, str]:
         fid = rec["frame_id"]
         frame_room = []
         for s in rec["skeletons"]:
-            base = {"image_ids": fid, "score": s["score"], "support": s["support"],
-                    "valid": s["valid"]}
+            base = {
+                "image_ids": fid,
+                "score": s["score"],
+                "support": s["support"],
+                "valid": s["valid"],
+            }
             final.append({**base, "keypoints3D": s["keypoints3D"]})
             initial.append({**base, "keypoints3D": s["initial3D"]})
-            frame_room.append({"keypoints3D": s["keypoints3D_room"], "valid": s["valid"],
-                               "score": s["score"], "support": s["support"],
-                               "views": s["views"]})
-        room.append({"frame_id": fid, "image_ids": rec["image_ids"],
-                     "missing_views": rec.get("missing_views", []), "skeletons": frame_room})
+            frame_room.append(
+                {
+                    "keypoints3D": s["keypoints3D_room"],
+                    "valid": s["valid"],
+                    "score": s["score"],
+                    "support": s["support"],
+                    "views": s["views"],
+                }
+            )
+        room.append(
+            {
+                "frame_id": fid,
+                "image_ids": rec["image_ids"],
+                "missing_views": rec.get("missing_views", []),
+                "skeletons": frame_room,
+            }
+        )
         for d in rec["detections2d"]:
-            dets.append({"image_id": d["image_id"], "category_id": 1, "score": d["score"],
-                         "keypoints": d["keypoints"], "prior": d.get("prior"),
-                         "kept": d.get("kept", True)})
+            dets.append(
+                {
+                    "image_id": d["image_id"],
+                    "category_id": 1,
+                    "score": d["score"],
+                    "keypoints": d["keypoints"],
+                    "prior": d.get("prior"),
+                    "kept": d.get("kept", True),
+                }
+            )
     paths = {}
-    for name, obj in (("predictions3d", final), ("predictions3d_initial", initial),
-                      ("detections2d", dets), ("skeletons_room", room)):
+    for name, obj in (
+        ("predictions3d", final),
+        ("predictions3d_initial", initial),
+        ("detections2d", dets),
+        ("skeletons_room", room),
+    ):
         p = out_dir / f"{name}.json"
         tmp = p.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(obj))
@@ -970,13 +1082,18 @@ def load_frame(dataset, frame_id: str) -> FrameInput:
             c = d = None
         colors.append(c)
         depths.append(d)
-    frame = MultiViewFrame(frame_id=frame_id, image_ids=ids, day=dataset.day_of(frame_id),
-                           rig=dataset.rig_for(frame_id))
+    frame = MultiViewFrame(
+        frame_id=frame_id,
+        image_ids=ids,
+        day=dataset.day_of(frame_id),
+        rig=dataset.rig_for(frame_id),
+    )
     return check_frame(frame, color=colors, depth=depths)
 
 
-def results_path(out_dir, process_index: int | None = None,
-                 process_count: int | None = None) -> pathlib.Path:
+def results_path(
+    out_dir, process_index: int | None = None, process_count: int | None = None
+) -> pathlib.Path:
     """``out_dir/results.jsonl``, or ``results.p<i>.jsonl`` when several processes run."""
     pc = jax.process_count() if process_count is None else process_count
     pi = jax.process_index() if process_index is None else process_index
@@ -999,10 +1116,19 @@ def collect_results(out_dir) -> list[dict]:
     return sorted(out, key=lambda r: r["frame_id"])
 
 
-def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str] | None = None,
-                resume: bool = True, progress: bool = True, batch_frames: int | None = None,
-                max_frames: int | None = None, on_error: str = "record",
-                **run_kwargs) -> RunSummary:
+def run_dataset(
+    pipeline: Pipeline,
+    dataset,
+    out_dir,
+    *,
+    frame_ids: Sequence[str] | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    batch_frames: int | None = None,
+    max_frames: int | None = None,
+    on_error: str = "record",
+    **run_kwargs,
+) -> RunSummary:
     """Runs the pipeline over a dataset's frames, durably and resumably.
 
     Each process (``jax.process_count()`` > 1 under ``jax.distributed``) takes every
@@ -1039,12 +1165,22 @@ def run_dataset(pipeline: Pipeline, dataset, out_dir, *, frame_ids: Sequence[str
         if old != fp:
             stale = path.with_name(f"{path.stem}.stale-{(old or 'unknown')[:8]}.jsonl.old")
             os.replace(path, stale)
-            print(f"[pipeline] {path} was written by other models or settings; moved to "
-                  f"{stale.name}, starting afresh")
+            print(
+                f"[pipeline] {path} was written by other models or settings; moved to "
+                f"{stale.name}, starting afresh"
+            )
     path.parent.mkdir(parents=True, exist_ok=True)
     info_path.write_text(json.dumps({"fingerprint": fp, "run": run_kwargs}))
     bs = int(batch_frames or pipeline.config.runner.batch_frames)
     process = (lambda frames: pipeline.run(frames, **run_kwargs)) if run_kwargs else pipeline.run
-    return run_batch(process, ids, lambda fid: load_frame(dataset, fid), path,
-                     batch_size=bs, progress=progress, max_frames=max_frames,
-                     on_error=on_error, desc="pipeline")
+    return run_batch(
+        process,
+        ids,
+        lambda fid: load_frame(dataset, fid),
+        path,
+        batch_size=bs,
+        progress=progress,
+        max_frames=max_frames,
+        on_error=on_error,
+        desc="pipeline",
+    )

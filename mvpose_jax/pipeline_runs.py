@@ -69,9 +69,11 @@ def prior_training_set(records: Sequence[dict], dataset, *, thresh: float = 0.2)
             by_image.setdefault(int(d["image_id"]), []).append(d)
         for iid, dets in by_image.items():
             uv = np.array([np.reshape(d["keypoints"], (NUM_JOINTS, 3))[:, :2] for d in dets])
-            persons = [p for p in dataset.persons2d(iid)
-                       if p.role == "clinician" and not p.only_bbox
-                       and np.any(p.keypoints[:, 2] > 0)]
+            persons = [
+                p
+                for p in dataset.persons2d(iid)
+                if p.role == "clinician" and not p.only_bbox and np.any(p.keypoints[:, 2] > 0)
+            ]
             gt_kp = np.array([p.keypoints for p in persons]).reshape(-1, NUM_JOINTS, 3)
             gt_box = np.array([p.bbox for p in persons]).reshape(-1, 4)
             lab = label_skeletons(uv, np.ones(uv.shape[:2], bool), gt_kp, gt_box, thresh=thresh)
@@ -100,17 +102,25 @@ def fit_prior(records: Sequence[dict], dataset, forest_cfg, *, thresh: float = 0
 
     x, y, groups = prior_training_set(records, dataset, thresh=thresh)
     if y.all() or not y.any():
-        raise ValueError(f"fit_prior: the {len(y)} training skeletons are all "
-                         f"{'positive' if y.all() else 'negative'}; the prior needs both")
+        raise ValueError(
+            f"fit_prior: the {len(y)} training skeletons are all "
+            f"{'positive' if y.all() else 'negative'}; the prior needs both"
+        )
     forest = AutoContextForest(
-        n_layers=int(forest_cfg.n_layers), n_estimators=int(forest_cfg.n_estimators),
-        max_depth=int(forest_cfg.max_depth), seed=int(forest_cfg.seed),
+        n_layers=int(forest_cfg.n_layers),
+        n_estimators=int(forest_cfg.n_estimators),
+        max_depth=int(forest_cfg.max_depth),
+        seed=int(forest_cfg.seed),
         flip_augment=bool(forest_cfg.flip_augment),
         n_folds=int(min(forest_cfg.n_folds, max(2, len(np.unique(groups))))),
-        test_layer=int(forest_cfg.test_layer) or None)
+        test_layer=int(forest_cfg.test_layer) or None,
+    )
     forest.fit(x, y, groups=groups)
-    return forest, {"num_skeletons": int(len(y)), "positive_rate": float(y.mean()),
-                    "num_frames": int(len(np.unique(groups)))}
+    return forest, {
+        "num_skeletons": int(len(y)),
+        "positive_rate": float(y.mean()),
+        "num_frames": int(len(np.unique(groups))),
+    }
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -155,20 +165,29 @@ def format_report(metrics: dict, title: str = "") -> str:
     lines = []
     if title:
         lines += [title, "=" * len(title)]
-    lines.append(f"stages run: {' -> '.join(metrics['stages'])}   frames: {metrics['num_frames']}"
-                 + (f" ({metrics['num_failed_frames']} failed)"
-                    if metrics["num_failed_frames"] else ""))
-    lines += ["", "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)",
-              evaluate.format_pck(metrics["pck2d"]), ""]
-    lines += ["Initial 3D skeletons (after fusion)", evaluate.format_errors3d(
-        metrics["errors3d_initial"]), ""]
+    lines.append(
+        f"stages run: {' -> '.join(metrics['stages'])}   frames: {metrics['num_frames']}"
+        + (f" ({metrics['num_failed_frames']} failed)" if metrics["num_failed_frames"] else "")
+    )
+    lines += [
+        "",
+        "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)",
+        evaluate.format_pck(metrics["pck2d"]),
+        "",
+    ]
+    lines += [
+        "Initial 3D skeletons (after fusion)",
+        evaluate.format_errors3d(metrics["errors3d_initial"]),
+        "",
+    ]
     if refined:
-        lines += ["After multi-view refinement", evaluate.format_errors3d(metrics["errors3d"]),
-                  ""]
+        lines += ["After multi-view refinement", evaluate.format_errors3d(metrics["errors3d"]), ""]
     else:
         lines += ["(refinement did not run: no 'after' table)", ""]
-    lines += ["3D detection after fusion" + (" and refinement" if refined else ""),
-              evaluate.format_detect3d(metrics["detect3d"])]
+    lines += [
+        "3D detection after fusion" + (" and refinement" if refined else ""),
+        evaluate.format_detect3d(metrics["detect3d"]),
+    ]
     return "\n".join(lines)
 
 
@@ -182,8 +201,9 @@ def _gt_room(dataset, fid) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(geometry.ref_to_world(rig, ref), np.float64), valid
 
 
-def make_figures(dataset, records: Sequence[dict], out_dir, metrics: dict | None = None, *,
-                 num_frames: int = 3) -> list[str]:
+def make_figures(
+    dataset, records: Sequence[dict], out_dir, metrics: dict | None = None, *, num_frames: int = 3
+) -> list[str]:
     """Figures of a run: projections into every view, a 3D plot, the PR curve.
 
     Frames drawn: the first ``num_frames`` (in frame-id order) that have both predictions and
@@ -201,18 +221,24 @@ def make_figures(dataset, records: Sequence[dict], out_dir, metrics: dict | None
         fid = rec["frame_id"]
         rig = dataset.rig_for(fid)
         fi = pipeline.load_frame(dataset, fid)
-        sk = np.array([np.reshape(s["keypoints3D_room"], (NUM_JOINTS, 3))
-                       for s in rec["skeletons"]])
+        sk = np.array(
+            [np.reshape(s["keypoints3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]
+        )
         valid = np.array([s["valid"] for s in rec["skeletons"]], bool)
         uv, vis = viz.project_skeletons(rig, sk, valid)
         images = [None] * rig.num_views
         for k, v in enumerate(fi.views):
             images[v] = fi.color[k]
-        titles = [f"view {v + 1}" + ("" if images[v] is not None else " (missing)")
-                  for v in range(rig.num_views)]
+        titles = [
+            f"view {v + 1}" + ("" if images[v] is not None else " (missing)")
+            for v in range(rig.num_views)
+        ]
         fig = viz.overlay_views(images, uv, valid=vis, titles=titles)
-        fig.suptitle(f"frame {fid}: {len(sk)} skeletons (support "
-                     f"{[s['support'] for s in rec['skeletons']]})", fontsize=9)
+        fig.suptitle(
+            f"frame {fid}: {len(sk)} skeletons (support "
+            f"{[s['support'] for s in rec['skeletons']]})",
+            fontsize=9,
+        )
         fig.tight_layout(rect=(0, 0, 1, 0.92))
         short = fid.split("_")[0]
         paths.append(viz.save_figure(fig, out_dir / f"views_{short}.png"))
@@ -223,16 +249,22 @@ def make_figures(dataset, records: Sequence[dict], out_dir, metrics: dict | None
         labels = [f"pred {i} ({s['support']} views)" for i, s in enumerate(rec["skeletons"])]
         labels += ["ground truth"] + [""] * (len(gt) - 1) if len(gt) else []
         styles = ["-"] * len(sk) + ["--"] * len(gt)
-        fig = viz.plot_skeletons_3d(allj, allv, colors=colors, labels=labels, styles=styles,
-                                    rig=rig, title=f"frame {fid} (room frame)")
+        fig = viz.plot_skeletons_3d(
+            allj,
+            allv,
+            colors=colors,
+            labels=labels,
+            styles=styles,
+            rig=rig,
+            title=f"frame {fid} (room frame)",
+        )
         paths.append(viz.save_figure(fig, out_dir / f"skeletons3d_{short}.png"))
     if metrics is not None:
         curves = {}
         for key, name in (("detect3d_initial", "after fusion"), ("detect3d", "final")):
             d = metrics.get(key)
             if d and d["num_predictions"]:
-                curves[name] = {"recall": d["recall"], "precision": d["precision"],
-                                "ap": d["ap"]}
+                curves[name] = {"recall": d["recall"], "precision": d["precision"], "ap": d["ap"]}
         if "refine" not in metrics.get("stages", []):
             curves.pop("final", None)
         if curves:
@@ -262,8 +294,11 @@ def _short_metrics(m: dict) -> dict:
     out = dict(m)
     for key in ("detect3d", "detect3d_initial"):
         if key in out:
-            out[key] = {k: v for k, v in out[key].items()
-                        if k not in ("precision", "recall", "scores", "tp")}
+            out[key] = {
+                k: v
+                for k, v in out[key].items()
+                if k not in ("precision", "recall", "scores", "tp")
+            }
     return out
 
 
@@ -279,8 +314,9 @@ def build_pipeline(config, **models):
     return pl
 
 
-def train_and_test(pl, train_ds, test_ds, workdir, config, *, progress: bool = True,
-                   train_dir=None) -> dict:
+def train_and_test(
+    pl, train_ds, test_ds, workdir, config, *, progress: bool = True, train_dir=None
+) -> dict:
     """Fits the prior (and part lengths) on ``train_ds``, runs ``test_ds``, evaluates.
 
     Args:
@@ -299,14 +335,12 @@ def train_and_test(pl, train_ds, test_ds, workdir, config, *, progress: bool = T
     prior_ok = True
     t0 = time.perf_counter()
     if train_ds is not None and pl.use_prior:
-        pipeline.run_dataset(pl, train_ds, train_dir, progress=progress,
-                             prior=False, refine=False)
+        pipeline.run_dataset(pl, train_ds, train_dir, progress=progress, prior=False, refine=False)
         distributed.barrier("train_skeletons")  # every process's share is on disk
         wanted = set(train_ds.frame_ids)
         train_recs = [r for r in pipeline.collect_results(train_dir) if r["frame_id"] in wanted]
         try:
-            forest, info["prior_training"] = fit_prior(train_recs, train_ds,
-                                                       config.prior.forest)
+            forest, info["prior_training"] = fit_prior(train_recs, train_ds, config.prior.forest)
             pl.set_forest(forest)
         except ValueError as exc:
             # Documented degradation: a training set the forest cannot learn from (no
@@ -320,8 +354,9 @@ def train_and_test(pl, train_ds, test_ds, workdir, config, *, progress: bool = T
     info["seconds_train"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     extra = {} if prior_ok else {"prior": False}
-    summary = pipeline.run_dataset(pl, test_ds, workdir, progress=progress,
-                                   resume=bool(config.runner.resume), **extra)
+    summary = pipeline.run_dataset(
+        pl, test_ds, workdir, progress=progress, resume=bool(config.runner.resume), **extra
+    )
     distributed.barrier("test_frames")
     info["seconds_test"] = time.perf_counter() - t0
     info["frames_run"] = summary.frames_run
@@ -348,28 +383,36 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     workdir = pathlib.Path(workdir or config.output)
     ds = pipeline.open_dataset(config.data.annotations, config.data.root)
     train_days = [int(d) for d in config.data.train_days]
-    test_days = [int(d) for d in (config.data.days or [d for d in ds.days
-                                                        if d not in train_days])]
+    test_days = [int(d) for d in (config.data.days or [d for d in ds.days if d not in train_days])]
     if not test_days:
-        raise ValueError(f"no test days: the dataset has days {ds.days} and train_days "
-                         f"{train_days}")
+        raise ValueError(
+            f"no test days: the dataset has days {ds.days} and train_days {train_days}"
+        )
     test_ds = ds.split(test_days)
     train_ds = ds.split(train_days) if train_days else None
     if config.data.max_frames:
         keep = set(test_ds.frame_ids[: int(config.data.max_frames)])
         test_ds = test_ds.subset(keep)
     pl = build_pipeline(config)
-    metrics = train_and_test(pl, train_ds, test_ds, workdir, config,
-                             progress=bool(config.runner.progress))
+    metrics = train_and_test(
+        pl, train_ds, test_ds, workdir, config, progress=bool(config.runner.progress)
+    )
     if _is_main():
-        metrics["dataset"] = {"annotations": str(config.data.annotations),
-                              "test_days": test_days, "train_days": train_days}
-        metrics["figures"] = make_figures(test_ds, pipeline.collect_results(workdir), workdir,
-                                          metrics, num_frames=int(config.figures.num_frames))
+        metrics["dataset"] = {
+            "annotations": str(config.data.annotations),
+            "test_days": test_days,
+            "train_days": train_days,
+        }
+        metrics["figures"] = make_figures(
+            test_ds,
+            pipeline.collect_results(workdir),
+            workdir,
+            metrics,
+            num_frames=int(config.figures.num_frames),
+        )
         metrics["config"] = config.to_dict()
         _write_json(workdir / "metrics.json", _short_metrics(metrics))
-        print(format_report(metrics, f"Pipeline on {config.data.annotations} (days "
-                                     f"{test_days})"))
+        print(format_report(metrics, f"Pipeline on {config.data.annotations} (days {test_days})"))
     return metrics
 
 
@@ -392,7 +435,10 @@ def synthetic_dataset(syn_cfg, *, progress: bool = True) -> pathlib.Path:
     if ann.is_file():
         info = json.loads(ann.read_text()).get("info", {})
         if (info.get("frames"), info.get("days"), info.get("seed")) == (
-                int(syn_cfg.frames), int(syn_cfg.days), int(syn_cfg.seed)):
+            int(syn_cfg.frames),
+            int(syn_cfg.days),
+            int(syn_cfg.seed),
+        ):
             return ann
     scfg = pipeline.load_config(_repo_file("configs/synthetic.py"), syn_cfg.variant or None)
     scfg.frames = int(syn_cfg.frames)
@@ -413,14 +459,18 @@ def run_demo(config, workdir: str | None = None) -> dict:
     """``make demo``: synthetic OR → shipped models → pipeline on the test day → tables."""
     t_all = time.perf_counter()
     workdir = pathlib.Path(workdir or config.output)
-    print(f"[demo] 1/4 rendering a synthetic operating room ({config.synthetic.frames} frames, "
-          f"{config.synthetic.days} days) into {config.synthetic.out}")
+    print(
+        f"[demo] 1/4 rendering a synthetic operating room ({config.synthetic.frames} frames, "
+        f"{config.synthetic.days} days) into {config.synthetic.out}"
+    )
     ann = synthetic_dataset(config.synthetic)
     ds = pipeline.open_dataset(str(ann))
     train_ds = ds.split([int(d) for d in config.train_days])
     test_ds = ds.split([int(d) for d in config.test_days])
-    print(f"[demo] 2/4 loading the shipped models; train days {list(config.train_days)} "
-          f"({len(train_ds)} frames), test days {list(config.test_days)} ({len(test_ds)} frames)")
+    print(
+        f"[demo] 2/4 loading the shipped models; train days {list(config.train_days)} "
+        f"({len(train_ds)} frames), test days {list(config.test_days)} ({len(test_ds)} frames)"
+    )
     models, notes = {}, []
     try:
         pipeline.resolve_asset(config.pipeline.models.pictorial)
@@ -430,8 +480,10 @@ def run_demo(config, workdir: str | None = None) -> dict:
         # Documented degradation: without trained pictorial-structures parameters the
         # single-view stage is the per-part argmax baseline (one skeleton per view).
         models["pictorial_params"] = pictorial.argmax_params()
-        notes.append(f"{exc}: single-view skeletons come from the per-part argmax baseline "
-                     "(one skeleton per view), NOT the trained 3D pictorial structures")
+        notes.append(
+            f"{exc}: single-view skeletons come from the per-part argmax baseline "
+            "(one skeleton per view), NOT the trained 3D pictorial structures"
+        )
         print(f"[demo] {notes[-1]}")
     try:
         pl = build_pipeline(config.pipeline, **models)
@@ -440,20 +492,33 @@ def run_demo(config, workdir: str | None = None) -> dict:
             f"{exc}. The demo uses the models shipped in mvpose_jax/assets (detector: "
             "experiments/train_detector.py with configs/detector.py:shipped; pictorial "
             "parameters: experiments/single_view.py); point --config.pipeline.models.detector "
-            "/ .pictorial at your own to use others") from None
+            "/ .pictorial at your own to use others"
+        ) from None
     print("[demo] 3/4 fitting the prior on the training day, then running the test day")
-    metrics = train_and_test(pl, train_ds, test_ds, workdir, config.pipeline,
-                             progress=bool(config.pipeline.runner.progress))
+    metrics = train_and_test(
+        pl,
+        train_ds,
+        test_ds,
+        workdir,
+        config.pipeline,
+        progress=bool(config.pipeline.runner.progress),
+    )
     print("[demo] 4/4 figures")
-    metrics["figures"] = make_figures(test_ds, pipeline.collect_results(workdir), workdir,
-                                      metrics, num_frames=int(config.figures.num_frames))
+    metrics["figures"] = make_figures(
+        test_ds,
+        pipeline.collect_results(workdir),
+        workdir,
+        metrics,
+        num_frames=int(config.figures.num_frames),
+    )
     metrics["seconds_total"] = time.perf_counter() - t_all
     metrics["notes"] = notes
     metrics["config"] = config.to_dict()
     _write_json(workdir / "metrics.json", _short_metrics(metrics))
     print()
-    print(format_report(metrics, "mvpose_jax demo: synthetic OR, test day "
-                                 f"{list(config.test_days)}"))
+    print(
+        format_report(metrics, f"mvpose_jax demo: synthetic OR, test day {list(config.test_days)}")
+    )
     for note in notes:
         print(f"NOTE: {note}")
     print(f"\nfigures: {', '.join(metrics['figures'])}")
@@ -493,20 +558,32 @@ def run_crossval(config, workdir: str | None = None) -> dict:
         test_ds = ds.subset(by_day[d])
         train_ds = ds.subset(f for x in train_days for f in by_day[x])
         fold_dir = workdir / f"fold_{d}"
-        m = train_and_test(pl, train_ds, test_ds, fold_dir, config, train_dir=workdir / "front",
-                           progress=bool(config.runner.progress))
+        m = train_and_test(
+            pl,
+            train_ds,
+            test_ds,
+            fold_dir,
+            config,
+            train_dir=workdir / "front",
+            progress=bool(config.runner.progress),
+        )
         m["train_days"], m["test_day"] = train_days, d
         folds[str(d)] = _short_metrics(m)
         print(format_report(m, f"fold: test day {d}"))
-        records += [r for r in pipeline.collect_results(fold_dir)
-                    if r["frame_id"] in set(by_day[d])]
+        records += [
+            r for r in pipeline.collect_results(fold_dir) if r["frame_id"] in set(by_day[d])
+        ]
     tested = ds.subset(r["frame_id"] for r in records)
     pooled = evaluate_records(tested, records, workdir)
     pooled["folds"] = folds
     pooled["config"] = config.to_dict()
-    pooled["figures"] = make_figures(tested, records, workdir, pooled,
-                                     num_frames=int(config.figures.num_frames))
+    pooled["figures"] = make_figures(
+        tested, records, workdir, pooled, num_frames=int(config.figures.num_frames)
+    )
     _write_json(workdir / "metrics.json", _short_metrics(pooled))
-    print(format_report(pooled, f"{len(days)}-fold leave-one-day-out cross-validation "
-                                "(pooled over folds)"))
+    print(
+        format_report(
+            pooled, f"{len(days)}-fold leave-one-day-out cross-validation (pooled over folds)"
+        )
+    )
     return pooled

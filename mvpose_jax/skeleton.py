@@ -47,7 +47,16 @@ TREE_EDGES: tuple[tuple[int, int], ...] = (
 )
 #: MVOR's drawing skeleton (0-based), ``categories[0].skeleton`` minus one; includes hip-hip.
 DRAW_EDGES: tuple[tuple[int, int], ...] = (
-    (0, 1), (1, 3), (3, 7), (3, 5), (7, 9), (1, 2), (2, 4), (2, 6), (6, 8), (4, 5),
+    (0, 1),
+    (1, 3),
+    (3, 7),
+    (3, 5),
+    (7, 9),
+    (1, 2),
+    (2, 4),
+    (2, 6),
+    (6, 8),
+    (4, 5),
 )
 #: joint i of a mirrored skeleton is joint FLIP_PERM[i] of the original.
 FLIP_PERM: np.ndarray = np.array([0, 1, 3, 2, 5, 4, 7, 6, 9, 8], np.int32)
@@ -72,9 +81,23 @@ ERROR3D_GROUPS: dict[str, tuple[int, ...]] = {
 }
 
 COCO_NAMES: tuple[str, ...] = (
-    "nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder",
-    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip",
-    "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",
+    "nose",
+    "left_eye",
+    "right_eye",
+    "left_ear",
+    "right_ear",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+    "left_hip",
+    "right_hip",
+    "left_knee",
+    "right_knee",
+    "left_ankle",
+    "right_ankle",
 )
 
 
@@ -91,7 +114,8 @@ def flip_keypoints(kpts: np.ndarray) -> np.ndarray:
     kpts = np.asarray(kpts)
     if kpts.shape[-2] != NUM_JOINTS:
         raise ValueError(
-            f"flip_keypoints: expected {NUM_JOINTS} joints on axis -2, got shape {kpts.shape}")
+            f"flip_keypoints: expected {NUM_JOINTS} joints on axis -2, got shape {kpts.shape}"
+        )
     return kpts[..., FLIP_PERM, :]
 
 
@@ -118,9 +142,14 @@ def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
     out = np.zeros((coco.shape[0], NUM_JOINTS, 3))
     c = {name: i for i, name in enumerate(COCO_NAMES)}
     direct = {
-        LSHO: c["left_shoulder"], RSHO: c["right_shoulder"], LHIP: c["left_hip"],
-        RHIP: c["right_hip"], LELB: c["left_elbow"], RELB: c["right_elbow"],
-        LWRI: c["left_wrist"], RWRI: c["right_wrist"],
+        LSHO: c["left_shoulder"],
+        RSHO: c["right_shoulder"],
+        LHIP: c["left_hip"],
+        RHIP: c["right_hip"],
+        LELB: c["left_elbow"],
+        RELB: c["right_elbow"],
+        LWRI: c["left_wrist"],
+        RWRI: c["right_wrist"],
     }
     for n, person in enumerate(coco):
         present = person[:, 2] > 0
@@ -134,16 +163,24 @@ def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
             if present[ci]:
                 out[n, j] = (*person[ci, :2], 1.0)
         head_rules = (
-            (c["left_eye"], c["right_eye"]), (c["left_ear"], c["right_ear"]), (c["nose"],),
-            (c["right_eye"],), (c["left_eye"],), (c["right_ear"],), (c["left_ear"],),
+            (c["left_eye"], c["right_eye"]),
+            (c["left_ear"], c["right_ear"]),
+            (c["nose"],),
+            (c["right_eye"],),
+            (c["left_eye"],),
+            (c["right_ear"],),
+            (c["left_ear"],),
         )
         for rule in head_rules:
             h = mean_of(*rule)
             if h is not None:
                 out[n, HEAD] = h
                 break
-        for rule in ((c["left_shoulder"], c["right_shoulder"]), (c["right_shoulder"],),
-                     (c["left_shoulder"],)):
+        for rule in (
+            (c["left_shoulder"], c["right_shoulder"]),
+            (c["right_shoulder"],),
+            (c["left_shoulder"],),
+        ):
             nk = mean_of(*rule)
             if nk is not None:
                 out[n, NECK] = nk

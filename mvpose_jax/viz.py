@@ -44,8 +44,10 @@ def _as_skeletons(joints, valid, dim: int, what: str):
     if joints.ndim == 2:
         joints = joints[None]
     if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, dim):
-        raise ValueError(f"{what}: expected joints of shape (N, {NUM_JOINTS}, {dim}) or "
-                         f"({NUM_JOINTS}, {dim}), got {joints.shape}")
+        raise ValueError(
+            f"{what}: expected joints of shape (N, {NUM_JOINTS}, {dim}) or "
+            f"({NUM_JOINTS}, {dim}), got {joints.shape}"
+        )
     if valid is None:
         valid = np.all(np.isfinite(joints), axis=-1)
     else:
@@ -85,8 +87,17 @@ def project_skeletons(rig, joints_room, valid=None, *, margin: float = 0.0):
     return np.stack(uvs), np.stack(vis)
 
 
-def draw_skeleton_2d(ax, uv, valid=None, *, color=None, edges=DRAW_EDGES, linewidth: float = 2.0,
-                     markersize: float = 4.0, label: str | None = None) -> None:
+def draw_skeleton_2d(
+    ax,
+    uv,
+    valid=None,
+    *,
+    color=None,
+    edges=DRAW_EDGES,
+    linewidth: float = 2.0,
+    markersize: float = 4.0,
+    label: str | None = None,
+) -> None:
     """Draws one 2D skeleton on a matplotlib axes (image coordinates: u right, v down).
 
     Args:
@@ -102,16 +113,29 @@ def draw_skeleton_2d(ax, uv, valid=None, *, color=None, edges=DRAW_EDGES, linewi
     color = person_color(0) if color is None else color
     for i, j in edges:
         if ok[i] and ok[j]:
-            ax.plot([joints[i, 0], joints[j, 0]], [joints[i, 1], joints[j, 1]], "-", color=color,
-                    linewidth=linewidth, label=label)
+            ax.plot(
+                [joints[i, 0], joints[j, 0]],
+                [joints[i, 1], joints[j, 1]],
+                "-",
+                color=color,
+                linewidth=linewidth,
+                label=label,
+            )
             label = None
     if ok.any():
-        ax.plot(joints[ok, 0], joints[ok, 1], "o", color=color, markersize=markersize,
-                label=label)
+        ax.plot(joints[ok, 0], joints[ok, 1], "o", color=color, markersize=markersize, label=label)
 
 
-def overlay_views(images, skeletons_uv=None, *, valid=None, colors=None, titles=None,
-                  ncols: int | None = None, panel_size: float = 4.0) -> Figure:
+def overlay_views(
+    images,
+    skeletons_uv=None,
+    *,
+    valid=None,
+    colors=None,
+    titles=None,
+    ncols: int | None = None,
+    panel_size: float = 4.0,
+) -> Figure:
     """Draws 2D skeletons over the images of several views.
 
     Args:
@@ -155,8 +179,10 @@ def overlay_views(images, skeletons_uv=None, *, valid=None, colors=None, titles=
             elif img.ndim == 3 and img.shape[-1] in (3, 4):
                 ax.imshow(img)
             else:
-                raise ValueError(f"overlay_views: view {v} image has shape {img.shape}; expected "
-                                 "(H, W), (H, W, 3) or (H, W, 4)")
+                raise ValueError(
+                    f"overlay_views: view {v} image has shape {img.shape}; expected "
+                    "(H, W), (H, W, 3) or (H, W, 4)"
+                )
         if skeletons_uv is not None and skeletons_uv[v] is not None and len(skeletons_uv[v]):
             sk = np.asarray(skeletons_uv[v], np.float64)
             vv = None if valid is None else np.asarray(valid[v], bool)
@@ -174,9 +200,20 @@ def overlay_views(images, skeletons_uv=None, *, valid=None, colors=None, titles=
     return fig
 
 
-def plot_skeletons_3d(joints, valid=None, *, colors=None, labels=None, styles=None, rig=None,
-                      edges=DRAW_EDGES, title: str | None = None, elev: float = 25.0,
-                      azim: float = -60.0, ax=None) -> Figure:
+def plot_skeletons_3d(
+    joints,
+    valid=None,
+    *,
+    colors=None,
+    labels=None,
+    styles=None,
+    rig=None,
+    edges=DRAW_EDGES,
+    title: str | None = None,
+    elev: float = 25.0,
+    azim: float = -60.0,
+    ax=None,
+) -> Figure:
     """A 3D plot of skeletons in millimetres (room frame when ``rig`` is given).
 
     Args:
@@ -222,8 +259,11 @@ def plot_skeletons_3d(joints, valid=None, *, colors=None, labels=None, styles=No
             ax.plot(*zip(centers[v], tip), "k-", linewidth=1)
             ax.text(*centers[v], f" cam{v + 1}", fontsize=8)
         everything.append(centers)
-    allp = np.concatenate([e for e in everything if e.size], 0) if any(
-        e.size for e in everything) else np.zeros((1, 3))
+    allp = (
+        np.concatenate([e for e in everything if e.size], 0)
+        if any(e.size for e in everything)
+        else np.zeros((1, 3))
+    )
     lo, hi = allp.min(0), allp.max(0)
     mid, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 300.0)
     ax.set_xlim(mid[0] - half, mid[0] + half)
@@ -240,8 +280,9 @@ def plot_skeletons_3d(joints, valid=None, *, colors=None, labels=None, styles=No
     return fig
 
 
-def plot_pr_curves(curves: Mapping[str, Mapping], *, title: str = "Precision–recall",
-                   ax=None) -> Figure:
+def plot_pr_curves(
+    curves: Mapping[str, Mapping], *, title: str = "Precision–recall", ax=None
+) -> Figure:
     """Precision–recall curves.
 
     Args:
@@ -265,8 +306,9 @@ def plot_pr_curves(curves: Mapping[str, Mapping], *, title: str = "Precision–r
         r = np.asarray(c["recall"], np.float64).ravel()
         p = np.asarray(c["precision"], np.float64).ravel()
         if r.shape != p.shape:
-            raise ValueError(f"plot_pr_curves: curve {name!r}: recall {r.shape} and precision "
-                             f"{p.shape} differ")
+            raise ValueError(
+                f"plot_pr_curves: curve {name!r}: recall {r.shape} and precision {p.shape} differ"
+            )
         lab = name if c.get("ap") is None else f"{name} (AP {100 * float(c['ap']):.1f})"
         ax.plot(r, p, "-", color=person_color(k), linewidth=2, label=lab)
     ax.set_xlim(0, 1.0)
@@ -279,8 +321,17 @@ def plot_pr_curves(curves: Mapping[str, Mapping], *, title: str = "Precision–r
     return fig
 
 
-def plot_curves(x, ys: Mapping[str, Sequence[float]], *, xlabel: str, ylabel: str,
-                title: str = "", logx: bool = False, logy: bool = False, ax=None) -> Figure:
+def plot_curves(
+    x,
+    ys: Mapping[str, Sequence[float]],
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str = "",
+    logx: bool = False,
+    logy: bool = False,
+    ax=None,
+) -> Figure:
     """Several y(x) curves on one axes (accuracy vs layers, time vs people, ...).
 
     Args:
@@ -301,8 +352,9 @@ def plot_curves(x, ys: Mapping[str, Sequence[float]], *, xlabel: str, ylabel: st
     for k, (name, y) in enumerate(ys.items()):
         y = np.asarray(y, np.float64).ravel()
         if y.shape != x.shape:
-            raise ValueError(f"plot_curves: curve {name!r} has {y.shape[0]} values for "
-                             f"{x.shape[0]} x values")
+            raise ValueError(
+                f"plot_curves: curve {name!r} has {y.shape[0]} values for {x.shape[0]} x values"
+            )
         ax.plot(x, y, "o-", color=person_color(k), label=name)
     if logx:
         ax.set_xscale("log")
@@ -317,9 +369,20 @@ def plot_curves(x, ys: Mapping[str, Sequence[float]], *, xlabel: str, ylabel: st
     return fig
 
 
-def plot_heatmap(values, *, row_labels=None, col_labels=None, xlabel: str = "",
-                 ylabel: str = "", title: str = "", cmap: str = "viridis", fmt: str = "{:.1f}",
-                 annotate: bool = True, mark_min: bool = False, ax=None) -> Figure:
+def plot_heatmap(
+    values,
+    *,
+    row_labels=None,
+    col_labels=None,
+    xlabel: str = "",
+    ylabel: str = "",
+    title: str = "",
+    cmap: str = "viridis",
+    fmt: str = "{:.1f}",
+    annotate: bool = True,
+    mark_min: bool = False,
+    ax=None,
+) -> Figure:
     """A labelled heat map of a (R, C) grid (e.g. mean 3D error over a λ1 × λ2 sweep).
 
     Args:
@@ -352,13 +415,18 @@ def plot_heatmap(values, *, row_labels=None, col_labels=None, xlabel: str = "",
         for r in range(vals.shape[0]):
             for c in range(vals.shape[1]):
                 if np.isfinite(vals[r, c]):
-                    ax.text(c, r, fmt.format(vals[r, c]), ha="center", va="center", fontsize=7,
-                            color="w")
+                    ax.text(
+                        c,
+                        r,
+                        fmt.format(vals[r, c]),
+                        ha="center",
+                        va="center",
+                        fontsize=7,
+                        color="w",
+                    )
     if mark_min and np.isfinite(vals).any():
-        r, c = np.unravel_index(np.nanargmin(np.where(np.isfinite(vals), vals, np.nan)),
-                                vals.shape)
-        ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False,
-                                                  edgecolor="r", linewidth=2))
+        r, c = np.unravel_index(np.nanargmin(np.where(np.isfinite(vals), vals, np.nan)), vals.shape)
+        ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False, edgecolor="r", linewidth=2))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
@@ -366,9 +434,16 @@ def plot_heatmap(values, *, row_labels=None, col_labels=None, xlabel: str = "",
     return fig
 
 
-def plot_score_maps(scores, *, image=None, stride: int = 8, offset: float = 3.5,
-                    names: Sequence[str] = JOINT_NAMES, ncols: int = 5,
-                    panel_size: float = 2.5) -> Figure:
+def plot_score_maps(
+    scores,
+    *,
+    image=None,
+    stride: int = 8,
+    offset: float = 3.5,
+    names: Sequence[str] = JOINT_NAMES,
+    ncols: int = 5,
+    panel_size: float = 2.5,
+) -> Figure:
     """Part score maps, one panel per part, optionally over the input image.
 
     Args:
@@ -392,8 +467,12 @@ def plot_score_maps(scores, *, image=None, stride: int = 8, offset: float = 3.5,
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     h, w = s.shape[1:]
     half = stride / 2.0
-    extent = (offset - half, stride * (w - 1) + offset + half,
-              stride * (h - 1) + offset + half, offset - half)
+    extent = (
+        offset - half,
+        stride * (w - 1) + offset + half,
+        stride * (h - 1) + offset + half,
+        offset - half,
+    )
     for k, ax in enumerate(axes):
         ax.set_axis_off()
         if k >= nj:
@@ -401,8 +480,9 @@ def plot_score_maps(scores, *, image=None, stride: int = 8, offset: float = 3.5,
         if image is not None:
             img = np.asarray(image)
             ax.imshow(img, cmap=None if img.ndim == 3 else "gray")
-            ax.imshow(s[k], cmap="jet", alpha=0.5, vmin=0, vmax=1, extent=extent,
-                      interpolation="nearest")
+            ax.imshow(
+                s[k], cmap="jet", alpha=0.5, vmin=0, vmax=1, extent=extent, interpolation="nearest"
+            )
             ax.set_xlim(-0.5, img.shape[1] - 0.5)
             ax.set_ylim(img.shape[0] - 0.5, -0.5)
         else:

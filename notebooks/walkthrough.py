@@ -50,8 +50,11 @@ OUT.mkdir(parents=True, exist_ok=True)
 
 config = pipeline.load_config(REPO / "configs" / "demo.py", "smoke" if SMOKE else None)
 config.synthetic.out = str(OUT / "data")
-for key, env in (("detector", "MVPOSE_DETECTOR"), ("pictorial", "MVPOSE_PICTORIAL"),
-                 ("prior", "MVPOSE_PRIOR")):
+for key, env in (
+    ("detector", "MVPOSE_DETECTOR"),
+    ("pictorial", "MVPOSE_PICTORIAL"),
+    ("prior", "MVPOSE_PRIOR"),
+):
     if os.environ.get(env):
         config.pipeline.models[key] = os.environ[env]
 if not SMOKE:
@@ -83,13 +86,23 @@ frame_id = test_ds.frame_ids[0]
 frame = pipeline.load_frame(ds, frame_id)
 rig = frame.rig
 print(ds)
-print("frame", frame_id, "views", frame.views, "image", frame.color.shape[1:3],
-      "people (3D ground truth):", len(ds.persons3d(frame_id)))
+print(
+    "frame",
+    frame_id,
+    "views",
+    frame.views,
+    "image",
+    frame.color.shape[1:3],
+    "people (3D ground truth):",
+    len(ds.persons3d(frame_id)),
+)
 
 # %%
-fig = viz.overlay_views(list(frame.color) + [viz.depth_to_rgb(d) for d in frame.depth],
-                        titles=[f"colour {v + 1}" for v in frame.views]
-                        + [f"depth {v + 1}" for v in frame.views], ncols=len(frame.views))
+fig = viz.overlay_views(
+    list(frame.color) + [viz.depth_to_rgb(d) for d in frame.depth],
+    titles=[f"colour {v + 1}" for v in frame.views] + [f"depth {v + 1}" for v in frame.views],
+    ncols=len(frame.views),
+)
 show(fig, "00_inputs")
 
 # %% [markdown]
@@ -115,10 +128,19 @@ from mvpose_jax import detector  # noqa: E402
 images = detector.prepare_inputs(frame.color, frame.depth, pl.modality, pl.scale)
 model = pl.detector_model()
 scores = np.asarray(detector.predict_scores(model, images))
-print("network input", images.shape, "-> scores", scores.shape,
-      f"range [{scores.min():.2f}, {scores.max():.2f}]")
-show(viz.plot_score_maps(scores[0], image=frame.color[0], stride=8 / pl.scale,
-                         offset=3.5 / pl.scale), "01_scores_view1")
+print(
+    "network input",
+    images.shape,
+    "-> scores",
+    scores.shape,
+    f"range [{scores.min():.2f}, {scores.max():.2f}]",
+)
+show(
+    viz.plot_score_maps(
+        scores[0], image=frame.color[0], stride=8 / pl.scale, offset=3.5 / pl.scale
+    ),
+    "01_scores_view1",
+)
 
 # %% [markdown]
 # ## 2. Single-view 3D pictorial structures
@@ -130,13 +152,19 @@ show(viz.plot_score_maps(scores[0], image=frame.color[0], stride=8 / pl.scale,
 # %%
 from mvpose_jax import pictorial  # noqa: E402
 
-sk = pictorial.detect_views(pl.pictorial_params, scores, frame.depth, rig,
-                            config=pl.pictorial_config)
+sk = pictorial.detect_views(
+    pl.pictorial_params, scores, frame.depth, rig, config=pl.pictorial_config
+)
 valid = np.asarray(sk.valid)
 print("skeletons per view:", valid.sum(axis=1).tolist())
-show(viz.overlay_views(frame.color, [np.asarray(sk.uv[v])[valid[v]] for v in range(len(valid))],
-                       titles=[f"view {v + 1}: {int(valid[v].sum())} skeletons"
-                               for v in frame.views]), "02_single_view")
+show(
+    viz.overlay_views(
+        frame.color,
+        [np.asarray(sk.uv[v])[valid[v]] for v in range(len(valid))],
+        titles=[f"view {v + 1}: {int(valid[v].sum())} skeletons" for v in frame.views],
+    ),
+    "02_single_view",
+)
 
 # %% [markdown]
 # ## 3. Room frame and the random-forest prior
@@ -146,10 +174,12 @@ show(viz.overlay_views(frame.color, [np.asarray(sk.uv[v])[valid[v]] for v in ran
 # and both shoulders are correct under PCK against that view's ground truth.
 
 # %%
-room = np.stack([np.asarray(geometry.camera_to_world(rig.camera(v), sk.xyz_cam[v]))
-                 for v in range(len(valid))])
-train_records = pl.run([pipeline.load_frame(ds, f) for f in train_ds.frame_ids],
-                       prior=False, refine=False)
+room = np.stack(
+    [np.asarray(geometry.camera_to_world(rig.camera(v), sk.xyz_cam[v])) for v in range(len(valid))]
+)
+train_records = pl.run(
+    [pipeline.load_frame(ds, f) for f in train_ds.frame_ids], prior=False, refine=False
+)
 try:
     forest, counts = pipeline_runs.fit_prior(train_records, train_ds, cfg.prior.forest)
     pl.set_forest(forest)
@@ -162,8 +192,9 @@ if forest is not None:
     from mvpose_jax.prior import skeleton_features
 
     vv, pp = np.nonzero(valid)
-    feats = skeleton_features(room[vv, pp], np.asarray(sk.joint_valid)[vv, pp],
-                              np.asarray(sk.score)[vv, pp])
+    feats = skeleton_features(
+        room[vv, pp], np.asarray(sk.joint_valid)[vv, pp], np.asarray(sk.score)[vv, pp]
+    )
     prob = forest.predict_proba(feats, layer=int(cfg.prior.layer) or None)
     print("P(real clinician) per single-view skeleton:", np.round(prob, 2).tolist())
 
@@ -187,18 +218,27 @@ fvalid = np.array([s["valid"] for s in result["skeletons"]], bool).reshape(-1, 1
 # %%
 if len(final):
     uv, vis = viz.project_skeletons(rig, final, fvalid)
-    show(viz.overlay_views(frame.color, uv, valid=vis,
-                           titles=[f"view {v + 1}" for v in frame.views]), "03_projected")
+    show(
+        viz.overlay_views(
+            frame.color, uv, valid=vis, titles=[f"view {v + 1}" for v in frame.views]
+        ),
+        "03_projected",
+    )
     gt = pipeline_runs._gt_room(ds, frame_id)
     n = len(final)
-    show(viz.plot_skeletons_3d(np.concatenate([initial, final, gt[0]]),
-                               np.concatenate([fvalid, fvalid, gt[1]]),
-                               colors=[(0.6, 0.6, 0.6)] * n + [viz.person_color(i)
-                                                              for i in range(n)]
-                               + [(0, 0, 0)] * len(gt[0]),
-                               styles=[":"] * n + ["-"] * n + ["--"] * len(gt[0]), rig=rig,
-                               title="fused (dotted), refined (solid), ground truth (dashed)"),
-         "04_skeletons3d")
+    show(
+        viz.plot_skeletons_3d(
+            np.concatenate([initial, final, gt[0]]),
+            np.concatenate([fvalid, fvalid, gt[1]]),
+            colors=[(0.6, 0.6, 0.6)] * n
+            + [viz.person_color(i) for i in range(n)]
+            + [(0, 0, 0)] * len(gt[0]),
+            styles=[":"] * n + ["-"] * n + ["--"] * len(gt[0]),
+            rig=rig,
+            title="fused (dotted), refined (solid), ground truth (dashed)",
+        ),
+        "04_skeletons3d",
+    )
 else:
     print("no skeleton in this frame")
 
@@ -218,5 +258,7 @@ after = evaluate.errors3d(one, paths["predictions3d"])
 print("matched", after["num_matched"], "of", after["num_gt"], "ground-truth skeletons")
 for name, r in (("after fusion", before), ("after refinement", after)):
     avg = r["all"]["parts"]["avg"]["mean"]
-    print(f"  {name:>17}: mean error of the refined parts "
-          + ("-" if avg is None else f"{avg:.1f} cm"))
+    print(
+        f"  {name:>17}: mean error of the refined parts "
+        + ("-" if avg is None else f"{avg:.1f} cm")
+    )

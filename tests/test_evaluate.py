@@ -33,8 +33,9 @@ REPO = Path(__file__).resolve().parents[1]
 RIG = geo.make_rig([geo.make_camera([500.0, 500.0], [320.0, 240.0], np.eye(4))])
 
 
-def gt_json(images2d: list[list[np.ndarray]] | None = None,
-            frames3d: list[list[np.ndarray]] | None = None) -> dict:
+def gt_json(
+    images2d: list[list[np.ndarray]] | None = None, frames3d: list[list[np.ndarray]] | None = None
+) -> dict:
     """Ground truth with one single-view frame per entry.
 
     images2d[i]: the (10, 3) keypoints of the people of image i (None = only_bbox person).
@@ -45,8 +46,7 @@ def gt_json(images2d: list[list[np.ndarray]] | None = None,
     for i in range(n):
         iid = image_id_of(1, 1, i)
         p2 = []
-        for k, kp in enumerate((images2d or [[]] * n)[i] if images2d and i < len(images2d)
-                               else []):
+        for k, kp in enumerate((images2d or [[]] * n)[i] if images2d and i < len(images2d) else []):
             only = kp is None
             kp = np.zeros((NUM_JOINTS, 3)) if only else np.asarray(kp, np.float64)
             p2.append(Person2D(iid, k, "clinician", kp, [0, 0, 1, 1], only_bbox=only))
@@ -67,8 +67,11 @@ def person(rng=None, lo=100, hi=200, missing=()):
 
 
 def det(image_index, kp, score=1.0, key="keypoints"):
-    return {"image_id": image_id_of(1, 1, image_index), "score": score,
-            key: np.asarray(kp, np.float64).reshape(-1).tolist()}
+    return {
+        "image_id": image_id_of(1, 1, image_index),
+        "score": score,
+        key: np.asarray(kp, np.float64).reshape(-1).tolist(),
+    }
 
 
 # ============================================================================= 2D PCK
@@ -116,8 +119,9 @@ def box_person(x1, y1, x2, y2):
 
 def test_pck_overlap_rule_is_strictly_more_than_03():
     g = box_person(10, 10, 19, 19)  # 10 x 10 px with the +1 convention
-    assert box_coverage(np.array([[10, 10, 12, 19]]), np.array([10, 10, 19, 19]))[0] == \
-        pytest.approx(0.3)
+    assert box_coverage(np.array([[10, 10, 12, 19]]), np.array([10, 10, 19, 19]))[
+        0
+    ] == pytest.approx(0.3)
     at = box_person(10, 10, 12, 19)  # covers 3 x 10 = 30 % : not matched
     above = box_person(10, 10, 13, 19)  # 40 %: matched
     assert pck2d(gt_json([[g]]), [det(0, at)])["num_matched"] == 0
@@ -175,8 +179,9 @@ def test_match_detection_helpers():
     assert match_detection(gt_box, boxes, np.array([0.5, 0.6, 0.9, 1.0])) == 1
     assert match_detection(gt_box, np.zeros((0, 4)), np.zeros(0)) == -1
     assert keypoint_box(np.full((3, 2), np.nan)) is None
-    np.testing.assert_array_equal(keypoint_box(np.array([[1, 5], [3, 2], [np.nan, 0]])),
-                                  [1, 2, 3, 5])
+    np.testing.assert_array_equal(
+        keypoint_box(np.array([[1, 5], [3, 2], [np.nan, 0]])), [1, 2, 3, 5]
+    )
 
 
 def test_coco_conversion_matches_mvor_rules():
@@ -329,10 +334,12 @@ def skel(offset=(0.0, 0.0, 3000.0), rng=None):
 
 
 def pred3(frame_index, joints, score=1.0, support=1):
-    return {"image_ids": str(image_id_of(1, 1, frame_index)),
-            "keypoints3D": [None if np.isnan(c) else float(c)
-                            for c in np.asarray(joints).reshape(-1)],
-            "score": score, "support": support}
+    return {
+        "image_ids": str(image_id_of(1, 1, frame_index)),
+        "keypoints3D": [None if np.isnan(c) else float(c) for c in np.asarray(joints).reshape(-1)],
+        "score": score,
+        "support": support,
+    }
 
 
 def test_errors3d_known_values():
@@ -346,8 +353,10 @@ def test_errors3d_known_values():
     pb[0] += (0, 290, 0)  # head 29 cm: still matched
     far = skel((-3000, 0, 3000))
     gt = gt_json(frames3d=[[A, B]])
-    res = errors3d(gt, [pred3(0, pa, 0.9, support=2), pred3(0, pb, 0.8, support=3),
-                        pred3(0, far, 0.7, support=1)])
+    res = errors3d(
+        gt,
+        [pred3(0, pa, 0.9, support=2), pred3(0, pb, 0.8, support=3), pred3(0, far, 0.7, support=1)],
+    )
     assert res["num_matched"] == 2 and res["num_unmatched_predictions"] == 1
     assert res["num_gt"] == 2 and res["num_missed_gt"] == 0
     assert set(res["groups"]) == {"2", "3"}
@@ -401,11 +410,16 @@ def test_errors3d_matching_rule():
     B = A + (250, 0, 0)
     p = A + (10, 0, 0)
     q = A + (-40, 0, 0)
-    pairs = match_frame3d(np.stack([p, q]), np.ones((2, 10), bool), [1, 1], np.stack([A, B]),
-                          np.ones((2, 10), bool))
+    pairs = match_frame3d(
+        np.stack([p, q]), np.ones((2, 10), bool), [1, 1], np.stack([A, B]), np.ones((2, 10), bool)
+    )
     assert pairs == [(0, 0), (1, 1)]
-    assert match_frame3d(np.zeros((0, 10, 3)), np.zeros((0, 10), bool), [], np.stack([A]),
-                         np.ones((1, 10), bool)) == []
+    assert (
+        match_frame3d(
+            np.zeros((0, 10, 3)), np.zeros((0, 10), bool), [], np.stack([A]), np.ones((1, 10), bool)
+        )
+        == []
+    )
 
 
 def test_errors3d_mvor_zero_joints_missing_and_support_groups():
@@ -437,8 +451,12 @@ def test_errors3d_mvor_zero_joints_missing_and_support_groups():
 def test_detect3d_known_curve():
     A, B, C = (skel((1000 * k, 0, 3000), np.random.default_rng(k)) for k in range(3))
     gt = gt_json(frames3d=[[A, B], [C]])
-    preds = [pred3(0, A, 0.9), pred3(0, skel((-4000, 0, 3000)), 0.8), pred3(1, C + 10, 0.7),
-             pred3(0, A + 5, 0.6)]  # the last duplicates A: false positive
+    preds = [
+        pred3(0, A, 0.9),
+        pred3(0, skel((-4000, 0, 3000)), 0.8),
+        pred3(1, C + 10, 0.7),
+        pred3(0, A + 5, 0.6),
+    ]  # the last duplicates A: false positive
     res = detect3d(gt, preds)
     assert res["tp"] == [True, False, True, False]
     np.testing.assert_allclose(res["precision"], [1, 0.5, 2 / 3, 0.5])
@@ -510,16 +528,24 @@ def test_predictions3d_from_arrays_and_bad_input():
 
 def sample_detections(raw: dict) -> list[dict]:
     anns = [a for a in raw["annotations"] if not a["only_bbox"]]
-    return [{"image_id": a["image_id"], "score": 1.0 - 0.01 * k, "keypoints": a["keypoints"]}
-            for k, a in enumerate(anns)]
+    return [
+        {"image_id": a["image_id"], "score": 1.0 - 0.01 * k, "keypoints": a["keypoints"]}
+        for k, a in enumerate(anns)
+    ]
 
 
 def sample_predictions(raw: dict) -> list[dict]:
     out = []
     for k, a in enumerate(raw["annotations3D"]):
         pts = np.asarray(a["keypoints3D"]).reshape(-1, 4)[:10, :3]
-        out.append({"image_ids": a["image_ids"], "keypoints3D": pts.reshape(-1).tolist(),
-                    "score": 1.0 - 0.1 * k, "support": 1 + k % 3})
+        out.append(
+            {
+                "image_ids": a["image_ids"],
+                "keypoints3D": pts.reshape(-1).tolist(),
+                "score": 1.0 - 0.1 * k,
+                "support": 1 + k % 3,
+            }
+        )
     return out
 
 
@@ -530,8 +556,9 @@ def test_sample_ground_truth_against_itself(mvor_sample):
     # more than 0.3 of the person's box (persons 1 and 2 of image 20010000228 do), so the
     # ground truth scored against itself is 100 % only on the images without such overlaps.
     res = pck2d(mvor_sample, dets)
-    np.testing.assert_allclose(np.array(list(res["per_joint"].values())) / 100,
-                               pck_oracle(raw, dets, 0.2))
+    np.testing.assert_allclose(
+        np.array(list(res["per_joint"].values())) / 100, pck_oracle(raw, dets, 0.2)
+    )
     clean = {k: v for k, v in raw.items()}
     clean["annotations"] = [a for a in raw["annotations"] if a["image_id"] != 20010000228]
     res = pck2d(clean, [d for d in dets if d["image_id"] != 20010000228])
@@ -549,8 +576,13 @@ def test_sample_ground_truth_against_itself(mvor_sample):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "mvpose_jax.evaluate", *map(str, args)],
-                          capture_output=True, text=True, cwd=REPO, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "mvpose_jax.evaluate", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+    )
 
 
 def test_cli(tmp_path):

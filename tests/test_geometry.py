@@ -24,11 +24,13 @@ MVOR_DIST = (
 def rotation(q) -> np.ndarray:
     q = np.asarray(q, np.float64)
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def rigid(q, t) -> np.ndarray:
@@ -39,14 +41,20 @@ def rigid(q, t) -> np.ndarray:
 
 
 quaternions = st.tuples(*[st.floats(-1, 1) for _ in range(4)]).filter(
-    lambda q: np.linalg.norm(q) > 0.1)
+    lambda q: np.linalg.norm(q) > 0.1
+)
 translations = st.tuples(*[st.floats(-5000, 5000) for _ in range(3)])
 seeds = st.integers(0, 2**31 - 1)
 
 
 def realistic_dist():
-    return st.tuples(st.floats(-0.4, 0.4), st.floats(-0.3, 0.3), st.floats(-0.2, 0.2),
-                     st.floats(-2e-3, 2e-3), st.floats(-2e-3, 2e-3))
+    return st.tuples(
+        st.floats(-0.4, 0.4),
+        st.floats(-0.3, 0.3),
+        st.floats(-0.2, 0.2),
+        st.floats(-2e-3, 2e-3),
+        st.floats(-2e-3, 2e-3),
+    )
 
 
 def radially_invertible(dist, r2max: float) -> bool:
@@ -82,8 +90,9 @@ invert_j = jax.jit(geo.invert_rigid)
 def test_backproject_of_projection_is_identity(q, t, seed):
     cam = camera(q, t, seed)
     rng = np.random.default_rng(seed)
-    X_cam = np.stack([rng.uniform(-1500, 1500, 50), rng.uniform(-1500, 1500, 50),
-                      rng.uniform(500, 6000, 50)], -1)
+    X_cam = np.stack(
+        [rng.uniform(-1500, 1500, 50), rng.uniform(-1500, 1500, 50), rng.uniform(500, 6000, 50)], -1
+    )
     X_world = to_world_j(cam, jnp.asarray(X_cam, jnp.float32))
     uv, z = project_j(cam, X_world)
     back = backproject_j(cam, uv, z)
@@ -108,8 +117,7 @@ def test_backproject_of_distorted_projection_is_identity(q, t, seed, dist):
     np.testing.assert_allclose(np.asarray(back), X_cam, rtol=5e-4, atol=1.0)
     # Distorted projection = distortion of the ideal projection.
     uv0, _ = project_j(cam, X_world)
-    np.testing.assert_allclose(np.asarray(distort_pixels_j(cam, uv0)), np.asarray(uv),
-                               atol=1e-3)
+    np.testing.assert_allclose(np.asarray(distort_pixels_j(cam, uv0)), np.asarray(uv), atol=1e-3)
 
 
 @SETTINGS
@@ -118,20 +126,29 @@ def test_frame_transforms_round_trip(q, t, q2, t2, seed):
     cam = camera(q, t, seed)
     rng = np.random.default_rng(seed)
     X = jnp.asarray(rng.uniform(-4000, 4000, (20, 3)), jnp.float32)
-    np.testing.assert_allclose(np.asarray(to_world_j(cam, to_camera_j(cam, X))),
-                               np.asarray(X), atol=0.05)
+    np.testing.assert_allclose(
+        np.asarray(to_world_j(cam, to_camera_j(cam, X))), np.asarray(X), atol=0.05
+    )
     T = rigid(q, t)
-    np.testing.assert_allclose(np.asarray(invert_j(jnp.asarray(T, jnp.float32))),
-                               np.linalg.inv(T), rtol=1e-5, atol=1e-3)
-    np.testing.assert_allclose(np.asarray(to_camera_j(cam, X)),
-                               np.asarray(X, np.float64) @ T[:3, :3].T + T[:3, 3], rtol=1e-5,
-                               atol=0.05)
+    np.testing.assert_allclose(
+        np.asarray(invert_j(jnp.asarray(T, jnp.float32))), np.linalg.inv(T), rtol=1e-5, atol=1e-3
+    )
+    np.testing.assert_allclose(
+        np.asarray(to_camera_j(cam, X)),
+        np.asarray(X, np.float64) @ T[:3, :3].T + T[:3, 3],
+        rtol=1e-5,
+        atol=0.05,
+    )
     rig = geo.make_rig([cam, camera(q2, t2, seed + 1)], world_from_ref=rigid(q2, t2))
-    np.testing.assert_allclose(np.asarray(world_to_ref_j(rig, ref_to_world_j(rig, X))),
-                               np.asarray(X), atol=0.05)
-    np.testing.assert_allclose(np.asarray(ref_to_world_j(rig, X)),
-                               np.asarray(X, np.float64) @ rotation(q2).T + np.asarray(t2),
-                               rtol=1e-5, atol=0.05)
+    np.testing.assert_allclose(
+        np.asarray(world_to_ref_j(rig, ref_to_world_j(rig, X))), np.asarray(X), atol=0.05
+    )
+    np.testing.assert_allclose(
+        np.asarray(ref_to_world_j(rig, X)),
+        np.asarray(X, np.float64) @ rotation(q2).T + np.asarray(t2),
+        rtol=1e-5,
+        atol=0.05,
+    )
     np.testing.assert_allclose(np.asarray(cam.center), np.linalg.inv(T)[:3, 3], atol=0.05)
 
 
@@ -163,8 +180,13 @@ def test_distortion_formula_against_definition():
     x, y = xy.T
     r2 = x * x + y * y
     rad = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
-    ref = np.stack([x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                    y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], -1)
+    ref = np.stack(
+        [
+            x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y,
+        ],
+        -1,
+    )
     got = geo.distort_normalized(jnp.asarray(dist, jnp.float32), jnp.asarray(xy, jnp.float32))
     np.testing.assert_allclose(np.asarray(got), ref, atol=1e-6)
 
@@ -179,9 +201,12 @@ def test_depth_to_points_against_loop():
     for v in range(5):
         for u in range(7):
             z = float(depth[v, u])
-            np.testing.assert_allclose(np.asarray(pts[v, u]),
-                                       [(u - cx) / fx * z, (v - cy) / fy * z, z], rtol=1e-5,
-                                       atol=1e-3)
+            np.testing.assert_allclose(
+                np.asarray(pts[v, u]),
+                [(u - cx) / fx * z, (v - cy) / fy * z, z],
+                rtol=1e-5,
+                atol=1e-3,
+            )
             assert bool(valid[v, u]) == (z > 0)
 
 
@@ -228,8 +253,9 @@ def test_look_at():
 
 def test_undistort_image_resamples_to_pinhole():
     """A smooth pattern rendered through the distortion comes back as the ideal image."""
-    cam = geo.make_camera([60.0, 60.0], [31.5, 23.5], np.eye(4), dist=(-0.25, 0.08, 0, 1e-3, 0),
-                          width=64, height=48)
+    cam = geo.make_camera(
+        [60.0, 60.0], [31.5, 23.5], np.eye(4), dist=(-0.25, 0.08, 0, 1e-3, 0), width=64, height=48
+    )
     pattern = lambda uv: 100 + 80 * np.sin(uv[..., 0] / 5.0) * np.cos(uv[..., 1] / 7.0)
     vv, uu = np.mgrid[0:48, 0:64].astype(np.float32)
     grid = jnp.asarray(np.stack([uu, vv], -1))
@@ -237,7 +263,7 @@ def test_undistort_image_resamples_to_pinhole():
     undistort_image_j = jax.jit(geo.undistort_image, static_argnames="order")
     out = undistort_image_j(cam, jnp.asarray(distorted, jnp.float32))
     src = np.asarray(distort_pixels_j(cam, grid))
-    inside = ((src[..., 0] > 1) & (src[..., 0] < 62) & (src[..., 1] > 1) & (src[..., 1] < 46))
+    inside = (src[..., 0] > 1) & (src[..., 0] < 62) & (src[..., 1] > 1) & (src[..., 1] < 46)
     err = np.abs(np.asarray(out) - pattern(np.stack([uu, vv], -1)))[inside]
     assert inside.mean() > 0.8 and err.max() < 4.0 and err.mean() < 1.0
     # Nearest resampling of depth: only values of the input (or 0 outside) appear.

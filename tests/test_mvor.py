@@ -32,9 +32,16 @@ def make_test_rig(seed: int, views: int = 3, width: int = W, height: int = H) ->
         ang = 2 * np.pi * v / views + rng.uniform(-0.3, 0.3)
         eye = np.array([3000 * np.cos(ang), 3000 * np.sin(ang), 2500 + rng.uniform(-100, 100)])
         T = geo.look_at(eye, rng.uniform(-200, 200, 3))
-        cams.append(geo.make_camera(rng.uniform(20, 40, 2), [width / 2 - 0.5, height / 2 - 0.5],
-                                    T, dist=rng.uniform(-1e-3, 1e-3, 5), width=width,
-                                    height=height))
+        cams.append(
+            geo.make_camera(
+                rng.uniform(20, 40, 2),
+                [width / 2 - 0.5, height / 2 - 0.5],
+                T,
+                dist=rng.uniform(-1e-3, 1e-3, 5),
+                width=width,
+                height=height,
+            )
+        )
     return geo.make_rig(cams)
 
 
@@ -46,14 +53,30 @@ def make_frame(rng, rig: geo.Rig, day: int, index: int, people: int = 2, images=
     for v in range(V):
         lst = []
         for p in range(people):
-            kp = np.concatenate([rng.uniform(0, W - 1, (NUM_JOINTS, 2)),
-                                 rng.integers(1, 3, (NUM_JOINTS, 1))], 1)
+            kp = np.concatenate(
+                [rng.uniform(0, W - 1, (NUM_JOINTS, 2)), rng.integers(1, 3, (NUM_JOINTS, 1))], 1
+            )
             kp[rng.random(NUM_JOINTS) < 0.2] = 0  # some joints not annotated
-            lst.append(Person2D(image_id=ids[v], person_id=p, role="clinician", keypoints=kp,
-                                bbox=rng.uniform(0, 20, 4), face_blurred=bool(p % 2)))
-        lst.append(Person2D(image_id=ids[v], person_id=-1, role="patient",
-                            keypoints=np.zeros((NUM_JOINTS, 3)), bbox=[1.0, 2.0, 3.5, 4.25],
-                            only_bbox=True))
+            lst.append(
+                Person2D(
+                    image_id=ids[v],
+                    person_id=p,
+                    role="clinician",
+                    keypoints=kp,
+                    bbox=rng.uniform(0, 20, 4),
+                    face_blurred=bool(p % 2),
+                )
+            )
+        lst.append(
+            Person2D(
+                image_id=ids[v],
+                person_id=-1,
+                role="patient",
+                keypoints=np.zeros((NUM_JOINTS, 3)),
+                bbox=[1.0, 2.0, 3.5, 4.25],
+                only_bbox=True,
+            )
+        )
         persons2d.append(lst)
     persons3d = []
     for p in range(people):
@@ -61,8 +84,15 @@ def make_frame(rng, rig: geo.Rig, day: int, index: int, people: int = 2, images=
         vis[rng.random(NUM_JOINTS) < 0.2] = 0
         kp = rng.normal(0, 500, (NUM_JOINTS, 3))
         kp[vis == 0] = 0
-        persons3d.append(Person3D(frame_id=fid, person_id=p, keypoints=kp, visibility=vis,
-                                  extra_keypoints=rng.normal(0, 1, (2, 4))))
+        persons3d.append(
+            Person3D(
+                frame_id=fid,
+                person_id=p,
+                keypoints=kp,
+                visibility=vis,
+                extra_keypoints=rng.normal(0, 1, (2, 4)),
+            )
+        )
     color = depth = None
     if images:
         color = rng.integers(0, 256, (V, H, W, 3), dtype=np.uint8)
@@ -77,25 +107,41 @@ def assert_frames_equal(a: MultiViewFrame, b: MultiViewFrame, images=True):
     for la, lb in zip(a.persons2d, b.persons2d):
         assert len(la) == len(lb)
         for pa, pb in zip(la, lb):
-            assert (pa.image_id, pa.person_id, pa.role, pa.only_bbox, pa.face_blurred) == \
-                (pb.image_id, pb.person_id, pb.role, pb.only_bbox, pb.face_blurred)
+            assert (pa.image_id, pa.person_id, pa.role, pa.only_bbox, pa.face_blurred) == (
+                pb.image_id,
+                pb.person_id,
+                pb.role,
+                pb.only_bbox,
+                pb.face_blurred,
+            )
             np.testing.assert_array_equal(pa.keypoints, pb.keypoints)
             np.testing.assert_array_equal(pa.bbox, pb.bbox)
     assert len(a.persons3d) == len(b.persons3d)
     for pa, pb in zip(a.persons3d, b.persons3d):
-        assert (pa.frame_id, pa.person_id, pa.role, pa.ref_camera) == \
-            (pb.frame_id, pb.person_id, pb.role, pb.ref_camera)
+        assert (pa.frame_id, pa.person_id, pa.role, pa.ref_camera) == (
+            pb.frame_id,
+            pb.person_id,
+            pb.role,
+            pb.ref_camera,
+        )
         np.testing.assert_array_equal(pa.visibility, pb.visibility)
         np.testing.assert_array_equal(pa.keypoints[pa.valid], pb.keypoints[pb.valid])
         np.testing.assert_array_equal(pa.extra_keypoints, pb.extra_keypoints)
-    for x, y in [(a.rig.cameras.focal, b.rig.cameras.focal),
-                 (a.rig.cameras.principal, b.rig.cameras.principal),
-                 (a.rig.cameras.dist, b.rig.cameras.dist)]:
+    for x, y in [
+        (a.rig.cameras.focal, b.rig.cameras.focal),
+        (a.rig.cameras.principal, b.rig.cameras.principal),
+        (a.rig.cameras.dist, b.rig.cameras.dist),
+    ]:
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    np.testing.assert_allclose(np.asarray(a.rig.cameras.cam_from_world),
-                               np.asarray(b.rig.cameras.cam_from_world), rtol=1e-5, atol=2e-3)
-    np.testing.assert_allclose(np.asarray(a.rig.world_from_ref), np.asarray(b.rig.world_from_ref),
-                               rtol=1e-5, atol=2e-3)
+    np.testing.assert_allclose(
+        np.asarray(a.rig.cameras.cam_from_world),
+        np.asarray(b.rig.cameras.cam_from_world),
+        rtol=1e-5,
+        atol=2e-3,
+    )
+    np.testing.assert_allclose(
+        np.asarray(a.rig.world_from_ref), np.asarray(b.rig.world_from_ref), rtol=1e-5, atol=2e-3
+    )
     assert a.rig.image_size == b.rig.image_size
     if images:
         np.testing.assert_array_equal(a.color, b.color)
@@ -125,8 +171,9 @@ def test_image_ids_round_trip():
 def test_write_read_round_trip(tmp_path, seed):
     rng = np.random.default_rng(seed)
     rig = make_test_rig(seed)
-    frames = [make_frame(rng, rig, day, idx, people=1 + idx % 3)
-              for day in (1, 2) for idx in (3, 17)]
+    frames = [
+        make_frame(rng, rig, day, idx, people=1 + idx % 3) for day in (1, 2) for idx in (3, 17)
+    ]
     with MVORWriter(tmp_path) as w:
         for f in frames:
             w.add(f)
@@ -145,9 +192,12 @@ def test_write_read_round_trip(tmp_path, seed):
     ds2 = load_mvor(out2 / "annotations/mvor.json", root=out2)
     for f, g in zip(ds, ds2):
         assert_frames_equal(f, g)
-    np.testing.assert_allclose(np.asarray(ds.rig_for(ds.frame_ids[0]).cameras.cam_from_world),
-                               np.asarray(ds2.rig_for(ds2.frame_ids[0]).cameras.cam_from_world),
-                               rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(ds.rig_for(ds.frame_ids[0]).cameras.cam_from_world),
+        np.asarray(ds2.rig_for(ds2.frame_ids[0]).cameras.cam_from_world),
+        rtol=1e-6,
+        atol=1e-5,
+    )
 
 
 def test_split_by_day(tmp_path):
@@ -270,15 +320,19 @@ def test_per_day_calibrations(tmp_path):
         assert_frames_equal(f, ds.frame(f.frame_id), images=False)
     # Calibrations named by date: each day takes the latest calibration not after it.
     p1, p2 = (camparams_from_rig(rigs[d]) for d in (1, 2))
-    data["dataset_info"] = {"datasetid_2_num": {"20150401T0600": 1, "20150402T0600": 2,
-                                                "20150407T0600": 3}}
-    data["cameras_info"] = [{"camParams": p2, "date_identifier": "20150402"},
-                            {"camParams": p1, "date_identifier": "20150331"}]
+    data["dataset_info"] = {
+        "datasetid_2_num": {"20150401T0600": 1, "20150402T0600": 2, "20150407T0600": 3}
+    }
+    data["cameras_info"] = [
+        {"camParams": p2, "date_identifier": "20150402"},
+        {"camParams": p1, "date_identifier": "20150331"},
+    ]
     ds = MVORDataset(data)
     assert_frames_equal(frames[0], ds.frame(frames[0].frame_id), images=False)
     assert_frames_equal(frames[1], ds.frame(frames[1].frame_id), images=False)
-    np.testing.assert_allclose(np.asarray(ds.rig_for(frames[2].frame_id).cameras.focal),
-                               np.asarray(rigs[2].cameras.focal))
+    np.testing.assert_allclose(
+        np.asarray(ds.rig_for(frames[2].frame_id).cameras.focal), np.asarray(rigs[2].cameras.focal)
+    )
     data["cameras_info"] = [{"camParams": p2, "date_identifier": "20150402"}]
     with pytest.raises(ValueError, match="no calibration for day 1"):
         MVORDataset(data)
@@ -288,10 +342,14 @@ def test_camparams_rig_round_trip():
     for seed in range(3):
         rig = make_test_rig(seed, views=2 + seed)
         back = rig_from_camparams(camparams_from_rig(rig))
-        np.testing.assert_allclose(np.asarray(back.cameras.cam_from_world),
-                                   np.asarray(rig.cameras.cam_from_world), atol=2e-3)
-        np.testing.assert_allclose(np.asarray(back.world_from_ref), np.asarray(rig.world_from_ref),
-                                   atol=2e-3)
+        np.testing.assert_allclose(
+            np.asarray(back.cameras.cam_from_world),
+            np.asarray(rig.cameras.cam_from_world),
+            atol=2e-3,
+        )
+        np.testing.assert_allclose(
+            np.asarray(back.world_from_ref), np.asarray(rig.world_from_ref), atol=2e-3
+        )
     rig = make_test_rig(0)
     moved = geo.Rig(rig.cameras, rig.world_from_ref.at[0, 3].add(100.0))
     with pytest.raises(ValueError, match="camera 1's frame"):
@@ -323,10 +381,12 @@ def test_sample_loads(mvor_sample):
     F = np.asarray(cp["firstCamToRoomRef"]).reshape(4, 4)
     for v in range(3):
         E = np.asarray(cp["extrinsics"][v]).reshape(4, 4)
-        np.testing.assert_allclose(np.asarray(f.rig.cameras.cam_from_world[v]),
-                                   np.linalg.inv(F @ E), rtol=1e-5, atol=1e-2)
-        np.testing.assert_allclose(np.asarray(f.rig.cameras.focal[v]),
-                                   cp["intrinsics"][v]["focallength"], rtol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(f.rig.cameras.cam_from_world[v]), np.linalg.inv(F @ E), rtol=1e-5, atol=1e-2
+        )
+        np.testing.assert_allclose(
+            np.asarray(f.rig.cameras.focal[v]), cp["intrinsics"][v]["focallength"], rtol=1e-6
+        )
     np.testing.assert_allclose(np.asarray(f.rig.world_from_ref), F, rtol=1e-5, atol=1e-3)
     only_bbox = [q for i in ds.images for q in ds.persons2d(i) if q.only_bbox]
     assert len(only_bbox) == sum(e["only_bbox"] for e in raw["annotations"])
@@ -346,8 +406,9 @@ def test_sample_projection_matches_2d(mvor_sample):
                     if p2.person_id == p3.person_id:
                         m = p2.valid & p3.valid
                         assert np.all(np.asarray(z)[m] > 0)
-                        residuals.extend(np.linalg.norm(np.asarray(uv)[m] - p2.keypoints[m, :2],
-                                                        axis=1))
+                        residuals.extend(
+                            np.linalg.norm(np.asarray(uv)[m] - p2.keypoints[m, :2], axis=1)
+                        )
     assert len(residuals) > 50
     assert np.median(residuals) < 12.0  # MVOR's own projections: median ~8 px on the full file
 
@@ -402,18 +463,29 @@ def test_bad_json_errors(tmp_path):
     with pytest.raises(ValueError, match=r"annotations3D\[1\]: 'keypoints3D' must have 4"):
         MVORDataset(broken(lambda d: d["annotations3D"][1].update(keypoints3D=[1.0] * 30)))
     with pytest.raises(ValueError, match=r"extrinsics\[1\]: transform is not invertible"):
-        MVORDataset(broken(lambda d: d["cameras_info"]["camParams"]["extrinsics"].__setitem__(
-            1, [0.0] * 15 + [1.0])))
+        MVORDataset(
+            broken(
+                lambda d: d["cameras_info"]["camParams"]["extrinsics"].__setitem__(
+                    1, [0.0] * 15 + [1.0]
+                )
+            )
+        )
     with pytest.raises(ValueError, match="firstCamToRoomRef: expected a 4x4"):
-        MVORDataset(broken(lambda d: d["cameras_info"]["camParams"].update(
-            firstCamToRoomRef=[1.0] * 12)))
+        MVORDataset(
+            broken(lambda d: d["cameras_info"]["camParams"].update(firstCamToRoomRef=[1.0] * 12))
+        )
     with pytest.raises(ValueError, match="image_id 999 is not in 'images'"):
         MVORDataset(broken(lambda d: d["annotations"][0].update(image_id=999)))
     with pytest.raises(ValueError, match="is not a frame"):
         MVORDataset(broken(lambda d: d["annotations3D"][0].update(image_ids="1_2_3")))
     with pytest.raises(ValueError, match=r"intrinsics\[0\].distortion: expected 5"):
-        MVORDataset(broken(lambda d: d["cameras_info"]["camParams"]["intrinsics"][0].update(
-            distortion=[0.0] * 4)))
+        MVORDataset(
+            broken(
+                lambda d: d["cameras_info"]["camParams"]["intrinsics"][0].update(
+                    distortion=[0.0] * 4
+                )
+            )
+        )
     p = tmp_path / "bad.json"
     p.write_text("{not json")
     with pytest.raises(ValueError, match="bad.json: not valid JSON"):

@@ -24,12 +24,18 @@ def _models(tmp_path) -> dict:
         from mvpose_jax import detector, pictorial
     finally:
         sys.path.pop(0)
-    det_cfg = ml_collections.ConfigDict({
-        "model": {"arch": "tiny", "width": 8, "locref": False, "head_bias_init": 1.0},
-        "data": {"modality": "rgbd", "scale": 1.0}, "seed": 0})
+    det_cfg = ml_collections.ConfigDict(
+        {
+            "model": {"arch": "tiny", "width": 8, "locref": False, "head_bias_init": 1.0},
+            "data": {"modality": "rgbd", "scale": 1.0},
+            "seed": 0,
+        }
+    )
     detector.export_detector(tiny_detector(det_cfg), det_cfg, tmp_path / "det")
-    ps = pictorial.init_params(pictorial.PSConfig(num_candidates=6, max_people=3, num_roots=6,
-                                                  threshold=-1e9), trained=True)
+    ps = pictorial.init_params(
+        pictorial.PSConfig(num_candidates=6, max_people=3, num_roots=6, threshold=-1e9),
+        trained=True,
+    )
     pictorial.save_params(ps, tmp_path / "ps")
     return {"MVPOSE_DETECTOR": str(tmp_path / "det"), "MVPOSE_PICTORIAL": str(tmp_path / "ps")}
 
@@ -44,8 +50,14 @@ def test_notebook_is_valid_jupytext():
 def test_walkthrough_runs_in_smoke_setting(tmp_path):
     env = dict(os.environ, MVPOSE_SMOKE="1", MPLBACKEND="Agg", MVPOSE_OUT=str(tmp_path / "out"))
     env.update(_models(tmp_path))
-    out = subprocess.run([sys.executable, str(NOTEBOOK)], capture_output=True, text=True,
-                         cwd=REPO, env=env, timeout=900)
+    out = subprocess.run(
+        [sys.executable, str(NOTEBOOK)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=900,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     figures = sorted(p.name for p in (tmp_path / "out").glob("*.png"))
     assert {"00_inputs.png", "01_scores_view1.png", "02_single_view.png"} <= set(figures)

@@ -23,10 +23,16 @@ W, H = 80, 64
 
 
 def tiny_rig(num_views=3):
-    cams = [geometry.make_camera((70.0, 70.0), (39.5, 31.5),
-                                 geometry.look_at((3000 * np.cos(a), 3000 * np.sin(a), 2400),
-                                                  (0, 0, 1000)), width=W, height=H)
-            for a in np.linspace(0.3, 0.3 + 2 * np.pi, num_views, endpoint=False)]
+    cams = [
+        geometry.make_camera(
+            (70.0, 70.0),
+            (39.5, 31.5),
+            geometry.look_at((3000 * np.cos(a), 3000 * np.sin(a), 2400), (0, 0, 1000)),
+            width=W,
+            height=H,
+        )
+        for a in np.linspace(0.3, 0.3 + 2 * np.pi, num_views, endpoint=False)
+    ]
     return geometry.make_rig(cams)
 
 
@@ -39,22 +45,35 @@ def tiny_frames(n, num_views=3, seed=0, day=1):
         fid = "_".join(map(str, ids))
         room = r.normal(0, 150, (NUM_JOINTS, 3)) + [0, 0, 1000]
         ref = np.asarray(geometry.world_to_ref(rig, room.astype(np.float32)), np.float64)
-        gt = Person3D(frame_id=fid, person_id=0, keypoints=ref,
-                      visibility=np.full(NUM_JOINTS, 2))
+        gt = Person3D(frame_id=fid, person_id=0, keypoints=ref, visibility=np.full(NUM_JOINTS, 2))
         persons2d = []
         for v in range(num_views):
             uv, _ = geometry.project(rig.camera(v), room.astype(np.float32))
             uv = np.asarray(uv, np.float64)
             lo, hi = uv.min(0), uv.max(0)
-            persons2d.append([Person2D(image_id=ids[v], person_id=0, role="clinician",
-                                       keypoints=np.concatenate([uv, np.full((NUM_JOINTS, 1),
-                                                                             2.0)], 1),
-                                       bbox=[*lo, *(hi - lo)])])
-        frames.append(MultiViewFrame(
-            frame_id=fid, image_ids=ids, day=day, rig=rig,
-            color=r.integers(0, 255, (num_views, H, W, 3), dtype=np.uint8),
-            depth=(2500 + r.integers(0, 500, (num_views, H, W))).astype(np.uint16),
-            persons2d=persons2d, persons3d=[gt]))
+            persons2d.append(
+                [
+                    Person2D(
+                        image_id=ids[v],
+                        person_id=0,
+                        role="clinician",
+                        keypoints=np.concatenate([uv, np.full((NUM_JOINTS, 1), 2.0)], 1),
+                        bbox=[*lo, *(hi - lo)],
+                    )
+                ]
+            )
+        frames.append(
+            MultiViewFrame(
+                frame_id=fid,
+                image_ids=ids,
+                day=day,
+                rig=rig,
+                color=r.integers(0, 255, (num_views, H, W, 3), dtype=np.uint8),
+                depth=(2500 + r.integers(0, 500, (num_views, H, W))).astype(np.uint16),
+                persons2d=persons2d,
+                persons3d=[gt],
+            )
+        )
     return frames
 
 
@@ -109,18 +128,28 @@ def tiny_pipeline(mesh=None, **overrides):
         for h in head:
             node = node[h]
         node[last] = v
-    det_cfg = ml_collections.ConfigDict({
-        "model": {"arch": "tiny", "width": 8, "locref": False, "head_bias_init": 1.0},
-        "data": {"modality": "rgbd", "scale": 1.0}, "seed": 0})
+    det_cfg = ml_collections.ConfigDict(
+        {
+            "model": {"arch": "tiny", "width": 8, "locref": False, "head_bias_init": 1.0},
+            "data": {"modality": "rgbd", "scale": 1.0},
+            "seed": 0,
+        }
+    )
     model = tiny_detector(det_cfg)
-    ps = pictorial.init_params(pictorial.PSConfig(num_candidates=6, max_people=3, num_roots=6,
-                                                  search_size=5, median_size=3), trained=True)
+    ps = pictorial.init_params(
+        pictorial.PSConfig(
+            num_candidates=6, max_people=3, num_roots=6, search_size=5, median_size=3
+        ),
+        trained=True,
+    )
     rng = np.random.default_rng(0)
-    forest = AutoContextForest(n_layers=2, n_estimators=4, max_depth=3, seed=0,
-                               flip_augment=False, n_folds=2)
+    forest = AutoContextForest(
+        n_layers=2, n_estimators=4, max_depth=3, seed=0, flip_augment=False, n_folds=2
+    )
     forest.fit(rng.normal(size=(40, NUM_FEATURES)), rng.random(40) > 0.5)
-    return pipeline.Pipeline(cfg, detector=(model, det_cfg), pictorial_params=ps, forest=forest,
-                             mesh=mesh)
+    return pipeline.Pipeline(
+        cfg, detector=(model, det_cfg), pictorial_params=ps, forest=forest, mesh=mesh
+    )
 
 
 @pytest.fixture(scope="module")
@@ -197,11 +226,22 @@ def test_dataset_run_resumes_and_predictions_are_read_by_the_cli(tiny, tmp_path)
     assert {p["image_ids"] for p in pred} <= {f.frame_id for f in frames}
     from mvpose_jax import evaluate
 
-    for cmd, key in (("errors3d", "predictions3d"), ("errors3d", "predictions3d_initial"),
-                     ("detect3d", "predictions3d"), ("pck2d", "detections2d")):
+    for cmd, key in (
+        ("errors3d", "predictions3d"),
+        ("errors3d", "predictions3d_initial"),
+        ("detect3d", "predictions3d"),
+        ("pck2d", "detections2d"),
+    ):
         out_json = tmp_path / f"{cmd}_{key}.json"
-        args = [cmd, "--gt", str(ann), "--dt" if cmd == "pck2d" else "--pred", paths[key],
-                "--json", str(out_json)]
+        args = [
+            cmd,
+            "--gt",
+            str(ann),
+            "--dt" if cmd == "pck2d" else "--pred",
+            paths[key],
+            "--json",
+            str(out_json),
+        ]
         assert evaluate.main(args) == 0  # the CLI's entry point, in this process
         res = json.loads(out_json.read_text())
         if cmd == "detect3d":
@@ -236,10 +276,16 @@ def test_prior_training_labels_and_fit(tmp_path):
             for good in (True, False):
                 uv = gt[:, :2] + (rng.normal(0, 0.5, (NUM_JOINTS, 2)) if good else 60.0)
                 kp = np.concatenate([uv, np.full((NUM_JOINTS, 1), 0.9)], 1)
-                dets.append({"view": v, "image_id": f.image_ids[v],
-                             "keypoints": kp.ravel().tolist(), "score": 1.0 if good else 0.2,
-                             "keypoints3D_room": rng.normal(0, 500, 30).tolist(),
-                             "joint_valid": [True] * NUM_JOINTS})
+                dets.append(
+                    {
+                        "view": v,
+                        "image_id": f.image_ids[v],
+                        "keypoints": kp.ravel().tolist(),
+                        "score": 1.0 if good else 0.2,
+                        "keypoints3D_room": rng.normal(0, 500, 30).tolist(),
+                        "joint_valid": [True] * NUM_JOINTS,
+                    }
+                )
         records.append({"frame_id": f.frame_id, "detections2d": dets})
     x, y, groups = pipeline_runs.prior_training_set(records, ds)
     assert x.shape[0] == 24 and y.tolist() == [True, False] * 12

@@ -18,15 +18,40 @@ def _record(fid):
     skeletons = []
     for _ in range(n):
         k = rng.normal(0, 500, (NUM_JOINTS, 3)).round(3)
-        skeletons.append({"keypoints3D": k.ravel().tolist(), "keypoints3D_room": k.ravel().tolist(),
-                          "initial3D": k.ravel().tolist(), "initial3D_room": k.ravel().tolist(),
-                          "valid": [True] * NUM_JOINTS, "score": float(rng.random()),
-                          "support": int(rng.integers(1, 4)), "views": [0], "energy": 1.0})
+        skeletons.append(
+            {
+                "keypoints3D": k.ravel().tolist(),
+                "keypoints3D_room": k.ravel().tolist(),
+                "initial3D": k.ravel().tolist(),
+                "initial3D_room": k.ravel().tolist(),
+                "valid": [True] * NUM_JOINTS,
+                "score": float(rng.random()),
+                "support": int(rng.integers(1, 4)),
+                "views": [0],
+                "energy": 1.0,
+            }
+        )
     image_ids = [int(x) for x in fid.split("_")]
-    dets = [{"view": 0, "image_id": image_ids[0], "keypoints": [1.0] * 30, "score": 0.5,
-             "prior": None, "kept": True}]
-    return {"frame_id": fid, "image_ids": image_ids, "views": [0, 1, 2], "missing_views": [],
-            "day": 1, "stages": ["detector"], "skeletons": skeletons, "detections2d": dets}
+    dets = [
+        {
+            "view": 0,
+            "image_id": image_ids[0],
+            "keypoints": [1.0] * 30,
+            "score": 0.5,
+            "prior": None,
+            "kept": True,
+        }
+    ]
+    return {
+        "frame_id": fid,
+        "image_ids": image_ids,
+        "views": [0, 1, 2],
+        "missing_views": [],
+        "day": 1,
+        "stages": ["detector"],
+        "skeletons": skeletons,
+        "detections2d": dets,
+    }
 
 
 FRAMES = [f"{10010000000 + i}_{10020000000 + i}_{10030000000 + i}" for i in range(11)]
@@ -50,23 +75,23 @@ class Counter:
 @pytest.mark.parametrize("batch_size,fail_index", [(1, 4), (3, 7), (4, 1)])
 def test_interrupted_run_resumes_without_redoing_or_losing(tmp_path, batch_size, fail_index):
     full = tmp_path / "full.jsonl"
-    pipeline.run_batch(Counter(), FRAMES, lambda f: f, full, batch_size=batch_size,
-                       progress=False)
+    pipeline.run_batch(Counter(), FRAMES, lambda f: f, full, batch_size=batch_size, progress=False)
     part = tmp_path / "part.jsonl"
     first = Counter(fail_at=FRAMES[fail_index])
     with pytest.raises(KeyboardInterrupt):
-        pipeline.run_batch(first, FRAMES, lambda f: f, part, batch_size=batch_size,
-                           progress=False)
+        pipeline.run_batch(first, FRAMES, lambda f: f, part, batch_size=batch_size, progress=False)
     done_before = len(pipeline.read_results(part)[0])
     # Whole batches before the failing one are on disk.
     assert done_before == (fail_index // batch_size) * batch_size
     second = Counter()
-    summary = pipeline.run_batch(second, FRAMES, lambda f: f, part, batch_size=batch_size,
-                                 progress=False)
+    summary = pipeline.run_batch(
+        second, FRAMES, lambda f: f, part, batch_size=batch_size, progress=False
+    )
     assert summary.frames_done_before == done_before
     assert summary.frames_run == len(FRAMES) - done_before
-    assert set(second.calls).isdisjoint(pipeline.read_results(part)[0][i]["frame_id"]
-                                        for i in range(done_before))
+    assert set(second.calls).isdisjoint(
+        pipeline.read_results(part)[0][i]["frame_id"] for i in range(done_before)
+    )
     assert pipeline.read_results(part)[0] == pipeline.read_results(full)[0]
     assert part.read_bytes() == full.read_bytes()
 
@@ -96,8 +121,9 @@ def test_max_frames_and_load_errors(tmp_path):
             raise FileNotFoundError("no such image")
         return fid
 
-    s = pipeline.run_batch(Counter(), FRAMES, load, path, progress=False, batch_size=2,
-                           on_error="record")
+    s = pipeline.run_batch(
+        Counter(), FRAMES, load, path, progress=False, batch_size=2, on_error="record"
+    )
     recs = pipeline.read_results(path)[0]
     assert len(recs) == len(FRAMES)
     bad = [r for r in recs if "error" in r]
@@ -127,10 +153,16 @@ def test_export_predictions_formats(tmp_path):
 
 
 def _rig(nv=3, w=32, h=24):
-    cams = [geometry.make_camera((30.0, 30.0), (15.5, 11.5),
-                                 geometry.look_at((2000.0 * np.cos(v), 2000.0 * np.sin(v), 2000),
-                                                  (0, 0, 1000)), width=w, height=h)
-            for v in range(nv)]
+    cams = [
+        geometry.make_camera(
+            (30.0, 30.0),
+            (15.5, 11.5),
+            geometry.look_at((2000.0 * np.cos(v), 2000.0 * np.sin(v), 2000), (0, 0, 1000)),
+            width=w,
+            height=h,
+        )
+        for v in range(nv)
+    ]
     return geometry.make_rig(cams)
 
 
@@ -138,8 +170,14 @@ def _frame(nv=3, w=32, h=24):
     rng = np.random.default_rng(0)
     color = rng.integers(0, 255, (nv, h, w, 3), dtype=np.uint8)
     depth = rng.integers(0, 5000, (nv, h, w)).astype(np.uint16)
-    return MultiViewFrame(frame_id="1_2_3"[: 2 * nv - 1], image_ids=tuple(range(1, nv + 1)),
-                          day=1, rig=_rig(nv, w, h), color=color, depth=depth)
+    return MultiViewFrame(
+        frame_id="1_2_3"[: 2 * nv - 1],
+        image_ids=tuple(range(1, nv + 1)),
+        day=1,
+        rig=_rig(nv, w, h),
+        color=color,
+        depth=depth,
+    )
 
 
 def test_check_frame_drops_missing_views_and_rejects_bad_sizes():
@@ -150,8 +188,9 @@ def test_check_frame_drops_missing_views_and_rejects_bad_sizes():
     fi = pipeline.check_frame(f, color=colors)
     assert fi.views == (0, 2) and fi.missing_views == (1,) and fi.image_ids == (1, 3)
     assert fi.rig.num_views == 2
-    np.testing.assert_array_equal(np.asarray(fi.rig.cameras.cam_from_world[1]),
-                                  np.asarray(f.rig.cameras.cam_from_world[2]))
+    np.testing.assert_array_equal(
+        np.asarray(fi.rig.cameras.cam_from_world[1]), np.asarray(f.rig.cameras.cam_from_world[2])
+    )
     with pytest.raises(ValueError, match="no view has both"):
         pipeline.check_frame(f, color=[None, None, None])
     small = [f.color[0], f.color[1][:20, :30], f.color[2]]
@@ -165,8 +204,9 @@ def test_check_frame_drops_missing_views_and_rejects_bad_sizes():
     with pytest.raises(ValueError, match="color has 2 views, the rig 3"):
         pipeline.check_frame(f, color=f.color[:2])
     with pytest.raises(ValueError, match="but the rig's cameras are 24x32"):
-        pipeline.check_frame(f, color=np.zeros((3, 12, 16, 3), np.uint8),
-                             depth=np.zeros((3, 12, 16), np.uint16))
+        pipeline.check_frame(
+            f, color=np.zeros((3, 12, 16, 3), np.uint8), depth=np.zeros((3, 12, 16), np.uint16)
+        )
 
 
 def test_sub_rig_and_errors():
@@ -201,9 +241,16 @@ def test_load_frame_drops_a_view_whose_png_is_missing(tmp_path):
 
     f = _frame()
     ids = tuple(image_id_of(1, v + 1, 5) for v in range(3))
-    frame = MultiViewFrame(frame_id="_".join(map(str, ids)), image_ids=ids, day=1, rig=f.rig,
-                           color=f.color, depth=f.depth,
-                           persons2d=[[], [], []], persons3d=[])
+    frame = MultiViewFrame(
+        frame_id="_".join(map(str, ids)),
+        image_ids=ids,
+        day=1,
+        rig=f.rig,
+        color=f.color,
+        depth=f.depth,
+        persons2d=[[], [], []],
+        persons3d=[],
+    )
     with MVORWriter(tmp_path / "ds") as w:
         w.add(frame)
     ds = pipeline.open_dataset(str(tmp_path / "ds" / "annotations" / "mvor.json"))
@@ -226,11 +273,13 @@ def test_bench_driver_reports_failures_without_stopping(tmp_path, monkeypatch, c
     pkg.mkdir()
     (pkg / "__init__.py").write_text("")
     (pkg / "bench_a.py").write_text(
-        "import json\ndef main(out_dir):\n    (out_dir / 'a.json').write_text(json.dumps(1))\n")
+        "import json\ndef main(out_dir):\n    (out_dir / 'a.json').write_text(json.dumps(1))\n"
+    )
     (pkg / "bench_b.py").write_text("def main(out_dir):\n    raise RuntimeError('boom')\n")
     (pkg / "bench_c.py").write_text("x = 1\n")
     (pkg / "bench_d.py").write_text(
-        "import json\ndef main(out_dir):\n    (out_dir / 'd.json').write_text('{}')\n")
+        "import json\ndef main(out_dir):\n    (out_dir / 'd.json').write_text('{}')\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     out = tmp_path / "out"
     recs = run_all.run_all(out, package="fakebench", bench_dir=pkg)
@@ -244,6 +293,7 @@ def test_bench_driver_reports_failures_without_stopping(tmp_path, monkeypatch, c
     assert "2/4 benchmarks ran; failed: b, c" in text
     with pytest.raises(ValueError, match="unknown benchmark"):
         run_all.run_all(out, only=["zzz"], package="fakebench", bench_dir=pkg)
-    assert [r["name"] for r in run_all.run_all(out, only=["a"], package="fakebench",
-                                               bench_dir=pkg)] == ["a"]
+    assert [
+        r["name"] for r in run_all.run_all(out, only=["a"], package="fakebench", bench_dir=pkg)
+    ] == ["a"]
     assert set(run_all.discover()) >= {"bench_pipeline"}

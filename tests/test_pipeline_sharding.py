@@ -56,11 +56,18 @@ print("SHARDED_OK", len(r4), sum(len(r["skeletons"]) for r in r4))
 
 def test_sharded_equals_single_device_with_4_forced_cpu_devices():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
-                        " --xla_force_host_platform_device_count=4").strip()
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    out = subprocess.run([sys.executable, "-c", _SCRIPT.format(here=str(HERE))],
-                         capture_output=True, text=True, cwd=REPO, env=env, timeout=600)
+    out = subprocess.run(
+        [sys.executable, "-c", _SCRIPT.format(here=str(HERE))],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert "SHARDED_OK 5" in out.stdout
 
@@ -118,8 +125,9 @@ def test_initialize_distributed_config_checks():
     with pytest.raises(ValueError, match="host:port"):
         distributed.initialize_distributed({"enabled": True, "coordinator_address": "host"})
     with pytest.raises(ValueError, match="outside \\[0, 2\\)"):
-        distributed.initialize_distributed({"enabled": True, "coordinator_address": "h:1",
-                                            "num_processes": 2, "process_id": 5})
+        distributed.initialize_distributed(
+            {"enabled": True, "coordinator_address": "h:1", "num_processes": 2, "process_id": 5}
+        )
     with pytest.raises(ValueError, match="num_processes must be >= 1"):
         distributed.initialize_distributed({"enabled": True, "num_processes": -1})
 
@@ -158,17 +166,26 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     out = tmp_path / "mp"
-    script = _WORKER.format(here=str(HERE), addr=f"127.0.0.1:{port}", ann=str(ann),
-                            out=str(out))
+    script = _WORKER.format(here=str(HERE), addr=f"127.0.0.1:{port}", ann=str(ann), out=str(out))
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    procs = [subprocess.Popen([sys.executable, "-c", script, str(r)], cwd=REPO, env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for r in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", script, str(r)],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for r in range(2)
+    ]
     logs = [p.communicate(timeout=900) for p in procs]
     for p, (o, e) in zip(procs, logs):
         assert p.returncode == 0, o[-2000:] + e[-3000:]
-    assert sorted(p.name for p in out.glob("results*.jsonl")) == ["results.p0.jsonl",
-                                                                  "results.p1.jsonl"]
+    assert sorted(p.name for p in out.glob("results*.jsonl")) == [
+        "results.p0.jsonl",
+        "results.p1.jsonl",
+    ]
     ran = sorted(int(o.split("FRAMES_RUN")[1].split()[0]) for o, _ in logs)
     assert ran == [2, 3]
     merged = json.loads((out / "merged.json").read_text())
@@ -176,6 +193,5 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path):
     pipeline_single = tmp_path / "single"
     from mvpose_jax import pipeline
 
-    pipeline.run_dataset(single, pipeline.open_dataset(str(ann)), pipeline_single,
-                         progress=False)
+    pipeline.run_dataset(single, pipeline.open_dataset(str(ann)), pipeline_single, progress=False)
     assert merged == pipeline.collect_results(pipeline_single)

@@ -54,8 +54,9 @@ def _coco(**points):
 
 
 def test_coco_head_rules_in_order():
-    both_eyes = _coco(left_eye=(10, 20), right_eye=(14, 22), nose=(0, 0), left_ear=(5, 5),
-                      right_ear=(7, 7))
+    both_eyes = _coco(
+        left_eye=(10, 20), right_eye=(14, 22), nose=(0, 0), left_ear=(5, 5), right_ear=(7, 7)
+    )
     np.testing.assert_allclose(sk.coco17_to_mvor10(both_eyes)[sk.HEAD], (12, 21, 1))
     ears = _coco(left_ear=(2, 4), right_ear=(6, 8), nose=(100, 100), left_eye=(50, 50))
     np.testing.assert_allclose(sk.coco17_to_mvor10(ears)[sk.HEAD], (4, 6, 1))
@@ -64,8 +65,9 @@ def test_coco_head_rules_in_order():
     one_eye = _coco(right_eye=(31, 32), left_ear=(1, 1))
     np.testing.assert_allclose(sk.coco17_to_mvor10(one_eye)[sk.HEAD], (31, 32, 1))
     both_single_eyes_missing_pair = _coco(left_eye=(1, 1), right_ear=(5, 5))
-    np.testing.assert_allclose(sk.coco17_to_mvor10(both_single_eyes_missing_pair)[sk.HEAD],
-                               (1, 1, 1))
+    np.testing.assert_allclose(
+        sk.coco17_to_mvor10(both_single_eyes_missing_pair)[sk.HEAD], (1, 1, 1)
+    )
     right_before_left = _coco(right_ear=(4, 4), left_ear=(0, 0))
     right_before_left[sk.COCO_NAMES.index("left_ear"), 2] = 0
     np.testing.assert_allclose(sk.coco17_to_mvor10(right_before_left)[sk.HEAD], (4, 4, 1))
@@ -75,8 +77,7 @@ def test_coco_head_rules_in_order():
 
 
 def test_coco_neck_and_limbs():
-    c = _coco(left_shoulder=(10, 10), right_shoulder=(20, 30), left_wrist=(1, 2),
-              right_hip=(5, 6))
+    c = _coco(left_shoulder=(10, 10), right_shoulder=(20, 30), left_wrist=(1, 2), right_hip=(5, 6))
     m = sk.coco17_to_mvor10(c)
     np.testing.assert_allclose(m[sk.NECK], (15, 20, 1))
     np.testing.assert_allclose(m[sk.LSHO], (10, 10, 1))

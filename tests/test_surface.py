@@ -16,8 +16,15 @@ def _rig(num_views=1, width=64, height=48):
     for v in range(num_views):
         eye = np.array([400.0 * v, 0.0, 0.0])
         T = geometry.look_at(eye, eye + [0.0, 3000.0, 0.0])
-        cams.append(geometry.make_camera(focal=(60.0, 60.0), principal=(width / 2, height / 2),
-                                         cam_from_world=T, width=width, height=height))
+        cams.append(
+            geometry.make_camera(
+                focal=(60.0, 60.0),
+                principal=(width / 2, height / 2),
+                cam_from_world=T,
+                width=width,
+                height=height,
+            )
+        )
     return geometry.make_rig(cams)
 
 
@@ -37,8 +44,9 @@ def test_joint_moves_onto_the_wall_it_lies_behind():
     np.testing.assert_allclose(float(z1[0]), round(zc - 60), atol=0.05)
 
 
-@pytest.mark.parametrize("offset, moves", [(-400, False), (-149, True), (49, True), (300, False),
-                                           (None, False)])
+@pytest.mark.parametrize(
+    "offset, moves", [(-400, False), (-149, True), (49, True), (300, False), (None, False)]
+)
 def test_only_readings_on_the_bodys_own_surface_count(offset, moves):
     """An occluder far in front, the background behind, or no reading: the centre stays."""
     rig = _rig()
@@ -62,8 +70,12 @@ def test_views_are_averaged_and_invalid_joints_kept():
         depth.append(np.full((48, 64), int(round(float(z[0]) - 50)), np.uint16))
     moved, count = surface_joints(p, valid, np.stack(depth), rig)
     assert count.tolist() == [[2, 0]]
-    singles = [surface_joints(p[:, :1], valid[:, :1], np.stack([depth[v]]),
-                              geometry.make_rig([rig.camera(v)]))[0][0, 0] for v in range(2)]
+    singles = [
+        surface_joints(
+            p[:, :1], valid[:, :1], np.stack([depth[v]]), geometry.make_rig([rig.camera(v)])
+        )[0][0, 0]
+        for v in range(2)
+    ]
     np.testing.assert_allclose(moved[0, 0], np.mean(singles, axis=0), atol=0.05)
     np.testing.assert_array_equal(moved[0, 1], p[0, 1])
 

@@ -12,16 +12,34 @@ def _rig(num_views=3, width=160, height=120):
     for v in range(num_views):
         ang = 2 * np.pi * v / num_views
         eye = (2500 * np.cos(ang), 2500 * np.sin(ang), 2200)
-        cams.append(geometry.make_camera((140.0, 141.0), (79.5, 59.5),
-                                         geometry.look_at(eye, (0, 0, 1000)),
-                                         width=width, height=height))
+        cams.append(
+            geometry.make_camera(
+                (140.0, 141.0),
+                (79.5, 59.5),
+                geometry.look_at(eye, (0, 0, 1000)),
+                width=width,
+                height=height,
+            )
+        )
     return geometry.make_rig(cams)
 
 
 def _person(rng, center=(0.0, 0.0, 1000.0)):
-    base = np.array([[0, 0, 650], [0, 0, 450], [-180, 0, 420], [180, 0, 420], [-130, 0, -50],
-                     [130, 0, -50], [-250, 0, 150], [250, 0, 150], [-280, 0, -80],
-                     [280, 0, -80]], np.float64)
+    base = np.array(
+        [
+            [0, 0, 650],
+            [0, 0, 450],
+            [-180, 0, 420],
+            [180, 0, 420],
+            [-130, 0, -50],
+            [130, 0, -50],
+            [-250, 0, 150],
+            [250, 0, 150],
+            [-280, 0, -80],
+            [280, 0, -80],
+        ],
+        np.float64,
+    )
     return base + np.asarray(center) + rng.normal(0, 20, base.shape)
 
 
@@ -34,18 +52,25 @@ def _project_np(cam_from_world, focal, principal, pts):
 def test_project_skeletons_matches_numpy_pinhole(seed):
     rng = np.random.default_rng(seed)
     rig = _rig()
-    joints = np.stack([_person(rng, (rng.uniform(-400, 400), rng.uniform(-400, 400), 0.0))
-                       for _ in range(3)])
+    joints = np.stack(
+        [_person(rng, (rng.uniform(-400, 400), rng.uniform(-400, 400), 0.0)) for _ in range(3)]
+    )
     valid = rng.random((3, NUM_JOINTS)) > 0.2
     uv, vis = viz.project_skeletons(rig, joints, valid)
     assert uv.shape == (3, 3, NUM_JOINTS, 2) and vis.shape == (3, 3, NUM_JOINTS)
     for v in range(3):
         T = np.asarray(rig.cameras.cam_from_world[v], np.float64)
-        ref, z = _project_np(T, np.asarray(rig.cameras.focal[v]),
-                             np.asarray(rig.cameras.principal[v]), joints)
+        ref, z = _project_np(
+            T, np.asarray(rig.cameras.focal[v]), np.asarray(rig.cameras.principal[v]), joints
+        )
         np.testing.assert_allclose(uv[v][valid], ref[valid], atol=0.05)
-        inside = ((ref[..., 0] >= 0) & (ref[..., 0] <= 159) & (ref[..., 1] >= 0)
-                  & (ref[..., 1] <= 119) & (z > 0))
+        inside = (
+            (ref[..., 0] >= 0)
+            & (ref[..., 0] <= 159)
+            & (ref[..., 1] >= 0)
+            & (ref[..., 1] <= 119)
+            & (z > 0)
+        )
         np.testing.assert_array_equal(vis[v], inside & valid)
 
 
@@ -87,16 +112,15 @@ def test_3d_plot_pr_curves_heatmap_and_save(tmp_path):
     fig = viz.plot_skeletons_3d(sk, labels=["a", "b"], styles=["-", "--"], rig=rig)
     p = viz.save_figure(fig, tmp_path / "sub" / "s3d.png")
     assert (tmp_path / "sub" / "s3d.png").stat().st_size > 1000 and p.endswith("s3d.png")
-    fig = viz.plot_pr_curves({"x": {"recall": [0, 0.5, 1], "precision": [1, 0.8, 0.5],
-                                    "ap": 0.7}})
+    fig = viz.plot_pr_curves({"x": {"recall": [0, 0.5, 1], "precision": [1, 0.8, 0.5], "ap": 0.7}})
     assert "AP 70.0" in fig.axes[0].get_legend().get_texts()[0].get_text()
-    fig = viz.plot_heatmap(np.arange(6.0).reshape(2, 3), row_labels=[1, 2],
-                           col_labels=["a", "b", "c"], mark_min=True)
+    fig = viz.plot_heatmap(
+        np.arange(6.0).reshape(2, 3), row_labels=[1, 2], col_labels=["a", "b", "c"], mark_min=True
+    )
     viz.save_figure(fig, tmp_path / "h.png")
     fig = viz.plot_curves([1, 2, 3], {"t": [1, 4, 9]}, xlabel="n", ylabel="s", logy=True)
     viz.save_figure(fig, tmp_path / "c.png")
-    fig = viz.plot_score_maps(rng.random((NUM_JOINTS, 6, 8)),
-                              image=np.zeros((48, 64, 3), np.uint8))
+    fig = viz.plot_score_maps(rng.random((NUM_JOINTS, 6, 8)), image=np.zeros((48, 64, 3), np.uint8))
     viz.save_figure(fig, tmp_path / "m.png")
     assert len(list(tmp_path.glob("*.png"))) == 3
 

@@ -92,8 +92,9 @@ def parse_image_id(image_id: int) -> tuple[int, int, int]:
     """(day, cam, index) of an MVOR image id (e.g. 20010000228 → (2, 1, 228))."""
     image_id = int(image_id)
     if image_id < DAY_FACTOR:
-        raise ValueError(f"image id {image_id} does not follow MVOR's day*10^10 + cam*10^7 + "
-                         f"index pattern")
+        raise ValueError(
+            f"image id {image_id} does not follow MVOR's day*10^10 + cam*10^7 + index pattern"
+        )
     return image_id // DAY_FACTOR, (image_id % DAY_FACTOR) // CAM_FACTOR, image_id % CAM_FACTOR
 
 
@@ -108,15 +109,18 @@ def multiview_id(image_ids: Iterable[int]) -> str:
 def _matrix(value, where: str) -> np.ndarray:
     arr = np.asarray(value, np.float64)
     if arr.size != 16:
-        raise ValueError(f"{where}: expected a 4x4 matrix (16 values, row-major), got "
-                         f"{arr.size} values")
+        raise ValueError(
+            f"{where}: expected a 4x4 matrix (16 values, row-major), got {arr.size} values"
+        )
     arr = arr.reshape(4, 4)
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{where}: matrix has non-finite entries: {arr.tolist()}")
     det = np.linalg.det(arr[:3, :3])
     if abs(det) < 1e-6 or not np.allclose(arr[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"{where}: transform is not invertible (det of the 3x3 part {det:.3g}, "
-                         f"last row {arr[3].tolist()}): {arr.tolist()}")
+        raise ValueError(
+            f"{where}: transform is not invertible (det of the 3x3 part {det:.3g}, "
+            f"last row {arr[3].tolist()}): {arr.tolist()}"
+        )
     return arr
 
 
@@ -161,8 +165,10 @@ def rig_from_camparams(cam_params: dict, *, where: str = "camParams") -> Rig:
         dist = np.asarray(k.get("distortion", np.zeros(5)), np.float64).reshape(-1)
         size = np.asarray(_key(k, "imagesize", w)).reshape(-1)
         if focal.shape != (2,) or principal.shape != (2,) or size.shape != (2,):
-            raise ValueError(f"{w}: focallength, principalpoint and imagesize need 2 values each, "
-                             f"got {focal.tolist()}, {principal.tolist()}, {size.tolist()}")
+            raise ValueError(
+                f"{w}: focallength, principalpoint and imagesize need 2 values each, "
+                f"got {focal.tolist()}, {principal.tolist()}, {size.tolist()}"
+            )
         if dist.shape != (5,):
             raise ValueError(f"{w}.distortion: expected 5 coefficients, got {dist.tolist()}")
         if float(k.get("skew_value", 0) or 0) != 0:
@@ -170,8 +176,16 @@ def rig_from_camparams(cam_params: dict, *, where: str = "camParams") -> Rig:
         T = room @ _matrix(e, f"{where}.extrinsics[{v}]")
         world_from_cam.append(T)
         try:
-            cameras.append(make_camera(focal, principal, np.linalg.inv(T), dist=dist,
-                                       width=int(size[0]), height=int(size[1])))
+            cameras.append(
+                make_camera(
+                    focal,
+                    principal,
+                    np.linalg.inv(T),
+                    dist=dist,
+                    width=int(size[0]),
+                    height=int(size[1]),
+                )
+            )
         except ValueError as err:
             raise ValueError(f"{w}: {err}") from None
     try:
@@ -195,18 +209,22 @@ def camparams_from_rig(rig: Rig) -> dict:
     world_from_ref = np.asarray(rig.world_from_ref, np.float64)
     d = world_from_ref - world_from_cam[0]
     if np.abs(d[:3, :3]).max() > 1e-4 or np.abs(d[:3, 3]).max() > 0.1:
-        raise ValueError("camparams_from_rig: MVOR stores 3D in camera 1's frame, but this rig's "
-                         "world_from_ref differs from its first camera's world_from_cam")
+        raise ValueError(
+            "camparams_from_rig: MVOR stores 3D in camera 1's frame, but this rig's "
+            "world_from_ref differs from its first camera's world_from_cam"
+        )
     ref_from_world = np.linalg.inv(world_from_ref)
     intrinsics, extrinsics = [], []
     for v in range(rig.num_views):
-        intrinsics.append({
-            "focallength": np.asarray(cams.focal[v], np.float64).tolist(),
-            "principalpoint": np.asarray(cams.principal[v], np.float64).tolist(),
-            "distortion": np.asarray(cams.dist[v], np.float64).tolist(),
-            "imagesize": [int(cams.width), int(cams.height)],
-            "skew_value": 0,
-        })
+        intrinsics.append(
+            {
+                "focallength": np.asarray(cams.focal[v], np.float64).tolist(),
+                "principalpoint": np.asarray(cams.principal[v], np.float64).tolist(),
+                "distortion": np.asarray(cams.dist[v], np.float64).tolist(),
+                "imagesize": [int(cams.width), int(cams.height)],
+                "skew_value": 0,
+            }
+        )
         E = np.eye(4) if v == 0 else ref_from_world @ world_from_cam[v]
         E[3] = (0.0, 0.0, 0.0, 1.0)
         extrinsics.append(E.reshape(-1).tolist())
@@ -220,9 +238,13 @@ def camparams_from_rig(rig: Rig) -> dict:
 def _rigs_equal(a: Rig, b: Rig) -> bool:
     if a.num_views != b.num_views or a.image_size != b.image_size:
         return False
-    pairs = [(a.cameras.focal, b.cameras.focal), (a.cameras.principal, b.cameras.principal),
-             (a.cameras.dist, b.cameras.dist), (a.cameras.cam_from_world, b.cameras.cam_from_world),
-             (a.world_from_ref, b.world_from_ref)]
+    pairs = [
+        (a.cameras.focal, b.cameras.focal),
+        (a.cameras.principal, b.cameras.principal),
+        (a.cameras.dist, b.cameras.dist),
+        (a.cameras.cam_from_world, b.cameras.cam_from_world),
+        (a.world_from_ref, b.world_from_ref),
+    ]
     return all(np.allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-4) for x, y in pairs)
 
 
@@ -239,8 +261,9 @@ def _read_png(path, kind: str, dtype, channels: int, expected: str) -> np.ndarra
         raise ValueError(f"cannot decode {kind} image {path}")
     ok_shape = img.ndim == 2 if channels == 1 else (img.ndim == 3 and img.shape[2] == channels)
     if img.dtype != dtype or not ok_shape:
-        raise ValueError(f"{kind} image {path}: expected {expected}, got dtype {img.dtype} "
-                         f"shape {img.shape}")
+        raise ValueError(
+            f"{kind} image {path}: expected {expected}, got dtype {img.dtype} shape {img.shape}"
+        )
     return img
 
 
@@ -304,8 +327,10 @@ def _parse_calibrations(data: dict, source: str) -> list[tuple[set[int] | None, 
     elif isinstance(info, list):
         entries, base = info, "cameras_info"
     else:
-        raise ValueError(f"{source}: cameras_info must hold a 'camParams' object or a list of "
-                         f"per-day calibrations")
+        raise ValueError(
+            f"{source}: cameras_info must hold a 'camParams' object or a list of "
+            f"per-day calibrations"
+        )
     if not entries:
         raise ValueError(f"{source}: {base} is an empty list")
     # Recording dates of the days, for calibrations named by date.
@@ -325,12 +350,15 @@ def _parse_calibrations(data: dict, source: str) -> list[tuple[set[int] | None, 
         elif "date_identifier" in e:
             dated.append((str(e["date_identifier"])[:8], f"{where}.camParams", params))
         else:
-            raise ValueError(f"{where}: a per-day calibration needs 'day_ids', 'day_id' or "
-                             f"'date_identifier'")
+            raise ValueError(
+                f"{where}: a per-day calibration needs 'day_ids', 'day_id' or 'date_identifier'"
+            )
     if dated:
         if not day_dates:
-            raise ValueError(f"{source}: calibrations named by date_identifier need "
-                             f"dataset_info.datasetid_2_num to know each day's date")
+            raise ValueError(
+                f"{source}: calibrations named by date_identifier need "
+                f"dataset_info.datasetid_2_num to know each day's date"
+            )
         dated.sort(key=lambda t: t[0])
         for day, date in sorted(day_dates.items()):
             chosen = [t for t in dated if t[0] <= date]
@@ -350,8 +378,9 @@ class MVORDataset:
       images: image id → :class:`ImageInfo`.
     """
 
-    def __init__(self, data: dict, *, root: str | os.PathLike | None = None,
-                 source: str = "<memory>"):
+    def __init__(
+        self, data: dict, *, root: str | os.PathLike | None = None, source: str = "<memory>"
+    ):
         self.json = data
         self.root = None if root is None else Path(root)
         self.source = str(source)
@@ -415,10 +444,14 @@ class MVORDataset:
     def _parse_image(e: dict, where: str) -> ImageInfo:
         try:
             info = ImageInfo(
-                id=int(_key(e, "id", where)), file_name=str(_key(e, "file_name", where)),
-                width=int(_key(e, "width", where)), height=int(_key(e, "height", where)),
-                cam_id=int(_key(e, "cam_id", where)), day_id=int(_key(e, "day_id", where)),
-                date_captured=str(e.get("date_captured", "")))
+                id=int(_key(e, "id", where)),
+                file_name=str(_key(e, "file_name", where)),
+                width=int(_key(e, "width", where)),
+                height=int(_key(e, "height", where)),
+                cam_id=int(_key(e, "cam_id", where)),
+                day_id=int(_key(e, "day_id", where)),
+                date_captured=str(e.get("date_captured", "")),
+            )
         except (TypeError, ValueError) as err:
             raise ValueError(f"{where}: {err}") from None
         if info.width <= 0 or info.height <= 0:
@@ -435,17 +468,25 @@ class MVORDataset:
         else:
             kp = np.asarray(_key(e, "keypoints", where), np.float64).reshape(-1)
         if kp.size != NUM_JOINTS * 3:
-            raise ValueError(f"{where}: 'keypoints' must have {NUM_JOINTS * 3} values "
-                             f"({NUM_JOINTS} x (x, y, v)), got {kp.size}")
+            raise ValueError(
+                f"{where}: 'keypoints' must have {NUM_JOINTS * 3} values "
+                f"({NUM_JOINTS} x (x, y, v)), got {kp.size}"
+            )
         bbox = np.asarray(_key(e, "bbox", where), np.float64).reshape(-1)
         if bbox.size != 4:
             raise ValueError(f"{where}: 'bbox' must have 4 values [x, y, w, h], got {bbox.size}")
         if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(bbox))):
             raise ValueError(f"{where}: non-finite keypoints or bbox")
-        return Person2D(image_id=iid, person_id=int(e.get("person_id", -1)),
-                        role=str(e.get("person_role", "clinician")), keypoints=kp, bbox=bbox,
-                        only_bbox=only_bbox, annotation_id=int(e.get("id", -1)),
-                        face_blurred=bool(e.get("face_blurred", 0)))
+        return Person2D(
+            image_id=iid,
+            person_id=int(e.get("person_id", -1)),
+            role=str(e.get("person_role", "clinician")),
+            keypoints=kp,
+            bbox=bbox,
+            only_bbox=only_bbox,
+            annotation_id=int(e.get("id", -1)),
+            face_blurred=bool(e.get("face_blurred", 0)),
+        )
 
     def _parse_person3d(self, e: dict, where: str) -> Person3D:
         fid = str(_key(e, "image_ids", where))
@@ -453,9 +494,11 @@ class MVORDataset:
             raise ValueError(f"{where}: image_ids {fid!r} is not a frame of 'multiview_images'")
         kp = np.asarray(_key(e, "keypoints3D", where), np.float64).reshape(-1)
         if kp.size % 4 or kp.size // 4 < NUM_JOINTS:
-            raise ValueError(f"{where}: 'keypoints3D' must have 4 values (X, Y, Z, v) per point "
-                             f"and at least {NUM_JOINTS} points ({MVOR_NUM_POINTS3D} in MVOR), "
-                             f"got {kp.size} values")
+            raise ValueError(
+                f"{where}: 'keypoints3D' must have 4 values (X, Y, Z, v) per point "
+                f"and at least {NUM_JOINTS} points ({MVOR_NUM_POINTS3D} in MVOR), "
+                f"got {kp.size} values"
+            )
         if not np.all(np.isfinite(kp)):
             raise ValueError(f"{where}: non-finite keypoints3D")
         pts = kp.reshape(-1, 4)
@@ -471,10 +514,16 @@ class MVORDataset:
                 if match:
                     role = match[0]
                     break
-        return Person3D(frame_id=fid, person_id=pid, keypoints=joints, visibility=vis,
-                        role=str(role), extra_keypoints=pts[NUM_JOINTS:],
-                        ref_camera=int(e.get("ref_camera", 0)),
-                        annotation_id=str(e.get("id", "")))
+        return Person3D(
+            frame_id=fid,
+            person_id=pid,
+            keypoints=joints,
+            visibility=vis,
+            role=str(role),
+            extra_keypoints=pts[NUM_JOINTS:],
+            ref_camera=int(e.get("ref_camera", 0)),
+            annotation_id=str(e.get("id", "")),
+        )
 
     def _first_frame_of_day(self, day: int) -> str:
         return next(fid for fid in self.frame_ids if self.day_of(fid) == day)
@@ -491,8 +540,10 @@ class MVORDataset:
 
     def __getitem__(self, index: int) -> MultiViewFrame:
         if not isinstance(index, (int, np.integer)):
-            raise TypeError(f"MVORDataset index must be an int, got {type(index).__name__}; "
-                            f"use .frame(frame_id) for ids")
+            raise TypeError(
+                f"MVORDataset index must be an int, got {type(index).__name__}; "
+                f"use .frame(frame_id) for ids"
+            )
         return self.frame(self.frame_ids[index])
 
     def __iter__(self) -> Iterator[MultiViewFrame]:
@@ -572,10 +623,16 @@ class MVORDataset:
             color = np.stack([self.load_color(i) for i in ids])
             depth = np.stack([self.load_depth(i) for i in ids])
         return MultiViewFrame(
-            frame_id=frame_id, image_ids=ids, day=self.day_of(frame_id),
-            rig=self.rig_for(frame_id), color=color, depth=depth,
-            persons2d=[self.persons2d(i) for i in ids], persons3d=self.persons3d(frame_id),
-            images=[self.images[i] for i in ids])
+            frame_id=frame_id,
+            image_ids=ids,
+            day=self.day_of(frame_id),
+            rig=self.rig_for(frame_id),
+            color=color,
+            depth=depth,
+            persons2d=[self.persons2d(i) for i in ids],
+            persons3d=self.persons3d(frame_id),
+            images=[self.images[i] for i in ids],
+        )
 
     def split(self, days: int | Iterable[int]) -> MVORDataset:
         """The frames recorded on ``days`` (same root), as a new dataset whose ``json`` holds
@@ -583,8 +640,10 @@ class MVORDataset:
         days = {int(days)} if isinstance(days, (int, np.integer)) else {int(d) for d in days}
         unknown = days - set(self.days)
         if unknown:
-            raise ValueError(f"{self.source}: split asks for days {sorted(unknown)} but the "
-                             f"dataset has days {self.days}")
+            raise ValueError(
+                f"{self.source}: split asks for days {sorted(unknown)} but the "
+                f"dataset has days {self.days}"
+            )
         fids = {fid for fid in self.frame_ids if self.day_of(fid) in days}
         return self._restricted(fids, f"{self.source}[days {sorted(days)}]")
 
@@ -606,8 +665,7 @@ class MVORDataset:
         d["images"] = [e for e in self.json["images"] if int(e["id"]) in iids]
         d["multiview_images"] = [e for e in self.json["multiview_images"] if str(e["id"]) in fids]
         d["annotations"] = [e for e in self.json["annotations"] if int(e["image_id"]) in iids]
-        d["annotations3D"] = [e for e in self.json["annotations3D"]
-                              if str(e["image_ids"]) in fids]
+        d["annotations3D"] = [e for e in self.json["annotations3D"] if str(e["image_ids"]) in fids]
         return MVORDataset(d, root=self.root, source=source)
 
     def _root_required(self) -> Path:
@@ -618,16 +676,21 @@ class MVORDataset:
     def _check_size(self, image_id: int, img: np.ndarray, path: Path) -> None:
         info = self.images[int(image_id)]
         if img.shape[:2] != (info.height, info.width):
-            raise ValueError(f"image {path}: size {img.shape[1]}x{img.shape[0]} differs from the "
-                             f"annotation's {info.width}x{info.height}")
+            raise ValueError(
+                f"image {path}: size {img.shape[1]}x{img.shape[0]} differs from the "
+                f"annotation's {info.width}x{info.height}"
+            )
 
     def __repr__(self) -> str:
-        return (f"MVORDataset({self.source!r}, frames={len(self)}, days={self.days}, "
-                f"root={str(self.root) if self.root else None!r})")
+        return (
+            f"MVORDataset({self.source!r}, frames={len(self)}, days={self.days}, "
+            f"root={str(self.root) if self.root else None!r})"
+        )
 
 
-def load_mvor(annotations_path: str | os.PathLike,
-              root: str | os.PathLike | None = None) -> MVORDataset:
+def load_mvor(
+    annotations_path: str | os.PathLike, root: str | os.PathLike | None = None
+) -> MVORDataset:
     """Loads an MVOR annotation file.
 
     Args:
@@ -654,10 +717,15 @@ def load_mvor(annotations_path: str | os.PathLike,
 
 
 def _categories() -> list[dict]:
-    return [{
-        "supercategory": "person", "id": "1", "name": "person",
-        "keypoints": list(JOINT_NAMES), "skeleton": [[a + 1, b + 1] for a, b in DRAW_EDGES],
-    }]
+    return [
+        {
+            "supercategory": "person",
+            "id": "1",
+            "name": "person",
+            "keypoints": list(JOINT_NAMES),
+            "skeleton": [[a + 1, b + 1] for a, b in DRAW_EDGES],
+        }
+    ]
 
 
 class MVORWriter:
@@ -678,10 +746,15 @@ class MVORWriter:
         ds = load_mvor(out_dir / "annotations/mvor.json", root=out_dir)
     """
 
-    def __init__(self, out_dir: str | os.PathLike, *,
-                 annotation_file: str = "annotations/mvor.json",
-                 info: dict | None = None, dataset_info: dict | None = None,
-                 flush_every: int = 0):
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        *,
+        annotation_file: str = "annotations/mvor.json",
+        info: dict | None = None,
+        dataset_info: dict | None = None,
+        flush_every: int = 0,
+    ):
         """
         Args:
           out_dir: dataset root to create.
@@ -692,8 +765,10 @@ class MVORWriter:
         """
         self.out_dir = Path(out_dir)
         self.annotation_path = self.out_dir / annotation_file
-        self.info = info or {"description": "MVOR-layout dataset written by mvpose_jax",
-                             "version": "1.0"}
+        self.info = info or {
+            "description": "MVOR-layout dataset written by mvpose_jax",
+            "version": "1.0",
+        }
         self.dataset_info = dataset_info
         self.flush_every = int(flush_every)
         self._images: list[dict] = []
@@ -730,39 +805,52 @@ class MVORWriter:
         fid = str(frame.frame_id)
         V = len(frame.image_ids)
         if fid != multiview_id(frame.image_ids):
-            raise ValueError(f"frame {fid!r}: frame_id must be its image ids joined by '_' "
-                             f"({multiview_id(frame.image_ids)!r})")
+            raise ValueError(
+                f"frame {fid!r}: frame_id must be its image ids joined by '_' "
+                f"({multiview_id(frame.image_ids)!r})"
+            )
         if fid in self._frame_ids:
             raise ValueError(f"frame {fid!r} was already added")
         if frame.rig.num_views != V:
-            raise ValueError(f"frame {fid}: {V} image ids but the rig has {frame.rig.num_views} "
-                             f"cameras")
+            raise ValueError(
+                f"frame {fid}: {V} image ids but the rig has {frame.rig.num_views} cameras"
+            )
         H, W = frame.rig.image_size
         for v, iid in enumerate(frame.image_ids):
             day, cam, _ = parse_image_id(iid)
             if day != frame.day or cam != v + 1:
-                raise ValueError(f"frame {fid}: image id {iid} decodes to day {day} camera {cam}, "
-                                 f"expected day {frame.day} camera {v + 1}")
+                raise ValueError(
+                    f"frame {fid}: image id {iid} decodes to day {day} camera {cam}, "
+                    f"expected day {frame.day} camera {v + 1}"
+                )
         if (frame.color is None) != (frame.depth is None):
             raise ValueError(f"frame {fid}: give both color and depth, or neither")
         if frame.color is not None:
             color, depth = np.asarray(frame.color), np.asarray(frame.depth)
             if color.shape != (V, H, W, 3) or color.dtype != np.uint8:
-                raise ValueError(f"frame {fid}: color must be ({V}, {H}, {W}, 3) uint8, got "
-                                 f"{color.shape} {color.dtype}")
+                raise ValueError(
+                    f"frame {fid}: color must be ({V}, {H}, {W}, 3) uint8, got "
+                    f"{color.shape} {color.dtype}"
+                )
             if depth.shape != (V, H, W) or depth.dtype != np.uint16:
-                raise ValueError(f"frame {fid}: depth must be ({V}, {H}, {W}) uint16 mm, got "
-                                 f"{depth.shape} {depth.dtype}")
+                raise ValueError(
+                    f"frame {fid}: depth must be ({V}, {H}, {W}) uint16 mm, got "
+                    f"{depth.shape} {depth.dtype}"
+                )
         if len(frame.persons2d) not in (0, V):
-            raise ValueError(f"frame {fid}: persons2d must have one list per view ({V}), got "
-                             f"{len(frame.persons2d)}")
+            raise ValueError(
+                f"frame {fid}: persons2d must have one list per view ({V}), got "
+                f"{len(frame.persons2d)}"
+            )
         for p in frame.persons3d:
             if p.frame_id != fid:
                 raise ValueError(f"frame {fid}: a Person3D carries frame_id {p.frame_id!r}")
         prev = self._rigs.get(frame.day)
         if prev is not None and not _rigs_equal(prev, frame.rig):
-            raise ValueError(f"frame {fid}: its calibration differs from earlier frames of day "
-                             f"{frame.day} (MVOR stores one calibration per day at most)")
+            raise ValueError(
+                f"frame {fid}: its calibration differs from earlier frames of day "
+                f"{frame.day} (MVOR stores one calibration per day at most)"
+            )
         camparams_from_rig(frame.rig)  # checks the reference frame before anything is written
 
         infos = list(frame.images) if len(frame.images) == V else []
@@ -773,22 +861,31 @@ class MVORWriter:
                 raise ValueError(f"frame {fid}: images[{v}].id {infos[v].id} != image id {iid}")
             name = infos[v].file_name if infos else f"day{day}/cam{cam}/color/{index:06d}.png"
             depth_file_name(name)
-            entries.append({
-                "id": int(iid), "file_name": name, "width": int(W), "height": int(H),
-                "cam_id": cam, "day_id": day,
-                "date_captured": infos[v].date_captured if infos else "",
-            })
+            entries.append(
+                {
+                    "id": int(iid),
+                    "file_name": name,
+                    "width": int(W),
+                    "height": int(H),
+                    "cam_id": cam,
+                    "day_id": day,
+                    "date_captured": infos[v].date_captured if infos else "",
+                }
+            )
         if frame.color is not None:
             for v, e in enumerate(entries):
-                _png_atomic(self.out_dir / e["file_name"],
-                            np.ascontiguousarray(color[v][..., ::-1]))
+                _png_atomic(
+                    self.out_dir / e["file_name"], np.ascontiguousarray(color[v][..., ::-1])
+                )
                 _png_atomic(self.out_dir / depth_file_name(e["file_name"]), depth[v])
 
         for v, people in enumerate(frame.persons2d):
             for p in people:
                 if p.image_id != frame.image_ids[v]:
-                    raise ValueError(f"frame {fid}: a Person2D of view {v} carries image_id "
-                                     f"{p.image_id}, expected {frame.image_ids[v]}")
+                    raise ValueError(
+                        f"frame {fid}: a Person2D of view {v} carries image_id "
+                        f"{p.image_id}, expected {frame.image_ids[v]}"
+                    )
                 self._ann2d.append(self._entry2d(p))
         for p in frame.persons3d:
             self._ann3d.append(self._entry3d(p))
@@ -808,10 +905,15 @@ class MVORWriter:
         self._used_id2d.add(aid)
         kp = [[float(x), float(y), int(round(v))] for x, y, v in p.keypoints]
         return {
-            "id": aid, "image_id": int(p.image_id), "person_id": int(p.person_id),
-            "person_role": p.role, "category_id": "1",
-            "keypoints": [c for k in kp for c in k], "bbox": [float(b) for b in p.bbox],
-            "only_bbox": int(p.only_bbox), "face_blurred": int(p.face_blurred),
+            "id": aid,
+            "image_id": int(p.image_id),
+            "person_id": int(p.person_id),
+            "person_role": p.role,
+            "category_id": "1",
+            "keypoints": [c for k in kp for c in k],
+            "bbox": [float(b) for b in p.bbox],
+            "only_bbox": int(p.only_bbox),
+            "face_blurred": int(p.face_blurred),
         }
 
     def _entry3d(self, p: Person3D) -> dict:
@@ -827,12 +929,16 @@ class MVORWriter:
         pts[valid, 3] = p.visibility[valid]
         extra = p.extra_keypoints
         if extra.shape[0] < MVOR_NUM_POINTS3D - NUM_JOINTS:
-            extra = np.concatenate([extra, np.zeros((MVOR_NUM_POINTS3D - NUM_JOINTS
-                                                     - extra.shape[0], 4))])
+            extra = np.concatenate(
+                [extra, np.zeros((MVOR_NUM_POINTS3D - NUM_JOINTS - extra.shape[0], 4))]
+            )
         pts = np.concatenate([pts, extra])
         return {
-            "id": aid, "image_ids": p.frame_id, "person_id": int(p.person_id),
-            "person_role": p.role, "ref_camera": int(p.ref_camera),
+            "id": aid,
+            "image_ids": p.frame_id,
+            "person_id": int(p.person_id),
+            "person_role": p.role,
+            "ref_camera": int(p.ref_camera),
             "keypoints3D": [float(c) for c in pts.reshape(-1)],
         }
 
@@ -879,4 +985,3 @@ class MVORWriter:
             self.flush()
             self._closed = True
         return self.annotation_path
-

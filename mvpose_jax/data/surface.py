@@ -33,8 +33,16 @@ from mvpose_jax.data.mvor import MVORDataset
 from mvpose_jax.skeleton import NUM_JOINTS
 
 
-def surface_joints(joints, valid, depth, rig: geometry.Rig, *, median_size: int = 7,
-                   in_front_mm: float = 150.0, behind_mm: float = 50.0):
+def surface_joints(
+    joints,
+    valid,
+    depth,
+    rig: geometry.Rig,
+    *,
+    median_size: int = 7,
+    in_front_mm: float = 150.0,
+    behind_mm: float = 50.0,
+):
     """Joints moved onto the depth surface of the views that see them (module docstring).
 
     Args:
@@ -56,21 +64,27 @@ def surface_joints(joints, valid, depth, rig: geometry.Rig, *, median_size: int 
     valid = np.asarray(valid, bool)
     depth = np.asarray(depth)
     if joints.ndim != 3 or joints.shape[-1] != 3 or valid.shape != joints.shape[:2]:
-        raise ValueError(f"surface_joints: joints must be (P, J, 3) with valid (P, J), got "
-                         f"{joints.shape} and {valid.shape}")
+        raise ValueError(
+            f"surface_joints: joints must be (P, J, 3) with valid (P, J), got "
+            f"{joints.shape} and {valid.shape}"
+        )
     if depth.ndim != 3 or depth.shape[0] != rig.num_views:
-        raise ValueError(f"surface_joints: depth must be (V={rig.num_views}, H, W), got "
-                         f"{depth.shape}")
+        raise ValueError(
+            f"surface_joints: depth must be (V={rig.num_views}, H, W), got {depth.shape}"
+        )
     if depth.shape[1:] != tuple(rig.image_size):
-        raise ValueError(f"surface_joints: depth images are {depth.shape[1:]} but the rig's "
-                         f"images are {tuple(rig.image_size)}")
+        raise ValueError(
+            f"surface_joints: depth images are {depth.shape[1:]} but the rig's "
+            f"images are {tuple(rig.image_size)}"
+        )
     if in_front_mm < 0 or behind_mm < 0:
-        raise ValueError(f"surface_joints: in_front_mm and behind_mm must be >= 0, got "
-                         f"{in_front_mm}, {behind_mm}")
+        raise ValueError(
+            f"surface_joints: in_front_mm and behind_mm must be >= 0, got "
+            f"{in_front_mm}, {behind_mm}"
+        )
     if joints.size == 0:
         return joints.copy(), np.zeros(valid.shape, np.int64)
-    filtered = np.asarray(ops.masked_median_filter(jnp.asarray(depth), median_size),
-                          np.float64)
+    filtered = np.asarray(ops.masked_median_filter(jnp.asarray(depth), median_size), np.float64)
     h, w = depth.shape[1:]
     pts = jnp.asarray(joints.reshape(-1, 3), jnp.float32)
     total = np.zeros((pts.shape[0], 3))
@@ -83,19 +97,31 @@ def surface_joints(joints, valid, depth, rig: geometry.Rig, *, median_size: int 
         d = np.where(inside, filtered[v, np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)], 0.0)
         ok = inside & (d > 0) & (d >= z - in_front_mm) & (d <= z + behind_mm)
         on_surface = np.asarray(
-            geometry.camera_to_world(cam, geometry.backproject(
-                cam, jnp.asarray(uv, jnp.float32), jnp.asarray(d, jnp.float32))), np.float64)
+            geometry.camera_to_world(
+                cam,
+                geometry.backproject(
+                    cam, jnp.asarray(uv, jnp.float32), jnp.asarray(d, jnp.float32)
+                ),
+            ),
+            np.float64,
+        )
         total += np.where(ok[:, None], on_surface, 0.0)
         count += ok
     count = count.reshape(valid.shape) * valid
-    moved = np.where(count[..., None] > 0,
-                     total.reshape(joints.shape) / np.maximum(count, 1)[..., None], joints)
+    moved = np.where(
+        count[..., None] > 0, total.reshape(joints.shape) / np.maximum(count, 1)[..., None], joints
+    )
     return moved, count
 
 
-def surface_annotations(dataset: MVORDataset, *, median_size: int = 7,
-                        in_front_mm: float = 150.0, behind_mm: float = 50.0,
-                        progress=None) -> MVORDataset:
+def surface_annotations(
+    dataset: MVORDataset,
+    *,
+    median_size: int = 7,
+    in_front_mm: float = 150.0,
+    behind_mm: float = 50.0,
+    progress=None,
+) -> MVORDataset:
     """A copy of ``dataset`` whose 3D annotations lie on the depth surface (module doc).
 
     Args:
@@ -112,8 +138,10 @@ def surface_annotations(dataset: MVORDataset, *, median_size: int = 7,
       FileNotFoundError: naming a depth image that is missing.
     """
     if dataset.root is None:
-        raise ValueError(f"surface_annotations: {dataset.source} was loaded without an image "
-                         f"root; the depth images are needed")
+        raise ValueError(
+            f"surface_annotations: {dataset.source} was loaded without an image "
+            f"root; the depth images are needed"
+        )
     data = copy.deepcopy(dataset.json)
     by_frame: dict[str, list[dict]] = {}
     for entry in data["annotations3D"]:
@@ -123,15 +151,22 @@ def surface_annotations(dataset: MVORDataset, *, median_size: int = 7,
         depth = np.stack([dataset.load_depth(iid) for iid in dataset.image_ids_of(fid)])
         pts = [np.asarray(e["keypoints3D"], np.float64).reshape(-1, 4) for e in entries]
         ref = np.stack([p[:NUM_JOINTS, :3] for p in pts])
-        valid = np.stack([(p[:NUM_JOINTS, 3] > 0) & ~np.all(p[:NUM_JOINTS, :3] == 0, axis=1)
-                          for p in pts])
-        room = np.asarray(geometry.ref_to_world(rig, jnp.asarray(ref, jnp.float32)),
-                          np.float64)
-        moved, count = surface_joints(room, valid, depth, rig,
-                                      median_size=median_size, in_front_mm=in_front_mm,
-                                      behind_mm=behind_mm)
-        new_ref = np.asarray(geometry.world_to_ref(rig, jnp.asarray(moved, jnp.float32)),
-                             np.float64)
+        valid = np.stack(
+            [(p[:NUM_JOINTS, 3] > 0) & ~np.all(p[:NUM_JOINTS, :3] == 0, axis=1) for p in pts]
+        )
+        room = np.asarray(geometry.ref_to_world(rig, jnp.asarray(ref, jnp.float32)), np.float64)
+        moved, count = surface_joints(
+            room,
+            valid,
+            depth,
+            rig,
+            median_size=median_size,
+            in_front_mm=in_front_mm,
+            behind_mm=behind_mm,
+        )
+        new_ref = np.asarray(
+            geometry.world_to_ref(rig, jnp.asarray(moved, jnp.float32)), np.float64
+        )
         for e, p, r, c in zip(entries, pts, new_ref, count):
             p = p.copy()
             p[:NUM_JOINTS, :3] = np.where((c > 0)[:, None], r, p[:NUM_JOINTS, :3])

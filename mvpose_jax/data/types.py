@@ -42,13 +42,16 @@ class Person2D:
     def __post_init__(self):
         kp = np.asarray(self.keypoints, np.float64)
         if kp.size != NUM_JOINTS * 3:
-            raise ValueError(f"Person2D image {self.image_id}: keypoints must hold {NUM_JOINTS}x3 "
-                             f"values, got shape {kp.shape}")
+            raise ValueError(
+                f"Person2D image {self.image_id}: keypoints must hold {NUM_JOINTS}x3 "
+                f"values, got shape {kp.shape}"
+            )
         self.keypoints = kp.reshape(NUM_JOINTS, 3)
         bbox = np.asarray(self.bbox, np.float64)
         if bbox.size != 4:
-            raise ValueError(f"Person2D image {self.image_id}: bbox must be [x, y, w, h], got "
-                             f"shape {bbox.shape}")
+            raise ValueError(
+                f"Person2D image {self.image_id}: bbox must be [x, y, w, h], got shape {bbox.shape}"
+            )
         self.bbox = bbox.reshape(4)
         self.only_bbox = bool(self.only_bbox)
         self.face_blurred = bool(self.face_blurred)
@@ -89,19 +92,25 @@ class Person3D:
     def __post_init__(self):
         kp = np.asarray(self.keypoints, np.float64)
         if kp.size != NUM_JOINTS * 3:
-            raise ValueError(f"Person3D frame {self.frame_id}: keypoints must hold {NUM_JOINTS}x3 "
-                             f"values, got shape {kp.shape}")
+            raise ValueError(
+                f"Person3D frame {self.frame_id}: keypoints must hold {NUM_JOINTS}x3 "
+                f"values, got shape {kp.shape}"
+            )
         self.keypoints = kp.reshape(NUM_JOINTS, 3)
         vis = np.asarray(self.visibility)
         if vis.size != NUM_JOINTS:
-            raise ValueError(f"Person3D frame {self.frame_id}: visibility must hold {NUM_JOINTS} "
-                             f"values, got shape {vis.shape}")
+            raise ValueError(
+                f"Person3D frame {self.frame_id}: visibility must hold {NUM_JOINTS} "
+                f"values, got shape {vis.shape}"
+            )
         self.visibility = vis.astype(np.int32).reshape(NUM_JOINTS)
         extra = np.zeros((0, 4)) if self.extra_keypoints is None else self.extra_keypoints
         extra = np.asarray(extra, np.float64)
         if extra.size % 4:
-            raise ValueError(f"Person3D frame {self.frame_id}: extra_keypoints must be (K, 4), "
-                             f"got shape {extra.shape}")
+            raise ValueError(
+                f"Person3D frame {self.frame_id}: extra_keypoints must be (K, 4), "
+                f"got shape {extra.shape}"
+            )
         self.extra_keypoints = extra.reshape(-1, 4)
 
     @property
@@ -141,8 +150,10 @@ def depth_file_name(color_file_name: str) -> str:
     """The depth image path of an MVOR colour image path (``/color/`` → ``/depth/``)."""
     parts = color_file_name.replace("\\", "/").split("/")
     if "color" not in parts:
-        raise ValueError(f"image file name {color_file_name!r} has no 'color' folder; MVOR "
-                         f"stores dayN/camM/color/NNNNNN.png")
+        raise ValueError(
+            f"image file name {color_file_name!r} has no 'color' folder; MVOR "
+            f"stores dayN/camM/color/NNNNNN.png"
+        )
     i = len(parts) - 1 - parts[::-1].index("color")
     parts[i] = "depth"
     return "/".join(parts)

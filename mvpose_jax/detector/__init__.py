@@ -46,11 +46,30 @@ from mvpose_jax.detector.model import (
 )
 
 __all__ = [
-    "ARCHITECTURES", "CELL_OFFSET", "DEPTH_SCALE", "MODALITY_CHANNELS", "OUTPUT_STRIDE",
-    "RGB_MEAN", "RGB_STD", "ResNet18", "ResNet34", "ResNet50", "ResNet101", "ResNetDetector",
-    "ResNetTiny", "cell_to_pixel", "create_detector", "export_detector", "load_detector",
-    "output_shape", "pixel_to_cell", "predict_scores", "prepare_inputs", "scores_from_logits",
-    "shipped_detector_path", "load_shipped_detector",
+    "ARCHITECTURES",
+    "CELL_OFFSET",
+    "DEPTH_SCALE",
+    "MODALITY_CHANNELS",
+    "OUTPUT_STRIDE",
+    "RGB_MEAN",
+    "RGB_STD",
+    "ResNet18",
+    "ResNet34",
+    "ResNet50",
+    "ResNet101",
+    "ResNetDetector",
+    "ResNetTiny",
+    "cell_to_pixel",
+    "create_detector",
+    "export_detector",
+    "load_detector",
+    "output_shape",
+    "pixel_to_cell",
+    "predict_scores",
+    "prepare_inputs",
+    "scores_from_logits",
+    "shipped_detector_path",
+    "load_shipped_detector",
 ]
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
@@ -59,8 +78,10 @@ ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
 def shipped_detector_path(modality: str = "rgbd") -> pathlib.Path:
     """Directory of the shipped weights-only detector for a modality ("rgbd", "rgb", "depth")."""
     if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"shipped_detector_path: modality must be one of "
-                         f"{sorted(MODALITY_CHANNELS)}, got {modality!r}")
+        raise ValueError(
+            f"shipped_detector_path: modality must be one of "
+            f"{sorted(MODALITY_CHANNELS)}, got {modality!r}"
+        )
     return ASSETS / f"detector_{modality}"
 
 
@@ -93,14 +114,18 @@ def predict_scores(model: ResNetDetector, images) -> jax.Array:
     if isinstance(images, (list, tuple)):
         shapes = {tuple(np.shape(x)) for x in images}
         if len(shapes) != 1:
-            raise ValueError(f"predict_scores: images of a batch must have one size, got "
-                             f"{sorted(shapes)}")
+            raise ValueError(
+                f"predict_scores: images of a batch must have one size, got {sorted(shapes)}"
+            )
         images = np.stack([np.asarray(x) for x in images])
     if np.ndim(images) != 4 or np.shape(images)[-1] != model.in_channels:
-        raise ValueError(f"predict_scores: expected images (B, H, W, {model.in_channels}) for this "
-                         f"model, got shape {np.shape(images)}")
+        raise ValueError(
+            f"predict_scores: expected images (B, H, W, {model.in_channels}) for this "
+            f"model, got shape {np.shape(images)}"
+        )
     if np.dtype(images.dtype) == np.uint8:
-        raise ValueError("predict_scores: images must be normalised float32 (use prepare_inputs), "
-                         "got uint8")
+        raise ValueError(
+            "predict_scores: images must be normalised float32 (use prepare_inputs), got uint8"
+        )
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     return _scores(graphdef, params, batch_stats, jnp.asarray(images, jnp.float32))

@@ -49,16 +49,20 @@ def check_architecture(stored: dict, expected, where: str) -> None:
     a, b = architecture_of(stored), architecture_of(expected)
     if a != b:
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise ValueError(f"{where} was written for another architecture: "
-                         + ", ".join(f"{k}={s!r} in the checkpoint vs {e!r} requested"
-                                     for k, (s, e) in diff.items()))
+        raise ValueError(
+            f"{where} was written for another architecture: "
+            + ", ".join(
+                f"{k}={s!r} in the checkpoint vs {e!r} requested" for k, (s, e) in diff.items()
+            )
+        )
 
 
 def _with_sharding(abstract, sharding):
     if sharding is None:
         sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
-                        abstract)
+    return jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), abstract
+    )
 
 
 class TrainCheckpoints:
@@ -72,8 +76,10 @@ class TrainCheckpoints:
     def __init__(self, directory, max_to_keep: int = 3):
         self.directory = pathlib.Path(directory).absolute()
         self.manager = ocp.CheckpointManager(
-            self.directory, item_names=("state", "config"),
-            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+            self.directory,
+            item_names=("state", "config"),
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        )
 
     def all_steps(self) -> list[int]:
         return sorted(self.manager.all_steps())
@@ -83,9 +89,12 @@ class TrainCheckpoints:
 
     def save(self, step: int, state, config) -> None:
         """Saves a state pytree and the config at ``step`` (asynchronously; see :meth:`wait`)."""
-        self.manager.save(int(step), args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            config=ocp.args.JsonSave(config_to_dict(config))))
+        self.manager.save(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config_to_dict(config))
+            ),
+        )
 
     def wait(self) -> None:
         self.manager.wait_until_finished()
@@ -96,11 +105,14 @@ class TrainCheckpoints:
 
     def restore_config(self, step: int) -> dict:
         try:
-            out = self.manager.restore(int(step), args=ocp.args.Composite(
-                config=ocp.args.JsonRestore()))
+            out = self.manager.restore(
+                int(step), args=ocp.args.Composite(config=ocp.args.JsonRestore())
+            )
         except Exception as e:  # orbax raises many kinds; name the step
-            raise ValueError(f"checkpoint step {step} in {self.directory} is corrupt or "
-                             f"incomplete (config unreadable: {type(e).__name__}: {e})") from e
+            raise ValueError(
+                f"checkpoint step {step} in {self.directory} is corrupt or "
+                f"incomplete (config unreadable: {type(e).__name__}: {e})"
+            ) from e
         return out["config"]
 
     def restore(self, step: int, abstract_state, config, sharding=None):
@@ -117,17 +129,21 @@ class TrainCheckpoints:
           ValueError: unknown step, another architecture, or a corrupt step.
         """
         if step not in self.all_steps():
-            raise ValueError(f"no checkpoint step {step} in {self.directory}; "
-                             f"available: {self.all_steps()}")
+            raise ValueError(
+                f"no checkpoint step {step} in {self.directory}; available: {self.all_steps()}"
+            )
         stored = self.restore_config(step)
         check_architecture(stored, config, f"checkpoint step {step} in {self.directory}")
         target = _with_sharding(abstract_state, sharding)
         try:
-            out = self.manager.restore(int(step), args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target)))
+            out = self.manager.restore(
+                int(step), args=ocp.args.Composite(state=ocp.args.StandardRestore(target))
+            )
         except Exception as e:
-            raise ValueError(f"checkpoint step {step} in {self.directory} is corrupt or "
-                             f"incomplete: {type(e).__name__}: {e}") from e
+            raise ValueError(
+                f"checkpoint step {step} in {self.directory} is corrupt or "
+                f"incomplete: {type(e).__name__}: {e}"
+            ) from e
         return out["state"]
 
     def restore_latest(self, abstract_state, config, sharding=None):
@@ -197,8 +213,10 @@ def load_detector(checkpoint_dir, config=None):
         try:
             state = ckpt.restore(path / "weights", target)
         except Exception as e:
-            raise ValueError(f"load_detector: {path} is corrupt or was written for another "
-                             f"architecture: {type(e).__name__}: {e}") from e
+            raise ValueError(
+                f"load_detector: {path} is corrupt or was written for another "
+                f"architecture: {type(e).__name__}: {e}"
+            ) from e
         finally:
             ckpt.close()
         params, batch_stats = state["params"], state["batch_stats"]

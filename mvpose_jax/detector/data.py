@@ -40,18 +40,25 @@ class DetectorData:
     def __post_init__(self):
         n = self.keypoints.shape[0]
         if self.keypoints.ndim != 4 or self.keypoints.shape[2:] != (NUM_JOINTS, 3):
-            raise ValueError(f"DetectorData: keypoints must be (N, P, {NUM_JOINTS}, 3), got "
-                             f"{self.keypoints.shape}")
+            raise ValueError(
+                f"DetectorData: keypoints must be (N, P, {NUM_JOINTS}, 3), got "
+                f"{self.keypoints.shape}"
+            )
         if self.color is None and self.depth is None:
             raise ValueError("DetectorData: needs color or depth images")
         for name, a, nd in (("color", self.color, 4), ("depth", self.depth, 3)):
             if a is not None and (a.ndim != nd or a.shape[0] != n):
-                raise ValueError(f"DetectorData: {name} must have {nd} dims and {n} samples, got "
-                                 f"{a.shape}")
-        if self.color is not None and self.depth is not None and \
-                self.color.shape[1:3] != self.depth.shape[1:3]:
-            raise ValueError(f"DetectorData: color {self.color.shape} and depth {self.depth.shape} "
-                             "sizes differ")
+                raise ValueError(
+                    f"DetectorData: {name} must have {nd} dims and {n} samples, got {a.shape}"
+                )
+        if (
+            self.color is not None
+            and self.depth is not None
+            and self.color.shape[1:3] != self.depth.shape[1:3]
+        ):
+            raise ValueError(
+                f"DetectorData: color {self.color.shape} and depth {self.depth.shape} sizes differ"
+            )
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
@@ -81,8 +88,9 @@ def keypoint_array(persons, max_persons: int, scale: float = 1.0) -> np.ndarray:
     return out
 
 
-def data_from_mvor(dataset, *, scale: float, modality: str, max_persons: int = 8,
-                   max_frames: int | None = None) -> DetectorData:
+def data_from_mvor(
+    dataset, *, scale: float, modality: str, max_persons: int = 8, max_frames: int | None = None
+) -> DetectorData:
     """Loads every view of every frame of an MVOR-layout dataset into a :class:`DetectorData`.
 
     Args:
@@ -97,29 +105,43 @@ def data_from_mvor(dataset, *, scale: float, modality: str, max_persons: int = 8
     for i in range(n):
         frame = dataset[i]
         if frame.color is None and modality in ("rgb", "rgbd"):
-            raise ValueError(f"data_from_mvor: frame {frame.frame_id} has no colour images; pass "
-                             "the dataset root to load_mvor")
+            raise ValueError(
+                f"data_from_mvor: frame {frame.frame_id} has no colour images; pass "
+                "the dataset root to load_mvor"
+            )
         if frame.depth is None and modality in ("depth", "rgbd"):
-            raise ValueError(f"data_from_mvor: frame {frame.frame_id} has no depth images; pass "
-                             "the dataset root to load_mvor")
+            raise ValueError(
+                f"data_from_mvor: frame {frame.frame_id} has no depth images; pass "
+                "the dataset root to load_mvor"
+            )
         for v in range(frame.num_views):
             ref = frame.color[v] if frame.color is not None else frame.depth[v]
             h, w = scaled_size(ref.shape[0], ref.shape[1], scale)
             if modality in ("rgb", "rgbd"):
                 interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-                colors.append(cv2.resize(np.ascontiguousarray(frame.color[v]), (w, h),
-                                         interpolation=interp))
+                colors.append(
+                    cv2.resize(np.ascontiguousarray(frame.color[v]), (w, h), interpolation=interp)
+                )
             if modality in ("depth", "rgbd"):
-                depths.append(cv2.resize(np.ascontiguousarray(frame.depth[v]), (w, h),
-                                         interpolation=cv2.INTER_NEAREST))
+                depths.append(
+                    cv2.resize(
+                        np.ascontiguousarray(frame.depth[v]),
+                        (w, h),
+                        interpolation=cv2.INTER_NEAREST,
+                    )
+                )
             persons = frame.persons2d[v] if v < len(frame.persons2d) else []
             kps.append(keypoint_array(persons, max_persons, scale))
             ids.append(frame.image_ids[v])
     if not kps:
         raise ValueError("data_from_mvor: the dataset has no frames")
     return DetectorData(
-        color=np.stack(colors) if colors else None, depth=np.stack(depths) if depths else None,
-        keypoints=np.stack(kps), scale=float(scale), image_ids=np.asarray(ids, np.int64))
+        color=np.stack(colors) if colors else None,
+        depth=np.stack(depths) if depths else None,
+        keypoints=np.stack(kps),
+        scale=float(scale),
+        image_ids=np.asarray(ids, np.int64),
+    )
 
 
 def _affine(h, w, s, tx, ty, flip):
@@ -131,8 +153,9 @@ def _affine(h, w, s, tx, ty, flip):
     return m
 
 
-def augment_sample(data: DetectorData, index: int, rng: np.random.Generator | None,
-                   aug, modality: str) -> tuple[np.ndarray, np.ndarray]:
+def augment_sample(
+    data: DetectorData, index: int, rng: np.random.Generator | None, aug, modality: str
+) -> tuple[np.ndarray, np.ndarray]:
     """One normalised network input and its keypoints, augmented when ``rng`` is given.
 
     Augmentation (config ``aug``): left/right mirror with the joint swap of
@@ -155,16 +178,29 @@ def augment_sample(data: DetectorData, index: int, rng: np.random.Generator | No
         flip = rng.uniform() < aug.flip
         m = _affine(h, w, s, tx, ty, flip)
         if color is not None:
-            color = cv2.warpAffine(color, m, (w, h), flags=cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            color = cv2.warpAffine(
+                color,
+                m,
+                (w, h),
+                flags=cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
         if depth is not None:
-            depth = cv2.warpAffine(depth, m, (w, h), flags=cv2.INTER_NEAREST,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            depth = cv2.warpAffine(
+                depth,
+                m,
+                (w, h),
+                flags=cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
         vis = kp[..., 2] > 0
         uv1 = np.concatenate([kp[..., :2], np.ones_like(kp[..., :1])], -1)
         kp[..., :2] = uv1 @ m.T
-        inside = ((kp[..., 0] >= 0) & (kp[..., 0] <= w - 1)
-                  & (kp[..., 1] >= 0) & (kp[..., 1] <= h - 1))
+        inside = (
+            (kp[..., 0] >= 0) & (kp[..., 0] <= w - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= h - 1)
+        )
         kp[~(vis & inside)] = 0.0
         if flip:
             kp = kp[:, FLIP_PERM]
@@ -204,8 +240,16 @@ class BatchIterator:
       epoch, position: the data-order state to start from.
     """
 
-    def __init__(self, data: DetectorData, batch_size: int, seed: int, aug, modality: str,
-                 epoch: int = 0, position: int = 0):
+    def __init__(
+        self,
+        data: DetectorData,
+        batch_size: int,
+        seed: int,
+        aug,
+        modality: str,
+        epoch: int = 0,
+        position: int = 0,
+    ):
         if batch_size < 1:
             raise ValueError(f"BatchIterator: batch_size must be >= 1, got {batch_size}")
         if len(data) == 0:

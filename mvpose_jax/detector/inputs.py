@@ -77,8 +77,10 @@ def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:
         arrs = list(arrs)
         shapes = {tuple(np.shape(x)) for x in arrs}
         if len(shapes) > 1:
-            raise ValueError(f"prepare_inputs: all {name} images of a batch must have the same "
-                             f"size, got shapes {sorted(shapes)}")
+            raise ValueError(
+                f"prepare_inputs: all {name} images of a batch must have the same "
+                f"size, got shapes {sorted(shapes)}"
+            )
         a = np.stack([np.asarray(x) for x in arrs]) if arrs else np.zeros((0,))
     if a.ndim == ndim_one:
         a = a[None]
@@ -100,8 +102,9 @@ def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> 
       (B, round(H*scale), round(W*scale), C) float32.
     """
     if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"prepare_inputs: modality must be one of {sorted(MODALITY_CHANNELS)}, "
-                         f"got {modality!r}")
+        raise ValueError(
+            f"prepare_inputs: modality must be one of {sorted(MODALITY_CHANNELS)}, got {modality!r}"
+        )
     parts = []
     size = None
     if modality in ("rgbd", "rgb"):
@@ -119,8 +122,9 @@ def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> 
         if d.ndim != 3:
             raise ValueError(f"prepare_inputs: depth must be (B, H, W), got {d.shape}")
         if size is not None and (d.shape[1:3] != size or d.shape[0] != parts[0].shape[0]):
-            raise ValueError(f"prepare_inputs: color {parts[0].shape} and depth {d.shape} "
-                             "batches differ in size")
+            raise ValueError(
+                f"prepare_inputs: color {parts[0].shape} and depth {d.shape} batches differ in size"
+            )
         size = d.shape[1:3]
         parts.append(d)
     h, w = scaled_size(size[0], size[1], scale)

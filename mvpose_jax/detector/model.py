@@ -41,9 +41,14 @@ _DIMENSION_NUMBERS = ("NHWC", "HWIO", "NHWC")
 
 
 def _lax_conv(x, kernel, stride, padding, dilation):
-    return jax.lax.conv_general_dilated(x, kernel, (stride, stride), ((padding, padding),) * 2,
-                                        rhs_dilation=(dilation, dilation),
-                                        dimension_numbers=_DIMENSION_NUMBERS)
+    return jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        (stride, stride),
+        ((padding, padding),) * 2,
+        rhs_dilation=(dilation, dilation),
+        dimension_numbers=_DIMENSION_NUMBERS,
+    )
 
 
 def _space_to_depth_conv(x, kernel, stride, padding):
@@ -70,8 +75,9 @@ def _space_to_depth_conv(x, kernel, stride, padding):
     kp = jnp.pad(kernel, ((0, kq * s - k), (0, kq * s - k), (0, 0), (0, 0)))
     ks = kp.reshape(kq, s, kq, s, c, cout).transpose(0, 2, 1, 3, 4, 5)
     ks = ks.reshape(kq, kq, s * s * c, cout)
-    return jax.lax.conv_general_dilated(xs, ks, (1, 1), "VALID",
-                                        dimension_numbers=_DIMENSION_NUMBERS)
+    return jax.lax.conv_general_dilated(
+        xs, ks, (1, 1), "VALID", dimension_numbers=_DIMENSION_NUMBERS
+    )
 
 
 def _kernel_grad(x, g, k, stride, padding, dilation):
@@ -90,11 +96,15 @@ def _kernel_grad(x, g, k, stride, padding, dilation):
     taps = []
     for i in range(k):
         for j in range(k):
-            t = jax.lax.slice(xp, (0, i * d, j * d, 0),
-                              (b, i * d + s * (ho - 1) + 1, j * d + s * (wo - 1) + 1, c),
-                              (1, s, s, 1))
-            taps.append(jax.lax.dot_general(t.reshape(b * ho * wo, c), g2,
-                                            (((0,), (0,)), ((), ()))))
+            t = jax.lax.slice(
+                xp,
+                (0, i * d, j * d, 0),
+                (b, i * d + s * (ho - 1) + 1, j * d + s * (wo - 1) + 1, c),
+                (1, s, s, 1),
+            )
+            taps.append(
+                jax.lax.dot_general(t.reshape(b * ho * wo, c), g2, (((0,), (0,)), ((), ())))
+            )
     return jnp.stack(taps).reshape(k, k, c, cout)
 
 
@@ -123,8 +133,9 @@ _SPACE_TO_DEPTH_MAX_CHANNELS = 8
 _GEMM_GRAD_MIN_CHANNEL_PRODUCT = 8192
 
 
-def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0,
-           dilation: int = 1) -> jax.Array:
+def conv2d(
+    x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0, dilation: int = 1
+) -> jax.Array:
     """The detector's 2-D convolution: ``lax.conv_general_dilated`` computed the fast way.
 
     The function (and its gradient) is that of a symmetric-padding, square-kernel
@@ -146,11 +157,15 @@ def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0,
     """
     k = kernel.shape[0]
     if x.ndim != 4 or kernel.ndim != 4 or kernel.shape[1] != k or kernel.shape[2] != x.shape[-1]:
-        raise ValueError(f"conv2d: expected x (B, H, W, C) and kernel (k, k, C, O), got "
-                         f"{tuple(x.shape)} and {tuple(kernel.shape)}")
+        raise ValueError(
+            f"conv2d: expected x (B, H, W, C) and kernel (k, k, C, O), got "
+            f"{tuple(x.shape)} and {tuple(kernel.shape)}"
+        )
     if min(stride, dilation) < 1 or padding < 0:
-        raise ValueError(f"conv2d: stride and dilation must be >= 1 and padding >= 0, got "
-                         f"{stride}, {dilation}, {padding}")
+        raise ValueError(
+            f"conv2d: stride and dilation must be >= 1 and padding >= 0, got "
+            f"{stride}, {dilation}, {padding}"
+        )
     cin, cout = kernel.shape[2], kernel.shape[3]
     if k == 1 and stride > 1:
         x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
@@ -162,31 +177,61 @@ def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0,
     return _lax_conv(x, kernel, stride, padding, dilation)
 
 
-def _nnx_conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None,
-                              rhs_dilation=None, dimension_numbers=None, feature_group_count=1,
-                              precision=None, **kwargs):
+def _nnx_conv_general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count=1,
+    precision=None,
+    **kwargs,
+):
     """The ``conv_general_dilated`` hook of the detector's ``nnx.Conv`` layers (calls conv2d)."""
     del dimension_numbers, precision, kwargs  # nnx.Conv passes NHWC/HWIO and the defaults
     strides, dil = tuple(window_strides), tuple(rhs_dilation or (1, 1))
     pads = tuple(tuple(p) for p in padding) if not isinstance(padding, str) else None
-    if (pads is None or len({*pads}) != 1 or pads[0][0] != pads[0][1] or len(set(strides)) != 1
-            or len(set(dil)) != 1 or tuple(lhs_dilation or (1, 1)) != (1, 1)
-            or feature_group_count != 1):
-        raise ValueError(f"ResNetDetector convolution: unsupported strides {strides}, padding "
-                         f"{padding}, dilation {dil}")
+    if (
+        pads is None
+        or len({*pads}) != 1
+        or pads[0][0] != pads[0][1]
+        or len(set(strides)) != 1
+        or len(set(dil)) != 1
+        or tuple(lhs_dilation or (1, 1)) != (1, 1)
+        or feature_group_count != 1
+    ):
+        raise ValueError(
+            f"ResNetDetector convolution: unsupported strides {strides}, padding "
+            f"{padding}, dilation {dil}"
+        )
     return conv2d(lhs, rhs, strides[0], pads[0][0], dil[0])
 
 
 def _max_pool_taps(xp, k, stride, ho, wo):
     b, _, _, c = xp.shape
-    return [jax.lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1,
-                                             j + stride * (wo - 1) + 1, c), (1, stride, stride, 1))
-            for i in range(k) for j in range(k)]
+    return [
+        jax.lax.slice(
+            xp,
+            (0, i, j, 0),
+            (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, c),
+            (1, stride, stride, 1),
+        )
+        for i in range(k)
+        for j in range(k)
+    ]
 
 
 def _max_pool_forward(x, k, stride, padding):
-    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, k, k, 1), (1, stride, stride, 1),
-                                 ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    return jax.lax.reduce_window(
+        x,
+        -jnp.inf,
+        jax.lax.max,
+        (1, k, k, 1),
+        (1, stride, stride, 1),
+        ((0, 0), (padding, padding), (padding, padding), (0, 0)),
+    )
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2, 3))
@@ -211,8 +256,9 @@ def _max_pool_bwd(k, stride, padding, residuals, g):
     x, y = residuals
     b, h, w, c = x.shape
     ho, wo = y.shape[1:3]
-    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)),
-                 constant_values=-jnp.inf)
+    xp = jnp.pad(
+        x, ((0, 0), (padding, padding), (padding, padding), (0, 0)), constant_values=-jnp.inf
+    )
     hp, wp = xp.shape[1:3]
     # the first maximal tap from one running (max, index) pass over the taps; comparing taps
     # with ``y`` instead could match nothing where XLA recomputes a fused producer of x with
@@ -226,10 +272,12 @@ def _max_pool_bwd(k, stride, padding, residuals, g):
     for t in range(k * k):
         i, j = divmod(t, k)
         hi_h, hi_w = hp - i - stride * (ho - 1) - 1, wp - j - stride * (wo - 1) - 1
-        dxp = dxp + jax.lax.pad(jnp.where(first == t, g, 0.0), jnp.zeros((), g.dtype),
-                                ((0, 0, 0), (i, hi_h, stride - 1), (j, hi_w, stride - 1),
-                                 (0, 0, 0)))
-    return (dxp[:, padding:padding + h, padding:padding + w],)
+        dxp = dxp + jax.lax.pad(
+            jnp.where(first == t, g, 0.0),
+            jnp.zeros((), g.dtype),
+            ((0, 0, 0), (i, hi_h, stride - 1), (j, hi_w, stride - 1), (0, 0, 0)),
+        )
+    return (dxp[:, padding : padding + h, padding : padding + w],)
 
 
 max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
@@ -237,15 +285,28 @@ max_pool.defvjp(_max_pool_fwd, _max_pool_bwd)
 
 def _conv(cin, cout, k, stride=1, dilation=1, *, rngs):
     pad = dilation * (k - 1) // 2
-    return nnx.Conv(cin, cout, (k, k), strides=(stride, stride), padding=((pad, pad), (pad, pad)),
-                    kernel_dilation=(dilation, dilation), use_bias=False,
-                    kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
-                    conv_general_dilated=_nnx_conv_general_dilated, rngs=rngs)
+    return nnx.Conv(
+        cin,
+        cout,
+        (k, k),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        kernel_dilation=(dilation, dilation),
+        use_bias=False,
+        kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
+        conv_general_dilated=_nnx_conv_general_dilated,
+        rngs=rngs,
+    )
 
 
 def _bn(c, *, rngs, zero_init=False):
-    return nnx.BatchNorm(c, momentum=0.9, epsilon=1e-5, rngs=rngs,
-                         scale_init=nnx.initializers.zeros if zero_init else nnx.initializers.ones)
+    return nnx.BatchNorm(
+        c,
+        momentum=0.9,
+        epsilon=1e-5,
+        rngs=rngs,
+        scale_init=nnx.initializers.zeros if zero_init else nnx.initializers.ones,
+    )
 
 
 class BasicBlock(nnx.Module):
@@ -253,8 +314,16 @@ class BasicBlock(nnx.Module):
 
     expansion = 1
 
-    def __init__(self, cin: int, planes: int, stride: int = 1, first_dilation: int = 1,
-                 dilation: int = 1, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        cin: int,
+        planes: int,
+        stride: int = 1,
+        first_dilation: int = 1,
+        dilation: int = 1,
+        *,
+        rngs: nnx.Rngs,
+    ):
         self.conv1 = _conv(cin, planes, 3, stride, first_dilation, rngs=rngs)
         self.bn1 = _bn(planes, rngs=rngs)
         self.conv2 = _conv(planes, planes, 3, 1, dilation, rngs=rngs)
@@ -279,8 +348,16 @@ class Bottleneck(nnx.Module):
 
     expansion = 4
 
-    def __init__(self, cin: int, planes: int, stride: int = 1, first_dilation: int = 1,
-                 dilation: int = 1, *, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        cin: int,
+        planes: int,
+        stride: int = 1,
+        first_dilation: int = 1,
+        dilation: int = 1,
+        *,
+        rngs: nnx.Rngs,
+    ):
         del dilation  # a bottleneck has a single 3x3 convolution
         cout = planes * self.expansion
         self.conv1 = _conv(cin, planes, 1, rngs=rngs)
@@ -329,17 +406,28 @@ class ResNetDetector(nnx.Module):
     in units of :data:`mvpose_jax.detector.targets.LOCREF_STDEV` pixels.
     """
 
-    def __init__(self, stage_sizes: Sequence[int], block: str = "basic", *, in_channels: int = 4,
-                 width: int = 64, num_joints: int = NUM_JOINTS, locref: bool = False,
-                 head_bias_init: float = -4.0, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        stage_sizes: Sequence[int],
+        block: str = "basic",
+        *,
+        in_channels: int = 4,
+        width: int = 64,
+        num_joints: int = NUM_JOINTS,
+        locref: bool = False,
+        head_bias_init: float = -4.0,
+        rngs: nnx.Rngs,
+    ):
         if block not in _BLOCKS:
-            raise ValueError(f"ResNetDetector: block must be one of {sorted(_BLOCKS)}, "
-                             f"got {block!r}")
+            raise ValueError(
+                f"ResNetDetector: block must be one of {sorted(_BLOCKS)}, got {block!r}"
+            )
         if in_channels not in (1, 3, 4):
             raise ValueError(f"ResNetDetector: in_channels must be 1, 3 or 4, got {in_channels}")
         if len(stage_sizes) != 4 or min(stage_sizes) < 1:
-            raise ValueError(f"ResNetDetector: stage_sizes must be 4 positive ints, "
-                             f"got {stage_sizes}")
+            raise ValueError(
+                f"ResNetDetector: stage_sizes must be 4 positive ints, got {stage_sizes}"
+            )
         if width < 1:
             raise ValueError(f"ResNetDetector: width must be >= 1, got {width}")
         self.in_channels = in_channels
@@ -350,37 +438,59 @@ class ResNetDetector(nnx.Module):
         stages = []
         cin = width
         prev_dilation = 1
-        for k, (n, stride, dilation) in enumerate(zip(stage_sizes, _STAGE_STRIDES,
-                                                      _STAGE_DILATIONS)):
+        for k, (n, stride, dilation) in enumerate(
+            zip(stage_sizes, _STAGE_STRIDES, _STAGE_DILATIONS)
+        ):
             planes = width * 2**k
             blocks = []
             for i in range(n):
-                blocks.append(block_cls(cin, planes, stride if i == 0 else 1,
-                                        prev_dilation if i == 0 else dilation, dilation,
-                                        rngs=rngs))
+                blocks.append(
+                    block_cls(
+                        cin,
+                        planes,
+                        stride if i == 0 else 1,
+                        prev_dilation if i == 0 else dilation,
+                        dilation,
+                        rngs=rngs,
+                    )
+                )
                 cin = planes * block_cls.expansion
             prev_dilation = dilation
             stages.append(nnx.List(blocks))
         self.stages = nnx.List(stages)
         self.feature_channels = cin
-        self.head = nnx.Conv(cin, num_joints, (1, 1), padding=((0, 0), (0, 0)),
-                             conv_general_dilated=_nnx_conv_general_dilated,
-                             kernel_init=nnx.initializers.normal(0.01),
-                             bias_init=nnx.initializers.constant(head_bias_init), rngs=rngs)
+        self.head = nnx.Conv(
+            cin,
+            num_joints,
+            (1, 1),
+            padding=((0, 0), (0, 0)),
+            conv_general_dilated=_nnx_conv_general_dilated,
+            kernel_init=nnx.initializers.normal(0.01),
+            bias_init=nnx.initializers.constant(head_bias_init),
+            rngs=rngs,
+        )
         if locref:
-            self.locref_head = nnx.data(nnx.Conv(cin, 2 * num_joints, (1, 1),
-                                                 padding=((0, 0), (0, 0)),
-                                                 conv_general_dilated=_nnx_conv_general_dilated,
-                                                 kernel_init=nnx.initializers.normal(0.01),
-                                                 rngs=rngs))
+            self.locref_head = nnx.data(
+                nnx.Conv(
+                    cin,
+                    2 * num_joints,
+                    (1, 1),
+                    padding=((0, 0), (0, 0)),
+                    conv_general_dilated=_nnx_conv_general_dilated,
+                    kernel_init=nnx.initializers.normal(0.01),
+                    rngs=rngs,
+                )
+            )
         else:
             self.locref_head = nnx.data(None)
 
     def features(self, x: jax.Array) -> jax.Array:
         """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels)."""
         if x.ndim != 4 or x.shape[-1] != self.in_channels:
-            raise ValueError(f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
-                             f"got shape {tuple(x.shape)}")
+            raise ValueError(
+                f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
+                f"got shape {tuple(x.shape)}"
+            )
         x = jax.nn.relu(self.stem_bn(self.stem_conv(x)))
         x = max_pool(x, 3, 2, 1)
         for stage in self.stages:
@@ -431,25 +541,36 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
     model_cfg = config["model"] if "model" in config else config
     modality = config["data"]["modality"] if "data" in config else config["modality"]
     if modality not in MODALITY_CHANNELS:
-        raise ValueError(f"create_detector: modality must be one of {sorted(MODALITY_CHANNELS)}, "
-                         f"got {modality!r}")
+        raise ValueError(
+            f"create_detector: modality must be one of {sorted(MODALITY_CHANNELS)}, "
+            f"got {modality!r}"
+        )
     arch = model_cfg["arch"]
     if arch not in ARCHITECTURES:
-        raise ValueError(f"create_detector: arch must be one of {sorted(ARCHITECTURES)}, "
-                         f"got {arch!r}")
+        raise ValueError(
+            f"create_detector: arch must be one of {sorted(ARCHITECTURES)}, got {arch!r}"
+        )
     if seed is None:
         seed = int(config.get("seed", 0))
     stages, block = ARCHITECTURES[arch]
     head_bias = float(model_cfg.get("head_bias_init", -4.0))
-    abstract = nnx.eval_shape(lambda: ResNetDetector(
-        stages, block, in_channels=MODALITY_CHANNELS[modality], width=int(model_cfg["width"]),
-        locref=bool(model_cfg.get("locref", False)), head_bias_init=head_bias,
-        rngs=nnx.Rngs(seed)))
+    abstract = nnx.eval_shape(
+        lambda: ResNetDetector(
+            stages,
+            block,
+            in_channels=MODALITY_CHANNELS[modality],
+            width=int(model_cfg["width"]),
+            locref=bool(model_cfg.get("locref", False)),
+            head_bias_init=head_bias,
+            rngs=nnx.Rngs(seed),
+        )
+    )
     return host_initialize(abstract, seed, block, head_bias)
 
 
-def host_initialize(abstract: ResNetDetector, seed: int, block: str,
-                    head_bias_init: float) -> ResNetDetector:
+def host_initialize(
+    abstract: ResNetDetector, seed: int, block: str, head_bias_init: float
+) -> ResNetDetector:
     """Fills an abstract detector (from ``nnx.eval_shape``) with initial weights on the host.
 
     The distributions are those of the module's own initialisers — He-normal (fan-out)

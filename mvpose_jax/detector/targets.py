@@ -96,8 +96,13 @@ def sample_negatives(key: jax.Array, targets: jax.Array, neg_ratio: float = 3.0)
     return jnp.transpose(weights.reshape(b, j, h, w), (0, 2, 3, 1))
 
 
-def detector_loss(outputs: dict, targets: jax.Array, locref_targets: jax.Array | None,
-                  weights: jax.Array, locref_weight: float = 0.05) -> tuple[jax.Array, dict]:
+def detector_loss(
+    outputs: dict,
+    targets: jax.Array,
+    locref_targets: jax.Array | None,
+    weights: jax.Array,
+    locref_weight: float = 0.05,
+) -> tuple[jax.Array, dict]:
     """Sigmoid cross-entropy over the selected cells (+ optional location refinement).
 
     Args:
@@ -113,8 +118,10 @@ def detector_loss(outputs: dict, targets: jax.Array, locref_targets: jax.Array |
     """
     logits = outputs["logits"].astype(jnp.float32)
     if logits.shape != targets.shape or weights.shape != targets.shape:
-        raise ValueError(f"detector_loss: logits {logits.shape}, targets {targets.shape} and "
-                         f"weights {weights.shape} must match")
+        raise ValueError(
+            f"detector_loss: logits {logits.shape}, targets {targets.shape} and "
+            f"weights {weights.shape} must match"
+        )
     ce = optax.sigmoid_binary_cross_entropy(logits, targets)
     n_sel = jnp.sum(weights)
     ce_mean = jnp.sum(ce * weights) / jnp.maximum(n_sel, 1.0)

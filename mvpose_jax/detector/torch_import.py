@@ -39,8 +39,10 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
         try:
             import torch
         except ImportError as e:
-            raise ValueError(f"read_state_dict: {path} is a torch file but torch is not "
-                             "installed; convert it to .npz with the same keys") from e
+            raise ValueError(
+                f"read_state_dict: {path} is a torch file but torch is not "
+                "installed; convert it to .npz with the same keys"
+            ) from e
         sd = torch.load(path, map_location="cpu", weights_only=True)
         if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
             sd = sd["state_dict"]
@@ -73,20 +75,25 @@ def _target(model: ResNetDetector, key: str):
         raise ValueError(f"load_torchvision_weights: unexpected key {key!r}")
     k, i = int(m.group(1)) - 1, int(parts[1])
     if k >= len(model.stages) or i >= len(model.stages[k]):
-        raise ValueError(f"load_torchvision_weights: key {key!r} has no block in this model "
-                         f"(stage sizes {[len(s) for s in model.stages]})")
+        raise ValueError(
+            f"load_torchvision_weights: key {key!r} has no block in this model "
+            f"(stage sizes {[len(s) for s in model.stages]})"
+        )
     blk = model.stages[k][i]
     if parts[2] == "downsample":
         name = "downsample_conv" if parts[3] == "0" else "downsample_bn"
         mod = getattr(blk, name)
         kind = "conv1" if parts[3] == "0" else "bn1"
         if mod is None:
-            raise ValueError(f"load_torchvision_weights: key {key!r} but this block has no "
-                             "downsample")
+            raise ValueError(
+                f"load_torchvision_weights: key {key!r} but this block has no downsample"
+            )
         return mod, kind, parts[4]
     if not hasattr(blk, parts[2]):
-        raise ValueError(f"load_torchvision_weights: key {key!r} has no layer in this model "
-                         f"(block type {type(blk).__name__})")
+        raise ValueError(
+            f"load_torchvision_weights: key {key!r} has no layer in this model "
+            f"(block type {type(blk).__name__})"
+        )
     return getattr(blk, parts[2]), parts[2], parts[3]
 
 
@@ -105,8 +112,10 @@ def load_torchvision_weights(model: ResNetDetector, state_dict_or_path) -> ResNe
     if isinstance(state_dict_or_path, (str, pathlib.Path)):
         sd = read_state_dict(state_dict_or_path)
     else:
-        sd = {k: (v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v))
-              for k, v in state_dict_or_path.items()}
+        sd = {
+            k: (v.detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v))
+            for k, v in state_dict_or_path.items()
+        }
     seen = set()
     for key, value in sd.items():
         tgt = _target(model, key)
@@ -118,25 +127,35 @@ def load_torchvision_weights(model: ResNetDetector, state_dict_or_path) -> ResNe
             if field != "weight":
                 raise ValueError(f"load_torchvision_weights: unexpected key {key!r}")
             var = mod.kernel
-            arr = (_stem_kernel(value, model.in_channels) if key == "conv1.weight"
-                   else np.transpose(value, (2, 3, 1, 0)))
+            arr = (
+                _stem_kernel(value, model.in_channels)
+                if key == "conv1.weight"
+                else np.transpose(value, (2, 3, 1, 0))
+            )
         else:
             if field not in _BN:
                 raise ValueError(f"load_torchvision_weights: unexpected key {key!r}")
             var = getattr(mod, _BN[field])
             arr = value
         if tuple(arr.shape) != tuple(var.shape):
-            raise ValueError(f"load_torchvision_weights: {key} has shape {value.shape}, which "
-                             f"maps to {arr.shape} but the model needs {tuple(var.shape)} "
-                             "(another depth or width?)")
+            raise ValueError(
+                f"load_torchvision_weights: {key} has shape {value.shape}, which "
+                f"maps to {arr.shape} but the model needs {tuple(var.shape)} "
+                "(another depth or width?)"
+            )
         var.set_value(jnp.asarray(arr, var.dtype))
         seen.add(id(var))
-    expected = {id(v) for path, v in nnx.iter_graph(model)
-                if isinstance(v, nnx.Variable) and not _is_head(path)}
+    expected = {
+        id(v)
+        for path, v in nnx.iter_graph(model)
+        if isinstance(v, nnx.Variable) and not _is_head(path)
+    }
     missing = len(expected - seen)
     if missing:
-        raise ValueError(f"load_torchvision_weights: the state dict leaves {missing} backbone "
-                         "arrays of the model unset (another depth?)")
+        raise ValueError(
+            f"load_torchvision_weights: the state dict leaves {missing} backbone "
+            "arrays of the model unset (another depth?)"
+        )
     return model
 
 

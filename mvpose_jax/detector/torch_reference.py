@@ -18,8 +18,9 @@ from mvpose_jax.skeleton import NUM_JOINTS
 
 
 def _conv(cin, cout, k, stride=1, dilation=1):
-    return nn.Conv2d(cin, cout, k, stride, padding=dilation * (k - 1) // 2, dilation=dilation,
-                     bias=False)
+    return nn.Conv2d(
+        cin, cout, k, stride, padding=dilation * (k - 1) // 2, dilation=dilation, bias=False
+    )
 
 
 class TorchBasicBlock(nn.Module):
@@ -76,8 +77,14 @@ class TorchResNetDetector(nn.Module):
     ``forward`` takes (B, C, H, W) and returns part logits (B, J, ceil(H/8), ceil(W/8)).
     """
 
-    def __init__(self, stage_sizes: Sequence[int], block: str = "basic", in_channels: int = 4,
-                 width: int = 64, num_joints: int = NUM_JOINTS):
+    def __init__(
+        self,
+        stage_sizes: Sequence[int],
+        block: str = "basic",
+        in_channels: int = 4,
+        width: int = 64,
+        num_joints: int = NUM_JOINTS,
+    ):
         super().__init__()
         blk = TorchBasicBlock if block == "basic" else TorchBottleneck
         self.conv1 = _conv(in_channels, width, 7, 2)
@@ -89,8 +96,9 @@ class TorchResNetDetector(nn.Module):
             planes = width * 2**k
             layers = []
             for i in range(n):
-                layers.append(blk(cin, planes, stride if i == 0 else 1, prev if i == 0 else dil,
-                                  dil))
+                layers.append(
+                    blk(cin, planes, stride if i == 0 else 1, prev if i == 0 else dil, dil)
+                )
                 cin = planes * blk.expansion
             prev = dil
             setattr(self, f"layer{k + 1}", nn.Sequential(*layers))

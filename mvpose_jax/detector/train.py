@@ -51,9 +51,10 @@ def _top_key(path) -> str:
 
 
 def param_labels(params):
-    """"adapted" for the stem and heads, "backbone" for the residual stages (a pytree)."""
+    """ "adapted" for the stem and heads, "backbone" for the residual stages (a pytree)."""
     return jax.tree_util.tree_map_with_path(
-        lambda path, _: "adapted" if _top_key(path) in ADAPTED_PREFIXES else "backbone", params)
+        lambda path, _: "adapted" if _top_key(path) in ADAPTED_PREFIXES else "backbone", params
+    )
 
 
 def learning_rate_schedule(optim, total_steps: int, base_lr: float):
@@ -62,10 +63,15 @@ def learning_rate_schedule(optim, total_steps: int, base_lr: float):
     if optim.schedule == "warmup_cosine":
         warm = int(min(optim.warmup_steps, max(total_steps - 1, 0)))
         return optax.warmup_cosine_decay_schedule(
-            0.0, base_lr, warmup_steps=max(warm, 1), decay_steps=max(total_steps, warm + 1),
-            end_value=base_lr * optim.end_lr_fraction)
-    raise ValueError("optim.schedule must be 'constant' or 'warmup_cosine', "
-                     f"got {optim.schedule!r}")
+            0.0,
+            base_lr,
+            warmup_steps=max(warm, 1),
+            decay_steps=max(total_steps, warm + 1),
+            end_value=base_lr * optim.end_lr_fraction,
+        )
+    raise ValueError(
+        f"optim.schedule must be 'constant' or 'warmup_cosine', got {optim.schedule!r}"
+    )
 
 
 def make_optimizer(config) -> optax.GradientTransformation:
@@ -77,12 +83,15 @@ def make_optimizer(config) -> optax.GradientTransformation:
         if optim.name == "adam":
             return optax.adamw(sched, weight_decay=optim.weight_decay)
         if optim.name == "sgd":
-            return optax.chain(optax.add_decayed_weights(optim.weight_decay),
-                               optax.sgd(sched, momentum=optim.momentum))
+            return optax.chain(
+                optax.add_decayed_weights(optim.weight_decay),
+                optax.sgd(sched, momentum=optim.momentum),
+            )
         raise ValueError(f"optim.name must be 'adam' or 'sgd', got {optim.name!r}")
 
-    tx = optax.multi_transform({"adapted": one(1.0), "backbone": one(optim.backbone_lr_mult)},
-                               param_labels)
+    tx = optax.multi_transform(
+        {"adapted": one(1.0), "backbone": one(optim.backbone_lr_mult)}, param_labels
+    )
     if optim.grad_clip > 0:
         tx = optax.chain(optax.clip_by_global_norm(optim.grad_clip), tx)
     return tx
@@ -96,7 +105,9 @@ def init_train_state(config, model=None) -> tuple[nnx.GraphDef, dict]:
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     tx = make_optimizer(config)
     state = {
-        "params": params, "batch_stats": batch_stats, "opt_state": tx.init(params),
+        "params": params,
+        "batch_stats": batch_stats,
+        "opt_state": tx.init(params),
         "step": jnp.zeros((), jnp.int32),
         "rng": jax.random.key_data(jax.random.key(int(config.seed))),
         "data": {"epoch": jnp.zeros((), jnp.int32), "position": jnp.zeros((), jnp.int32)},
@@ -110,7 +121,8 @@ def abstract_train_state(config) -> dict:
     tx = make_optimizer(config)
     sds = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype)
     return {
-        "params": abs_params, "batch_stats": abs_bs,
+        "params": abs_params,
+        "batch_stats": abs_bs,
         "opt_state": jax.eval_shape(tx.init, abs_params),
         "step": sds((), jnp.int32),
         "rng": jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0))),
@@ -137,8 +149,11 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
     the number of devices. The negative-sampling key of step ``t`` is
     ``fold_in(key(rng), t)``.
     """
-    cache_key = (graphdef, json.dumps(config_to_dict(config), sort_keys=True),
-                 tuple(d.id for d in mesh.devices.flat))
+    cache_key = (
+        graphdef,
+        json.dumps(config_to_dict(config), sort_keys=True),
+        tuple(d.id for d in mesh.devices.flat),
+    )
     if cache_key in _STEP_CACHE:
         return _STEP_CACHE[cache_key]
     tx = make_optimizer(config)
@@ -159,11 +174,18 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
             return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
         (loss, (metrics, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state["params"])
+            state["params"]
+        )
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
-        new_state = dict(state, params=params, batch_stats=new_bs, opt_state=opt_state,
-                         step=state["step"] + 1, data=data_state)
+        new_state = dict(
+            state,
+            params=params,
+            batch_stats=new_bs,
+            opt_state=opt_state,
+            step=state["step"] + 1,
+            data=data_state,
+        )
         metrics = dict(metrics, loss=loss, grad_norm=optax.tree.norm(grads))
         return new_state, metrics
 
@@ -175,17 +197,22 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
         """One step; ``data_state`` ({"epoch", "position"} after this batch) is stored in the
         new state (default: unchanged)."""
         if images.ndim != 4 or keypoints.ndim != 4 or images.shape[0] != keypoints.shape[0]:
-            raise ValueError(f"train step: images must be (B, H, W, C) and keypoints (B, P, J, 3) "
-                             f"with one B, got {images.shape} and {keypoints.shape}")
+            raise ValueError(
+                f"train step: images must be (B, H, W, C) and keypoints (B, P, J, 3) "
+                f"with one B, got {images.shape} and {keypoints.shape}"
+            )
         if images.shape[0] % n_dev:
-            raise ValueError(f"train step: batch size {images.shape[0]} is not a multiple of the "
-                             f"{n_dev} devices of the mesh")
+            raise ValueError(
+                f"train step: batch size {images.shape[0]} is not a multiple of the "
+                f"{n_dev} devices of the mesh"
+            )
         images = jax.device_put(np.asarray(images, np.float32), batch_sharding)
         keypoints = jax.device_put(np.asarray(keypoints, np.float32), batch_sharding)
         if data_state is None:
             data_state = state["data"]
-        data_state = jax.device_put({k: jnp.asarray(v, jnp.int32) for k, v in data_state.items()},
-                                    repl)
+        data_state = jax.device_put(
+            {k: jnp.asarray(v, jnp.int32) for k, v in data_state.items()}, repl
+        )
         return jitted(state, images, keypoints, data_state)
 
     step.replicated = repl
@@ -262,15 +289,27 @@ def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> di
     return out
 
 
-def evaluate_pck(graphdef_eval, params, batch_stats, data: DetectorData, modality: str,
-                 batch_size: int = 8, alpha: float = 0.2) -> dict:
+def evaluate_pck(
+    graphdef_eval,
+    params,
+    batch_stats,
+    data: DetectorData,
+    modality: str,
+    batch_size: int = 8,
+    alpha: float = 0.2,
+) -> dict:
     """Per-part peak PCK of a model on un-augmented samples (see :func:`peak_pck`)."""
     peaks = []
     for start in range(0, len(data), batch_size):
-        xs = [augment_sample(data, i, None, None, modality)[0]
-              for i in range(start, min(start + batch_size, len(data)))]
-        logits = np.asarray(jax.device_get(
-            _forward_logits(graphdef_eval, params, batch_stats, jnp.asarray(np.stack(xs)))))
+        xs = [
+            augment_sample(data, i, None, None, modality)[0]
+            for i in range(start, min(start + batch_size, len(data)))
+        ]
+        logits = np.asarray(
+            jax.device_get(
+                _forward_logits(graphdef_eval, params, batch_stats, jnp.asarray(np.stack(xs)))
+            )
+        )
         peaks.append(peak_locations(logits, data.scale)[0])
     peaks = np.concatenate(peaks)
     gt = data.keypoints.copy()
@@ -288,9 +327,17 @@ def _to_float(x):
     return float(np.asarray(jax.device_get(x)))
 
 
-def train(config, workdir, train_data: DetectorData, val_data: DetectorData | None = None, *,
-          stop_at_step: int | None = None, mesh=None, init_model=None, progress: bool = True
-          ) -> dict:
+def train(
+    config,
+    workdir,
+    train_data: DetectorData,
+    val_data: DetectorData | None = None,
+    *,
+    stop_at_step: int | None = None,
+    mesh=None,
+    init_model=None,
+    progress: bool = True,
+) -> dict:
     """Trains (or resumes) a detector; returns the last logged train and validation metrics.
 
     Writes ``<workdir>/metrics.jsonl`` (one JSON object per logged step / evaluation),
@@ -326,9 +373,15 @@ def train(config, workdir, train_data: DetectorData, val_data: DetectorData | No
     state = replicate(state, mesh)
     step_fn = make_train_step(graphdef, config, mesh)
     data_state = jax.device_get(state["data"])
-    it = BatchIterator(train_data, int(config.train.batch_size), int(config.seed) + 1,
-                       config.aug, modality, int(data_state["epoch"]),
-                       int(data_state["position"]))
+    it = BatchIterator(
+        train_data,
+        int(config.train.batch_size),
+        int(config.seed) + 1,
+        config.aug,
+        modality,
+        int(data_state["epoch"]),
+        int(data_state["position"]),
+    )
     start = int(jax.device_get(state["step"]))
     metrics_path = workdir / "metrics.jsonl"
     last_train, last_val = {}, {}
@@ -349,10 +402,19 @@ def train(config, workdir, train_data: DetectorData, val_data: DetectorData | No
                 bar.set_postfix(loss=f"{last_train['loss']:.4f}")
             if val_data is not None and (step % eval_every == 0 or step == total):
                 gd = _eval_graphdef(graphdef, state)
-                last_val = evaluate_pck(gd, state["params"], state["batch_stats"], val_data,
-                                        modality)
-                log.write(json.dumps({"kind": "val", "step": step,
-                                      **{f"pck/{k}": v for k, v in last_val.items()}}) + "\n")
+                last_val = evaluate_pck(
+                    gd, state["params"], state["batch_stats"], val_data, modality
+                )
+                log.write(
+                    json.dumps(
+                        {
+                            "kind": "val",
+                            "step": step,
+                            **{f"pck/{k}": v for k, v in last_val.items()},
+                        }
+                    )
+                    + "\n"
+                )
                 log.flush()
             if step % ckpt_every == 0 or step == stop:
                 ckpts.save(step, state, config)
@@ -386,15 +448,18 @@ def split_frames(frame_ids, val_days, val_fraction: float) -> tuple[list[int], l
     if len(uniq) == 1:
         n_val = max(1, int(round(len(days) * float(val_fraction))))
         if n_val >= len(days):
-            raise ValueError(f"split_frames: {len(days)} frames cannot give a validation fraction "
-                             f"of {val_fraction} and a training set")
+            raise ValueError(
+                f"split_frames: {len(days)} frames cannot give a validation fraction "
+                f"of {val_fraction} and a training set"
+            )
         idx = list(range(len(days)))
         return idx[:-n_val], idx[-n_val:]
     val = {uniq[d] if d < 0 else d for d in val_days}
     unknown = val - set(uniq)
     if unknown:
-        raise ValueError(f"split_frames: validation days {sorted(unknown)} not in the dataset's "
-                         f"days {uniq}")
+        raise ValueError(
+            f"split_frames: validation days {sorted(unknown)} not in the dataset's days {uniq}"
+        )
     tr = [i for i, d in enumerate(days) if d not in val]
     va = [i for i, d in enumerate(days) if d in val]
     if not tr:
@@ -422,8 +487,9 @@ def format_pck_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def train_and_evaluate(config, workdir, *, stop_at_step: int | None = None,
-                       progress: bool = True) -> dict:
+def train_and_evaluate(
+    config, workdir, *, stop_at_step: int | None = None, progress: bool = True
+) -> dict:
     """Trains a detector on an MVOR-layout dataset and evaluates it on the validation days.
 
     Reads ``config.data.annotations`` / ``config.data.root`` with
@@ -439,24 +505,41 @@ def train_and_evaluate(config, workdir, *, stop_at_step: int | None = None,
     ds = load_mvor(config.data.annotations, root=config.data.root or None)
     tr, va = split_frames(ds.frame_ids, tuple(config.data.val_days), config.data.val_fraction)
     if config.data.max_frames > 0:
-        tr = tr[:int(config.data.max_frames)]
-        va = va[:max(1, int(config.data.max_frames) // 2)]
-    kw = dict(scale=float(config.data.scale), modality=config.data.modality,
-              max_persons=int(config.data.max_persons))
+        tr = tr[: int(config.data.max_frames)]
+        va = va[: max(1, int(config.data.max_frames) // 2)]
+    kw = dict(
+        scale=float(config.data.scale),
+        modality=config.data.modality,
+        max_persons=int(config.data.max_persons),
+    )
     train_data = data_from_mvor(_Subset(ds, tr), **kw)
     val_data = data_from_mvor(_Subset(ds, va), **kw)
-    logging.info("detector data: %d training and %d validation images", len(train_data),
-                 len(val_data))
+    logging.info(
+        "detector data: %d training and %d validation images", len(train_data), len(val_data)
+    )
     init_model = None
     if config.model.init_torchvision:
         from mvpose_jax.detector.torch_import import load_torchvision_weights
 
-        init_model = load_torchvision_weights(create_detector(config),
-                                              config.model.init_torchvision)
-    out = train(config, workdir, train_data, val_data, stop_at_step=stop_at_step,
-                init_model=init_model, progress=progress)
-    result = {"val_pck": out["val"], "train": out["train"], "step": out["step"],
-              "num_train_images": len(train_data), "num_val_images": len(val_data),
-              "config": config_to_dict(config)}
+        init_model = load_torchvision_weights(
+            create_detector(config), config.model.init_torchvision
+        )
+    out = train(
+        config,
+        workdir,
+        train_data,
+        val_data,
+        stop_at_step=stop_at_step,
+        init_model=init_model,
+        progress=progress,
+    )
+    result = {
+        "val_pck": out["val"],
+        "train": out["train"],
+        "step": out["step"],
+        "num_train_images": len(train_data),
+        "num_val_images": len(val_data),
+        "config": config_to_dict(config),
+    }
     pathlib.Path(workdir, "metrics.json").write_text(json.dumps(result, indent=2))
     return result

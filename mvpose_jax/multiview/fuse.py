@@ -135,8 +135,9 @@ def _check_skeleton(s, v: int, i: int):
         valid = np.asarray(s.valid)
         score = float(s.score)
     except (AttributeError, TypeError) as e:
-        raise ValueError(f"{where}: expected a Skeleton3D (joints, valid, score), got "
-                         f"{type(s).__name__}") from e
+        raise ValueError(
+            f"{where}: expected a Skeleton3D (joints, valid, score), got {type(s).__name__}"
+        ) from e
     if joints.shape != (NUM_JOINTS, 3):
         raise ValueError(f"{where}: joints must be ({NUM_JOINTS}, 3), got {joints.shape}")
     if valid.shape != (NUM_JOINTS,):
@@ -150,13 +151,16 @@ def _check_skeleton(s, v: int, i: int):
     bad = valid & ~np.all(np.isfinite(joints), axis=1)
     if np.any(bad):
         names = [JOINT_NAMES[j] for j in np.flatnonzero(bad)]
-        raise ValueError(f"{where}: non-finite coordinates on valid joints {names}; mark "
-                         "missing joints invalid instead")
+        raise ValueError(
+            f"{where}: non-finite coordinates on valid joints {names}; mark "
+            "missing joints invalid instead"
+        )
     if np.any(valid) and np.max(np.abs(joints[valid])) < METRES_SUSPECT_MM:
         raise ValueError(
             f"{where}: all valid coordinates are within {METRES_SUSPECT_MM:g} of the origin "
             f"(max |x| = {np.max(np.abs(joints[valid])):.3g}); these look like metres, but "
-            "fuse expects room-frame millimetres")
+            "fuse expects room-frame millimetres"
+        )
     views = tuple(int(x) for x in getattr(s, "views", ()) or ())
     if views and v not in views:
         raise ValueError(f"{where}: is listed under view {v} but its views are {views}")
@@ -200,22 +204,27 @@ def fuse_with_stats(
     if not np.isfinite(threshold_mm) or threshold_mm <= 0:
         raise ValueError(f"fuse: threshold_mm must be finite and > 0, got {threshold_mm}")
     if threshold_mm < METRES_SUSPECT_MM:
-        raise ValueError(f"fuse: threshold_mm={threshold_mm:g} looks like metres; the "
-                         "threshold is in millimetres (the paper's T_s is 300 mm)")
+        raise ValueError(
+            f"fuse: threshold_mm={threshold_mm:g} looks like metres; the "
+            "threshold is in millimetres (the paper's T_s is 300 mm)"
+        )
     bounds = None
     if room_bounds_mm is not None:
         bounds = np.asarray(room_bounds_mm, np.float64)
         if bounds.shape != (2, 3) or not np.all(bounds[0] < bounds[1]):
-            raise ValueError(f"fuse: room_bounds_mm must be ((xmin, ymin, zmin), (xmax, ymax, "
-                             f"zmax)) with min < max, got {room_bounds_mm}")
+            raise ValueError(
+                f"fuse: room_bounds_mm must be ((xmin, ymin, zmin), (xmax, ymax, "
+                f"zmax)) with min < max, got {room_bounds_mm}"
+            )
     if isinstance(skeletons, (str, bytes)) or not isinstance(skeletons, Sequence):
         raise ValueError("fuse: skeletons must be a list (per view) of lists of skeletons")
     stats = FuseStats()
     clusters: list[_Cluster] = []
     for v, view in enumerate(skeletons):
         if isinstance(view, (str, bytes)) or not isinstance(view, Sequence):
-            raise ValueError(f"fuse: view {v} must be a list of skeletons, got "
-                             f"{type(view).__name__}")
+            raise ValueError(
+                f"fuse: view {v} must be a list of skeletons, got {type(view).__name__}"
+            )
         if len(view) == 0:
             stats.num_empty_views += 1
         for i, s in enumerate(view):
@@ -256,8 +265,9 @@ def fuse_with_stats(
         _, a, b = best
         ca, cb = clusters[a], clusters[b]
         swap = _side_swap(ca, cb)
-        merged = _Cluster(ca.members + cb.members, ca.flips + [f ^ swap for f in cb.flips],
-                          ca.views | cb.views)
+        merged = _Cluster(
+            ca.members + cb.members, ca.flips + [f ^ swap for f in cb.flips], ca.views | cb.views
+        )
         merged.update()
         clusters = [c for k, c in enumerate(clusters) if k not in (a, b)] + [merged]
         stats.num_merges += 1
@@ -278,10 +288,18 @@ def fuse_with_stats(
             joints, valid, count = joints[FLIP_PERM], valid[FLIP_PERM], count[FLIP_PERM]
             flips = ~flips
         views = tuple(sorted(c.views))
-        out.append(FusedSkeleton(
-            joints=joints.copy(), valid=valid.copy(), score=max(m.score for m in members),
-            views=views, num_support=len(views), members=tuple(m.key for m in members),
-            flipped=tuple(bool(f) for f in flips), joint_support=count.copy()))
+        out.append(
+            FusedSkeleton(
+                joints=joints.copy(),
+                valid=valid.copy(),
+                score=max(m.score for m in members),
+                views=views,
+                num_support=len(views),
+                members=tuple(m.key for m in members),
+                flipped=tuple(bool(f) for f in flips),
+                joint_support=count.copy(),
+            )
+        )
     out.sort(key=lambda f: (-f.num_support, -f.score, f.members[0]))
     stats.num_output = len(out)
     return out, stats
@@ -300,5 +318,4 @@ def fuse(
     Returns:
       The fused skeletons, most supported first.
     """
-    return fuse_with_stats(skeletons, threshold_mm=threshold_mm,
-                           room_bounds_mm=room_bounds_mm)[0]
+    return fuse_with_stats(skeletons, threshold_mm=threshold_mm, room_bounds_mm=room_bounds_mm)[0]

@@ -157,8 +157,9 @@ def _check_schedule(schedule) -> tuple[tuple[int, float], ...]:
     try:
         sched = tuple((int(k), float(s)) for k, s in schedule)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"refine: schedule must be a sequence of (k, step_mm), got "
-                         f"{schedule!r}") from e
+        raise ValueError(
+            f"refine: schedule must be a sequence of (k, step_mm), got {schedule!r}"
+        ) from e
     if not sched:
         raise ValueError("refine: schedule is empty")
     for k, s in sched:
@@ -170,8 +171,10 @@ def _check_schedule(schedule) -> tuple[tuple[int, float], ...]:
 def _check_lambdas(lambdas, batch_shape: tuple[int, ...] | None = None) -> jax.Array:
     lam = jnp.asarray(lambdas, jnp.float32)
     if lam.ndim == 0 or lam.shape[-1] != 2:
-        raise ValueError(f"refine: lambdas must have a trailing axis of 2 (lambda1, lambda2), "
-                         f"got shape {lam.shape}")
+        raise ValueError(
+            f"refine: lambdas must have a trailing axis of 2 (lambda1, lambda2), "
+            f"got shape {lam.shape}"
+        )
     if _is_concrete(lambdas) and _is_concrete(lam):
         arr = np.asarray(lam)
         if not np.all(np.isfinite(arr)) or np.any(arr < 0):
@@ -184,8 +187,10 @@ def _check_part_lengths(part_lengths) -> jax.Array:
         part_lengths = DEFAULT_PART_LENGTHS_MM
     mu = jnp.asarray(part_lengths, jnp.float32)
     if mu.shape != (NUM_EDGES,):
-        raise ValueError(f"refine: part_lengths must have shape ({NUM_EDGES},) (one per "
-                         f"skeleton.TREE_EDGES edge), got {mu.shape}")
+        raise ValueError(
+            f"refine: part_lengths must have shape ({NUM_EDGES},) (one per "
+            f"skeleton.TREE_EDGES edge), got {mu.shape}"
+        )
     if _is_concrete(part_lengths) and _is_concrete(mu):
         arr = np.asarray(mu)
         if not np.all(np.isfinite(arr)) or np.any(arr < 0):
@@ -197,13 +202,17 @@ def _check_maps(maps: PreparedMaps, rig: geometry.Rig) -> None:
     V = rig.num_views
     H, W = rig.image_size
     if maps.conf.ndim != 4 or maps.conf.shape[:2] != (V, NUM_JOINTS):
-        raise ValueError(f"refine: score maps must have shape (V={V}, J={NUM_JOINTS}, h, w), "
-                         f"got {maps.conf.shape}")
+        raise ValueError(
+            f"refine: score maps must have shape (V={V}, J={NUM_JOINTS}, h, w), "
+            f"got {maps.conf.shape}"
+        )
     if maps.conf.shape[2] < 2 or maps.conf.shape[3] < 2:
         raise ValueError(f"refine: score maps must be at least 2x2 cells, got {maps.conf.shape}")
     if maps.depth.shape != (V, H, W):
-        raise ValueError(f"refine: depth must have shape (V, H, W) = {(V, H, W)} to match the "
-                         f"rig, got {maps.depth.shape}")
+        raise ValueError(
+            f"refine: depth must have shape (V, H, W) = {(V, H, W)} to match the "
+            f"rig, got {maps.depth.shape}"
+        )
 
 
 # --------------------------------------------------------------------------- part lengths
@@ -211,7 +220,8 @@ def _check_maps(maps: PreparedMaps, rig: geometry.Rig) -> None:
 #: fallback part lengths (mm) per TREE_EDGES edge when none are given: typical adult
 #: proportions (head-neck, neck-shoulder x2, shoulder-hip x2, upper arm x2, forearm x2).
 DEFAULT_PART_LENGTHS_MM: np.ndarray = np.array(
-    [250.0, 190.0, 190.0, 500.0, 500.0, 290.0, 290.0, 260.0, 260.0], np.float32)
+    [250.0, 190.0, 190.0, 500.0, 500.0, 290.0, 290.0, 260.0, 260.0], np.float32
+)
 
 
 def mean_part_lengths(data, valid=None) -> np.ndarray:
@@ -229,14 +239,17 @@ def mean_part_lengths(data, valid=None) -> np.ndarray:
     if isinstance(data, np.ndarray | jax.Array):
         joints = np.asarray(data, np.float64)
         if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3):
-            raise ValueError(f"mean_part_lengths: expected (N, {NUM_JOINTS}, 3), got "
-                             f"{joints.shape}")
+            raise ValueError(
+                f"mean_part_lengths: expected (N, {NUM_JOINTS}, 3), got {joints.shape}"
+            )
         ok = np.all(np.isfinite(joints), -1)
         if valid is not None:
             valid = np.asarray(valid, bool)
             if valid.shape != joints.shape[:2]:
-                raise ValueError(f"mean_part_lengths: valid shape {valid.shape} does not match "
-                                 f"joints {joints.shape[:2]}")
+                raise ValueError(
+                    f"mean_part_lengths: valid shape {valid.shape} does not match "
+                    f"joints {joints.shape[:2]}"
+                )
             ok &= valid
     else:
         people = []
@@ -274,25 +287,28 @@ def prepare_maps(score_maps, depth, config: EnergyConfig = EnergyConfig()) -> Pr
 
     score_maps = jnp.asarray(score_maps, jnp.float32)
     if score_maps.ndim != 4 or score_maps.shape[1] != NUM_JOINTS:
-        raise ValueError(f"prepare_maps: score maps must be (V, {NUM_JOINTS}, h, w), got "
-                         f"{score_maps.shape}")
+        raise ValueError(
+            f"prepare_maps: score maps must be (V, {NUM_JOINTS}, h, w), got {score_maps.shape}"
+        )
     depth = jnp.asarray(depth)
     if depth.ndim != 3 or depth.shape[0] != score_maps.shape[0]:
-        raise ValueError(f"prepare_maps: depth must be (V={score_maps.shape[0]}, H, W), got "
-                         f"{depth.shape}")
-    conf = ops.distance_transform_2d(jnp.clip(jnp.nan_to_num(score_maps), 0.0, 1.0),
-                                     a=config.dt_a, b=config.dt_b)
+        raise ValueError(
+            f"prepare_maps: depth must be (V={score_maps.shape[0]}, H, W), got {depth.shape}"
+        )
+    conf = ops.distance_transform_2d(
+        jnp.clip(jnp.nan_to_num(score_maps), 0.0, 1.0), a=config.dt_a, b=config.dt_b
+    )
     if jnp.issubdtype(depth.dtype, jnp.integer):
         # Integer depth (MVOR's uint16 mm) is filtered as it is: the filter returns one of
         # the window's readings, so the values equal those of filtering it as float32, and
         # the integer filter is about 3x faster on CPU.
         filt = ops.masked_median_filter(jnp.maximum(depth, 0), size=config.median_size)
     else:
-        depth = jnp.where(jnp.isfinite(depth.astype(jnp.float32)), depth.astype(jnp.float32),
-                          0.0)
+        depth = jnp.where(jnp.isfinite(depth.astype(jnp.float32)), depth.astype(jnp.float32), 0.0)
         filt = ops.masked_median_filter(jnp.maximum(depth, 0.0), size=config.median_size)
-    return PreparedMaps(conf=jnp.clip(conf, 0.0, 1.0).astype(jnp.float32),
-                        depth=jnp.asarray(filt, jnp.float32))
+    return PreparedMaps(
+        conf=jnp.clip(conf, 0.0, 1.0).astype(jnp.float32), depth=jnp.asarray(filt, jnp.float32)
+    )
 
 
 # --------------------------------------------------------------------------- sampling
@@ -335,8 +351,9 @@ def _bilinear_take(flat: jax.Array, base, x, y, h: int, w: int):
     return vals, wts
 
 
-def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: geometry.Rig,
-                     config: EnergyConfig):
+def _unary_costs_xyz(
+    x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: geometry.Rig, config: EnergyConfig
+):
     """:func:`_unary_costs` on coordinate arrays x, y, z (Js, ...) (structure of arrays)."""
     joints = np.asarray(tuple(int(j) for j in joints), np.int32)
     Js = joints.shape[0]
@@ -348,6 +365,7 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
     T = rig.cameras.cam_from_world
     f = rig.cameras.focal
     c = rig.cameras.principal
+
     def view(v, costs):
         conf_cost, depth_cost = costs
         xc = T[v, 0, 0] * x + T[v, 0, 1] * y + T[v, 0, 2] * z + T[v, 0, 3]
@@ -360,8 +378,14 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
         inside = front & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
         # Confidence of the joint's own part, bilinear in score cells.
         base = ((v * J + joints) * h * w).reshape(bshape)
-        vals, wts = _bilinear_take(conf_flat, base, (u - config.offset) / config.stride,
-                                   (vv - config.offset) / config.stride, h, w)
+        vals, wts = _bilinear_take(
+            conf_flat,
+            base,
+            (u - config.offset) / config.stride,
+            (vv - config.offset) / config.stride,
+            h,
+            w,
+        )
         conf = sum(a * b for a, b in zip(vals, wts))
         conf_cost = conf_cost + 1.0 - jnp.where(inside, conf, 0.0)
         # Depth over the neighbouring pixels that have a reading.
@@ -380,8 +404,13 @@ def _unary_costs_xyz(x, y, z, joints: Sequence[int], maps: PreparedMaps, rig: ge
     return conf_cost, depth_cost
 
 
-def _unary_costs(points: jax.Array, joints: Sequence[int], maps: PreparedMaps,
-                 rig: geometry.Rig, config: EnergyConfig):
+def _unary_costs(
+    points: jax.Array,
+    joints: Sequence[int],
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    config: EnergyConfig,
+):
     """Per-joint unary costs summed over views (projection without lens distortion).
 
     Args:
@@ -392,8 +421,9 @@ def _unary_costs(points: jax.Array, joints: Sequence[int], maps: PreparedMaps,
       conf_cost (Js, ...) = sum_v (1 - conf), depth_cost (Js, ...) metres.
     """
     points = jnp.asarray(points, jnp.float32)
-    return _unary_costs_xyz(points[..., 0], points[..., 1], points[..., 2], joints, maps, rig,
-                            config)
+    return _unary_costs_xyz(
+        points[..., 0], points[..., 1], points[..., 2], joints, maps, rig, config
+    )
 
 
 def _pair_cost(a: jax.Array, b: jax.Array, mu: jax.Array) -> jax.Array:
@@ -404,8 +434,13 @@ def _pair_cost(a: jax.Array, b: jax.Array, mu: jax.Array) -> jax.Array:
 # --------------------------------------------------------------------------- energy
 
 
-def energy_terms(joints: jax.Array, maps: PreparedMaps, rig: geometry.Rig,
-                 part_lengths=None, config: EnergyConfig = EnergyConfig()) -> dict:
+def energy_terms(
+    joints: jax.Array,
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    part_lengths=None,
+    config: EnergyConfig = EnergyConfig(),
+) -> dict:
     """The terms of Eq. (2) for one skeleton (no validity handling; see :func:`energy`).
 
     Args:
@@ -424,8 +459,14 @@ def energy_terms(joints: jax.Array, maps: PreparedMaps, rig: geometry.Rig,
     return dict(conf=conf, depth=depth, pair=pair)
 
 
-def energy(joints: jax.Array, maps: PreparedMaps, rig: geometry.Rig, lambdas=(2.0, 0.5),
-           part_lengths=None, config: EnergyConfig = EnergyConfig()) -> jax.Array:
+def energy(
+    joints: jax.Array,
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    lambdas=(2.0, 0.5),
+    part_lengths=None,
+    config: EnergyConfig = EnergyConfig(),
+) -> jax.Array:
     """E(X) of Eq. (2) for one skeleton (J, 3) room mm → scalar float32 (jittable)."""
     t = energy_terms(joints, maps, rig, part_lengths, config)
     lam = jnp.asarray(lambdas, jnp.float32)
@@ -470,8 +511,15 @@ def _build_tree(fixed: tuple[int, ...]) -> _Tree:
     for e, p, c in free_edges:
         slot_parents[slot[c]] = slot[p]
         slot_edges[slot[c]] = e
-    return _Tree(free, fixed, tuple(free_edges), tuple(folded), tuple(const_edges),
-                 tuple(slot_parents), tuple(slot_edges))
+    return _Tree(
+        free,
+        fixed,
+        tuple(free_edges),
+        tuple(folded),
+        tuple(const_edges),
+        tuple(slot_parents),
+        tuple(slot_edges),
+    )
 
 
 def label_offsets(k: int, step: float) -> np.ndarray:
@@ -488,8 +536,9 @@ def _fixed_constant(X, lam, mu, maps, rig, tree: _Tree, config):
     const = jnp.zeros((B,), jnp.float32)
     if tree.fixed:
         fixed = np.array(tree.fixed)
-        fconf, fdepth = _unary_costs_xyz(X[fixed, 0], X[fixed, 1], X[fixed, 2], tree.fixed, maps,
-                                         rig, config)
+        fconf, fdepth = _unary_costs_xyz(
+            X[fixed, 0], X[fixed, 1], X[fixed, 2], tree.fixed, maps, rig, config
+        )
         const = const + jnp.sum(lam[0] * fconf + lam[1] * fdepth, axis=0)
     for e in tree.const_edges:
         p, c = TREE_EDGES[e]
@@ -506,8 +555,11 @@ def _free_unaries(X, lam, mu, disp, maps, rig, tree: _Tree, config):
     slot = {j: n for n, j in enumerate(tree.free)}
     for e, fj, j in tree.folded:
         n = slot[j]
-        dist = jnp.sqrt(jnp.square(px[n] - X[fj, 0]) + jnp.square(py[n] - X[fj, 1])
-                        + jnp.square(pz[n] - X[fj, 2]))
+        dist = jnp.sqrt(
+            jnp.square(px[n] - X[fj, 0])
+            + jnp.square(py[n] - X[fj, 1])
+            + jnp.square(pz[n] - X[fj, 2])
+        )
         U = U.at[n].add(jnp.abs(dist - mu[e]) * 1e-3)
     return U
 
@@ -531,8 +583,18 @@ def _pair_tables(X, mu, k: int, step, tree: _Tree):
     return jnp.where(jnp.asarray(is_edge)[:, None, None], tables, 0.0)
 
 
-def _stage(X: jax.Array, lam: jax.Array, mu: jax.Array, maps: PreparedMaps, rig: geometry.Rig,
-           k: int, step, tree: _Tree, config: EnergyConfig, const: jax.Array):
+def _stage(
+    X: jax.Array,
+    lam: jax.Array,
+    mu: jax.Array,
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    k: int,
+    step,
+    tree: _Tree,
+    config: EnergyConfig,
+    const: jax.Array,
+):
     """One exact label-cube stage for a batch.
 
     The free joints form a forest (the fixed neck's edges fold into the shoulders'
@@ -563,18 +625,21 @@ def _initialise(joints: jax.Array, valid: jax.Array):
     any_valid = jnp.any(valid, -1)
     mean_all = jnp.sum(X, 1) / jnp.maximum(jnp.sum(valid, -1), 1)[:, None]
     sh = valid[:, [LSHO, RSHO]]
-    sh_mean = (jnp.sum(X[:, [LSHO, RSHO]] * sh[..., None], 1)
-               / jnp.maximum(jnp.sum(sh, -1), 1)[:, None])
-    neck_fill = jnp.where(jnp.any(sh, -1)[:, None], sh_mean,
-                          jnp.where(valid[:, HEAD, None], X[:, HEAD], mean_all))
+    sh_mean = (
+        jnp.sum(X[:, [LSHO, RSHO]] * sh[..., None], 1) / jnp.maximum(jnp.sum(sh, -1), 1)[:, None]
+    )
+    neck_fill = jnp.where(
+        jnp.any(sh, -1)[:, None], sh_mean, jnp.where(valid[:, HEAD, None], X[:, HEAD], mean_all)
+    )
     X = X.at[:, NECK].set(jnp.where(valid[:, NECK, None], X[:, NECK], neck_fill))
     for p, c in TREE_EDGES:  # top-down order
         X = X.at[:, c].set(jnp.where(valid[:, c, None], X[:, c], X[:, p]))
     return X, ~valid, any_valid
 
 
-def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fixed,
-                 polish_steps, polish_lr):
+def _refine_core(
+    joints, valid, maps, rig, lambdas, mu, *, schedule, config, fixed, polish_steps, polish_lr
+):
     """Batched refinement. joints (B, J, 3), valid (B, J), lambdas (B, 2)."""
     tree = _build_tree(fixed)
     B = joints.shape[0]
@@ -584,8 +649,7 @@ def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fix
     # Seen by a view: a valid joint projecting inside some image.
     _, z, inside = _project_views(rig, X0)  # (V, B, J)
     ok_joint = valid & jnp.all(jnp.isfinite(joints), -1)
-    seen = jnp.any(inside & (z > config.near_mm) & ok_joint[None],
-                   axis=(0, 2))
+    seen = jnp.any(inside & (z > config.near_mm) & ok_joint[None], axis=(0, 2))
     active = any_valid & seen
 
     X = jnp.moveaxis(X0, 0, -1)  # (J, 3, B)
@@ -602,8 +666,9 @@ def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fix
 
     if polish_steps > 0:
         free_mask = jnp.zeros((NUM_JOINTS, 1), jnp.float32).at[np.array(tree.free)].set(1.0)
-        Xp, ep = jax.vmap(lambda x, l: _polish(x, l, free_mask, maps, rig, mu, config,
-                                                polish_steps, polish_lr))(Xd, lambdas)
+        Xp, ep = jax.vmap(
+            lambda x, l: _polish(x, l, free_mask, maps, rig, mu, config, polish_steps, polish_lr)
+        )(Xd, lambdas)
         e_disc_direct = jax.vmap(energy_fn)(Xd, lambdas)
         keep = ep < e_disc_direct
         X_final = jnp.where(keep[:, None, None], Xp, Xd)
@@ -615,9 +680,16 @@ def _refine_core(joints, valid, maps, rig, lambdas, mu, *, schedule, config, fix
     X_out = jnp.where(active[:, None, None], X_final, X0)
     e_out = jnp.where(active, e_final, e_init)
     stage_out = jnp.where(active[:, None], jnp.stack(stage_e, -1), e_init[:, None])
-    return RefineResult(joints=X_out, energy=e_out, initial_energy=e_init,
-                        stage_energies=stage_out, discrete_energy=jnp.where(active, e_disc, e_init),
-                        polished=keep & active, initialized=initialized, in_view=active)
+    return RefineResult(
+        joints=X_out,
+        energy=e_out,
+        initial_energy=e_init,
+        stage_energies=stage_out,
+        discrete_energy=jnp.where(active, e_disc, e_init),
+        polished=keep & active,
+        initialized=initialized,
+        in_view=active,
+    )
 
 
 def _polish(x, lam, free_mask, maps, rig, mu, config, steps, lr):
@@ -660,8 +732,9 @@ def _prep_inputs(joints, valid, maps, rig, lambdas, part_lengths, schedule, batc
         raise ValueError(f"refine: joints must be {want} with J={NUM_JOINTS}, got {joints.shape}")
     valid = jnp.asarray(valid, bool)
     if valid.shape != joints.shape[:-1]:
-        raise ValueError(f"refine: valid shape {valid.shape} does not match joints "
-                         f"{joints.shape[:-1]}")
+        raise ValueError(
+            f"refine: valid shape {valid.shape} does not match joints {joints.shape[:-1]}"
+        )
     _check_maps(maps, rig)
     lam = _check_lambdas(lambdas)
     mu = _check_part_lengths(part_lengths)
@@ -669,10 +742,20 @@ def _prep_inputs(joints, valid, maps, rig, lambdas, part_lengths, schedule, batc
     return joints, valid, lam, mu, sched
 
 
-def refine_batch(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(2.0, 0.5), *,
-                 part_lengths=None, schedule=PAPER_SCHEDULE, config: EnergyConfig = EnergyConfig(),
-                 fixed: tuple[int, ...] = FIXED_JOINTS, polish_steps: int = 0,
-                 polish_lr: float = 2.0) -> RefineResult:
+def refine_batch(
+    joints,
+    valid,
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    lambdas=(2.0, 0.5),
+    *,
+    part_lengths=None,
+    schedule=PAPER_SCHEDULE,
+    config: EnergyConfig = EnergyConfig(),
+    fixed: tuple[int, ...] = FIXED_JOINTS,
+    polish_steps: int = 0,
+    polish_lr: float = 2.0,
+) -> RefineResult:
     """Refines N skeletons of one frame in one jitted call (the fast path).
 
     Args:
@@ -693,8 +776,9 @@ def refine_batch(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(
     Returns:
       :class:`RefineResult` with leading axis N.
     """
-    joints, valid, lam, mu, sched = _prep_inputs(joints, valid, maps, rig, lambdas,
-                                                 part_lengths, schedule, 1)
+    joints, valid, lam, mu, sched = _prep_inputs(
+        joints, valid, maps, rig, lambdas, part_lengths, schedule, 1
+    )
     N = joints.shape[0]
     if lam.ndim == 1:
         lam = jnp.broadcast_to(lam, (N, 2))
@@ -702,13 +786,24 @@ def refine_batch(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(
         raise ValueError(f"refine: lambdas must be (2,) or (N={N}, 2), got {lam.shape}")
     if N == 0:
         raise ValueError("refine: no skeletons (N = 0)")
-    return _refine_jit(joints, valid, maps, rig, lam, mu, schedule=sched, config=config,
-                       fixed=tuple(fixed), polish_steps=int(polish_steps),
-                       polish_lr=float(polish_lr))
+    return _refine_jit(
+        joints,
+        valid,
+        maps,
+        rig,
+        lam,
+        mu,
+        schedule=sched,
+        config=config,
+        fixed=tuple(fixed),
+        polish_steps=int(polish_steps),
+        polish_lr=float(polish_lr),
+    )
 
 
-def refine_grid(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambda_grid, **kwargs
-                ) -> RefineResult:
+def refine_grid(
+    joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambda_grid, **kwargs
+) -> RefineResult:
     """Refines N skeletons for every (lambda1, lambda2) of a grid (G, 2) in one jitted call.
 
     The G x N problems are solved as one batch (equal to ``jax.vmap`` over the grid).
@@ -720,15 +815,29 @@ def refine_grid(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambda_gri
     if grid.ndim != 2:
         raise ValueError(f"refine_grid: lambda_grid must be (G, 2), got {grid.shape}")
     joints = jnp.asarray(joints, jnp.float32)
-    _prep_inputs(joints, valid, maps, rig, grid[0] if grid.shape[0] else (0.0, 0.0),
-                 kwargs.get("part_lengths"), kwargs.get("schedule", PAPER_SCHEDULE), 1)
-    return _refine_grid_jit(joints, jnp.asarray(valid, bool), maps, rig, grid,
-                            _check_part_lengths(kwargs.get("part_lengths")),
-                            schedule=_check_schedule(kwargs.get("schedule", PAPER_SCHEDULE)),
-                            config=kwargs.get("config", EnergyConfig()),
-                            fixed=tuple(kwargs.get("fixed", FIXED_JOINTS)),
-                            polish_steps=int(kwargs.get("polish_steps", 0)),
-                            polish_lr=float(kwargs.get("polish_lr", 2.0)))
+    _prep_inputs(
+        joints,
+        valid,
+        maps,
+        rig,
+        grid[0] if grid.shape[0] else (0.0, 0.0),
+        kwargs.get("part_lengths"),
+        kwargs.get("schedule", PAPER_SCHEDULE),
+        1,
+    )
+    return _refine_grid_jit(
+        joints,
+        jnp.asarray(valid, bool),
+        maps,
+        rig,
+        grid,
+        _check_part_lengths(kwargs.get("part_lengths")),
+        schedule=_check_schedule(kwargs.get("schedule", PAPER_SCHEDULE)),
+        config=kwargs.get("config", EnergyConfig()),
+        fixed=tuple(kwargs.get("fixed", FIXED_JOINTS)),
+        polish_steps=int(kwargs.get("polish_steps", 0)),
+        polish_lr=float(kwargs.get("polish_lr", 2.0)),
+    )
 
 
 def _grid_core(joints, valid, maps, rig, grid, mu, **static):
@@ -736,34 +845,68 @@ def _grid_core(joints, valid, maps, rig, grid, mu, **static):
     # same result as jax.vmap over lambda (tested), but every min-plus step then works on
     # G * N problems at once instead of G stacked copies of N.
     G, N = grid.shape[0], joints.shape[0]
-    out = _refine_core(jnp.tile(joints, (G, 1, 1)), jnp.tile(valid, (G, 1)), maps, rig,
-                       jnp.repeat(grid, N, axis=0), mu, **static)
+    out = _refine_core(
+        jnp.tile(joints, (G, 1, 1)),
+        jnp.tile(valid, (G, 1)),
+        maps,
+        rig,
+        jnp.repeat(grid, N, axis=0),
+        mu,
+        **static,
+    )
     return jax.tree.map(lambda a: a.reshape((G, N) + a.shape[1:]), out)
 
 
 _refine_grid_jit = jax.jit(_grid_core, static_argnames=_STATIC)
 
 
-def refine_prepared(joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(2.0, 0.5),
-                    **kwargs) -> RefineResult:
+def refine_prepared(
+    joints, valid, maps: PreparedMaps, rig: geometry.Rig, lambdas=(2.0, 0.5), **kwargs
+) -> RefineResult:
     """One skeleton (J, 3) with prepared maps; pure and vmappable (see :func:`refine_batch`)."""
-    joints, valid, lam, mu, sched = _prep_inputs(joints, valid, maps, rig, lambdas,
-                                                 kwargs.get("part_lengths"),
-                                                 kwargs.get("schedule", PAPER_SCHEDULE), 0)
+    joints, valid, lam, mu, sched = _prep_inputs(
+        joints,
+        valid,
+        maps,
+        rig,
+        lambdas,
+        kwargs.get("part_lengths"),
+        kwargs.get("schedule", PAPER_SCHEDULE),
+        0,
+    )
     if lam.shape != (2,):
         raise ValueError(f"refine: lambdas must be (2,) for one skeleton, got {lam.shape}")
-    out = _refine_jit(joints[None], valid[None], maps, rig, lam[None], mu, schedule=sched,
-                      config=kwargs.get("config", EnergyConfig()),
-                      fixed=tuple(kwargs.get("fixed", FIXED_JOINTS)),
-                      polish_steps=int(kwargs.get("polish_steps", 0)),
-                      polish_lr=float(kwargs.get("polish_lr", 2.0)))
+    out = _refine_jit(
+        joints[None],
+        valid[None],
+        maps,
+        rig,
+        lam[None],
+        mu,
+        schedule=sched,
+        config=kwargs.get("config", EnergyConfig()),
+        fixed=tuple(kwargs.get("fixed", FIXED_JOINTS)),
+        polish_steps=int(kwargs.get("polish_steps", 0)),
+        polish_lr=float(kwargs.get("polish_lr", 2.0)),
+    )
     return jax.tree.map(lambda x: x[0], out)
 
 
-def refine(joints, valid, score_maps, depth, rig: geometry.Rig, lambdas=(2.0, 0.5), *,
-           part_lengths=None, schedule=PAPER_SCHEDULE, config: EnergyConfig = EnergyConfig(),
-           fixed: tuple[int, ...] = FIXED_JOINTS, polish_steps: int = 0,
-           polish_lr: float = 2.0) -> RefineResult:
+def refine(
+    joints,
+    valid,
+    score_maps,
+    depth,
+    rig: geometry.Rig,
+    lambdas=(2.0, 0.5),
+    *,
+    part_lengths=None,
+    schedule=PAPER_SCHEDULE,
+    config: EnergyConfig = EnergyConfig(),
+    fixed: tuple[int, ...] = FIXED_JOINTS,
+    polish_steps: int = 0,
+    polish_lr: float = 2.0,
+) -> RefineResult:
     """Refines one skeleton from raw score maps and depth (team interface; jittable).
 
     Args:
@@ -780,7 +923,16 @@ def refine(joints, valid, score_maps, depth, rig: geometry.Rig, lambdas=(2.0, 0.
       :func:`prepare_maps` once and :func:`refine_batch`.
     """
     maps = prepare_maps(score_maps, depth, config)
-    return refine_prepared(joints, valid, maps, rig, lambdas, part_lengths=part_lengths,
-                           schedule=schedule, config=config, fixed=fixed,
-                           polish_steps=polish_steps, polish_lr=polish_lr)
-
+    return refine_prepared(
+        joints,
+        valid,
+        maps,
+        rig,
+        lambdas,
+        part_lengths=part_lengths,
+        schedule=schedule,
+        config=config,
+        fixed=fixed,
+        polish_steps=polish_steps,
+        polish_lr=polish_lr,
+    )

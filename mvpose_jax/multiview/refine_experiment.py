@@ -80,8 +80,14 @@ def views_seeing(rig, gt, valid, near_mm=100.0):
     for v in range(rig.num_views):
         uv, z = geometry.project(rig.camera(v), jnp.asarray(gt[:, [HEAD, NECK]], jnp.float32))
         uv, z = np.asarray(uv), np.asarray(z)
-        ok = ((uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0)
-              & (uv[..., 1] <= H - 1) & (z > near_mm) & valid[:, [HEAD, NECK]])
+        ok = (
+            (uv[..., 0] >= 0)
+            & (uv[..., 0] <= W - 1)
+            & (uv[..., 1] >= 0)
+            & (uv[..., 1] <= H - 1)
+            & (z > near_mm)
+            & valid[:, [HEAD, NECK]]
+        )
         seen += np.all(ok, -1)
     return seen
 
@@ -99,14 +105,15 @@ def perturbed_init(gt, valid, rng, config, seen=None):
     mode = config.get("support_from", "visible")
     if mode == "visible":
         if seen is None or len(seen) != n or np.any(np.asarray(seen) < 1):
-            raise ValueError("perturbed_init: support_from='visible' needs seen (P,) >= 1 "
-                             "(people seen by no view are not refined)")
+            raise ValueError(
+                "perturbed_init: support_from='visible' needs seen (P,) >= 1 "
+                "(people seen by no view are not refined)"
+            )
         support = np.minimum(np.asarray(seen, np.int64), len(share))
     elif mode == "drawn":
         support = rng.choice(np.arange(1, len(share) + 1), size=n, p=share / share.sum())
     else:
-        raise ValueError(f"perturbed_init: support_from must be 'visible' or 'drawn', got "
-                         f"{mode!r}")
+        raise ValueError(f"perturbed_init: support_from must be 'visible' or 'drawn', got {mode!r}")
     sig = np.asarray(config.init_sigma_mm, np.float64)[support - 1]
     sig_hn = np.asarray(config.head_neck_sigma_mm, np.float64)[support - 1]
     noise = rng.normal(size=gt.shape) * sig[:, None, None]
@@ -120,7 +127,7 @@ def blob_scores(rig, gt, valid, rng, config, stride=8, offset=3.5):
     h, w = H // stride, W // stride
     rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     out = np.zeros((rig.num_views, NUM_JOINTS, h, w), np.float32)
-    s2 = 2 * config.blob_sigma_cells ** 2
+    s2 = 2 * config.blob_sigma_cells**2
 
     def blob(cx, cy):
         return np.exp(-((cc - cx) ** 2 + (rr - cy) ** 2) / s2)
@@ -138,8 +145,9 @@ def blob_scores(rig, gt, valid, rng, config, stride=8, offset=3.5):
                 out[v, j] = np.maximum(out[v, j], config.blob_peak * blob(cx, cy))
         for j in range(NUM_JOINTS):
             for _ in range(config.clutter_blobs):
-                out[v, j] = np.maximum(out[v, j], rng.uniform(0.3, 0.8)
-                                       * blob(rng.uniform(0, w), rng.uniform(0, h)))
+                out[v, j] = np.maximum(
+                    out[v, j], rng.uniform(0.3, 0.8) * blob(rng.uniform(0, w), rng.uniform(0, h))
+                )
     return out
 
 
@@ -149,8 +157,10 @@ SOURCES = (("perturbed_gt", "gt_blobs"), ("pipeline", "detector"))
 def check_sources(config) -> None:
     """Raises ValueError unless ``(config.init, config.scores)`` is a known pairing."""
     if (config.init, config.scores) not in SOURCES:
-        raise ValueError(f"refine_experiment: unknown source pairing init={config.init!r}, "
-                         f"scores={config.scores!r} (known: {list(SOURCES)})")
+        raise ValueError(
+            f"refine_experiment: unknown source pairing init={config.init!r}, "
+            f"scores={config.scores!r} (known: {list(SOURCES)})"
+        )
 
 
 def frame_inputs(frame, rng, config):
@@ -164,8 +174,10 @@ def frame_inputs(frame, rng, config):
     """
     check_sources(config)
     if config.init != "perturbed_gt":
-        raise ValueError(f"refine_experiment: frame_inputs makes the stand-in inputs; init "
-                         f"{config.init!r} comes from ChainSource")
+        raise ValueError(
+            f"refine_experiment: frame_inputs makes the stand-in inputs; init "
+            f"{config.init!r} comes from ChainSource"
+        )
     gt, valid = gt_room(frame)
     if len(gt) == 0:
         return None
@@ -179,10 +191,21 @@ def frame_inputs(frame, rng, config):
     init, ivalid, support = perturbed_init(gt, valid, rng, config, seen)
     scores = blob_scores(frame.rig, gt, valid, rng, config)
     if frame.depth is None:
-        raise ValueError(f"refine_experiment: frame {frame.frame_id} has no depth images "
-                         f"(load the dataset with its image root)")
-    return dict(gt=gt, valid=valid, init=init, init_valid=ivalid, support=support,
-                scores=scores, depth=frame.depth, rig=frame.rig, energy_config=R.EnergyConfig())
+        raise ValueError(
+            f"refine_experiment: frame {frame.frame_id} has no depth images "
+            f"(load the dataset with its image root)"
+        )
+    return dict(
+        gt=gt,
+        valid=valid,
+        init=init,
+        init_valid=ivalid,
+        support=support,
+        scores=scores,
+        depth=frame.depth,
+        rig=frame.rig,
+        energy_config=R.EnergyConfig(),
+    )
 
 
 class ChainSource:
@@ -245,12 +268,20 @@ class ChainSource:
         init = np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in sk])
         ivalid = np.array([s["valid"] for s in sk], bool)
         support = np.array([s["support"] for s in sk], np.int64)
-        images = det.prepare_inputs(fi.color, fi.depth, self.pipeline.modality,
-                                    self.pipeline.scale)
+        images = det.prepare_inputs(fi.color, fi.depth, self.pipeline.modality, self.pipeline.scale)
         scores = np.asarray(det.predict_scores(self._model, images))
-        return dict(gt=gt, valid=valid, init=init, init_valid=ivalid, support=support,
-                    scores=scores, depth=fi.depth, rig=fi.rig,
-                    energy_config=self.energy_config(), score=np.array([s["score"] for s in sk]))
+        return dict(
+            gt=gt,
+            valid=valid,
+            init=init,
+            init_valid=ivalid,
+            support=support,
+            scores=scores,
+            depth=fi.depth,
+            rig=fi.rig,
+            energy_config=self.energy_config(),
+            score=np.array([s["score"] for s in sk]),
+        )
 
 
 def pad(x, n, fill):
@@ -275,12 +306,20 @@ def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, m
     m = int(config.max_people)
     out, res = [], None
     for start in range(0, len(inp["init"]), m):
-        x = pad(inp["init"][start:start + m].astype(np.float32), m, 0.0)
-        v = pad(inp["init_valid"][start:start + m], m, False)
-        res = R.refine_batch(x, v, maps, rig, lambdas, part_lengths=mu, config=ecfg,
-                             schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
-                             polish_steps=polish_steps)
-        out.append(np.asarray(res.joints)[:min(m, len(inp["init"]) - start)])
+        x = pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
+        v = pad(inp["init_valid"][start : start + m], m, False)
+        res = R.refine_batch(
+            x,
+            v,
+            maps,
+            rig,
+            lambdas,
+            part_lengths=mu,
+            config=ecfg,
+            schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
+            polish_steps=polish_steps,
+        )
+        out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
     return np.concatenate(out), res
 
 
@@ -315,8 +354,11 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         chain = ChainSource(config)
     elif config.init != "pipeline":
         chain = None
-    variants = {"initial": None, "after_opt": (config.lambdas, 0),
-                "opt_no_depth": ((config.lambdas[0], 0.0), 0)}
+    variants = {
+        "initial": None,
+        "after_opt": (config.lambdas, 0),
+        "opt_no_depth": ((config.lambdas[0], 0.0), 0),
+    }
     if config.polish_steps > 0:
         variants["after_opt_polish"] = (config.lambdas, config.polish_steps)
     for name, sched in dict(config.get("diagnostic_schedules", {})).items():
@@ -324,26 +366,34 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     preds = {k: [] for k in variants}
     examples = []
     t0 = time.perf_counter()
-    frame_ids = dataset.frame_ids[:config.max_frames] if config.max_frames else dataset.frame_ids
+    frame_ids = dataset.frame_ids[: config.max_frames] if config.max_frames else dataset.frame_ids
     for i, fid in enumerate(frame_ids):
         frame = dataset.frame(fid)
         inp = chain.frame_inputs(frame) if chain else frame_inputs(frame, rng, config)
         if inp is None:
             continue
-        maps = R.prepare_maps(inp["scores"], inp["depth"],
-                              inp.get("energy_config", R.EnergyConfig()))  # once per frame
+        maps = R.prepare_maps(
+            inp["scores"], inp["depth"], inp.get("energy_config", R.EnergyConfig())
+        )  # once per frame
         out = {}
         for name, spec in variants.items():
             if spec is None:
                 joints = inp["init"]
             else:
-                joints, _ = refine_frame(inp, inp["rig"], np.asarray(spec[0], np.float32), mu,
-                                         config, polish_steps=spec[1],
-                                         schedule=spec[2] if len(spec) > 2 else None,
-                                         maps=maps)
+                joints, _ = refine_frame(
+                    inp,
+                    inp["rig"],
+                    np.asarray(spec[0], np.float32),
+                    mu,
+                    config,
+                    polish_steps=spec[1],
+                    schedule=spec[2] if len(spec) > 2 else None,
+                    maps=maps,
+                )
             out[name] = joints
-            preds[name] += to_predictions(frame, joints, inp["init_valid"], inp["support"],
-                                          inp.get("score"))
+            preds[name] += to_predictions(
+                frame, joints, inp["init_valid"], inp["support"], inp.get("score")
+            )
         if len(examples) < config.num_figures:
             examples.append(dict(frame=frame, inp=inp, out=out))
         if progress and (i + 1) % 10 == 0:
@@ -369,7 +419,7 @@ def run_sweep(dataset, mu, config, progress=print):
     total = np.zeros(len(grid))
     count = 0
     t0 = time.perf_counter()
-    frame_ids = dataset.frame_ids[:config.max_frames]
+    frame_ids = dataset.frame_ids[: config.max_frames]
     for i, fid in enumerate(frame_ids):
         frame = dataset.frame(fid)
         inp = frame_inputs(frame, rng, config)
@@ -380,8 +430,15 @@ def run_sweep(dataset, mu, config, progress=print):
         size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
         x = pad(inp["init"].astype(np.float32), size, 0.0)
         v = pad(inp["init_valid"], size, False)
-        res = R.refine_grid(x, v, maps, frame.rig, grid, part_lengths=mu,
-                            schedule=tuple(tuple(s) for s in config.schedule))
+        res = R.refine_grid(
+            x,
+            v,
+            maps,
+            frame.rig,
+            grid,
+            part_lengths=mu,
+            schedule=tuple(tuple(s) for s in config.schedule),
+        )
         J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)
         err = np.linalg.norm(J - inp["gt"][None], axis=-1)  # (G, n, J)
         m = inp["valid"].copy()
@@ -392,8 +449,14 @@ def run_sweep(dataset, mu, config, progress=print):
             progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
     mean = (total / max(count, 1)).reshape(len(l1), len(l2))
     best = np.unravel_index(np.argmin(mean), mean.shape)
-    return dict(lambda1=l1.tolist(), lambda2=l2.tolist(), mean_error_mm=mean.tolist(),
-                best=dict(lambda1=float(l1[best[0]]), lambda2=float(l2[best[1]]),
-                          mean_error_mm=float(mean[best])),
-                joints_evaluated=count, frames=len(frame_ids),
-                seconds=time.perf_counter() - t0)
+    return dict(
+        lambda1=l1.tolist(),
+        lambda2=l2.tolist(),
+        mean_error_mm=mean.tolist(),
+        best=dict(
+            lambda1=float(l1[best[0]]), lambda2=float(l2[best[1]]), mean_error_mm=float(mean[best])
+        ),
+        joints_evaluated=count,
+        frames=len(frame_ids),
+        seconds=time.perf_counter() - t0,
+    )

@@ -19,9 +19,13 @@ EDGE_OF_CHILD = {c: e for e, (_, c) in enumerate(TREE_EDGES)}
 
 def _rig_arrays(rig):
     cams = rig.cameras
-    return dict(T=np.asarray(cams.cam_from_world, np.float64),
-                f=np.asarray(cams.focal, np.float64), c=np.asarray(cams.principal, np.float64),
-                H=int(rig.image_size[0]), W=int(rig.image_size[1]))
+    return dict(
+        T=np.asarray(cams.cam_from_world, np.float64),
+        f=np.asarray(cams.focal, np.float64),
+        c=np.asarray(cams.principal, np.float64),
+        H=int(rig.image_size[0]),
+        W=int(rig.image_size[1]),
+    )
 
 
 def _bilinear_np(img, x, y):
@@ -32,8 +36,13 @@ def _bilinear_np(img, x, y):
     c0 = np.clip(np.floor(x), 0, w - 2).astype(np.int64)
     r0 = np.clip(np.floor(y), 0, h - 2).astype(np.int64)
     fx, fy = x - c0, y - r0
-    vals = np.stack([np.stack([img[r0, c0], img[r0, c0 + 1]], -1),
-                     np.stack([img[r0 + 1, c0], img[r0 + 1, c0 + 1]], -1)], -2)
+    vals = np.stack(
+        [
+            np.stack([img[r0, c0], img[r0, c0 + 1]], -1),
+            np.stack([img[r0 + 1, c0], img[r0 + 1, c0 + 1]], -1),
+        ],
+        -2,
+    )
     wts = np.stack([1 - fy, fy], -1)[:, :, None] * np.stack([1 - fx, fx], -1)[:, None, :]
     return vals, wts
 
@@ -50,10 +59,18 @@ def unary_np(points, joint, conf, depth, rig_arr, cfg):
         safe = np.where(z > 1e-6, z, 1.0)
         uv = pc[:, :2] / safe[:, None] * rig_arr["f"][v] + rig_arr["c"][v]
         uv = np.where((z > 1e-6)[:, None], uv, -1e6)
-        inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= rig_arr["W"] - 1) & (uv[:, 1] >= 0)
-                  & (uv[:, 1] <= rig_arr["H"] - 1) & (z > cfg.near_mm))
-        vals, wts = _bilinear_np(conf[v, joint], (uv[:, 0] - cfg.offset) / cfg.stride,
-                                 (uv[:, 1] - cfg.offset) / cfg.stride)
+        inside = (
+            (uv[:, 0] >= 0)
+            & (uv[:, 0] <= rig_arr["W"] - 1)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= rig_arr["H"] - 1)
+            & (z > cfg.near_mm)
+        )
+        vals, wts = _bilinear_np(
+            conf[v, joint],
+            (uv[:, 0] - cfg.offset) / cfg.stride,
+            (uv[:, 1] - cfg.offset) / cfg.stride,
+        )
         cv = np.where(inside, (vals * wts).sum((1, 2)), 0.0)
         cc += 1.0 - cv
         vals, wts = _bilinear_np(depth[v], uv[:, 0], uv[:, 1])
@@ -164,8 +181,13 @@ def refine_np(joints, valid, conf, depth, rig, lambdas, mu, schedule, cfg, fixed
         pc = X[ok] @ T[:3, :3].T + T[:3, 3]
         z = pc[:, 2]
         uv = pc[:, :2] / np.where(z > 1e-6, z, 1.0)[:, None] * ra["f"][v] + ra["c"][v]
-        inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= ra["W"] - 1) & (uv[:, 1] >= 0)
-                  & (uv[:, 1] <= ra["H"] - 1) & (z > cfg.near_mm))
+        inside = (
+            (uv[:, 0] >= 0)
+            & (uv[:, 0] <= ra["W"] - 1)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] <= ra["H"] - 1)
+            & (z > cfg.near_mm)
+        )
         seen |= bool(inside.any())
     e0 = energy_np(X, conf, depth, rig, lambdas, mu, cfg)
     if not seen:

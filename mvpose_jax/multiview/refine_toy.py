@@ -17,18 +17,20 @@ from mvpose_jax import geometry
 from mvpose_jax.skeleton import NUM_JOINTS
 
 #: a standing upper body (room frame, mm, facing +y), joint order of skeleton.JOINT_NAMES.
-TEMPLATE_MM = np.array([
-    [0.0, 0.0, 1700.0],  # head
-    [0.0, 0.0, 1480.0],  # neck
-    [-190.0, 0.0, 1450.0],  # left shoulder
-    [190.0, 0.0, 1450.0],  # right shoulder
-    [-120.0, 0.0, 960.0],  # left hip
-    [120.0, 0.0, 960.0],  # right hip
-    [-260.0, 60.0, 1180.0],  # left elbow
-    [260.0, 60.0, 1180.0],  # right elbow
-    [-250.0, 250.0, 1000.0],  # left wrist
-    [250.0, 250.0, 1000.0],  # right wrist
-])
+TEMPLATE_MM = np.array(
+    [
+        [0.0, 0.0, 1700.0],  # head
+        [0.0, 0.0, 1480.0],  # neck
+        [-190.0, 0.0, 1450.0],  # left shoulder
+        [190.0, 0.0, 1450.0],  # right shoulder
+        [-120.0, 0.0, 960.0],  # left hip
+        [120.0, 0.0, 960.0],  # right hip
+        [-260.0, 60.0, 1180.0],  # left elbow
+        [260.0, 60.0, 1180.0],  # right elbow
+        [-250.0, 250.0, 1000.0],  # left wrist
+        [250.0, 250.0, 1000.0],  # right wrist
+    ]
+)
 
 
 @dataclasses.dataclass
@@ -44,9 +46,16 @@ class ToyScene:
 def toy_rig(width: int = 640, height: int = 480, focal: float = 525.0) -> geometry.Rig:
     """Three cameras at 2.8 m height around the room centre, looking at (0, 0, 1.1 m)."""
     eyes = [(-2500.0, -2500.0, 2800.0), (2500.0, -2500.0, 2800.0), (0.0, 3200.0, 2800.0)]
-    cams = [geometry.make_camera((focal, focal), (width / 2 - 0.5, height / 2 - 0.5),
-                                 geometry.look_at(e, (0.0, 0.0, 1100.0)), width=width,
-                                 height=height) for e in eyes]
+    cams = [
+        geometry.make_camera(
+            (focal, focal),
+            (width / 2 - 0.5, height / 2 - 0.5),
+            geometry.look_at(e, (0.0, 0.0, 1100.0)),
+            width=width,
+            height=height,
+        )
+        for e in eyes
+    ]
     return geometry.make_rig(cams)
 
 
@@ -66,8 +75,10 @@ def toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) ->
             if all(np.linalg.norm(t - q) >= min_separation_mm for q in placed):
                 break
         else:
-            raise ValueError(f"toy_people: cannot place {num_people} people "
-                             f"{min_separation_mm} mm apart in 3 m x 3 m")
+            raise ValueError(
+                f"toy_people: cannot place {num_people} people "
+                f"{min_separation_mm} mm apart in 3 m x 3 m"
+            )
         placed.append(t)
         jitter = rng.normal(0, 20.0, (NUM_JOINTS, 3))
         out.append(TEMPLATE_MM @ R.T + t + jitter)
@@ -77,8 +88,9 @@ def toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) ->
 def render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0) -> np.ndarray:
     """(V, H, W) uint16 mm: spheres at the joints, the floor z = 0 and walls at |x|, |y| = 4 m."""
     H, W = rig.image_size
-    vv, uu = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64),
-                         indexing="ij")
+    vv, uu = np.meshgrid(
+        np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij"
+    )
     out = np.zeros((rig.num_views, H, W), np.uint16)
     for v in range(rig.num_views):
         cam = rig.camera(v)
@@ -99,7 +111,7 @@ def render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0)
             oc = o - P
             a = np.sum(d_world * d_world, -1)
             b = 2 * d_world @ oc
-            cc = oc @ oc - radius_mm ** 2
+            cc = oc @ oc - radius_mm**2
             disc = b * b - 4 * a * cc
             s = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
             best = np.where((disc > 0) & (s > 0), np.minimum(best, s), best)
@@ -107,8 +119,13 @@ def render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0)
     return out
 
 
-def render_scores(rig: geometry.Rig, people: np.ndarray, stride: int = 8, offset: float = 3.5,
-                  sigma_cells: float = 1.0) -> np.ndarray:
+def render_scores(
+    rig: geometry.Rig,
+    people: np.ndarray,
+    stride: int = 8,
+    offset: float = 3.5,
+    sigma_cells: float = 1.0,
+) -> np.ndarray:
     """(V, J, h, w) float32 Gaussian blobs (peak 1) at every joint's projection."""
     H, W = rig.image_size
     h, w = H // stride, W // stride
@@ -123,13 +140,14 @@ def render_scores(rig: geometry.Rig, people: np.ndarray, stride: int = 8, offset
                 if z[j] <= 0:
                     continue
                 cx, cy = (uv[j, 0] - offset) / stride, (uv[j, 1] - offset) / stride
-                g = np.exp(-((cc - cx) ** 2 + (rr - cy) ** 2) / (2 * sigma_cells ** 2))
+                g = np.exp(-((cc - cx) ** 2 + (rr - cy) ** 2) / (2 * sigma_cells**2))
                 out[v, j] = np.maximum(out[v, j], g)
     return out
 
 
-def make_toy_scene(num_people: int = 2, seed: int = 0, width: int = 640, height: int = 480,
-                   stride: int = 8) -> ToyScene:
+def make_toy_scene(
+    num_people: int = 2, seed: int = 0, width: int = 640, height: int = 480, stride: int = 8
+) -> ToyScene:
     """A whole :class:`ToyScene` (deterministic for a seed)."""
     rig = toy_rig(width, height, focal=525.0 * width / 640)
     people = toy_people(num_people, seed)

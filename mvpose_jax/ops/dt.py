@@ -206,9 +206,14 @@ def _window_certified(f, best, a, b, axis: int, half: int):
     vertex = -b / (2.0 * a)
     edge = jnp.float32(half + 1)
     lo, hi = jnp.floor(vertex), jnp.ceil(vertex)
-    offsets = jnp.stack([
-        jnp.maximum(edge, lo), jnp.maximum(edge, hi), jnp.minimum(-edge, lo), jnp.minimum(-edge, hi)
-    ])
+    offsets = jnp.stack(
+        [
+            jnp.maximum(edge, lo),
+            jnp.maximum(edge, hi),
+            jnp.minimum(-edge, lo),
+            jnp.minimum(-edge, hi),
+        ]
+    )
     c_out = jnp.min(a * offsets * offsets + b * offsets)
     margin = 2.0**-16 * (jnp.abs(m) + jnp.abs(best) + jnp.abs(c_out))
     return jnp.all((m == -jnp.inf) | (best >= m - c_out + margin))

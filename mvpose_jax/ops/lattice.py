@@ -93,10 +93,13 @@ def lattice_forest(parents) -> LatticeForest:
         if par[c] >= 0:
             height[par[c]] = max(height[par[c]], height[c] + 1)
     non_roots = [c for c in range(n) if par[c] >= 0]
-    upward = tuple(tuple(c for c in non_roots if height[c] == h)
-                   for h in sorted({height[c] for c in non_roots}))
-    downward = tuple(tuple(c for c in non_roots if depth[c] == d)
-                     for d in sorted({depth[c] for c in non_roots}))
+    upward = tuple(
+        tuple(c for c in non_roots if height[c] == h)
+        for h in sorted({height[c] for c in non_roots})
+    )
+    downward = tuple(
+        tuple(c for c in non_roots if depth[c] == d) for d in sorted({depth[c] for c in non_roots})
+    )
     roots = tuple(c for c in range(n) if par[c] == -1)
     return LatticeForest(par, roots, upward, downward)
 
@@ -161,17 +164,21 @@ def lattice_min_convolution(table, cost, k: int) -> jax.Array:
     K = 2 * k - 1
     table = jnp.asarray(table)
     cost = jnp.asarray(cost)
-    if cost.ndim not in (2, 4) or cost.shape[:-1] not in ((k ** 3,), (k, k, k)):
-        raise ValueError(f"cost must have shape (k**3, B) or (k, k, k, B) for k = {k}, "
-                         f"got {cost.shape}")
+    if cost.ndim not in (2, 4) or cost.shape[:-1] not in ((k**3,), (k, k, k)):
+        raise ValueError(
+            f"cost must have shape (k**3, B) or (k, k, k, B) for k = {k}, got {cost.shape}"
+        )
     B = cost.shape[-1]
-    if table.shape not in ((K ** 3, B), (K, K, K, B)):
-        raise ValueError(f"table must have shape ({K ** 3}, {B}) or ({K}, {K}, {K}, {B}) "
-                         f"for k = {k} and cost {cost.shape}, got {table.shape}")
+    if table.shape not in ((K**3, B), (K, K, K, B)):
+        raise ValueError(
+            f"table must have shape ({K**3}, {B}) or ({K}, {K}, {K}, {B}) "
+            f"for k = {k} and cost {cost.shape}, got {table.shape}"
+        )
     dtype = jnp.result_type(table.dtype, cost.dtype, jnp.float32)
-    out = _minplus(table.astype(dtype).reshape(1, K, K, K, B),
-                   cost.astype(dtype).reshape(1, k, k, k, B), k)
-    return out.reshape(k ** 3, B)
+    out = _minplus(
+        table.astype(dtype).reshape(1, K, K, K, B), cost.astype(dtype).reshape(1, k, k, k, B), k
+    )
+    return out.reshape(k**3, B)
 
 
 def _tree_min_sum_impl(unaries, tables, forest: LatticeForest, k: int):
@@ -232,13 +239,17 @@ def lattice_tree_min_sum(unaries, pair_tables, parents, k: int):
     K = 2 * k - 1
     unaries = jnp.asarray(unaries)
     pair_tables = jnp.asarray(pair_tables)
-    if unaries.ndim != 3 or unaries.shape[:2] != (n, k ** 3):
-        raise ValueError(f"unaries must have shape (N, k**3, B) = ({n}, {k ** 3}, B) for "
-                         f"{n} nodes and k = {k}, got {unaries.shape}")
+    if unaries.ndim != 3 or unaries.shape[:2] != (n, k**3):
+        raise ValueError(
+            f"unaries must have shape (N, k**3, B) = ({n}, {k**3}, B) for "
+            f"{n} nodes and k = {k}, got {unaries.shape}"
+        )
     B = unaries.shape[-1]
-    if pair_tables.shape != (n, K ** 3, B):
-        raise ValueError(f"pair_tables must have shape (N, (2k-1)**3, B) = ({n}, {K ** 3}, {B}),"
-                         f" got {pair_tables.shape}")
+    if pair_tables.shape != (n, K**3, B):
+        raise ValueError(
+            f"pair_tables must have shape (N, (2k-1)**3, B) = ({n}, {K**3}, {B}),"
+            f" got {pair_tables.shape}"
+        )
     dtype = jnp.result_type(unaries.dtype, pair_tables.dtype, jnp.float32)
     return _tree_min_sum_impl(unaries.astype(dtype), pair_tables.astype(dtype), forest, k)
 
@@ -254,7 +265,6 @@ def lattice_dense_tables(pair_tables, k: int) -> jax.Array:
     diff = g[:, None, :] - g[None, :, :] + (k - 1)  # (parent, child, 3)
     idx = (diff[..., 0] * K + diff[..., 1]) * K + diff[..., 2]
     t = jnp.asarray(pair_tables)
-    if t.ndim != 3 or t.shape[1] != K ** 3:
-        raise ValueError(f"pair_tables must have shape (N, {K ** 3}, B), got {t.shape}")
+    if t.ndim != 3 or t.shape[1] != K**3:
+        raise ValueError(f"pair_tables must have shape (N, {K**3}, B), got {t.shape}")
     return jnp.moveaxis(t[:, idx], -1, 1)
-

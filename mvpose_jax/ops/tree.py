@@ -475,9 +475,7 @@ def tree_backtrack(result: TreeMaxProduct, root_state) -> jax.Array:
             f"{result.beliefs.shape}; vmap it over batched results"
         )
     if jnp.ndim(root_state) > 1:
-        raise ValueError(
-            f"root_state must be a scalar or (R,), got shape {jnp.shape(root_state)}"
-        )
+        raise ValueError(f"root_state must be a scalar or (R,), got shape {jnp.shape(root_state)}")
     if jnp.ndim(root_state) == 0:
         return _backtrack(result, jnp.reshape(root_state, (1,)))[:, 0]
     return _backtrack(result, root_state).T

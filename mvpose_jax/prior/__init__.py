@@ -18,7 +18,17 @@ from mvpose_jax.prior.forest import TRUSTED_TYPES, AutoContextForest
 from mvpose_jax.prior.labels import LABEL_JOINTS, label_skeletons
 
 __all__ = [
-    "AutoContextForest", "CONTEXT_FEATURE", "FEATURE_NAMES", "FEATURE_VERSION", "JOINT_PAIRS",
-    "LABEL_JOINTS", "NUM_FEATURES", "TRUSTED_TYPES", "feature_layout", "flip_features",
-    "flip_skeletons", "label_skeletons", "skeleton_features",
+    "AutoContextForest",
+    "CONTEXT_FEATURE",
+    "FEATURE_NAMES",
+    "FEATURE_VERSION",
+    "JOINT_PAIRS",
+    "LABEL_JOINTS",
+    "NUM_FEATURES",
+    "TRUSTED_TYPES",
+    "feature_layout",
+    "flip_features",
+    "flip_skeletons",
+    "label_skeletons",
+    "skeleton_features",
 ]

@@ -81,12 +81,20 @@ def skeleton_table(frames) -> SkeletonTable:
     return SkeletonTable(**{k: np.concatenate(v) for k, v in cols.items()})
 
 
-def _forest(cfg, *, flip: bool, n_layers: int, test_layer: int | None = None,
-            seed_offset: int = 0) -> AutoContextForest:
+def _forest(
+    cfg, *, flip: bool, n_layers: int, test_layer: int | None = None, seed_offset: int = 0
+) -> AutoContextForest:
     return AutoContextForest(
-        n_layers=n_layers, n_estimators=cfg.n_estimators, max_depth=cfg.max_depth,
-        seed=int(cfg.seed) + seed_offset, flip_augment=flip, n_folds=cfg.n_folds,
-        test_layer=test_layer, min_samples_leaf=cfg.min_samples_leaf, n_jobs=cfg.n_jobs)
+        n_layers=n_layers,
+        n_estimators=cfg.n_estimators,
+        max_depth=cfg.max_depth,
+        seed=int(cfg.seed) + seed_offset,
+        flip_augment=flip,
+        n_folds=cfg.n_folds,
+        test_layer=test_layer,
+        min_samples_leaf=cfg.min_samples_leaf,
+        n_jobs=cfg.n_jobs,
+    )
 
 
 def _check_days(table: SkeletonTable) -> list[int]:
@@ -104,14 +112,23 @@ def figure4a(table: SkeletonTable, forest_cfg, *, max_layers: int, flips=(False,
       ``majority_baseline`` (accuracy of always predicting the training majority class).
     """
     days = _check_days(table)
-    out = {"days": days, "layers": list(range(1, max_layers + 1)), "per_fold": [],
-           "accuracy": {}, "majority_baseline": 0.0}
+    out = {
+        "days": days,
+        "layers": list(range(1, max_layers + 1)),
+        "per_fold": [],
+        "accuracy": {},
+        "majority_baseline": 0.0,
+    }
     acc = {flip: [] for flip in flips}
     base = []
     for k, day in enumerate(days):
         train, test = table.subset(table.day != day), table.subset(table.day == day)
-        fold = {"test_day": day, "num_train": len(train), "num_test": len(test),
-                "test_positive_rate": float(test.labels.mean()) if len(test) else 0.0}
+        fold = {
+            "test_day": day,
+            "num_train": len(train),
+            "num_test": len(test),
+            "test_positive_rate": float(test.labels.mean()) if len(test) else 0.0,
+        }
         majority = bool(train.labels.mean() >= 0.5)
         base.append(float(np.mean(test.labels == majority)) if len(test) else np.nan)
         for flip in flips:
@@ -128,16 +145,18 @@ def figure4a(table: SkeletonTable, forest_cfg, *, max_layers: int, flips=(False,
     return out
 
 
-def prior_probabilities(table: SkeletonTable, forest_cfg, *, n_layers: int, test_layer: int,
-                        flip: bool = True) -> np.ndarray:
+def prior_probabilities(
+    table: SkeletonTable, forest_cfg, *, n_layers: int, test_layer: int, flip: bool = True
+) -> np.ndarray:
     """(N,) leave-one-day-out prior probabilities: each day scored by a forest of the others."""
     days = _check_days(table)
     prob = np.full(len(table), np.nan)
     for k, day in enumerate(days):
         test = table.day == day
         train = table.subset(~test)
-        forest = _forest(forest_cfg, flip=flip, n_layers=n_layers, test_layer=test_layer,
-                         seed_offset=k)
+        forest = _forest(
+            forest_cfg, flip=flip, n_layers=n_layers, test_layer=test_layer, seed_offset=k
+        )
         forest.fit(train.features, train.labels, groups=train.frame)
         prob[test] = forest.predict_proba(table.features[test])
     return prob
@@ -162,16 +181,25 @@ def fuse_frames(frames, keep_fn, *, threshold_mm: float, prob=None):
             for i in range(len(vs)):
                 if not keep_fn(fi, vs.view, i):
                     continue
-                kept.append(Skeleton3D(vs.joints_room[i], vs.valid[i], float(vs.scores[i]),
-                                       (vs.view,)))
+                kept.append(
+                    Skeleton3D(vs.joints_room[i], vs.valid[i], float(vs.scores[i]), (vs.view,))
+                )
                 probs[(vs.view, len(kept) - 1)] = np.nan if prob is None else prob(fi, vs.view, i)
             per_view.append(kept)
         fused = fuse(per_view, threshold_mm=threshold_mm)
-        out.append([{
-            "joints": f.joints, "valid": f.valid, "score": float(f.score),
-            "prob_score": float(max(probs[m] for m in f.members)),
-            "num_support": f.num_support, "views": f.views,
-        } for f in fused])
+        out.append(
+            [
+                {
+                    "joints": f.joints,
+                    "valid": f.valid,
+                    "score": float(f.score),
+                    "prob_score": float(max(probs[m] for m in f.members)),
+                    "num_support": f.num_support,
+                    "views": f.views,
+                }
+                for f in fused
+            ]
+        )
     return out
 
 
@@ -209,11 +237,16 @@ def detection_pr(frames, fused, *, tp_mm: float = 300.0, score_key: str = "score
     ctp = np.cumsum(tp)
     precision = ctp / np.arange(1, len(dets) + 1) if len(dets) else np.zeros(0)
     recall = ctp / max(num_gt, 1) if len(dets) else np.zeros(0)
-    return {"precision": precision.tolist(), "recall": recall.tolist(),
-            "ap": average_precision(precision, recall), "num_gt": num_gt,
-            "num_det": len(dets), "num_tp": int(tp.sum()),
-            "max_recall": float(recall[-1]) if len(recall) else 0.0,
-            "precision_at_max_recall": float(precision[-1]) if len(precision) else 0.0}
+    return {
+        "precision": precision.tolist(),
+        "recall": recall.tolist(),
+        "ap": average_precision(precision, recall),
+        "num_gt": num_gt,
+        "num_det": len(dets),
+        "num_tp": int(tp.sum()),
+        "max_recall": float(recall[-1]) if len(recall) else 0.0,
+        "precision_at_max_recall": float(precision[-1]) if len(precision) else 0.0,
+    }
 
 
 def average_precision(precision, recall) -> float:
@@ -233,12 +266,23 @@ def precision_at_recall(pr: dict, recall: float) -> float:
     return float(p[ok].max()) if np.any(ok) else float("nan")
 
 
-def figure4b(frames, table: SkeletonTable, forest_cfg, *, n_layers: int, test_layer: int,
-             threshold: float, threshold_mm: float, tp_mm: float) -> dict:
+def figure4b(
+    frames,
+    table: SkeletonTable,
+    forest_cfg,
+    *,
+    n_layers: int,
+    test_layer: int,
+    threshold: float,
+    threshold_mm: float,
+    tp_mm: float,
+) -> dict:
     """3D detection PR after fusion with and without the prior (see module docstring)."""
     prob = prior_probabilities(table, forest_cfg, n_layers=n_layers, test_layer=test_layer)
-    lookup = {(int(f), int(v), int(i)): p for f, v, i, p in
-              zip(table.frame, table.view, table.index, prob)}
+    lookup = {
+        (int(f), int(v), int(i)): p
+        for f, v, i, p in zip(table.frame, table.view, table.index, prob)
+    }
     keep_all = lambda fi, v, i: True
     keep_prior = lambda fi, v, i: lookup[(fi, v, i)] >= threshold
     get_prob = lambda fi, v, i: lookup[(fi, v, i)]
@@ -247,21 +291,30 @@ def figure4b(frames, table: SkeletonTable, forest_cfg, *, n_layers: int, test_la
     curves = {
         "no_prior": detection_pr(frames, fused_none, tp_mm=tp_mm),
         "prior": detection_pr(frames, fused_prior, tp_mm=tp_mm),
-        "prior_ranked_by_probability": detection_pr(frames, fused_prior, tp_mm=tp_mm,
-                                                    score_key="prob_score"),
+        "prior_ranked_by_probability": detection_pr(
+            frames, fused_prior, tp_mm=tp_mm, score_key="prob_score"
+        ),
     }
     kept = prob >= threshold
-    support = {name: np.bincount([d["num_support"] for ds in f for d in ds], minlength=4)
-               .tolist() for name, f in (("no_prior", fused_none), ("prior", fused_prior))}
+    support = {
+        name: np.bincount([d["num_support"] for ds in f for d in ds], minlength=4).tolist()
+        for name, f in (("no_prior", fused_none), ("prior", fused_prior))
+    }
     return {
         "curves": curves,
-        "prior": {"threshold": threshold, "n_layers": n_layers, "test_layer": test_layer,
-                  "kept_fraction": float(kept.mean()),
-                  "accuracy": float(np.mean(kept == table.labels)),
-                  "kept_positive_recall": float(kept[table.labels].mean())
-                  if table.labels.any() else float("nan"),
-                  "rejected_negative_rate": float((~kept[~table.labels]).mean())
-                  if (~table.labels).any() else float("nan")},
+        "prior": {
+            "threshold": threshold,
+            "n_layers": n_layers,
+            "test_layer": test_layer,
+            "kept_fraction": float(kept.mean()),
+            "accuracy": float(np.mean(kept == table.labels)),
+            "kept_positive_recall": float(kept[table.labels].mean())
+            if table.labels.any()
+            else float("nan"),
+            "rejected_negative_rate": float((~kept[~table.labels]).mean())
+            if (~table.labels).any()
+            else float("nan"),
+        },
         "support_histogram": support,
         "fused": {"no_prior": fused_none, "prior": fused_prior},
     }

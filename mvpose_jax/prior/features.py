@@ -67,8 +67,9 @@ def _check_skeletons(joints_room, valid, scores, where: str):
         raise ValueError(f"{where}: valid must be ({n}, {NUM_JOINTS}), got {valid.shape}")
     if valid.dtype != bool:
         if not np.all(np.isin(valid, (0, 1))):
-            raise ValueError(f"{where}: valid must be boolean (or 0/1), got values "
-                             f"{np.unique(valid)[:5]}")
+            raise ValueError(
+                f"{where}: valid must be boolean (or 0/1), got values {np.unique(valid)[:5]}"
+            )
         valid = valid.astype(bool)
     if scores.shape != (n,):
         raise ValueError(f"{where}: scores must be ({n},), got {scores.shape}")
@@ -78,9 +79,11 @@ def _check_skeletons(joints_room, valid, scores, where: str):
     bad = valid & ~np.all(np.isfinite(joints), axis=-1)
     if np.any(bad):
         rows, cols = np.nonzero(bad)
-        raise ValueError(f"{where}: non-finite coordinates on valid joints, e.g. skeleton "
-                         f"{rows[0]} joint {JOINT_NAMES[cols[0]]} ({int(bad.sum())} in all); "
-                         "mark missing joints invalid instead")
+        raise ValueError(
+            f"{where}: non-finite coordinates on valid joints, e.g. skeleton "
+            f"{rows[0]} joint {JOINT_NAMES[cols[0]]} ({int(bad.sum())} in all); "
+            "mark missing joints invalid instead"
+        )
     return joints, valid, scores
 
 
@@ -106,8 +109,12 @@ def skeleton_features(joints_room, valid, scores) -> np.ndarray:
     pair_ok = valid[:, a_idx] & valid[:, b_idx]
     disp = np.where(pair_ok[..., None], pos[:, b_idx] - pos[:, a_idx], 0.0)
     return np.concatenate(
-        [pos.reshape(n, NUM_JOINTS * 3), disp.reshape(n, len(JOINT_PAIRS) * 3),
-         valid.astype(np.float64), scores[:, None]],
+        [
+            pos.reshape(n, NUM_JOINTS * 3),
+            disp.reshape(n, len(JOINT_PAIRS) * 3),
+            valid.astype(np.float64),
+            scores[:, None],
+        ],
         axis=1,
     )
 
@@ -129,8 +136,10 @@ def flip_skeletons(joints_room, valid):
     joints = np.asarray(joints_room)
     valid = np.asarray(valid)
     if joints.ndim != 3 or joints.shape[1:] != (NUM_JOINTS, 3) or valid.shape != joints.shape[:2]:
-        raise ValueError(f"flip_skeletons: expected joints (N, {NUM_JOINTS}, 3) and valid "
-                         f"(N, {NUM_JOINTS}), got {joints.shape} and {valid.shape}")
+        raise ValueError(
+            f"flip_skeletons: expected joints (N, {NUM_JOINTS}, 3) and valid "
+            f"(N, {NUM_JOINTS}), got {joints.shape} and {valid.shape}"
+        )
     return joints[:, FLIP_PERM], valid[:, FLIP_PERM]
 
 
@@ -170,8 +179,9 @@ def flip_features(features) -> np.ndarray:
     """
     features = np.asarray(features, np.float64)
     if features.ndim != 2 or features.shape[1] < NUM_FEATURES:
-        raise ValueError(f"flip_features: expected (N, >= {NUM_FEATURES}) features, got "
-                         f"{features.shape}")
+        raise ValueError(
+            f"flip_features: expected (N, >= {NUM_FEATURES}) features, got {features.shape}"
+        )
     out = features.copy()
     out[:, :NUM_FEATURES] = features[:, _FLIP_SRC] * _FLIP_SIGN
     return out

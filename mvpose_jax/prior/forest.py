@@ -165,14 +165,17 @@ class AutoContextForest:
             raise ValueError(f"AutoContextForest: n_folds must be >= 2, got {n_folds}")
         test_layer = int(n_layers) if test_layer is None else int(test_layer)
         if not 1 <= test_layer <= int(n_layers):
-            raise ValueError(f"AutoContextForest: test_layer must be in [1, {n_layers}], got "
-                             f"{test_layer}")
+            raise ValueError(
+                f"AutoContextForest: test_layer must be in [1, {n_layers}], got {test_layer}"
+            )
         feature_names = tuple(str(s) for s in feature_names)
         if len(set(feature_names)) != len(feature_names) or not feature_names:
             raise ValueError("AutoContextForest: feature_names must be non-empty and unique")
         if flip_augment and feature_names != FEATURE_NAMES:
-            raise ValueError("AutoContextForest: flip_augment needs the skeleton_features "
-                             "layout (feature_names=FEATURE_NAMES)")
+            raise ValueError(
+                "AutoContextForest: flip_augment needs the skeleton_features "
+                "layout (feature_names=FEATURE_NAMES)"
+            )
         self.n_layers = int(n_layers)
         self.n_estimators = int(n_estimators)
         self.max_depth = None if max_depth is None else int(max_depth)
@@ -197,32 +200,45 @@ class AutoContextForest:
 
     def hyperparameters(self) -> dict:
         return {
-            "n_layers": self.n_layers, "n_estimators": self.n_estimators,
-            "max_depth": self.max_depth, "seed": self.seed, "flip_augment": self.flip_augment,
-            "n_folds": self.n_folds, "test_layer": self.test_layer,
+            "n_layers": self.n_layers,
+            "n_estimators": self.n_estimators,
+            "max_depth": self.max_depth,
+            "seed": self.seed,
+            "flip_augment": self.flip_augment,
+            "n_folds": self.n_folds,
+            "test_layer": self.test_layer,
             "min_samples_leaf": self.min_samples_leaf,
         }
 
     def feature_layout(self) -> dict:
-        return {"version": FEATURE_VERSION, "count": self.num_features,
-                "names": list(self.feature_names), "context": CONTEXT_FEATURE}
+        return {
+            "version": FEATURE_VERSION,
+            "count": self.num_features,
+            "names": list(self.feature_names),
+            "context": CONTEXT_FEATURE,
+        }
 
     def _forest(self, layer: int, fold: int) -> RandomForestClassifier:
         return RandomForestClassifier(
-            n_estimators=self.n_estimators, max_depth=self.max_depth,
-            min_samples_leaf=self.min_samples_leaf, n_jobs=self.n_jobs,
+            n_estimators=self.n_estimators,
+            max_depth=self.max_depth,
+            min_samples_leaf=self.min_samples_leaf,
+            n_jobs=self.n_jobs,
             random_state=_seed_for(self.seed, layer, fold),
         )
 
     def _check_features(self, features, where: str) -> np.ndarray:
         x = np.asarray(features, np.float64)
         if x.ndim != 2 or x.shape[1] != self.num_features:
-            raise ValueError(f"AutoContextForest.{where}: features must be (N, "
-                             f"{self.num_features}) in the model's layout, got {x.shape}")
+            raise ValueError(
+                f"AutoContextForest.{where}: features must be (N, "
+                f"{self.num_features}) in the model's layout, got {x.shape}"
+            )
         if not np.all(np.isfinite(x)):
             rows = np.flatnonzero(~np.all(np.isfinite(x), axis=1))
-            raise ValueError(f"AutoContextForest.{where}: non-finite features in rows "
-                             f"{rows[:10].tolist()}")
+            raise ValueError(
+                f"AutoContextForest.{where}: non-finite features in rows {rows[:10].tolist()}"
+            )
         return x
 
     @staticmethod
@@ -232,8 +248,10 @@ class AutoContextForest:
     def _assign_folds(self, groups: np.ndarray) -> np.ndarray:
         uniq = np.unique(groups)
         if uniq.size < self.n_folds and self.n_layers > 1:
-            raise ValueError(f"AutoContextForest.fit: {uniq.size} groups cannot fill "
-                             f"{self.n_folds} folds for out-of-fold context")
+            raise ValueError(
+                f"AutoContextForest.fit: {uniq.size} groups cannot fill "
+                f"{self.n_folds} folds for out-of-fold context"
+            )
         order = np.random.default_rng([self.seed, 7919]).permutation(uniq.size)
         fold_of_group = np.empty(uniq.size, np.int64)
         fold_of_group[order] = np.arange(uniq.size) % self.n_folds
@@ -256,8 +274,9 @@ class AutoContextForest:
         x = self._check_features(features, "fit")
         y = np.asarray(labels)
         if y.shape != (x.shape[0],):
-            raise ValueError(f"AutoContextForest.fit: labels must be ({x.shape[0]},), got "
-                             f"{y.shape}")
+            raise ValueError(
+                f"AutoContextForest.fit: labels must be ({x.shape[0]},), got {y.shape}"
+            )
         if not np.all(np.isin(y, (0, 1))):
             raise ValueError("AutoContextForest.fit: labels must be boolean or 0/1")
         y = y.astype(np.int64)
@@ -265,8 +284,9 @@ class AutoContextForest:
             raise ValueError(f"AutoContextForest.fit: need at least 2 samples, got {x.shape[0]}")
         g = np.arange(x.shape[0]) if groups is None else np.asarray(groups)
         if g.shape != (x.shape[0],):
-            raise ValueError(f"AutoContextForest.fit: groups must be ({x.shape[0]},), got "
-                             f"{g.shape}")
+            raise ValueError(
+                f"AutoContextForest.fit: groups must be ({x.shape[0]},), got {g.shape}"
+            )
         if self.flip_augment:
             x = np.concatenate([x, flip_features(x)])
             y = np.concatenate([y, y])
@@ -326,8 +346,10 @@ class AutoContextForest:
         """
         layer = self.test_layer if layer is None else int(layer)
         if not 1 <= layer <= self.n_layers:
-            raise ValueError(f"AutoContextForest.predict_proba: layer must be in [1, "
-                             f"{self.n_layers}], got {layer}")
+            raise ValueError(
+                f"AutoContextForest.predict_proba: layer must be in [1, "
+                f"{self.n_layers}], got {layer}"
+            )
         return self.predict_all_layers(features)[layer - 1]
 
     # ------------------------------------------------------------------ persistence
@@ -341,12 +363,16 @@ class AutoContextForest:
             raise ValueError("AutoContextForest.save: the model is not fitted")
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": FORMAT, "format_version": FORMAT_VERSION,
-                "hyperparameters": self.hyperparameters(),
-                "feature_layout": self.feature_layout()}
-        for target, write in ((path, lambda p: sio.dump(list(self.layers_), p)),
-                              (self._sidecar(path),
-                               lambda p: p.write_text(json.dumps(meta, indent=1)))):
+        meta = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "hyperparameters": self.hyperparameters(),
+            "feature_layout": self.feature_layout(),
+        }
+        for target, write in (
+            (path, lambda p: sio.dump(list(self.layers_), p)),
+            (self._sidecar(path), lambda p: p.write_text(json.dumps(meta, indent=1))),
+        ):
             tmp = target.with_name(target.name + ".tmp")
             write(tmp)
             os.replace(tmp, target)
@@ -373,39 +399,63 @@ class AutoContextForest:
             raise ValueError(f"AutoContextForest.load: missing sidecar {side} (feature layout)")
         meta = json.loads(side.read_text())
         if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"AutoContextForest.load: {side} is not a {FORMAT} v"
-                             f"{FORMAT_VERSION} sidecar (got {meta.get('format')!r} v"
-                             f"{meta.get('format_version')!r})")
+            raise ValueError(
+                f"AutoContextForest.load: {side} is not a {FORMAT} v"
+                f"{FORMAT_VERSION} sidecar (got {meta.get('format')!r} v"
+                f"{meta.get('format_version')!r})"
+            )
         layout = meta["feature_layout"]
         expected = [str(s) for s in feature_names]
-        if (layout.get("version") != FEATURE_VERSION or layout.get("count") != len(expected)
-                or layout.get("names") != expected):
-            diff = [f"{a!r} != {b!r}" for a, b in zip(layout.get("names", []), expected)
-                    if a != b][:3]
+        if (
+            layout.get("version") != FEATURE_VERSION
+            or layout.get("count") != len(expected)
+            or layout.get("names") != expected
+        ):
+            diff = [f"{a!r} != {b!r}" for a, b in zip(layout.get("names", []), expected) if a != b][
+                :3
+            ]
             raise ValueError(
                 f"AutoContextForest.load: {path} was saved with another feature layout "
                 f"(version {layout.get('version')}, {layout.get('count')} features; expected "
                 f"version {FEATURE_VERSION}, {len(expected)} features"
-                + (f"; first differences: {', '.join(diff)}" if diff else "") + ")")
+                + (f"; first differences: {', '.join(diff)}" if diff else "")
+                + ")"
+            )
         untrusted = sio.get_untrusted_types(file=path)
         foreign = sorted(set(untrusted) - set(TRUSTED_TYPES))
         if foreign:
-            raise ValueError(f"AutoContextForest.load: {path} contains untrusted types "
-                             f"{foreign}; refusing to load")
+            raise ValueError(
+                f"AutoContextForest.load: {path} contains untrusted types "
+                f"{foreign}; refusing to load"
+            )
         layers = sio.load(path, trusted=list(TRUSTED_TYPES))
         hp = meta["hyperparameters"]
-        model = cls(hp["n_layers"], hp["n_estimators"], hp["max_depth"], hp["seed"],
-                    hp["flip_augment"], n_folds=hp["n_folds"], test_layer=hp["test_layer"],
-                    feature_names=expected, min_samples_leaf=hp["min_samples_leaf"])
-        if not isinstance(layers, list) or len(layers) != model.n_layers or not all(
-                isinstance(m, RandomForestClassifier) for m in layers):
-            raise ValueError(f"AutoContextForest.load: {path} does not hold {model.n_layers} "
-                             "random forests")
+        model = cls(
+            hp["n_layers"],
+            hp["n_estimators"],
+            hp["max_depth"],
+            hp["seed"],
+            hp["flip_augment"],
+            n_folds=hp["n_folds"],
+            test_layer=hp["test_layer"],
+            feature_names=expected,
+            min_samples_leaf=hp["min_samples_leaf"],
+        )
+        if (
+            not isinstance(layers, list)
+            or len(layers) != model.n_layers
+            or not all(isinstance(m, RandomForestClassifier) for m in layers)
+        ):
+            raise ValueError(
+                f"AutoContextForest.load: {path} does not hold {model.n_layers} random forests"
+            )
         for i, m in enumerate(layers):
             want = model.num_features + (1 if i else 0)
             if m.n_features_in_ != want:
-                raise ValueError(f"AutoContextForest.load: layer {i + 1} of {path} expects "
-                                 f"{m.n_features_in_} features, the layout gives {want}")
+                raise ValueError(
+                    f"AutoContextForest.load: layer {i + 1} of {path} expects "
+                    f"{m.n_features_in_} features, the layout gives {want}"
+                )
         model.layers_ = layers
         model._packed = None
         return model

@@ -55,8 +55,9 @@ def label_skeletons(
     if pv.shape != uv.shape[:2]:
         raise ValueError(f"label_skeletons: pred_valid must be {uv.shape[:2]}, got {pv.shape}")
     if boxes.shape[0] != gt.shape[0]:
-        raise ValueError(f"label_skeletons: {gt.shape[0]} ground-truth persons but "
-                         f"{boxes.shape[0]} boxes")
+        raise ValueError(
+            f"label_skeletons: {gt.shape[0]} ground-truth persons but {boxes.shape[0]} boxes"
+        )
     if not thresh > 0:
         raise ValueError(f"label_skeletons: thresh must be > 0, got {thresh}")
     if not np.all(np.isfinite(boxes)) or np.any(boxes[:, 2:] < 0):
@@ -69,6 +70,7 @@ def label_skeletons(
         raise ValueError(f"label_skeletons: non-finite pixels on {int(bad.sum())} valid joints")
     radius = thresh * boxes[:, 2:].max(axis=1)  # (M,)
     gt_ok = gt[:, :, 2] > 0  # (M, J)
+
     # (N, M, J): joint j of detection n against joint j' of person m, for the identity and
     # the shoulder-swapped association.
     def correct(perm):

@@ -114,7 +114,7 @@ def depth_at_pixels(depth: np.ndarray, uv: np.ndarray, window: int = 5) -> np.nd
         c, rr = int(round(u)), int(round(v))
         if not (0 <= c < w and 0 <= rr < h):
             continue
-        patch = depth[max(rr - r, 0):rr + r + 1, max(c - r, 0):c + r + 1]
+        patch = depth[max(rr - r, 0) : rr + r + 1, max(c - r, 0) : c + r + 1]
         vals = patch[patch > 0]
         if vals.size:
             out[k] = float(np.median(vals))
@@ -193,8 +193,21 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
             pts = kp[:, :2].copy()
             ok = kp[:, 2] > 0
         else:  # a generic upright upper body, 160 px tall
-            pts = np.array([[0, -80], [0, -55], [-30, -45], [30, -45], [-22, 40], [22, 40],
-                            [-40, -5], [40, -5], [-42, 30], [42, 30]], np.float64)
+            pts = np.array(
+                [
+                    [0, -80],
+                    [0, -55],
+                    [-30, -45],
+                    [30, -45],
+                    [-22, 40],
+                    [22, 40],
+                    [-40, -5],
+                    [40, -5],
+                    [-42, 30],
+                    [42, 30],
+                ],
+                np.float64,
+            )
             ok = np.ones(NUM_JOINTS, bool)
         centre = pts[ok].mean(0)
         a = rng.uniform(-0.7, 0.7)
@@ -207,8 +220,12 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
         scores.append(rng.normal(noise.score_spurious, noise.score_std))
         spurious.append(True)
     if not uvs:
-        return (np.zeros((0, NUM_JOINTS, 2)), np.zeros((0, NUM_JOINTS), bool), np.zeros(0),
-                np.zeros(0, bool))
+        return (
+            np.zeros((0, NUM_JOINTS, 2)),
+            np.zeros((0, NUM_JOINTS), bool),
+            np.zeros(0),
+            np.zeros(0, bool),
+        )
     uv = np.stack(uvs)
     inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
     return uv, np.stack(placed) & inside, np.array(scores, np.float64), np.array(spurious)
@@ -234,21 +251,37 @@ def _view_result(v, image_id, uv, placed, depth_mm, scores, spurious, persons, a
     return ViewSkeletons(v, int(image_id), uv, placed, room, valid, scores, labels, spurious)
 
 
-def gt_noisy_frame(frame, rng: np.random.Generator, noise, *, label_thresh: float = 0.2,
-                   depth_window: int = 5) -> FrameSkeletons:
+def gt_noisy_frame(
+    frame, rng: np.random.Generator, noise, *, label_thresh: float = 0.2, depth_window: int = 5
+) -> FrameSkeletons:
     """The ``gt_noisy`` skeletons of one :class:`~mvpose_jax.data.types.MultiViewFrame`."""
     if frame.depth is None:
-        raise ValueError(f"gt_noisy: frame {frame.frame_id} has no depth images; load the "
-                         "dataset with its image root")
+        raise ValueError(
+            f"gt_noisy: frame {frame.frame_id} has no depth images; load the "
+            "dataset with its image root"
+        )
     arrays = _rig_arrays(frame.rig)
     views = []
     for v in range(frame.num_views):
         depth = np.asarray(frame.depth[v])
         uv, placed, scores, spurious = noisy_view_skeletons(
-            frame.persons2d[v], depth, depth.shape, rng, noise)
+            frame.persons2d[v], depth, depth.shape, rng, noise
+        )
         d = depth_at_pixels(depth, uv, depth_window) * placed
-        views.append(_view_result(v, frame.image_ids[v], uv, placed, d, scores, spurious,
-                                  frame.persons2d[v], arrays, label_thresh))
+        views.append(
+            _view_result(
+                v,
+                frame.image_ids[v],
+                uv,
+                placed,
+                d,
+                scores,
+                spurious,
+                frame.persons2d[v],
+                arrays,
+                label_thresh,
+            )
+        )
     gt, gv, wfr = _gt_room(frame)
     return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
 
@@ -262,8 +295,9 @@ class PictorialSource:
       modality, scale: detector input; "" / 0 take the checkpoint's values.
     """
 
-    def __init__(self, detector_dir: str, pictorial_dir: str, modality: str = "",
-                 scale: float = 0.0):
+    def __init__(
+        self, detector_dir: str, pictorial_dir: str, modality: str = "", scale: float = 0.0
+    ):
         from mvpose_jax import detector, pictorial
 
         self._detector, dcfg = detector.load_detector(detector_dir)
@@ -278,13 +312,16 @@ class PictorialSource:
         import jax
 
         if frame.depth is None or frame.color is None:
-            raise ValueError(f"pictorial: frame {frame.frame_id} has no images; load the "
-                             "dataset with its image root")
+            raise ValueError(
+                f"pictorial: frame {frame.frame_id} has no images; load the "
+                "dataset with its image root"
+            )
         inputs = self._det.prepare_inputs(frame.color, frame.depth, self.modality, self.scale)
         scores = self._det.predict_scores(self._detector, inputs)
         config = dataclasses.replace(self._params.config, input_scale=self.scale)
-        sk = jax.device_get(self._pic.detect_views(self._params, scores, frame.depth,
-                                                   frame.rig, config=config))
+        sk = jax.device_get(
+            self._pic.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
+        )
         arrays = _rig_arrays(frame.rig)
         focal, principal, world_from_cam = arrays
         views = []
@@ -295,14 +332,26 @@ class PictorialSource:
             xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
             room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
             h, w = frame.depth.shape[1:]
-            placed = ((uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0)
-                      & (uv[..., 1] <= h - 1))
+            placed = (
+                (uv[..., 0] >= 0)
+                & (uv[..., 0] <= w - 1)
+                & (uv[..., 1] >= 0)
+                & (uv[..., 1] <= h - 1)
+            )
             kps, boxes = _targets(frame.persons2d[v])
-            views.append(ViewSkeletons(
-                v, int(frame.image_ids[v]), uv, placed, np.where(jv[..., None], room, 0.0), jv,
-                np.asarray(sk.score[v], np.float64)[keep],
-                label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
-                np.zeros(int(keep.sum()), bool)))
+            views.append(
+                ViewSkeletons(
+                    v,
+                    int(frame.image_ids[v]),
+                    uv,
+                    placed,
+                    np.where(jv[..., None], room, 0.0),
+                    jv,
+                    np.asarray(sk.score[v], np.float64)[keep],
+                    label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
+                    np.zeros(int(keep.sum()), bool),
+                )
+            )
         gt, gv, wfr = _gt_room(frame)
         return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
 
@@ -319,13 +368,18 @@ def collect_skeletons(dataset, config, *, progress: bool = False) -> list[FrameS
     """
     name = config.skeletons
     if name not in SOURCES:
-        raise ValueError(f"collect_skeletons: config.skeletons must be one of {SOURCES}, got "
-                         f"{name!r}")
+        raise ValueError(
+            f"collect_skeletons: config.skeletons must be one of {SOURCES}, got {name!r}"
+        )
     thresh = float(config.label.thresh)
     source = None
     if name == "pictorial":
-        source = PictorialSource(config.models.detector, config.models.pictorial,
-                                 config.detector.modality, config.detector.scale)
+        source = PictorialSource(
+            config.models.detector,
+            config.models.pictorial,
+            config.detector.modality,
+            config.detector.scale,
+        )
     frames = []
     iterator = iter(dataset)
     if progress:

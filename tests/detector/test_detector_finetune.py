@@ -21,8 +21,9 @@ def test_finetune_recipe_rates():
     assert (c.optim.name, c.optim.schedule) == ("sgd", "constant")
     assert (c.optim.lr, c.optim.backbone_lr_mult) == (5e-5, 0.1)
     rng = np.random.default_rng(0)
-    params = jax.tree.map(lambda s: jnp.asarray(rng.normal(size=s.shape), s.dtype),
-                          abstract_train_state(c)["params"])
+    params = jax.tree.map(
+        lambda s: jnp.asarray(rng.normal(size=s.shape), s.dtype), abstract_train_state(c)["params"]
+    )
     grads = jax.tree.map(lambda p: jnp.asarray(rng.normal(size=p.shape), p.dtype), params)
     tx = make_optimizer(c)
     updates, _ = jax.jit(lambda g, p: tx.update(g, tx.init(p), p))(grads, params)

@@ -53,8 +53,9 @@ def torchvision_state_dict(stage_sizes, block, width=64, seed=0, num_classes=100
 
 
 def _model(in_channels, stages=(1, 1, 1, 1), block="basic"):
-    return nnx.eval_shape(lambda: ResNetDetector(stages, block, in_channels=in_channels, width=64,
-                                                 rngs=nnx.Rngs(0)))
+    return nnx.eval_shape(
+        lambda: ResNetDetector(stages, block, in_channels=in_channels, width=64, rngs=nnx.Rngs(0))
+    )
 
 
 def _check_against(model, sd, in_channels):
@@ -67,10 +68,12 @@ def _check_against(model, sd, in_channels):
     if in_channels != 3:
         np.testing.assert_allclose(k[:, :, -1], np.transpose(mean, (1, 2, 0)), rtol=1e-6)
     blk = model.stages[1][0]
-    np.testing.assert_array_equal(np.asarray(blk.conv2.kernel[...]),
-                                  np.transpose(sd["layer2.0.conv2.weight"], (2, 3, 1, 0)))
-    np.testing.assert_array_equal(np.asarray(blk.downsample_bn.var[...]),
-                                  sd["layer2.0.downsample.1.running_var"])
+    np.testing.assert_array_equal(
+        np.asarray(blk.conv2.kernel[...]), np.transpose(sd["layer2.0.conv2.weight"], (2, 3, 1, 0))
+    )
+    np.testing.assert_array_equal(
+        np.asarray(blk.downsample_bn.var[...]), sd["layer2.0.downsample.1.running_var"]
+    )
     np.testing.assert_array_equal(np.asarray(model.stem_bn.scale[...]), sd["bn1.weight"])
 
 
@@ -87,19 +90,25 @@ def test_bottleneck_import_and_errors(tmp_path):
     sd = torchvision_state_dict((1, 1, 1, 1), "bottleneck", seed=3)
     model = load_torchvision_weights(_model(4, block="bottleneck"), sd)
     _check_against(model, sd, 4)
-    np.testing.assert_array_equal(np.asarray(model.stages[3][0].conv3.kernel[...]),
-                                  np.transpose(sd["layer4.0.conv3.weight"], (2, 3, 1, 0)))
+    np.testing.assert_array_equal(
+        np.asarray(model.stages[3][0].conv3.kernel[...]),
+        np.transpose(sd["layer4.0.conv3.weight"], (2, 3, 1, 0)),
+    )
     with pytest.raises(ValueError, match=r"layer1.0.conv1.weight has shape \(64, 64, 1, 1\)"):
         load_torchvision_weights(_model(4, block="basic"), sd)
     deeper = torchvision_state_dict((2, 1, 1, 1), "basic")
     with pytest.raises(ValueError, match="no block in this model"):
         load_torchvision_weights(_model(4), deeper)
-    partial = {k: v for k, v in torchvision_state_dict((1, 1, 1, 1), "basic").items()
-               if not k.startswith("layer4")}
+    partial = {
+        k: v
+        for k, v in torchvision_state_dict((1, 1, 1, 1), "basic").items()
+        if not k.startswith("layer4")
+    }
     with pytest.raises(ValueError, match="unset"):
         load_torchvision_weights(_model(4), partial)
-    narrow = nnx.eval_shape(lambda: ResNetDetector((1, 1, 1, 1), "basic", width=32,
-                                                   rngs=nnx.Rngs(0)))
+    narrow = nnx.eval_shape(
+        lambda: ResNetDetector((1, 1, 1, 1), "basic", width=32, rngs=nnx.Rngs(0))
+    )
     with pytest.raises(ValueError, match="conv1.weight has shape"):
         load_torchvision_weights(narrow, torchvision_state_dict((1, 1, 1, 1), "basic"))
     (tmp_path / "x.bin").write_bytes(b"")
@@ -126,8 +135,14 @@ def test_pth_import_matches_torch_forward(tmp_path):
     tmodel.eval()
     sd = {k: v for k, v in tmodel.state_dict().items() if not k.startswith("head.")}
     torch.save(sd, tmp_path / "r.pth")
-    model = host_initialize(nnx.eval_shape(lambda: ResNetDetector(
-        stages, block, in_channels=3, width=64, rngs=nnx.Rngs(0))), 0, block, -4.0)
+    model = host_initialize(
+        nnx.eval_shape(
+            lambda: ResNetDetector(stages, block, in_channels=3, width=64, rngs=nnx.Rngs(0))
+        ),
+        0,
+        block,
+        -4.0,
+    )
     load_torchvision_weights(model, tmp_path / "r.pth")
     model.eval()
     copy_head(tmodel, model)

@@ -63,8 +63,15 @@ def test_tiny_shapes_every_modality(modality, channels, hw):
     assert "locref" not in out
 
 
-@pytest.mark.parametrize("partial,arch", [(ResNet18, "resnet18"), (ResNet34, "resnet34"),
-                                          (ResNet50, "resnet50"), (ResNet101, "resnet101")])
+@pytest.mark.parametrize(
+    "partial,arch",
+    [
+        (ResNet18, "resnet18"),
+        (ResNet34, "resnet34"),
+        (ResNet50, "resnet50"),
+        (ResNet101, "resnet101"),
+    ],
+)
 def test_every_depth_stride8_and_block_counts(partial, arch):
     model = nnx.eval_shape(lambda: partial(in_channels=4, width=4, rngs=nnx.Rngs(0)))
     stages, block = ARCHITECTURES[arch]
@@ -72,8 +79,9 @@ def test_every_depth_stride8_and_block_counts(partial, arch):
     expansion = 1 if block == "basic" else 4
     assert model.feature_channels == 4 * 8 * expansion
     if arch in ("resnet18", "resnet50"):  # resnet34/101 only repeat blocks of these
-        out = _abstract_forward(lambda: partial(in_channels=1, width=4, rngs=nnx.Rngs(0)),
-                                (1, 408, 544, 1))
+        out = _abstract_forward(
+            lambda: partial(in_channels=1, width=4, rngs=nnx.Rngs(0)), (1, 408, 544, 1)
+        )
         assert out["logits"].shape == (1, 51, 68, NUM_JOINTS)
 
 
@@ -106,8 +114,9 @@ def test_bad_inputs(tiny_rgbd):
     with pytest.raises(ValueError, match="expected images"):
         predict_scores(model, np.zeros((1, 64, 64, 1), np.float32))
     with pytest.raises(ValueError, match="one size"):
-        predict_scores(model, [np.zeros((64, 64, 4), np.float32),
-                               np.zeros((32, 64, 4), np.float32)])
+        predict_scores(
+            model, [np.zeros((64, 64, 4), np.float32), np.zeros((32, 64, 4), np.float32)]
+        )
     with pytest.raises(ValueError, match="uint8"):
         predict_scores(model, np.zeros((1, 64, 64, 4), np.uint8))
     with pytest.raises(ValueError, match="modality"):
@@ -128,8 +137,9 @@ def test_prepare_inputs_normalisation(seed):
     depth[:, :3] = 0
     x = prepare_inputs(color, depth, "rgbd", 1.0)
     assert x.shape == (2, 16, 24, 4) and x.dtype == np.float32
-    np.testing.assert_allclose(x[..., :3], (color / 255.0 - RGB_MEAN) / RGB_STD, rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        x[..., :3], (color / 255.0 - RGB_MEAN) / RGB_STD, rtol=1e-5, atol=1e-6
+    )
     np.testing.assert_allclose(x[..., 3], depth / 1000.0, rtol=1e-6)
     assert np.all(x[:, :3, :, 3] == 0)
     np.testing.assert_array_equal(prepare_inputs(color, None, "rgb"), x[..., :3])
@@ -204,8 +214,9 @@ def test_host_initialisation_matches_the_module_initialisers():
         elif path[-1] == "scale":
             np.testing.assert_array_equal(v, 0.0 if path[-2] == "bn2" else 1.0)
     again = create_detector(_cfg(arch="resnet18", width=16, locref=True), seed=3)
-    np.testing.assert_array_equal(np.asarray(again.stem_conv.kernel[...]),
-                                  np.asarray(fast.stem_conv.kernel[...]))
+    np.testing.assert_array_equal(
+        np.asarray(again.stem_conv.kernel[...]), np.asarray(fast.stem_conv.kernel[...])
+    )
 
 
 @pytest.mark.parametrize("modality", ["rgbd", "rgb", "depth"])
@@ -215,8 +226,10 @@ def test_shipped_detectors_load_and_run(modality):
     path = shipped_detector_path(modality)
     assert (path / "config.json").exists(), f"shipped detector missing at {path}"
     model, cfg = load_shipped_detector(modality)
-    assert cfg.data.modality == modality and model.in_channels == {"rgbd": 4, "rgb": 3,
-                                                                    "depth": 1}[modality]
+    assert (
+        cfg.data.modality == modality
+        and model.in_channels == {"rgbd": 4, "rgb": 3, "depth": 1}[modality]
+    )
     rng = np.random.default_rng(0)
     color = rng.integers(0, 256, (1, 48, 64, 3), dtype=np.uint8)
     depth = rng.integers(0, 5000, (1, 48, 64), dtype=np.uint16)

@@ -11,23 +11,29 @@ from mvpose_jax.detector import model as M
 
 
 def _lax(x, k, s, p, d):
-    return jax.lax.conv_general_dilated(x, k, (s, s), ((p, p), (p, p)), rhs_dilation=(d, d),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return jax.lax.conv_general_dilated(
+        x,
+        k,
+        (s, s),
+        ((p, p), (p, p)),
+        rhs_dilation=(d, d),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
 
 
 # (H, W, C, O, k, stride, padding, dilation) covering every branch of conv2d:
 CASES = [
-    (17, 22, 4, 8, 7, 2, 3, 1),    # the RGB-D stem, space-to-depth, odd height
-    (16, 21, 1, 5, 7, 2, 3, 1),    # depth stem, odd width
-    (9, 9, 3, 4, 3, 2, 1, 1),      # small strided 3x3, space-to-depth
-    (10, 13, 6, 4, 5, 3, 2, 1),    # stride 3 with k not a multiple of the stride
-    (11, 14, 8, 16, 1, 2, 0, 1),   # strided 1x1 (downsample), GEMM gradient
-    (7, 9, 16, 8, 1, 1, 0, 1),     # 1x1, GEMM gradient
-    (12, 10, 8, 8, 3, 1, 1, 1),    # small 3x3, XLA's own gradient
-    (9, 11, 96, 96, 3, 1, 2, 2),   # dilated 2, GEMM gradient (96 * 96 >= 8192)
+    (17, 22, 4, 8, 7, 2, 3, 1),  # the RGB-D stem, space-to-depth, odd height
+    (16, 21, 1, 5, 7, 2, 3, 1),  # depth stem, odd width
+    (9, 9, 3, 4, 3, 2, 1, 1),  # small strided 3x3, space-to-depth
+    (10, 13, 6, 4, 5, 3, 2, 1),  # stride 3 with k not a multiple of the stride
+    (11, 14, 8, 16, 1, 2, 0, 1),  # strided 1x1 (downsample), GEMM gradient
+    (7, 9, 16, 8, 1, 1, 0, 1),  # 1x1, GEMM gradient
+    (12, 10, 8, 8, 3, 1, 1, 1),  # small 3x3, XLA's own gradient
+    (9, 11, 96, 96, 3, 1, 2, 2),  # dilated 2, GEMM gradient (96 * 96 >= 8192)
     (10, 8, 96, 128, 3, 1, 4, 4),  # dilated 4, GEMM gradient
-    (8, 9, 96, 96, 3, 2, 1, 1),    # strided 3x3 with many channels, GEMM gradient
-    (6, 7, 8, 8, 3, 1, 2, 2),      # small dilated, XLA's gradient
+    (8, 9, 96, 96, 3, 2, 1, 1),  # strided 3x3 with many channels, GEMM gradient
+    (6, 7, 8, 8, 3, 1, 2, 2),  # small dilated, XLA's gradient
 ]
 
 
@@ -70,8 +76,15 @@ def _nnx_pool(x, k, s, p):
     return nnx.max_pool(x, (k, k), strides=(s, s), padding=((p, p), (p, p)))
 
 
-@pytest.mark.parametrize("shape,k,s,p", [((2, 13, 16, 3), 3, 2, 1), ((1, 12, 9, 5), 3, 2, 1),
-                                         ((2, 8, 8, 2), 2, 2, 0), ((1, 10, 11, 2), 3, 1, 1)])
+@pytest.mark.parametrize(
+    "shape,k,s,p",
+    [
+        ((2, 13, 16, 3), 3, 2, 1),
+        ((1, 12, 9, 5), 3, 2, 1),
+        ((2, 8, 8, 2), 2, 2, 0),
+        ((1, 10, 11, 2), 3, 1, 1),
+    ],
+)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("ties", [False, True])
 def test_max_pool_matches_nnx_values_and_gradient(shape, k, s, p, seed, ties):
@@ -122,8 +135,9 @@ def test_training_gradients_same_as_plain_layers(seed, monkeypatch):
     from mvpose_jax.detector import create_detector
 
     # width 48 gives layer-4 convolutions of 384 x 384 channels (GEMM kernel gradients)
-    model = create_detector({"model": {"arch": "tiny", "width": 48, "locref": True},
-                             "modality": "rgbd"}, seed=seed)
+    model = create_detector(
+        {"model": {"arch": "tiny", "width": 48, "locref": True}, "modality": "rgbd"}, seed=seed
+    )
     model.train()
     x = jnp.asarray(np.random.default_rng(seed).normal(size=(2, 37, 45, 4)), jnp.float32)
 

@@ -51,13 +51,20 @@ MULTI_DEVICE = textwrap.dedent("""
 
 
 def test_four_devices_same_loss_as_one():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", MULTI_DEVICE, str(ROOT)], capture_output=True,
-                          text=True, env=env, cwd=ROOT, timeout=600)
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", MULTI_DEVICE, str(ROOT)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
-    out = json.loads(line[len("RESULT"):])
+    out = json.loads(line[len("RESULT") :])
     assert out["4"]["devices"] == 4 and out["1"]["devices"] == 1
     np.testing.assert_allclose(out["4"]["losses"], out["1"]["losses"], rtol=1e-5)
     np.testing.assert_allclose(out["4"]["head"], out["1"]["head"], rtol=1e-4, atol=1e-6)

@@ -65,8 +65,12 @@ def test_targets_match_brute_force(seed):
     if vis.any():
         centre = np.array([8 * c + 3.5, 8 * r + 3.5])
         d = np.where(vis, np.linalg.norm(kp[:, j, :2] - centre, axis=-1), np.inf)
-        np.testing.assert_allclose(np.asarray(loc)[r, c, j] * LOCREF_STDEV,
-                                   kp[np.argmin(d), j, :2] - centre, rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(
+            np.asarray(loc)[r, c, j] * LOCREF_STDEV,
+            kp[np.argmin(d), j, :2] - centre,
+            rtol=1e-5,
+            atol=1e-4,
+        )
 
 
 def test_batch_targets_is_per_image():
@@ -126,8 +130,13 @@ def test_loss_matches_numpy(seed):
     # with location refinement: + weight * Huber on positives
     loc = rng.normal(size=(*logits.shape, 2)).astype(np.float32)
     loc_t = rng.normal(size=loc.shape).astype(np.float32)
-    loss2, m2 = detector_loss({"logits": jnp.asarray(logits), "locref": jnp.asarray(loc)},
-                              jnp.asarray(t), jnp.asarray(loc_t), jnp.asarray(w), 0.5)
+    loss2, m2 = detector_loss(
+        {"logits": jnp.asarray(logits), "locref": jnp.asarray(loc)},
+        jnp.asarray(t),
+        jnp.asarray(loc_t),
+        jnp.asarray(w),
+        0.5,
+    )
     d = np.abs(loc - loc_t)
     hub = np.where(d <= 1, 0.5 * d**2, d - 0.5).sum(-1)
     np.testing.assert_allclose(float(m2["locref"]), (hub * t).sum() / t.sum(), rtol=1e-5)
@@ -136,8 +145,12 @@ def test_loss_matches_numpy(seed):
 
 def test_loss_and_target_errors():
     with pytest.raises(ValueError, match="must match"):
-        detector_loss({"logits": jnp.zeros((1, 4, 4, NUM_JOINTS))},
-                      jnp.zeros((1, 4, 5, NUM_JOINTS)), None, jnp.zeros((1, 4, 5, NUM_JOINTS)))
+        detector_loss(
+            {"logits": jnp.zeros((1, 4, 4, NUM_JOINTS))},
+            jnp.zeros((1, 4, 5, NUM_JOINTS)),
+            None,
+            jnp.zeros((1, 4, 5, NUM_JOINTS)),
+        )
     with pytest.raises(ValueError, match=r"\(P, J, 3\)"):
         make_targets(jnp.zeros((NUM_JOINTS, 3)), (4, 4))
     with pytest.raises(ValueError, match=r"\(B, h, w, J\)"):

@@ -166,8 +166,7 @@ def test_per_layer_learning_rates():
     c.optim.name, c.optim.schedule, c.optim.lr = "sgd", "constant", 5e-5
     c.optim.backbone_lr_mult, c.optim.momentum, c.optim.weight_decay = 0.1, 0.0, 0.0
     c.optim.grad_clip = 0.0
-    params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype),
-                          abstract_train_state(c)["params"])
+    params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), abstract_train_state(c)["params"])
     labels = param_labels(params)
     flat = {"/".join(map(str, k)): v for k, v in nnx.to_flat_state(labels)}
     assert flat["stem_conv/kernel"] == "adapted" and flat["stem_bn/scale"] == "adapted"

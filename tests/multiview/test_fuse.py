@@ -10,10 +10,21 @@ from mvpose_jax.multiview.fuse import fuse, fuse_with_stats
 from mvpose_jax.skeleton import FLIP_PERM, HEAD, LSHO, LWRI, NECK, NUM_JOINTS, RSHO
 
 # a standing person facing +y, room frame (z up), mm
-TEMPLATE = np.array([
-    [0, 0, 1700], [0, 0, 1500], [-200, 0, 1450], [200, 0, 1450], [-150, 0, 1000],
-    [150, 0, 1000], [-250, 0, 1200], [250, 0, 1200], [-250, 100, 950], [250, 100, 950],
-], np.float64)
+TEMPLATE = np.array(
+    [
+        [0, 0, 1700],
+        [0, 0, 1500],
+        [-200, 0, 1450],
+        [200, 0, 1450],
+        [-150, 0, 1000],
+        [150, 0, 1000],
+        [-250, 0, 1200],
+        [250, 0, 1200],
+        [-250, 100, 950],
+        [250, 100, 950],
+    ],
+    np.float64,
+)
 
 
 def person(offset=(0, 0, 0), noise=0.0, rng=None, flip=False, score=1.0, valid=None, view=None):
@@ -50,8 +61,9 @@ def test_close_heads_far_necks_stay_apart():
     bj[NECK] = a.joints[NECK] + [200, 0, 0]
     assert len(fuse([[a], [Skeleton3D(bj, np.ones(NUM_JOINTS, bool), 1.0)]])) == 1
     # the threshold is strict and configurable
-    assert len(fuse([[a], [Skeleton3D(bj, np.ones(NUM_JOINTS, bool), 1.0)]],
-                    threshold_mm=200.0)) == 2
+    assert (
+        len(fuse([[a], [Skeleton3D(bj, np.ones(NUM_JOINTS, bool), 1.0)]], threshold_mm=200.0)) == 2
+    )
 
 
 def test_three_view_person_gets_support_three():
@@ -80,8 +92,10 @@ def test_closest_pair_merges_first():
 
 def test_majority_vote_on_sides():
     rng = np.random.default_rng(2)
-    views = [[person((0, 0, 0), 10, rng, flip=f, score=s)] for f, s in
-             ((False, 1.0), (True, 5.0), (False, 2.0))]
+    views = [
+        [person((0, 0, 0), 10, rng, flip=f, score=s)]
+        for f, s in ((False, 1.0), (True, 5.0), (False, 2.0))
+    ]
     f = fuse(views)[0]
     assert f.num_support == 3 and f.flipped == (False, True, False)
     # the majority's left shoulder is the template's left shoulder
@@ -141,10 +155,19 @@ def _scene(seed, n_people=4, n_views=3):
             centres.append(c)
     views = []
     for _v in range(n_views):
-        sk = [person(c, 40, rng, flip=rng.random() < 0.3, score=float(rng.random()))
-              for c in centres if rng.random() < 0.8]
-        sk.append(person(rng.uniform([-3000, -3000, -500], [3000, 3000, 500]), 40, rng,
-                         score=float(rng.random())))
+        sk = [
+            person(c, 40, rng, flip=rng.random() < 0.3, score=float(rng.random()))
+            for c in centres
+            if rng.random() < 0.8
+        ]
+        sk.append(
+            person(
+                rng.uniform([-3000, -3000, -500], [3000, 3000, 500]),
+                40,
+                rng,
+                score=float(rng.random()),
+            )
+        )
         rng.shuffle(sk)
         views.append(sk)
     return views
@@ -170,8 +193,11 @@ def test_independent_of_view_and_skeleton_order(seed):
         out = fuse(shuffled)
         view_map = {new: int(old) for new, old in enumerate(vperm)}
         index_map = {new: {k: int(i) for k, i in enumerate(ip)} for new, ip in enumerate(iperms)}
-        a = _canonical(ref, {v: v for v in range(3)},
-                       {v: {i: i for i in range(len(views[v]))} for v in range(3)})
+        a = _canonical(
+            ref,
+            {v: v for v in range(3)},
+            {v: {i: i for i in range(len(views[v]))} for v in range(3)},
+        )
         b = _canonical(out, view_map, index_map)
         assert a.keys() == b.keys()
         for k in a:
@@ -210,8 +236,10 @@ def test_bad_input():
         fuse([[ok], [metres]])
     nan = person()
     nan.joints[3, 1] = np.nan
-    with pytest.raises(ValueError, match="view 0 skeleton 1: non-finite coordinates on valid "
-                                         "joints \\['right_shoulder'\\]"):
+    with pytest.raises(
+        ValueError,
+        match="view 0 skeleton 1: non-finite coordinates on valid joints \\['right_shoulder'\\]",
+    ):
         fuse([[ok, nan]])
     with pytest.raises(ValueError, match="non-finite score"):
         fuse([[Skeleton3D(TEMPLATE, np.ones(NUM_JOINTS, bool), float("nan"))]])
@@ -231,8 +259,10 @@ def test_empty_and_dropped_are_counted():
     assert fuse([]) == [] and fuse([[], [], []]) == []
     none_valid = Skeleton3D(np.full((NUM_JOINTS, 3), np.nan), np.zeros(NUM_JOINTS, bool), 1.0)
     camera_frame = person((0, 0, 9000))  # e.g. left in a camera frame, 9 m up
-    out, stats = fuse_with_stats([[person(), none_valid], [], [camera_frame, person((5, 5, 0))]],
-                                 room_bounds_mm=((-4000, -4000, -500), (4000, 4000, 3000)))
+    out, stats = fuse_with_stats(
+        [[person(), none_valid], [], [camera_frame, person((5, 5, 0))]],
+        room_bounds_mm=((-4000, -4000, -500), (4000, 4000, 3000)),
+    )
     assert stats.num_input == 4 and stats.num_empty_views == 1
     assert stats.num_dropped_no_joints == 1 and stats.num_dropped_out_of_bounds == 1
     assert len(out) == 1 and out[0].views == (0, 2) and stats.num_output == 1

@@ -37,8 +37,10 @@ def _batch(x, valid=None):
     x = np.asarray(x, np.float32)
     valid = np.ones(x.shape[:2], bool) if valid is None else np.asarray(valid, bool)
     pad = N4 - len(x)
-    return (np.concatenate([x, np.repeat(x[-1:], pad, 0)]),
-            np.concatenate([valid, np.repeat(valid[-1:], pad, 0)]))
+    return (
+        np.concatenate([x, np.repeat(x[-1:], pad, 0)]),
+        np.concatenate([valid, np.repeat(valid[-1:], pad, 0)]),
+    )
 
 
 def _dt_bruteforce(f, a):
@@ -53,10 +55,15 @@ def _dt_bruteforce(f, a):
 @pytest.fixture(scope="module")
 def scene():
     sc = toy.make_toy_scene(2, seed=3, width=W, height=H, stride=STRIDE)
-    conf = np.stack([[_dt_bruteforce(sc.scores[v, j], CFG.dt_a[0]) for j in range(NUM_JOINTS)]
-                     for v in range(sc.rig.num_views)])
-    maps = R.PreparedMaps(jnp.asarray(np.clip(conf, 0, 1), jnp.float32),
-                          jnp.asarray(sc.depth, jnp.float32))
+    conf = np.stack(
+        [
+            [_dt_bruteforce(sc.scores[v, j], CFG.dt_a[0]) for j in range(NUM_JOINTS)]
+            for v in range(sc.rig.num_views)
+        ]
+    )
+    maps = R.PreparedMaps(
+        jnp.asarray(np.clip(conf, 0, 1), jnp.float32), jnp.asarray(sc.depth, jnp.float32)
+    )
     mu = R.mean_part_lengths(sc.people)
     return sc, maps, mu
 
@@ -80,8 +87,10 @@ def _perturbed(gt, seed, sigma=100.0):
 # ------------------------------------------------------------------ exactness
 
 
-@pytest.mark.parametrize("free,k", [((LSHO, LELB, LWRI), 3), ((LSHO, RSHO, LHIP, RHIP), 2),
-                                    ((LSHO, LELB, LWRI, LHIP), 2)])
+@pytest.mark.parametrize(
+    "free,k",
+    [((LSHO, LELB, LWRI), 3), ((LSHO, RSHO, LHIP, RHIP), 2), ((LSHO, LELB, LWRI, LHIP), 2)],
+)
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_stage_matches_bruteforce(scene, free, k, seed):
     """One stage's minimum equals the minimum of Eq. (2) over every label combination."""
@@ -91,10 +100,18 @@ def test_stage_matches_bruteforce(scene, free, k, seed):
     x0 = _perturbed(sc.people[0], seed, 60.0)
     lam = np.array([2.0, 0.5]) * (1 + seed)
     step = 40.0
-    out = R.refine_batch(x0[None], np.ones((1, NUM_JOINTS), bool), maps, sc.rig, lam,
-                         part_lengths=mu, schedule=((k, step),), fixed=fixed)
+    out = R.refine_batch(
+        x0[None],
+        np.ones((1, NUM_JOINTS), bool),
+        maps,
+        sc.rig,
+        lam,
+        part_lengths=mu,
+        schedule=((k, step),),
+        fixed=fixed,
+    )
     disp = R.label_offsets(k, step)
-    combos = np.array(list(itertools.product(range(k ** 3), repeat=len(free))))
+    combos = np.array(list(itertools.product(range(k**3), repeat=len(free))))
     X = np.repeat(x0[None], len(combos), 0).astype(np.float32)
     for n, j in enumerate(free):
         X[:, j] += disp[combos[:, n]]
@@ -114,17 +131,26 @@ def test_full_schedule_matches_numpy_reference(scene, seed):
     lam = (2.0, 0.5)
     xb, vb = _batch(x0[None])
     out = jax.tree.map(lambda a: a[0], R.refine_batch(xb, vb, maps, sc.rig, lam, part_lengths=mu))
-    Xn, es = RR.refine_np(x0, np.ones(NUM_JOINTS, bool), np.asarray(maps.conf),
-                          np.asarray(maps.depth), sc.rig, lam, mu, R.PAPER_SCHEDULE, CFG)
+    Xn, es = RR.refine_np(
+        x0,
+        np.ones(NUM_JOINTS, bool),
+        np.asarray(maps.conf),
+        np.asarray(maps.depth),
+        sc.rig,
+        lam,
+        mu,
+        R.PAPER_SCHEDULE,
+        CFG,
+    )
     np.testing.assert_allclose(np.asarray(out.stage_energies), es, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(np.asarray(out.joints), Xn, atol=0.05)
     # The reported energy is Eq. (2) at the returned joints, in both implementations.
-    e = RR.energy_np(np.asarray(out.joints), np.asarray(maps.conf), np.asarray(maps.depth),
-                     sc.rig, lam, mu, CFG)
+    e = RR.energy_np(
+        np.asarray(out.joints), np.asarray(maps.conf), np.asarray(maps.depth), sc.rig, lam, mu, CFG
+    )
     np.testing.assert_allclose(float(out.energy), e, rtol=1e-4, atol=1e-4)
     e_jax = float(R.energy(out.joints, maps, sc.rig, lam, mu))
-    np.testing.assert_allclose(float(out.energy), e_jax,
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(float(out.energy), e_jax, rtol=1e-5, atol=1e-5)
     # Stages never increase the energy (every cube contains the zero displacement).
     es_all = np.concatenate([[float(out.initial_energy)], np.asarray(out.stage_energies)])
     assert np.all(np.diff(es_all) <= 1e-4)
@@ -137,8 +163,9 @@ def test_energy_matches_numpy(scene):
         x[LWRI] = (1e5, 0.0, 100.0)  # outside every view
         for lam in ((2.0, 0.5), (0.0, 1.0), (3.0, 0.0)):
             e = float(R.energy(x, maps, sc.rig, lam, mu))
-            e_np = RR.energy_np(x, np.asarray(maps.conf), np.asarray(maps.depth), sc.rig, lam,
-                                mu, CFG)
+            e_np = RR.energy_np(
+                x, np.asarray(maps.conf), np.asarray(maps.depth), sc.rig, lam, mu, CFG
+            )
             np.testing.assert_allclose(e, e_np, rtol=1e-5, atol=1e-5)
 
 
@@ -188,8 +215,7 @@ def test_polish_never_raises_energy(scene):
     x0 = np.stack([_perturbed(sc.people[0], s, 80.0) for s in range(N4)])
     valid = np.ones((N4, NUM_JOINTS), bool)
     base = R.refine_batch(x0, valid, maps, sc.rig, part_lengths=mu, schedule=SMALL)
-    pol = R.refine_batch(x0, valid, maps, sc.rig, part_lengths=mu, schedule=SMALL,
-                         polish_steps=10)
+    pol = R.refine_batch(x0, valid, maps, sc.rig, part_lengths=mu, schedule=SMALL, polish_steps=10)
     np.testing.assert_allclose(np.asarray(pol.discrete_energy), np.asarray(base.energy), rtol=1e-6)
     assert np.all(np.asarray(pol.energy) <= np.asarray(base.energy) + 1e-6)
     e_direct = jax.vmap(lambda x: R.energy(x, maps, sc.rig, (2.0, 0.5), mu))(pol.joints)
@@ -198,8 +224,9 @@ def test_polish_never_raises_energy(scene):
     np.testing.assert_array_equal(np.asarray(pol.energy) < np.asarray(base.energy) - 1e-6, kept)
     unmoved = ~kept
     np.testing.assert_allclose(np.asarray(pol.joints)[unmoved], np.asarray(base.joints)[unmoved])
-    np.testing.assert_allclose(np.asarray(pol.joints)[:, [HEAD, NECK]], x0[:, [HEAD, NECK]],
-                               atol=1e-3)
+    np.testing.assert_allclose(
+        np.asarray(pol.joints)[:, [HEAD, NECK]], x0[:, [HEAD, NECK]], atol=1e-3
+    )
 
 
 def test_vmap_and_batch_equal_loop(scene):
@@ -214,7 +241,9 @@ def test_vmap_and_batch_equal_loop(scene):
     loop = [R.refine_prepared(x0[i], valid[i], maps, sc.rig, lams[i], **kw) for i in range(4)]
     batch = R.refine_batch(x0, valid, maps, sc.rig, lams, **kw)
     vm = jax.vmap(lambda x, v, l: R.refine_prepared(x, v, maps, sc.rig, l, **kw))(
-        jnp.asarray(x0), jnp.asarray(valid), jnp.asarray(lams))
+        jnp.asarray(x0), jnp.asarray(valid), jnp.asarray(lams)
+    )
+
     def same_solution(a, b, lam):
         # Equal joints, or (flat energy regions of the toy maps give exact ties that float
         # summation order may break differently) two minimisers of equal energy.
@@ -228,8 +257,17 @@ def test_vmap_and_batch_equal_loop(scene):
         assert not np.allclose(np.asarray(loop[i].joints), x0[i], atol=1.0)
         # The single-skeleton path against the NumPy reference (a batch of one once
         # backtracked wrongly on CPU).
-        Xn, _ = RR.refine_np(x0[i], valid[i], np.asarray(maps.conf), np.asarray(maps.depth),
-                             sc.rig, lams[i], mu, SMALL, CFG)
+        Xn, _ = RR.refine_np(
+            x0[i],
+            valid[i],
+            np.asarray(maps.conf),
+            np.asarray(maps.depth),
+            sc.rig,
+            lams[i],
+            mu,
+            SMALL,
+            CFG,
+        )
         np.testing.assert_allclose(np.asarray(loop[i].joints), Xn, atol=0.05)
         for got in (batch, vm):
             assert same_solution(got.joints[i], loop[i].joints, lams[i]), i
@@ -243,8 +281,7 @@ def test_vmap_and_batch_equal_loop(scene):
             assert same_solution(g.joints[a, i], b.joints[i], grid[a]), (a, i)
         np.testing.assert_allclose(np.asarray(g.energy[a]), np.asarray(b.energy), rtol=1e-5)
     # The folded grid equals jax.vmap over the grid.
-    vg = jax.vmap(lambda lam: R.refine_batch(x0, valid, maps, sc.rig, lam, **kw))(
-        jnp.asarray(grid))
+    vg = jax.vmap(lambda lam: R.refine_batch(x0, valid, maps, sc.rig, lam, **kw))(jnp.asarray(grid))
     for a in range(3):
         for i in range(N4):
             assert same_solution(g.joints[a, i], vg.joints[a, i], grid[a]), (a, i)
@@ -283,14 +320,16 @@ def test_missing_joints_initialised_from_parents(scene):
     Xn, init_np = RR.initialise_np(x0, valid)
     np.testing.assert_allclose(X, Xn, atol=1e-3)
     xb, vb = _batch(x0[None], valid[None])
-    out = jax.tree.map(lambda a: a[0], R.refine_batch(xb, vb, maps, sc.rig, part_lengths=mu,
-                                                      schedule=SMALL))
+    out = jax.tree.map(
+        lambda a: a[0], R.refine_batch(xb, vb, maps, sc.rig, part_lengths=mu, schedule=SMALL)
+    )
     assert np.all(np.isfinite(np.asarray(out.joints)))
     np.testing.assert_array_equal(np.asarray(out.initialized), ~valid)
     # The missing elbow moves from its initialisation (the shoulder) towards the truth.
     gt = sc.people[0]
-    assert (np.linalg.norm(np.asarray(out.joints)[LELB] - gt[LELB])
-            < 0.7 * np.linalg.norm(gt[LSHO] - gt[LELB]))
+    assert np.linalg.norm(np.asarray(out.joints)[LELB] - gt[LELB]) < 0.7 * np.linalg.norm(
+        gt[LSHO] - gt[LELB]
+    )
     # Neck missing: mean of the shoulders; no shoulder: the head.
     v2 = np.ones(NUM_JOINTS, bool)
     v2[NECK] = False
@@ -314,8 +353,9 @@ def test_skeleton_outside_every_view_unchanged(scene):
     for v in range(sc.rig.num_views):
         cam = sc.rig.camera(v)
         uv, z = geometry.project(cam, jnp.asarray(x0, jnp.float32))
-        seen |= np.any(np.asarray(geometry.in_image(cam, uv)) & (np.asarray(z) > CFG.near_mm)
-                       & valid, axis=-1)
+        seen |= np.any(
+            np.asarray(geometry.in_image(cam, uv)) & (np.asarray(z) > CFG.near_mm) & valid, axis=-1
+        )
     assert not seen[0] and seen[2] and not seen[3]
     out = R.refine_batch(x0, valid, maps, sc.rig, part_lengths=mu, schedule=SMALL)
     np.testing.assert_array_equal(np.asarray(out.in_view), seen)
@@ -335,8 +375,11 @@ def test_all_depth_missing_is_constant_term(scene):
     assert np.all(np.isfinite(np.asarray(a.energy)))
     np.testing.assert_allclose(np.asarray(a.joints), np.asarray(b.joints), atol=1e-3)
     # Every view of every joint costs tau.
-    np.testing.assert_allclose(np.asarray(a.energy) - np.asarray(b.energy),
-                               0.5 * CFG.tau_m * sc.rig.num_views * NUM_JOINTS, rtol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(a.energy) - np.asarray(b.energy),
+        0.5 * CFG.tau_m * sc.rig.num_views * NUM_JOINTS,
+        rtol=1e-4,
+    )
 
 
 def test_bad_input_raises(scene):
@@ -353,8 +396,9 @@ def test_bad_input_raises(scene):
     with pytest.raises(ValueError, match="score maps must have shape"):
         R.refine_batch(x0, valid, bad, sc.rig, part_lengths=mu)
     with pytest.raises(ValueError, match="depth must have shape"):
-        R.refine_batch(x0, valid, R.PreparedMaps(maps.conf, maps.depth[:, :10]), sc.rig,
-                       part_lengths=mu)
+        R.refine_batch(
+            x0, valid, R.PreparedMaps(maps.conf, maps.depth[:, :10]), sc.rig, part_lengths=mu
+        )
     with pytest.raises(ValueError, match="joints must be"):
         R.refine_batch(x0[:, :9], valid, maps, sc.rig, part_lengths=mu)
     with pytest.raises(ValueError, match="valid shape"):
@@ -366,8 +410,13 @@ def test_bad_input_raises(scene):
     with pytest.raises(ValueError, match="score maps must be"):
         R.prepare_maps(np.zeros((3, 9, 4, 4)), np.zeros((3, 32, 32)))
     with pytest.raises(ValueError, match="N = 0"):
-        R.refine_batch(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool), maps,
-                       sc.rig, part_lengths=mu)
+        R.refine_batch(
+            np.zeros((0, NUM_JOINTS, 3)),
+            np.zeros((0, NUM_JOINTS), bool),
+            maps,
+            sc.rig,
+            part_lengths=mu,
+        )
 
 
 def test_mean_part_lengths_oracle():
@@ -379,8 +428,11 @@ def test_mean_part_lengths_oracle():
     valid[0] = True
     got = R.mean_part_lengths(joints, valid)
     for e, (i, j) in enumerate(TREE_EDGES):
-        ls = [np.linalg.norm(joints[n, i] - joints[n, j]) for n in range(6)
-              if valid[n, i] and valid[n, j]]
+        ls = [
+            np.linalg.norm(joints[n, i] - joints[n, j])
+            for n in range(6)
+            if valid[n, i] and valid[n, j]
+        ]
         np.testing.assert_allclose(got[e], np.mean(ls), rtol=1e-5)
     people = [Person3D("f", n, joints[n], np.where(valid[n], 2, 0)) for n in range(6)]
     np.testing.assert_allclose(R.mean_part_lengths(people), got, rtol=1e-5)
@@ -399,12 +451,13 @@ def test_prepare_maps_uses_distance_transform_and_median():
     m = R.prepare_maps(scores, depth, cfg)
     for v in range(2):
         for j in range(NUM_JOINTS):
-            np.testing.assert_allclose(np.asarray(m.conf[v, j]), _dt_bruteforce(scores[v, j], 0.3),
-                                       atol=1e-5)
+            np.testing.assert_allclose(
+                np.asarray(m.conf[v, j]), _dt_bruteforce(scores[v, j], 0.3), atol=1e-5
+            )
     d = depth.astype(np.float64)
     r = 3
     for v, y, x in [(0, 0, 0), (1, 10, 12), (0, 19, 23), (1, 5, 3)]:
-        win = d[v, max(y - r, 0):y + r + 1, max(x - r, 0):x + r + 1]
+        win = d[v, max(y - r, 0) : y + r + 1, max(x - r, 0) : x + r + 1]
         win = np.sort(win[win > 0])
         expect = win[(win.size - 1) // 2] if win.size else 0.0  # the lower median
         assert float(m.depth[v, y, x]) == pytest.approx(expect)
@@ -424,5 +477,7 @@ def test_prepare_maps_integer_and_float_depth_agree():
         np.testing.assert_array_equal(np.asarray(got.conf), np.asarray(ref.conf))
     neg = d.astype(np.int32)
     neg[0, 0, :5] = -7  # negative readings count as missing, as in the float path
-    np.testing.assert_array_equal(np.asarray(R.prepare_maps(s, neg).depth),
-                                  np.asarray(R.prepare_maps(s, neg.astype(np.float32)).depth))
+    np.testing.assert_array_equal(
+        np.asarray(R.prepare_maps(s, neg).depth),
+        np.asarray(R.prepare_maps(s, neg.astype(np.float32)).depth),
+    )

@@ -15,11 +15,22 @@ from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 
 def _cfg(**kw):
-    c = ml_collections.ConfigDict(dict(
-        support_share=(0.3, 0.43, 0.27), init_sigma_mm=(180.0, 150.0, 110.0),
-        head_neck_sigma_mm=(40.0, 30.0, 25.0), blob_peak=0.95, blob_sigma_cells=1.0,
-        blob_jitter_cells=0.0, blob_miss=0.0, clutter_blobs=0, init="perturbed_gt",
-        scores="gt_blobs", max_people=4, support_from="drawn"))
+    c = ml_collections.ConfigDict(
+        dict(
+            support_share=(0.3, 0.43, 0.27),
+            init_sigma_mm=(180.0, 150.0, 110.0),
+            head_neck_sigma_mm=(40.0, 30.0, 25.0),
+            blob_peak=0.95,
+            blob_sigma_cells=1.0,
+            blob_jitter_cells=0.0,
+            blob_miss=0.0,
+            clutter_blobs=0,
+            init="perturbed_gt",
+            scores="gt_blobs",
+            max_people=4,
+            support_from="drawn",
+        )
+    )
     c.update(kw)
     return c
 
@@ -44,8 +55,9 @@ def test_blob_scores_peak_at_projections():
     valid[0, 5] = False
     s = E.blob_scores(sc.rig, sc.people, valid, np.random.default_rng(0), _cfg())
     other = np.arange(NUM_JOINTS) != 5
-    np.testing.assert_allclose(s[:, other], 0.95 * toy.render_scores(sc.rig, sc.people)[:, other],
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        s[:, other], 0.95 * toy.render_scores(sc.rig, sc.people)[:, other], atol=1e-5
+    )
     assert np.all(s[:, 5] == 0)
 
 
@@ -71,8 +83,15 @@ def test_views_seeing_counts_views_with_head_and_neck():
         for p in range(len(gt)):
             uv, z = geometry.project(sc.rig.camera(v), jnp.asarray(gt[p], jnp.float32))
             uv, z = np.asarray(uv)[[HEAD, NECK]], np.asarray(z)[[HEAD, NECK]]
-            want[p] += bool(np.all((uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0)
-                                   & (uv[:, 1] <= H - 1) & (z > 100)))
+            want[p] += bool(
+                np.all(
+                    (uv[:, 0] >= 0)
+                    & (uv[:, 0] <= W - 1)
+                    & (uv[:, 1] >= 0)
+                    & (uv[:, 1] <= H - 1)
+                    & (z > 100)
+                )
+            )
     np.testing.assert_array_equal(seen, want)
     assert seen.max() == sc.rig.num_views
     far = gt.copy()
@@ -101,7 +120,8 @@ def test_perturbed_init_visible_support(seed):
     # more than three views that see a person still count as the largest support group
     np.testing.assert_array_equal(
         E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen + 2)[2],
-        np.minimum(seen + 2, 3))
+        np.minimum(seen + 2, 3),
+    )
 
 
 def test_source_pairings():
@@ -167,8 +187,10 @@ def test_chain_smoke(one_frame_dataset):
     H, W = frame.rig.image_size
     n = len(rec["skeletons"])
     assert inp["init"].shape == (n, NUM_JOINTS, 3) and inp["support"].shape == (n,)
-    np.testing.assert_allclose(inp["init"], np.array(
-        [np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]))
+    np.testing.assert_allclose(
+        inp["init"],
+        np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]),
+    )
     assert set(inp["support"]) <= {1, 2, 3}
     assert inp["scores"].shape[:2] == (V, NUM_JOINTS)
     assert np.all((inp["scores"] >= 0) & (inp["scores"] <= 1))
@@ -186,5 +208,8 @@ def test_chain_smoke(one_frame_dataset):
     out = examples[0]["out"]
     assert np.all(np.isfinite(out["after_opt"]))
     iv = inp["init_valid"]
-    np.testing.assert_allclose(out["after_opt"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
-                               inp["init"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]], atol=1e-3)
+    np.testing.assert_allclose(
+        out["after_opt"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
+        inp["init"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
+        atol=1e-3,
+    )

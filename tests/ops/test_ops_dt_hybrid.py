@@ -266,6 +266,7 @@ def test_hybrid_gradient_is_the_max_gradient(batched):
         return jnp.sum(jnp.where(d > -jnp.inf, d, 0.0) * w)
 
     if batched:
+
         def loss_b(g, a, b, method):
             return jnp.sum(jax.vmap(lambda x: loss(x, a, b, method))(g))
     else:

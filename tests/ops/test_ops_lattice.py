@@ -15,7 +15,7 @@ from mvpose_jax.ops import lattice
 
 def _random_problem(rng, parents, k, B, ties=False, inf_frac=0.0):
     n = len(parents)
-    L, K3 = k ** 3, (2 * k - 1) ** 3
+    L, K3 = k**3, (2 * k - 1) ** 3
     if ties:
         u = rng.integers(0, 3, (n, L, B)).astype(np.float32)
         t = rng.integers(0, 3, (n, K3, B)).astype(np.float32)
@@ -59,16 +59,17 @@ def _energy(u, t, parents, k, labels, b):
     return e
 
 
-@pytest.mark.parametrize("parents,k", [((-1, 0, 1), 2), ((1, -1, 1, -1), 2), ((-1, 0, 0), 2),
-                                       ((2, -1, -1), 2), ((-1, 0), 3)])
+@pytest.mark.parametrize(
+    "parents,k",
+    [((-1, 0, 1), 2), ((1, -1, 1, -1), 2), ((-1, 0, 0), 2), ((2, -1, -1), 2), ((-1, 0), 3)],
+)
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("ties", [False, True])
 def test_matches_bruteforce(parents, k, seed, ties):
     rng = np.random.default_rng(seed)
     B = 3
     u, t = _random_problem(rng, parents, k, B, ties=ties, inf_frac=0.1 if seed == 3 else 0.0)
-    emin, labels = jax.jit(lattice.lattice_tree_min_sum, static_argnums=(2, 3))(
-        u, t, parents, k)
+    emin, labels = jax.jit(lattice.lattice_tree_min_sum, static_argnums=(2, 3))(u, t, parents, k)
     emin, labels = np.asarray(emin), np.asarray(labels)
     for b, (best, energies) in enumerate(_brute(u, t, parents, k)):
         if np.isinf(best):
@@ -91,21 +92,25 @@ def test_matches_dense_tree_min_sum(seed):
     for b in range(B):
         e_ref, s_ref = ops.tree_min_sum(u[:, :, b], dense[:, b], parents)
         np.testing.assert_allclose(float(emin[b]), float(e_ref), rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(_energy(u, t, parents, k, np.asarray(labels[:, b]), b),
-                                   float(e_ref), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            _energy(u, t, parents, k, np.asarray(labels[:, b]), b),
+            float(e_ref),
+            rtol=1e-5,
+            atol=1e-5,
+        )
 
 
 def test_min_convolution_definition():
     rng = np.random.default_rng(0)
     k, B = 3, 5
     K = 2 * k - 1
-    cost = rng.normal(size=(k ** 3, B)).astype(np.float32)
-    table = rng.normal(size=(K ** 3, B)).astype(np.float32)
+    cost = rng.normal(size=(k**3, B)).astype(np.float32)
+    table = rng.normal(size=(K**3, B)).astype(np.float32)
     out = np.asarray(lattice.lattice_min_convolution(table, cost, k))
     g = lattice._grid(k)
-    ref = np.full((k ** 3, B), np.inf, np.float32)
-    for a in range(k ** 3):
-        for b in range(k ** 3):
+    ref = np.full((k**3, B), np.inf, np.float32)
+    for a in range(k**3):
+        for b in range(k**3):
             d = g[a] - g[b] + (k - 1)
             ref[a] = np.minimum(ref[a], cost[b] + table[(d[0] * K + d[1]) * K + d[2]])
     np.testing.assert_allclose(out, ref, rtol=1e-6, atol=1e-6)

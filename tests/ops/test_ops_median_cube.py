@@ -51,8 +51,9 @@ def test_median_float32_signs_infinities_ties(seed):
     """float32 runs on integer keys of the floats: negatives, -0.0 (missing, like 0), +-inf,
     tiny values and ties sort as floats do (no subnormals: XLA:CPU flushes them to zero)."""
     rng = np.random.default_rng(20 + seed)
-    pool = np.array([-3.5, -1e-3, -0.0, 0.0, 1e-30, 2.0, 2.0, 7.25, np.inf, -np.inf, 1e30],
-                    np.float32)
+    pool = np.array(
+        [-3.5, -1e-3, -0.0, 0.0, 1e-30, 2.0, 2.0, 7.25, np.inf, -np.inf, 1e30], np.float32
+    )
     depth = rng.choice(pool, size=(9, 11)).astype(np.float32)
     depth[:4] = rng.uniform(-50, 50, (4, 11)).astype(np.float32)
     got = np.asarray(masked_median_filter(depth, 3))

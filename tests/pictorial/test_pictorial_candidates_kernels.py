@@ -1,7 +1,6 @@
 """Oracle tests of the building blocks of single-view inference: the peak test, the masked
 median, the depth windows, the edge tables, greedy suppression and slot selection."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np

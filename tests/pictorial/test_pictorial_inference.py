@@ -295,16 +295,21 @@ def test_device_array_inputs_are_checked_and_equal_host_inputs():
     for a, b in zip(jax.tree.leaves(host), jax.tree.leaves(dev)):
         np.testing.assert_array_equal(a, b)
     cams = jax.tree.map(lambda x: np.stack([x] * 2), cam)
-    views = detect_views(params, jnp.asarray(np.stack([scores] * 2)),
-                         jnp.asarray(np.stack([depth] * 2)), cams)
+    views = detect_views(
+        params, jnp.asarray(np.stack([scores] * 2)), jnp.asarray(np.stack([depth] * 2)), cams
+    )
     np.testing.assert_array_equal(np.asarray(views.valid[1]), host.valid)
     bad = scores.copy()
     bad[1, 3, 4] = np.nan
     with pytest.raises(ValueError, match="1 NaN/inf"):
         detect(params, jnp.asarray(bad), jnp.asarray(depth), cam)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        detect_views(params, jnp.asarray(np.stack([scores * 3] * 2)),
-                     jnp.asarray(np.stack([depth] * 2)), cams)
+        detect_views(
+            params,
+            jnp.asarray(np.stack([scores * 3] * 2)),
+            jnp.asarray(np.stack([depth] * 2)),
+            cams,
+        )
     bad_depth = depth.astype(np.float32)
     bad_depth[5, 5] = -2.0
     with pytest.raises(ValueError, match="depth must be finite"):

@@ -66,7 +66,8 @@ def test_features_invariant_to_skeleton_order(seed):
     # A row depends on its skeleton only, not on the company it is computed in.
     for n in range(3):
         np.testing.assert_array_equal(
-            skeleton_features(joints[n:n + 1], valid[n:n + 1], scores[n:n + 1])[0], f[n])
+            skeleton_features(joints[n : n + 1], valid[n : n + 1], scores[n : n + 1])[0], f[n]
+        )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
@@ -90,8 +91,9 @@ def test_missing_joints_fill_and_nan_free():
     f = skeleton_features(joints, valid, scores)
     assert np.all(np.isfinite(f))
     assert np.all(f[0, :-1] == 0.0) and f[0, -1] == scores[0]
-    empty = skeleton_features(np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool),
-                              np.zeros(0))
+    empty = skeleton_features(
+        np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool), np.zeros(0)
+    )
     assert empty.shape == (0, NUM_FEATURES)
 
 
@@ -138,8 +140,7 @@ def _label_brute(uv, pv, gts, boxes, thresh, side_agnostic):
             r = thresh * max(box[2], box[3])
 
             def ok(j, gj, n=n, kp=kp, r=r):
-                return bool(pv[n, j] and kp[gj, 2] > 0
-                            and np.hypot(*(uv[n, j] - kp[gj, :2])) < r)
+                return bool(pv[n, j] and kp[gj, 2] > 0 and np.hypot(*(uv[n, j] - kp[gj, :2])) < r)
 
             hn = ok(HEAD, HEAD) and ok(NECK, NECK)
             sh = ok(LSHO, LSHO) and ok(RSHO, RSHO)
@@ -159,8 +160,10 @@ def test_labels_match_brute_force(seed, side_agnostic):
     gts[0, NECK, 2] = 0  # an unannotated neck: person 0 can never give a positive
     n = 40
     src = rng.integers(0, 3, n)
-    uv = gts[src, :, :2] + rng.normal(size=(n, NUM_JOINTS, 2)) * rng.choice([5, 40, 120], n)[
-        :, None, None]
+    uv = (
+        gts[src, :, :2]
+        + rng.normal(size=(n, NUM_JOINTS, 2)) * rng.choice([5, 40, 120], n)[:, None, None]
+    )
     swap = rng.random(n) < 0.3
     uv[swap, LSHO], uv[swap, RSHO] = uv[swap, RSHO].copy(), uv[swap, LSHO].copy()
     pv = rng.random((n, NUM_JOINTS)) > 0.1
@@ -179,8 +182,9 @@ def test_labels_edge_cases():
     assert not label_skeletons(uv, pv, np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, 4)))[0]
     pv[0, HEAD] = False
     assert not label_skeletons(uv, pv, kp[None], box[None])[0]
-    assert label_skeletons(np.zeros((0, NUM_JOINTS, 2)), np.zeros((0, NUM_JOINTS), bool),
-                           kp[None], box[None]).shape == (0,)
+    assert label_skeletons(
+        np.zeros((0, NUM_JOINTS, 2)), np.zeros((0, NUM_JOINTS), bool), kp[None], box[None]
+    ).shape == (0,)
     with pytest.raises(ValueError, match="boxes"):
         label_skeletons(uv, pv, kp[None], np.zeros((2, 4)))
     with pytest.raises(ValueError, match="thresh"):

@@ -43,7 +43,7 @@ def test_context_is_out_of_fold(seed):
     folds = m.fold_ids_
     assert folds.shape == (n_aug,)
     # a skeleton and its flipped copy always share a fold
-    np.testing.assert_array_equal(folds[: len(x)], folds[len(x):])
+    np.testing.assert_array_equal(folds[: len(x)], folds[len(x) :])
     xa = np.concatenate([x, flip_features(x)])
     ya = np.concatenate([y, y]).astype(int)
     context = None
@@ -56,8 +56,9 @@ def test_context_is_out_of_fold(seed):
         xl = xa if context is None else np.concatenate([xa, context[:, None]], axis=1)
         want = np.empty(n_aug)
         for k in range(m.n_folds):
-            rf = RandomForestClassifier(n_estimators=8, max_depth=6,
-                                        random_state=_seed_for(seed, layer, k))
+            rf = RandomForestClassifier(
+                n_estimators=8, max_depth=6, random_state=_seed_for(seed, layer, k)
+            )
             rf.fit(xl[folds != k], ya[folds != k])
             want[folds == k] = rf.predict_proba(xl[folds == k])[:, list(rf.classes_).index(1)]
         np.testing.assert_allclose(m.train_context_[layer + 1], want)
@@ -68,8 +69,9 @@ def test_context_is_out_of_fold(seed):
 def test_context_carries_no_training_labels(seed):
     """With labels that are pure noise, out-of-fold context is uninformative; in-fold is not."""
     x, y = _data(seed, n=200, noise_labels=True)
-    m = AutoContextForest(n_layers=2, n_estimators=30, max_depth=10, n_folds=4, seed=seed,
-                          flip_augment=False).fit(x, y)
+    m = AutoContextForest(
+        n_layers=2, n_estimators=30, max_depth=10, n_folds=4, seed=seed, flip_augment=False
+    ).fit(x, y)
     auc_oof = roc_auc_score(y, m.train_context_[1])
     auc_in_fold = roc_auc_score(y, m.layers_[0].predict_proba(x)[:, 1])
     assert auc_in_fold > 0.9  # what a leaking implementation would feed layer 2
@@ -83,8 +85,7 @@ def test_groups_share_a_fold():
     for g in range(12):
         assert len(set(m.fold_ids_[groups == g])) == 1
     with pytest.raises(ValueError, match="groups cannot fill"):
-        AutoContextForest(n_layers=2, n_folds=5, flip_augment=False).fit(
-            x, y, np.arange(60) % 3)
+        AutoContextForest(n_layers=2, n_folds=5, flip_augment=False).fit(x, y, np.arange(60) % 3)
 
 
 def test_learns_and_is_deterministic():
@@ -159,8 +160,9 @@ def test_load_refuses_other_layouts(tmp_path):
     with pytest.raises(ValueError, match="another feature layout"):
         AutoContextForest.load(tmp_path / "a.skops")
     # a model of a five-column layout
-    other = AutoContextForest(n_layers=1, flip_augment=False, feature_names=list("abcde"),
-                              **SMALL).fit(x[:, :5], y)
+    other = AutoContextForest(
+        n_layers=1, flip_augment=False, feature_names=list("abcde"), **SMALL
+    ).fit(x[:, :5], y)
     other.save(tmp_path / "b.skops")
     with pytest.raises(ValueError, match="5 features; expected version 1, 176 features"):
         AutoContextForest.load(tmp_path / "b.skops")

@@ -23,8 +23,9 @@ def _data(seed, n=300, f=12, single_class=False):
 @pytest.mark.parametrize("depth, leaf, trees", [(None, 1, 7), (3, 5, 20), (8, 2, 1)])
 def test_packed_equals_sklearn(seed, depth, leaf, trees):
     x, y, rng = _data(seed)
-    rf = RandomForestClassifier(n_estimators=trees, max_depth=depth, min_samples_leaf=leaf,
-                                random_state=seed).fit(x, y)
+    rf = RandomForestClassifier(
+        n_estimators=trees, max_depth=depth, min_samples_leaf=leaf, random_state=seed
+    ).fit(x, y)
     test = np.concatenate([rng.normal(size=(50, x.shape[1])), x[:20]])
     test[:5, 3] = np.round(test[:5, 3])
     np.testing.assert_array_equal(PackedForest(rf).predict_proba(test), rf.predict_proba(test))
@@ -62,4 +63,5 @@ def test_autocontext_layers_use_packed_forests_and_match_sklearn(tmp_path):
     model.fit(x[::-1], y[::-1])  # refitting rebuilds the packed layers
     assert model._packed is None
     np.testing.assert_array_equal(
-        model.predict_all_layers(test)[0], _positive_proba(model.layers_[0], test))
+        model.predict_all_layers(test)[0], _positive_proba(model.layers_[0], test)
+    )

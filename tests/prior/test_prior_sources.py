@@ -22,17 +22,35 @@ from mvpose_jax.prior.sources import (
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 H, W = 240, 320
-TEMPLATE = np.array([
-    [0, 0, 1700], [0, 0, 1500], [-200, 0, 1450], [200, 0, 1450], [-150, 0, 1000],
-    [150, 0, 1000], [-250, 0, 1200], [250, 0, 1200], [-250, 100, 950], [250, 100, 950],
-], np.float64)
+TEMPLATE = np.array(
+    [
+        [0, 0, 1700],
+        [0, 0, 1500],
+        [-200, 0, 1450],
+        [200, 0, 1450],
+        [-150, 0, 1000],
+        [150, 0, 1000],
+        [-250, 0, 1200],
+        [250, 0, 1200],
+        [-250, 100, 950],
+        [250, 100, 950],
+    ],
+    np.float64,
+)
 
 
 def _rig():
     cams = []
     for eye in ((3500, 0, 2600), (-2000, 3000, 2600), (-2000, -3000, 2600)):
-        cams.append(geometry.make_camera((260.0, 260.0), (W / 2 - 0.5, H / 2 - 0.5),
-                                         geometry.look_at(eye, (0, 0, 1000)), width=W, height=H))
+        cams.append(
+            geometry.make_camera(
+                (260.0, 260.0),
+                (W / 2 - 0.5, H / 2 - 0.5),
+                geometry.look_at(eye, (0, 0, 1000)),
+                width=W,
+                height=H,
+            )
+        )
     return geometry.make_rig(cams)
 
 
@@ -56,7 +74,7 @@ def _render(rig, people):
             uv, z = (np.asarray(a, np.float64) for a in geometry.project(cam, jnp.asarray(joints)))
             order = np.argsort(-z)  # far joints first: near ones overwrite
             for j in order:
-                mask = (uu - uv[j, 0]) ** 2 + (vv - uv[j, 1]) ** 2 <= 2.5 ** 2
+                mask = (uu - uv[j, 0]) ** 2 + (vv - uv[j, 1]) ** 2 <= 2.5**2
                 depth[v][mask] = np.uint16(round(z[j]))
             per.append((uv, z))
         kp2d.append(per)
@@ -84,16 +102,28 @@ def _frame(day, index, rng, n_people=2):
             lst.append(Person2D(ids[v], pid, "clinician", kp, [*lo, *(hi - lo)]))
         persons2d.append(lst)
     ref_from_world = np.linalg.inv(np.asarray(rig.world_from_ref, np.float64))
-    persons3d = [Person3D(fid, pid, p @ ref_from_world[:3, :3].T + ref_from_world[:3, 3],
-                          np.full(NUM_JOINTS, 2)) for pid, p in enumerate(people)]
+    persons3d = [
+        Person3D(
+            fid, pid, p @ ref_from_world[:3, :3].T + ref_from_world[:3, 3], np.full(NUM_JOINTS, 2)
+        )
+        for pid, p in enumerate(people)
+    ]
     color = np.zeros((3, H, W, 3), np.uint8)
     return MultiViewFrame(fid, ids, day, rig, color, depth, persons2d, persons3d), people
 
 
 def _noise(**kw):
     n = prior_config().noise
-    zero = dict(jitter=0.0, p_missed=0.0, p_gross=0.0, p_outlier_joint=0.0, p_side_swap=0.0,
-                p_drop_joint=0.0, spurious_rate=0.0, score_std=0.0)
+    zero = dict(
+        jitter=0.0,
+        p_missed=0.0,
+        p_gross=0.0,
+        p_outlier_joint=0.0,
+        p_side_swap=0.0,
+        p_drop_joint=0.0,
+        spurious_rate=0.0,
+        score_std=0.0,
+    )
     zero.update(kw)
     for k, v in zero.items():
         n[k] = v
@@ -112,8 +142,12 @@ def test_depth_at_pixels_matches_brute_force(seed):
         if not (0 <= c < 40 and 0 <= r < 30):
             assert got[k] == 0
             continue
-        vals = [depth[y, x] for y in range(r - 2, r + 3) for x in range(c - 2, c + 3)
-                if 0 <= y < 30 and 0 <= x < 40 and depth[y, x] > 0]
+        vals = [
+            depth[y, x]
+            for y in range(r - 2, r + 3)
+            for x in range(c - 2, c + 3)
+            if 0 <= y < 30 and 0 <= x < 40 and depth[y, x] > 0
+        ]
         assert got[k] == (np.median(vals) if vals else 0)
 
 
@@ -141,8 +175,9 @@ def test_gt_noisy_without_noise_recovers_ground_truth(seed):
     for vs in fs.views:
         assert vs.labels.all() and not vs.spurious.any()
         cam = frame.rig.camera(vs.view)
-        all_uv = np.concatenate([np.asarray(geometry.project(cam, jnp.asarray(p))[0])
-                                 for p in people])
+        all_uv = np.concatenate(
+            [np.asarray(geometry.project(cam, jnp.asarray(p))[0]) for p in people]
+        )
         for i in range(len(vs)):
             d = np.linalg.norm(np.stack(people) - vs.joints_room[i][None], axis=-1)
             best = np.argmin(d.mean(1))
@@ -158,19 +193,24 @@ def test_gt_noisy_without_noise_recovers_ground_truth(seed):
 def test_gt_noisy_corruptions_and_spurious():
     rng = np.random.default_rng(3)
     frame, _ = _frame(1, 3, rng)
-    fs = gt_noisy_frame(frame, np.random.default_rng(0),
-                        _noise(spurious_rate=3.0, p_gross=0.5, score_std=0.1))
+    fs = gt_noisy_frame(
+        frame, np.random.default_rng(0), _noise(spurious_rate=3.0, p_gross=0.5, score_std=0.1)
+    )
     spur = np.concatenate([v.spurious for v in fs.views])
     labels = np.concatenate([v.labels for v in fs.views])
     assert spur.sum() >= 3 and not labels[spur].any()
     # deterministic for a generator seed
-    again = gt_noisy_frame(frame, np.random.default_rng(0),
-                           _noise(spurious_rate=3.0, p_gross=0.5, score_std=0.1))
+    again = gt_noisy_frame(
+        frame, np.random.default_rng(0), _noise(spurious_rate=3.0, p_gross=0.5, score_std=0.1)
+    )
     for a, b in zip(fs.views, again.views):
         np.testing.assert_array_equal(a.joints_room, b.joints_room)
     with pytest.raises(ValueError, match="no depth images"):
-        gt_noisy_frame(MultiViewFrame(frame.frame_id, frame.image_ids, 1, frame.rig),
-                       np.random.default_rng(0), _noise())
+        gt_noisy_frame(
+            MultiViewFrame(frame.frame_id, frame.image_ids, 1, frame.rig),
+            np.random.default_rng(0),
+            _noise(),
+        )
 
 
 def test_average_precision_and_pr_by_definition():
@@ -182,12 +222,14 @@ def test_average_precision_and_pr_by_definition():
     gt = np.stack([TEMPLATE, TEMPLATE + [2000, 0, 0]])
     frame = FrameSkeletons("f", 1, [], gt, np.ones((2, NUM_JOINTS), bool), np.eye(4))
     ok = np.ones(NUM_JOINTS, bool)
-    dets = [[
-        {"joints": TEMPLATE + [0, 0, 250], "valid": ok, "score": 0.9},  # TP (25 cm)
-        {"joints": TEMPLATE + [0, 0, 10], "valid": ok, "score": 0.8},  # duplicate: FP
-        {"joints": TEMPLATE + [2000, 350, 0], "valid": ok, "score": 0.7},  # 35 cm: FP
-        {"joints": TEMPLATE + [2000, 100, 0], "valid": ok, "score": 0.6},  # TP
-    ]]
+    dets = [
+        [
+            {"joints": TEMPLATE + [0, 0, 250], "valid": ok, "score": 0.9},  # TP (25 cm)
+            {"joints": TEMPLATE + [0, 0, 10], "valid": ok, "score": 0.8},  # duplicate: FP
+            {"joints": TEMPLATE + [2000, 350, 0], "valid": ok, "score": 0.7},  # 35 cm: FP
+            {"joints": TEMPLATE + [2000, 100, 0], "valid": ok, "score": 0.6},  # TP
+        ]
+    ]
     no_head = ok.copy()
     no_head[HEAD] = False
     dets[0].append({"joints": TEMPLATE, "valid": no_head, "score": 0.5})  # no head: FP
@@ -244,11 +286,14 @@ def test_experiments_end_to_end(tmp_path, capsys):
 
 def test_cross_validation_needs_two_days(tmp_path):
     rng = np.random.default_rng(0)
-    frames = [gt_noisy_frame(_frame(1, k, rng)[0], np.random.default_rng(k),
-                             _noise(spurious_rate=1.0)) for k in range(2)]
+    frames = [
+        gt_noisy_frame(_frame(1, k, rng)[0], np.random.default_rng(k), _noise(spurious_rate=1.0))
+        for k in range(2)
+    ]
     table = crossval.skeleton_table(frames)
-    fc = ml_collections.ConfigDict(dict(n_estimators=3, max_depth=3, n_folds=2,
-                                        min_samples_leaf=1, n_jobs=1, seed=0))
+    fc = ml_collections.ConfigDict(
+        dict(n_estimators=3, max_depth=3, n_folds=2, min_samples_leaf=1, n_jobs=1, seed=0)
+    )
     with pytest.raises(ValueError, match="at least 2 days"):
         crossval.figure4a(table, fc, max_layers=2)
     assert np.all(table.day == 1) and table.features.shape[0] == len(table)
@@ -268,5 +313,6 @@ def test_configs_and_variants():
     cfg = prior_config()
     cfg.skeletons = "oracle"
     from mvpose_jax.prior.sources import collect_skeletons
+
     with pytest.raises(ValueError, match="must be one of"):
         collect_skeletons([], cfg)

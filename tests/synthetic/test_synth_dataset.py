@@ -36,8 +36,11 @@ def dataset(tmp_path_factory):
 
 
 def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*.png")) if "preview" not in p.name}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*.png"))
+        if "preview" not in p.name
+    }
 
 
 def test_layout_and_load_back(dataset):
@@ -52,13 +55,17 @@ def test_layout_and_load_back(dataset):
         frame, _, _ = G.synth_frame(cfg, rig, i, day, idx)
         loaded = ds.frame(frame.frame_id)
         assert loaded.image_ids == frame.image_ids
-        assert all(f"day{day}/cam{v + 1}/color/{idx:06d}.png" == loaded.images[v].file_name
-                   for v in range(3))
+        assert all(
+            f"day{day}/cam{v + 1}/color/{idx:06d}.png" == loaded.images[v].file_name
+            for v in range(3)
+        )
         np.testing.assert_array_equal(loaded.color, frame.color)
         np.testing.assert_array_equal(loaded.depth, frame.depth)
         assert len(loaded.persons3d) == len(frame.persons3d)
-        for a, b in zip(sorted(loaded.persons3d, key=lambda p: p.person_id),
-                        sorted(frame.persons3d, key=lambda p: p.person_id)):
+        for a, b in zip(
+            sorted(loaded.persons3d, key=lambda p: p.person_id),
+            sorted(frame.persons3d, key=lambda p: p.person_id),
+        ):
             assert a.person_id == b.person_id and a.role == b.role
             np.testing.assert_allclose(a.keypoints, b.keypoints, atol=1e-9)
             np.testing.assert_array_equal(a.visibility, b.visibility)
@@ -71,8 +78,11 @@ def test_layout_and_load_back(dataset):
                 np.testing.assert_allclose(a.keypoints, b.keypoints, atol=1e-9)
                 np.testing.assert_allclose(a.bbox, b.bbox)
                 assert a.only_bbox == b.only_bbox
-        np.testing.assert_allclose(np.asarray(loaded.rig.cameras.cam_from_world),
-                                   np.asarray(rig.cameras.cam_from_world), atol=1e-3)
+        np.testing.assert_allclose(
+            np.asarray(loaded.rig.cameras.cam_from_world),
+            np.asarray(rig.cameras.cam_from_world),
+            atol=1e-3,
+        )
 
 
 def test_2d_ground_truth_is_projection_of_3d(dataset):
@@ -115,30 +125,35 @@ def test_determinism_same_seed_same_bytes(dataset, tmp_path):
     G.generate_dataset(tmp_path / "again", _cfg(), progress=False)
     assert _digest(root) == _digest(tmp_path / "again")
     assert json.loads(path.read_text()) == json.loads(
-        (tmp_path / "again/annotations/mvor.json").read_text())
+        (tmp_path / "again/annotations/mvor.json").read_text()
+    )
     G.generate_dataset(tmp_path / "other", _cfg(seed=1), progress=False)
     assert _digest(root) != _digest(tmp_path / "other")
 
 
 def _person_scene(occluder: bool):
-    sk = P.pose_skeleton(P.PoseParams(), height=1750, position=(0, 0), yaw_deg=-90,
-                         floor_z=-1000.0)
+    sk = P.pose_skeleton(P.PoseParams(), height=1750, position=(0, 0), yaw_deg=-90, floor_z=-1000.0)
     ap = S.sample_appearance(np.random.default_rng(0), get_config())
-    prims = [B.build_body(sk.joints, ap, instance=1, floor_z=-1000.0, height=1750,
-                          legs=sk.legs)]
+    prims = [B.build_body(sk.joints, ap, instance=1, floor_z=-1000.0, height=1750, legs=sk.legs)]
     if occluder:
         # A board in front of the head, between the camera (at -y) and the person.
         head = sk.joints[HEAD]
         prims.append(R.stack_primitives([R.box(head + [0, -600, 0], np.eye(3), [150, 10, 150])]))
     eye = np.array([0.0, -3000.0, 500.0])
     cam = make_camera([60, 60], [31.5, 23.5], look_at(eye, [0, 0, 0.0]), width=64, height=48)
-    far = make_camera([60, 60], [31.5, 23.5], look_at([0, -3000.0, 500.0], [3000, -3000.0, 500.0]),
-                      width=64, height=48)
+    far = make_camera(
+        [60, 60],
+        [31.5, 23.5],
+        look_at([0, -3000.0, 500.0], [3000, -3000.0, 500.0]),
+        width=64,
+        height=48,
+    )
     rig = make_rig([cam, far])
-    sample = S.SceneSample(R.Scene(R.Primitives.concatenate(prims)),
-                           [S.PersonSample(sk.joints, sk.legs, 1750.0, "clinician", 1, 0,
-                                           "standing")],
-                           S.Lighting(0.3, np.array([[0, -2000.0, 1500]]), np.array([0.5])))
+    sample = S.SceneSample(
+        R.Scene(R.Primitives.concatenate(prims)),
+        [S.PersonSample(sk.joints, sk.legs, 1750.0, "clinician", 1, 0, "standing")],
+        S.Lighting(0.3, np.array([[0, -2000.0, 1500]]), np.array([0.5])),
+    )
     return sample, rig
 
 
@@ -151,8 +166,14 @@ def test_visibility_flags_with_an_occluder():
     for occ in (False, True):
         sample, rig = _person_scene(occ)
         rendered = G.render_scene(sample, rig, key, cfg)
-        uv, vis = G.joint_visibility(rig, sample.persons[0].joints, 1, rendered.instance,
-                                     rendered.depth_clean, cfg.annotation.visibility_tol_mm)
+        uv, vis = G.joint_visibility(
+            rig,
+            sample.persons[0].joints,
+            1,
+            rendered.instance,
+            rendered.depth_clean,
+            cfg.annotation.visibility_tol_mm,
+        )
         results[occ] = vis
         # View 2 looks away from the person: every joint is outside its image.
         assert np.all(vis[1] == 0)
@@ -168,15 +189,22 @@ def test_visibility_flags_with_an_occluder():
 
 def test_render_mvor_on_the_sample(mvor_sample, tmp_path):
     cfg = _cfg()
-    out = render_mvor(mvor_sample, tmp_path / "rm", cfg, frames=2, preview=tmp_path / "p.png",
-                      progress=False)
+    out = render_mvor(
+        mvor_sample, tmp_path / "rm", cfg, frames=2, preview=tmp_path / "p.png", progress=False
+    )
     src = json.loads(Path(mvor_sample).read_text())
     dst = json.loads(out.read_text())
-    fids = [m["id"] for m in src["multiview_images"]
-            if any(a["image_ids"] == m["id"] for a in src["annotations3D"])][:2]
+    fids = [
+        m["id"]
+        for m in src["multiview_images"]
+        if any(a["image_ids"] == m["id"] for a in src["annotations3D"])
+    ][:2]
     assert [m["id"] for m in dst["multiview_images"]] == fids
-    want = {(a["image_ids"], a["person_id"]): a["keypoints3D"] for a in src["annotations3D"]
-            if a["image_ids"] in fids}
+    want = {
+        (a["image_ids"], a["person_id"]): a["keypoints3D"]
+        for a in src["annotations3D"]
+        if a["image_ids"] in fids
+    }
     got = {(a["image_ids"], a["person_id"]): a["keypoints3D"] for a in dst["annotations3D"]}
     assert want.keys() == got.keys()
     for k in want:
@@ -211,13 +239,19 @@ def test_render_mvor_fills_and_flags_missing_joints(mvor_sample, tmp_path):
     src.write_text(json.dumps(data))
     out = render_mvor(src, tmp_path / "rm", _cfg(), frames=None, progress=False)
     dst = json.loads(out.read_text())
-    e3 = next(a for a in dst["annotations3D"]
-              if a["image_ids"] == entry["image_ids"] and a["person_id"] == entry["person_id"])
+    e3 = next(
+        a
+        for a in dst["annotations3D"]
+        if a["image_ids"] == entry["image_ids"] and a["person_id"] == entry["person_id"]
+    )
     assert e3["filled_joints"] == ["left_wrist"]
     assert np.all(np.asarray(e3["keypoints3D"]).reshape(12, 4)[LWRI] == 0.0)
     ids = {int(i) for i in entry["image_ids"].split("_")}
-    e2 = [a for a in dst["annotations"] if a["image_id"] in ids
-          and a["person_id"] == entry["person_id"] and not a["only_bbox"]]
+    e2 = [
+        a
+        for a in dst["annotations"]
+        if a["image_id"] in ids and a["person_id"] == entry["person_id"] and not a["only_bbox"]
+    ]
     for a in e2:
         assert a["filled_joints"] == ["left_wrist"]
         assert np.asarray(a["keypoints"]).reshape(10, 3)[LWRI].tolist() == [0, 0, 0]
@@ -251,8 +285,10 @@ def test_rendering_other_scenes_does_not_recompile():
     rig = G.dataset_rig(cfg)
     key = G.frame_keys(0, 0)[1]
     centres = np.asarray(rig.cameras.center, np.float64)
-    scenes = [S.sample_scene(np.random.default_rng(s), cfg, num_people=n, cameras=centres)
-              for s, n in ((0, 1), (1, 3), (2, 2))]
+    scenes = [
+        S.sample_scene(np.random.default_rng(s), cfg, num_people=n, cameras=centres)
+        for s, n in ((0, 1), (1, 3), (2, 2))
+    ]
     G.render_scene(scenes[0], rig, key, cfg)
     sizes = (G._shade_stage._cache_size(), R._cast._cache_size())
     for s in scenes[1:]:

@@ -28,8 +28,9 @@ def _rays(rig, v=0):
     cam = rig.camera(v)
     f = np.asarray(cam.focal, np.float64)
     c = np.asarray(cam.principal, np.float64)
-    vv, uu = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64),
-                         indexing="ij")
+    vv, uu = np.meshgrid(
+        np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij"
+    )
     return np.stack([(uu - c[0]) / f[0], (vv - c[1]) / f[1], np.ones_like(uu)], -1)
 
 
@@ -152,8 +153,10 @@ def test_occlusion_order_and_tile_independence():
     b = R.cast(R.Scene(R.stack_primitives([far, near])), rig, tile=8)
     c = R.cast(R.Scene(R.stack_primitives([near, far])), rig, tile=4)
     pa, pb = np.asarray(a.prim)[0], np.asarray(b.prim)[0]
-    centre = (int(round(float(rig.cameras.principal[0, 1]))),
-              int(round(float(rig.cameras.principal[0, 0]))))
+    centre = (
+        int(round(float(rig.cameras.principal[0, 1]))),
+        int(round(float(rig.cameras.principal[0, 0]))),
+    )
     assert pa[centre] == 0 and pb[centre] == 1  # the sphere is in front at the centre
     assert np.array_equal(np.where(pa >= 0, 1 - pa, -1), pb)
     np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
@@ -176,8 +179,9 @@ def test_room_shell_depth_and_faces():
     face = np.zeros(dw.shape[:-1], int)
     codes = {(2, True): 1, (2, False): 0, (0, True): 3, (0, False): 2, (1, True): 5, (1, False): 4}
     for ax in range(3):
-        tk = np.where(dw[..., ax] > 0, (hi[ax] - eye[ax]) / dw[..., ax],
-                      (lo[ax] - eye[ax]) / dw[..., ax])
+        tk = np.where(
+            dw[..., ax] > 0, (hi[ax] - eye[ax]) / dw[..., ax], (lo[ax] - eye[ax]) / dw[..., ax]
+        )
         better = tk < t
         t = np.where(better, tk, t)
         for pos in (True, False):
@@ -193,12 +197,14 @@ def test_shade_sphere_normals_and_ids():
     rig = _rig(rng)
     c = np.array([50.0, -30.0, 2000.0])
     r = 400.0
-    prims = R.stack_primitives([R.ellipsoid(c, np.eye(3), [r, r, r])], instance=3, part=5,
-                               albedo=(0.2, 0.4, 0.6))
+    prims = R.stack_primitives(
+        [R.ellipsoid(c, np.eye(3), [r, r, r])], instance=3, part=5, albedo=(0.2, 0.4, 0.6)
+    )
     scene = R.Scene(prims)
     g = R.cast(scene, rig)
-    light = SH.Lighting(ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]),
-                        intensities=np.array([0.5]))
+    light = SH.Lighting(
+        ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]), intensities=np.array([0.5])
+    )
     s = SH.shade(g, scene, rig, light)
     depth = np.asarray(g.depth)[0]
     hit = depth > 0
@@ -220,8 +226,12 @@ def test_shade_sphere_normals_and_ids():
 def test_bad_input():
     rng = np.random.default_rng(0)
     rig = _rig(rng, look_at([0, 0, -1500.0], [0, 1000, -1500.0]))
-    room = R.Room(np.array([-3000.0, -3000.0, -1000.0]), np.array([3000.0, 3000.0, 2000.0]),
-                  np.full((6, 3), 0.5), np.zeros((6, 2)))
+    room = R.Room(
+        np.array([-3000.0, -3000.0, -1000.0]),
+        np.array([3000.0, 3000.0, 2000.0]),
+        np.full((6, 3), 0.5),
+        np.zeros((6, 2)),
+    )
     with pytest.raises(ValueError, match="below the floor"):
         R.cast(R.Scene(R.Primitives.empty(), room), rig)
     bad = make_rig([make_camera([60, 60], [31.5, 23.5], np.eye(4), width=W, height=H)])
@@ -251,12 +261,17 @@ def test_depth_gradient_normals_match_analytic_inside_surfaces():
     rng = np.random.default_rng(12)
     rig = _rig(rng)
     c = np.array([0.0, 0.0, 2000.0])
-    prims = R.stack_primitives([R.ellipsoid(c, np.eye(3), [700, 700, 700]),
-                                R.box([0, 0, 3500], np.eye(3), [5000, 5000, 100])])
+    prims = R.stack_primitives(
+        [
+            R.ellipsoid(c, np.eye(3), [700, 700, 700]),
+            R.box([0, 0, 3500], np.eye(3), [5000, 5000, 100]),
+        ]
+    )
     scene = R.Scene(prims)
     g = R.cast(scene, rig)
-    light = SH.Lighting(ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]),
-                        intensities=np.array([0.5]))
+    light = SH.Lighting(
+        ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]), intensities=np.array([0.5])
+    )
     args = (g.depth, g.prim, g.room_face) + SH.shade_inputs(scene, rig, light)
     fast = jax.jit(functools.partial(SH._surface, exact_normals=False))(*args)
     exact = SH._surface(*args)

@@ -40,18 +40,30 @@ def test_pose_kinematics(kind):
         params = P.sample_pose(rng, kind)
         h = rng.uniform(1550, 1950)
         floor = -1000.0
-        sk = P.pose_skeleton(params, height=h, position=rng.uniform(-500, 500, 2),
-                             yaw_deg=rng.uniform(-180, 180), floor_z=floor)
+        sk = P.pose_skeleton(
+            params,
+            height=h,
+            position=rng.uniform(-500, 500, 2),
+            yaw_deg=rng.uniform(-180, 180),
+            floor_z=floor,
+        )
         j, legs = sk.joints, sk.legs
         assert np.all(np.isfinite(j)) and j.shape == (NUM_JOINTS, 3)
-        for a, b, frac in ((LSHO, LELB, 0.186), (RSHO, RELB, 0.186), (LELB, LWRI, 0.146),
-                           (RELB, RWRI, 0.146), (NECK, HEAD, 0.06)):
+        for a, b, frac in (
+            (LSHO, LELB, 0.186),
+            (RSHO, RELB, 0.186),
+            (LELB, LWRI, 0.146),
+            (RELB, RWRI, 0.146),
+            (NECK, HEAD, 0.06),
+        ):
             np.testing.assert_allclose(np.linalg.norm(j[a] - j[b]), frac * h, rtol=1e-6)
         hip_c = (j[LHIP] + j[RHIP]) / 2
         np.testing.assert_allclose(np.linalg.norm(j[NECK] - hip_c), 0.31 * h, rtol=1e-6)
         # Elbow angles respect the limits: the angle between upper arm and forearm.
-        for s, e, w, arm in ((LSHO, LELB, LWRI, params.left_arm),
-                             (RSHO, RELB, RWRI, params.right_arm)):
+        for s, e, w, arm in (
+            (LSHO, LELB, LWRI, params.left_arm),
+            (RSHO, RELB, RWRI, params.right_arm),
+        ):
             bend = _angle(j[e] - j[s], j[w] - j[e])
             assert P.LIMITS["elbow_flex"][0] - 1e-6 <= bend <= P.LIMITS["elbow_flex"][1] + 1e-6
             assert abs(bend - arm[2]) < 1e-3
@@ -77,8 +89,13 @@ def test_pose_limits_and_bad_kind():
 
 
 def _standing(seed=0, h=1750.0):
-    return P.pose_skeleton(P.sample_pose(np.random.default_rng(seed), "standing"), height=h,
-                           position=(0, 0), yaw_deg=30, floor_z=-1000.0)
+    return P.pose_skeleton(
+        P.sample_pose(np.random.default_rng(seed), "standing"),
+        height=h,
+        position=(0, 0),
+        yaw_deg=30,
+        floor_z=-1000.0,
+    )
 
 
 def test_body_builder_and_missing_joints():
@@ -90,8 +107,10 @@ def test_body_builder_and_missing_joints():
     want = {B.PARTS[k] for k in ("head", "cap", "torso", "thigh", "foot")}
     assert set(np.unique(prims.part)) >= want
     # Legs generated to the floor: the lowest body point touches the floor.
-    ext = [np.abs(prims.rotation[k]) @ (prims.scale[k] * [1, 1, 1 + prims.half_length[k]])
-           for k in range(len(prims))]
+    ext = [
+        np.abs(prims.rotation[k]) @ (prims.scale[k] * [1, 1, 1 + prims.half_length[k]])
+        for k in range(len(prims))
+    ]
     lowest = min((prims.center[k] - ext[k])[2] for k in range(len(prims)))
     assert -1040 < lowest < -960
     gen = B.build_body(sk.joints, ap, instance=1, floor_z=-1000.0)  # legs generated
@@ -109,8 +128,9 @@ def test_fill_missing_joints_flags_exactly_the_missing(seed):
     rng = np.random.default_rng(seed)
     sk = _standing(seed)
     valid = np.ones(NUM_JOINTS, bool)
-    drop = rng.choice([HEAD, NECK, LSHO, RHIP, LELB, RWRI, LWRI], size=rng.integers(1, 4),
-                      replace=False)
+    drop = rng.choice(
+        [HEAD, NECK, LSHO, RHIP, LELB, RWRI, LWRI], size=rng.integers(1, 4), replace=False
+    )
     valid[drop] = False
     joints = sk.joints.copy()
     joints[~valid] = 0.0
@@ -224,6 +244,7 @@ def test_rig_defaults_and_bad_cameras():
     assert np.all(np.abs(np.asarray(rig.cameras.principal) - [319.5, 239.5]) < 25)
     # Every camera sees the table centre.
     from mvpose_jax.data.synthetic.generate import project_points
+
     uv, z = project_points(rig, np.zeros((1, 3)))
     assert np.all(z > 0) and np.all((uv[..., 0] > 0) & (uv[..., 0] < 640))
     cfg.camera.height = (-500.0, -400.0)

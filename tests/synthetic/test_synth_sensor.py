@@ -10,8 +10,15 @@ import pytest
 from configs.synthetic import get_config
 from mvpose_jax.data.synthetic import sensor as SE
 
-FLAGS = ("noise", "quantize", "edge_holes", "shadow_holes", "grazing_holes", "dark_holes",
-         "range_limit")
+FLAGS = (
+    "noise",
+    "quantize",
+    "edge_holes",
+    "shadow_holes",
+    "grazing_holes",
+    "dark_holes",
+    "range_limit",
+)
 
 
 def _depth(z, only=(), **overrides):
@@ -23,8 +30,16 @@ def _depth(z, only=(), **overrides):
     st = SE.sensor_statics(cfg)
     z = jnp.asarray(z, jnp.float32)
     ones = jnp.ones_like(z)
-    out = SE.depth_model(jax.random.key(0), z, ones, ones, 0 * ones,
-                         jnp.full((z.shape[0],), 540.0), flags=st["dflags"], params=st["dparams"])
+    out = SE.depth_model(
+        jax.random.key(0),
+        z,
+        ones,
+        ones,
+        0 * ones,
+        jnp.full((z.shape[0],), 540.0),
+        flags=st["dflags"],
+        params=st["dparams"],
+    )
     return np.asarray(out).astype(np.float64)
 
 

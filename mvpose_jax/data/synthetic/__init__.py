@@ -7,16 +7,28 @@ scene sampler :func:`scene.sample_scene`, the body builder :func:`body.build_bod
 
 from mvpose_jax.data.synthetic.body import build_body, fill_missing_joints
 from mvpose_jax.data.synthetic.generate import (
-                                                EXTRA_POINTS,
-                                                annotate_frame,
-                                                dataset_rig,
-                                                generate_dataset,
-                                                render_scene,
-                                                synth_frame,
+    EXTRA_POINTS,
+    annotate_frame,
+    dataset_rig,
+    generate_dataset,
+    render_scene,
+    synth_frame,
 )
 from mvpose_jax.data.synthetic.render import Primitives, Room, Scene, cast
 from mvpose_jax.data.synthetic.scene import sample_scene
 
-__all__ = ["EXTRA_POINTS", "Primitives", "Room", "Scene", "annotate_frame", "build_body",
-           "cast", "dataset_rig", "fill_missing_joints", "generate_dataset", "render_scene",
-           "sample_scene", "synth_frame"]
+__all__ = [
+    "EXTRA_POINTS",
+    "Primitives",
+    "Room",
+    "Scene",
+    "annotate_frame",
+    "build_body",
+    "cast",
+    "dataset_rig",
+    "fill_missing_joints",
+    "generate_dataset",
+    "render_scene",
+    "sample_scene",
+    "synth_frame",
+]

@@ -15,18 +15,22 @@ from ml_collections import config_flags
 
 _DEFAULT_CONFIG = str(Path(__file__).resolve().parents[3] / "configs" / "synthetic.py")
 
-_CONFIG = config_flags.DEFINE_config_file("config", _DEFAULT_CONFIG,
-                                          "synthetic config file (configs/synthetic.py)",
-                                          lock_config=True)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", _DEFAULT_CONFIG, "synthetic config file (configs/synthetic.py)", lock_config=True
+)
 _OUT = flags.DEFINE_string("out", None, "output dataset root")
-_FRAMES = flags.DEFINE_integer("frames", None, "number of frames (generate: default the "
-                               "config's; render-mvor: default all annotated frames)")
+_FRAMES = flags.DEFINE_integer(
+    "frames",
+    None,
+    "number of frames (generate: default the config's; render-mvor: default all annotated frames)",
+)
 _SEED = flags.DEFINE_integer("seed", None, "random seed (default the config's)")
 _DAYS = flags.DEFINE_integer("days", None, "recording days to split the frames over")
 _ANN = flags.DEFINE_string("annotations", None, "render-mvor: input MVOR annotation JSON")
 _PREVIEW = flags.DEFINE_string("preview", None, "write a contact sheet PNG of the first frames")
-_PREVIEW_WIDTH = flags.DEFINE_integer("preview_width", 320, "width of each image in the "
-                                      "contact sheet, pixels")
+_PREVIEW_WIDTH = flags.DEFINE_integer(
+    "preview_width", 320, "width of each image in the contact sheet, pixels"
+)
 _PREVIEW_FRAMES = flags.DEFINE_integer("preview_frames", 3, "frames (rows) in the contact sheet")
 _QUIET = flags.DEFINE_bool("quiet", False, "no progress bar")
 
@@ -35,8 +39,9 @@ _COMMANDS = ("generate", "render-mvor")
 
 def main(argv):
     if len(argv) != 2 or argv[1] not in _COMMANDS:
-        raise app.UsageError("usage: python -m mvpose_jax.data.synthetic "
-                             f"{{{','.join(_COMMANDS)}}} --out DIR [...]")
+        raise app.UsageError(
+            f"usage: python -m mvpose_jax.data.synthetic {{{','.join(_COMMANDS)}}} --out DIR [...]"
+        )
     if not _OUT.value:
         raise app.UsageError("--out is required")
     cfg = _CONFIG.value
@@ -51,17 +56,29 @@ def main(argv):
     if argv[1] == "generate":
         from mvpose_jax.data.synthetic.generate import generate_dataset
 
-        path = generate_dataset(_OUT.value, cfg, preview=_PREVIEW.value,
-                                preview_width=_PREVIEW_WIDTH.value,
-                                preview_frames=_PREVIEW_FRAMES.value, progress=not _QUIET.value)
+        path = generate_dataset(
+            _OUT.value,
+            cfg,
+            preview=_PREVIEW.value,
+            preview_width=_PREVIEW_WIDTH.value,
+            preview_frames=_PREVIEW_FRAMES.value,
+            progress=not _QUIET.value,
+        )
     else:
         if not _ANN.value:
             raise app.UsageError("render-mvor needs --annotations ANN.json")
         from mvpose_jax.data.synthetic.mvor_render import render_mvor
 
-        path = render_mvor(_ANN.value, _OUT.value, cfg, frames=_FRAMES.value,
-                           preview=_PREVIEW.value, preview_width=_PREVIEW_WIDTH.value,
-                           preview_frames=_PREVIEW_FRAMES.value, progress=not _QUIET.value)
+        path = render_mvor(
+            _ANN.value,
+            _OUT.value,
+            cfg,
+            frames=_FRAMES.value,
+            preview=_PREVIEW.value,
+            preview_width=_PREVIEW_WIDTH.value,
+            preview_frames=_PREVIEW_FRAMES.value,
+            progress=not _QUIET.value,
+        )
     print(f"wrote {path}")
 
 

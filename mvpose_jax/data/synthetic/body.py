@@ -42,8 +42,19 @@ from mvpose_jax.skeleton import (
 
 #: part codes of the id maps (0 is reserved for scenery without a finer code).
 PARTS: dict[str, int] = {
-    "head": 1, "cap": 2, "mask": 3, "neck": 4, "torso": 5, "shoulders": 6, "pelvis": 7,
-    "upper_arm": 8, "forearm": 9, "hand": 10, "thigh": 11, "shin": 12, "foot": 13,
+    "head": 1,
+    "cap": 2,
+    "mask": 3,
+    "neck": 4,
+    "torso": 5,
+    "shoulders": 6,
+    "pelvis": 7,
+    "upper_arm": 8,
+    "forearm": 9,
+    "hand": 10,
+    "thigh": 11,
+    "shin": 12,
+    "foot": 13,
     "skirt": 14,
 }
 
@@ -98,10 +109,14 @@ def check_skeleton(joints, what: str = "skeleton") -> np.ndarray:
         raise ValueError(f"{what}: expected ({NUM_JOINTS}, 3) joints, got {joints.shape}")
     bad = ~np.all(np.isfinite(joints), axis=1)
     if np.any(bad):
-        raise ValueError(f"{what}: joints {np.nonzero(bad)[0].tolist()} are missing (non-finite); "
-                         "fill them with fill_missing_joints first")
-    if np.linalg.norm(joints[LSHO] - joints[RSHO]) < 20 or np.linalg.norm(
-            (joints[LHIP] + joints[RHIP]) / 2 - joints[NECK]) < 50:
+        raise ValueError(
+            f"{what}: joints {np.nonzero(bad)[0].tolist()} are missing (non-finite); "
+            "fill them with fill_missing_joints first"
+        )
+    if (
+        np.linalg.norm(joints[LSHO] - joints[RSHO]) < 20
+        or np.linalg.norm((joints[LHIP] + joints[RHIP]) / 2 - joints[NECK]) < 50
+    ):
         raise ValueError(f"{what}: degenerate torso (shoulders or neck/hips coincide)")
     return joints
 
@@ -133,10 +148,15 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
         return j, filled
     torso = [NECK, LSHO, RSHO, LHIP, RHIP]
     have = {k for k in torso if valid[k]}
-    if len(have) < 2 or not ({LHIP, RHIP} & have or {LSHO, RSHO} <= have) or not (
-            {LSHO, RSHO, NECK} & have):
-        raise ValueError(f"fill_missing_joints: too few torso joints to fill the skeleton "
-                         f"(valid: {np.nonzero(valid)[0].tolist()})")
+    if (
+        len(have) < 2
+        or not ({LHIP, RHIP} & have or {LSHO, RSHO} <= have)
+        or not ({LSHO, RSHO, NECK} & have)
+    ):
+        raise ValueError(
+            f"fill_missing_joints: too few torso joints to fill the skeleton "
+            f"(valid: {np.nonzero(valid)[0].tolist()})"
+        )
     h = 1750.0
     up = _UP
 
@@ -189,8 +209,12 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
     if not valid[HEAD]:
         j[HEAD] = j[NECK] + 0.06 * h * trunk_up
         valid[HEAD] = True
-    for parent, child, length in ((LSHO, LELB, 0.186), (RSHO, RELB, 0.186),
-                                  (LELB, LWRI, 0.146), (RELB, RWRI, 0.146)):
+    for parent, child, length in (
+        (LSHO, LELB, 0.186),
+        (RSHO, RELB, 0.186),
+        (LELB, LWRI, 0.146),
+        (RELB, RWRI, 0.146),
+    ):
         if not valid[child]:
             j[child] = j[parent] - length * h * _UP
             valid[child] = True
@@ -251,9 +275,16 @@ def extra_points(joints: np.ndarray, height: float | None = None) -> np.ndarray:
     return np.stack([(joints[LHIP] + joints[RHIP]) / 2, centre + rot[:, 2] * radii[2]])
 
 
-def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
-               height: float | None = None, legs: np.ndarray | None = None,
-               lying: bool = False) -> Primitives:
+def build_body(
+    joints,
+    appearance: Appearance,
+    *,
+    instance: int,
+    floor_z: float,
+    height: float | None = None,
+    legs: np.ndarray | None = None,
+    lying: bool = False,
+) -> Primitives:
     """Primitives of one person.
 
     Args:
@@ -301,8 +332,12 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
     if ap.mask is not None:
         mc = hc + hrot[:, 1] * 0.72 * hr[1] - hrot[:, 2] * 0.3 * hr[2]
         add(ellipsoid(mc, hrot, hr * np.array([0.78, 0.4, 0.42])), "mask", ap.mask)
-    add(capsule(j[NECK] - 0.01 * h * up, hc - hrot[:, 2] * 0.4 * hr[2], 0.028 * h),
-        "neck", ap.skin, (0.03, 40.0))
+    add(
+        capsule(j[NECK] - 0.01 * h * up, hc - hrot[:, 2] * 0.4 * hr[2], 0.028 * h),
+        "neck",
+        ap.skin,
+        (0.03, 40.0),
+    )
     # Torso: an elliptic capsule between hips and shoulders, plus a shoulder bar.
     half_w = max(np.linalg.norm(j[LSHO] - j[RSHO]), np.linalg.norm(j[LHIP] - j[RHIP])) / 2
     lat = _unit(left - np.dot(left, up) * up)
@@ -313,29 +348,59 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
     bottom = hip_c + 0.02 * h * up
     length = np.linalg.norm(top - bottom)
     sx, sy, sz = half_w * 0.92 + gown_extra, depth_r, depth_r
-    add(dict(kind=0, center=(top + bottom) / 2, rotation=rot, scale=np.array([sx, sy, sz]),
-             half_length=max(length / 2 / sz, 0.0)), "torso", ap.gown)
+    add(
+        dict(
+            kind=0,
+            center=(top + bottom) / 2,
+            rotation=rot,
+            scale=np.array([sx, sy, sz]),
+            half_length=max(length / 2 / sz, 0.0),
+        ),
+        "torso",
+        ap.gown,
+    )
     add(capsule(j[LSHO], j[RSHO], 0.032 * h + gown_extra), "shoulders", ap.gown)
     pel_lat = _unit(j[LHIP] - j[RHIP])
     pel_up = _unit(up - np.dot(up, pel_lat) * pel_lat)
     prot = np.stack([pel_lat, cross3(pel_up, pel_lat), pel_up], axis=1)
     lower = ap.gown if ap.sterile_gown else ap.trousers
-    add(ellipsoid(hip_c, prot, np.array([half_w * 0.95 + gown_extra, 0.06 * h + gown_extra,
-                                         0.06 * h])), "pelvis", lower)
+    add(
+        ellipsoid(
+            hip_c, prot, np.array([half_w * 0.95 + gown_extra, 0.06 * h + gown_extra, 0.06 * h])
+        ),
+        "pelvis",
+        lower,
+    )
     # Arms.
     sleeve = ap.gown
     fore = ap.gown if ap.long_sleeves else ap.skin
     for s, e, w_ in ((LSHO, LELB, LWRI), (RSHO, RELB, RWRI)):
         add(capsule(j[s], j[e], 0.026 * h + 0.5 * gown_extra), "upper_arm", sleeve)
-        add(capsule(j[e], j[w_], 0.02 * h + (0.4 * gown_extra if ap.long_sleeves else 0.0)),
-            "forearm", fore)
+        add(
+            capsule(j[e], j[w_], 0.02 * h + (0.4 * gown_extra if ap.long_sleeves else 0.0)),
+            "forearm",
+            fore,
+        )
         hand_dir = _unit(j[w_] - j[e], -up)
         hand_len = 0.1 * h
-        hrot2 = np.stack([_unit(cross3(hand_dir, up), lat),
-                          cross3(hand_dir, _unit(cross3(hand_dir, up), lat)), hand_dir], 1)
-        add(ellipsoid(j[w_] + hand_dir * 0.4 * hand_len, hrot2,
-                      np.array([0.026 * h, 0.013 * h, 0.5 * hand_len])), "hand", ap.gloves,
-            (0.02, 30.0))
+        hrot2 = np.stack(
+            [
+                _unit(cross3(hand_dir, up), lat),
+                cross3(hand_dir, _unit(cross3(hand_dir, up), lat)),
+                hand_dir,
+            ],
+            1,
+        )
+        add(
+            ellipsoid(
+                j[w_] + hand_dir * 0.4 * hand_len,
+                hrot2,
+                np.array([0.026 * h, 0.013 * h, 0.5 * hand_len]),
+            ),
+            "hand",
+            ap.gloves,
+            (0.02, 30.0),
+        )
     # Legs.
     lk, rk, la, ra = legs
     for hip, knee, ankle in ((j[LHIP], lk, la), (j[RHIP], rk, ra)):
@@ -348,10 +413,21 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
         else:
             foot_dir = _unit(fwd - np.dot(fwd, _UP) * _UP, [1.0, 0, 0])
         fc = ankle + foot_dir * 0.045 * h - (0 if lying else 1) * 0.02 * h * _UP
-        frot = np.stack([_unit(cross3(foot_dir, _UP), lat), cross3(foot_dir, _unit(
-            cross3(foot_dir, _UP), lat)), foot_dir], 1)
-        add(ellipsoid(fc, frot, np.array([0.028 * h, 0.022 * h, 0.07 * h])), "foot", ap.shoes,
-            (0.02, 30.0), ir=0.2)
+        frot = np.stack(
+            [
+                _unit(cross3(foot_dir, _UP), lat),
+                cross3(foot_dir, _unit(cross3(foot_dir, _UP), lat)),
+                foot_dir,
+            ],
+            1,
+        )
+        add(
+            ellipsoid(fc, frot, np.array([0.028 * h, 0.022 * h, 0.07 * h])),
+            "foot",
+            ap.shoes,
+            (0.02, 30.0),
+            ir=0.2,
+        )
     if ap.sterile_gown and not lying:
         knee_c = (lk + rk) / 2
         skirt_top = hip_c - 0.02 * h * up
@@ -361,6 +437,15 @@ def build_body(joints, appearance: Appearance, *, instance: int, floor_z: float,
         srot = np.stack([slat, cross3(sdir, slat), sdir], axis=1)
         rr = np.array([half_w * 0.95 + gown_extra, 0.07 * h + gown_extra, 0.07 * h])
         sl = np.linalg.norm(skirt_top - skirt_bot)
-        add(dict(kind=0, center=(skirt_top + skirt_bot) / 2, rotation=srot, scale=rr,
-                 half_length=max(sl / 2 / rr[2] - 0.5, 0.0)), "skirt", ap.gown)
+        add(
+            dict(
+                kind=0,
+                center=(skirt_top + skirt_bot) / 2,
+                rotation=srot,
+                scale=rr,
+                half_length=max(sl / 2 / rr[2] - 0.5, 0.0),
+            ),
+            "skirt",
+            ap.gown,
+        )
     return stack_primitives(items, instance=instance)

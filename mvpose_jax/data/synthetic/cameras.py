@@ -37,15 +37,27 @@ def sample_rig(rng: np.random.Generator, cfg: ml_collections.ConfigDict) -> Rig:
         if eye[2] <= floor:
             raise ValueError(f"camera {v + 1}: height {h:.0f} mm puts it below the floor")
         if eye[2] >= ceiling:
-            raise ValueError(f"camera {v + 1}: height {h:.0f} mm puts it above the ceiling "
-                             f"({cfg.room.height:.0f} mm)")
-        target = np.array([rng.normal(0, c.target_jitter), rng.normal(0, c.target_jitter),
-                           c.target_z])
+            raise ValueError(
+                f"camera {v + 1}: height {h:.0f} mm puts it above the ceiling "
+                f"({cfg.room.height:.0f} mm)"
+            )
+        target = np.array(
+            [rng.normal(0, c.target_jitter), rng.normal(0, c.target_jitter), c.target_z]
+        )
         f = rng.uniform(*c.focal) * scale
-        pp = (np.array([(width - 1) / 2, (height - 1) / 2])
-              + rng.normal(0, c.principal_jitter, 2) * scale)
-        cams.append(make_camera([f, f * (1 + rng.normal(0, 5e-4))], pp, look_at(eye, target),
-                                width=width, height=height))
+        pp = (
+            np.array([(width - 1) / 2, (height - 1) / 2])
+            + rng.normal(0, c.principal_jitter, 2) * scale
+        )
+        cams.append(
+            make_camera(
+                [f, f * (1 + rng.normal(0, 5e-4))],
+                pp,
+                look_at(eye, target),
+                width=width,
+                height=height,
+            )
+        )
     return make_rig(cams)
 
 
@@ -58,6 +70,14 @@ def scale_rig(rig: Rig, width: int, height: int) -> Rig:
         cam = rig.camera(v)
         f = np.asarray(cam.focal, np.float64) * [sx, sy]
         p = (np.asarray(cam.principal, np.float64) + 0.5) * [sx, sy] - 0.5
-        cams.append(make_camera(f, p, np.asarray(cam.cam_from_world, np.float64),
-                                dist=np.asarray(cam.dist), width=width, height=height))
+        cams.append(
+            make_camera(
+                f,
+                p,
+                np.asarray(cam.cam_from_world, np.float64),
+                dist=np.asarray(cam.dist),
+                width=width,
+                height=height,
+            )
+        )
     return make_rig(cams, world_from_ref=np.asarray(rig.world_from_ref, np.float64))

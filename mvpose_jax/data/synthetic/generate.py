@@ -63,8 +63,9 @@ class RenderedFrame:
     part: np.ndarray
 
 
-def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
-                 cfg: ml_collections.ConfigDict) -> RenderedFrame:
+def render_scene(
+    sample: scene_lib.SceneSample, rig: Rig, key: jax.Array, cfg: ml_collections.ConfigDict
+) -> RenderedFrame:
     """Ray-casts, shades and applies the sensor model to one scene seen by ``rig``."""
     cast_args, cast_static = cast_inputs(sample.scene, rig, int(cfg.render.tile))
     shade_args = shade_inputs(sample.scene, rig, sample.lighting, scene_lib.ROOM_PARTS)
@@ -72,9 +73,11 @@ def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
     # per-pixel work down (about 2x on CPU).
     depth, ids, face = _cast(*cast_args, **cast_static)
     color, cos_view, luma, irp, inst, part = _shade_stage(
-        depth, ids, face, shade_args, exact_normals=bool(cfg.render.exact_normals))
-    color_u8, depth_u16 = _sense(key, color, depth, cos_view, luma, irp, shade_args[1][:, 0],
-                                 **sensor_statics(cfg.sensor))
+        depth, ids, face, shade_args, exact_normals=bool(cfg.render.exact_normals)
+    )
+    color_u8, depth_u16 = _sense(
+        key, color, depth, cos_view, luma, irp, shade_args[1][:, 0], **sensor_statics(cfg.sensor)
+    )
     out = (color_u8, depth_u16, depth, inst, part)
     return RenderedFrame(*(np.asarray(x) for x in jax.device_get(out)))
 
@@ -82,8 +85,9 @@ def render_scene(sample: scene_lib.SceneSample, rig: Rig, key: jax.Array,
 @functools.partial(jax.jit, static_argnames=("exact_normals",))
 def _shade_stage(depth, ids, face, shade_args, *, exact_normals):
     prim = jnp.where(ids > 0, ids - 1, -1)
-    color, _, cos_view, luma, irp, inst, part = _surface(depth, prim, face, *shade_args,
-                                                         exact_normals=exact_normals)
+    color, _, cos_view, luma, irp, inst, part = _surface(
+        depth, prim, face, *shade_args, exact_normals=exact_normals
+    )
     return color, cos_view, luma, irp, inst, part
 
 
@@ -103,8 +107,14 @@ def project_points(rig: Rig, points_world: np.ndarray) -> tuple[np.ndarray, np.n
     return np.where((z > 1e-6)[..., None], uv, -1e6), z
 
 
-def joint_visibility(rig: Rig, joints_world: np.ndarray, instance_id: int, instance: np.ndarray,
-                     depth_clean: np.ndarray, tol_mm: float):
+def joint_visibility(
+    rig: Rig,
+    joints_world: np.ndarray,
+    instance_id: int,
+    instance: np.ndarray,
+    depth_clean: np.ndarray,
+    tol_mm: float,
+):
     """Per-view 2D joints and visibility flags of one person.
 
     Args:
@@ -118,8 +128,13 @@ def joint_visibility(rig: Rig, joints_world: np.ndarray, instance_id: int, insta
     """
     uv, z = project_points(rig, joints_world)
     nv, h, w = instance.shape
-    inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (
-        uv[..., 1] <= h - 1)
+    inside = (
+        (z > 0)
+        & (uv[..., 0] >= 0)
+        & (uv[..., 0] <= w - 1)
+        & (uv[..., 1] >= 0)
+        & (uv[..., 1] <= h - 1)
+    )
     col = np.clip(np.round(uv[..., 0]), 0, w - 1).astype(int)
     row = np.clip(np.round(uv[..., 1]), 0, h - 1).astype(int)
     vidx = np.arange(nv)[:, None]
@@ -131,9 +146,14 @@ def joint_visibility(rig: Rig, joints_world: np.ndarray, instance_id: int, insta
     return uv, vis.astype(np.int32)
 
 
-def annotate_frame(sample: scene_lib.SceneSample, rig: Rig, rendered: RenderedFrame,
-                   image_ids: tuple[int, ...], cfg: ml_collections.ConfigDict,
-                   keep_3d: list[Person3D] | None = None):
+def annotate_frame(
+    sample: scene_lib.SceneSample,
+    rig: Rig,
+    rendered: RenderedFrame,
+    image_ids: tuple[int, ...],
+    cfg: ml_collections.ConfigDict,
+    keep_3d: list[Person3D] | None = None,
+):
     """2D and 3D ground truth of a rendered frame (see the module docstring).
 
     Args:
@@ -152,24 +172,38 @@ def annotate_frame(sample: scene_lib.SceneSample, rig: Rig, rendered: RenderedFr
     for p in sample.persons:
         mask = rendered.instance == p.instance
         counts = mask.reshape(nv, -1).sum(1)
-        uv, vis = joint_visibility(rig, p.joints, p.instance, rendered.instance,
-                                   rendered.depth_clean, cfg.annotation.visibility_tol_mm)
+        uv, vis = joint_visibility(
+            rig,
+            p.joints,
+            p.instance,
+            rendered.instance,
+            rendered.depth_clean,
+            cfg.annotation.visibility_tol_mm,
+        )
         for v in range(nv):
             if counts[v] < min_px:
                 continue
             rows = np.nonzero(mask[v].any(1))[0]
             cols = np.nonzero(mask[v].any(0))[0]
-            bbox = np.array([cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1],
-                            np.float64)
+            bbox = np.array(
+                [cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1], np.float64
+            )
             kp = np.zeros((10, 3))
             only_bbox = p.role == "patient" or int((vis[v] > 0).sum()) < 3
             if not only_bbox:
                 ok = vis[v] > 0
                 kp[ok, :2] = uv[v, ok]
                 kp[ok, 2] = vis[v, ok]
-            persons2d[v].append(Person2D(
-                image_id=int(image_ids[v]), person_id=int(p.person_id), role=p.role,
-                keypoints=kp, bbox=bbox, only_bbox=bool(only_bbox)))
+            persons2d[v].append(
+                Person2D(
+                    image_id=int(image_ids[v]),
+                    person_id=int(p.person_id),
+                    role=p.role,
+                    keypoints=kp,
+                    bbox=bbox,
+                    only_bbox=bool(only_bbox),
+                )
+            )
         if p.role != "clinician" or keep_3d is not None:
             continue
         vis3 = np.where((vis == 2).any(0), 2, 1).astype(np.int32)
@@ -177,9 +211,16 @@ def annotate_frame(sample: scene_lib.SceneSample, rig: Rig, rendered: RenderedFr
         extra = body_lib.extra_points(p.joints, p.height)
         extra_ref = extra @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
         extra_v = np.array([min(vis3[4], vis3[5]), vis3[0]], np.float64)
-        persons3d.append(Person3D(frame_id=fid, person_id=int(p.person_id), keypoints=kp3,
-                                  visibility=vis3, role="clinician",
-                                  extra_keypoints=np.concatenate([extra_ref, extra_v[:, None]], 1)))
+        persons3d.append(
+            Person3D(
+                frame_id=fid,
+                person_id=int(p.person_id),
+                keypoints=kp3,
+                visibility=vis3,
+                role="clinician",
+                extra_keypoints=np.concatenate([extra_ref, extra_v[:, None]], 1),
+            )
+        )
     if keep_3d is not None:
         persons3d = list(keep_3d)
     return persons2d, persons3d
@@ -187,27 +228,43 @@ def annotate_frame(sample: scene_lib.SceneSample, rig: Rig, rendered: RenderedFr
 
 def frame_keys(seed: int, index: int):
     """Host generator and JAX key of frame ``index`` (deterministic in (seed, index))."""
-    return (np.random.default_rng([int(seed), int(index)]),
-            jax.random.fold_in(jax.random.key(int(seed)), int(index)))
+    return (
+        np.random.default_rng([int(seed), int(index)]),
+        jax.random.fold_in(jax.random.key(int(seed)), int(index)),
+    )
 
 
-def synth_frame(cfg: ml_collections.ConfigDict, rig: Rig, index: int, day: int,
-                day_index: int, num_people: int | None = None):
+def synth_frame(
+    cfg: ml_collections.ConfigDict,
+    rig: Rig,
+    index: int,
+    day: int,
+    day_index: int,
+    num_people: int | None = None,
+):
     """Samples, renders and annotates frame ``index`` of a dataset.
 
     Returns:
       (MultiViewFrame with images and annotations, SceneSample, RenderedFrame).
     """
     rng, key = frame_keys(cfg.seed, index)
-    sample = scene_lib.sample_scene(rng, cfg, num_people=num_people,
-                                    cameras=np.asarray(rig.cameras.center, np.float64))
+    sample = scene_lib.sample_scene(
+        rng, cfg, num_people=num_people, cameras=np.asarray(rig.cameras.center, np.float64)
+    )
     check_rig_for_room(rig, sample.scene.room)
     rendered = render_scene(sample, rig, key, cfg)
     image_ids = tuple(image_id_of(day, v + 1, day_index) for v in range(rig.num_views))
     p2d, p3d = annotate_frame(sample, rig, rendered, image_ids, cfg)
-    frame = MultiViewFrame(frame_id=multiview_id(image_ids), image_ids=image_ids, day=day,
-                           rig=rig, color=rendered.color, depth=rendered.depth,
-                           persons2d=p2d, persons3d=p3d)
+    frame = MultiViewFrame(
+        frame_id=multiview_id(image_ids),
+        image_ids=image_ids,
+        day=day,
+        rig=rig,
+        color=rendered.color,
+        depth=rendered.depth,
+        persons2d=p2d,
+        persons3d=p3d,
+    )
     return frame, sample, rendered
 
 
@@ -235,9 +292,15 @@ def day_schedule(frames: int, days: int) -> list[tuple[int, int]]:
     return out
 
 
-def generate_dataset(out_dir: str | os.PathLike, config: ml_collections.ConfigDict, *,
-                     preview: str | os.PathLike | None = None, preview_width: int = 320,
-                     preview_frames: int = 3, progress: bool = True) -> Path:
+def generate_dataset(
+    out_dir: str | os.PathLike,
+    config: ml_collections.ConfigDict,
+    *,
+    preview: str | os.PathLike | None = None,
+    preview_width: int = 320,
+    preview_frames: int = 3,
+    progress: bool = True,
+) -> Path:
     """Writes ``config.frames`` synthetic frames as an MVOR-layout dataset.
 
     Args:
@@ -257,14 +320,24 @@ def generate_dataset(out_dir: str | os.PathLike, config: ml_collections.ConfigDi
     _check_config(cfg)
     rig = dataset_rig(cfg)
     out_dir = Path(out_dir)
-    info = {"description": "synthetic operating room (mvpose_jax.data.synthetic)",
-            "version": "1.0", "seed": int(cfg.seed), "frames": int(cfg.frames),
-            "days": int(cfg.days), "extra_points3D": list(EXTRA_POINTS)}
+    info = {
+        "description": "synthetic operating room (mvpose_jax.data.synthetic)",
+        "version": "1.0",
+        "seed": int(cfg.seed),
+        "frames": int(cfg.frames),
+        "days": int(cfg.days),
+        "extra_points3D": list(EXTRA_POINTS),
+    }
     writer = MVORWriter(out_dir, info=info)
     sheet = []
     try:
-        for i, (day, idx) in enumerate(tqdm(day_schedule(int(cfg.frames), int(cfg.days)),
-                                            desc="synthetic frames", disable=not progress)):
+        for i, (day, idx) in enumerate(
+            tqdm(
+                day_schedule(int(cfg.frames), int(cfg.days)),
+                desc="synthetic frames",
+                disable=not progress,
+            )
+        ):
             frame, sample, rendered = synth_frame(cfg, rig, i, day, idx)
             writer.add(frame)
             if preview is not None and len(sheet) < preview_frames:
@@ -290,6 +363,17 @@ def write_json_atomic(path: Path, data: dict) -> None:
         raise
 
 
-__all__ = ["RenderedFrame", "annotate_frame", "dataset_rig", "day_schedule", "frame_keys",
-           "generate_dataset", "joint_visibility", "project_points", "render_scene",
-           "synth_frame", "write_json_atomic", "EXTRA_POINTS"]
+__all__ = [
+    "RenderedFrame",
+    "annotate_frame",
+    "dataset_rig",
+    "day_schedule",
+    "frame_keys",
+    "generate_dataset",
+    "joint_visibility",
+    "project_points",
+    "render_scene",
+    "synth_frame",
+    "write_json_atomic",
+    "EXTRA_POINTS",
+]

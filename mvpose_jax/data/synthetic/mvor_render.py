@@ -64,9 +64,13 @@ def estimate_floor(skeletons_room: list[np.ndarray], valid: list[np.ndarray]) ->
     return float(min(floor, min(lowest) - 500.0))
 
 
-def scene_from_skeletons(rng: np.random.Generator, cfg: ml_collections.ConfigDict, rig: Rig,
-                         people: list[tuple[np.ndarray, np.ndarray, int, str]],
-                         floor_z: float):
+def scene_from_skeletons(
+    rng: np.random.Generator,
+    cfg: ml_collections.ConfigDict,
+    rig: Rig,
+    people: list[tuple[np.ndarray, np.ndarray, int, str]],
+    floor_z: float,
+):
     """A scene with given room-frame skeletons.
 
     Args:
@@ -91,8 +95,18 @@ def scene_from_skeletons(rng: np.random.Generator, cfg: ml_collections.ConfigDic
         ap = scene_lib.sample_appearance(rng, c, patient=role == "patient")
         h = body_lib.estimate_height(j)
         bodies.append(body_lib.build_body(j, ap, instance=instance, floor_z=floor_z, height=h))
-        persons.append(scene_lib.PersonSample(j, body_lib.generate_legs(j, floor_z, h), h, role,
-                                              instance, int(pid), "annotated", filled))
+        persons.append(
+            scene_lib.PersonSample(
+                j,
+                body_lib.generate_legs(j, floor_z, h),
+                h,
+                role,
+                instance,
+                int(pid),
+                "annotated",
+                filled,
+            )
+        )
         filled_all.append(filled)
         instance += 1
     with c.unlocked():
@@ -117,10 +131,17 @@ def scene_from_skeletons(rng: np.random.Generator, cfg: ml_collections.ConfigDic
     return scene_lib.SceneSample(Scene(prims, room), persons, lighting), filled_all
 
 
-def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
-                config: ml_collections.ConfigDict, *, frames: int | None = None,
-                preview: str | os.PathLike | None = None, preview_width: int = 320,
-                preview_frames: int = 3, progress: bool = True) -> Path:
+def render_mvor(
+    annotations: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: ml_collections.ConfigDict,
+    *,
+    frames: int | None = None,
+    preview: str | os.PathLike | None = None,
+    preview_width: int = 320,
+    preview_frames: int = 3,
+    progress: bool = True,
+) -> Path:
     """Renders the annotated frames of an MVOR annotation file (see the module docstring).
 
     Args:
@@ -153,8 +174,11 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
             raise ValueError(f"render-mvor: frames must be >= 1, got {frames}")
         fids = fids[:frames]
     cfg = config
-    info = {"description": f"mvpose_jax.data.synthetic render-mvor of {Path(annotations).name}",
-            "version": "1.0", "seed": int(cfg.seed)}
+    info = {
+        "description": f"mvpose_jax.data.synthetic render-mvor of {Path(annotations).name}",
+        "version": "1.0",
+        "seed": int(cfg.seed),
+    }
     writer = MVORWriter(out_dir, info=info, dataset_info=ds.json.get("dataset_info"))
     filled_records: dict[tuple[str, int], list[str]] = {}
     sheet = []
@@ -173,9 +197,11 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
             centres = np.asarray(rig.cameras.center, np.float64)
             for v, c in enumerate(centres):
                 if c[2] <= floor + 300.0:
-                    raise ValueError(f"render-mvor: frame {fid}: camera {v + 1} "
-                                     f"(z = {c[2]:.0f} mm) is not above the floor "
-                                     f"(z = {floor:.0f} mm)")
+                    raise ValueError(
+                        f"render-mvor: frame {fid}: camera {v + 1} "
+                        f"(z = {c[2]:.0f} mm) is not above the floor "
+                        f"(z = {floor:.0f} mm)"
+                    )
             rng, key = frame_keys(cfg.seed, i)
             people = [(s, v, p.person_id, p.role) for s, v, p in zip(skels, valid, p3d)]
             sample, filled = scene_from_skeletons(rng, cfg, rig, people, floor)
@@ -183,19 +209,26 @@ def render_mvor(annotations: str | os.PathLike, out_dir: str | os.PathLike,
             rendered = render_scene(sample, rig, key, cfg)
             ids = ds.image_ids_of(fid)
             p2d, _ = annotate_frame(sample, rig, rendered, ids, cfg, keep_3d=p3d)
-            annotated = {p.person_id: f for p, f in zip(sample.persons, filled)
-                         if p.person_id >= 0}
+            annotated = {p.person_id: f for p, f in zip(sample.persons, filled) if p.person_id >= 0}
             for view in p2d:
                 for p in view:
                     f = annotated.get(p.person_id)
                     if f is not None and f.any():
                         p.keypoints[f] = 0.0
-            for p, f in zip(p3d, filled[:len(p3d)]):
+            for p, f in zip(p3d, filled[: len(p3d)]):
                 if f.any():
                     filled_records[(fid, p.person_id)] = [JOINT_NAMES[k] for k in np.nonzero(f)[0]]
-            frame = MultiViewFrame(frame_id=fid, image_ids=ids, day=ds.day_of(fid), rig=rig,
-                                   color=rendered.color, depth=rendered.depth, persons2d=p2d,
-                                   persons3d=list(p3d), images=[ds.images[k] for k in ids])
+            frame = MultiViewFrame(
+                frame_id=fid,
+                image_ids=ids,
+                day=ds.day_of(fid),
+                rig=rig,
+                color=rendered.color,
+                depth=rendered.depth,
+                persons2d=p2d,
+                persons3d=list(p3d),
+                images=[ds.images[k] for k in ids],
+            )
             if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
                 frame.images = []
             writer.add(frame)
@@ -213,8 +246,9 @@ def _add_filled_fields(path: Path, filled: dict[tuple[str, int], list[str]]) -> 
     """Adds ``filled_joints`` (possibly empty) to every 3D entry and its person's 2D entries."""
     with open(path) as f:
         data = json.load(f)
-    image_to_frame = {int(i["id"]): mv["id"] for mv in data["multiview_images"]
-                      for i in mv["images"]}
+    image_to_frame = {
+        int(i["id"]): mv["id"] for mv in data["multiview_images"] for i in mv["images"]
+    }
     for e in data["annotations3D"]:
         e["filled_joints"] = filled.get((e["image_ids"], int(e["person_id"])), [])
     for e in data["annotations"]:

@@ -33,15 +33,28 @@ from mvpose_jax.skeleton import (
     RWRI,
 )
 
-POSE_KINDS = ("standing", "leaning", "reaching", "arms_raised", "arms_crossed", "bending",
-              "walking")
+POSE_KINDS = (
+    "standing",
+    "leaning",
+    "reaching",
+    "arms_raised",
+    "arms_crossed",
+    "bending",
+    "walking",
+)
 
 #: joint-angle limits (degrees): (low, high).
 LIMITS = {
-    "trunk_pitch": (-10.0, 85.0), "trunk_roll": (-20.0, 20.0), "trunk_twist": (-35.0, 35.0),
-    "head_pitch": (-40.0, 60.0), "head_yaw": (-60.0, 60.0),
-    "shoulder_flex": (-45.0, 175.0), "shoulder_abd": (0.0, 160.0), "elbow_flex": (0.0, 145.0),
-    "elbow_dir": (-40.0, 95.0), "knee_flex": (0.0, 60.0),
+    "trunk_pitch": (-10.0, 85.0),
+    "trunk_roll": (-20.0, 20.0),
+    "trunk_twist": (-35.0, 35.0),
+    "head_pitch": (-40.0, 60.0),
+    "head_yaw": (-60.0, 60.0),
+    "shoulder_flex": (-45.0, 175.0),
+    "shoulder_abd": (0.0, 160.0),
+    "elbow_flex": (0.0, 145.0),
+    "elbow_dir": (-40.0, 95.0),
+    "knee_flex": (0.0, 60.0),
 }
 
 _UP = np.array([0.0, 0.0, 1.0])
@@ -63,12 +76,23 @@ class PoseParams:
 
     def clipped(self) -> PoseParams:
         c = lambda x, k: float(np.clip(x, *LIMITS[k]))
-        arm = lambda a: (c(a[0], "shoulder_flex"), c(a[1], "shoulder_abd"),
-                         c(a[2], "elbow_flex"), c(a[3], "elbow_dir"))
-        return PoseParams(c(self.trunk_pitch, "trunk_pitch"), c(self.trunk_roll, "trunk_roll"),
-                          c(self.trunk_twist, "trunk_twist"), c(self.head_pitch, "head_pitch"),
-                          c(self.head_yaw, "head_yaw"), arm(self.left_arm), arm(self.right_arm),
-                          float(np.clip(self.stride, -0.3, 0.3)), c(self.knee_flex, "knee_flex"))
+        arm = lambda a: (
+            c(a[0], "shoulder_flex"),
+            c(a[1], "shoulder_abd"),
+            c(a[2], "elbow_flex"),
+            c(a[3], "elbow_dir"),
+        )
+        return PoseParams(
+            c(self.trunk_pitch, "trunk_pitch"),
+            c(self.trunk_roll, "trunk_roll"),
+            c(self.trunk_twist, "trunk_twist"),
+            c(self.head_pitch, "head_pitch"),
+            c(self.head_yaw, "head_yaw"),
+            arm(self.left_arm),
+            arm(self.right_arm),
+            float(np.clip(self.stride, -0.3, 0.3)),
+            c(self.knee_flex, "knee_flex"),
+        )
 
 
 def _rot(v, axis, deg):
@@ -91,9 +115,17 @@ def sample_pose(rng: np.random.Generator, kind: str) -> PoseParams:
     def relaxed_arm():
         return (u(-15, 35), u(4, 25), u(5, 80), u(-10, 60))
 
-    p = PoseParams(trunk_pitch=u(-3, 12), trunk_roll=u(-5, 5), trunk_twist=u(-15, 15),
-                   head_pitch=u(-10, 30), head_yaw=u(-35, 35), left_arm=relaxed_arm(),
-                   right_arm=relaxed_arm(), stride=u(-0.05, 0.05), knee_flex=u(0, 10))
+    p = PoseParams(
+        trunk_pitch=u(-3, 12),
+        trunk_roll=u(-5, 5),
+        trunk_twist=u(-15, 15),
+        head_pitch=u(-10, 30),
+        head_yaw=u(-35, 35),
+        left_arm=relaxed_arm(),
+        right_arm=relaxed_arm(),
+        stride=u(-0.05, 0.05),
+        knee_flex=u(0, 10),
+    )
     if kind == "leaning":
         p.trunk_pitch = u(20, 50)
         p.head_pitch = u(0, 35)
@@ -148,8 +180,9 @@ class PosedSkeleton:
     height: float
 
 
-def pose_skeleton(params: PoseParams, *, height: float, position, yaw_deg: float,
-                  floor_z: float) -> PosedSkeleton:
+def pose_skeleton(
+    params: PoseParams, *, height: float, position, yaw_deg: float, floor_z: float
+) -> PosedSkeleton:
     """Forward kinematics of a standing person.
 
     Args:
@@ -170,8 +203,10 @@ def pose_skeleton(params: PoseParams, *, height: float, position, yaw_deg: float
     thigh, shin, ankle_h = 0.245 * h, 0.246 * h, 0.039 * h
     hip_w = 0.075 * h
     stride = p.stride * h
-    feet = [base + l * (hip_w + 0.01 * h) + f * stride / 2 + ankle_h * _UP,
-            base - l * (hip_w + 0.01 * h) - f * stride / 2 + ankle_h * _UP]
+    feet = [
+        base + l * (hip_w + 0.01 * h) + f * stride / 2 + ankle_h * _UP,
+        base - l * (hip_w + 0.01 * h) - f * stride / 2 + ankle_h * _UP,
+    ]
     # Pelvis: shifted back when the trunk leans, lowered by the knee flexion.
     pitch = np.deg2rad(p.trunk_pitch)
     pel_xy = base - f * 0.12 * h * np.sin(max(pitch, 0.0))
@@ -200,8 +235,10 @@ def pose_skeleton(params: PoseParams, *, height: float, position, yaw_deg: float
     hd = _rot(ut, lt, p.head_pitch - 0.5 * p.trunk_pitch)
     hd = _rot(hd, ut, p.head_yaw)
     j[HEAD] = j[NECK] + _unit(hd) * 0.06 * h
-    for side, (s, e, w), arm in ((1.0, (LSHO, LELB, LWRI), p.left_arm),
-                                 (-1.0, (RSHO, RELB, RWRI), p.right_arm)):
+    for side, (s, e, w), arm in (
+        (1.0, (LSHO, LELB, LWRI), p.left_arm),
+        (-1.0, (RSHO, RELB, RWRI), p.right_arm),
+    ):
         flex, abd, elb, edir = arm
         d = np.cos(np.deg2rad(flex)) * -ut + np.sin(np.deg2rad(flex)) * ft
         d = _unit(_rot(d, ft, side * abd))
@@ -260,6 +297,12 @@ def lying_skeleton(*, height: float, head_at, direction, up, top_z: float) -> Po
     j[RELB] = j[RSHO] + dvec * 0.186 * h - lat * 0.02 * h - upv * 0.01 * h
     j[LWRI] = j[LELB] + dvec * 0.146 * h + upv * 0.02 * h
     j[RWRI] = j[RELB] + dvec * 0.146 * h + upv * 0.02 * h
-    legs = np.stack([j[LHIP] + dvec * 0.245 * h, j[RHIP] + dvec * 0.245 * h,
-                     j[LHIP] + dvec * 0.49 * h, j[RHIP] + dvec * 0.49 * h])
+    legs = np.stack(
+        [
+            j[LHIP] + dvec * 0.245 * h,
+            j[RHIP] + dvec * 0.245 * h,
+            j[LHIP] + dvec * 0.49 * h,
+            j[RHIP] + dvec * 0.49 * h,
+        ]
+    )
     return PosedSkeleton(j, legs, h)

@@ -12,8 +12,16 @@ from mvpose_jax.data.types import MultiViewFrame
 from mvpose_jax.geometry import Rig
 from mvpose_jax.skeleton import DRAW_EDGES
 
-_COLORS = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48),
-           (145, 30, 180), (70, 240, 240), (240, 50, 230)]
+_COLORS = [
+    (230, 25, 75),
+    (60, 180, 75),
+    (255, 225, 25),
+    (0, 130, 200),
+    (245, 130, 48),
+    (145, 30, 180),
+    (70, 240, 240),
+    (240, 50, 230),
+]
 
 
 def colorize_depth(depth: np.ndarray, lo: float = 500.0, hi: float = 6000.0) -> np.ndarray:
@@ -38,18 +46,30 @@ def draw_skeletons(color: np.ndarray, persons, thickness: int = 2) -> np.ndarray
         kp = p.keypoints
         for a, b in DRAW_EDGES:
             if kp[a, 2] > 0 and kp[b, 2] > 0:
-                cv2.line(img, (int(round(kp[a, 0])), int(round(kp[a, 1]))),
-                         (int(round(kp[b, 0])), int(round(kp[b, 1]))), c, thickness,
-                         cv2.LINE_AA)
+                cv2.line(
+                    img,
+                    (int(round(kp[a, 0])), int(round(kp[a, 1]))),
+                    (int(round(kp[b, 0])), int(round(kp[b, 1]))),
+                    c,
+                    thickness,
+                    cv2.LINE_AA,
+                )
         for u, v, vis in kp:
             if vis > 0:
-                cv2.circle(img, (int(round(u)), int(round(v))), thickness + 2, c,
-                           -1 if vis == 2 else 1, cv2.LINE_AA)
+                cv2.circle(
+                    img,
+                    (int(round(u)), int(round(v))),
+                    thickness + 2,
+                    c,
+                    -1 if vis == 2 else 1,
+                    cv2.LINE_AA,
+                )
     return img
 
 
-def contact_sheet(frames: list[MultiViewFrame], path: str | os.PathLike, *,
-                  tile_width: int = 320) -> Path:
+def contact_sheet(
+    frames: list[MultiViewFrame], path: str | os.PathLike, *, tile_width: int = 320
+) -> Path:
     """Writes a PNG: one row per frame, per view the annotated colour image and the depth.
 
     Args:

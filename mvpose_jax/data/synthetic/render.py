@@ -89,10 +89,17 @@ class Primitives:
     @staticmethod
     def empty() -> Primitives:
         return Primitives(
-            kind=np.zeros(0, np.int32), center=np.zeros((0, 3)), rotation=np.zeros((0, 3, 3)),
-            scale=np.zeros((0, 3)), half_length=np.zeros(0), albedo=np.zeros((0, 3)),
-            instance=np.zeros(0, np.int32), part=np.zeros(0, np.int32),
-            texture=np.zeros((0, 2)), ir_dropout=np.zeros(0))
+            kind=np.zeros(0, np.int32),
+            center=np.zeros((0, 3)),
+            rotation=np.zeros((0, 3, 3)),
+            scale=np.zeros((0, 3)),
+            half_length=np.zeros(0),
+            albedo=np.zeros((0, 3)),
+            instance=np.zeros(0, np.int32),
+            part=np.zeros(0, np.int32),
+            texture=np.zeros((0, 2)),
+            ir_dropout=np.zeros(0),
+        )
 
     @staticmethod
     def concatenate(items: list[Primitives]) -> Primitives:
@@ -105,9 +112,18 @@ class Primitives:
     def validate(self) -> None:
         """Raises ValueError on shapes, non-finite values or degenerate primitives."""
         p = len(self)
-        shapes = dict(kind=(p,), center=(p, 3), rotation=(p, 3, 3), scale=(p, 3),
-                      half_length=(p,), albedo=(p, 3), instance=(p,), part=(p,),
-                      texture=(p, 2), ir_dropout=(p,))
+        shapes = dict(
+            kind=(p,),
+            center=(p, 3),
+            rotation=(p, 3, 3),
+            scale=(p, 3),
+            half_length=(p,),
+            albedo=(p, 3),
+            instance=(p,),
+            part=(p,),
+            texture=(p, 2),
+            ir_dropout=(p,),
+        )
         for name, shape in shapes.items():
             arr = np.asarray(getattr(self, name))
             if arr.shape != shape:
@@ -115,12 +131,14 @@ class Primitives:
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"Primitives.{name}: non-finite values")
         if p > MAX_PRIMITIVES:
-            raise ValueError(f"Primitives: {p} primitives, the renderer holds at most "
-                             f"{MAX_PRIMITIVES}")
+            raise ValueError(
+                f"Primitives: {p} primitives, the renderer holds at most {MAX_PRIMITIVES}"
+            )
         if np.any(self.scale <= 0):
             bad = int(np.argwhere(np.any(self.scale <= 0, axis=1))[0, 0])
-            raise ValueError(f"Primitives: primitive {bad} has a non-positive scale "
-                             f"{self.scale[bad].tolist()}")
+            raise ValueError(
+                f"Primitives: primitive {bad} has a non-positive scale {self.scale[bad].tolist()}"
+            )
         if not np.all(np.isin(self.kind, (CAPSULE, BOX))):
             raise ValueError(f"Primitives.kind: unknown kinds {np.unique(self.kind).tolist()}")
         if np.any(self.half_length < 0):
@@ -137,26 +155,49 @@ def capsule(a, b, radius: float, **attrs) -> dict:
     axis = b - a
     length = float(np.linalg.norm(axis))
     rot = frame_from_axis(axis if length > 1e-9 else np.array([0.0, 0.0, 1.0]))
-    return dict(kind=CAPSULE, center=(a + b) / 2, rotation=rot,
-                scale=np.full(3, float(radius)), half_length=length / 2 / float(radius), **attrs)
+    return dict(
+        kind=CAPSULE,
+        center=(a + b) / 2,
+        rotation=rot,
+        scale=np.full(3, float(radius)),
+        half_length=length / 2 / float(radius),
+        **attrs,
+    )
 
 
 def ellipsoid(center, rotation, radii, **attrs) -> dict:
     """Arguments of one ellipsoid (radii (3,) mm along the columns of ``rotation``)."""
-    return dict(kind=CAPSULE, center=np.asarray(center, np.float64),
-                rotation=np.asarray(rotation, np.float64), scale=np.asarray(radii, np.float64),
-                half_length=0.0, **attrs)
+    return dict(
+        kind=CAPSULE,
+        center=np.asarray(center, np.float64),
+        rotation=np.asarray(rotation, np.float64),
+        scale=np.asarray(radii, np.float64),
+        half_length=0.0,
+        **attrs,
+    )
 
 
 def box(center, rotation, half_extents, **attrs) -> dict:
     """Arguments of one oriented box (half-extents (3,) mm along the columns of ``rotation``)."""
-    return dict(kind=BOX, center=np.asarray(center, np.float64),
-                rotation=np.asarray(rotation, np.float64),
-                scale=np.asarray(half_extents, np.float64), half_length=0.0, **attrs)
+    return dict(
+        kind=BOX,
+        center=np.asarray(center, np.float64),
+        rotation=np.asarray(rotation, np.float64),
+        scale=np.asarray(half_extents, np.float64),
+        half_length=0.0,
+        **attrs,
+    )
 
 
-def stack_primitives(items: list[dict], *, albedo=(0.5, 0.5, 0.5), instance: int = 0,
-                     part: int = 0, texture=(0.0, 100.0), ir_dropout: float = 0.0) -> Primitives:
+def stack_primitives(
+    items: list[dict],
+    *,
+    albedo=(0.5, 0.5, 0.5),
+    instance: int = 0,
+    part: int = 0,
+    texture=(0.0, 100.0),
+    ir_dropout: float = 0.0,
+) -> Primitives:
     """Builds :class:`Primitives` from :func:`capsule`, :func:`ellipsoid` and :func:`box` dicts.
 
     Attributes missing from a dict take the keyword defaults.
@@ -180,8 +221,10 @@ def stack_primitives(items: list[dict], *, albedo=(0.5, 0.5, 0.5), instance: int
 
 def cross3(a, b) -> np.ndarray:
     """Cross product of two 3-vectors (much cheaper than ``np.cross`` for single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]], np.float64)
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]],
+        np.float64,
+    )
 
 
 def frame_from_axis(axis) -> np.ndarray:
@@ -245,10 +288,17 @@ def pad_primitives(prims: Primitives, size: int = MAX_PRIMITIVES) -> Primitives:
         raise ValueError(f"pad_primitives: {n} primitives exceed {size}")
     k = size - n
     filler = Primitives(
-        kind=np.zeros(k, np.int32), center=np.tile([0.0, 0.0, -1e6], (k, 1)),
-        rotation=np.tile(np.eye(3), (k, 1, 1)), scale=np.ones((k, 3)), half_length=np.zeros(k),
-        albedo=np.zeros((k, 3)), instance=np.zeros(k, np.int32), part=np.zeros(k, np.int32),
-        texture=np.zeros((k, 2)), ir_dropout=np.zeros(k))
+        kind=np.zeros(k, np.int32),
+        center=np.tile([0.0, 0.0, -1e6], (k, 1)),
+        rotation=np.tile(np.eye(3), (k, 1, 1)),
+        scale=np.ones((k, 3)),
+        half_length=np.zeros(k),
+        albedo=np.zeros((k, 3)),
+        instance=np.zeros(k, np.int32),
+        part=np.zeros(k, np.int32),
+        texture=np.zeros((k, 2)),
+        ir_dropout=np.zeros(k),
+    )
     return Primitives.concatenate([prims, filler])
 
 
@@ -266,17 +316,22 @@ def check_rig_for_room(rig: Rig, room: Room | None) -> None:
     if not np.all(np.isfinite(np.asarray(rig.cameras.cam_from_world))):
         raise ValueError("rig: a camera transform has non-finite entries")
     if not np.all(np.isfinite(np.asarray(rig.cameras.focal))) or not np.all(
-            np.isfinite(np.asarray(rig.cameras.principal))):
+        np.isfinite(np.asarray(rig.cameras.principal))
+    ):
         raise ValueError("rig: camera intrinsics have non-finite entries")
     if room is None:
         return
     for v, c in enumerate(centres):
         if c[2] <= room.lo[2] + 1.0:
-            raise ValueError(f"rig: camera {v + 1} is below the floor (z = {c[2]:.0f} mm, "
-                             f"floor at {room.lo[2]:.0f} mm)")
+            raise ValueError(
+                f"rig: camera {v + 1} is below the floor (z = {c[2]:.0f} mm, "
+                f"floor at {room.lo[2]:.0f} mm)"
+            )
         if np.any(c <= room.lo) or np.any(c >= room.hi):
-            raise ValueError(f"rig: camera {v + 1} at {np.round(c).tolist()} mm is outside the "
-                             f"room [{np.round(room.lo).tolist()}, {np.round(room.hi).tolist()}]")
+            raise ValueError(
+                f"rig: camera {v + 1} at {np.round(c).tolist()} mm is outside the "
+                f"room [{np.round(room.lo).tolist()}, {np.round(room.hi).tolist()}]"
+            )
 
 
 def build_pairs(prims: Primitives, rig: Rig, tile: int) -> np.ndarray:
@@ -298,8 +353,9 @@ def build_pairs(prims: Primitives, rig: Rig, tile: int) -> np.ndarray:
     rows = []
     if len(prims) == 0:
         return np.zeros((0, 3), np.int32)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
-                     np.float64)
+    signs = np.array(
+        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64
+    )
     for v in range(cfw.shape[0]):
         rot = cfw[v, :3, :3]
         c_cam = prims.center @ rot.T + cfw[v, :3, 3]
@@ -379,8 +435,11 @@ def _canonical_hits(ox, oy, oz, dx, dy, dz, kind, half_length):
     disc2 = bxy * bxy - a2 * (cxy - 1.0)
     tc = (-bxy - jnp.sqrt(jnp.maximum(disc2, 0.0))) / jnp.maximum(a2, 1e-12)
     zc = oz + tc * dz
-    tc = jnp.where((disc2 >= 0) & (a2 > 1e-12) & (tc > 0) & (jnp.abs(zc) <= half_length)
-                   & (half_length > 0), tc, inf)
+    tc = jnp.where(
+        (disc2 >= 0) & (a2 > 1e-12) & (tc > 0) & (jnp.abs(zc) <= half_length) & (half_length > 0),
+        tc,
+        inf,
+    )
     t_caps = jnp.minimum(tc, jnp.minimum(sphere(oz - half_length), sphere(oz + half_length)))
 
     def slab(o, d):
@@ -401,8 +460,10 @@ def _canonical_hits(ox, oy, oz, dx, dy, dz, kind, half_length):
 def _camera_local_maps(cam_from_world, center, rotation, scale):
     """Per view and primitive: M = diag(1/s) R_cam^T (3, 3) and canonical origin (3,)."""
     rot_c = jnp.einsum("vij,pjk->vpik", cam_from_world[:, :3, :3], rotation)
-    c_cam = (jnp.einsum("vij,pj->vpi", cam_from_world[:, :3, :3], center)
-             + cam_from_world[:, None, :3, 3])
+    c_cam = (
+        jnp.einsum("vij,pj->vpi", cam_from_world[:, :3, :3], center)
+        + cam_from_world[:, None, :3, 3]
+    )
     m = jnp.swapaxes(rot_c, -1, -2) / scale[None, :, :, None]
     o = -jnp.einsum("vpij,vpj->vpi", m, c_cam)
     return m, o
@@ -417,14 +478,13 @@ def _room_hits(cam_from_world, focal, principal, lo, hi, u, v):
     Returns:
       z (V, H, W) float32 and face (V, H, W) int32 (order :data:`ROOM_FACES`).
     """
-    rt = jnp.swapaxes(cam_from_world[:, :3, :3], -1, -2)       # world_from_cam rotation
+    rt = jnp.swapaxes(cam_from_world[:, :3, :3], -1, -2)  # world_from_cam rotation
     eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
     dx = (u[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
     dy = (v[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
     ts = []
     for k in range(3):
-        dk = (rt[:, k, 0, None, None] * dx + rt[:, k, 1, None, None] * dy
-              + rt[:, k, 2, None, None])
+        dk = rt[:, k, 0, None, None] * dx + rt[:, k, 1, None, None] * dy + rt[:, k, 2, None, None]
         ek = eye[:, k, None, None]
         safe = jnp.where(jnp.abs(dk) > 1e-12, dk, 1e-12)
         tk = jnp.where(dk > 0, (hi[k] - ek) / safe, (lo[k] - ek) / safe)
@@ -438,15 +498,33 @@ def _room_hits(cam_from_world, focal, principal, lo, hi, u, v):
     return t, face.astype(jnp.int32)
 
 
-def _cast_impl(cam_from_world, focal, principal, kind, center, rotation, scale, half_length,
-          pair_view, pair_tile, pair_prim, room_lo, room_hi, *, height, width, tile, has_room):
+def _cast_impl(
+    cam_from_world,
+    focal,
+    principal,
+    kind,
+    center,
+    rotation,
+    scale,
+    half_length,
+    pair_view,
+    pair_tile,
+    pair_prim,
+    room_lo,
+    room_hi,
+    *,
+    height,
+    width,
+    tile,
+    has_room,
+):
     """Nearest-hit G-buffer. Returns depth (V,H,W) f32 mm (0 = none), ids (V,H,W) int32
     (-1 none, 0 room, k = primitive k-1), room face (V,H,W) int32."""
     nviews = cam_from_world.shape[0]
     ntx, nty = -(-width // tile), -(-height // tile)
     m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
-    pm = m[pair_view, pair_prim]            # (N, 3, 3)
-    po = o[pair_view, pair_prim]            # (N, 3)
+    pm = m[pair_view, pair_prim]  # (N, 3, 3)
+    po = o[pair_view, pair_prim]  # (N, 3)
     fx, fy = focal[pair_view, 0], focal[pair_view, 1]
     cx, cy = principal[pair_view, 0], principal[pair_view, 1]
     tx = (pair_tile % ntx).astype(jnp.float32)
@@ -459,8 +537,9 @@ def _cast_impl(cam_from_world, focal, principal, kind, center, rotation, scale, 
     dq = []
     for k in range(3):
         base = pm[:, k, 0] * dx0 + pm[:, k, 1] * dy0 + pm[:, k, 2]
-        dq.append(base[:, None] + jj * (pm[:, k, 0] / fx)[:, None]
-                  + ii * (pm[:, k, 1] / fy)[:, None])
+        dq.append(
+            base[:, None] + jj * (pm[:, k, 0] / fx)[:, None] + ii * (pm[:, k, 1] / fy)[:, None]
+        )
     pk = kind[pair_prim][:, None]
     pl = half_length[pair_prim][:, None]
     t = _canonical_hits(po[:, 0, None], po[:, 1, None], po[:, 2, None], *dq, pk, pl)
@@ -471,8 +550,9 @@ def _cast_impl(cam_from_world, focal, principal, kind, center, rotation, scale, 
     buf = buf.at[flat_tile].min(keys, mode="drop")
     img = buf[:-1].reshape(nviews, nty, ntx, tile, tile).transpose(0, 1, 3, 2, 4)
     img = img.reshape(nviews, nty * tile, ntx * tile)[:, :height, :width]
-    vv, uu = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
-                          jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    vv, uu = jnp.meshgrid(
+        jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
+    )
     if has_room:
         tr, face = _room_hits(cam_from_world, focal, principal, room_lo, room_hi, uu, vv)
         zr = jnp.round(jnp.clip(tr, 0.0, MAX_DEPTH_MM) * Z_SCALE).astype(jnp.int32)
@@ -542,8 +622,19 @@ def cast_inputs(scene: Scene, rig: Rig, tile: int):
     lo = np.zeros(3) if room is None else np.asarray(room.lo)
     hi = np.ones(3) if room is None else np.asarray(room.hi)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    args = (rig.cameras.cam_from_world, rig.cameras.focal, rig.cameras.principal,
-            jnp.asarray(padded.kind, jnp.int32), f32(padded.center), f32(padded.rotation),
-            f32(padded.scale), f32(padded.half_length), jnp.asarray(view),
-            jnp.asarray(tile_idx), jnp.asarray(prim), f32(lo), f32(hi))
+    args = (
+        rig.cameras.cam_from_world,
+        rig.cameras.focal,
+        rig.cameras.principal,
+        jnp.asarray(padded.kind, jnp.int32),
+        f32(padded.center),
+        f32(padded.rotation),
+        f32(padded.scale),
+        f32(padded.half_length),
+        jnp.asarray(view),
+        jnp.asarray(tile_idx),
+        jnp.asarray(prim),
+        f32(lo),
+        f32(hi),
+    )
     return args, dict(height=h, width=w, tile=tile, has_room=room is not None)

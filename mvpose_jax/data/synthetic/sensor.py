@@ -31,8 +31,15 @@ import numpy as np
 
 from mvpose_jax.data.synthetic.shade import Surface
 
-_DEPTH_FLAGS = ("noise", "quantize", "edge_holes", "shadow_holes", "grazing_holes",
-                "dark_holes", "range_limit")
+_DEPTH_FLAGS = (
+    "noise",
+    "quantize",
+    "edge_holes",
+    "shadow_holes",
+    "grazing_holes",
+    "dark_holes",
+    "range_limit",
+)
 _COLOR_FLAGS = ("exposure", "blur", "noise")
 
 
@@ -46,8 +53,11 @@ def _hash_bits(seed, shape, stream: int):
     for d in shape:
         n *= d
     x = jnp.arange(n, dtype=jnp.uint32).reshape(shape)
-    x = x * jnp.uint32(0x9E3779B1) + seed * jnp.uint32(0x85EBCA77) + jnp.uint32(
-        (stream * 0xC2B2AE3D) & 0xFFFFFFFF)
+    x = (
+        x * jnp.uint32(0x9E3779B1)
+        + seed * jnp.uint32(0x85EBCA77)
+        + jnp.uint32((stream * 0xC2B2AE3D) & 0xFFFFFFFF)
+    )
     x = x ^ (x >> 16)
     x = x * jnp.uint32(0x85EBCA6B)
     x = x ^ (x >> 13)
@@ -74,8 +84,10 @@ def _triangular_rgb(seed, shape, stream: int):
     a = _hash_bits(seed, shape, 2 * stream)
     b = _hash_bits(seed, shape, 2 * stream + 1)
     scale = jnp.float32(1.0 / 1024.0)
-    chans = [(((a >> (10 * c)) & 1023) + ((b >> (10 * c)) & 1023)).astype(jnp.float32) * scale
-             for c in range(3)]
+    chans = [
+        (((a >> (10 * c)) & 1023) + ((b >> (10 * c)) & 1023)).astype(jnp.float32) * scale
+        for c in range(3)
+    ]
     return (jnp.stack(chans, -1) - 1.0 + scale) * jnp.float32(np.sqrt(6.0))
 
 
@@ -95,10 +107,10 @@ def _blur(img, sigma):
     k = k / k.sum()
     pad = jnp.pad(img, ((0, 0), (radius, radius), (0, 0), (0, 0)), mode="edge")
     h = img.shape[1]
-    img = sum(k[i] * pad[:, i:i + h] for i in range(2 * radius + 1))
+    img = sum(k[i] * pad[:, i : i + h] for i in range(2 * radius + 1))
     pad = jnp.pad(img, ((0, 0), (0, 0), (radius, radius), (0, 0)), mode="edge")
     w = img.shape[2]
-    return sum(k[i] * pad[:, :, i:i + w] for i in range(2 * radius + 1))
+    return sum(k[i] * pad[:, :, i : i + w] for i in range(2 * radius + 1))
 
 
 def depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
@@ -112,7 +124,7 @@ def depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
         h, w = z.shape[1:]
         jump = jnp.zeros_like(z)
         for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
-            jump = jnp.maximum(jump, jnp.abs(zp[:, dy:dy + h, dx:dx + w] - z))
+            jump = jnp.maximum(jump, jnp.abs(zp[:, dy : dy + h, dx : dx + w] - z))
         edge = jump > p["edge_jump_mm"] + p["edge_jump_rel"] * z
         valid &= ~(edge & (_hash_uniform(seed, z.shape, 1) < p["edge_prob"]))
     if f["grazing_holes"]:
@@ -132,7 +144,7 @@ def depth_model(key, depth, cos_view, luma, irp, focal_x, *, flags, params):
         padded = jnp.pad(inv, ((0, 0), (0, 0), (0, smax)))
         w = z.shape[2]
         for sft in range(1, smax + 1):
-            near = padded[:, :, sft:sft + w]
+            near = padded[:, :, sft : sft + w]
             shadow |= fb * (near - inv) >= sft
         valid &= ~shadow
     if f["noise"]:
@@ -174,18 +186,38 @@ def sensor_statics(cfg: ml_collections.ConfigDict) -> dict:
     """Hashable static arguments of :func:`depth_model` / :func:`color_model` from a config."""
     dflags, dparams = _split(cfg.depth, _DEPTH_FLAGS + ("enabled",))
     cflags, cparams = _split(cfg.color, _COLOR_FLAGS + ("enabled",))
-    return dict(depth_enabled=bool(cfg.depth.enabled), color_enabled=bool(cfg.color.enabled),
-                dflags=tuple(x for x in dflags if x[0] != "enabled"), dparams=dparams,
-                cflags=tuple(x for x in cflags if x[0] != "enabled"), cparams=cparams)
+    return dict(
+        depth_enabled=bool(cfg.depth.enabled),
+        color_enabled=bool(cfg.color.enabled),
+        dflags=tuple(x for x in dflags if x[0] != "enabled"),
+        dparams=dparams,
+        cflags=tuple(x for x in cflags if x[0] != "enabled"),
+        cparams=cparams,
+    )
 
 
-def sense(key, color, depth, cos_view, luma, irp, focal_x, *, depth_enabled, color_enabled,
-          dflags, dparams, cflags, cparams):
+def sense(
+    key,
+    color,
+    depth,
+    cos_view,
+    luma,
+    irp,
+    focal_x,
+    *,
+    depth_enabled,
+    color_enabled,
+    dflags,
+    dparams,
+    cflags,
+    cparams,
+):
     """Traceable sensor model (see :func:`apply_sensor`); ``color`` (V, H, W, 3) linear RGB."""
     k_d, k_c = jax.random.split(key)
     if depth_enabled:
-        depth_out = depth_model(k_d, depth, cos_view, luma, irp, focal_x, flags=dflags,
-                                params=dparams)
+        depth_out = depth_model(
+            k_d, depth, cos_view, luma, irp, focal_x, flags=dflags, params=dparams
+        )
     else:
         depth_out = jnp.clip(jnp.round(depth), 0, 65535).astype(jnp.uint16)
     if color_enabled:
@@ -197,13 +229,19 @@ def sense(key, color, depth, cos_view, luma, irp, focal_x, *, depth_enabled, col
 
 def _split(cfg: ml_collections.ConfigDict, names):
     flags = tuple((n, bool(cfg[n])) for n in names)
-    params = tuple(sorted((k, float(v)) for k, v in cfg.items()
-                          if k not in names and not isinstance(v, bool)))
+    params = tuple(
+        sorted((k, float(v)) for k, v in cfg.items() if k not in names and not isinstance(v, bool))
+    )
     return flags, params
 
 
-def apply_sensor(key: jax.Array, surface: Surface, depth: jax.Array, focal_x: jax.Array,
-                 cfg: ml_collections.ConfigDict):
+def apply_sensor(
+    key: jax.Array,
+    surface: Surface,
+    depth: jax.Array,
+    focal_x: jax.Array,
+    cfg: ml_collections.ConfigDict,
+):
     """Turns a noise-free render into sensor images.
 
     Args:
@@ -217,9 +255,19 @@ def apply_sensor(key: jax.Array, surface: Surface, depth: jax.Array, focal_x: ja
     Returns:
       color (V, H, W, 3) uint8 RGB and depth (V, H, W) uint16 mm (0 = no reading).
     """
-    return _sense(key, surface.color, depth, surface.cos_view, surface.albedo_luma,
-                  surface.ir_dropout, jnp.asarray(focal_x, jnp.float32), **sensor_statics(cfg))
+    return _sense(
+        key,
+        surface.color,
+        depth,
+        surface.cos_view,
+        surface.albedo_luma,
+        surface.ir_dropout,
+        jnp.asarray(focal_x, jnp.float32),
+        **sensor_statics(cfg),
+    )
 
 
-_sense = jax.jit(sense, static_argnames=("depth_enabled", "color_enabled", "dflags", "dparams",
-                                          "cflags", "cparams"))
+_sense = jax.jit(
+    sense,
+    static_argnames=("depth_enabled", "color_enabled", "dflags", "dparams", "cflags", "cparams"),
+)

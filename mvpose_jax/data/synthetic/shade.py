@@ -22,8 +22,9 @@ from mvpose_jax.geometry import Rig
 
 #: the most point lights a scene may have.
 MAX_LIGHTS = 8
-_ROOM_NORMALS = np.array([[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]],
-                         np.float32)
+_ROOM_NORMALS = np.array(
+    [[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], np.float32
+)
 
 
 @dataclasses.dataclass
@@ -83,11 +84,17 @@ def _texture(p, amp, period, seed):
     multiplies and an integer hash, which vectorise far better on CPU than sines.
     """
     sx, sy, sz = (c / period for c in p)
-    wr = 0.5 * (_wave(0.27 * sx + 0.14 * sy - 0.1 * sz + 0.16 * seed)
-                + _wave(0.37 * sy - 0.21 * sz + 0.06 * sx + 0.32 * seed))
+    wr = 0.5 * (
+        _wave(0.27 * sx + 0.14 * sy - 0.1 * sz + 0.16 * seed)
+        + _wave(0.37 * sy - 0.21 * sz + 0.06 * sx + 0.32 * seed)
+    )
     cell = [jnp.floor(c * 4.0).astype(jnp.int32).astype(jnp.uint32) for c in (sx, sy, sz)]
-    h = (cell[0] * jnp.uint32(73856093)) ^ (cell[1] * jnp.uint32(19349663)) ^ (
-        cell[2] * jnp.uint32(83492791)) ^ (seed * 1000.0).astype(jnp.uint32)
+    h = (
+        (cell[0] * jnp.uint32(73856093))
+        ^ (cell[1] * jnp.uint32(19349663))
+        ^ (cell[2] * jnp.uint32(83492791))
+        ^ (seed * 1000.0).astype(jnp.uint32)
+    )
     h = h ^ (h >> 16)
     h = h * jnp.uint32(0x85EBCA6B)
     h = h ^ (h >> 13)
@@ -95,27 +102,57 @@ def _texture(p, amp, period, seed):
     return 1.0 + amp * (0.7 * wr + 0.6 * (noise - 0.5))
 
 
-def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, rotation, scale,
-           half_length, albedo, texture, ir_dropout, instance, part, room_albedo,
-           room_texture, room_part, light_dir, light_int, ambient, *, exact_normals=True):
+def _surface(
+    depth,
+    prim,
+    face,
+    cam_from_world,
+    focal,
+    principal,
+    kind,
+    center,
+    rotation,
+    scale,
+    half_length,
+    albedo,
+    texture,
+    ir_dropout,
+    instance,
+    part,
+    room_albedo,
+    room_texture,
+    room_part,
+    light_dir,
+    light_int,
+    ambient,
+    *,
+    exact_normals=True,
+):
     nviews, height, width = depth.shape
     hit = depth > 0
     on_prim = prim >= 0
     pidx = jnp.maximum(prim, 0)
-    vv, uu = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32),
-                          jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    vv, uu = jnp.meshgrid(
+        jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
+    )
     dx = (uu[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
     dy = (vv[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
     px, py, pz = dx * depth, dy * depth, depth
     # Per (view, primitive) fields: with exact normals M (9) and o (3) of the canonical
     # map, then L, kind; always albedo (3), texture (2), ir dropout, instance, part.
     nprim = kind.shape[0]
-    per_prim = [albedo, texture, ir_dropout[:, None], instance[:, None].astype(jnp.float32),
-                part[:, None].astype(jnp.float32)]
+    per_prim = [
+        albedo,
+        texture,
+        ir_dropout[:, None],
+        instance[:, None].astype(jnp.float32),
+        part[:, None].astype(jnp.float32),
+    ]
     if exact_normals:
         per_prim = [half_length[:, None], kind[:, None].astype(jnp.float32)] + per_prim
-    per_prim = jnp.broadcast_to(jnp.concatenate(per_prim, axis=1)[None],
-                                (nviews, nprim, sum(x.shape[1] for x in per_prim)))
+    per_prim = jnp.broadcast_to(
+        jnp.concatenate(per_prim, axis=1)[None], (nviews, nprim, sum(x.shape[1] for x in per_prim))
+    )
     if exact_normals:
         m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
         table = jnp.concatenate([m.reshape(nviews, nprim, 9), o, per_prim], axis=2)
@@ -123,13 +160,14 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
         table = per_prim
     # Gather every field separately from a small (V * P,) table: per-pixel arrays stay
     # contiguous (structure of arrays), which XLA vectorises far better than rows.
-    flat = (jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx)
+    flat = jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx
     fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
     row = jax.lax.optimization_barrier([fields[k][flat] for k in range(table.shape[-1])])
     if exact_normals:
         mm = row[:9]
-        q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i]
-             for i in range(3)]
+        q = [
+            mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i] for i in range(3)
+        ]
         hl = row[12]
         is_box = row[13] == BOX
         row = row[14:]
@@ -152,10 +190,14 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
             hi = jax.lax.slice_in_dim(cp, 2, cp.shape[axis], axis=axis)
             lo = jax.lax.slice_in_dim(cp, 0, cp.shape[axis] - 2, axis=axis)
             return hi - lo
+
         du = [diff(c, 2) for c in (px, py, pz)]
         dv = [diff(c, 1) for c in (px, py, pz)]
-        n_prim = [du[1] * dv[2] - du[2] * dv[1], du[2] * dv[0] - du[0] * dv[2],
-                  du[0] * dv[1] - du[1] * dv[0]]
+        n_prim = [
+            du[1] * dv[2] - du[2] * dv[1],
+            du[2] * dv[0] - du[0] * dv[2],
+            du[0] * dv[1] - du[1] * dv[0],
+        ]
     rot = cam_from_world[:, :3, :3]
     # Room faces are axis-aligned: the camera-frame normal of face f is a column of R.
     rn = jnp.asarray(_ROOM_NORMALS)
@@ -178,8 +220,10 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
     rt = jnp.swapaxes(rot, -1, -2)
     eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
     p_cam = (px, py, pz)
-    pw = [sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
-          for i in range(3)]
+    pw = [
+        sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
+        for i in range(3)
+    ]
     pw = jax.lax.optimization_barrier(pw)
     ralb = jnp.moveaxis(room_albedo, -1, 0)
     rtex = jnp.moveaxis(room_texture, -1, 0)
@@ -190,8 +234,11 @@ def _surface(depth, prim, face, cam_from_world, focal, principal, kind, center, 
     alb = jax.lax.optimization_barrier([jnp.clip(a * factor, 0.0, 1.0) for a in alb])
     lum = ambient
     for k in range(light_dir.shape[1]):
-        lam = (n[0] * light_dir[:, k, 0, None, None] + n[1] * light_dir[:, k, 1, None, None]
-               + n[2] * light_dir[:, k, 2, None, None])
+        lam = (
+            n[0] * light_dir[:, k, 0, None, None]
+            + n[1] * light_dir[:, k, 1, None, None]
+            + n[2] * light_dir[:, k, 2, None, None]
+        )
         lum = lum + light_int[k] * jnp.maximum(lam, 0.0)
     color = jnp.stack([jnp.where(hit, a * lum, 0.0) for a in alb], -1)
     luma = alb[0] * 0.299 + alb[1] * 0.587 + alb[2] * 0.114
@@ -207,8 +254,9 @@ def _shade(*args):
     return color, jnp.stack(n, -1), cos_view, luma, irp, inst, prt
 
 
-def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
-          room_parts=(0, 0, 0, 0, 0, 0)) -> Surface:
+def shade(
+    gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting, room_parts=(0, 0, 0, 0, 0, 0)
+) -> Surface:
     """Computes normals, albedo, shading and id maps of a G-buffer.
 
     Args:
@@ -221,8 +269,11 @@ def shade(gbuf: GBuffer, scene: Scene, rig: Rig, lighting: Lighting,
     Returns:
       A :class:`Surface`.
     """
-    return Surface(*_shade(gbuf.depth, gbuf.prim, gbuf.room_face,
-                           *shade_inputs(scene, rig, lighting, room_parts)))
+    return Surface(
+        *_shade(
+            gbuf.depth, gbuf.prim, gbuf.room_face, *shade_inputs(scene, rig, lighting, room_parts)
+        )
+    )
 
 
 def shade_inputs(scene: Scene, rig: Rig, lighting: Lighting, room_parts=(0, 0, 0, 0, 0, 0)):
@@ -234,8 +285,10 @@ def shade_inputs(scene: Scene, rig: Rig, lighting: Lighting, room_parts=(0, 0, 0
     pos = np.asarray(lighting.positions, np.float64).reshape(-1, 3)
     inten = np.asarray(lighting.intensities, np.float64).reshape(-1)
     if pos.shape[0] != inten.shape[0] or not 1 <= pos.shape[0] <= MAX_LIGHTS:
-        raise ValueError(f"shade: need 1 to {MAX_LIGHTS} light positions and intensities, got "
-                         f"{pos.shape} and {inten.shape}")
+        raise ValueError(
+            f"shade: need 1 to {MAX_LIGHTS} light positions and intensities, got "
+            f"{pos.shape} and {inten.shape}"
+        )
     # Directional equivalents, in every camera's frame, padded to MAX_LIGHTS dark lights
     # so the jitted shader compiles once.
     to_light = pos - np.asarray(lighting.focus, np.float64)
@@ -248,9 +301,24 @@ def shade_inputs(scene: Scene, rig: Rig, lighting: Lighting, room_parts=(0, 0, 0
     rot = np.asarray(rig.cameras.cam_from_world, np.float64)[:, :3, :3]
     dirs_cam = np.einsum("vij,kj->vki", rot, dirs)
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    return (rig.cameras.cam_from_world, rig.cameras.focal, rig.cameras.principal,
-            jnp.asarray(prims.kind, jnp.int32), f32(prims.center), f32(prims.rotation),
-            f32(prims.scale), f32(prims.half_length), f32(prims.albedo), f32(prims.texture),
-            f32(prims.ir_dropout), jnp.asarray(prims.instance, jnp.int32),
-            jnp.asarray(prims.part, jnp.int32), f32(r_alb), f32(r_tex),
-            jnp.asarray(room_parts, jnp.int32), f32(dirs_cam), f32(eff), f32(lighting.ambient))
+    return (
+        rig.cameras.cam_from_world,
+        rig.cameras.focal,
+        rig.cameras.principal,
+        jnp.asarray(prims.kind, jnp.int32),
+        f32(prims.center),
+        f32(prims.rotation),
+        f32(prims.scale),
+        f32(prims.half_length),
+        f32(prims.albedo),
+        f32(prims.texture),
+        f32(prims.ir_dropout),
+        jnp.asarray(prims.instance, jnp.int32),
+        jnp.asarray(prims.part, jnp.int32),
+        f32(r_alb),
+        f32(r_tex),
+        jnp.asarray(room_parts, jnp.int32),
+        f32(dirs_cam),
+        f32(eff),
+        f32(lighting.ambient),
+    )
