@@ -39,8 +39,9 @@ from flax import nnx
 from configs.detector import get_config
 from mvpose_jax.detector import predict_scores
 from mvpose_jax.detector.model import create_detector
+from mvpose_jax.detector.state import init_train_state
 from mvpose_jax.detector.targets import batch_targets, sample_negatives
-from mvpose_jax.detector.train import init_train_state, make_mesh, make_train_step, replicate
+from mvpose_jax.detector.train import make_mesh, make_train_step, replicate
 
 H, W, B = 408, 544, 2
 WIDTHS = (64, 16)
@@ -210,7 +211,7 @@ CONV_LAYERS = (
 def bench_conv_layers(have_torch: bool) -> list[dict]:
     """One 3 x 3 stage convolution alone, forward and forward + backward, in both frameworks.
 
-    The Flax side is the detector's own :func:`~mvpose_jax.detector.model.conv2d` (what
+    The Flax side is the detector's own :func:`~mvpose_jax.detector.layers.conv2d` (what
     every backbone layer runs), the torch side ``torch.nn.functional.conv2d``; both get the
     same input and kernel. This locates the whole-model gap layer by layer.
     """
@@ -245,7 +246,7 @@ def _gemm_row(have_torch: bool) -> dict:
 
 
 def _conv_layer(name: str, c: int, cells: tuple, d: int, have_torch: bool) -> dict:
-    from mvpose_jax.detector.model import conv2d
+    from mvpose_jax.detector.layers import conv2d
 
     h, w = cells
     rng = np.random.default_rng(0)

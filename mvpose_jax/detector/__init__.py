@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from mvpose_jax.detector.checkpoint import export_detector, load_detector
+from mvpose_jax.detector.checkpoint import ArchitectureMismatch, export_detector, load_detector
 from mvpose_jax.detector.inputs import (
     CELL_OFFSET,
     DEPTH_SCALE,
@@ -41,12 +41,14 @@ from mvpose_jax.detector.model import (
     ResNetDetector,
     ResNetTiny,
     create_detector,
+    forward_logits,
     output_shape,
     scores_from_logits,
 )
 
 __all__ = [
     "ARCHITECTURES",
+    "ArchitectureMismatch",
     "CELL_OFFSET",
     "DEPTH_SCALE",
     "MODALITY_CHANNELS",
@@ -62,6 +64,7 @@ __all__ = [
     "cell_to_pixel",
     "create_detector",
     "export_detector",
+    "forward_logits",
     "load_detector",
     "output_shape",
     "pixel_to_cell",
@@ -95,8 +98,7 @@ def load_shipped_detector(modality: str = "rgbd"):
 
 @jax.jit(static_argnums=0)
 def _scores(graphdef, params, batch_stats, images):
-    model = nnx.merge(graphdef, params, batch_stats)
-    return scores_from_logits(model(images)["logits"])
+    return scores_from_logits(forward_logits(graphdef, (params, batch_stats), images))
 
 
 def predict_scores(model: ResNetDetector, images) -> jax.Array:

@@ -1,17 +1,4 @@
-"""Checkpoints of the detector with orbax: training state, and weights-only exports.
-
-Training checkpoints (``<workdir>/checkpoints/<step>/``, an orbax ``CheckpointManager``)
-hold one pytree ``state`` — ``params``, ``batch_stats``, ``opt_state``, ``step``, ``rng``
-(the raw data of the training key) and ``data`` (the data-order state ``epoch``,
-``position``) — and the config as JSON. Orbax writes each step into a temporary directory
-and renames it only when complete, so a crash while saving leaves the previous step intact;
-a finalised step that is damaged raises a :class:`ValueError` naming the step, and
-:meth:`TrainCheckpoints.restore_latest` then falls back to the newest step that restores.
-
-Weights-only exports (the shipped models, ``mvpose_jax/assets/detector_*``) hold
-``config.json`` and ``weights/`` (``params`` and ``batch_stats``); :func:`load_detector`
-reads either kind.
-"""
+"""Orbax checkpoints of the detector: resumable training states and weights-only exports."""
 
 from __future__ import annotations
 
@@ -24,16 +11,24 @@ import orbax.checkpoint as ocp
 from absl import logging
 from flax import nnx
 
-from mvpose_jax.detector.model import create_detector
+from mvpose_jax.detector.state import abstract_model_state, abstract_train_state, config_to_dict
+
+__all__ = [
+    "ARCH_KEYS",
+    "ArchitectureMismatch",
+    "TrainCheckpoints",
+    "architecture_of",
+    "check_architecture",
+    "export_detector",
+    "load_detector",
+]
 
 #: config entries that decide the parameter shapes; a checkpoint must agree on them.
 ARCH_KEYS = (("model", "arch"), ("model", "width"), ("model", "locref"), ("data", "modality"))
 
 
-def config_to_dict(config) -> dict:
-    if isinstance(config, ml_collections.ConfigDict):
-        return json.loads(config.to_json())
-    return json.loads(json.dumps(config))
+class ArchitectureMismatch(ValueError):
+    """A checkpoint was written for another architecture than the one requested."""
 
 
 def architecture_of(config) -> dict:
@@ -46,10 +41,11 @@ def architecture_of(config) -> dict:
 
 
 def check_architecture(stored: dict, expected, where: str) -> None:
+    """Raises :class:`ArchitectureMismatch` listing the differences of two configs' shapes."""
     a, b = architecture_of(stored), architecture_of(expected)
     if a != b:
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        raise ValueError(
+        raise ArchitectureMismatch(
             f"{where} was written for another architecture: "
             + ", ".join(
                 f"{k}={s!r} in the checkpoint vs {e!r} requested" for k, (s, e) in diff.items()
@@ -88,16 +84,14 @@ class TrainCheckpoints:
         return self.manager.latest_step()
 
     def save(self, step: int, state, config) -> None:
-        """Saves a state pytree and the config at ``step`` (asynchronously; see :meth:`wait`)."""
+        """Saves a state pytree and the config at ``step`` (asynchronously; :meth:`close`
+        waits for the writes to finish)."""
         self.manager.save(
             int(step),
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config_to_dict(config))
             ),
         )
-
-    def wait(self) -> None:
-        self.manager.wait_until_finished()
 
     def close(self) -> None:
         self.manager.wait_until_finished()
@@ -126,7 +120,8 @@ class TrainCheckpoints:
           sharding: the sharding every restored array gets (default: the first device).
 
         Raises:
-          ValueError: unknown step, another architecture, or a corrupt step.
+          ArchitectureMismatch: the checkpoint is of another architecture.
+          ValueError: unknown step or a corrupt step.
         """
         if step not in self.all_steps():
             raise ValueError(
@@ -154,17 +149,11 @@ class TrainCheckpoints:
         for step in reversed(self.all_steps()):
             try:
                 return step, self.restore(step, abstract_state, config, sharding)
+            except ArchitectureMismatch:
+                raise
             except ValueError as e:
-                if "another architecture" in str(e):
-                    raise
                 logging.error("skipping checkpoint step %d: %s", step, e)
         return None, None
-
-
-def abstract_model_state(config):
-    """(graphdef, abstract params, abstract batch_stats) without allocating weights."""
-    abstract = nnx.eval_shape(lambda: create_detector(config))
-    return nnx.split(abstract, nnx.Param, nnx.BatchStat)
 
 
 def export_detector(model: nnx.Module, config, out_dir) -> pathlib.Path:
@@ -198,7 +187,8 @@ def load_detector(checkpoint_dir, config=None):
       (model, config) — the model in eval mode and the checkpoint's config as a ConfigDict.
 
     Raises:
-      ValueError: missing or corrupt checkpoint, or an architecture other than ``config``'s.
+      ArchitectureMismatch: an architecture other than ``config``'s.
+      ValueError: missing or corrupt checkpoint.
     """
     path = pathlib.Path(checkpoint_dir).absolute()
     if not path.exists():
@@ -231,8 +221,6 @@ def load_detector(checkpoint_dir, config=None):
             if config is not None:
                 check_architecture(stored, config, f"detector checkpoint {ckdir} step {step}")
             graphdef, abs_params, abs_bs = abstract_model_state(stored)
-            from mvpose_jax.detector.train import abstract_train_state  # avoid an import cycle
-
             stored_cfg = ml_collections.ConfigDict(stored)
             full = mgr.restore(step, abstract_train_state(stored_cfg), stored_cfg)
         finally:

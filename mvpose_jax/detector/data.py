@@ -1,12 +1,4 @@
-"""Detector training data: per-view samples, deterministic augmentation, batching (host side).
-
-A :class:`DetectorData` holds single-view samples cached at the base training scale
-(colour uint8, depth uint16 mm, 2D keypoints of up to ``max_persons`` persons in
-network-input pixels). Batches come from a deterministic order: epoch ``e`` visits the
-samples in the permutation drawn from ``(seed, e)``, and the augmentation of the sample at
-position ``p`` of epoch ``e`` is drawn from ``(seed, e, p)``. The data-order state is just
-``(epoch, position)``, so a resumed run continues exactly.
-"""
+"""Detector training data: per-view samples, deterministic augmentation, batching (host side)."""
 
 from __future__ import annotations
 

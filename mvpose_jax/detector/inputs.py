@@ -1,35 +1,19 @@
-"""Input normalisation and the pixel <-> score-cell mapping of the detector.
-
-Normalisation (the constants below; imported ImageNet weights expect the RGB part):
-
-* RGB: ``(rgb / 255 - RGB_MEAN) / RGB_STD`` per channel (ImageNet statistics).
-* Depth: metres, ``depth_mm / 1000``; a missing reading (0 mm) stays exactly 0. No mean is
-  subtracted, so "no reading" and "very near" are distinguishable only through context, as
-  in the paper's raw depth channel.
-* RGB-D: the 3 RGB channels then the depth channel (C = 4).
-
-Geometry: the network runs on the image resized by ``scale`` (network-input pixels
-``p_in = scale * p_image``; cv2's resize maps pixel centres this way up to half a pixel,
-which we ignore as the detector is trained under the same convention). Score cell (r, c) of
-the stride-8 output is centred on network-input pixel ``(u, v) = (8c + 3.5, 8r + 3.5)``,
-i.e. on the centre of the 8x8 block of pixels it covers (pixel centres at integer
-coordinates). Training targets are built with this mapping, so it is what the network
-learns; :func:`cell_to_pixel` and :func:`pixel_to_cell` convert both ways.
-"""
+"""Input normalisation of the detector and the mapping between image pixels and score cells."""
 
 from __future__ import annotations
-
-from collections.abc import Sequence
 
 import cv2
 import numpy as np
 
 from mvpose_jax.detector.model import MODALITY_CHANNELS, OUTPUT_STRIDE
 
+# RGB is normalised as ``(rgb / 255 - RGB_MEAN) / RGB_STD`` (ImageNet statistics, which
+# imported torchvision weights expect); RGB-D is the 3 RGB channels, then depth.
 RGB_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 RGB_STD = np.array([0.229, 0.224, 0.225], np.float32)
-DEPTH_SCALE = 1.0e-3  # mm -> m
-#: offset of a cell centre inside its 8x8 block, network-input pixels.
+DEPTH_SCALE = 1.0e-3  # mm -> m; a missing reading (0 mm) stays exactly 0
+#: offset of a cell centre inside its 8x8 block, network-input pixels: score cell (r, c) is
+#: centred on network-input pixel (8c + 3.5, 8r + 3.5).
 CELL_OFFSET = (OUTPUT_STRIDE - 1) / 2.0
 
 
@@ -146,11 +130,3 @@ def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> 
     if not out:
         return np.zeros((0, h, w, MODALITY_CHANNELS[modality]), np.float32)
     return np.stack(out).astype(np.float32)
-
-
-def validate_batch(images: Sequence | np.ndarray, channels: int) -> np.ndarray:
-    """Stacks network inputs, checking equal sizes and the channel count."""
-    x = _stack(images, "input", 3)
-    if x.ndim != 4 or x.shape[-1] != channels:
-        raise ValueError(f"detector input must be (B, H, W, {channels}), got shape {x.shape}")
-    return x

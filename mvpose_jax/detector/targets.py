@@ -1,13 +1,4 @@
-"""Score-map targets, negative sampling and the detector loss (pure JAX, jittable).
-
-Targets follow the paper (after DeeperCut): a cell is positive for joint j when its centre
-(network-input pixel ``(8c + 3.5, 8r + 3.5)``, see :mod:`mvpose_jax.detector.inputs`) lies
-within ``radius`` pixels (15 at the training scale) of an annotated joint j of any person,
-negative otherwise. The loss is sigmoid cross-entropy over all positives and, per image and
-part, a uniformly sampled subset of at most ``neg_ratio`` (3) times as many negatives; a
-part with no positive in an image contributes no negatives either. Sampling is driven by an
-explicit key.
-"""
+"""Score-map targets, negative sampling and the detector loss (pure JAX, jittable)."""
 
 from __future__ import annotations
 

@@ -1,18 +1,4 @@
-"""Import of torchvision ResNet weights (``resnet18/34/50/101`` state dicts) into the detector.
-
-A state dict is read from a ``.pth`` / ``.pt`` file when torch is importable, or from an
-``.npz`` holding the same keys (``np.savez(path, **{k: v.numpy() for k, v in sd.items()})``),
-which needs no torch. Key mapping (torchvision -> ours): ``conv1``/``bn1`` -> ``stem_conv``/
-``stem_bn``; ``layer{k}.{i}.conv{n}``/``bn{n}`` -> ``stages[k-1][i].conv{n}``/``bn{n}``;
-``layer{k}.{i}.downsample.0``/``.1`` -> ``downsample_conv``/``downsample_bn``. Convolution
-kernels go from (O, I, kh, kw) to (kh, kw, I, O); BatchNorm ``weight``, ``bias``,
-``running_mean``, ``running_var`` become ``scale``, ``bias``, ``mean``, ``var``. The classifier
-``fc`` is dropped; the part heads keep their initialisation.
-
-Input channels of the stem: RGB uses the 3 filters as they are (our RGB normalisation is
-torchvision's), a depth channel is initialised with the mean of the RGB filters (RGB-D:
-the 3 RGB filters then their mean; depth only: their mean).
-"""
+"""Import of torchvision ResNet weights (``resnet18/34/50/101`` state dicts) into the detector."""
 
 from __future__ import annotations
 
@@ -37,7 +23,7 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
             return {k: np.asarray(z[k]) for k in z.files}
     if suffix in (".pth", ".pt"):
         try:
-            import torch
+            import torch  # optional: only .pth / .pt files need it
         except ImportError as e:
             raise ValueError(
                 f"read_state_dict: {path} is a torch file but torch is not "

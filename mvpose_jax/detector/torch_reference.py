@@ -1,19 +1,14 @@
-"""The detector's architecture in plain ``torch.nn`` (benchmark and test reference only).
-
-Same layers, paddings, dilations and parameter names as torchvision's ResNet
-(``conv1``, ``bn1``, ``layer{k}.{i}.conv{n}``, ``downsample.0/1``), so its ``state_dict()``
-is a torchvision-style state dict and :func:`mvpose_jax.detector.torch_import.
-load_torchvision_weights` maps it onto :class:`~mvpose_jax.detector.model.ResNetDetector`.
-Needs torch (an optional, benchmark-only dependency); tensors are NCHW.
-"""
+"""The detector in plain ``torch.nn`` (a reference for tests and benchmarks; needs torch)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
+from mvpose_jax.detector.model import ARCHITECTURES
 from mvpose_jax.skeleton import NUM_JOINTS
 
 
@@ -112,16 +107,12 @@ class TorchResNetDetector(nn.Module):
 
 def torch_detector(arch: str, in_channels: int = 4, width: int = 64) -> TorchResNetDetector:
     """The torch twin of ``create_detector`` for an architecture name."""
-    from mvpose_jax.detector.model import ARCHITECTURES
-
     stages, block = ARCHITECTURES[arch]
     return TorchResNetDetector(stages, block, in_channels, width)
 
 
 def copy_head(torch_model: TorchResNetDetector, flax_model) -> None:
     """Copies the part head of a flax detector into the torch twin (for equality checks)."""
-    import numpy as np
-
     k = np.asarray(flax_model.head.kernel[...])  # (1, 1, I, O)
     with torch.no_grad():
         torch_model.head.weight.copy_(torch.from_numpy(np.transpose(k, (3, 2, 0, 1)).copy()))

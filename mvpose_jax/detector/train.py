@@ -1,22 +1,7 @@
-"""Training and evaluation of the part detector: optimiser, jitted step, data parallelism.
-
-The training state is a plain pytree (``params``, ``batch_stats``, ``opt_state``, ``step``,
-``rng``, ``data``), so the jitted step is a pure function and the state checkpoints as is.
-Data parallelism: a 1-D mesh ``("data",)`` over all devices, the batch sharded along its
-first axis and everything else replicated; XLA inserts the gradient all-reduce, and batch
-statistics are those of the whole (global) batch, so any device count computes the same
-step up to floating-point reduction order.
-
-Per-layer learning rates (``optax.multi_transform``): the "adapted" layers — the input stem
-(``stem_conv``, ``stem_bn``) and the heads — get ``optim.lr``, the rest of the backbone
-``optim.lr * optim.backbone_lr_mult``. The paper's fine-tuning is SGD with 5e-5 / 5e-6
-(``backbone_lr_mult = 0.1``); from scratch on synthetic data we use Adam with linear
-warm-up and cosine decay and ``backbone_lr_mult = 1``.
-"""
+"""Training and evaluation of the part detector: the jitted data-parallel step and the loop."""
 
 from __future__ import annotations
 
-import functools
 import json
 import pathlib
 import time
@@ -29,105 +14,22 @@ from absl import logging
 from flax import nnx
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
 
-from mvpose_jax.detector.checkpoint import (
-    TrainCheckpoints,
-    abstract_model_state,
-    config_to_dict,
-    export_detector,
-)
+from mvpose_jax.data.mvor import load_mvor
+from mvpose_jax.detector.checkpoint import TrainCheckpoints, export_detector
 from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample, data_from_mvor
 from mvpose_jax.detector.inputs import CELL_OFFSET
-from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, output_shape
+from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, forward_logits, output_shape
+from mvpose_jax.detector.state import (
+    abstract_train_state,
+    config_to_dict,
+    init_train_state,
+    make_optimizer,
+)
 from mvpose_jax.detector.targets import batch_targets, detector_loss, sample_negatives
+from mvpose_jax.detector.torch_import import load_torchvision_weights
 from mvpose_jax.skeleton import JOINT_NAMES, PCK_GROUPS
-
-ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "head", "locref_head")
-
-
-def _top_key(path) -> str:
-    p = path[0]
-    return str(getattr(p, "key", getattr(p, "name", p)))
-
-
-def param_labels(params):
-    """ "adapted" for the stem and heads, "backbone" for the residual stages (a pytree)."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, _: "adapted" if _top_key(path) in ADAPTED_PREFIXES else "backbone", params
-    )
-
-
-def learning_rate_schedule(optim, total_steps: int, base_lr: float):
-    if optim.schedule == "constant":
-        return optax.constant_schedule(base_lr)
-    if optim.schedule == "warmup_cosine":
-        warm = int(min(optim.warmup_steps, max(total_steps - 1, 0)))
-        return optax.warmup_cosine_decay_schedule(
-            0.0,
-            base_lr,
-            warmup_steps=max(warm, 1),
-            decay_steps=max(total_steps, warm + 1),
-            end_value=base_lr * optim.end_lr_fraction,
-        )
-    raise ValueError(
-        f"optim.schedule must be 'constant' or 'warmup_cosine', got {optim.schedule!r}"
-    )
-
-
-def make_optimizer(config) -> optax.GradientTransformation:
-    """The optax transformation for ``config.optim`` over ``config.train.steps`` steps."""
-    optim, steps = config.optim, int(config.train.steps)
-
-    def one(lr_mult):
-        sched = learning_rate_schedule(optim, steps, optim.lr * lr_mult)
-        if optim.name == "adam":
-            return optax.adamw(sched, weight_decay=optim.weight_decay)
-        if optim.name == "sgd":
-            return optax.chain(
-                optax.add_decayed_weights(optim.weight_decay),
-                optax.sgd(sched, momentum=optim.momentum),
-            )
-        raise ValueError(f"optim.name must be 'adam' or 'sgd', got {optim.name!r}")
-
-    tx = optax.multi_transform(
-        {"adapted": one(1.0), "backbone": one(optim.backbone_lr_mult)}, param_labels
-    )
-    if optim.grad_clip > 0:
-        tx = optax.chain(optax.clip_by_global_norm(optim.grad_clip), tx)
-    return tx
-
-
-def init_train_state(config, model=None) -> tuple[nnx.GraphDef, dict]:
-    """(graphdef in train mode, state pytree) of a fresh run (or of a given model)."""
-    if model is None:
-        model = create_detector(config)
-    model.train()
-    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    tx = make_optimizer(config)
-    state = {
-        "params": params,
-        "batch_stats": batch_stats,
-        "opt_state": tx.init(params),
-        "step": jnp.zeros((), jnp.int32),
-        "rng": jax.random.key_data(jax.random.key(int(config.seed))),
-        "data": {"epoch": jnp.zeros((), jnp.int32), "position": jnp.zeros((), jnp.int32)},
-    }
-    return graphdef, state
-
-
-def abstract_train_state(config) -> dict:
-    """The state pytree as ShapeDtypeStructs, built with ``nnx.eval_shape`` (no allocation)."""
-    _, abs_params, abs_bs = abstract_model_state(config)
-    tx = make_optimizer(config)
-    sds = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype)
-    return {
-        "params": abs_params,
-        "batch_stats": abs_bs,
-        "opt_state": jax.eval_shape(tx.init, abs_params),
-        "step": sds((), jnp.int32),
-        "rng": jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0))),
-        "data": {"epoch": sds((), jnp.int32), "position": sds((), jnp.int32)},
-    }
 
 
 def make_mesh(devices=None) -> jax.sharding.Mesh:
@@ -215,8 +117,6 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
         )
         return jitted(state, images, keypoints, data_state)
 
-    step.replicated = repl
-    step.jitted = jitted
     _STEP_CACHE[cache_key] = step
     return step
 
@@ -225,10 +125,7 @@ def replicate(state, mesh):
     return jax.device_put(state, NamedSharding(mesh, P()))
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _forward_logits(graphdef, params, batch_stats, images):
-    model = nnx.merge(graphdef, params, batch_stats)
-    return model(images)["logits"]
+_forward_logits = jax.jit(forward_logits, static_argnums=0)
 
 
 def peak_locations(logits: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -307,7 +204,7 @@ def evaluate_pck(
         ]
         logits = np.asarray(
             jax.device_get(
-                _forward_logits(graphdef_eval, params, batch_stats, jnp.asarray(np.stack(xs)))
+                _forward_logits(graphdef_eval, (params, batch_stats), jnp.asarray(np.stack(xs)))
             )
         )
         peaks.append(peak_locations(logits, data.scale)[0])
@@ -355,8 +252,6 @@ def train(
         when resuming.
       progress: show a tqdm progress bar.
     """
-    from tqdm import tqdm
-
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = make_mesh() if mesh is None else mesh
@@ -364,32 +259,16 @@ def train(
     stop = total if stop_at_step is None else min(int(stop_at_step), total)
     modality = config.data.modality
     ckpts = TrainCheckpoints(workdir / "checkpoints", max_to_keep=int(config.train.max_to_keep))
-    graphdef, state = init_train_state(config, init_model)
-    repl = NamedSharding(mesh, P())
-    step0, restored = ckpts.restore_latest(abstract_train_state(config), config, sharding=repl)
-    if restored is not None:
-        state = restored
-        logging.info("resumed from step %d", step0)
-    state = replicate(state, mesh)
+    graphdef, state = _start_state(config, ckpts, mesh, init_model)
     step_fn = make_train_step(graphdef, config, mesh)
-    data_state = jax.device_get(state["data"])
-    it = BatchIterator(
-        train_data,
-        int(config.train.batch_size),
-        int(config.seed) + 1,
-        config.aug,
-        modality,
-        int(data_state["epoch"]),
-        int(data_state["position"]),
-    )
+    it = _batches(config, train_data, state)
     start = int(jax.device_get(state["step"]))
-    metrics_path = workdir / "metrics.jsonl"
     last_train, last_val = {}, {}
     log_every, eval_every = int(config.train.log_every), int(config.train.eval_every)
     ckpt_every = int(config.train.ckpt_every)
     bar = tqdm(total=stop, initial=start, disable=not progress, desc="detector", leave=False)
     t0 = time.time()
-    with metrics_path.open("a") as log:
+    with (workdir / "metrics.jsonl").open("a") as log:
         for step in range(start + 1, stop + 1):
             images, kps = it.next()
             state, m = step_fn(state, images, kps, it.state())
@@ -397,25 +276,17 @@ def train(
             if step % log_every == 0 or step == stop:
                 last_train = {k: _to_float(v) for k, v in m.items()}
                 last_train.update(step=step, time_s=time.time() - t0)
-                log.write(json.dumps({"kind": "train", **last_train}) + "\n")
-                log.flush()
+                _log(log, {"kind": "train", **last_train})
                 bar.set_postfix(loss=f"{last_train['loss']:.4f}")
             if val_data is not None and (step % eval_every == 0 or step == total):
                 gd = _eval_graphdef(graphdef, state)
                 last_val = evaluate_pck(
                     gd, state["params"], state["batch_stats"], val_data, modality
                 )
-                log.write(
-                    json.dumps(
-                        {
-                            "kind": "val",
-                            "step": step,
-                            **{f"pck/{k}": v for k, v in last_val.items()},
-                        }
-                    )
-                    + "\n"
+                _log(
+                    log,
+                    {"kind": "val", "step": step, **{f"pck/{k}": v for k, v in last_val.items()}},
                 )
-                log.flush()
             if step % ckpt_every == 0 or step == stop:
                 ckpts.save(step, state, config)
     bar.close()
@@ -427,21 +298,47 @@ def train(
     return {"train": last_train, "val": last_val, "step": stop}
 
 
+def _start_state(config, ckpts: TrainCheckpoints, mesh, init_model):
+    """(graphdef, replicated state): the newest checkpoint that restores, else a fresh state."""
+    graphdef, state = init_train_state(config, init_model)
+    repl = NamedSharding(mesh, P())
+    step0, restored = ckpts.restore_latest(abstract_train_state(config), config, sharding=repl)
+    if restored is not None:
+        state = restored
+        logging.info("resumed from step %d", step0)
+    return graphdef, replicate(state, mesh)
+
+
+def _batches(config, train_data: DetectorData, state) -> BatchIterator:
+    """The training batches, continuing from the data-order state stored in ``state``."""
+    data_state = jax.device_get(state["data"])
+    return BatchIterator(
+        train_data,
+        int(config.train.batch_size),
+        int(config.seed) + 1,
+        config.aug,
+        config.data.modality,
+        int(data_state["epoch"]),
+        int(data_state["position"]),
+    )
+
+
+def _log(log, record: dict) -> None:
+    log.write(json.dumps(record) + "\n")
+    log.flush()
+
+
 def read_metrics(workdir) -> list[dict]:
     """The records of ``<workdir>/metrics.jsonl``."""
     path = pathlib.Path(workdir) / "metrics.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def frame_day(frame_id: str) -> int:
-    """Recording day of an MVOR multi-view id (image id = day * 10**10 + cam * 10**7 + n)."""
-    return int(str(frame_id).split("_")[0]) // 10**10
-
-
-def split_frames(frame_ids, val_days, val_fraction: float) -> tuple[list[int], list[int]]:
-    """(train indices, validation indices) of frames: by day, or by a final fraction when the
-    dataset has a single day. ``val_days`` may use -1 for the last day."""
-    days = [frame_day(f) for f in frame_ids]
+def split_frames(days, val_days, val_fraction: float) -> tuple[list[int], list[int]]:
+    """(train indices, validation indices) of frames given each frame's recording day: by
+    day, or by a final fraction when the dataset has a single day. ``val_days`` may use -1
+    for the last day."""
+    days = [int(d) for d in days]
     uniq = sorted(set(days))
     if not uniq:
         raise ValueError("split_frames: no frames")
@@ -498,12 +395,11 @@ def train_and_evaluate(
     (``model.init_torchvision``), trains with :func:`train` and writes
     ``<workdir>/metrics.json`` (validation per-part peak PCK, last training metrics, config).
     """
-    from mvpose_jax.data.mvor import load_mvor
-
     if not config.data.annotations:
         raise ValueError("train_and_evaluate: set config.data.annotations (an MVOR-layout JSON)")
     ds = load_mvor(config.data.annotations, root=config.data.root or None)
-    tr, va = split_frames(ds.frame_ids, tuple(config.data.val_days), config.data.val_fraction)
+    days = [ds.day_of(f) for f in ds.frame_ids]
+    tr, va = split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
     if config.data.max_frames > 0:
         tr = tr[: int(config.data.max_frames)]
         va = va[: max(1, int(config.data.max_frames) // 2)]
@@ -519,8 +415,6 @@ def train_and_evaluate(
     )
     init_model = None
     if config.model.init_torchvision:
-        from mvpose_jax.detector.torch_import import load_torchvision_weights
-
         init_model = load_torchvision_weights(
             create_detector(config), config.model.init_torchvision
         )

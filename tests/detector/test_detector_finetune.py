@@ -8,7 +8,7 @@ import numpy as np
 from flax import nnx
 
 from configs.detector import get_config
-from mvpose_jax.detector.train import abstract_train_state, make_optimizer
+from mvpose_jax.detector.state import abstract_train_state, make_optimizer
 
 
 def _flat(tree):

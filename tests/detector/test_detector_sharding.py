@@ -21,7 +21,8 @@ MULTI_DEVICE = textwrap.dedent("""
     sys.path[:0] = [sys.argv[1], sys.argv[1] + "/tests/detector"]
     from test_detector_train import tiny_config, tiny_data
     from mvpose_jax.detector.data import BatchIterator
-    from mvpose_jax.detector.train import init_train_state, make_mesh, make_train_step, replicate
+    from mvpose_jax.detector.state import init_train_state
+    from mvpose_jax.detector.train import make_mesh, make_train_step, replicate
     assert jax.device_count() == 4, jax.devices()
     c = tiny_config(batch_size=4)
     c.model.width = 4
