@@ -12,13 +12,20 @@ Inputs:
   :class:`~mvpose_jax.data.mvor.MVORDataset` (e.g. one day split). Every image / frame of the
   ground truth is evaluated; people without detections count as missed.
 * 2D detections: a COCO-style results list of ``{"image_id", "score", "keypoints"}`` with
-  ``keypoints`` = 10 x (x, y, v) in MVOR joint order, or ``{"image_id", "score",
-  "coco_keypoints"}`` with 17 x (x, y, v) in COCO order (converted as MVOR's evaluation does).
-  A joint at (0, 0) is absent (MVOR's convention; ``v`` is not read).
-* 3D predictions: a list of ``{"image_ids": multi-view id, "keypoints3D": 10 x (X, Y, Z),
-  "score", "support"}`` in millimetres in camera 1's frame (the frame of MVOR's 3D ground
-  truth); ``support`` = number of views supporting the skeleton. A joint given as null /
-  NaN or as (0, 0, 0) is missing.
+  ``keypoints`` = 10 x (x, y, v) in MVOR joint order, and / or ``"coco_keypoints"`` = 17 x
+  (x, y, v) in COCO order (converted as MVOR's evaluation does). MVOR's published result files
+  (``detections_results/*_kps*.json``) carry both keys, ``keypoints`` sometimes as an empty
+  list; as in MVOR's ``eval_pck_2dpose.py``, ``coco_keypoints`` is read whenever it is there
+  and not empty, else ``keypoints``. A joint at (0, 0) is absent (MVOR's convention; ``v`` is
+  not read). ``category_id`` is not read (every entry is a person). Only the order of the
+  scores matters: any scale (MVOR's files have scores in [0, 1] and in the hundreds).
+* 3D predictions: a list of ``{"image_ids": multi-view id, "keypoints3D", "score",
+  "support"}`` in millimetres in camera 1's frame (the frame of MVOR's 3D ground truth);
+  ``support`` = number of views supporting the skeleton. ``keypoints3D`` takes one of the
+  layouts of :func:`parse_keypoints3d`: 10 x (X, Y, Z) as 30 numbers or ten triples, 10 x
+  (X, Y, Z, v) as 40 numbers or ten 4-lists, or MVOR's annotation layout 12 x (X, Y, Z, v)
+  as 48 numbers or twelve 4-lists (the two extra points ignored). A joint given as null /
+  NaN, as (0, 0, 0), or with v <= 0 is missing.
 
 Protocols:
 
@@ -65,7 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvpose_jax.data.mvor import MVORDataset, load_mvor
+from mvpose_jax.data.mvor import MVOR_NUM_POINTS3D, MVORDataset, load_mvor
 from mvpose_jax.data.types import Person2D
 from mvpose_jax.skeleton import (
     ERROR3D_GROUPS,
@@ -89,6 +96,7 @@ __all__ = [
     "keypoint_box",
     "match_detection",
     "match_frame3d",
+    "parse_keypoints3d",
     "pck2d",
     "pck_per_joint",
     "predictions3d_from_arrays",
@@ -251,30 +259,54 @@ def pck_per_joint(pred_uv: np.ndarray, gt: np.ndarray, thresh: float = 0.2) -> n
     return gt_ok & pred_ok & (dist <= thresh * size)
 
 
-def _parse_detection(e: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """(joints10 (10, 2) NaN = absent, box points (K, 2)) of one detection entry."""
-    if not isinstance(e, dict):
-        raise ValueError(f"{where}: expected an object, got {type(e).__name__}")
-    has10, has17 = "keypoints" in e, "coco_keypoints" in e
-    if has10 == has17:
+def _keypoint_list(e: dict, key: str, n: int, where: str) -> np.ndarray | None:
+    """``e[key]`` as (n, 3) floats; None when the key is absent or holds an empty list."""
+    if key not in e:
+        return None
+    raw = e[key]
+    if not isinstance(raw, (list, tuple, np.ndarray)):
         raise ValueError(
-            f"{where}: give exactly one of 'keypoints' (10 x (x, y, v), MVOR order) "
-            f"or 'coco_keypoints' (17 x (x, y, v))"
+            f"{where}: '{key}' must be a list of {3 * n} numbers ({n} x (x, y, v)), "
+            f"got {type(raw).__name__}"
         )
-    key, n = ("keypoints", NUM_JOINTS) if has10 else ("coco_keypoints", 17)
+    if len(raw) == 0:
+        return None
     try:
-        kp = np.asarray(e[key], np.float64).reshape(-1)
+        kp = np.asarray(raw, np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise ValueError(f"{where}: '{key}' is not a list of numbers") from None
     if kp.size != 3 * n:
         raise ValueError(
             f"{where}: '{key}' must have {3 * n} values ({n} x (x, y, v)), got {kp.size}"
         )
-    xy = kp.reshape(n, 3)[:, :2].copy()
+    return kp.reshape(n, 3)
+
+
+def _parse_detection(e: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(joints10 (10, 2) NaN = absent, box points (K, 2)) of one detection entry.
+
+    ``coco_keypoints`` wins over ``keypoints`` when both hold values (MVOR's published
+    result files carry both and MVOR's script reads the COCO ones); an empty list counts as
+    absent. Both keys are checked for their length when present.
+    """
+    if not isinstance(e, dict):
+        raise ValueError(f"{where}: expected an object, got {type(e).__name__}")
+    kp10 = _keypoint_list(e, "keypoints", NUM_JOINTS, where)
+    kp17 = _keypoint_list(e, "coco_keypoints", 17, where)
+    if kp17 is not None:
+        key, kp = "coco_keypoints", kp17
+    elif kp10 is not None:
+        key, kp = "keypoints", kp10
+    else:
+        raise ValueError(
+            f"{where}: no keypoints: give 'keypoints' (10 x (x, y, v), MVOR order) or "
+            f"'coco_keypoints' (17 x (x, y, v)); both are missing or empty"
+        )
+    xy = kp[:, :2].copy()
     xy[(xy[:, 0] == 0) & (xy[:, 1] == 0)] = np.nan
     if not np.all(np.isfinite(xy) | np.isnan(xy)):
         raise ValueError(f"{where}: '{key}' has infinite coordinates")
-    joints = xy if has10 else coco17_to_mvor10_eval(xy)
+    joints = xy if kp is kp10 else coco17_to_mvor10_eval(xy)
     return joints, xy
 
 
@@ -449,6 +481,94 @@ def predictions3d_from_arrays(
     return out
 
 
+#: the accepted ``keypoints3D`` layouts: (points, values per point) → description.
+_LAYOUTS3D = {
+    (NUM_JOINTS, 3): "10 x (X, Y, Z)",
+    (NUM_JOINTS, 4): "10 x (X, Y, Z, v)",
+    (MVOR_NUM_POINTS3D, 4): f"MVOR's {MVOR_NUM_POINTS3D} x (X, Y, Z, v)",
+}
+_LAYOUTS3D_TEXT = (
+    "10 x (X, Y, Z) as 30 numbers or ten [X, Y, Z] lists, 10 x (X, Y, Z, v) as 40 numbers "
+    "or ten [X, Y, Z, v] lists, or MVOR's annotation layout 12 x (X, Y, Z, v) as 48 numbers "
+    "or twelve [X, Y, Z, v] lists"
+)
+
+
+def _number(c, where: str) -> float:
+    if c is None:
+        return np.nan
+    if isinstance(c, bool) or not isinstance(c, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where}: {c!r} is not a number")
+    return float(c)
+
+
+def parse_keypoints3d(raw, where: str = "keypoints3D") -> np.ndarray:
+    """The 10 joints of one 3D skeleton from any of the accepted ``keypoints3D`` layouts.
+
+    Layouts (the shape decides; nothing else is guessed):
+
+    * 30 numbers or ten ``[X, Y, Z]`` lists: 10 x (X, Y, Z) in MVOR joint order;
+    * 40 numbers or ten ``[X, Y, Z, v]`` lists: 10 x (X, Y, Z, v), ``v`` the visibility;
+    * 48 numbers or twelve ``[X, Y, Z, v]`` lists: MVOR's annotation layout (12 points, only
+      the first 10 are joints; the two extra points are ignored, as MVOR's tools do).
+
+    A coordinate given as null (None) or NaN, a joint at (0, 0, 0), a joint given as null in
+    a list-of-lists layout, and a joint with ``v`` <= 0 or null are missing.
+
+    Args:
+      raw: the ``keypoints3D`` value (a JSON list, or a NumPy array of one of those shapes).
+      where: text naming the entry in error messages.
+
+    Returns:
+      (10, 3) float64 millimetres, NaN rows for missing joints.
+
+    Raises:
+      ValueError: naming ``where`` and the shape for any other shape (a list mixing numbers
+        and lists, lists of different lengths, 36 numbers, ...), a non-number or an
+        infinite value.
+    """
+    if isinstance(raw, np.ndarray):
+        raw = raw.tolist()
+    if not isinstance(raw, (list, tuple)):
+        raise ValueError(f"{where}: expected a list ({_LAYOUTS3D_TEXT}), got {type(raw).__name__}")
+    nested = [isinstance(c, (list, tuple)) for c in raw]
+    if any(nested) and not all(n or c is None for n, c in zip(nested, raw)):
+        raise ValueError(
+            f"{where}: mixes numbers and lists ({len(raw)} entries); expected {_LAYOUTS3D_TEXT}"
+        )
+    if any(nested):
+        widths = sorted({len(c) for c in raw if c is not None})
+        if len(widths) != 1 or (len(raw), widths[0]) not in _LAYOUTS3D:
+            shape = (
+                f"({len(raw)}, {widths[0]})"
+                if len(widths) == 1
+                else (f"{len(raw)} lists of lengths {widths}")
+            )
+            raise ValueError(
+                f"{where}: shape {shape} is not an accepted layout; expected {_LAYOUTS3D_TEXT}"
+            )
+        width = widths[0]
+        rows = [[None] * width if c is None else list(c) for c in raw]
+    else:
+        width = {3 * NUM_JOINTS: 3, 4 * NUM_JOINTS: 4, 4 * MVOR_NUM_POINTS3D: 4}.get(len(raw))
+        if width is None:
+            raise ValueError(
+                f"{where}: {len(raw)} numbers is not an accepted layout; expected {_LAYOUTS3D_TEXT}"
+            )
+        rows = [list(raw[i : i + width]) for i in range(0, len(raw), width)]
+    pts = np.array(
+        [[_number(c, f"{where}[point {k}]") for c in row] for k, row in enumerate(rows)]
+    )[:NUM_JOINTS]
+    if np.isinf(pts).any():
+        raise ValueError(f"{where}: infinite coordinates")
+    joints = pts[:, :3].copy()
+    missing = np.isnan(joints).any(1) | np.all(joints == 0, axis=1)
+    if width == 4:
+        missing |= ~(pts[:, 3] > 0)  # v <= 0 or NaN
+    joints[missing] = np.nan
+    return joints
+
+
 class _Pred3D:
     __slots__ = ("frame_id", "joints", "valid", "score", "support", "index")
 
@@ -473,19 +593,7 @@ def _parse_predictions3d(ds: MVORDataset, predictions, need_support: bool) -> li
             raise ValueError(
                 f"{where}: image_ids {fid!r} is not a frame of the ground truth {ds.source}"
             )
-        raw = e["keypoints3D"]
-        if not isinstance(raw, list) or len(raw) != 3 * NUM_JOINTS:
-            n = len(raw) if isinstance(raw, list) else type(raw).__name__
-            raise ValueError(
-                f"{where}: 'keypoints3D' must have {3 * NUM_JOINTS} values "
-                f"({NUM_JOINTS} x (X, Y, Z) mm), got {n}"
-            )
-        try:
-            kp = np.array([np.nan if c is None else float(c) for c in raw]).reshape(NUM_JOINTS, 3)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}: 'keypoints3D' holds a non-number") from None
-        if np.isinf(kp).any():
-            raise ValueError(f"{where}: 'keypoints3D' has infinite coordinates")
+        kp = parse_keypoints3d(e["keypoints3D"], f"{where}: 'keypoints3D'")
         valid = ~np.isnan(kp).any(1) & ~np.all(kp == 0, axis=1)
         support = 0
         if need_support or "support" in e:

@@ -298,9 +298,12 @@ def test_pck_bad_input():
         pck2d(gt, [det(0, np.ones(27))])
     with pytest.raises(ValueError, match="'coco_keypoints' must have 51 values"):
         pck2d(gt, [det(0, np.ones(30), key="coco_keypoints")])
-    both = det(0, person()) | {"coco_keypoints": [0] * 51}
-    with pytest.raises(ValueError, match="exactly one of"):
-        pck2d(gt, [both])
+    with pytest.raises(ValueError, match=r"\[0\]: no keypoints: .*both are missing or empty"):
+        pck2d(gt, [det(0, []) | {"coco_keypoints": []}])
+    with pytest.raises(ValueError, match=r"\[0\]: 'keypoints' must have 30 values .*got 27"):
+        pck2d(gt, [det(0, np.ones(27)) | {"coco_keypoints": [1.0] * 51}])
+    with pytest.raises(ValueError, match="'coco_keypoints' must be a list of 51 numbers"):
+        pck2d(gt, [det(0, person()) | {"coco_keypoints": "none"}])
     with pytest.raises(ValueError, match="missing key 'score'"):
         pck2d(gt, [{"image_id": image_id_of(1, 1, 0), "keypoints": [1] * 30}])
     with pytest.raises(ValueError, match="must be a JSON list"):
@@ -309,6 +312,89 @@ def test_pck_bad_input():
         pck2d(gt_json([[None]]), [])
     with pytest.raises(ValueError, match="missing key 'annotations3D'"):
         pck2d({k: v for k, v in gt.items() if k != "annotations3D"}, [])
+
+
+def mvor_to_coco17(kp10: np.ndarray, conf) -> np.ndarray:
+    """(17, 3) COCO keypoints whose MVOR conversion gives back ``kp10``'s joints (its neck must
+    be the shoulder mid-point): both eyes on the head, no nose, ears, knees or ankles."""
+    coco = np.zeros((17, 3))
+    coco[[1, 2], :2] = kp10[0, :2]
+    for c, m in zip((5, 6, 7, 8, 9, 10, 11, 12), (2, 3, 6, 7, 8, 9, 4, 5)):
+        coco[c, :2] = kp10[m, :2]
+    coco[[1, 2, *range(5, 13)], 2] = conf
+    return coco
+
+
+def published_entry(style: str, image_index: int, coco: np.ndarray, kp10, score) -> dict:
+    """One entry in the layout of MVOR's ``detections_results/*_kps.json`` (key order too)."""
+    iid = image_id_of(1, 1, image_index)
+    kp = [] if kp10 is None else np.asarray(kp10, np.float64).reshape(-1).tolist()
+    if style == "openpose":  # float confidences, string category, both keypoint lists filled
+        return {
+            "coco_keypoints": coco.reshape(-1).tolist(),
+            "score": score,
+            "image_id": iid,
+            "keypoints": kp,
+            "category_id": "1",
+        }
+    # rtpose: integer pixels, integer category, empty MVOR keypoints, scores in the hundreds
+    return {
+        "image_id": iid,
+        "category_id": 1,
+        "keypoints": kp,
+        "score": score,
+        "coco_keypoints": np.round(coco).astype(int).reshape(-1).tolist(),
+    }
+
+
+@pytest.mark.parametrize("style", ["openpose", "rtpose"])
+def test_pck_reads_mvor_published_result_files(tmp_path, style):
+    from mvpose_jax.evaluate import main
+
+    rng = np.random.default_rng(7)
+    people = []
+    for _ in range(3):
+        p = np.round(person(rng))
+        p[1, :2] = (p[2, :2] + p[3, :2]) / 2  # neck on the shoulder mid-point, as COCO's
+        people.append(p)
+    gt = gt_json([[people[0]], [people[1]], [people[2]]])
+    far = people[0].copy()
+    far[:, 0] += 400  # 'keypoints' nowhere near the person: only coco_keypoints can match
+    entries = [
+        published_entry(style, 0, mvor_to_coco17(people[0], 0.8), far, 0.48),
+        published_entry(style, 1, mvor_to_coco17(people[1], 1), None, 172.9),
+        published_entry(style, 2, mvor_to_coco17(people[2], 0.3), people[2], 489.3),
+    ]
+    path = tmp_path / f"{style}_kps.json"
+    path.write_text(json.dumps(entries))
+    res = pck2d(gt, path)
+    assert res["mean"] == 100.0 and res["num_matched"] == 3
+    # the same as giving only the COCO keypoints; reading 'keypoints' would lose person 0
+    only_coco = [{k: v for k, v in e.items() if k != "keypoints"} for e in entries]
+    assert pck2d(gt, only_coco) == res
+    assert pck2d(gt, [e | {"coco_keypoints": []} for e in entries[::2]])["num_matched"] == 1
+    assert main(["pck2d", "--gt", str(_write(tmp_path, gt)), "--dt", str(path)]) == 0
+
+
+def _write(tmp_path, data) -> Path:
+    path = tmp_path / "gt.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(
+    "scores", [(150.0, 300.0), (0.15, 0.3), (-1 / 150, -1 / 300), (-300.0, 1e6)]
+)
+def test_pck_score_scale_does_not_matter_only_order(scores):
+    p = np.round(person(np.random.default_rng(8)))
+    gt = gt_json([[p]])
+    off = p.copy()
+    off[:, :2] += 35  # still covers > 0.3 of the person's box, every joint wrong
+    dets = [det(0, off, scores[0]), det(0, p, scores[1])]  # the better one listed second
+    res = pck2d(gt, dets)
+    assert res["mean"] == 100.0
+    flipped = [det(0, off, scores[1]), det(0, p, scores[0])]
+    assert pck2d(gt, flipped)["mean"] == 0.0
 
 
 def test_detections_from_arrays_round_trip():
@@ -510,8 +596,8 @@ def test_predictions3d_from_arrays_and_bad_input():
     assert res["groups"]["2"]["parts"]["Wrist"]["n"] == 1
     with pytest.raises(ValueError, match="image_ids '1_2' is not a frame of the ground truth"):
         errors3d(gt, [pred3(0, A) | {"image_ids": "1_2"}])
-    with pytest.raises(ValueError, match="'keypoints3D' must have 30 values"):
-        detect3d(gt, [pred3(0, A) | {"keypoints3D": [1.0] * 40}])
+    with pytest.raises(ValueError, match=r"\[0\]: 'keypoints3D': 36 numbers is not an accepted"):
+        detect3d(gt, [pred3(0, A) | {"keypoints3D": [1.0] * 36}])
     with pytest.raises(ValueError, match="missing key 'support'"):
         errors3d(gt, [{k: v for k, v in pred3(0, A).items() if k != "support"}])
     detect3d(gt, [{k: v for k, v in pred3(0, A).items() if k != "support"}])
@@ -521,6 +607,64 @@ def test_predictions3d_from_arrays_and_bad_input():
         detect3d(gt, [pred3(0, A, float("nan"))])
     with pytest.raises(ValueError, match=r"expected joints \(N, 10, 3\)"):
         predictions3d_from_arrays(fid, A[None, :5], valid, np.ones(1), np.ones(1))
+
+
+def keypoints3d_layouts(joints: np.ndarray, missing: int) -> dict[str, list]:
+    """One skeleton (10, 3) with joint ``missing`` absent, in every accepted layout."""
+    rows3 = [None if j == missing else joints[j].tolist() for j in range(NUM_JOINTS)]
+    flat3 = [None if r is None else c for r in rows3 for c in (r or [None] * 3)]
+    # with v: the missing joint keeps finite coordinates and says v = 0
+    rows4 = [[*joints[j].tolist(), 0.0 if j == missing else 2.0] for j in range(NUM_JOINTS)]
+    extra = [[1.0, 2.0, 3.0, 2.0], [4.0, 5.0, 6.0, 1.0]]  # MVOR's two extra points: ignored
+    return {
+        "flat 30": flat3,
+        "ten triples": rows3,
+        "flat 40": [c for r in rows4 for c in r],
+        "ten 4-lists": rows4,
+        "flat 48 (MVOR)": [c for r in rows4 + extra for c in r],
+        "twelve 4-lists (MVOR)": rows4 + extra,
+    }
+
+
+def test_keypoints3d_layouts_give_the_same_skeleton_and_metrics():
+    from mvpose_jax.evaluate import parse_keypoints3d
+
+    A = skel()
+    P = A + np.random.default_rng(2).normal(0, 30, A.shape)
+    gt = gt_json(frames3d=[[A]])
+    want = P.copy()
+    want[7] = np.nan
+    results = {}
+    for name, kp in keypoints3d_layouts(P, missing=7).items():
+        np.testing.assert_array_equal(parse_keypoints3d(kp), want, err_msg=name)
+        entry = pred3(0, A) | {"keypoints3D": json.loads(json.dumps(kp))}
+        results[name] = (errors3d(gt, [entry]), detect3d(gt, [entry]))
+        assert results[name][0]["all"]["parts"]["Elbow"]["n"] == 1, name  # joint 7 missing
+    first = next(iter(results.values()))
+    assert all(r == first for r in results.values())
+    np.testing.assert_array_equal(parse_keypoints3d(np.asarray(P)), P)  # an array works too
+
+
+@pytest.mark.parametrize(
+    "kp,message",
+    [
+        ([[0.0] * 10] * 3, r"shape \(3, 10\) is not an accepted layout"),
+        ([[1.0, 2.0, 3.0]] * 5 + [[1.0, 2.0, 3.0, 2.0]] * 5, r"10 lists of lengths \[3, 4\]"),
+        ([[1.0, 2.0, 3.0]] * 12, r"shape \(12, 3\) is not an accepted layout"),
+        ([1.0] * 36, "36 numbers is not an accepted layout"),
+        ([1.0] * 120, "120 numbers is not an accepted layout"),
+        ([[1.0, 2.0, 3.0]] * 9 + [4.0], "mixes numbers and lists"),
+        ([1.0] * 29 + ["7"], r"\[point 9\]: '7' is not a number"),
+        ([1.0] * 29 + [float("inf")], "infinite coordinates"),
+        ({"x": 1}, "expected a list .*got dict"),
+    ],
+)
+def test_keypoints3d_ambiguous_or_malformed_layouts_are_refused(kp, message):
+    gt = gt_json(frames3d=[[skel()]])
+    good = pred3(0, skel())
+    for evaluate in (errors3d, detect3d):
+        with pytest.raises(ValueError, match=r"<predictions>\[1\]: 'keypoints3D'.*" + message):
+            evaluate(gt, [good, good | {"keypoints3D": kp}])
 
 
 # ============================================================================= MVOR sample
@@ -611,3 +755,18 @@ def test_cli(tmp_path):
     bad.write_text(json.dumps([{"image_id": 777, "score": 1, "keypoints": [1] * 30}]))
     r = run_cli("pck2d", "--gt", gt_path, "--dt", bad)
     assert r.returncode == 2 and "image_id 777 is not an image of the ground truth" in r.stderr
+
+
+def test_sample_3d_ground_truth_as_predictions_in_mvor_layout(mvor_sample):
+    """The sample's own ``keypoints3D`` (MVOR's 12 x (X, Y, Z, v), 48 numbers) read as
+    predictions give zero error for every matched joint."""
+    raw = json.loads(Path(mvor_sample).read_text())
+    preds = [
+        {"image_ids": a["image_ids"], "keypoints3D": a["keypoints3D"], "score": 1.0, "support": 3}
+        for a in raw["annotations3D"]
+    ]
+    assert {len(p["keypoints3D"]) for p in preds} == {48}
+    res = errors3d(mvor_sample, preds)
+    assert res["num_matched"] == len(preds) == res["num_gt"]
+    assert res["all"]["parts"]["avg"]["mean"] == 0.0
+    assert detect3d(mvor_sample, preds)["ap"] == 1.0
