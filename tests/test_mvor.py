@@ -245,6 +245,62 @@ def test_lazy_reading_and_missing_image(tmp_path):
     assert no_root[1].color is None
 
 
+def _two_day_dataset(out):
+    rng = np.random.default_rng(9)
+    rig = make_test_rig(9)
+    with MVORWriter(out) as w:
+        for day in (1, 2):
+            for idx in range(2):
+                w.add(make_frame(rng, rig, day, idx))
+    return out / "annotations/mvor.json"
+
+
+def test_root_without_the_layout_is_refused_when_opened(tmp_path, monkeypatch):
+    ann = _two_day_dataset(tmp_path / "ds")
+    ds_dir = tmp_path / "ds"
+    # one folder too deep / too shallow: the message names the folder and the right root
+    with pytest.raises(
+        ValueError,
+        match=rf"colour folder {ds_dir}/day1/day1/cam1/color not "
+        rf"found .*pass root={ds_dir}$",
+    ):
+        load_mvor(ann, root=ds_dir / "day1")
+    with pytest.raises(
+        ValueError,
+        match=rf"colour folder {tmp_path}/day1/cam1/color not found"
+        rf".*it is under {ds_dir}: pass root={ds_dir}$",
+    ):
+        load_mvor(ann, root=tmp_path)
+    with pytest.raises(ValueError, match=rf"image root {tmp_path}/nope is not a folder"):
+        load_mvor(ann, root=tmp_path / "nope")
+    # opening reads no image
+    import cv2
+
+    def no_reads(*args, **kwargs):
+        raise AssertionError("an image was read while opening the dataset")
+
+    monkeypatch.setattr(cv2, "imread", no_reads)
+    assert len(load_mvor(ann, root=ds_dir)) == 4
+    monkeypatch.undo()
+    # a camera's depth folder missing, then present but without any of the named files
+    (ds_dir / "day2/cam3/depth").rename(ds_dir / "day2/cam3/depth_x")
+    with pytest.raises(ValueError, match=rf"depth folder {ds_dir}/day2/cam3/depth not found"):
+        load_mvor(ann, root=ds_dir)
+    (ds_dir / "day2/cam3/depth").mkdir()
+    with pytest.raises(
+        ValueError,
+        match=rf"depth folder {ds_dir}/day2/cam3/depth holds none of "
+        "the 2 images the annotations name there",
+    ):
+        load_mvor(ann, root=ds_dir)
+    # check_root=False opens it; the missing images show when their frames are loaded
+    ds = load_mvor(ann, root=ds_dir, check_root=False)
+    assert ds[0].color is not None
+    with pytest.raises(FileNotFoundError, match="day2/cam3/depth/000000.png"):
+        ds[2]
+    assert len(load_mvor(ann)) == 4  # without a root nothing is checked
+
+
 def test_bad_image_files(tmp_path):
     rng = np.random.default_rng(5)
     rig = make_test_rig(5)

@@ -34,7 +34,10 @@ Annotation file keys used here (format of MVOR's ``camma_mvor_2018.json``):
   single form when every day shares one calibration, else the list form with ``day_ids``.
 
 Reading is lazy: the annotation file is parsed (and checked) at load time, the PNGs of a
-frame only when that frame is requested.
+frame only when that frame is requested. An image root is checked at load time too: the
+``dayN/camM/{color,depth}`` folders the images name must exist under it and hold some of
+their files (a root one folder too deep or too shallow is refused, naming the folder looked
+for), without reading any image.
 """
 
 from __future__ import annotations
@@ -379,8 +382,24 @@ class MVORDataset:
     """
 
     def __init__(
-        self, data: dict, *, root: str | os.PathLike | None = None, source: str = "<memory>"
+        self,
+        data: dict,
+        *,
+        root: str | os.PathLike | None = None,
+        source: str = "<memory>",
+        check_root: bool = True,
     ):
+        """
+        Args:
+          data: the parsed annotation file.
+          root: the image root, or None.
+          source: the file's name in error messages.
+          check_root: with a ``root``, check the image layout now (:meth:`check_root`).
+
+        Raises:
+          ValueError: naming the file and key for malformed content, and (``check_root``)
+            naming the folder looked for when ``root`` does not hold the images' layout.
+        """
         self.json = data
         self.root = None if root is None else Path(root)
         self.source = str(source)
@@ -438,6 +457,8 @@ class MVORDataset:
         self._rigs: dict[int, Rig] = {}
         for day in self.days:  # checks every calibration in use now, not at first access
             self.rig_for(self._first_frame_of_day(day))
+        if self.root is not None and check_root:
+            self.check_root()
 
     # -- parsing helpers
     @staticmethod
@@ -666,7 +687,62 @@ class MVORDataset:
         d["multiview_images"] = [e for e in self.json["multiview_images"] if str(e["id"]) in fids]
         d["annotations"] = [e for e in self.json["annotations"] if int(e["image_id"]) in iids]
         d["annotations3D"] = [e for e in self.json["annotations3D"] if str(e["image_ids"]) in fids]
-        return MVORDataset(d, root=self.root, source=source)
+        return MVORDataset(d, root=self.root, source=source, check_root=False)
+
+    def check_root(self) -> None:
+        """Checks that ``root`` holds the folders (and some of the files) the images name.
+
+        For every folder the colour images live in (``dayN/camM/color`` in MVOR) the folder
+        and its ``depth`` twin must exist under ``root`` and hold at least one of the images
+        the annotations name there. No image is read, and a folder is listed only as far as
+        its first named file, so opening a dataset stays cheap; single missing images are
+        reported when their frame is loaded.
+
+        Raises:
+          ValueError: naming the folder looked for (and, when the layout sits one level
+            above or below ``root``, the root that holds it).
+        """
+        root = self._root_required()
+        if not root.is_dir():
+            raise ValueError(f"{self.source}: image root {root} is not a folder")
+        groups: dict[tuple[str, str], list[str]] = {}
+        for info in self.images.values():
+            color = Path(info.file_name)
+            depth = Path(info.depth_file_name)
+            groups.setdefault((str(color.parent), str(depth.parent)), []).append(info.file_name)
+        for (color_dir, depth_dir), names in sorted(groups.items()):
+            for kind, folder, files in (
+                ("colour", color_dir, names),
+                ("depth", depth_dir, [depth_file_name(n) for n in names]),
+            ):
+                path = root / folder
+                if not path.is_dir():
+                    raise ValueError(
+                        f"{self.source}: the image root {root} does not hold the images' "
+                        f"layout: {kind} folder {path} not found (from file_name "
+                        f"{names[0]!r}); root must be the folder holding "
+                        f"{Path(folder).parts[0]}/{self._root_hint(root, folder)}"
+                    )
+                if not any((root / f).is_file() for f in files):
+                    raise ValueError(
+                        f"{self.source}: {kind} folder {path} holds none of the "
+                        f"{len(files)} images the annotations name there (e.g. "
+                        f"{Path(files[0]).name})"
+                    )
+
+    @staticmethod
+    def _root_hint(root: Path, folder: str) -> str:
+        """'; found under X: pass root=X' when ``folder`` sits under a parent or a child of
+        ``root`` (a root one level off), else ''."""
+        candidates = [root.parent]
+        try:
+            candidates += sorted(p for p in root.iterdir() if p.is_dir())[:100]
+        except OSError:
+            pass
+        for cand in candidates:
+            if cand != root and (cand / folder).is_dir():
+                return f"; it is under {cand}: pass root={cand}"
+        return ""
 
     def _root_required(self) -> Path:
         if self.root is None:
@@ -689,7 +765,10 @@ class MVORDataset:
 
 
 def load_mvor(
-    annotations_path: str | os.PathLike, root: str | os.PathLike | None = None
+    annotations_path: str | os.PathLike,
+    root: str | os.PathLike | None = None,
+    *,
+    check_root: bool = True,
 ) -> MVORDataset:
     """Loads an MVOR annotation file.
 
@@ -697,10 +776,14 @@ def load_mvor(
       annotations_path: the JSON file (e.g. ``camma_mvor_2018.json``).
       root: the folder holding ``day1/ ... dayN/``; when given, frames carry their colour and
         depth images (read lazily, frame by frame), else ``color`` and ``depth`` are None.
+      check_root: with a ``root``, refuse it now unless it holds the folders the images
+        name (:meth:`MVORDataset.check_root`; no image is read).
 
     Raises:
       FileNotFoundError: when the file does not exist.
-      ValueError: naming the file and key for malformed content.
+      ValueError: naming the file and key for malformed content, or naming the folder
+        looked for when ``root`` does not hold the images' layout (e.g. a root one folder
+        too deep).
     """
     path = Path(annotations_path)
     if not path.is_file():
@@ -710,7 +793,7 @@ def load_mvor(
             data = json.load(f)
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
-    return MVORDataset(data, root=root, source=str(path))
+    return MVORDataset(data, root=root, source=str(path), check_root=check_root)
 
 
 # ----------------------------------------------------------------------------- writing
