@@ -28,7 +28,8 @@ import time
 
 import jax
 
-from mvpose_jax import pipeline, pipeline_runs, viz
+from experiments.common import load_config
+from mvpose_jax import pipeline, viz
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 PEOPLE = (1, 2, 3, 4, 6, 8)
@@ -44,7 +45,7 @@ def _render(out: pathlib.Path) -> dict[str, list[str]]:
     from mvpose_jax.data.mvor import MVORWriter
     from mvpose_jax.data.synthetic import generate as gen
 
-    scfg = pipeline.load_config(REPO / "configs" / "synthetic.py")
+    scfg = load_config(REPO / "configs" / "synthetic.py")
     scfg.camera.azimuths_deg = AZIMUTHS_6
     scfg.seed = 11
     rig = gen.dataset_rig(scfg)
@@ -128,7 +129,7 @@ def main(out_dir: pathlib.Path) -> dict:
         )
 
     models, model_note = _models()
-    cfg = pipeline.load_config(REPO / "configs" / "pipeline.py")
+    cfg = load_config(REPO / "configs" / "pipeline.py")
     pl = pipeline.Pipeline(cfg, **models)
 
     e2e = [views_of(f, 3) for f in ids["e2e"]]
@@ -139,7 +140,7 @@ def main(out_dir: pathlib.Path) -> dict:
     recs = pl.run(e2e, prior=False, refine=False)
     prior_note = "fitted on the end-to-end frames"
     try:
-        forest, counts = pipeline_runs.fit_prior(recs, ds, cfg.prior.forest)
+        forest, counts = pipeline.fit_prior(recs, ds, cfg.prior.forest)
         pl.set_forest(forest)
     except ValueError as exc:
         prior_note = f"not run: {exc}"

@@ -7,21 +7,60 @@
 Interrupted runs continue where they stopped (``results.jsonl`` in the output folder).
 """
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+import pathlib
 
-from mvpose_jax.pipeline_runs import run_experiment
+import jax
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/pipeline.py", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "output folder (default: config.output)")
+from experiments import common
+from mvpose_jax import distributed, pipeline
 
 
-def main(argv):
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
-    run_experiment(_CONFIG.value, _WORKDIR.value)
+def run_experiment(config, workdir: str | None = None) -> dict:
+    """``experiments/run_pipeline.py``: the pipeline on ``config.data`` with metrics.
+
+    With ``data.train_days`` set, the prior and part lengths are fitted on those days and
+    the remaining days (or ``data.days``) are the test frames; otherwise the shipped
+    models are used as they are (``models.prior`` must then name a forest, or the prior is
+    skipped when ``stages.prior`` is False).
+    """
+    distributed.initialize_distributed(config.distributed)
+    workdir = pathlib.Path(workdir or config.output)
+    ds = pipeline.open_dataset(config.data.annotations, config.data.root)
+    train_days = [int(d) for d in config.data.train_days]
+    test_days = [int(d) for d in (config.data.days or [d for d in ds.days if d not in train_days])]
+    if not test_days:
+        raise ValueError(
+            f"no test days: the dataset has days {ds.days} and train_days {train_days}"
+        )
+    test_ds = ds.split(test_days)
+    train_ds = ds.split(train_days) if train_days else None
+    if config.data.max_frames:
+        keep = set(test_ds.frame_ids[: int(config.data.max_frames)])
+        test_ds = test_ds.subset(keep)
+    pl = common.build_pipeline(config)
+    metrics = common.train_and_test(
+        pl, train_ds, test_ds, workdir, config, progress=bool(config.runner.progress)
+    )
+    if jax.process_index() == 0:
+        metrics["dataset"] = {
+            "annotations": str(config.data.annotations),
+            "test_days": test_days,
+            "train_days": train_days,
+        }
+        metrics["figures"] = common.run_figures(
+            test_ds, workdir, metrics, num_frames=int(config.figures.num_frames)
+        )
+        metrics["config"] = config.to_dict()
+        common.write_json(workdir / "metrics.json", common.short_metrics(metrics))
+        print(
+            pipeline.format_report(
+                metrics, f"Pipeline on {config.data.annotations} (days {test_days})"
+            )
+        )
+    return metrics
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run_script(
+        run_experiment, "configs/pipeline.py", None, "output folder (default: config.output)"
+    )

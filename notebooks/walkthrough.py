@@ -42,13 +42,14 @@ while not (REPO / "configs").is_dir() and REPO != REPO.parent:
     REPO = REPO.parent
 sys.path.insert(0, str(REPO))
 
-from mvpose_jax import geometry, pipeline, pipeline_runs, viz  # noqa: E402
+from experiments import common  # noqa: E402
+from mvpose_jax import geometry, pipeline, viz  # noqa: E402
 
 SMOKE = os.environ.get("MVPOSE_SMOKE", "") not in ("", "0")
 OUT = pathlib.Path(os.environ.get("MVPOSE_OUT", REPO / "outputs" / "walkthrough"))
 OUT.mkdir(parents=True, exist_ok=True)
 
-config = pipeline.load_config(REPO / "configs" / "demo.py", "smoke" if SMOKE else None)
+config = common.load_config(REPO / "configs" / "demo.py", "smoke" if SMOKE else None)
 config.synthetic.out = str(OUT / "data")
 for key, env in (
     ("detector", "MVPOSE_DETECTOR"),
@@ -78,7 +79,7 @@ def show(fig, name):
 # annotation file exactly as the public MVOR dataset does. Real MVOR loads the same way.
 
 # %%
-ann = pipeline_runs.synthetic_dataset(config.synthetic, progress=False)
+ann = common.synthetic_dataset(config.synthetic, progress=False)
 ds = pipeline.open_dataset(str(ann))
 train_ds = ds.split(list(config.train_days))
 test_ds = ds.split(list(config.test_days))
@@ -181,7 +182,7 @@ train_records = pl.run(
     [pipeline.load_frame(ds, f) for f in train_ds.frame_ids], prior=False, refine=False
 )
 try:
-    forest, counts = pipeline_runs.fit_prior(train_records, train_ds, cfg.prior.forest)
+    forest, counts = pipeline.fit_prior(train_records, train_ds, cfg.prior.forest)
     pl.set_forest(forest)
     print("prior fitted on", counts)
 except ValueError as exc:  # too few training skeletons of one of the classes
@@ -224,7 +225,7 @@ if len(final):
         ),
         "03_projected",
     )
-    gt = pipeline_runs._gt_room(ds, frame_id)
+    gt = common.gt_room(ds, frame_id)
     n = len(final)
     show(
         viz.plot_skeletons_3d(

@@ -16,7 +16,7 @@ def _models(tmp_path) -> dict:
     assets = REPO / "mvpose_jax" / "assets"
     if (assets / "detector_rgbd").is_dir() and (assets / "pictorial_rgbd").is_dir():
         return {}
-    sys.path.insert(0, str(REPO / "tests"))
+    sys.path.insert(0, str(REPO / "tests" / "pipeline"))
     try:
         import ml_collections
         from test_pipeline_e2e import tiny_detector

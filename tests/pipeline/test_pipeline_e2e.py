@@ -14,11 +14,12 @@ import ml_collections
 import numpy as np
 import pytest
 
+from experiments.common import load_config, make_figures
 from mvpose_jax import geometry, pipeline
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.skeleton import NUM_JOINTS
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 W, H = 80, 64
 
 
@@ -118,7 +119,7 @@ def tiny_pipeline(mesh=None, **overrides):
     from mvpose_jax import pictorial
     from mvpose_jax.prior import NUM_FEATURES, AutoContextForest
 
-    cfg = pipeline.load_config(REPO / "configs" / "pipeline.py", "smoke")
+    cfg = load_config(REPO / "configs" / "pipeline.py", "smoke")
     cfg.pictorial.threshold = -1e9  # decode every root state the NMS leaves
     cfg.prior.threshold = 0.0
     cfg.prior.layer = 0
@@ -252,18 +253,14 @@ def test_dataset_run_resumes_and_predictions_are_read_by_the_cli(tiny, tmp_path)
 
 def test_pipeline_config_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown variant"):
-        pipeline.load_config(REPO / "configs" / "pipeline.py", "nope")
+        load_config(REPO / "configs" / "pipeline.py", "nope")
     with pytest.raises(FileNotFoundError, match="config file not found"):
-        pipeline.load_config(tmp_path / "none.py")
-    if pipeline.available_stages()["refine"] is not None:
-        pytest.skip("refinement stage not available")
+        load_config(tmp_path / "none.py")
     with pytest.raises(ValueError, match="part_lengths must have 9"):
         tiny_pipeline(**{"refine.part_lengths": (1.0, 2.0)})
 
 
 def test_prior_training_labels_and_fit(tmp_path):
-    from mvpose_jax import pipeline_runs
-
     frames = tiny_frames(4, seed=30)
     ann = _write_dataset(tmp_path / "ds", frames)
     ds = pipeline.open_dataset(str(ann))
@@ -287,38 +284,36 @@ def test_prior_training_labels_and_fit(tmp_path):
                     }
                 )
         records.append({"frame_id": f.frame_id, "detections2d": dets})
-    x, y, groups = pipeline_runs.prior_training_set(records, ds)
+    x, y, groups = pipeline.prior_training_set(records, ds)
     assert x.shape[0] == 24 and y.tolist() == [True, False] * 12
     assert groups.tolist() == sorted(groups.tolist()) and len(set(groups.tolist())) == 4
-    cfg = pipeline.load_config(REPO / "configs" / "pipeline.py", "smoke")
-    forest, counts = pipeline_runs.fit_prior(records, ds, cfg.prior.forest)
+    cfg = load_config(REPO / "configs" / "pipeline.py", "smoke")
+    forest, counts = pipeline.fit_prior(records, ds, cfg.prior.forest)
     assert forest.is_fitted and counts["positive_rate"] == 0.5 and counts["num_frames"] == 4
     p = forest.predict_proba(x[:2], layer=None)
     assert p.shape == (2,)
     for d in (r for rec in records for r in rec["detections2d"]):
         d["keypoints"] = (np.asarray(d["keypoints"]) + 500.0).tolist()
     with pytest.raises(ValueError, match="all negative"):
-        pipeline_runs.fit_prior(records, ds, cfg.prior.forest)
+        pipeline.fit_prior(records, ds, cfg.prior.forest)
     with pytest.raises(ValueError, match="no single-view skeletons"):
-        pipeline_runs.prior_training_set([{"frame_id": "x", "detections2d": []}], ds)
+        pipeline.prior_training_set([{"frame_id": "x", "detections2d": []}], ds)
 
 
 def test_evaluate_records_report_and_figures(tiny, tmp_path):
-    from mvpose_jax import pipeline_runs
-
     frames = tiny_frames(2, seed=40)
     ann = _write_dataset(tmp_path / "ds", frames)
     ds = pipeline.open_dataset(str(ann))
     pipeline.run_dataset(tiny, ds, tmp_path / "run", progress=False)
     recs = pipeline.collect_results(tmp_path / "run")
-    m = pipeline_runs.evaluate_records(ds, recs, tmp_path / "run")
+    m = pipeline.evaluate_records(ds, recs, tmp_path / "run")
     assert m["num_frames"] == 2 and m["pck2d"]["num_persons"] == 6
     assert m["detect3d"]["num_gt"] == 2
     assert m["stages"][:2] == ["detector", "pictorial"]
-    text = pipeline_runs.format_report(m, "tiny")
+    text = pipeline.format_report(m, "tiny")
     assert "Single-view PCK" in text and "3D detection" in text
     assert ("After multi-view refinement" in text) == ("refine" in m["stages"])
-    paths = pipeline_runs.make_figures(ds, recs, tmp_path / "fig", m, num_frames=1)
+    paths = make_figures(ds, recs, tmp_path / "fig", m, num_frames=1)
     assert paths and all(pathlib.Path(p).stat().st_size > 0 for p in paths)
 
 

@@ -12,7 +12,7 @@ import pytest
 from mvpose_jax import distributed
 
 HERE = pathlib.Path(__file__).resolve().parent
-REPO = HERE.parent
+REPO = HERE.parents[1]
 
 _SCRIPT = r"""
 import sys

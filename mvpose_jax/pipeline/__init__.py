@@ -1,0 +1,59 @@
+"""The whole method as one function of multi-view RGB-D frames, and its resumable runner.
+
+* :mod:`~mvpose_jax.pipeline.frames` — :class:`FrameInput`, :func:`check_frame`,
+  :func:`open_dataset`, :func:`load_frame`.
+* :mod:`~mvpose_jax.pipeline.core` — :class:`Pipeline` (detector → pictorial structures →
+  prior → fusion → refinement) and :func:`score_map_energy_config`.
+* :mod:`~mvpose_jax.pipeline.results` — :func:`run_dataset` / :func:`run_batch` (durable,
+  resumable), the result files (:func:`export_predictions`) and their scores
+  (:func:`evaluate_records`, :func:`format_report`).
+* :mod:`~mvpose_jax.pipeline.training` — :func:`fit_prior` and :func:`gt_part_lengths` from
+  training results.
+
+The stages, the result format and the runner are described in docs/pipeline.md.
+"""
+
+from mvpose_jax.pipeline.assets import resolve_asset
+from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
+from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open_dataset, sub_rig
+from mvpose_jax.pipeline.results import (
+    RESULTS_NAME,
+    ResultsWriter,
+    RunSummary,
+    collect_results,
+    evaluate_records,
+    export_predictions,
+    format_report,
+    read_results,
+    results_path,
+    run_batch,
+    run_dataset,
+)
+from mvpose_jax.pipeline.training import fit_prior, gt_part_lengths, prior_training_set
+
+__all__ = [
+    "RESULTS_NAME",
+    "STAGES",
+    "FrameInput",
+    "Pipeline",
+    "ResultsWriter",
+    "RunSummary",
+    "StageTimes",
+    "check_frame",
+    "collect_results",
+    "evaluate_records",
+    "export_predictions",
+    "fit_prior",
+    "format_report",
+    "gt_part_lengths",
+    "load_frame",
+    "open_dataset",
+    "prior_training_set",
+    "read_results",
+    "resolve_asset",
+    "results_path",
+    "run_batch",
+    "run_dataset",
+    "score_map_energy_config",
+    "sub_rig",
+]

@@ -1,0 +1,497 @@
+"""The pipeline: the five stages composed into one function of multi-view RGB-D frames."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pickle
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from mvpose_jax import detector as det_mod
+from mvpose_jax import distributed, geometry
+from mvpose_jax import pictorial as ps_mod
+from mvpose_jax.data.types import Skeleton3D
+from mvpose_jax.detector.inputs import CELL_OFFSET
+from mvpose_jax.detector.model import OUTPUT_STRIDE, forward_logits, scores_from_logits
+from mvpose_jax.multiview import refine as refine_mod
+from mvpose_jax.multiview.fuse import fuse
+from mvpose_jax.pipeline.assets import resolve_asset
+from mvpose_jax.pipeline.frames import FrameInput, check_frame
+from mvpose_jax.prior import AutoContextForest, skeleton_features
+from mvpose_jax.skeleton import NUM_JOINTS
+
+__all__ = ["STAGES", "Pipeline", "StageTimes", "score_map_energy_config"]
+
+STAGES = ("detector", "pictorial", "prior", "fuse", "refine")
+
+
+def score_map_energy_config(scale: float) -> refine_mod.EnergyConfig:
+    """The refinement's reading of detector score maps made at input ``scale``.
+
+    Score cell (r, c) is centred at original-image pixel ((8c + 3.5) / scale,
+    (8r + 3.5) / scale): the detector's stride and cell offset in original pixels.
+    """
+    return refine_mod.EnergyConfig(stride=OUTPUT_STRIDE / scale, offset=CELL_OFFSET / scale)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Stages:
+    """The optional stages one call of :meth:`Pipeline.run` runs."""
+
+    prior: bool
+    refine: bool
+
+
+@dataclasses.dataclass
+class StageTimes:
+    """Wall-clock seconds spent per stage (accumulated over calls)."""
+
+    seconds: dict = dataclasses.field(
+        default_factory=lambda: {s: 0.0 for s in ("inputs",) + STAGES}
+    )
+
+    def add(self, stage: str, dt: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + float(dt)
+
+
+def _tolist(x) -> list:
+    return np.asarray(x, np.float64).round(3).tolist()
+
+
+class Pipeline:
+    """The composed method, built from a config (see ``configs/pipeline.py``).
+
+    Args:
+      config: the ``ConfigDict`` of ``configs/pipeline.py`` (the whole config; this reads
+        ``models``, ``stages``, ``detector``, ``pictorial``, ``prior``, ``fuse``, ``refine``
+        and ``runner``).
+      detector: a pre-loaded ``(model, detector_config)`` pair replacing ``models.detector``.
+      pictorial_params: :class:`mvpose_jax.pictorial.PSParams` replacing ``models.pictorial``.
+      forest: a fitted :class:`mvpose_jax.prior.AutoContextForest` replacing ``models.prior``.
+      part_lengths: (9,) mean part lengths, mm, per ``skeleton.TREE_EDGES`` edge (the training
+        data's, :func:`mvpose_jax.multiview.refine.mean_part_lengths`); default
+        ``refine.part_lengths`` of the config, else the refinement's built-in defaults.
+      mesh: the device mesh of the batched stages (default: all local devices).
+
+    Call :meth:`run` on a list of frames; :meth:`run_one` on one.
+    """
+
+    def __init__(
+        self,
+        config,
+        *,
+        detector=None,
+        pictorial_params=None,
+        forest=None,
+        part_lengths=None,
+        mesh=None,
+    ):
+        self.config = config
+        self.use_prior = bool(config.stages.prior)
+        self.use_refine = bool(config.stages.refine)
+        self.skipped = {}
+        if not self.use_prior:
+            self.skipped["prior"] = "disabled by config.stages.prior"
+        if not self.use_refine:
+            self.skipped["refine"] = "disabled by config.stages.refine"
+        self.mesh = distributed.data_mesh() if mesh is None else mesh
+        self.per_device = int(config.runner.get("frames_per_device", 1))
+        self.times = StageTimes()
+        self._load_models(detector, pictorial_params, forest, part_lengths)
+        self._detect = None
+        self._pictorial = None
+        self._back = None
+        self._maps = None
+
+    # ------------------------------------------------------------------ models
+    def _load_models(self, detector, pictorial_params, forest, part_lengths):
+        cfg = self.config
+        if detector is None:
+            detector, det_cfg = det_mod.load_detector(resolve_asset(cfg.models.detector))
+        else:
+            detector, det_cfg = detector
+        self.detector_config = det_cfg
+        self.modality = str(cfg.detector.modality or _cfg_get(det_cfg, "data.modality", "rgbd"))
+        self.scale = float(cfg.detector.scale or _cfg_get(det_cfg, "data.scale", 1.0))
+        detector.eval()
+        self._det_graph, self._det_state = nnx.split(detector)
+        if pictorial_params is None:
+            pictorial_params, _ = ps_mod.load_params(resolve_asset(cfg.models.pictorial))
+        self.pictorial_params = pictorial_params
+        # The score maps' geometry is the detector's: override the input scale, keep the
+        # rest of the parameters' own inference settings unless the config changes them.
+        overrides = {
+            "input_scale": self.scale,
+            **{k: v for k, v in dict(cfg.pictorial).items() if v is not None},
+        }
+        self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
+        if self.use_refine:
+            self.energy_config = score_map_energy_config(self.scale)
+            if part_lengths is None:
+                part_lengths = (
+                    refine_mod.DEFAULT_PART_LENGTHS_MM
+                    if not len(cfg.refine.part_lengths)
+                    else cfg.refine.part_lengths
+                )
+            self.set_part_lengths(part_lengths)
+        self.forest = None
+        if self.use_prior:
+            if forest is None and cfg.models.prior:
+                forest = AutoContextForest.load(resolve_asset(cfg.models.prior))
+            self.forest = forest
+
+    def fingerprint(self, **run_kwargs) -> str:
+        """A digest of everything that determines results: the settings of every stage, the
+        model parameters, the forest and part lengths, and per-call stage switches."""
+        h = hashlib.sha256()
+        cfg = {
+            k: v
+            for k, v in self.config.to_dict().items()
+            if k in ("models", "stages", "detector", "pictorial", "prior", "fuse", "refine")
+        }
+        cfg["runner.frames_per_device"] = self.per_device
+        h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
+        h.update(json.dumps(sorted(run_kwargs.items()), default=str).encode())
+        h.update(repr(self.pictorial_config).encode())
+        for leaf in jax.tree.leaves((self._det_state, self.pictorial_params)):
+            h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+        if self.use_refine:
+            h.update(np.asarray(self.part_lengths, np.float32).tobytes())
+        if self.forest is not None and run_kwargs.get("prior", True):
+            h.update(pickle.dumps(self.forest.layers_))
+        return h.hexdigest()
+
+    def detector_model(self):
+        """The detector as an ``nnx.Module`` (eval mode), e.g. for ``predict_scores``."""
+        return nnx.merge(self._det_graph, self._det_state)
+
+    def set_forest(self, forest) -> None:
+        """Replaces the prior's forest (e.g. one fitted on the training days of a fold)."""
+        if forest is not None and not forest.is_fitted:
+            raise ValueError("set_forest: the forest is not fitted")
+        self.forest = forest
+
+    def set_part_lengths(self, part_lengths) -> None:
+        """Replaces the refinement's mean part lengths: (9,) mm, one per ``TREE_EDGES`` edge
+        (e.g. those of the training data, :func:`mvpose_jax.pipeline.gt_part_lengths`)."""
+        lengths = np.asarray(part_lengths, np.float32)
+        if lengths.shape != (len(refine_mod.TREE_EDGES),):
+            raise ValueError(
+                f"Pipeline: part_lengths must have {len(refine_mod.TREE_EDGES)}"
+                f" values (mm, one per tree edge), got {lengths.shape}"
+            )
+        self.part_lengths = lengths
+
+    # ------------------------------------------------------------------ device programs
+    def _detector_fn(self):
+        """Per view: network input (h, w, C) → part scores (J, h/8, w/8)."""
+        graph = self._det_graph
+
+        def scores_of(det_state, image):
+            return scores_from_logits(forward_logits(graph, (det_state,), image[None]))[0]
+
+        return scores_of
+
+    def _pictorial_fn(self):
+        """Per view: scores (J, h, w), depth (H, W), camera → Skeletons2D (P, ...)."""
+        ps_config = self.pictorial_config
+
+        def skeletons_of(ps_params, scores, depth, camera):
+            return ps_mod.detect(ps_params, scores, depth, camera, config=ps_config)
+
+        return skeletons_of
+
+    def _maps_fn(self):
+        """Per frame: score maps and depth → the refinement's prepared maps."""
+        energy_cfg = self.energy_config
+        return lambda scores, depth: refine_mod.prepare_maps(scores, depth, energy_cfg)
+
+    def _refine_fn(self):
+        """Per frame: padded skeletons (N, J, 3), valid (N, J), prepared maps, rig → refined.
+
+        The maps are prepared by a program of their own (:meth:`_maps_fn`; see
+        docs/pipeline.md for why the two are not one program).
+        """
+        rc = self.config.refine
+        lambdas = jnp.asarray(tuple(rc.lambdas), jnp.float32)
+        schedule = tuple((int(k), float(step)) for k, step in rc.schedule)
+        energy_cfg = self.energy_config
+        polish = int(rc.polish_steps)
+
+        def refined(mu, joints, valid, maps, rig):
+            res = refine_mod.refine_batch(
+                joints,
+                valid,
+                maps,
+                rig,
+                lambdas,
+                part_lengths=mu,
+                schedule=schedule,
+                config=energy_cfg,
+                polish_steps=polish,
+            )
+            return res.joints, res.energy, res.initial_energy
+
+        return refined
+
+    # ------------------------------------------------------------------ stages
+    def run_one(self, frame, **kw) -> dict:
+        """Runs the pipeline on one frame; see :meth:`run`."""
+        return self.run([frame], **kw)[0]
+
+    def run(
+        self, frames: Sequence, *, prior: bool | None = None, refine: bool | None = None
+    ) -> list[dict]:
+        """Runs the pipeline on frames (batched over devices where shapes agree).
+
+        Args:
+          frames: :class:`MultiViewFrame` or :class:`FrameInput` objects with images.
+          prior, refine: switch those stages off (False) for this call; None keeps the
+            config's choice. (They cannot be switched on when the config or the installed
+            package leaves them out.)
+
+        Returns:
+          One result dict per frame, in order (format in the module docstring).
+
+        Raises:
+          ValueError: the prior is on but no forest was loaded or set.
+        """
+        stages = _Stages(
+            prior=self.use_prior and (prior is None or bool(prior)),
+            refine=self.use_refine and (refine is None or bool(refine)),
+        )
+        if stages.prior and self.forest is None:
+            raise ValueError(
+                "Pipeline: the prior is on but has no forest (set "
+                "models.prior, call set_forest, or run with prior=False)"
+            )
+        t0 = time.perf_counter()
+        inputs = [f if isinstance(f, FrameInput) else check_frame(f) for f in frames]
+        self.times.add("inputs", time.perf_counter() - t0)
+        results: list[dict | None] = [None] * len(inputs)
+        groups: dict[tuple, list[int]] = {}
+        for i, fi in enumerate(inputs):
+            groups.setdefault((fi.color.shape, fi.views), []).append(i)
+        for idx in groups.values():
+            for i, res in zip(idx, self._run_group([inputs[i] for i in idx], stages)):
+                results[i] = res
+        return results
+
+    def _run_group(self, inputs: list[FrameInput], stages: _Stages) -> list[dict]:
+        # The detector and the pictorial structures work view by view: their device programs
+        # take one view each, so their shapes do not depend on the number of views.
+        t0 = time.perf_counter()
+        nv = len(inputs[0].views)
+        images = np.concatenate(
+            [det_mod.prepare_inputs(fi.color, fi.depth, self.modality, self.scale) for fi in inputs]
+        )
+        depth_views = np.concatenate([fi.depth for fi in inputs])
+        cameras = jax.tree.map(
+            lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+            *[fi.rig.cameras for fi in inputs],
+        )
+        self.times.add("inputs", time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        if self._detect is None:
+            self._detect = distributed.ShardedMap(
+                self._detector_fn(), (None, 0), mesh=self.mesh, per_device=self.per_device
+            )
+        scores_views = self._detect(self._det_state, images)
+        self.times.add("detector", time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        if self._pictorial is None:
+            self._pictorial = distributed.ShardedMap(
+                self._pictorial_fn(), (None, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
+            )
+        sk_views = self._pictorial(self.pictorial_params, scores_views, depth_views, cameras)
+        self.times.add("pictorial", time.perf_counter() - t0)
+
+        nf = len(inputs)
+        scores = scores_views.reshape((nf, nv) + scores_views.shape[1:])
+        depth = depth_views.reshape((nf, nv) + depth_views.shape[1:])
+        sk = jax.tree.map(lambda x: x.reshape((nf, nv) + x.shape[1:]), sk_views)
+
+        per_frame = []
+        for b, fi in enumerate(inputs):
+            per_frame.append(
+                self._host_stages(fi, jax.tree.map(lambda x, b=b: x[b], sk), stages.prior)
+            )
+
+        if stages.refine:
+            t0 = time.perf_counter()
+            self._refine_group(inputs, per_frame, scores, depth)
+            self.times.add("refine", time.perf_counter() - t0)
+        return [self._finish(fi, pf, stages) for fi, pf in zip(inputs, per_frame)]
+
+    def _host_stages(self, fi: FrameInput, sk, use_prior: bool) -> dict:
+        """Prior and fusion for one frame (host)."""
+        t0 = time.perf_counter()
+        valid = np.asarray(sk.valid, bool)  # (V', P)
+        uv = np.asarray(sk.uv, np.float64)
+        xyz = np.asarray(sk.xyz_cam, np.float64)
+        jvalid = np.asarray(sk.joint_valid, bool)
+        part_scores = np.asarray(sk.part_scores, np.float64)
+        score = np.asarray(sk.score, np.float64)
+        room = np.zeros_like(xyz)
+        for v in range(len(fi.views)):
+            room[v] = np.asarray(geometry.camera_to_world(fi.rig.camera(v), xyz[v]))
+        dets = []
+        for v in range(len(fi.views)):
+            for p in np.flatnonzero(valid[v]):
+                dets.append((v, int(p)))
+        self.times.add("pictorial", time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        prob = np.full(len(dets), np.nan)
+        keep = np.ones(len(dets), bool)
+        if use_prior and dets:
+            J = np.stack([room[v, p] for v, p in dets])
+            M = np.stack([jvalid[v, p] for v, p in dets])
+            S = np.array([score[v, p] for v, p in dets])
+            feats = skeleton_features(J, M, S)
+            layer = int(self.config.prior.layer) or None
+            prob = np.asarray(self.forest.predict_proba(feats, layer=layer), np.float64)
+            keep = prob >= float(self.config.prior.threshold)
+        self.times.add("prior", time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        per_view = [[] for _ in fi.views]
+        for k, (v, p) in enumerate(dets):
+            if keep[k]:
+                per_view[v].append(
+                    Skeleton3D(
+                        joints=room[v, p], valid=jvalid[v, p], score=float(score[v, p]), views=(v,)
+                    )
+                )
+        fused = fuse(per_view, threshold_mm=float(self.config.fuse.threshold_mm))
+        self.times.add("fuse", time.perf_counter() - t0)
+
+        det_records = []
+        for k, (v, p) in enumerate(dets):
+            kp = np.concatenate([uv[v, p], part_scores[v, p][:, None]], axis=1)
+            det_records.append(
+                {
+                    "view": int(fi.views[v]),
+                    "image_id": int(fi.image_ids[v]),
+                    "keypoints": _tolist(kp.reshape(-1)),
+                    "score": float(score[v, p]),
+                    "keypoints3D_room": _tolist(
+                        np.where(jvalid[v, p][:, None], room[v, p], 0.0).reshape(-1)
+                    ),
+                    "joint_valid": [bool(x) for x in jvalid[v, p]],
+                    "prior": None if np.isnan(prob[k]) else float(prob[k]),
+                    "kept": bool(keep[k]),
+                }
+            )
+        fused_j = np.array([np.asarray(f.joints, np.float64) for f in fused]).reshape(
+            -1, NUM_JOINTS, 3
+        )
+        fused_v = np.array([np.asarray(f.valid, bool) for f in fused]).reshape(-1, NUM_JOINTS)
+        return {
+            "detections2d": det_records,
+            "fused": fused,
+            "initial_room": fused_j,
+            "valid": fused_v,
+            "refined_room": None,
+            "energy": None,
+        }
+
+    def _refine_group(self, inputs, per_frame, scores, depth) -> None:
+        """Refines the fused skeletons of every frame of a group (one sharded program)."""
+        n_max = int(self.config.refine.max_skeletons)
+        if self._back is None:
+            self._maps = distributed.ShardedMap(
+                self._maps_fn(), (0, 0), mesh=self.mesh, per_device=self.per_device
+            )
+            self._back = distributed.ShardedMap(
+                self._refine_fn(), (None, 0, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
+            )
+        todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
+        if not todo:
+            return
+        # A frame with more fused skeletons than one program holds runs in several rows.
+        rows = []
+        for b in todo:
+            n = len(per_frame[b]["fused"])
+            for start in range(0, n, n_max):
+                rows.append((b, start, min(n, start + n_max)))
+        J = np.zeros((len(rows), n_max, NUM_JOINTS, 3), np.float32)
+        M = np.zeros((len(rows), n_max, NUM_JOINTS), bool)
+        for r, (b, s, e) in enumerate(rows):
+            J[r, : e - s] = per_frame[b]["initial_room"][s:e]
+            M[r, : e - s] = per_frame[b]["valid"][s:e]
+            # Padding rows repeat the first skeleton so the solver never sees an empty one.
+            J[r, e - s :] = per_frame[b]["initial_room"][s]
+            M[r, e - s :] = per_frame[b]["valid"][s]
+        rb = [b for b, _, _ in rows]
+        rigs = distributed.stack_trees([inputs[b].rig for b in rb])
+        # Maps once per frame (a frame of several rows reuses its own).
+        frame_maps = self._maps(np.asarray(scores)[todo], depth[todo])
+        slot = {b: i for i, b in enumerate(todo)}
+        maps = jax.tree.map(lambda x: x[[slot[b] for b in rb]], frame_maps)
+        out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M, maps, rigs)
+        for b in todo:
+            per_frame[b]["refined_room"] = np.zeros_like(per_frame[b]["initial_room"])
+            per_frame[b]["energy"] = np.zeros(len(per_frame[b]["fused"]))
+        for r, (b, s, e) in enumerate(rows):
+            per_frame[b]["refined_room"][s:e] = out_j[r, : e - s]
+            per_frame[b]["energy"][s:e] = out_e[r, : e - s]
+
+    def _finish(self, fi: FrameInput, pf: dict, run: _Stages) -> dict:
+        rig = fi.rig
+        init = pf["initial_room"]
+        final = pf["refined_room"] if pf["refined_room"] is not None else init
+        init_ref = np.asarray(geometry.world_to_ref(rig, init.astype(np.float32)), np.float64)
+        final_ref = np.asarray(geometry.world_to_ref(rig, final.astype(np.float32)), np.float64)
+        skeletons = []
+        for n, f in enumerate(pf["fused"]):
+            valid = pf["valid"][n]
+            views = tuple(int(fi.views[v]) for v in f.views)
+            skeletons.append(
+                {
+                    "keypoints3D": _tolist(np.where(valid[:, None], final_ref[n], 0.0).reshape(-1)),
+                    "keypoints3D_room": _tolist(
+                        np.where(valid[:, None], final[n], 0.0).reshape(-1)
+                    ),
+                    "initial3D": _tolist(np.where(valid[:, None], init_ref[n], 0.0).reshape(-1)),
+                    "initial3D_room": _tolist(np.where(valid[:, None], init[n], 0.0).reshape(-1)),
+                    "valid": [bool(x) for x in valid],
+                    "score": float(f.score),
+                    "support": int(f.num_support),
+                    "views": list(views),
+                    "energy": None if pf["energy"] is None else float(pf["energy"][n]),
+                }
+            )
+        stages = ["detector", "pictorial"] + (["prior"] if run.prior else []) + ["fuse"]
+        stages += (
+            ["refine"] if pf["refined_room"] is not None or (run.refine and not pf["fused"]) else []
+        )
+        return {
+            "frame_id": fi.frame_id,
+            "image_ids": [int(i) for i in fi.image_ids],
+            "views": list(fi.views),
+            "missing_views": list(fi.missing_views),
+            "day": fi.day,
+            "stages": stages,
+            "skeletons": skeletons,
+            "detections2d": pf["detections2d"],
+        }
+
+
+def _cfg_get(cfg, dotted: str, default):
+    cur = cfg
+    for key in dotted.split("."):
+        try:
+            cur = cur[key]
+        except (KeyError, TypeError, AttributeError):
+            return default
+    return cur
