@@ -13,7 +13,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from configs.synthetic import get_config as synthetic_config
-from mvpose_jax import distributed, geometry, pipeline, viz
+from mvpose_jax import distributed, geometry, pipeline, runtime, viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.synthetic import generate_dataset
 from mvpose_jax.files import write_json_atomic
@@ -31,6 +31,7 @@ def run_script(
     def main(argv):
         if len(argv) > 1:
             raise app.UsageError(f"unexpected arguments {argv[1:]}")
+        runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
         logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
         run(config.value, workdir.value)
 

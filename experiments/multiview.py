@@ -16,6 +16,8 @@ import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
+from mvpose_jax import runtime
+
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/multiview.py", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", "outputs/multiview", "where results go")
 
@@ -97,6 +99,7 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
     from mvpose_jax.multiview import refine as R
     from mvpose_jax.multiview.refine_experiment import run_table2, with_truth
     from mvpose_jax.prior.experiment import load_dataset

@@ -6,6 +6,7 @@ python -m experiments.prior --config=configs/prior.py[:smoke] [--workdir=outputs
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from mvpose_jax import runtime
 from mvpose_jax.prior.experiment import run_prior
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/prior.py", lock_config=True)
@@ -15,6 +16,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "outputs/prior", "where metrics.json a
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
     logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
     run_prior(_CONFIG.value, _WORKDIR.value)
 

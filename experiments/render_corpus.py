@@ -10,6 +10,7 @@ Resumable: run the same command again to complete an interrupted corpus. Writes
 from absl import app, flags
 from ml_collections import config_flags
 
+from mvpose_jax import runtime
 from mvpose_jax.data import shards
 from mvpose_jax.data.synthetic.corpus import render_corpus
 
@@ -21,6 +22,7 @@ _QUIET = flags.DEFINE_bool("quiet", False, "no progress bars")
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
     path = render_corpus(_WORKDIR.value, _CONFIG.value, progress=not _QUIET.value)
     m = shards.read_manifest(path)
     views = sum(s["views"] for s in m["shards"])

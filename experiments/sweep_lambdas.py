@@ -11,6 +11,8 @@ import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
+from mvpose_jax import runtime
+
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/sweep_lambdas.py", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", "outputs/sweep_lambdas", "where results go")
 
@@ -18,6 +20,7 @@ _WORKDIR = flags.DEFINE_string("workdir", "outputs/sweep_lambdas", "where result
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
     from mvpose_jax import viz
     from mvpose_jax.multiview import refine as R
     from mvpose_jax.multiview.refine_experiment import run_sweep, with_truth

@@ -12,6 +12,7 @@ prints the validation per-part peak PCK table.
 from absl import app, flags
 from ml_collections import config_flags
 
+from mvpose_jax import runtime
 from mvpose_jax.detector.train import format_pck_table, train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -24,6 +25,7 @@ _STOP = flags.DEFINE_integer("stop_at_step", None, "stop early (keeps the schedu
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
     cfg = _CONFIG.value
     out = train_and_evaluate(cfg, _WORKDIR.value, stop_at_step=_STOP.value)
     if out["val_pck"]:
