@@ -28,6 +28,9 @@ def get_config(arg=None):
     c.data.val_fraction = 0.15  # with a single day: the last fraction of frames
     c.data.max_persons = 8
     c.data.max_frames = -1  # -1 = all
+    c.data.corpus = ""  # a corpus manifest (configs/corpus.py); replaces annotations/root
+    c.data.crop = (0, 0)  # training windows (h, w) in network pixels; (0, 0) = whole images
+    c.data.depth_norm = "metres"  # "metres" | "centred" (minus the view's median depth)
 
     c.model = ml_collections.ConfigDict()
     c.model.arch = "resnet50"  # resnet18 | resnet34 | resnet50 | resnet101 | tiny
@@ -35,6 +38,8 @@ def get_config(arg=None):
     c.model.locref = False
     c.model.head_bias_init = -4.0
     c.model.init_torchvision = ""  # path to a torchvision ResNet state_dict (.pth/.pt/.npz)
+    c.model.init_from = ""  # a weights-only export of the same architecture (warm start)
+    c.model.calibration = (1.0, 0.0)  # (slope, offset) of the logits; fitted after training
 
     c.aug = ml_collections.ConfigDict()
     c.aug.flip = 0.5
@@ -44,6 +49,8 @@ def get_config(arg=None):
     c.aug.depth_scale_jitter = 0.02
     c.aug.depth_noise_mm = 8.0
     c.aug.depth_dropout = 0.02
+    c.aug.person_crop = 0.9  # training windows centred on a person (else anywhere)
+    c.aug.centre_jitter = 0.15  # of the window size
 
     c.optim = ml_collections.ConfigDict()
     c.optim.name = "adam"  # "adam" (from scratch) | "sgd" (paper fine-tuning)
@@ -66,6 +73,7 @@ def get_config(arg=None):
     c.train.eval_every = 500
     c.train.ckpt_every = 500
     c.train.max_to_keep = 3
+    c.train.prefetch = 2  # batches built ahead on a background thread (0: none)
 
     if "finetune" in args:  # the paper's recipe from pretrained weights
         c.optim.name = "sgd"
@@ -86,6 +94,19 @@ def get_config(arg=None):
         c.optim.warmup_steps = 30
         c.train.eval_every = 100000  # evaluate at the end only
         c.train.ckpt_every = 100
+    if "corpus" in args:  # CPU recipe on the rendered corpus: person-centred windows
+        c.model.arch = "resnet18"
+        c.model.width = 16
+        c.data.corpus = "outputs/corpus/corpus.json"
+        c.data.scale = 0.5  # 240 x 320 network input for 480 x 640 images
+        c.data.crop = (160, 160)
+        c.train.radius = 15.0 * 0.5 / 0.85  # the paper's 15 px at 0.85, rescaled
+        c.train.batch_size = 16
+        c.train.steps = 6000
+        c.optim.lr = 2e-3
+        c.optim.warmup_steps = 200
+        c.train.eval_every = 500
+        c.train.ckpt_every = 250
     if "smoke" in args:
         c.model.arch = "tiny"
         c.model.width = 8
@@ -100,7 +121,7 @@ def get_config(arg=None):
     for m in ("rgb", "depth", "rgbd"):
         if m in args:
             c.data.modality = m
-    unknown = args - {"finetune", "shipped", "smoke", "rgb", "depth", "rgbd"}
+    unknown = args - {"finetune", "shipped", "corpus", "smoke", "rgb", "depth", "rgbd"}
     if unknown:
         raise ValueError(f"configs/detector.py: unknown variants {sorted(unknown)}")
     return c

@@ -283,6 +283,16 @@ def load_split_shards(manifest: dict, split: str, max_shards: int | None = None)
     return concatenate([read_shard(root / e["file"], expected_bytes=e["bytes"]) for e in entries])
 
 
+def dataset_paths(manifest: dict, split: str) -> tuple[Path, Path]:
+    """(annotation JSON, image root) of an MVOR-layout split of a corpus manifest."""
+    for d in manifest.get("datasets", []):
+        if d["split"] == split:
+            root = Path(manifest["_dir"])
+            return root / d["annotations"], root / d["root"]
+    have = [d["split"] for d in manifest.get("datasets", [])]
+    raise ValueError(f"corpus {manifest['_dir']}: no {split!r} dataset (has {have})")
+
+
 __all__ = [
     "MANIFEST_FORMAT",
     "MANIFEST_VERSION",
@@ -290,6 +300,7 @@ __all__ = [
     "SHARD_VERSION",
     "ViewShard",
     "concatenate",
+    "dataset_paths",
     "keypoints_of",
     "load_split_shards",
     "read_manifest",

@@ -49,9 +49,37 @@ def normalize_color(color: np.ndarray) -> np.ndarray:
     return ((np.asarray(color, np.float32) / 255.0) - RGB_MEAN) / RGB_STD
 
 
-def normalize_depth(depth: np.ndarray) -> np.ndarray:
-    """(...) uint16 mm -> (..., 1) float32 metres, 0 where there was no reading."""
-    return (np.asarray(depth, np.float32) * DEPTH_SCALE)[..., None]
+#: depth normalisations: "metres" (``mm / 1000``) or "centred" (metres minus the median of
+#: the view's valid readings, which removes the camera's distance to the scene).
+DEPTH_NORMS = ("metres", "centred")
+
+
+def reference_depth(depth: np.ndarray) -> float:
+    """Median of the valid (non-zero) readings of one depth image, mm (0 when there are none)."""
+    d = np.asarray(depth)
+    valid = d[d > 0]
+    return float(np.median(valid)) if valid.size else 0.0
+
+
+def normalize_depth(depth: np.ndarray, norm: str = "metres", ref_mm=None) -> np.ndarray:
+    """(...) depth in mm -> (..., 1) float32 network channel, exactly 0 where there is no reading.
+
+    Args:
+      depth: depth in mm, 0 = no reading.
+      norm: "metres" (``mm / 1000``) or "centred" (``(mm - ref_mm) / 1000``).
+      ref_mm: for "centred", the view's reference depth (:func:`reference_depth`), a scalar
+        or an array broadcasting against ``depth``; computed from ``depth`` when None (one
+        image).
+    """
+    if norm not in DEPTH_NORMS:
+        raise ValueError(f"normalize_depth: norm must be one of {DEPTH_NORMS}, got {norm!r}")
+    d = np.asarray(depth, np.float32)
+    if norm == "metres":
+        return (d * DEPTH_SCALE)[..., None]
+    if ref_mm is None:
+        ref_mm = reference_depth(d)
+    out = np.where(d > 0, (d - np.float32(ref_mm)) * DEPTH_SCALE, 0.0).astype(np.float32)
+    return out[..., None]
 
 
 def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:
@@ -71,7 +99,9 @@ def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:
     return a
 
 
-def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> np.ndarray:
+def prepare_inputs(
+    color, depth, modality: str = "rgbd", scale: float = 1.0, depth_norm: str = "metres"
+) -> np.ndarray:
     """Resizes and normalises a batch of images into network input (host side, NumPy).
 
     Args:
@@ -81,6 +111,8 @@ def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> 
       scale: resize factor (the paper trains and tests at 0.85); colour uses area/linear
         interpolation, depth nearest-neighbour so missing readings never blend with valid
         ones.
+      depth_norm: :data:`DEPTH_NORMS` (the detector's ``config.data.depth_norm``; use
+        :func:`inputs_for` to take every setting from a detector's config).
 
     Returns:
       (B, round(H*scale), round(W*scale), C) float32.
@@ -125,8 +157,22 @@ def prepare_inputs(color, depth, modality: str = "rgbd", scale: float = 1.0) -> 
             dep = parts[-1][b]
             if (h, w) != tuple(size):
                 dep = cv2.resize(np.ascontiguousarray(dep), (w, h), interpolation=cv2.INTER_NEAREST)
-            chans.append(normalize_depth(dep))
+            chans.append(normalize_depth(dep, depth_norm))
         out.append(np.concatenate(chans, -1))
     if not out:
         return np.zeros((0, h, w, MODALITY_CHANNELS[modality]), np.float32)
     return np.stack(out).astype(np.float32)
+
+
+def inputs_for(config, color, depth) -> np.ndarray:
+    """:func:`prepare_inputs` with the modality, scale and depth normalisation of a detector's
+    config (``load_detector`` returns it beside the model)."""
+    data = config["data"] if isinstance(config, dict) else config.data
+    get = data.get if hasattr(data, "get") else lambda k, d=None: getattr(data, k, d)
+    return prepare_inputs(
+        color,
+        depth,
+        get("modality"),
+        float(get("scale")),
+        get("depth_norm", "metres") or "metres",
+    )

@@ -148,6 +148,10 @@ class ResNetDetector(nnx.Module):
       locref: add the location-refinement head (two offsets per joint and cell).
       head_bias_init: initial logit of the part head (a low prior keeps early training
         stable when positives are rare).
+      calibration: (slope, offset) of the logit map fitted after training
+        (:func:`mvpose_jax.detector.calibration.fit_calibration`): :func:`forward_logits`
+        returns ``slope * logit + offset``, so the scores are calibrated probabilities. The
+        training loss reads the raw ``"logits"``.
       rngs: parameter initialisation randomness.
 
     Calling the module on ``x`` of shape (B, H, W, in_channels) float32 (normalised as in
@@ -166,6 +170,7 @@ class ResNetDetector(nnx.Module):
         num_joints: int = NUM_JOINTS,
         locref: bool = False,
         head_bias_init: float = -4.0,
+        calibration: tuple[float, float] = (1.0, 0.0),
         rngs: nnx.Rngs,
     ):
         if block not in _BLOCKS:
@@ -180,8 +185,14 @@ class ResNetDetector(nnx.Module):
             )
         if width < 1:
             raise ValueError(f"ResNetDetector: width must be >= 1, got {width}")
+        calibration = tuple(float(c) for c in calibration)
+        if len(calibration) != 2 or not np.all(np.isfinite(calibration)) or calibration[0] <= 0:
+            raise ValueError(
+                f"ResNetDetector: calibration must be (slope > 0, offset), got {calibration}"
+            )
         self.in_channels = in_channels
         self.num_joints = num_joints
+        self.calibration = calibration
         block_cls = _BLOCKS[block]
         self.stem_conv = _conv(in_channels, width, 7, 2, rngs=rngs)
         self.stem_bn = _bn(width, rngs=rngs)
@@ -284,6 +295,7 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
         seed = int(config.get("seed", 0))
     stages, block = ARCHITECTURES[arch]
     head_bias = float(model_cfg.get("head_bias_init", -4.0))
+    calibration = tuple(model_cfg.get("calibration", (1.0, 0.0)) or (1.0, 0.0))
     abstract = nnx.eval_shape(
         lambda: ResNetDetector(
             stages,
@@ -292,6 +304,7 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
             width=int(model_cfg["width"]),
             locref=bool(model_cfg.get("locref", False)),
             head_bias_init=head_bias,
+            calibration=calibration,
             rngs=nnx.Rngs(seed),
         )
     )
@@ -361,6 +374,12 @@ def forward_logits(graphdef: nnx.GraphDef, states: Sequence, images: jax.Array) 
 
     The functional form of calling the model, for use inside ``jax.jit`` with the graphdef
     static: ``states`` are what ``nnx.split`` returned beside the graphdef (e.g.
-    ``(params, batch_stats)``), ``images`` (B, H, W, C) normalised network input.
+    ``(params, batch_stats)``), ``images`` (B, H, W, C) normalised network input. The logits
+    carry the model's calibration (``slope * logit + offset``).
     """
-    return nnx.merge(graphdef, *states)(images)["logits"]
+    model = nnx.merge(graphdef, *states)
+    slope, offset = model.calibration
+    logits = model(images)["logits"]
+    if (slope, offset) == (1.0, 0.0):
+        return logits
+    return logits * jnp.float32(slope) + jnp.float32(offset)

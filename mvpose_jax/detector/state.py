@@ -56,7 +56,7 @@ def learning_rate_schedule(optim, total_steps: int, base_lr: float):
             0.0,
             base_lr,
             warmup_steps=max(warm, 1),
-            decay_steps=max(total_steps, warm + 1),
+            decay_steps=max(total_steps, warm + 2),
             end_value=base_lr * optim.end_lr_fraction,
         )
     raise ValueError(

@@ -17,8 +17,22 @@ from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 from mvpose_jax.data.mvor import load_mvor
-from mvpose_jax.detector.checkpoint import TrainCheckpoints, export_detector
-from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample, data_from_mvor
+from mvpose_jax.data.shards import dataset_paths, load_split_shards, read_manifest
+from mvpose_jax.detector.calibration import (
+    apply_calibration,
+    expected_calibration_error,
+    fit_calibration,
+    peak_events,
+)
+from mvpose_jax.detector.checkpoint import TrainCheckpoints, export_detector, load_detector
+from mvpose_jax.detector.data import (
+    BatchIterator,
+    DetectorData,
+    Prefetcher,
+    augment_sample,
+    data_from_mvor,
+    data_from_shards,
+)
 from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, forward_logits, output_shape
 from mvpose_jax.detector.state import (
@@ -186,6 +200,32 @@ def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> di
     return out
 
 
+def image_logits(
+    graphdef_eval,
+    params,
+    batch_stats,
+    data: DetectorData,
+    modality: str,
+    batch_size: int = 8,
+    depth_norm: str = "metres",
+) -> np.ndarray:
+    """(N, h, w, J) logits (with the model's calibration) of un-augmented whole images."""
+    out = []
+    for start in range(0, len(data), batch_size):
+        xs = [
+            augment_sample(data, i, None, None, modality, depth_norm)[0]
+            for i in range(start, min(start + batch_size, len(data)))
+        ]
+        out.append(
+            np.asarray(
+                jax.device_get(
+                    _forward_logits(graphdef_eval, (params, batch_stats), jnp.asarray(np.stack(xs)))
+                )
+            )
+        )
+    return np.concatenate(out)
+
+
 def evaluate_pck(
     graphdef_eval,
     params,
@@ -194,24 +234,20 @@ def evaluate_pck(
     modality: str,
     batch_size: int = 8,
     alpha: float = 0.2,
+    depth_norm: str = "metres",
 ) -> dict:
     """Per-part peak PCK of a model on un-augmented samples (see :func:`peak_pck`)."""
-    peaks = []
-    for start in range(0, len(data), batch_size):
-        xs = [
-            augment_sample(data, i, None, None, modality)[0]
-            for i in range(start, min(start + batch_size, len(data)))
-        ]
-        logits = np.asarray(
-            jax.device_get(
-                _forward_logits(graphdef_eval, (params, batch_stats), jnp.asarray(np.stack(xs)))
-            )
-        )
-        peaks.append(peak_locations(logits, data.scale)[0])
-    peaks = np.concatenate(peaks)
+    logits = image_logits(
+        graphdef_eval, params, batch_stats, data, modality, batch_size, depth_norm
+    )
+    return peak_pck(peak_locations(logits, data.scale)[0], original_keypoints(data), alpha)
+
+
+def original_keypoints(data: DetectorData) -> np.ndarray:
+    """(N, P, J, 3) ground truth of ``data`` in original-image pixels."""
     gt = data.keypoints.copy()
     gt[..., :2] /= data.scale
-    return peak_pck(peaks, gt, alpha)
+    return gt
 
 
 def _eval_graphdef(graphdef, state):
@@ -262,6 +298,7 @@ def train(
     graphdef, state = _start_state(config, ckpts, mesh, init_model)
     step_fn = make_train_step(graphdef, config, mesh)
     it = _batches(config, train_data, state)
+    depth_norm = config.data.get("depth_norm", "metres")
     start = int(jax.device_get(state["step"]))
     last_train, last_val = {}, {}
     log_every, eval_every = int(config.train.log_every), int(config.train.eval_every)
@@ -269,19 +306,27 @@ def train(
     bar = tqdm(total=stop, initial=start, disable=not progress, desc="detector", leave=False)
     t0 = time.time()
     with (workdir / "metrics.jsonl").open("a") as log:
+        data_wait = 0.0
         for step in range(start + 1, stop + 1):
+            tw = time.time()
             images, kps = it.next()
+            data_wait += time.time() - tw
             state, m = step_fn(state, images, kps, it.state())
             bar.update(1)
             if step % log_every == 0 or step == stop:
                 last_train = {k: _to_float(v) for k, v in m.items()}
-                last_train.update(step=step, time_s=time.time() - t0)
+                last_train.update(step=step, time_s=time.time() - t0, data_wait_s=data_wait)
                 _log(log, {"kind": "train", **last_train})
                 bar.set_postfix(loss=f"{last_train['loss']:.4f}")
             if val_data is not None and (step % eval_every == 0 or step == total):
                 gd = _eval_graphdef(graphdef, state)
                 last_val = evaluate_pck(
-                    gd, state["params"], state["batch_stats"], val_data, modality
+                    gd,
+                    state["params"],
+                    state["batch_stats"],
+                    val_data,
+                    modality,
+                    depth_norm=depth_norm,
                 )
                 _log(
                     log,
@@ -290,6 +335,8 @@ def train(
             if step % ckpt_every == 0 or step == stop:
                 ckpts.save(step, state, config)
     bar.close()
+    if isinstance(it, Prefetcher):
+        it.close()
     ckpts.close()
     if stop == total:
         model = nnx.merge(graphdef, state["params"], state["batch_stats"])
@@ -309,10 +356,12 @@ def _start_state(config, ckpts: TrainCheckpoints, mesh, init_model):
     return graphdef, replicate(state, mesh)
 
 
-def _batches(config, train_data: DetectorData, state) -> BatchIterator:
-    """The training batches, continuing from the data-order state stored in ``state``."""
+def _batches(config, train_data: DetectorData, state):
+    """The training batches (prefetched when ``train.prefetch`` > 0), continuing from the
+    data-order state stored in ``state``."""
     data_state = jax.device_get(state["data"])
-    return BatchIterator(
+    crop = tuple(int(c) for c in config.data.get("crop", (0, 0)))
+    it = BatchIterator(
         train_data,
         int(config.train.batch_size),
         int(config.seed) + 1,
@@ -320,7 +369,12 @@ def _batches(config, train_data: DetectorData, state) -> BatchIterator:
         config.data.modality,
         int(data_state["epoch"]),
         int(data_state["position"]),
+        crop=crop if min(crop) > 0 else None,
+        scale=float(config.data.scale),
+        depth_norm=config.data.get("depth_norm", "metres"),
     )
+    depth = int(config.train.get("prefetch", 0))
+    return Prefetcher(it, depth) if depth > 0 else it
 
 
 def _log(log, record: dict) -> None:
@@ -384,47 +438,126 @@ def format_pck_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def train_and_evaluate(
-    config, workdir, *, stop_at_step: int | None = None, progress: bool = True
-) -> dict:
-    """Trains a detector on an MVOR-layout dataset and evaluates it on the validation days.
+def _load_splits(config):
+    """(training data, validation data, description) of ``config.data``.
 
-    Reads ``config.data.annotations`` / ``config.data.root`` with
-    :func:`mvpose_jax.data.mvor.load_mvor`, uses each view's ``persons2d`` keypoints,
-    splits frames by day (``data.val_days``), optionally starts from torchvision weights
-    (``model.init_torchvision``), trains with :func:`train` and writes
-    ``<workdir>/metrics.json`` (validation per-part peak PCK, last training metrics, config).
+    With ``data.corpus`` (a corpus manifest, :mod:`mvpose_jax.data.synthetic.corpus`): the
+    training shards, and the corpus's ``val`` split (rigs and rooms never used for
+    training) at ``data.scale``. Otherwise one MVOR-layout dataset split by day.
     """
-    if not config.data.annotations:
-        raise ValueError("train_and_evaluate: set config.data.annotations (an MVOR-layout JSON)")
-    ds = load_mvor(config.data.annotations, root=config.data.root or None)
-    days = [ds.day_of(f) for f in ds.frame_ids]
-    tr, va = split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
-    if config.data.max_frames > 0:
-        tr = tr[: int(config.data.max_frames)]
-        va = va[: max(1, int(config.data.max_frames) // 2)]
     kw = dict(
         scale=float(config.data.scale),
         modality=config.data.modality,
         max_persons=int(config.data.max_persons),
     )
-    train_data = data_from_mvor(_Subset(ds, tr), **kw)
-    val_data = data_from_mvor(_Subset(ds, va), **kw)
-    logging.info(
-        "detector data: %d training and %d validation images", len(train_data), len(val_data)
-    )
-    init_model = None
-    if config.model.init_torchvision:
-        init_model = load_torchvision_weights(
-            create_detector(config), config.model.init_torchvision
+    max_frames = int(config.data.max_frames)
+    if config.data.get("corpus", ""):
+        manifest = read_manifest(config.data.corpus)
+        if not any(d["split"] == "val" for d in manifest.get("datasets", [])):
+            raise ValueError(
+                f"train_and_evaluate: corpus {config.data.corpus} has no held-out 'val' rigs; "
+                "validation must use rigs never seen in training"
+            )
+        shard = load_split_shards(manifest, "train")
+        train_data = data_from_shards(shard, config.data.modality)
+        ann, root = dataset_paths(manifest, "val")
+        val_ds = load_mvor(ann, root=root)
+        n_val = len(val_ds) if max_frames <= 0 else max(1, max_frames // 2)
+        val_data = data_from_mvor(val_ds, max_frames=n_val, **kw)
+        rigs = int(len(np.unique(shard.rigs)))
+        return train_data, val_data, f"corpus {config.data.corpus} ({rigs} training rigs)"
+    if not config.data.annotations:
+        raise ValueError(
+            "train_and_evaluate: set config.data.corpus (a corpus manifest) or "
+            "config.data.annotations (an MVOR-layout JSON)"
         )
+    ds = load_mvor(config.data.annotations, root=config.data.root or None)
+    days = [ds.day_of(f) for f in ds.frame_ids]
+    tr, va = split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
+    if max_frames > 0:
+        tr = tr[:max_frames]
+        va = va[: max(1, max_frames // 2)]
+    return (
+        data_from_mvor(_Subset(ds, tr), **kw),
+        data_from_mvor(_Subset(ds, va), **kw),
+        f"dataset {config.data.annotations} (validation days {tuple(config.data.val_days)})",
+    )
+
+
+def initial_model(config):
+    """The model a fresh run starts from: ``model.init_from`` (a weights-only export, same
+    architecture) or ``model.init_torchvision`` weights, else None (random init)."""
+    if config.model.get("init_from", ""):
+        model, _ = load_detector(config.model.init_from, config)
+        model.train()
+        return model
+    if config.model.init_torchvision:
+        return load_torchvision_weights(create_detector(config), config.model.init_torchvision)
+    return None
+
+
+def calibrate_export(config, workdir, val_data: DetectorData) -> dict:
+    """Fits the score calibration on the validation images and rewrites the export with it.
+
+    Returns:
+      dict with the fitted ``calibration`` and the validation ECE before and after.
+    """
+    export = pathlib.Path(workdir) / "export"
+    model, stored = load_detector(export)
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    depth_norm = config.data.get("depth_norm", "metres")
+    logits = image_logits(
+        graphdef, params, batch_stats, val_data, config.data.modality, depth_norm=depth_norm
+    )
+    radius = float(config.train.radius) / float(config.data.scale)
+    peak, hit = peak_events(logits, original_keypoints(val_data), val_data.scale, radius)
+    try:
+        cal = fit_calibration(peak, hit)
+    except ValueError as e:  # e.g. a smoke run whose peaks rank nothing yet
+        logging.warning("score calibration not fitted: %s", e)
+        return {"calibration": None, "error": str(e), "val_events": int(hit.size)}
+    before = expected_calibration_error(apply_calibration(peak, (1.0, 0.0)), hit)
+    after = expected_calibration_error(apply_calibration(peak, cal), hit)
+    with stored.unlocked():
+        stored.model.calibration = cal
+    calibrated = create_detector(stored)
+    nnx.update(calibrated, nnx.state(model))
+    calibrated.eval()
+    export_detector(calibrated, stored, export)
+    return {
+        "calibration": list(cal),
+        "val_ece_raw": before,
+        "val_ece": after,
+        "val_events": int(hit.size),
+    }
+
+
+def train_and_evaluate(
+    config, workdir, *, stop_at_step: int | None = None, progress: bool = True
+) -> dict:
+    """Trains a detector, validates it on held-out rigs (or days) and calibrates its scores.
+
+    Data: see :func:`_load_splits` (``data.corpus`` or ``data.annotations``). Starts from
+    ``model.init_from`` / ``model.init_torchvision`` when set (ignored when resuming),
+    trains with :func:`train`, and, once the run reaches ``train.steps``, fits the score
+    calibration on the validation images (:func:`calibrate_export`). Writes
+    ``<workdir>/metrics.json`` (validation per-part peak PCK, calibration, last training
+    metrics, config).
+    """
+    train_data, val_data, source = _load_splits(config)
+    logging.info(
+        "detector data: %d training and %d validation images from %s",
+        len(train_data),
+        len(val_data),
+        source,
+    )
     out = train(
         config,
         workdir,
         train_data,
         val_data,
         stop_at_step=stop_at_step,
-        init_model=init_model,
+        init_model=initial_model(config),
         progress=progress,
     )
     result = {
@@ -433,7 +566,10 @@ def train_and_evaluate(
         "step": out["step"],
         "num_train_images": len(train_data),
         "num_val_images": len(val_data),
+        "data": source,
         "config": config_to_dict(config),
     }
+    if out["step"] == int(config.train.steps):
+        result["calibration"] = calibrate_export(config, workdir, val_data)
     pathlib.Path(workdir, "metrics.json").write_text(json.dumps(result, indent=2))
     return result

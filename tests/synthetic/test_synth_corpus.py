@@ -89,7 +89,7 @@ def test_corpus_layout_and_shards(corpus):
     inside = kp[..., 2] > 0
     assert np.all(kp[inside][:, 0] <= 32) and np.all(kp[inside][:, 1] <= 24)
     for split in ("fit", "val", "test"):
-        ann, root = C.dataset_paths(m, split)
+        ann, root = shards.dataset_paths(m, split)
         ds = load_mvor(ann, root=root)
         assert len(ds) == 1
         frame = ds[0]

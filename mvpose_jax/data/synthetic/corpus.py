@@ -327,20 +327,9 @@ def render_corpus(out_dir, config: ml_collections.ConfigDict, *, progress: bool 
     return manifest_path
 
 
-def dataset_paths(manifest: dict, split: str) -> tuple[Path, Path]:
-    """(annotation JSON, image root) of an MVOR-layout split of a corpus manifest."""
-    for d in manifest.get("datasets", []):
-        if d["split"] == split:
-            root = Path(manifest["_dir"])
-            return root / d["annotations"], root / d["root"]
-    have = [d["split"] for d in manifest.get("datasets", [])]
-    raise ValueError(f"corpus {manifest['_dir']}: no {split!r} dataset (has {have})")
-
-
 __all__ = [
     "MAX_DATASET_RIGS",
     "SPLITS",
-    "dataset_paths",
     "draw_rig",
     "render_corpus",
     "render_dataset_split",
