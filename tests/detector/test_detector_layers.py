@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import assert_within, sum_atol
 
 from mvpose_jax.detector import layers as L
 
@@ -47,17 +48,26 @@ def test_conv2d_matches_lax_values_and_gradients(case, seed):
     want = _lax(x, kern, s, p, d)
     got = jax.jit(L.conv2d, static_argnums=(2, 3, 4))(x, kern, s, p, d)
     assert got.shape == want.shape
-    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
+    # float32 bounds (tests/tolerances.py): an output is a dot product of k*k*c terms, an input
+    # gradient entry of at most k*k*o, a kernel gradient entry of B*ho*wo; the sums of the
+    # terms' absolute values are the same convolution and vjp of |x|, |kern|, |g| (float64).
+    with jax.enable_x64(True):
+        ax, ak, ag = (np.abs(np.asarray(a, np.float64)) for a in (x, kern, g))
+        abs_y = np.asarray(_lax(ax, ak, s, p, d))
+        abs_gx, abs_gk = jax.vjp(lambda v, kk: _lax(v, kk, s, p, d), ax, ak)[1](ag)
+    tol_y = sum_atol(k * k * c, abs_y)
+    tol_gx = sum_atol(k * k * o, abs_gx)
+    tol_gk = sum_atol(g.shape[0] * g.shape[1] * g.shape[2], abs_gk)
+    assert_within(got, want, tol_y, "conv2d values")
 
     def grads(f):
         return jax.jit(lambda x, kern, g: jax.vjp(f, x, kern)[1](g))(x, kern, g)
 
     gx_w, gk_w = grads(lambda x, kern: _lax(x, kern, s, p, d))
     gx, gk = grads(lambda x, kern: L.conv2d(x, kern, s, p, d))
-    scale_x, scale_k = float(jnp.abs(gx_w).max()), float(jnp.abs(gk_w).max())
-    np.testing.assert_allclose(np.asarray(gx), np.asarray(gx_w), rtol=0, atol=2e-5 * scale_x)
-    np.testing.assert_allclose(np.asarray(gk), np.asarray(gk_w), rtol=0, atol=2e-5 * scale_k)
+    assert_within(gx, gx_w, tol_gx, "conv2d input gradient")
+    assert_within(gk, gk_w, tol_gk, "conv2d kernel gradient")
 
 
 def test_conv2d_bad_input():
@@ -98,4 +108,10 @@ def test_max_pool_matches_nnx_values_and_gradient(shape, k, s, p, seed, ties):
     g = jnp.asarray(rng.normal(size=want.shape), jnp.float32)
     gw = jax.jit(lambda x, g: jax.vjp(lambda v: _nnx_pool(v, k, s, p), x)[1](g)[0])(x, g)
     gg = jax.jit(lambda x, g: jax.vjp(lambda v: L.max_pool(v, k, s, p), x)[1](g)[0])(x, g)
-    np.testing.assert_allclose(np.asarray(gg), np.asarray(gw), rtol=1e-6, atol=1e-6)
+    # an input's gradient sums the g of the <= ceil(k/s)**2 windows routed to it; the sum of
+    # their |g| is the same routing of |g| (float64, same maxima: x is exact in float64)
+    with jax.enable_x64(True):
+        x64, ag = np.asarray(x, np.float64), np.abs(np.asarray(g, np.float64))
+        abs_g = jax.vjp(lambda v: _nnx_pool(v, k, s, p), x64)[1](ag)[0]
+    tol = sum_atol(((k + s - 1) // s) ** 2, abs_g)
+    assert_within(gg, gw, tol, "max_pool gradient")

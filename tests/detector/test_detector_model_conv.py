@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import EPS64, gamma
 
 from mvpose_jax.detector import model as M
 
@@ -13,6 +14,30 @@ def _nnx_pool(x, k, s, p):
     from flax import nnx
 
     return nnx.max_pool(x, (k, k), strides=(s, s), padding=((p, p), (p, p)))
+
+
+def _float64(model):
+    """The model with float64 parameters and statistics (run it under ``jax.enable_x64``)."""
+    from flax import nnx
+
+    graphdef, state = nnx.split(model)
+    as64 = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
+    return nnx.merge(graphdef, jax.tree.map(as64, state))
+
+
+# Whole networks are compared in float64: their ReLUs and max-pools make the gradient jump
+# where a pre-activation crosses 0 or two window values swap order, and float32 evaluations
+# that differ by rounding land on different sides of such a kink (seed 0 of the gradient
+# test has one within ~1e-6 relative of its float32 input: a 3.6e-2 relative jump of some
+# gradients, on either implementation, depending on the CPU's rounding). In float64 the
+# same code paths run and kinks are 1e10 times less likely to be crossed. Bound: every
+# layer on the way adds at most gamma(n_l) of its inputs' magnitude, n_l its reduction size
+# (k*k*C forward and backward, B*h*w for kernel gradients); _NET_TERMS over-counts their sum
+# for these tiny networks, and _AMPLIFY allows for the growth of those errors through the
+# later layers (BatchNorm's division by batch deviations, the loss). Measured: gradients
+# within 5e-15 relative (the bound is 1.1e-9), the scores identical after the float32 cast.
+_NET_TERMS = 100_000
+_AMPLIFY = 100
 
 
 def _plain_layers_twin(model):
@@ -35,11 +60,14 @@ def test_shipped_detectors_same_scores_as_plain_layers(modality, monkeypatch):
     color = rng.integers(0, 256, (2, 60, 84, 3), dtype=np.uint8)
     depth = rng.integers(0, 5000, (2, 60, 84), dtype=np.uint16)
     x = prepare_inputs(color, depth, modality, 1.0)
-    got = np.asarray(predict_scores(model, x))
-    twin = _plain_layers_twin(model)
-    monkeypatch.setattr(M, "max_pool", _nnx_pool)
-    want = np.asarray(predict_scores(twin, x))
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
+    with jax.enable_x64(True):
+        got = np.asarray(predict_scores(_float64(model), jnp.asarray(x, jnp.float64)))
+        twin = _plain_layers_twin(_float64(model))
+        monkeypatch.setattr(M, "max_pool", _nnx_pool)
+        want = np.asarray(predict_scores(twin, jnp.asarray(x, jnp.float64)))
+    # scores leave the network as float32 sigmoids in [0, 1]: one float32 rounding each
+    tol = _AMPLIFY * gamma(_NET_TERMS, np.float64) + 2 * EPS64 + float(np.finfo(np.float32).eps)
+    np.testing.assert_allclose(got, want, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("seed", [0])
@@ -53,7 +81,7 @@ def test_training_gradients_same_as_plain_layers(seed, monkeypatch):
         {"model": {"arch": "tiny", "width": 48, "locref": True}, "modality": "rgbd"}, seed=seed
     )
     model.train()
-    x = jnp.asarray(np.random.default_rng(seed).normal(size=(2, 37, 45, 4)), jnp.float32)
+    x = np.random.default_rng(seed).normal(size=(2, 37, 45, 4))
 
     def grads(m):
         graphdef, params, rest = nnx.split(m, nnx.Param, ...)
@@ -64,11 +92,15 @@ def test_training_gradients_same_as_plain_layers(seed, monkeypatch):
 
         return jax.jit(jax.value_and_grad(loss))(params)
 
-    value, g = grads(model)
-    twin = _plain_layers_twin(model)
-    monkeypatch.setattr(M, "max_pool", _nnx_pool)
-    value_w, g_w = grads(twin)
-    np.testing.assert_allclose(float(value), float(value_w), rtol=1e-5)
+    with jax.enable_x64(True):
+        x = jnp.asarray(x, jnp.float64)
+        value, g = grads(_float64(model))
+        twin = _plain_layers_twin(_float64(model))
+        monkeypatch.setattr(M, "max_pool", _nnx_pool)
+        value_w, g_w = grads(twin)
+    rel = _AMPLIFY * gamma(_NET_TERMS, np.float64)
+    np.testing.assert_allclose(float(value), float(value_w), rtol=rel)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_w)):
-        scale = float(jnp.abs(b).max()) + 1e-12
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-4 * scale)
+        assert a.dtype == b.dtype == jnp.float64
+        scale = float(np.abs(np.asarray(b)).max())
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=rel * scale)
