@@ -178,16 +178,7 @@ def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> di
       "mean" (over all counted image-part pairs), all in [0, 1] (NaN if a part is never
       annotated), plus "count".
     """
-    vis = keypoints[..., 2] > 0  # (N, P, J)
-    big = 1e9
-    lo = np.where(vis[..., None], keypoints[..., :2], big).min(2)  # (N, P, 2)
-    hi = np.where(vis[..., None], keypoints[..., :2], -big).max(2)
-    has = vis.any(-1)
-    side = np.where(has, np.max(hi - lo, -1), 0.0)
-    thr = alpha * (side + 1.0)  # (N, P)
-    dist = np.linalg.norm(keypoints[..., :2] - peaks[:, None], axis=-1)  # (N, P, J)
-    hit = (vis & (dist <= thr[..., None])).any(1)  # (N, J)
-    counted = vis.any(1)
+    hit, counted = peak_hits(peaks, keypoints, alpha)
     out = {}
     for j, name in enumerate(JOINT_NAMES):
         n = counted[:, j].sum()
@@ -198,6 +189,22 @@ def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> di
     out["mean"] = float(hit[counted].mean()) if counted.any() else float("nan")
     out["count"] = int(counted.sum())
     return out
+
+
+def peak_hits(
+    peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per image and part of :func:`peak_pck`: (correct (N, J) bool, annotated (N, J) bool)."""
+    vis = keypoints[..., 2] > 0  # (N, P, J)
+    big = 1e9
+    lo = np.where(vis[..., None], keypoints[..., :2], big).min(2)  # (N, P, 2)
+    hi = np.where(vis[..., None], keypoints[..., :2], -big).max(2)
+    has = vis.any(-1)
+    side = np.where(has, np.max(hi - lo, -1), 0.0)
+    thr = alpha * (side + 1.0)  # (N, P)
+    dist = np.linalg.norm(keypoints[..., :2] - peaks[:, None], axis=-1)  # (N, P, J)
+    hit = (vis & (dist <= thr[..., None])).any(1)  # (N, J)
+    return hit, vis.any(1)
 
 
 def image_logits(
