@@ -2,22 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import pathlib
 import time
 from collections.abc import Callable, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import tqdm
 from absl import app, flags, logging
 from ml_collections import config_flags
 
 from configs.synthetic import get_config as synthetic_config
-from mvpose_jax import distributed, geometry, pipeline, runtime, viz
+from mvpose_jax import detector, distributed, geometry, pictorial, pipeline, runtime, viz
 from mvpose_jax.data.mvor import load_mvor
+from mvpose_jax.data.surface import surface_annotations
 from mvpose_jax.data.synthetic import generate_dataset
 from mvpose_jax.files import write_json_atomic
-from mvpose_jax.skeleton import NUM_JOINTS
+from mvpose_jax.multiview import refine
+from mvpose_jax.prior import crossval, label_skeletons, sources
+from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 
 def run_script(
@@ -202,17 +209,6 @@ def train_and_test(
     return metrics
 
 
-def gt_room(dataset, fid) -> tuple[np.ndarray, np.ndarray]:
-    """(P, J, 3) room-frame 3D ground truth (mm) and (P, J) validity of a dataset's frame."""
-    rig = dataset.rig_for(fid)
-    people = dataset.persons3d(fid)
-    if not people:
-        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool)
-    ref = np.array([p.keypoints for p in people], np.float32)
-    valid = np.array([p.valid for p in people], bool)
-    return np.asarray(geometry.ref_to_world(rig, ref), np.float64), valid
-
-
 def make_figures(
     dataset, records: Sequence[dict], out_dir, metrics: dict | None = None, *, num_frames: int = 3
 ) -> list[str]:
@@ -254,7 +250,7 @@ def make_figures(
         fig.tight_layout(rect=(0, 0, 1, 0.92))
         short = fid.split("_")[0]
         paths.append(viz.save_figure(fig, out_dir / f"views_{short}.png"))
-        gt, gt_valid = gt_room(dataset, fid)
+        gt, gt_valid = gt_room(dataset.frame(fid, load_images=False))
         allj = np.concatenate([sk, gt]) if len(gt) else sk
         allv = np.concatenate([valid, gt_valid]) if len(gt) else valid
         colors = [viz.person_color(i) for i in range(len(sk))] + [(0.3, 0.3, 0.3)] * len(gt)
@@ -289,3 +285,350 @@ def run_figures(dataset, workdir, metrics: dict, *, num_frames: int) -> list[str
     """:func:`make_figures` of the results a run wrote into ``workdir``."""
     records = pipeline.collect_results(workdir)
     return make_figures(dataset, records, workdir, metrics, num_frames=num_frames)
+
+
+def skeleton_source_note(config) -> str:
+    """What produced the prior experiments' single-view skeletons (printed and saved)."""
+    if config.skeletons == "gt_noisy":
+        return (
+            "skeletons: gt_noisy (annotated 2D skeletons perturbed by a simulated detector "
+            "and back-projected with depth; NOT the paper's pictorial-structures input)"
+        )
+    return "skeletons: pictorial (shipped detector + single-view 3DPS)"
+
+
+def _prepare(config, workdir):
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ds = load_dataset(config.data)
+    frames = collect_skeletons(ds, config, progress=False)
+    table = crossval.skeleton_table(frames)
+    info = {
+        "dataset": getattr(ds, "source", "?"),
+        "num_frames": len(frames),
+        "days": sorted(int(d) for d in np.unique(table.day)),
+        "num_skeletons": len(table),
+        "positive_rate": float(table.labels.mean()),
+        "spurious_generated": int(table.spurious.sum()),
+        "skeleton_source": config.skeletons,
+        "note": skeleton_source_note(config),
+        "seconds_data": time.perf_counter() - t0,
+    }
+    return workdir, frames, table, info
+
+
+def prior_experiment_data(config, workdir):
+    """(workdir, frames, skeleton table, data info) of the Figure 4 experiments: the
+    dataset of ``config.data``, its single-view skeletons (``config.skeletons``) and their
+    prior features and labels."""
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ds = load_dataset(config.data)
+    frames = collect_skeletons(ds, config, progress=False)
+    table = crossval.skeleton_table(frames)
+    info = {
+        "dataset": getattr(ds, "source", "?"),
+        "num_frames": len(frames),
+        "days": sorted(int(d) for d in np.unique(table.day)),
+        "num_skeletons": len(table),
+        "positive_rate": float(table.labels.mean()),
+        "spurious_generated": int(table.spurious.sum()),
+        "skeleton_source": config.skeletons,
+        "note": skeleton_source_note(config),
+        "seconds_data": time.perf_counter() - t0,
+    }
+    return workdir, frames, table, info
+
+
+# ------------------------------------------------------------------ refinement inputs
+
+TRUTHS = ("centres", "surface")
+
+
+def with_truth(dataset, data_config, progress=print):
+    """``dataset`` with the 3D truth ``data_config.truth`` names ("centres": as stored;
+    "surface": re-annotated on the depth surface, :mod:`mvpose_jax.data.surface`)."""
+    truth = data_config.get("truth", "centres")
+    if truth not in TRUTHS:
+        raise ValueError(f"multiview experiment: data.truth must be one of {TRUTHS}, got {truth!r}")
+    if truth == "centres":
+        return dataset
+    return surface_annotations(dataset, progress=progress)
+
+
+def gt_room(frame):
+    """(P, J, 3) room-frame ground truth and (P, J) validity of a frame's 3D annotations."""
+    if not frame.persons3d:
+        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool)
+    ref = np.stack([p.keypoints for p in frame.persons3d]).astype(np.float32)
+    valid = np.stack([p.valid for p in frame.persons3d])
+    room = np.asarray(geometry.ref_to_world(frame.rig, jnp.asarray(ref)), np.float64)
+    return room, valid
+
+
+def views_seeing(rig, gt, valid, near_mm=100.0):
+    """(P,) number of views whose image holds a person's head and neck (both valid).
+
+    A view can only detect (support) a person whose head and neck it sees: both project
+    inside its image, at least ``near_mm`` in front of the camera.
+    """
+    H, W = rig.image_size
+    seen = np.zeros(len(gt), np.int64)
+    for v in range(rig.num_views):
+        uv, z = geometry.project(rig.camera(v), jnp.asarray(gt[:, [HEAD, NECK]], jnp.float32))
+        uv, z = np.asarray(uv), np.asarray(z)
+        ok = (
+            (uv[..., 0] >= 0)
+            & (uv[..., 0] <= W - 1)
+            & (uv[..., 1] >= 0)
+            & (uv[..., 1] <= H - 1)
+            & (z > near_mm)
+            & valid[:, [HEAD, NECK]]
+        )
+        seen += np.all(ok, -1)
+    return seen
+
+
+def perturbed_init(gt, valid, rng, config, seen=None):
+    """Initial skeletons from the ground truth; returns joints, valid, support (N,).
+
+    ``config.support_from`` says where the number of supporting views comes from:
+    ``"visible"`` (default) is ``seen`` (P,), the views that see the person
+    (:func:`views_seeing`, at most the length of ``config.support_share``); ``"drawn"``
+    draws it with the shares ``config.support_share`` regardless of what the views see.
+    """
+    n = len(gt)
+    share = np.asarray(config.support_share, np.float64)
+    mode = config.get("support_from", "visible")
+    if mode == "visible":
+        if seen is None or len(seen) != n or np.any(np.asarray(seen) < 1):
+            raise ValueError(
+                "perturbed_init: support_from='visible' needs seen (P,) >= 1 "
+                "(people seen by no view are not refined)"
+            )
+        support = np.minimum(np.asarray(seen, np.int64), len(share))
+    elif mode == "drawn":
+        support = rng.choice(np.arange(1, len(share) + 1), size=n, p=share / share.sum())
+    else:
+        raise ValueError(f"perturbed_init: support_from must be 'visible' or 'drawn', got {mode!r}")
+    sig = np.asarray(config.init_sigma_mm, np.float64)[support - 1]
+    sig_hn = np.asarray(config.head_neck_sigma_mm, np.float64)[support - 1]
+    noise = rng.normal(size=gt.shape) * sig[:, None, None]
+    noise[:, [HEAD, NECK]] = rng.normal(size=(n, 2, 3)) * sig_hn[:, None, None]
+    return gt + noise, valid.copy(), support
+
+
+def blob_scores(rig, gt, valid, rng, config, stride=8, offset=3.5):
+    """(V, J, h, w) float32 stand-in score maps (``scores = "gt_blobs"``).
+
+    Gaussian blobs (peak ``config.blob_peak``, sigma ``config.blob_sigma_cells``) at the
+    ground-truth projections jittered by ``config.blob_jitter_cells``, each part dropped
+    with probability ``config.blob_miss``, plus ``config.clutter_blobs`` false blobs per
+    part and view; cell (r, c) is centred on pixel (stride c + offset, stride r + offset).
+    """
+    H, W = rig.image_size
+    h, w = H // stride, W // stride
+    rr, cc = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    out = np.zeros((rig.num_views, NUM_JOINTS, h, w), np.float32)
+    s2 = 2 * config.blob_sigma_cells**2
+
+    def blob(cx, cy):
+        return np.exp(-((cc - cx) ** 2 + (rr - cy) ** 2) / s2)
+
+    for v in range(rig.num_views):
+        cam = rig.camera(v)
+        for p in range(len(gt)):
+            uv, z = geometry.project(cam, jnp.asarray(gt[p], jnp.float32))
+            uv, z = np.asarray(uv), np.asarray(z)
+            for j in range(NUM_JOINTS):
+                if not valid[p, j] or z[j] <= 0 or rng.random() < config.blob_miss:
+                    continue
+                cx = (uv[j, 0] - offset) / stride + rng.normal() * config.blob_jitter_cells
+                cy = (uv[j, 1] - offset) / stride + rng.normal() * config.blob_jitter_cells
+                out[v, j] = np.maximum(out[v, j], config.blob_peak * blob(cx, cy))
+        for j in range(NUM_JOINTS):
+            for _ in range(config.clutter_blobs):
+                out[v, j] = np.maximum(
+                    out[v, j], rng.uniform(0.3, 0.8) * blob(rng.uniform(0, w), rng.uniform(0, h))
+                )
+    return out
+
+
+SOURCES = (("perturbed_gt", "gt_blobs"), ("pipeline", "detector"))
+
+
+def check_sources(config) -> None:
+    """Raises ValueError unless ``(config.init, config.scores)`` is a known pairing."""
+    if (config.init, config.scores) not in SOURCES:
+        raise ValueError(
+            f"multiview experiment: unknown source pairing init={config.init!r}, "
+            f"scores={config.scores!r} (known: {list(SOURCES)})"
+        )
+
+
+def frame_inputs(frame, rng, config):
+    """Stand-in inputs of the refinement for one frame, or None when it has no person.
+
+    Returns:
+      dict with ``gt`` (P, J, 3) room mm and ``valid`` (P, J) of the annotated people,
+      ``init`` (N, J, 3), ``init_valid`` (N, J), ``support`` (N,) of the skeletons to refine
+      (here N = P, one per person), ``scores`` (V, J, h, w), ``depth`` (V, H, W), ``rig``
+      and the :class:`refine.EnergyConfig` to read the score maps with.
+
+    ``init = "perturbed_gt"``: the initial skeletons are the ground truth (room frame) with
+    Gaussian noise whose scale depends on the number of supporting views (see
+    :func:`perturbed_init`), a stand-in for the fusion output; the score maps are
+    :func:`blob_scores`, a stand-in for detector score maps.
+    """
+    check_sources(config)
+    if config.init != "perturbed_gt":
+        raise ValueError(
+            f"multiview experiment: frame_inputs makes the stand-in inputs; init "
+            f"{config.init!r} comes from ChainSource"
+        )
+    gt, valid = gt_room(frame)
+    if len(gt) == 0:
+        return None
+    keep = valid[:, HEAD] & valid[:, NECK]
+    seen = views_seeing(frame.rig, gt, valid)
+    if config.get("support_from", "visible") == "visible":
+        keep &= seen > 0  # no view could have detected these people
+    gt, valid, seen = gt[keep], valid[keep], seen[keep]
+    if len(gt) == 0:
+        return None
+    init, ivalid, support = perturbed_init(gt, valid, rng, config, seen)
+    scores = blob_scores(frame.rig, gt, valid, rng, config)
+    if frame.depth is None:
+        raise ValueError(
+            f"multiview experiment: frame {frame.frame_id} has no depth images "
+            f"(load the dataset with its image root)"
+        )
+    return dict(
+        gt=gt,
+        valid=valid,
+        init=init,
+        init_valid=ivalid,
+        support=support,
+        scores=scores,
+        depth=frame.depth,
+        rig=frame.rig,
+        energy_config=refine.EnergyConfig(),
+    )
+
+
+def pad(x, n, fill):
+    """``x`` padded along its first axis to ``n`` rows of ``fill`` (ValueError beyond n)."""
+    x = np.asarray(x)
+    if len(x) > n:
+        raise ValueError(f"multiview experiment: {len(x)} people exceed max_people={n}")
+    return np.concatenate([x, np.full((n - len(x),) + x.shape[1:], fill, x.dtype)])
+
+
+# ------------------------------------------------------------------ prior experiments' skeletons
+
+#: the skeleton sources of the prior experiments (``config.skeletons``).
+SKELETON_SOURCES = ("gt_noisy", "pictorial")
+
+
+class PictorialSource:
+    """The detector + single-view pictorial stage as a skeleton source.
+
+    Args:
+      detector_dir: a detector export (see :func:`mvpose_jax.detector.load_detector`).
+      pictorial_dir: pictorial parameters (see :func:`mvpose_jax.pictorial.load_params`).
+      modality, scale: detector input; "" / 0 take the checkpoint's values.
+    """
+
+    def __init__(
+        self, detector_dir: str, pictorial_dir: str, modality: str = "", scale: float = 0.0
+    ):
+        self._detector, dcfg = detector.load_detector(detector_dir)
+        self._params, _ = pictorial.load_params(pictorial_dir)
+        data = dcfg.get("data", {}) if hasattr(dcfg, "get") else {}
+        self.modality = modality or str(data.get("modality", "rgbd"))
+        self.scale = float(scale) or float(data.get("scale", 1.0))
+
+    def frame(self, frame, *, label_thresh: float = 0.2) -> sources.FrameSkeletons:
+        """The frame's detector + 3DPS skeletons, in the room frame, with their labels."""
+        if frame.depth is None or frame.color is None:
+            raise ValueError(
+                f"pictorial: frame {frame.frame_id} has no images; load the "
+                "dataset with its image root"
+            )
+        inputs = detector.prepare_inputs(frame.color, frame.depth, self.modality, self.scale)
+        scores = detector.predict_scores(self._detector, inputs)
+        config = dataclasses.replace(self._params.config, input_scale=self.scale)
+        sk = jax.device_get(
+            pictorial.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
+        )
+        arrays = sources.rig_arrays(frame.rig)
+        focal, principal, world_from_cam = arrays
+        views = []
+        for v in range(frame.num_views):
+            keep = np.asarray(sk.valid[v], bool)
+            uv = np.asarray(sk.uv[v], np.float64)[keep]
+            jv = np.asarray(sk.joint_valid[v], bool)[keep]
+            xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
+            room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
+            h, w = frame.depth.shape[1:]
+            placed = (
+                (uv[..., 0] >= 0)
+                & (uv[..., 0] <= w - 1)
+                & (uv[..., 1] >= 0)
+                & (uv[..., 1] <= h - 1)
+            )
+            kps, boxes = sources.view_targets(frame.persons2d[v])
+            views.append(
+                sources.ViewSkeletons(
+                    v,
+                    int(frame.image_ids[v]),
+                    uv,
+                    placed,
+                    np.where(jv[..., None], room, 0.0),
+                    jv,
+                    np.asarray(sk.score[v], np.float64)[keep],
+                    label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
+                    np.zeros(int(keep.sum()), bool),
+                )
+            )
+        gt, gv, wfr = sources.room_ground_truth(frame)
+        return sources.FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
+
+
+def collect_skeletons(dataset, config, *, progress: bool = False) -> list[sources.FrameSkeletons]:
+    """Runs the configured skeleton source over every frame of an MVOR-layout dataset.
+
+    Args:
+      dataset: an :class:`~mvpose_jax.data.mvor.MVORDataset` (or any iterable of
+        :class:`~mvpose_jax.data.types.MultiViewFrame`).
+      config: ``skeletons`` (one of :data:`SKELETON_SOURCES`), ``seed``, ``noise`` (gt_noisy),
+        ``models.detector`` / ``models.pictorial`` / ``detector.modality`` /
+        ``detector.scale`` (pictorial), ``label.thresh``.
+    """
+    name = config.skeletons
+    if name not in SKELETON_SOURCES:
+        raise ValueError(
+            f"collect_skeletons: config.skeletons must be one of {SKELETON_SOURCES}, got {name!r}"
+        )
+    thresh = float(config.label.thresh)
+    source = None
+    if name == "pictorial":
+        source = PictorialSource(
+            config.models.detector,
+            config.models.pictorial,
+            config.detector.modality,
+            config.detector.scale,
+        )
+    frames = []
+    iterator = iter(dataset)
+    if progress:
+        iterator = tqdm.tqdm(iterator, total=len(dataset), desc=f"skeletons ({name})")
+    for index, frame in enumerate(iterator):
+        if source is None:
+            rng = np.random.default_rng([int(config.seed), index])
+            frames.append(sources.gt_noisy_frame(frame, rng, config.noise, label_thresh=thresh))
+        else:
+            frames.append(source.frame(frame, label_thresh=thresh))
+    return frames

@@ -7,24 +7,37 @@
 
 Writes ``metrics.json``, ``table2.txt``, ``skeletons3d_*.png`` (before / after / truth) and
 ``projections_*.png`` (every view) under the workdir.
+
+Inputs of the refinement per frame come from a named source pairing (``config.init``,
+``config.scores``): the stand-ins ``("perturbed_gt", "gt_blobs")``
+(:func:`experiments.common.frame_inputs`) or the real chain ``("pipeline", "detector")``
+(:class:`ChainSource`). ``errors3d`` matches predictions to the ground truth (head and neck
+within 10 cm, one to one); unmatched predictions and missed people are counted, not scored.
+Depth is always the dataset's own depth images; the 3D truth is the dataset's own
+(``data.truth = "centres"``) or re-annotated on the depth surface (``"surface"``,
+:func:`experiments.common.with_truth`); ``metrics.json`` → ``sources`` names them.
 """
 
 import json
 import pathlib
+import time
 
+import jax.numpy as jnp
 import numpy as np
-from absl import app, flags
-from ml_collections import config_flags
 
-from mvpose_jax import runtime
-
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/multiview.py", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", "outputs/multiview", "where results go")
+from configs.pipeline import get_config as pipeline_config
+from experiments import common
+from mvpose_jax import detector as det
+from mvpose_jax import geometry, pipeline, viz
+from mvpose_jax.evaluate import errors3d, predictions3d_from_arrays
+from mvpose_jax.multiview import refine as R
+from mvpose_jax.skeleton import NUM_JOINTS
 
 GROUPS = ("Head", "Neck", "Shld", "Hip", "Elbow", "Wrist", "avg")
 
 
 def format_table(metrics: dict, columns: list[str]) -> str:
+    """Table 2's layout: per part group, mean ± std of every column by supporting views."""
     lines = []
     head = f"{'Part':<7}" + "".join(
         f"| {s} view(s): " + " / ".join(columns) + " " for s in ("1", "2", "3")
@@ -52,8 +65,7 @@ def format_table(metrics: dict, columns: list[str]) -> str:
 
 
 def figures(examples, workdir: pathlib.Path) -> list[str]:
-    from mvpose_jax import viz
-
+    """3D plots (truth, initial, refined) and projections into every view of the examples."""
     paths = []
     for n, ex in enumerate(examples):
         frame, inp, out = ex["frame"], ex["inp"], ex["out"]
@@ -96,19 +108,193 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
     return paths
 
 
-def main(argv):
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
-    from mvpose_jax.multiview import refine as R
-    from mvpose_jax.multiview.refine_experiment import run_table2, with_truth
-    from mvpose_jax.prior.experiment import load_dataset
+class ChainSource:
+    """Refinement inputs from the real chain (``init = "pipeline"``, ``scores = "detector"``).
 
-    config = _CONFIG.value
-    workdir = pathlib.Path(_WORKDIR.value)
+    The shipped RGB-D detector's score maps of every view, and initial skeletons from the
+    detector → pictorial structures → prior (when ``config.chain.prior`` names a forest) →
+    fusion chain of :mod:`mvpose_jax.pipeline`, with the number of supporting views the
+    fusion reports. The energy reads the score maps at the detector's stride and offset.
+
+    Args:
+      config: the experiment config; reads ``config.chain`` (``detector``, ``pictorial``:
+        shipped asset paths; ``prior``: a forest file or "" to run without the prior;
+        ``prior_threshold``; ``fuse_threshold_mm``; ``pictorial_threshold``: the root
+        max-marginal a skeleton must exceed, None = the pictorial parameters' own).
+    """
+
+    def __init__(self, config):
+        common.check_sources(config)
+        pc = pipeline_config()
+        ch = config.chain
+        pc.models.detector = str(ch.detector)
+        pc.models.pictorial = str(ch.pictorial)
+        pc.models.prior = str(ch.prior)
+        pc.stages.prior = bool(ch.prior)
+        pc.stages.refine = False  # the experiment refines, with and without Phi_depth
+        pc.prior.threshold = float(ch.prior_threshold)
+        pc.fuse.threshold_mm = float(ch.fuse_threshold_mm)
+        if ch.get("pictorial_threshold") is not None:
+            pc.pictorial.threshold = float(ch.pictorial_threshold)
+        self.pipeline = pipeline.Pipeline(pc)
+        self.uses_prior = self.pipeline.use_prior
+        self._model = self.pipeline.detector_model()
+
+    def energy_config(self) -> R.EnergyConfig:
+        """Score cells at the detector's stride and offset in original pixels."""
+        return pipeline.score_map_energy_config(self.pipeline.scale)
+
+    def frame_inputs(self, frame):
+        """The chain's inputs for one frame, or None when the chain finds no skeleton.
+
+        Returns:
+          dict with the keys of :func:`common.frame_inputs` (``init`` (N, J, 3) the fused
+          skeletons, ``support`` (N,) their supporting views, ``gt`` (P, J, 3) every
+          annotated person; ``scores``, ``depth`` and ``rig`` of the views that had both
+          images) and ``score`` (N,) the fused skeletons' scores.
+        """
+        fi = pipeline.check_frame(frame)
+        rec = self.pipeline.run([fi])[0]
+        gt, valid = common.gt_room(frame)
+        sk = rec["skeletons"]
+        if not sk:
+            return None
+        init = np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in sk])
+        ivalid = np.array([s["valid"] for s in sk], bool)
+        support = np.array([s["support"] for s in sk], np.int64)
+        images = det.prepare_inputs(fi.color, fi.depth, self.pipeline.modality, self.pipeline.scale)
+        scores = np.asarray(det.predict_scores(self._model, images))
+        return dict(
+            gt=gt,
+            valid=valid,
+            init=init,
+            init_valid=ivalid,
+            support=support,
+            scores=scores,
+            depth=fi.depth,
+            rig=fi.rig,
+            energy_config=self.energy_config(),
+            score=np.array([s["score"] for s in sk]),
+        )
+
+
+def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None):
+    """Refines a frame's skeletons in padded chunks of ``config.max_people``.
+
+    ``schedule`` overrides ``config.schedule`` (a diagnostic column); ``maps`` are the
+    frame's :func:`refine.prepare_maps` when the caller already has them.
+
+    Returns:
+      (N, J, 3) room mm (unpadded) and the last chunk's :class:`refine.RefineResult`.
+    """
+    ecfg = inp.get("energy_config", R.EnergyConfig())
+    if maps is None:
+        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+    m = int(config.max_people)
+    out, res = [], None
+    for start in range(0, len(inp["init"]), m):
+        x = common.pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
+        v = common.pad(inp["init_valid"][start : start + m], m, False)
+        res = R.refine_batch(
+            x,
+            v,
+            maps,
+            rig,
+            lambdas,
+            part_lengths=mu,
+            config=ecfg,
+            schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
+            polish_steps=polish_steps,
+        )
+        out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
+    return np.concatenate(out), res
+
+
+def to_predictions(frame, joints_room, valid, support, score=None):
+    """Results-format 3D predictions (camera-1 frame) of room-frame skeletons (N, J, 3)."""
+    ref = np.asarray(geometry.world_to_ref(frame.rig, jnp.asarray(joints_room, jnp.float32)))
+    score = np.ones(len(ref)) if score is None else np.asarray(score, np.float64)
+    return predictions3d_from_arrays(frame.frame_id, ref, valid, score, support)
+
+
+def run_table2(dataset, mu, config, progress=print, chain=None):
+    """Initial / after opt. / opt. without Phi_depth (/ + polish) predictions and errors3d.
+
+    Args:
+      dataset: the test frames (with images).
+      mu: (9,) mean part lengths, mm.
+      config: ``configs/multiview.py``.
+      progress: a print function, or None.
+      chain: a :class:`ChainSource` to reuse when ``config.init == "pipeline"`` (default: one
+        built from the config).
+
+    Returns:
+      (metrics per column, predictions per column, figure examples, seconds).
+    """
+    common.check_sources(config)
+    rng = np.random.default_rng(config.seed)
+    if config.init == "pipeline" and chain is None:
+        chain = ChainSource(config)
+    elif config.init != "pipeline":
+        chain = None
+    variants = {
+        "initial": None,
+        "after_opt": (config.lambdas, 0),
+        "opt_no_depth": ((config.lambdas[0], 0.0), 0),
+    }
+    if config.polish_steps > 0:
+        variants["after_opt_polish"] = (config.lambdas, config.polish_steps)
+    for name, sched in dict(config.get("diagnostic_schedules", {})).items():
+        variants[name] = (config.lambdas, 0, sched)
+    preds = {k: [] for k in variants}
+    examples = []
+    t0 = time.perf_counter()
+    frame_ids = dataset.frame_ids[: config.max_frames] if config.max_frames else dataset.frame_ids
+    for i, fid in enumerate(frame_ids):
+        frame = dataset.frame(fid)
+        inp = chain.frame_inputs(frame) if chain else common.frame_inputs(frame, rng, config)
+        if inp is None:
+            continue
+        maps = R.prepare_maps(
+            inp["scores"], inp["depth"], inp.get("energy_config", R.EnergyConfig())
+        )  # once per frame
+        out = {}
+        for name, spec in variants.items():
+            if spec is None:
+                joints = inp["init"]
+            else:
+                joints, _ = refine_frame(
+                    inp,
+                    inp["rig"],
+                    np.asarray(spec[0], np.float32),
+                    mu,
+                    config,
+                    polish_steps=spec[1],
+                    schedule=spec[2] if len(spec) > 2 else None,
+                    maps=maps,
+                )
+            out[name] = joints
+            preds[name] += to_predictions(
+                frame, joints, inp["init_valid"], inp["support"], inp.get("score")
+            )
+        if len(examples) < config.num_figures:
+            examples.append(dict(frame=frame, inp=inp, out=out))
+        if progress and (i + 1) % 10 == 0:
+            progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
+    run = dataset.subset(frame_ids)  # missed people counted on the frames run only
+    metrics = {k: errors3d(run, p) for k, p in preds.items()}
+    if chain is not None:
+        for m in metrics.values():
+            m["chain"] = dict(prior=chain.uses_prior, prior_file=str(config.chain.prior))
+    return metrics, preds, examples, time.perf_counter() - t0
+
+
+def run_multiview(config, workdir) -> dict:
+    """Table 2: writes ``metrics.json``, ``table2.txt`` and the figures into ``workdir``."""
+    workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    ds = load_dataset(config.data)
-    ds = with_truth(
+    ds = common.load_dataset(config.data)
+    ds = common.with_truth(
         ds.split(list(config.data.train_days) + list(config.data.test_days)), config.data
     )
     train = ds.split(list(config.data.train_days))
@@ -141,7 +327,10 @@ def main(argv):
     )
     (workdir / "metrics.json").write_text(json.dumps(out, indent=2, default=str))
     print(f"wrote {workdir / 'metrics.json'} ({seconds:.0f} s)")
+    return out
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run_script(
+        run_multiview, "configs/multiview.py", "outputs/multiview", "where results go"
+    )

@@ -6,31 +6,79 @@
 
 import json
 import pathlib
+import time
 
 import numpy as np
-from absl import app, flags
-from ml_collections import config_flags
 
-from mvpose_jax import runtime
-
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/sweep_lambdas.py", lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", "outputs/sweep_lambdas", "where results go")
+from experiments import common
+from mvpose_jax import viz
+from mvpose_jax.multiview import refine as R
+from mvpose_jax.skeleton import HEAD, NECK
 
 
-def main(argv):
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments {argv[1:]}")
-    runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
-    from mvpose_jax import viz
-    from mvpose_jax.multiview import refine as R
-    from mvpose_jax.multiview.refine_experiment import run_sweep, with_truth
-    from mvpose_jax.prior.experiment import load_dataset
+def lambda_grid(config):
+    """(lambda1 values, lambda2 values, (G, 2) grid of every pair, lambda1 major)."""
+    l1 = np.asarray(config.lambda1_values, np.float32)
+    l2 = np.asarray(config.lambda2_values, np.float32)
+    return l1, l2, np.stack(np.meshgrid(l1, l2, indexing="ij"), -1).reshape(-1, 2)
 
-    config = _CONFIG.value
-    workdir = pathlib.Path(_WORKDIR.value)
+
+def run_sweep(dataset, mu, config, progress=print):
+    """Mean 3D error (mm, free joints) over a (lambda1, lambda2) grid, vmapped per frame."""
+    rng = np.random.default_rng(config.seed)
+    l1, l2, grid = lambda_grid(config)
+    total = np.zeros(len(grid))
+    count = 0
+    t0 = time.perf_counter()
+    frame_ids = dataset.frame_ids[: config.max_frames]
+    for i, fid in enumerate(frame_ids):
+        frame = dataset.frame(fid)
+        inp = common.frame_inputs(frame, rng, config)
+        if inp is None:
+            continue
+        n = len(inp["init"])
+        maps = R.prepare_maps(inp["scores"], inp["depth"], R.EnergyConfig())
+        size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
+        x = common.pad(inp["init"].astype(np.float32), size, 0.0)
+        v = common.pad(inp["init_valid"], size, False)
+        res = R.refine_grid(
+            x,
+            v,
+            maps,
+            frame.rig,
+            grid,
+            part_lengths=mu,
+            schedule=tuple(tuple(s) for s in config.schedule),
+        )
+        J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)
+        err = np.linalg.norm(J - inp["gt"][None], axis=-1)  # (G, n, J)
+        m = inp["valid"].copy()
+        m[:, [HEAD, NECK]] = False
+        total += (err * m[None]).sum((1, 2))
+        count += int(m.sum())
+        if progress and (i + 1) % 10 == 0:
+            progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
+    mean = (total / max(count, 1)).reshape(len(l1), len(l2))
+    best = np.unravel_index(np.argmin(mean), mean.shape)
+    return dict(
+        lambda1=l1.tolist(),
+        lambda2=l2.tolist(),
+        mean_error_mm=mean.tolist(),
+        best=dict(
+            lambda1=float(l1[best[0]]), lambda2=float(l2[best[1]]), mean_error_mm=float(mean[best])
+        ),
+        joints_evaluated=count,
+        frames=len(frame_ids),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def run_sweep_lambdas(config, workdir) -> dict:
+    """The grid search: writes ``metrics.json`` and ``lambda_heatmap.png`` into ``workdir``."""
+    workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    ds = load_dataset(config.data).split(list(config.sweep_days))
-    ds = with_truth(ds, config.data)
+    ds = common.load_dataset(config.data).split(list(config.sweep_days))
+    ds = common.with_truth(ds, config.data)
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
     mean_cm = np.asarray(res["mean_error_mm"]) / 10.0
@@ -60,7 +108,10 @@ def main(argv):
         f"best: lambda1={b['lambda1']:g} lambda2={b['lambda2']:g} "
         f"({b['mean_error_mm'] / 10:.1f} cm) over {res['frames']} frames, {res['seconds']:.0f} s"
     )
+    return res
 
 
 if __name__ == "__main__":
-    app.run(main)
+    common.run_script(
+        run_sweep_lambdas, "configs/sweep_lambdas.py", "outputs/sweep_lambdas", "where results go"
+    )

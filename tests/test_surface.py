@@ -95,9 +95,9 @@ def test_bad_inputs():
 
 def test_surface_annotations_of_a_synthetic_frame(tmp_path):
     from configs.synthetic import get_config as synth_config
+    from experiments.common import gt_room, with_truth
     from mvpose_jax.data.mvor import load_mvor
     from mvpose_jax.data.synthetic import generate_dataset
-    from mvpose_jax.multiview.refine_experiment import gt_room, with_truth
 
     cfg = synth_config("smoke")
     cfg.frames, cfg.days, cfg.seed = 1, 1, 0

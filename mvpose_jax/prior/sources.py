@@ -1,26 +1,4 @@
-"""Single-view skeletons of an MVOR-layout dataset, as inputs to the prior and to fusion.
-
-Two sources, chosen by name (``config.skeletons``):
-
-* ``"pictorial"`` — the real pipeline: the shipped RGB-D part detector and the single-view
-  3D pictorial structures (:mod:`mvpose_jax.detector`, :mod:`mvpose_jax.pictorial`), run
-  view by view; their camera-frame joints are moved to the room frame. This is the input
-  the paper's prior and fusion see.
-* ``"gt_noisy"`` — a development stand-in, NOT the paper's input: every annotated 2D
-  clinician of a view is perturbed like an imperfect detector would (pixel jitter, wrong
-  joints, exchanged sides, whole-skeleton misplacements, missed people), spurious skeletons
-  are added at random places of the image, and every joint is back-projected with the
-  view's own depth image (the median of the non-zero readings in a small window, as the
-  pictorial stage does), so a joint that lands on the background gets the background's
-  depth. Numbers computed from it measure the prior and fusion on this simulated detector.
-
-Both return, per frame, per view, the skeletons in pixels and in the room frame, their
-scores, and their training labels from :func:`mvpose_jax.prior.label_skeletons` against
-the 2D ground truth of that view (patients and box-only annotations are not targets).
-
-This module bridges the data and detection stages and the prior; it imports them lazily
-so that the prior itself depends on the skeleton definition only.
-"""
+"""Single-view skeletons of an MVOR-layout dataset, as inputs to the prior and to fusion."""
 
 from __future__ import annotations
 
@@ -29,9 +7,7 @@ import dataclasses
 import numpy as np
 
 from mvpose_jax.prior.labels import label_skeletons
-from mvpose_jax.skeleton import FLIP_PERM, HEAD, NECK, NUM_JOINTS
-
-SOURCES = ("gt_noisy", "pictorial")
+from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS
 
 
 @dataclasses.dataclass
@@ -85,7 +61,8 @@ class FrameSkeletons:
     world_from_ref: np.ndarray
 
 
-def _rig_arrays(rig):
+def rig_arrays(rig):
+    """(focal (V, 2), principal (V, 2), world_from_cam (V, 4, 4)) of a rig, float64."""
     focal = np.asarray(rig.cameras.focal, np.float64)
     principal = np.asarray(rig.cameras.principal, np.float64)
     cam_from_world = np.asarray(rig.cameras.cam_from_world, np.float64)
@@ -129,7 +106,7 @@ def backproject_to_room(uv, depth_mm, focal, principal, world_from_cam):
     return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
 
 
-def _targets(persons):
+def view_targets(persons):
     """Ground-truth keypoints (M, J, 3) and boxes (M, 4) of the clinicians of a view."""
     people = [p for p in persons if not p.only_bbox and p.role != "patient"]
     if not people:
@@ -143,6 +120,49 @@ def _box_size(kp: np.ndarray, box: np.ndarray) -> float:
         pts = kp[kp[:, 2] > 0, :2]
         size = float(np.ptp(pts, axis=0).max()) if len(pts) > 1 else 100.0
     return max(size, 20.0)
+
+
+#: a generic upright upper body, 160 px tall, centred on the origin (pixels).
+_GENERIC_BODY_PX = np.array(
+    [
+        [0, -80],
+        [0, -55],
+        [-30, -45],
+        [30, -45],
+        [-22, 40],
+        [22, 40],
+        [-40, -5],
+        [40, -5],
+        [-42, 30],
+        [42, 30],
+    ],
+    np.float64,
+)
+
+
+def _spurious_skeletons(kps, boxes, hw, rng: np.random.Generator, noise) -> list:
+    """Poisson(``noise.spurious_rate``) spurious detections of a view: an annotated person's
+    skeleton (one with 4 or more joints; else a generic upper body) rotated, scaled and
+    moved to a random place. Returns a list of (uv (J, 2), placed (J,), score)."""
+    h, w = hw
+    out = []
+    templates = [(kp, box) for kp, box in zip(kps, boxes) if np.sum(kp[:, 2] > 0) >= 4]
+    for _ in range(rng.poisson(noise.spurious_rate)):
+        if templates:
+            kp, box = templates[rng.integers(len(templates))]
+            pts = kp[:, :2].copy()
+            ok = kp[:, 2] > 0
+        else:
+            pts = _GENERIC_BODY_PX.copy()
+            ok = np.ones(NUM_JOINTS, bool)
+        centre = pts[ok].mean(0)
+        a = rng.uniform(-0.7, 0.7)
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        s = rng.uniform(0.6, 1.3)
+        target = rng.uniform([0, 0], [w - 1, h - 1])
+        uv = (pts - centre) @ rot.T * s + target
+        out.append((uv, ok.copy(), rng.normal(noise.score_spurious, noise.score_std)))
+    return out
 
 
 def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) -> tuple:
@@ -162,7 +182,7 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
       uv (N, J, 2), placed (N, J) bool, scores (N,), spurious (N,) bool.
     """
     h, w = hw
-    kps, boxes = _targets(persons)
+    kps, boxes = view_targets(persons)
     uvs, placed, scores, spurious = [], [], [], []
     for kp, box in zip(kps, boxes):
         if rng.random() < noise.p_missed:
@@ -186,38 +206,10 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
         placed.append(ok)
         scores.append(rng.normal(mean, noise.score_std))
         spurious.append(False)
-    templates = [(kp, box) for kp, box in zip(kps, boxes) if np.sum(kp[:, 2] > 0) >= 4]
-    for _ in range(rng.poisson(noise.spurious_rate)):
-        if templates:
-            kp, box = templates[rng.integers(len(templates))]
-            pts = kp[:, :2].copy()
-            ok = kp[:, 2] > 0
-        else:  # a generic upright upper body, 160 px tall
-            pts = np.array(
-                [
-                    [0, -80],
-                    [0, -55],
-                    [-30, -45],
-                    [30, -45],
-                    [-22, 40],
-                    [22, 40],
-                    [-40, -5],
-                    [40, -5],
-                    [-42, 30],
-                    [42, 30],
-                ],
-                np.float64,
-            )
-            ok = np.ones(NUM_JOINTS, bool)
-        centre = pts[ok].mean(0)
-        a = rng.uniform(-0.7, 0.7)
-        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-        s = rng.uniform(0.6, 1.3)
-        target = rng.uniform([0, 0], [w - 1, h - 1])
-        uv = (pts - centre) @ rot.T * s + target
+    for uv, ok, score in _spurious_skeletons(kps, boxes, hw, rng, noise):
         uvs.append(uv)
-        placed.append(ok.copy())
-        scores.append(rng.normal(noise.score_spurious, noise.score_std))
+        placed.append(ok)
+        scores.append(score)
         spurious.append(True)
     if not uvs:
         return (
@@ -231,7 +223,9 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
     return uv, np.stack(placed) & inside, np.array(scores, np.float64), np.array(spurious)
 
 
-def _gt_room(frame):
+def room_ground_truth(frame):
+    """(P, J, 3) room-frame 3D truth (zeros where invalid), (P, J) validity and the frame's
+    world_from_ref (4, 4)."""
     wfr = np.asarray(frame.rig.world_from_ref, np.float64)
     if not frame.persons3d:
         return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool), wfr
@@ -246,7 +240,7 @@ def _view_result(v, image_id, uv, placed, depth_mm, scores, spurious, persons, a
     valid = placed & (depth_mm > 0)
     room = backproject_to_room(uv, depth_mm, focal[v], principal[v], world_from_cam[v])
     room = np.where(valid[..., None], room, 0.0)
-    kps, boxes = _targets(persons)
+    kps, boxes = view_targets(persons)
     labels = label_skeletons(uv, placed, kps, boxes, thresh=thresh)
     return ViewSkeletons(v, int(image_id), uv, placed, room, valid, scores, labels, spurious)
 
@@ -260,7 +254,7 @@ def gt_noisy_frame(
             f"gt_noisy: frame {frame.frame_id} has no depth images; load the "
             "dataset with its image root"
         )
-    arrays = _rig_arrays(frame.rig)
+    arrays = rig_arrays(frame.rig)
     views = []
     for v in range(frame.num_views):
         depth = np.asarray(frame.depth[v])
@@ -282,119 +276,5 @@ def gt_noisy_frame(
                 label_thresh,
             )
         )
-    gt, gv, wfr = _gt_room(frame)
+    gt, gv, wfr = room_ground_truth(frame)
     return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
-
-
-class PictorialSource:
-    """The detector + single-view pictorial stage as a skeleton source.
-
-    Args:
-      detector_dir: a detector export (see :func:`mvpose_jax.detector.load_detector`).
-      pictorial_dir: pictorial parameters (see :func:`mvpose_jax.pictorial.load_params`).
-      modality, scale: detector input; "" / 0 take the checkpoint's values.
-    """
-
-    def __init__(
-        self, detector_dir: str, pictorial_dir: str, modality: str = "", scale: float = 0.0
-    ):
-        from mvpose_jax import detector, pictorial
-
-        self._detector, dcfg = detector.load_detector(detector_dir)
-        self._params, _ = pictorial.load_params(pictorial_dir)
-        data = dcfg.get("data", {}) if hasattr(dcfg, "get") else {}
-        self.modality = modality or str(data.get("modality", "rgbd"))
-        self.scale = float(scale) or float(data.get("scale", 1.0))
-        self._det = detector
-        self._pic = pictorial
-
-    def frame(self, frame, *, label_thresh: float = 0.2) -> FrameSkeletons:
-        import jax
-
-        if frame.depth is None or frame.color is None:
-            raise ValueError(
-                f"pictorial: frame {frame.frame_id} has no images; load the "
-                "dataset with its image root"
-            )
-        inputs = self._det.prepare_inputs(frame.color, frame.depth, self.modality, self.scale)
-        scores = self._det.predict_scores(self._detector, inputs)
-        config = dataclasses.replace(self._params.config, input_scale=self.scale)
-        sk = jax.device_get(
-            self._pic.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
-        )
-        arrays = _rig_arrays(frame.rig)
-        focal, principal, world_from_cam = arrays
-        views = []
-        for v in range(frame.num_views):
-            keep = np.asarray(sk.valid[v], bool)
-            uv = np.asarray(sk.uv[v], np.float64)[keep]
-            jv = np.asarray(sk.joint_valid[v], bool)[keep]
-            xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
-            room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
-            h, w = frame.depth.shape[1:]
-            placed = (
-                (uv[..., 0] >= 0)
-                & (uv[..., 0] <= w - 1)
-                & (uv[..., 1] >= 0)
-                & (uv[..., 1] <= h - 1)
-            )
-            kps, boxes = _targets(frame.persons2d[v])
-            views.append(
-                ViewSkeletons(
-                    v,
-                    int(frame.image_ids[v]),
-                    uv,
-                    placed,
-                    np.where(jv[..., None], room, 0.0),
-                    jv,
-                    np.asarray(sk.score[v], np.float64)[keep],
-                    label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
-                    np.zeros(int(keep.sum()), bool),
-                )
-            )
-        gt, gv, wfr = _gt_room(frame)
-        return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
-
-
-def collect_skeletons(dataset, config, *, progress: bool = False) -> list[FrameSkeletons]:
-    """Runs the configured skeleton source over every frame of an MVOR-layout dataset.
-
-    Args:
-      dataset: an :class:`~mvpose_jax.data.mvor.MVORDataset` (or any iterable of
-        :class:`~mvpose_jax.data.types.MultiViewFrame`).
-      config: ``skeletons`` (one of :data:`SOURCES`), ``seed``, ``noise`` (gt_noisy),
-        ``models.detector`` / ``models.pictorial`` / ``detector.modality`` /
-        ``detector.scale`` (pictorial), ``label.thresh``.
-    """
-    name = config.skeletons
-    if name not in SOURCES:
-        raise ValueError(
-            f"collect_skeletons: config.skeletons must be one of {SOURCES}, got {name!r}"
-        )
-    thresh = float(config.label.thresh)
-    source = None
-    if name == "pictorial":
-        source = PictorialSource(
-            config.models.detector,
-            config.models.pictorial,
-            config.detector.modality,
-            config.detector.scale,
-        )
-    frames = []
-    iterator = iter(dataset)
-    if progress:
-        import tqdm
-
-        iterator = tqdm.tqdm(iterator, total=len(dataset), desc=f"skeletons ({name})")
-    for index, frame in enumerate(iterator):
-        if source is None:
-            rng = np.random.default_rng([int(config.seed), index])
-            frames.append(gt_noisy_frame(frame, rng, config.noise, label_thresh=thresh))
-        else:
-            frames.append(source.frame(frame, label_thresh=thresh))
-    return frames
-
-
-def has_head_and_neck(valid: np.ndarray) -> np.ndarray:
-    """(N,) bool: head and neck both valid, for (N, J) masks."""
-    return valid[:, HEAD] & valid[:, NECK]

@@ -1,7 +1,7 @@
 """The "pictorial" skeleton source end to end: detector -> 3DPS -> room-frame skeletons.
 
 Slow (compiles a detector and the pictorial stage, renders a synthetic frame): run with
-``pytest -m slow tests/prior/test_prior_pictorial_source.py``.
+``pytest -m slow tests/experiments/test_pictorial_source.py``.
 """
 
 import importlib
@@ -14,11 +14,11 @@ from mvpose_jax.skeleton import NUM_JOINTS
 
 @pytest.mark.slow
 def test_pictorial_source_on_a_synthetic_frame(tmp_path):
+    from experiments.common import PictorialSource
     from mvpose_jax import detector, pictorial
     from mvpose_jax.data.mvor import load_mvor
     from mvpose_jax.data.synthetic import generate_dataset
     from mvpose_jax.prior import skeleton_features
-    from mvpose_jax.prior.sources import PictorialSource
 
     scfg = importlib.import_module("configs.synthetic").get_config("smoke")
     scfg.frames, scfg.days = 1, 1

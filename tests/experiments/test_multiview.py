@@ -8,8 +8,9 @@ import ml_collections
 import numpy as np
 import pytest
 
+from experiments import common as E
+from experiments.multiview import ChainSource, run_table2
 from mvpose_jax import geometry
-from mvpose_jax.multiview import refine_experiment as E
 from mvpose_jax.multiview import refine_toy as toy
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
@@ -177,7 +178,7 @@ def test_chain_smoke(one_frame_dataset):
     cfg.polish_steps = 0
     cfg.num_figures = 1
     cfg.chain.pictorial_threshold = -1e9  # decode every root state: people in a tiny frame
-    chain = E.ChainSource(cfg)
+    chain = ChainSource(cfg)
     assert not chain.uses_prior
     frame = ds.frame(ds.frame_ids[0])
     inp = chain.frame_inputs(frame)
@@ -197,7 +198,7 @@ def test_chain_smoke(one_frame_dataset):
     ec = inp["energy_config"]
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
-    metrics, preds, examples, _ = E.run_table2(ds, mu, cfg, progress=None, chain=chain)
+    metrics, preds, examples, _ = run_table2(ds, mu, cfg, progress=None, chain=chain)
     assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "opt_no_50cm_stage"}
     assert len(preds["initial"]) == n and len(examples) == 1
     m0 = metrics["initial"]

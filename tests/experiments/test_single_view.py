@@ -7,7 +7,7 @@ import pytest
 
 from configs import detector as detector_configs
 from configs import single_view
-from mvpose_jax.pictorial.experiment import format_table, parse_setting, pck_row, setting_name
+from experiments.single_view import format_table, parse_setting, pck_row, setting_name
 
 
 def test_setting_names_and_rows():
@@ -28,9 +28,9 @@ def test_setting_names_and_rows():
 
 @pytest.mark.slow
 def test_table1_smoke_end_to_end(tmp_path):
+    from experiments.single_view import run_table1
     from mvpose_jax import detector
     from mvpose_jax.pictorial import load_params
-    from mvpose_jax.pictorial.experiment import run_table1
 
     dcfg = detector_configs.get_config("smoke")
     model = detector.create_detector(dcfg)
