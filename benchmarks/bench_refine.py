@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
 from mvpose_jax.multiview import refine_toy as toy
@@ -85,7 +86,7 @@ def _stage_mrf(scene, maps, mu, x, k, step):
     lam = np.array([2.0, 0.5])
     cfg = R.EnergyConfig()
     pts = np.stack([x[j] + disp for j in tree.free])  # (8, L, 3)
-    c, d = R._unary_costs(jnp.asarray(pts), tree.free, maps, scene.rig, cfg)
+    c, d = RE._unary_costs(jnp.asarray(pts), tree.free, maps, scene.rig, cfg)
     U = lam[0] * np.asarray(c, np.float64) + lam[1] * np.asarray(d, np.float64)
     slot = {j: n for n, j in enumerate(tree.free)}
     for e, fj, j in tree.folded:

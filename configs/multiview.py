@@ -10,12 +10,14 @@
 Without ``data.annotations`` the synthetic operating room (``outputs/synthetic_or``, 4 days)
 is generated once; the test split is ``data.test_days`` and the part lengths come from
 ``data.train_days``. ``init`` and ``scores`` name the sources of the refinement's inputs
-(see ``mvpose_jax/multiview/refine_experiment.py``).
+(see ``experiments/multiview.py`` and ``experiments/common.py``).
 """
 
 from __future__ import annotations
 
 import ml_collections
+
+from configs import PAPER_SCHEDULE, SMOKE_SCHEDULE
 
 
 def data_config() -> ml_collections.ConfigDict:
@@ -51,7 +53,7 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.blob_miss = 0.1
     c.clutter_blobs = 2
     c.max_people = 8  # skeletons per frame are padded to this (one compilation)
-    c.schedule = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))  # (k, step mm)
+    c.schedule = PAPER_SCHEDULE  # (k, step mm)
     # The real chain (init = "pipeline", scores = "detector"): shipped models, optional prior.
     c.chain = ml_collections.ConfigDict()
     c.chain.detector = "assets/detector_rgbd"
@@ -86,7 +88,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.max_frames = 1 if "chain" in variants else 3
         c.num_figures = 1
         c.polish_steps = 5
-        c.schedule = ((3, 500.0), (3, 100.0))
+        c.schedule = SMOKE_SCHEDULE
         c.diagnostic_schedules = ml_collections.ConfigDict(dict(opt_no_50cm_stage=((3, 100.0),)))
     if any(v not in ("", "chain", "smoke", "surface") for v in variants):
         raise ValueError(

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import ml_collections
 
+from configs import PAPER_SCHEDULE, SMOKE_SCHEDULE
+
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
@@ -69,8 +71,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     c.refine = ml_collections.ConfigDict()
     c.refine.lambdas = (2.0, 0.5)  # (lambda1, lambda2) of Eq. (2)
-    # (k, step mm): the paper's {(3, 50), (5, 10), (7, 2), (7, 1)} in cm.
-    c.refine.schedule = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))
+    c.refine.schedule = PAPER_SCHEDULE  # (k, step mm), coarse to fine
     c.refine.part_lengths = ()  # (9,) mm per tree edge; () = training data, else defaults
     c.refine.polish_steps = 0  # continuous Adam stage after the discrete ones (0 = off)
     c.refine.max_skeletons = 8  # skeletons per frame per device program (padded)
@@ -109,7 +110,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.prior.forest.n_layers = 2
         c.prior.forest.test_layer = 2
         c.prior.forest.n_estimators = 10
-        c.refine.schedule = ((3, 500.0), (3, 100.0))
+        c.refine.schedule = SMOKE_SCHEDULE
         c.runner.batch_frames = 2
         c.figures.num_frames = 1
         c.synthetic.out = "outputs/synthetic_or_cv_smoke"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ml_collections
 
+from configs import SMOKE_SCHEDULE
 from configs.multiview import data_config, source_config
 
 
@@ -29,7 +30,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.max_frames = 2
         c.lambda1_values = (0.0, 2.0)
         c.lambda2_values = (0.0, 0.5)
-        c.schedule = ((3, 500.0), (3, 100.0))
+        c.schedule = SMOKE_SCHEDULE
     if any(v not in ("", "smoke", "surface") for v in variants):
         raise ValueError(
             f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke', "

@@ -1,23 +1,4 @@
-"""Scale-out of per-frame inference: devices of one host, and several hosts.
-
-Two levels, both data parallel over frames (frames are independent, so nothing needs to be
-communicated between devices during inference):
-
-* **Devices.** :class:`ShardedMap` turns a function of one example into a function of a
-  batch whose leading axis is split over a 1-D device mesh (``jax.make_mesh``, axis
-  ``"data"``) with ``jax.shard_map``; each device runs ``jax.vmap`` of the function on a
-  fixed-size block of examples. Batches are cut into calls of (devices × block) examples,
-  the last padded by repeating an example; the padding is cut off before the results come
-  back to the host. Because every example goes through a program of one fixed shape,
-  results depend neither on the number of devices nor on how frames were batched (the
-  tests compare 4 forced CPU devices with 1, and resumed runs with uninterrupted ones), and
-  one compilation serves every batch.
-* **Hosts.** :func:`initialize_distributed` calls ``jax.distributed.initialize`` when the
-  config asks for it; :func:`process_shard` gives each process its own slice of the frame
-  list, each process runs on a mesh of its *local* devices and writes its own results file;
-  the processes meet only at :func:`barrier` before process 0 merges the files. The
-  filesystem is the only thing they share.
-"""
+"""Scale-out of per-frame inference: devices of one host, and several hosts."""
 
 from __future__ import annotations
 
@@ -27,6 +8,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -91,8 +73,6 @@ def process_shard(
 def barrier(name: str) -> None:
     """Blocks until every process reaches the barrier ``name`` (no-op with one process)."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 

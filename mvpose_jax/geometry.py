@@ -1,21 +1,4 @@
-"""Cameras, rigs and the geometry between pixels, depth and the room.
-
-Conventions (see DESIGN.md):
-
-* Millimetres for every 3D quantity, pixels for 2D.
-* Camera frame: x right, y down, z forward. Pixel (u, v) = (column, row) with pixel centres
-  at integer coordinates; ``u = fx * X / Z + cx``, ``v = fy * Y / Z + cy``.
-* Distortion: 5 coefficients ``(k1, k2, k3, p1, p2)`` — the order of MVOR's calibration
-  files (radial terms first; the tangential ones are the two small trailing numbers there).
-  Off by default, as in MVOR's own projection code.
-* The world frame is the room frame (MVOR's ``firstCamToRoomRef``); a camera stores
-  ``cam_from_world``, a 4x4 rigid transform. A :class:`Rig` also stores ``world_from_ref``,
-  the transform from the reference (first) camera's frame to the room, since MVOR's 3D
-  ground truth lives in the first camera's frame.
-
-All functions are pure and jittable; :class:`Camera` and :class:`Rig` are pytrees whose
-image size is static metadata, so ``jax.vmap`` over a rig's cameras works directly.
-"""
+"""Cameras, rigs and the geometry between pixels, depth and the room."""
 
 from __future__ import annotations
 

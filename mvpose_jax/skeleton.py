@@ -1,13 +1,4 @@
-"""The 10-joint MVOR upper-body skeleton: names, order, inference tree, flips, COCO mapping.
-
-Joint order (MVOR's ``categories[0].keypoints``)::
-
-    0 head, 1 neck, 2 left_shoulder, 3 right_shoulder, 4 left_hip, 5 right_hip,
-    6 left_elbow, 7 right_elbow, 8 left_wrist, 9 right_wrist
-
-The inference tree is rooted at the neck and has 9 edges; MVOR's drawing skeleton adds the
-hip-hip edge, which closes a cycle and is therefore not an inference edge.
-"""
+"""The 10-joint MVOR upper-body skeleton: names, order, inference tree, flips, COCO mapping."""
 
 from __future__ import annotations
 

@@ -1,20 +1,4 @@
-"""Figure helpers shared by the experiments, the demo and the notebook (matplotlib).
-
-Every function builds on :class:`matplotlib.figure.Figure` directly (no pyplot state, no
-backend switch), so it works the same under any backend, in threads and in tests; save with
-:func:`save_figure`, or display a figure in a notebook by leaving it as a cell's value.
-Joint order is :data:`mvpose_jax.skeleton.JOINT_NAMES`; 3D coordinates are millimetres.
-
-Main entry points:
-
-* :func:`project_skeletons` — room-frame skeletons (N, J, 3) → pixels in every view of a rig.
-* :func:`overlay_views` — images of V views with 2D skeletons drawn on them.
-* :func:`plot_skeletons_3d` — a 3D plot of skeletons (and optionally the cameras).
-* :func:`plot_pr_curves`, :func:`plot_curves` — precision–recall and accuracy curves.
-* :func:`plot_heatmap` — a labelled 2D grid of values (e.g. a λ sweep).
-* :func:`plot_score_maps` — part score maps, optionally over the image.
-* :func:`depth_to_rgb` — a colour-mapped depth image.
-"""
+"""Figure helpers shared by the experiments, the demo and the notebook (matplotlib)."""
 
 from __future__ import annotations
 
@@ -23,9 +7,11 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from mvpose_jax import geometry
 from mvpose_jax.skeleton import DRAW_EDGES, JOINT_NAMES, NUM_JOINTS
 
 #: one colour per person index (cycled), RGB in [0, 1].
@@ -73,8 +59,6 @@ def project_skeletons(rig, joints_room, valid=None, *, margin: float = 0.0):
       uv (V, N, J, 2) float pixels and visible (V, N, J) bool — the joint is valid, in front
       of the camera and inside the image.
     """
-    from mvpose_jax import geometry
-
     joints, valid = _as_skeletons(joints_room, valid, 3, "project_skeletons")
     pts = np.where(valid[..., None], joints, 0.0)
     uvs, vis = [], []
@@ -516,8 +500,6 @@ def depth_to_rgb(depth, *, max_mm: float | None = None, cmap: str = "turbo") -> 
 
 def figure_to_array(fig: Figure) -> np.ndarray:
     """Renders a figure to an (H, W, 3) uint8 RGB array (for tests and contact sheets)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()

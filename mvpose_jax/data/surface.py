@@ -1,25 +1,4 @@
-"""3D joints re-annotated on the depth surface, the way MVOR's annotations were made.
-
-MVOR's 3D ground truth was annotated with a tool in which "whenever a joint is moved in 2D,
-the 3D position of the corresponding joint ... is updated using the depth map" (paper,
-Sec. 4): an annotated joint lies on the visible depth surface, not at the joint centre
-inside the body. The synthetic operating room stores joint centres. This module gives a
-dataset whose 3D annotations are placed the way the tool places them, so that methods can
-be evaluated against either kind of truth:
-
-* for every annotated joint and every view, the joint centre is projected into the view and
-  the view's ``median_size`` x ``median_size`` masked-median-filtered depth read at that
-  pixel; the reading counts when it lies between ``in_front_mm`` in front of the centre
-  and ``behind_mm`` behind it (the body's own surface; a nearer reading is an occluder,
-  a farther one the background);
-* the annotated joint is the mean of the back-projected readings that count, over views;
-  a joint that no view sees on its own surface keeps its centre.
-
-The 2D annotations are left as they are (they are the centres' projections).
-
-    from mvpose_jax.data.surface import surface_annotations
-    surface = surface_annotations(dataset)          # an MVORDataset, same frames and images
-"""
+"""3D joints re-annotated on the depth surface, the way MVOR's annotations were made."""
 
 from __future__ import annotations
 
@@ -43,7 +22,7 @@ def surface_joints(
     in_front_mm: float = 150.0,
     behind_mm: float = 50.0,
 ):
-    """Joints moved onto the depth surface of the views that see them (module docstring).
+    """Joints moved onto the depth surface of the views that see them (docs/data.md).
 
     Args:
       joints: (P, J, 3) room-frame joint centres, mm.

@@ -1,8 +1,4 @@
-"""Typed containers for frames, annotations and skeletons (host-side, NumPy).
-
-Everything here is plain NumPy on the host: the arrays cross into jit through the stage
-functions. Joint order is :data:`mvpose_jax.skeleton.JOINT_NAMES`; 3D is in millimetres.
-"""
+"""Typed containers for frames, annotations and skeletons (host-side, NumPy)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,50 @@
+"""Multi-view stages: cross-view fusion of skeletons and the exact multi-view RGB-D refinement.
+
+- :mod:`~mvpose_jax.multiview.fuse`: greedy cross-view merging with side-label voting.
+- :mod:`~mvpose_jax.multiview.energy`: the refinement's energy (paper Eq. 2).
+- :mod:`~mvpose_jax.multiview.refine`: its exact coarse-to-fine minimisation over label cubes.
+- :mod:`~mvpose_jax.multiview.refine_reference`, :mod:`~mvpose_jax.multiview.refine_toy`:
+  a NumPy reference of the refinement and a small analytic scene, for tests and benchmarks.
+"""
+
+from mvpose_jax.multiview.energy import (
+    DEFAULT_ENERGY_CONFIG,
+    DEFAULT_PART_LENGTHS_MM,
+    EnergyConfig,
+    PreparedMaps,
+    energy,
+    energy_terms,
+    mean_part_lengths,
+    prepare_maps,
+)
+from mvpose_jax.multiview.fuse import FusedSkeleton, FuseStats, fuse, fuse_with_stats
+from mvpose_jax.multiview.refine import (
+    FIXED_JOINTS,
+    PAPER_SCHEDULE,
+    RefineResult,
+    refine_batch,
+    refine_grid,
+    refine_prepared,
+)
+
+# ``refine`` (one skeleton from raw maps) stays in its module: the name is the submodule's.
+__all__ = [
+    "DEFAULT_ENERGY_CONFIG",
+    "DEFAULT_PART_LENGTHS_MM",
+    "FIXED_JOINTS",
+    "PAPER_SCHEDULE",
+    "EnergyConfig",
+    "FuseStats",
+    "FusedSkeleton",
+    "PreparedMaps",
+    "RefineResult",
+    "energy",
+    "energy_terms",
+    "fuse",
+    "fuse_with_stats",
+    "mean_part_lengths",
+    "prepare_maps",
+    "refine_batch",
+    "refine_grid",
+    "refine_prepared",
+]

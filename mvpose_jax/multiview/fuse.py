@@ -1,47 +1,4 @@
-"""Cross-view fusion of single-view 3D skeletons (paper Section 3.3.1).
-
-All kept room-frame skeletons of all views go into one set, each a cluster of one. Then,
-repeatedly, the two closest clusters that share no view are merged, provided the distance
-between their heads and the distance between their necks are both below ``T_s``
-(``threshold_mm``, 300 mm by default); "closest" is the mean of those two distances. It
-stops when no pair qualifies. The number of people is never assumed.
-
-Joint association. Single-view side labels are unreliable, so before two clusters are
-merged the left/right assignment of the second is chosen by 3D geometry: its sides are
-exchanged when that brings its shoulders closer to the first cluster's shoulders (the
-summed distance over the shoulder pairs both clusters have). Every supporting skeleton
-keeps a flag saying whether its side labels were exchanged to fit the cluster.
-
-Merged joints. Each joint of a cluster is the plain (unweighted) mean of that joint over
-the supporting skeletons where it is valid (after their side exchange); it is invalid only
-when no supporting skeleton has it. The plain mean is used because single-view scores are
-detection scores of whole skeletons, not per-joint precisions, and are not on a scale that
-would make good weights.
-
-Side labels of the result. A majority vote of the supporting skeletons decides which side
-is called left: the naming that most of them gave (with their original labels) wins. When
-the vote is tied — two supporting skeletons that disagree, as in the paper, or any even
-split — the most confident supporting skeleton decides (ties of score: the first by
-(view, index)).
-
-Score of a fused skeleton: the highest score of its supporting skeletons.
-
-Bad input. Shapes are checked; a valid joint with a non-finite coordinate, a non-finite
-score, or a skeleton whose valid coordinates all lie within 10 of the origin (metres given
-where millimetres are expected) raises ``ValueError`` naming the view and skeleton.
-Coordinates of invalid joints are ignored (they may be NaN). Empty views are fine.
-Skeletons without any valid joint are dropped, and, when ``room_bounds_mm`` is given,
-skeletons whose valid joints' median lies outside those bounds (a skeleton left in its
-camera frame, for example) are dropped too; both are counted in :class:`FuseStats`.
-Skeletons without a valid head or neck can never satisfy the merge rule and stay single.
-
-Determinism: the result depends only on the input values; pair ties are broken by the
-(view, index) keys of the clusters' first members, and the output is sorted by number of
-supporting views (descending), score (descending), then first member key. Permuting the
-views gives the same skeletons (as a set, up to floating-point rounding of the means)
-except when two candidate pairs are at exactly equal distance or two disagreeing
-supporting skeletons have exactly equal scores.
-"""
+"""Cross-view fusion of single-view 3D skeletons (paper Section 3.3.1)."""
 
 from __future__ import annotations
 
@@ -180,26 +137,8 @@ def _side_swap(a: _Cluster, b: _Cluster) -> bool:
     return float(np.mean(swap)) < float(np.mean(keep))
 
 
-def fuse_with_stats(
-    skeletons: Sequence[Sequence],
-    *,
-    threshold_mm: float = 300.0,
-    room_bounds_mm=None,
-) -> tuple[list[FusedSkeleton], FuseStats]:
-    """Fuses per-view room-frame skeletons; see the module docstring for the rules.
-
-    Args:
-      skeletons: per view, a list of :class:`mvpose_jax.data.types.Skeleton3D` (anything
-        with ``joints`` (J, 3) mm room frame, ``valid`` (J,), ``score`` and optionally
-        ``views``). A skeleton's supporting views are its ``views`` when set, else its
-        list's index.
-      threshold_mm: T_s, mm; heads and necks must both be closer than this to merge.
-      room_bounds_mm: optional ((xmin, ymin, zmin), (xmax, ymax, zmax)) in mm; skeletons
-        whose median valid joint lies outside are dropped and counted.
-
-    Returns:
-      (fused skeletons, statistics).
-    """
+def _check_settings(threshold_mm, room_bounds_mm) -> tuple[float, np.ndarray | None]:
+    """(T_s in mm, room bounds (2, 3) or None) after checking their values."""
     threshold_mm = float(threshold_mm)
     if not np.isfinite(threshold_mm) or threshold_mm <= 0:
         raise ValueError(f"fuse: threshold_mm must be finite and > 0, got {threshold_mm}")
@@ -216,9 +155,13 @@ def fuse_with_stats(
                 f"fuse: room_bounds_mm must be ((xmin, ymin, zmin), (xmax, ymax, "
                 f"zmax)) with min < max, got {room_bounds_mm}"
             )
+    return threshold_mm, bounds
+
+
+def _singletons(skeletons, bounds, stats: FuseStats) -> list[_Cluster]:
+    """One cluster per usable input skeleton (checked; dropped ones counted in ``stats``)."""
     if isinstance(skeletons, (str, bytes)) or not isinstance(skeletons, Sequence):
         raise ValueError("fuse: skeletons must be a list (per view) of lists of skeletons")
-    stats = FuseStats()
     clusters: list[_Cluster] = []
     for v, view in enumerate(skeletons):
         if isinstance(view, (str, bytes)) or not isinstance(view, Sequence):
@@ -243,26 +186,82 @@ def fuse_with_stats(
             c = _Cluster([_Member((v, i), views, joints, valid, score)], [False], views)
             c.update()
             clusters.append(c)
+    return clusters
 
-    while True:
-        best = None
-        for a in range(len(clusters)):
-            ca = clusters[a]
-            if not (ca.valid[HEAD] and ca.valid[NECK]):
+
+def _closest_pair(clusters: list[_Cluster], threshold_mm: float):
+    """Indices (a, b) of the closest mergeable pair of clusters, or None."""
+    best = None
+    for a in range(len(clusters)):
+        ca = clusters[a]
+        if not (ca.valid[HEAD] and ca.valid[NECK]):
+            continue
+        for b in range(a + 1, len(clusters)):
+            cb = clusters[b]
+            if ca.views & cb.views or not (cb.valid[HEAD] and cb.valid[NECK]):
                 continue
-            for b in range(a + 1, len(clusters)):
-                cb = clusters[b]
-                if ca.views & cb.views or not (cb.valid[HEAD] and cb.valid[NECK]):
-                    continue
-                dh = np.linalg.norm(ca.joints[HEAD] - cb.joints[HEAD])
-                dn = np.linalg.norm(ca.joints[NECK] - cb.joints[NECK])
-                if dh < threshold_mm and dn < threshold_mm:
-                    rank = (0.5 * (dh + dn), *sorted((ca.key, cb.key)))
-                    if best is None or rank < best[0]:
-                        best = (rank, a, b)
-        if best is None:
-            break
-        _, a, b = best
+            dh = np.linalg.norm(ca.joints[HEAD] - cb.joints[HEAD])
+            dn = np.linalg.norm(ca.joints[NECK] - cb.joints[NECK])
+            if dh < threshold_mm and dn < threshold_mm:
+                rank = (0.5 * (dh + dn), *sorted((ca.key, cb.key)))
+                if best is None or rank < best[0]:
+                    best = (rank, a, b)
+    return None if best is None else best[1:]
+
+
+def _fused_skeleton(c: _Cluster) -> FusedSkeleton:
+    """A finished cluster as a :class:`FusedSkeleton`, its side labels decided by vote."""
+    order = sorted(range(len(c.members)), key=lambda k: c.members[k].key)
+    members = [c.members[k] for k in order]
+    flips = np.array([c.flips[k] for k in order], bool)
+    n_flip = int(flips.sum())
+    if 2 * n_flip != len(flips):
+        rename = 2 * n_flip > len(flips)
+    else:
+        top = max(range(len(members)), key=lambda k: (members[k].score, -k))
+        rename = bool(flips[top])
+    joints, valid, count = c.joints, c.valid, c.count
+    if rename:
+        joints, valid, count = joints[FLIP_PERM], valid[FLIP_PERM], count[FLIP_PERM]
+        flips = ~flips
+    views = tuple(sorted(c.views))
+    return FusedSkeleton(
+        joints=joints.copy(),
+        valid=valid.copy(),
+        score=max(m.score for m in members),
+        views=views,
+        num_support=len(views),
+        members=tuple(m.key for m in members),
+        flipped=tuple(bool(f) for f in flips),
+        joint_support=count.copy(),
+    )
+
+
+def fuse_with_stats(
+    skeletons: Sequence[Sequence],
+    *,
+    threshold_mm: float = 300.0,
+    room_bounds_mm=None,
+) -> tuple[list[FusedSkeleton], FuseStats]:
+    """Fuses per-view room-frame skeletons; docs/prior_fusion.md gives the rules.
+
+    Args:
+      skeletons: per view, a list of :class:`mvpose_jax.data.types.Skeleton3D` (anything
+        with ``joints`` (J, 3) mm room frame, ``valid`` (J,), ``score`` and optionally
+        ``views``). A skeleton's supporting views are its ``views`` when set, else its
+        list's index.
+      threshold_mm: T_s, mm; heads and necks must both be closer than this to merge.
+      room_bounds_mm: optional ((xmin, ymin, zmin), (xmax, ymax, zmax)) in mm; skeletons
+        whose median valid joint lies outside are dropped and counted.
+
+    Returns:
+      (fused skeletons, statistics).
+    """
+    threshold_mm, bounds = _check_settings(threshold_mm, room_bounds_mm)
+    stats = FuseStats()
+    clusters = _singletons(skeletons, bounds, stats)
+    while (pair := _closest_pair(clusters, threshold_mm)) is not None:
+        a, b = pair
         ca, cb = clusters[a], clusters[b]
         swap = _side_swap(ca, cb)
         merged = _Cluster(
@@ -271,35 +270,7 @@ def fuse_with_stats(
         merged.update()
         clusters = [c for k, c in enumerate(clusters) if k not in (a, b)] + [merged]
         stats.num_merges += 1
-
-    out = []
-    for c in clusters:
-        order = sorted(range(len(c.members)), key=lambda k: c.members[k].key)
-        members = [c.members[k] for k in order]
-        flips = np.array([c.flips[k] for k in order], bool)
-        n_flip = int(flips.sum())
-        if 2 * n_flip != len(flips):
-            rename = 2 * n_flip > len(flips)
-        else:
-            top = max(range(len(members)), key=lambda k: (members[k].score, -k))
-            rename = bool(flips[top])
-        joints, valid, count = c.joints, c.valid, c.count
-        if rename:
-            joints, valid, count = joints[FLIP_PERM], valid[FLIP_PERM], count[FLIP_PERM]
-            flips = ~flips
-        views = tuple(sorted(c.views))
-        out.append(
-            FusedSkeleton(
-                joints=joints.copy(),
-                valid=valid.copy(),
-                score=max(m.score for m in members),
-                views=views,
-                num_support=len(views),
-                members=tuple(m.key for m in members),
-                flipped=tuple(bool(f) for f in flips),
-                joint_support=count.copy(),
-            )
-        )
+    out = [_fused_skeleton(c) for c in clusters]
     out.sort(key=lambda f: (-f.num_support, -f.score, f.members[0]))
     stats.num_output = len(out)
     return out, stats
@@ -313,7 +284,7 @@ def fuse(
 ) -> list[FusedSkeleton]:
     """Fuses per-view room-frame skeletons (paper Section 3.3.1).
 
-    See :func:`fuse_with_stats` for the arguments and the module docstring for the rules.
+    See :func:`fuse_with_stats` for the arguments and docs/prior_fusion.md for the rules.
 
     Returns:
       The fused skeletons, most supported first.

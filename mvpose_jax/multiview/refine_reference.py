@@ -1,12 +1,4 @@
-"""A plain NumPy reference of the multi-view refinement (same energy, same exact algorithm).
-
-Written independently of :mod:`mvpose_jax.multiview.refine` as a test oracle and as the
-benchmark's baseline: its own projection and bilinear sampling, dense ``(L, L)`` pair-cost
-matrices with one square root per label pair, and textbook min-sum dynamic programming over
-the whole inference tree rooted at the neck, in which a fixed joint is a node with a single
-state (its current position). The energy's definition is in the docstring of
-:mod:`mvpose_jax.multiview.refine`.
-"""
+"""A plain NumPy reference of the multi-view refinement (same energy, same exact algorithm)."""
 
 from __future__ import annotations
 

@@ -1,11 +1,4 @@
-"""A small analytic multi-view RGB-D scene for the refinement's tests, benchmark and demos.
-
-Three ceiling cameras (640 x 480 by default) look at standing people (10-joint upper bodies
-in the room frame, z up, mm). Score maps are Gaussian blobs at each joint's projection on a
-stride-8 grid; depth images are rendered exactly by ray-casting one sphere per joint (radius
-``radius_mm``, so the surface lies in front of the joint centre) over the floor plane z = 0
-and the room's back walls.
-"""
+"""A small analytic multi-view RGB-D scene for the refinement's tests, benchmark and demos."""
 
 from __future__ import annotations
 

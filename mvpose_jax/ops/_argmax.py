@@ -1,12 +1,4 @@
-"""The first index of an array's maximum (or minimum) along an axis, vectorised on XLA:CPU.
-
-Shared by the tree and lattice kernels' backtracking. XLA:CPU lowers ``jnp.argmax`` and
-``jnp.argmin`` to a variadic (value, index) reduction that runs as a scalar loop. Here, for
-up to ``_UNROLL`` entries, the extremum and the first index attaining it are written out as
-elementwise steps over the slices along ``axis`` (one fusion, vectorised along the other
-axes, fastest when ``axis`` is not the minor one); longer axes use a plain reduction and an
-int min reduction over the indices that attain it.
-"""
+"""The first index of an array's maximum (or minimum) along an axis, vectorised on XLA:CPU."""
 
 from __future__ import annotations
 

@@ -1,9 +1,4 @@
-"""Trace counters: each jitted kernel body bumps its counter when JAX traces it.
-
-Tracing happens once per new combination of shapes, dtypes and static arguments, so the
-counters make recompilation visible (tests assert that repeated calls with the same shapes
-leave them unchanged).
-"""
+"""Trace counters: each jitted kernel body bumps its counter when JAX traces it."""
 
 from __future__ import annotations
 

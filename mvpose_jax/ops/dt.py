@@ -1,46 +1,4 @@
-"""Generalized distance transforms (Felzenszwalb & Huttenlocher) for max-product scores.
-
-For a score line f (higher is better, -inf allowed) and coefficients a > 0, b real::
-
-    D(p) = max_q  f(q) - a (p - q)^2 - b (p - q)
-
-with p, q integer positions along the line. The 2-D transform is separable: first along
-y (each column), then along x (each row), with per-axis coefficients.
-
-Three exact methods are implemented and picked per line length:
-
-- ``"dense"``: all (p, q) pairs in one fused add-and-max, O(n^2) per line but a single
-  vectorised reduction; ``"auto"`` uses it for lines shorter than ``HYBRID_MIN_LENGTH``
-  when no argmax is requested.
-- ``"envelope"``: the lower-envelope algorithm (linear time per line) written as one
-  ``lax.fori_loop`` of 2n push/pop steps shared by all lines, followed by a vectorised
-  evaluation. ``"auto"`` uses it for short lines when the argmax is requested (a dense
-  argmax is a variadic reduction that XLA:CPU does not vectorise).
-- ``"hybrid"``: O(n) per line, with run-time branches (``lax.switch`` / ``lax.cond`` on
-  the data), each exact on its own. (1) When no line has more than k finite entries
-  (k = 8, 24 or 64 up to n / 2, the smallest that fits), they are gathered by pointer chasing
-  and every p is scored against all of them. (2) Otherwise every p is scored against the
-  sources within ``HYBRID_WINDOWS[0]`` positions, then ``HYBRID_WINDOWS[1]`` (windows
-  narrower than the line only); a window
-  result is kept when it provably dominates every source outside the window (the line
-  maximum minus the least outside cost, with a relative margin far above float32
-  rounding). (3) Otherwise the line is solved by the dense method (lines up to
-  ``DENSE_MAX_LENGTH``, no argmax) or the envelope. ``"auto"`` uses the hybrid for lines
-  of at least ``HYBRID_MIN_LENGTH``. Its branches return the argmax as a by-product of an
-  unrolled compare-and-select chain, so the argmax costs little extra.
-
-The dense and hybrid methods score every candidate with the definition's expression and
-the envelope recomputes the value from the definition at its argmax, so on integer inputs
-(e.g. a binary 0 / -inf mask with a = 1, b = 0) every method is exact.
-Inputs must be finite or -inf; a line that is entirely -inf gives -inf (argmax 0).
-
-Under ``jax.vmap`` the hybrid's run-time branches would become selects that run every
-branch. The hybrid (without argmax) therefore carries its own batching rule: the mapped
-axis joins the maps' leading axes and one call decides the branch for the whole batch
-(every branch is exact, so the values do not depend on it). Coefficients that differ per
-mapped example fall back to the plain batching. Its gradient (``jax.grad``) is the
-max's: each output's cotangent goes to its maximising source.
-"""
+"""Generalized distance transforms (Felzenszwalb & Huttenlocher) for max-product scores."""
 
 from __future__ import annotations
 
@@ -308,7 +266,7 @@ _hybrid = jax.jit(_hybrid_impl, static_argnames=("axis", "return_argmax"))
 @functools.cache
 def _hybrid_values(axis: int):
     """The hybrid's values along ``axis`` (< 0) as f(f, a, b), with the vmap rule and the
-    gradient of the module docstring."""
+    gradient described in docs/kernels.md (``ops/dt.py``)."""
 
     def plain(f, a, b):
         return _hybrid(f, a, b, axis=axis, return_argmax=False)[0]

@@ -1,9 +1,4 @@
-"""Label cubes: k x k x k grids of 3-D displacements around a point, evaluated in one call.
-
-A joint's label l in a (k, s) cube is the displacement ``offsets[l]`` applied to its
-current 3-D position; the exhaustive refinement energies evaluate a unary function at all
-L = k^3 displaced positions of all J joints in a single vectorised call.
-"""
+"""Label cubes: k x k x k grids of 3-D displacements around a point, evaluated in one call."""
 
 from __future__ import annotations
 

@@ -1,28 +1,4 @@
-"""Exact min-sum on trees of cube-labelled nodes whose pair costs depend on label differences.
-
-Every node of a forest takes one of ``L = k**3`` labels of a k x k x k cube, label
-``l = (i * k + j) * k + m`` for cube coordinates (i, j, m) (the C order of
-:func:`~mvpose_jax.ops.label_cube.cube_offsets`). The pair cost of the edge between node c
-and its parent depends on their labels only through the difference of cube coordinates::
-
-    pair_c(l_parent, l_child) = table_c[diff(l_parent) - diff(l_child) + (k - 1)]
-
-a table over the ``K**3`` differences, ``K = 2k - 1``, flattened in C order. This is the case
-of any translation-invariant term between displaced points, e.g. a part-length cost
-``| ||(x_p + o_a) - (x_c + o_b)|| - mu |`` between two joints moved by cube offsets o_a, o_b
-(it depends on ``o_a - o_b`` only): the table holds ``K**3`` entries instead of the ``L**2``
-of a dense pairwise table (2,197 instead of 117,649 for k = 7).
-
-A message is the min-plus correlation ``m(a) = min_b cost(b) + table(a - b + k - 1)``,
-computed as a loop over the k x k child rows (b_x, b_y), each step taking the row's k
-labels b_z in one fused pass over k x k x k windows of the table, for all edges of a tree
-depth at once; problems are batched on the **last** axis, which every step vectorises over
-(vmapping a single-problem kernel would leave only the short cube axes to vectorise).
-
-Exactness: the minimum is the exact minimum over all ``L**N`` configurations; ties in the
-backtracking pick the lowest label. Energies may be +inf (forbidden labels); a node whose
-labels are all +inf gets label 0 and the minimum is +inf.
-"""
+"""Exact min-sum on trees of cube-labelled nodes whose pair costs depend on label differences."""
 
 from __future__ import annotations
 
@@ -33,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax.ops._argmax import first_argmin
+from mvpose_jax.ops._parents import parent_array
 from mvpose_jax.ops._tracing import count_trace
 
 __all__ = [
@@ -68,14 +45,9 @@ def lattice_forest(parents) -> LatticeForest:
     Raises:
       ValueError: if ``parents`` is not a 1-D integer sequence describing a forest.
     """
-    arr = np.asarray(parents)
-    if arr.ndim != 1 or arr.size == 0 or not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"parents must be a non-empty 1-D integer sequence, got {parents!r}")
+    arr = parent_array(parents)
     n = arr.size
     par = tuple(int(p) for p in arr)
-    for c, p in enumerate(par):
-        if p < -1 or p >= n or p == c:
-            raise ValueError(f"parents[{c}] = {p} is not -1 or another node in [0, {n})")
     depth = [-1] * n
     for c in range(n):
         path, node = [], c
@@ -213,7 +185,7 @@ def lattice_tree_min_sum(unaries, pair_tables, parents, k: int):
     """Exact minimum-energy labelling of a forest of cube-labelled nodes, batched.
 
     Minimises ``sum_n unaries[n, l_n] + sum_{c non-root} pair_c(l_parents[c], l_c)`` with the
-    difference-table pair costs of the module docstring, independently for each of B
+    difference-table pair costs of docs/kernels.md (``ops/lattice.py``), independently for each of B
     problems.
 
     Args:

@@ -1,15 +1,4 @@
-"""Masked median filter for depth images (missing readings are 0 and are ignored).
-
-For every pixel the window of ``size x size`` pixels around it is gathered (pixels outside
-the image count as missing), the valid (non-zero) readings are sorted by a fixed
-min/max sorting network (Batcher's odd-even merge sort, simplified statically for the
-padding wires and pruned to the ranks a median can take), and the median is selected.
-
-Median rule: with c valid readings sorted ascending as r_0 <= ... <= r_{c-1}, the output is
-r_{(c - 1) // 2}, i.e. the *lower* median when c is even (no averaging, so the output is
-always one of the readings and keeps the input dtype). A window with no valid reading
-gives 0.
-"""
+"""Masked median filter for depth images (missing readings are 0 and are ignored)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,4 @@
-"""Sampling of images / maps at sub-pixel points, with validity masks.
-
-Pixel convention: a point (u, v) is (column, row) in pixels and pixel centres sit at
-integer coordinates, so pixel (row i, column j) covers [j - 0.5, j + 0.5] x [i - 0.5, i + 0.5]
-and the valid sampling domain is [0, W - 1] x [0, H - 1] (inclusive).
-"""
+"""Sampling of images / maps at sub-pixel points, with validity masks."""
 
 from __future__ import annotations
 

@@ -1,35 +1,4 @@
-"""Exact max-product (and min-sum) on tree-structured graphical models, with backtracking.
-
-A tree over N nodes is given by a host-side parent array (``parents[c]`` is the parent of
-node ``c``, ``-1`` at the single root; any root, any node order). Every node has S states
-(padded states are masked). Scores live in the log domain: higher is better, ``-inf`` means
-"impossible". Entries must be finite or ``-inf`` (``+inf`` or NaN would poison the sums).
-
-The upward pass processes the tree level by level from the deepest level to the root.
-Each edge is one add-and-max over its (S, S) table (a static, trace-time loop over the
-N - 1 edges; no Python loop runs over data); the messages of one depth are independent
-and are added into their parents' rows of an (N, S) belief table with scatters. Per
-problem the work is one read of every pairwise table, the memory-traffic lower bound for
-dense tables. On XLA:CPU each such reduction becomes its own multi-threaded library
-fusion; adding the messages with plain adds instead lets XLA merge the reductions of
-several edges (and of a whole subtree) into one fusion, which was measured to cost about
-1.7x the CPU time. Stacking the tables of one depth into a single reduction is slower
-too: XLA materialises the gathered (E, S, S) tables before reducing them. For the same
-reason the pairwise tables are best passed as a sequence of separate (S, S) arrays; a
-stacked (N, S, S) array works too but its per-edge slices are copied first.
-
-Backtracking does not need the full (N, S) table of per-parent-state argmaxes: for a chosen
-root state it recomputes the best child state only along the decoded path (one row of S
-entries per edge), so decoding several people from one model costs O(N·S) per decode. The
-full table is still available as :attr:`TreeMaxProduct.argmax`.
-
-Typical use, batched over problems::
-
-    solve = functools.partial(tree_max_product, parents=parents)
-    result = jax.vmap(solve)(unaries, tables)             # (P, N, S), N x (P, S, S)
-    best_root = jnp.argmax(result.root_scores, axis=-1)   # (P,)
-    states = jax.vmap(tree_backtrack)(result, best_root)  # (P, N)
-"""
+"""Exact max-product (and min-sum) on tree-structured graphical models, with backtracking."""
 
 from __future__ import annotations
 
@@ -41,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax.ops._argmax import first_argmax
+from mvpose_jax.ops._parents import parent_array
 from mvpose_jax.ops._tracing import count_trace
 
 __all__ = [
@@ -92,31 +62,13 @@ def tree_structure(parents, num_nodes: int | None = None) -> TreeStructure:
         wrong length, entries outside [-1, N), not exactly one root, a self-loop, or a
         cycle (some node does not reach the root).
     """
-    if isinstance(parents, jax.core.Tracer):
-        raise ValueError(
-            "parents must be a host (concrete) sequence of ints, not a traced array; "
-            "close over it (functools.partial) instead of passing it through jit/vmap"
-        )
-    p = np.asarray(parents)
-    if p.ndim != 1:
-        raise ValueError(f"parents must be 1-D, got shape {p.shape}")
-    if p.size == 0:
-        raise ValueError("parents must have at least one node")
-    if not (np.issubdtype(p.dtype, np.integer) or np.all(np.equal(np.mod(p, 1), 0))):
-        raise ValueError(f"parents must be integers, got dtype {p.dtype}")
-    p = p.astype(np.int64)
+    p = parent_array(parents, num_nodes)
     n = p.shape[0]
-    if num_nodes is not None and n != num_nodes:
-        raise ValueError(f"parents has {n} entries but the unaries have {num_nodes} nodes")
-    if np.any((p < -1) | (p >= n)):
-        raise ValueError(f"parents entries must lie in [-1, {n}), got {p.tolist()}")
     roots = np.flatnonzero(p == -1)
     if roots.size != 1:
         raise ValueError(
             f"parents must contain exactly one root (-1), got {roots.size}: {p.tolist()}"
         )
-    if np.any(p == np.arange(n)):
-        raise ValueError(f"parents has a self-loop (parents[c] == c): {p.tolist()}")
     root = int(roots[0])
     depth = np.full(n, -1, np.int64)
     depth[root] = 0

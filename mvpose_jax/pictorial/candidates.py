@@ -1,20 +1,4 @@
-"""The state space of inference: top-K local maxima of each part's score map, with depth.
-
-For part j the candidates are the K highest local maxima (3x3 max-pool non-maximum
-suppression) of its stride-8 score map, optionally refined to sub-cell precision by a
-parabola through the neighbouring cells, mapped to pixels of the ORIGINAL image::
-
-    detector input pixel  p = stride * cell + offset        (per axis, cell = c or r)
-    original pixel        u = p / input_scale
-
-Candidates that are not local maxima (fewer than K maxima) or whose score is below
-``min_score`` (except the ``min_keep`` best) are masked out. Each candidate carries the
-median of the non-zero depths in the ``median_size`` window around its pixel (the value of
-the masked median filter at that pixel, computed only where needed); when that window has
-no reading, the median of a sparse ``search_size`` window; when that is empty too the
-candidate has no depth (``depth_valid`` False) and its 3D edge features take the fixed value
-``PSConfig.missing_depth_m``.
-"""
+"""The state space of inference: top-K local maxima of each part's score map, with depth."""
 
 from __future__ import annotations
 

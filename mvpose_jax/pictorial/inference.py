@@ -1,15 +1,4 @@
-"""Exact multi-person inference of the single-view model, jitted and vmapped over views.
-
-Per view: candidates (top-K local maxima x m types, see :mod:`.candidates`) → potentials
-of Eq. (1) (unaries as in :mod:`.model`, pairwise tables from :func:`edge_tables`, the
-same scores built per edge for the tree kernel) → exact max-product on the tree with
-:func:`mvpose_jax.ops.tree.tree_max_product` → the ``num_roots`` best root states (neck
-candidate x type) whose max-marginal exceeds ``threshold`` are each decoded by backtracking
-(vmapped :func:`~mvpose_jax.ops.tree.tree_backtrack`) → greedy non-maximum suppression in
-score order: a skeleton is dropped when the mean, over joints, of the IoU of the
-``part_box_px`` squares around its joints and those of a better kept skeleton exceeds
-``nms_overlap`` → the first ``max_people`` kept skeletons, with a validity mask.
-"""
+"""Exact multi-person inference of the single-view model, jitted and vmapped over views."""
 
 from __future__ import annotations
 

@@ -1,32 +1,4 @@
-"""Structured-SVM learning of the pictorial-structures weights through exact inference.
-
-Training data are views with detector score maps, depth and annotated 2D skeletons. The
-score of Eq. (1) is linear in the weights theta = (alpha, w, b_node, b_edge), and the loss
-is the structured hinge of a detection SSVM (as in flexible mixtures of parts)::
-
-    L(theta) = l2/2 |theta - theta_0|^2
-             + mean_pos [ relu(1 - S(y_gt)) + relu(max_y [S(y) + Delta(y, y_gt)] - S(y_gt)) ]
-             + c_neg * mean_neg sum_{n best root states r} relu(1 + S*(r))
-
-* Mixture types: k-means (scikit-learn) of each part's image offset to its parent gives
-  m anchors per part; the root's (neck's) types cluster the concatenated offsets of its
-  children. Each annotated joint gets the type of the nearest anchor; a joint whose type
-  cannot be computed (it or its parent unannotated) is latent.
-* Positives: every annotated person. Its ground-truth joint locations are ADDED as one extra
-  state (slot K) of each part, with the detector score read bilinearly and the depth from the
-  same masked median as the candidates. S(y_gt) is the best score with annotated joints at
-  their slot and type and unannotated joints / latent types free (max over them).
-* Loss-augmented inference: Delta = (1/J) sum over annotated joints of [joint farther than
-  ``loss_radius`` from its annotation]; the states allowed are all candidates except those
-  within ``loss_radius`` of the same joint of ANOTHER annotated person (so that other
-  people are not hard negatives of this one), plus the ground-truth slot.
-* Negatives: per view, the candidates outside every annotated person's box (padded): the
-  ``num_neg_roots`` best root max-marginals of this person-free region must stay below -1
-  (hard negatives of the whole view at once).
-
-The (sub)gradient is JAX autodiff through the max of :func:`mvpose_jax.ops.tree.tree_max_product`
-(Danskin: the gradient of a max is the feature vector of its argmax), optimised with optax.
-"""
+"""Structured-SVM learning of the pictorial-structures weights through exact inference."""
 
 from __future__ import annotations
 
@@ -37,12 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from sklearn.cluster import KMeans
 
 from mvpose_jax import geometry
 from mvpose_jax.ops.tree import tree_max_product
 from mvpose_jax.pictorial.candidates import (
     Candidates,
     concat_candidates,
+    depth_at,
     extract_candidates,
     points_as_candidates,
 )
@@ -89,8 +63,6 @@ class TrainView:
 
 
 def _kmeans(x: np.ndarray, m: int, seed: int) -> np.ndarray:
-    from sklearn.cluster import KMeans
-
     if len(x) < m:
         raise ValueError(f"need at least num_types={m} annotated samples per part, got {len(x)}")
     km = KMeans(n_clusters=m, n_init=4, random_state=seed).fit(x)
@@ -205,6 +177,116 @@ def _stack_cameras(cams):
     return jax.tree.map(lambda *x: jnp.stack(x), *cams)
 
 
+def _positive_masks(kps, types, full, views, pv, k: int, m: int, radius_frac, min_radius_px):
+    """(gt_mask, aug_mask, delta), each (n, J, K + 1, m), of the positive examples.
+
+    ``gt_mask`` marks the annotated state (the appended ground-truth candidate, of its
+    type when known; an unannotated joint may take any detected candidate), ``aug_mask`` the
+    states the loss-augmented decode may use (not another person's joint), ``delta`` the
+    Hamming loss of a candidate farther than the joint's radius from the annotation.
+    """
+    n = len(kps)
+    gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
+    aug_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
+    delta = np.zeros((n, NUM_JOINTS, k + 1, m), np.float32)
+    for i in range(n):
+        kp = kps[i]
+        others = views[pv[i]].keypoints
+        r = _radius(kp, radius_frac, min_radius_px)
+        valid = full.valid[i]  # (J, K+1)
+        uv = full.uv[i]
+        for j in range(NUM_JOINTS):
+            allowed = valid[j].copy()
+            if kp[j, 2] > 0:
+                t = types[i, j]
+                if t >= 0:
+                    gt_mask[i, j, k, t] = True
+                else:
+                    gt_mask[i, j, k, :] = True
+                dist = np.linalg.norm(uv[j] - kp[j, :2], axis=-1)
+                delta[i, j] = (dist > r)[:, None] / NUM_JOINTS
+                for o in others:
+                    if o[j, 2] <= 0 or np.allclose(o, kp):
+                        continue
+                    near_other = np.linalg.norm(uv[j] - o[j, :2], axis=-1) < r
+                    allowed &= ~(near_other & (dist >= r))
+            else:
+                gt_mask[i, j, :k, :] = valid[j, :k, None]
+                allowed[k] = False
+            aug_mask[i, j] = allowed[:, None]
+    return gt_mask, aug_mask, delta
+
+
+def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Examples | None:
+    """One positive example per annotated person with the root and ``min_joints`` joints."""
+    m = config.num_types
+    k = cand.score.shape[-1]
+    pos_view, pos_kp = [], []
+    for vi, v in enumerate(views):
+        for kp in v.keypoints:
+            if np.sum(kp[:, 2] > 0) >= kw["min_joints"] and kp[ROOT, 2] > 0:
+                pos_view.append(vi)
+                pos_kp.append(kp)
+    if not pos_kp:
+        return None
+    types = assign_types(np.stack(pos_kp), params.anchors, params.root_centres)
+    pv = np.asarray(pos_view)
+    kps = np.stack(pos_kp)
+    gt = jax.device_get(
+        _points(
+            scores[pv],
+            depth[pv],
+            jax.tree.map(lambda x: x[pv], cams),
+            jnp.asarray(kps[..., :2], jnp.float32),
+            jnp.asarray(kps[..., 2] > 0),
+            config,
+        )
+    )
+    base = jax.tree.map(lambda x: x[pv], cand)
+    full = jax.device_get(jax.vmap(concat_candidates)(base, gt))
+    n = len(pos_kp)
+    s = (k + 1) * m
+    gt_mask, aug_mask, delta = _positive_masks(
+        kps, types, full, views, pv, k, m, kw["radius_frac"], kw["min_radius_px"]
+    )
+    return Examples(
+        full,
+        jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
+        jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
+        jnp.asarray(delta.reshape(n, NUM_JOINTS, s)),
+        jnp.ones((n,), jnp.float32),
+    )
+
+
+def _negatives(views, config, cand, box_pad_px: float) -> Examples:
+    """One negative example per view: the candidates outside all annotated boxes."""
+    m = config.num_types
+    k = cand.score.shape[-1]
+    nv = len(views)
+    neg_mask = np.zeros((nv, NUM_JOINTS, k, m), bool)
+    weight = np.zeros((nv,), np.float32)
+    for vi, v in enumerate(views):
+        free = cand.valid[vi].copy()
+        for kp in v.keypoints:
+            vis = kp[:, 2] > 0
+            if not vis.any():
+                continue
+            lo = kp[vis, :2].min(0)
+            hi = kp[vis, :2].max(0)
+            pad = 0.2 * (hi - lo) + box_pad_px
+            inside = np.all((cand.uv[vi] >= lo - pad) & (cand.uv[vi] <= hi + pad), axis=-1)
+            free &= ~inside
+        neg_mask[vi] = free[..., None]
+        weight[vi] = float(np.all(free.any(axis=1)))
+    return Examples(
+        cand,
+        jnp.zeros((nv, NUM_JOINTS, k * m), bool),
+        jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
+        jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32),
+        jnp.asarray(weight),
+    )
+
+
 def build_examples(
     views: list[TrainView],
     params: PSParams,
@@ -228,103 +310,23 @@ def build_examples(
         raise ValueError(
             f"build_examples: views must share score/depth shapes, got {sorted(shapes)}"
         )
-    m = config.num_types
     scores = jnp.asarray(np.stack([v.scores for v in views]))
     depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
     cams = _stack_cameras([v.camera for v in views])
     cand = jax.device_get(_extract(scores, depth, cams, config))
-    k = cand.score.shape[-1]
-
-    # positives
-    pos_view, pos_kp = [], []
-    for vi, v in enumerate(views):
-        for kp in v.keypoints:
-            if np.sum(kp[:, 2] > 0) >= min_joints and kp[ROOT, 2] > 0:
-                pos_view.append(vi)
-                pos_kp.append(kp)
-    types = (
-        assign_types(np.stack(pos_kp), params.anchors, params.root_centres)
-        if pos_kp
-        else np.zeros((0, NUM_JOINTS), np.int64)
-    )
-    pos = None
-    if pos_kp:
-        pv = np.asarray(pos_view)
-        kps = np.stack(pos_kp)
-        gt = jax.device_get(
-            _points(
-                scores[pv],
-                depth[pv],
-                jax.tree.map(lambda x: x[pv], cams),
-                jnp.asarray(kps[..., :2], jnp.float32),
-                jnp.asarray(kps[..., 2] > 0),
-                config,
-            )
-        )
-        base = jax.tree.map(lambda x: x[pv], cand)
-        full = jax.device_get(jax.vmap(concat_candidates)(base, gt))
-        n = len(pos_kp)
-        s = (k + 1) * m
-        gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
-        aug_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
-        delta = np.zeros((n, NUM_JOINTS, k + 1, m), np.float32)
-        for i in range(n):
-            kp = kps[i]
-            others = views[pv[i]].keypoints
-            r = _radius(kp, radius_frac, min_radius_px)
-            valid = full.valid[i]  # (J, K+1)
-            uv = full.uv[i]
-            for j in range(NUM_JOINTS):
-                allowed = valid[j].copy()
-                if kp[j, 2] > 0:
-                    t = types[i, j]
-                    if t >= 0:
-                        gt_mask[i, j, k, t] = True
-                    else:
-                        gt_mask[i, j, k, :] = True
-                    dist = np.linalg.norm(uv[j] - kp[j, :2], axis=-1)
-                    delta[i, j] = (dist > r)[:, None] / NUM_JOINTS
-                    for o in others:
-                        if o[j, 2] <= 0 or np.allclose(o, kp):
-                            continue
-                        near_other = np.linalg.norm(uv[j] - o[j, :2], axis=-1) < r
-                        allowed &= ~(near_other & (dist >= r))
-                else:
-                    gt_mask[i, j, :k, :] = valid[j, :k, None]
-                    allowed[k] = False
-                aug_mask[i, j] = allowed[:, None]
-        pos = Examples(
-            full,
-            jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
-            jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
-            jnp.asarray(delta.reshape(n, NUM_JOINTS, s)),
-            jnp.ones((n,), jnp.float32),
-        )
-
-    # negatives: candidates outside all annotated boxes
-    nv = len(views)
-    neg_mask = np.zeros((nv, NUM_JOINTS, k, m), bool)
-    weight = np.zeros((nv,), np.float32)
-    for vi, v in enumerate(views):
-        free = cand.valid[vi].copy()
-        for kp in v.keypoints:
-            vis = kp[:, 2] > 0
-            if not vis.any():
-                continue
-            lo = kp[vis, :2].min(0)
-            hi = kp[vis, :2].max(0)
-            pad = 0.2 * (hi - lo) + box_pad_px
-            inside = np.all((cand.uv[vi] >= lo - pad) & (cand.uv[vi] <= hi + pad), axis=-1)
-            free &= ~inside
-        neg_mask[vi] = free[..., None]
-        weight[vi] = float(np.all(free.any(axis=1)))
-    neg = Examples(
+    pos = _positives(
+        views,
+        params,
+        config,
+        scores,
+        depth,
+        cams,
         cand,
-        jnp.zeros((nv, NUM_JOINTS, k * m), bool),
-        jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
-        jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32),
-        jnp.asarray(weight),
+        radius_frac=radius_frac,
+        min_radius_px=min_radius_px,
+        min_joints=min_joints,
     )
+    neg = _negatives(views, config, cand, box_pad_px)
     as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
     return as_jnp(pos), as_jnp(neg)
 
@@ -400,6 +402,33 @@ def _reg(weights, ref):
     )
 
 
+def _ssvm_step(init: PSParams, pos, neg, config, tx, *, l2, neg_weight, num_neg_roots, batch_size):
+    """The jitted SSVM step ``(weights, optimiser state, key) -> (weights, state, loss,
+    (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``."""
+    ref = init.weights()
+    npos = pos.weight.shape[0]
+    nneg = neg.weight.shape[0]
+
+    def loss_fn(w, pos_b, neg_b):
+        p = init.with_weights(w)
+        hd, hs, hn = loss_terms(p, pos_b, neg_b, config, num_neg_roots)
+        reg = 0.5 * l2 * _reg(w, ref)
+        return hd + hs + neg_weight * hn + reg, (hd, hs, hn, reg)
+
+    @jax.jit
+    def step(w, state, key):
+        kp, kn = jax.random.split(key)
+        ip = jax.random.randint(kp, (min(batch_size, npos),), 0, npos)
+        inn = jax.random.randint(kn, (min(batch_size, nneg),), 0, nneg)
+        pos_b = jax.tree.map(lambda x: x[ip], pos)
+        neg_b = jax.tree.map(lambda x: x[inn], neg)
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(w, pos_b, neg_b)
+        updates, state = tx.update(g, state, w)
+        return optax.apply_updates(w, updates), state, loss, aux
+
+    return step
+
+
 def fit(
     views: list[TrainView],
     config: PSConfig,
@@ -443,30 +472,21 @@ def fit(
     pos, neg = build_examples(views, init, train_config)
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
-    ref = init.weights()
+    weights = init.weights()
     tx = optax.adam(learning_rate)
-    weights = ref
     opt_state = tx.init(weights)
     npos = pos.weight.shape[0]
-    nneg = neg.weight.shape[0]
-
-    def loss_fn(w, pos_b, neg_b):
-        p = init.with_weights(w)
-        hd, hs, hn = loss_terms(p, pos_b, neg_b, train_config, num_neg_roots)
-        reg = 0.5 * l2 * _reg(w, ref)
-        return hd + hs + neg_weight * hn + reg, (hd, hs, hn, reg)
-
-    @jax.jit
-    def step(w, state, key):
-        kp, kn = jax.random.split(key)
-        ip = jax.random.randint(kp, (min(batch_size, npos),), 0, npos)
-        inn = jax.random.randint(kn, (min(batch_size, nneg),), 0, nneg)
-        pos_b = jax.tree.map(lambda x: x[ip], pos)
-        neg_b = jax.tree.map(lambda x: x[inn], neg)
-        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(w, pos_b, neg_b)
-        updates, state = tx.update(g, state, w)
-        return optax.apply_updates(w, updates), state, loss, aux
-
+    step = _ssvm_step(
+        init,
+        pos,
+        neg,
+        train_config,
+        tx,
+        l2=l2,
+        neg_weight=neg_weight,
+        num_neg_roots=num_neg_roots,
+        batch_size=batch_size,
+    )
     key = jax.random.key(seed)
     hist = {"loss": [], "hinge_det": [], "hinge_struct": [], "hinge_neg": [], "reg": []}
     t0 = time.time()
@@ -498,8 +518,6 @@ def initial_params(views: list[TrainView], config: PSConfig, *, seed: int = 0) -
 
 
 def _lengths_of_view(depth, camera, uv, config):
-    from mvpose_jax.pictorial.candidates import depth_at
-
     z = depth_at(depth, uv, config)
     return geometry.backproject(camera, uv, z), z
 

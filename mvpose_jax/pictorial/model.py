@@ -1,24 +1,4 @@
-"""The score of Eq. (1): appearance, deformation with 3D part lengths, mixture biases.
-
-For a configuration (l, t) of the J = 10 joints (tree rooted at the neck, edges c -> parent
-p = PARENTS[c])::
-
-    S = sum_i alpha_i * phi_i(l_i) + b_i^{t_i}
-      + sum_{c} w_c^{t_p, t_c} . psi(l_p, l_c, t_c) + b_c^{t_p, t_c}
-
-* appearance phi_i(l) = log(s / (1 - s)), the log-odds of the detector score s at l
-  (clipped to [eps, 1 - eps]); alpha_i is learned.
-* psi = [d3, dc, dc**2, dr, dr**2]:
-  - d3 = | ||X_c - X_p|| - L_c | in metres, X back-projected with the candidates' depth and
-    L_c the median training length of the part (``length_anchor``; L_c = 0 gives the
-    paper's literal ||X_c - X_p||); ``missing_depth_m`` when either joint has no depth;
-    0 in the "2dps" mode.
-  - (dc, dr) = (l_c - l_p - a_c^{t_c}) / disp_scale_px, the image displacement relative to
-    the anchor a_c^{t} of the child's mixture type (the k-means centre of its offsets).
-* "argmax" mode: S = sum_i phi_i(l_i) with no learned term (every part independent).
-
-States of part i are s = k * m + t (candidate k, type t), so S = K * m states per node.
-"""
+"""The score of Eq. (1): appearance, deformation with 3D part lengths, mixture biases."""
 
 from __future__ import annotations
 

@@ -1,9 +1,4 @@
-"""NumPy reference of single-view inference: the same algorithm as :func:`.inference.detect`,
-written plainly on the host (per-edge loops, Python backtracking and suppression).
-
-It is the oracle of the tests (equal outputs on tie-free inputs) and the baseline of the
-benchmark. Float64 throughout.
-"""
+"""NumPy reference of single-view inference, written plainly on the host (the tests' oracle)."""
 
 from __future__ import annotations
 

@@ -1,15 +1,11 @@
-"""Small hand-built scenes: people as 3D stick figures, Gaussian score maps, plane depth.
-
-Used by the tests, the benchmark and the documentation examples to exercise the model on
-inputs whose answer is known, without a trained detector.
-"""
+"""Small hand-built scenes: people as 3D stick figures, Gaussian score maps, plane depth."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from mvpose_jax import geometry
-from mvpose_jax.skeleton import NUM_JOINTS
+from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
 
 #: an upright person facing the camera, camera frame offsets (mm) from the neck (x right,
 #: y down); joint order of :data:`mvpose_jax.skeleton.JOINT_NAMES`.
@@ -101,8 +97,6 @@ def scene_depth(
 ) -> np.ndarray:
     """(H, W) uint16 depth: a fronto-parallel wall plus a disc of person depth at every joint
     and along every tree edge of every person."""
-    from mvpose_jax.skeleton import TREE_EDGES
-
     h, w = camera.height, camera.width
     depth = np.full((h, w), background_mm)
     vv, uu = np.mgrid[0:h, 0:w]

@@ -258,7 +258,7 @@ class Pipeline:
             package leaves them out.)
 
         Returns:
-          One result dict per frame, in order (format in the module docstring).
+          One result dict per frame, in order (format in docs/pipeline.md).
 
         Raises:
           ValueError: the prior is on but no forest was loaded or set.

@@ -1,25 +1,4 @@
-"""Room-frame skeleton features for the operating-room prior (paper Section 3.2).
-
-One row per skeleton, computed from that skeleton alone (so a batch's rows do not depend on
-the order or the company of the skeletons in it). The layout, in column order:
-
-1. ``pos/<joint>/<x|y|z>`` — the 3D joint positions in the room frame, mm (J * 3 columns);
-   they let the forest learn where in the room people and their parts can be.
-2. ``disp/<a>-><b>/<x|y|z>`` — the 3D displacement ``X_b - X_a`` for every joint pair
-   ``a < b`` in joint order, mm (J (J - 1) / 2 * 3 columns); they encode plausible poses
-   and part lengths.
-3. ``valid/<joint>`` — 1.0 where the joint has a 3D position, 0.0 where it has not
-   (J columns).
-4. ``score`` — the single-view detection score (1 column).
-
-Missing joints: a joint without a 3D position contributes 0.0 to its position columns and
-to every displacement it takes part in, and its ``valid`` indicator is 0.0. The matrix is
-therefore always finite (NaN-free), and the indicator lets the trees tell a true zero from
-a missing value. Coordinates of invalid joints are never read, so they may be NaN.
-
-Auto-context layers append one more column, the previous layer's probability
-(:data:`CONTEXT_FEATURE`), inside :class:`mvpose_jax.prior.AutoContextForest`.
-"""
+"""Room-frame skeleton features for the operating-room prior (paper Section 3.2)."""
 
 from __future__ import annotations
 
@@ -88,7 +67,7 @@ def _check_skeletons(joints_room, valid, scores, where: str):
 
 
 def skeleton_features(joints_room, valid, scores) -> np.ndarray:
-    """Features of N room-frame skeletons (layout in the module docstring).
+    """Features of N room-frame skeletons (layout in docs/prior_fusion.md).
 
     Args:
       joints_room: (N, J, 3) float, joint positions in the room frame, mm.

@@ -1,30 +1,4 @@
-"""Auto-context random forests: the operating-room prior of paper Section 3.2.
-
-A stack of binary random forests (scikit-learn, host-side). Layer 1 sees the skeleton
-features of :mod:`mvpose_jax.prior.features`; every later layer sees the same features plus
-one column, the previous layer's probability of "real skeleton" (auto-context, Tu 2010).
-
-Out-of-fold context. If a layer's context column on the training set came from a forest
-that was fitted on those very samples, it would be nearly the training labels themselves
-(a depth-10 forest memorises its training set) and the next layer would learn to trust a
-feature that is far weaker at test time. So during :meth:`AutoContextForest.fit` the
-training samples are split into ``n_folds`` folds (by ``groups``; a sample and its flipped
-copy always share a fold) and the context column of layer ``l + 1`` for the samples of fold
-``k`` is predicted by a layer-``l`` forest fitted on the other folds only. The forest of
-each layer that is used at prediction time is fitted on all training samples. The
-fold assignment, the training rows of every fold forest and the context columns are kept
-(``fold_ids_``, ``fold_train_rows_``, ``train_context_``) so that this can be checked.
-
-Defaults follow the paper: 100 trees of depth at most 10, four layers, the fourth used at
-test time, flip augmentation on (each training skeleton is added a second time with its left
-and right labels exchanged and the same label).
-
-Persistence: :meth:`AutoContextForest.save` writes the forests with ``skops.io`` (no
-pickle) and a JSON sidecar ``<path>.json`` with the hyper-parameters and the feature layout
-(names, count, version). :meth:`AutoContextForest.load` accepts only the scikit-learn tree
-types of :data:`TRUSTED_TYPES` and refuses a model whose feature layout differs from the
-expected one.
-"""
+"""Auto-context random forests: the operating-room prior of paper Section 3.2."""
 
 from __future__ import annotations
 

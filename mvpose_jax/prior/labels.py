@@ -1,18 +1,4 @@
-"""Training labels of the prior: is a single-view skeleton a real, well-placed person?
-
-Paper Section 3.2: a detected skeleton is positive when its head, neck and both shoulders
-are correct under PCK against the ground truth of its view. Here a joint is correct when its
-2D distance to the ground-truth joint is below ``thresh`` times the larger side of the
-ground-truth person's box (MVOR's PCK normaliser; ``thresh = 0.2`` by default), and a
-skeleton is positive when some ground-truth person of the view has all four joints
-annotated and correctly matched. Several detections may be positive for the same person
-(the label judges each detection on its own, as the classifier does).
-
-Side labels: by default (``side_agnostic=True``) the two shoulders may match either as
-labelled or exchanged. The paper augments the training set by exchanging left and right
-and keeps the label, so the label must not depend on the side naming; the side is decided
-later, across views, by the fusion vote.
-"""
+"""Training labels of the prior: is a single-view skeleton a real, well-placed person?"""
 
 from __future__ import annotations
 
@@ -41,7 +27,7 @@ def label_skeletons(
       gt_keypoints: (M, J, 3) ground truth (u, v, visibility); visibility 0 = unannotated.
       gt_bboxes: (M, 4) ground-truth boxes [x, y, w, h], pixels.
       thresh: PCK threshold as a fraction of the larger box side.
-      side_agnostic: accept the two shoulders exchanged (see module docstring).
+      side_agnostic: accept the two shoulders exchanged (see docs/prior_fusion.md).
 
     Returns:
       (N,) bool labels.

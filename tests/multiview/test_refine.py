@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
 from mvpose_jax.multiview import refine_toy as toy
@@ -177,7 +178,7 @@ def test_conf_sampling_matches_ops_bilinear(scene):
     rng = np.random.default_rng(0)
     pts = sc.people[0][None] + rng.normal(0, 150, (50, NUM_JOINTS, 3))
     pts = np.moveaxis(pts, 1, 0).astype(np.float32)  # (J, 50, 3)
-    conf_cost, _ = R._unary_costs(jnp.asarray(pts), range(NUM_JOINTS), maps, sc.rig, CFG)
+    conf_cost, _ = RE._unary_costs(jnp.asarray(pts), range(NUM_JOINTS), maps, sc.rig, CFG)
     expect = np.zeros(conf_cost.shape)
     for v in range(sc.rig.num_views):
         cam = sc.rig.camera(v)
