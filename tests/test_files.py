@@ -1,0 +1,26 @@
+"""Atomic JSON writes: the file holds the new data, no temporary file is left, a value that
+cannot be serialised leaves the previous file as it was."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mvpose_jax.files import write_json_atomic
+
+
+def test_write_json_atomic_replaces_and_cleans_up(tmp_path):
+    path = tmp_path / "sub" / "metrics.json"
+    assert write_json_atomic(path, {"a": 1}) == path
+    write_json_atomic(path, {"a": np.float32(2.5)}, indent=1, default=float)
+    assert json.loads(path.read_text()) == {"a": 2.5}
+    assert [p.name for p in path.parent.iterdir()] == ["metrics.json"]
+
+
+def test_unserialisable_data_keeps_the_old_file(tmp_path):
+    path = tmp_path / "m.json"
+    write_json_atomic(path, [1, 2])
+    with pytest.raises(TypeError):
+        write_json_atomic(path, {"x": object()})
+    assert json.loads(path.read_text()) == [1, 2]
+    assert [p.name for p in tmp_path.iterdir()] == ["m.json"]

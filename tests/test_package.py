@@ -1,0 +1,27 @@
+"""The package's surface: its version matches pyproject.toml, every subpackage lists its
+public names in ``__all__`` and they all exist."""
+
+import importlib
+import pathlib
+import re
+
+import pytest
+
+import mvpose_jax
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SUBPACKAGES = ["ops", "data", "detector", "pictorial", "prior", "multiview", "pipeline"]
+
+
+def test_version_matches_pyproject():
+    text = (REPO / "pyproject.toml").read_text()
+    version = re.search(r'^version = "([^"]+)"', text, re.MULTILINE).group(1)
+    assert mvpose_jax.__version__ == version
+
+
+@pytest.mark.parametrize("name", SUBPACKAGES)
+def test_subpackage_all_names_exist(name):
+    mod = importlib.import_module(f"mvpose_jax.{name}")
+    assert mod.__all__ and len(set(mod.__all__)) == len(mod.__all__)
+    for attr in mod.__all__:
+        assert hasattr(mod, attr), f"mvpose_jax.{name}.__all__ names missing {attr!r}"
