@@ -26,7 +26,15 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["EPS32", "EPS64", "assert_within", "gamma", "sum_atol", "unit_roundoff"]
+__all__ = [
+    "EPS32",
+    "EPS64",
+    "assert_within",
+    "finite_abs_max",
+    "gamma",
+    "sum_atol",
+    "unit_roundoff",
+]
 
 EPS32 = float(np.finfo(np.float32).eps)  # 2**-23
 EPS64 = float(np.finfo(np.float64).eps)  # 2**-52
@@ -80,3 +88,10 @@ def assert_within(actual, desired, atol, what: str = "values") -> None:
             f"{diff[worst]:.3g} "
             f"> {tol[worst]:.3g}"
         )
+
+
+def finite_abs_max(a, axis=None):
+    """Largest |value| over the finite entries along ``axis`` (0 where there are none): a
+    bound on each term a tree or chain energy takes from one table (+-inf terms are exact)."""
+    a = np.abs(np.asarray(a, np.float64))
+    return np.max(np.where(np.isfinite(a), a, 0.0), axis=axis, initial=0.0)

@@ -12,6 +12,7 @@ import sys
 import textwrap
 
 import numpy as np
+from tolerances import gamma
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 
@@ -67,6 +68,12 @@ def test_four_devices_same_loss_as_one():
     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT")][-1]
     out = json.loads(line[len("RESULT") :])
     assert out["4"]["devices"] == 4 and out["1"]["devices"] == 1
-    np.testing.assert_allclose(out["4"]["losses"], out["1"]["losses"], rtol=1e-5)
+    # The loss is a mean over the batch's B * h * w * J = 4 * 4 * 4 * 10 non-negative terms,
+    # summed per device and then across devices, or at once: two float32 orders, each
+    # within gamma(n + a few elementwise steps) relative (tests/tolerances.py). The second
+    # step's loss adds the first step's parameter differences, which Adam's normalised update
+    # keeps at ~lr times that relative error: far below it.
+    rtol = 2 * gamma(4 * 4 * 4 * 10 + 16)
+    np.testing.assert_allclose(out["4"]["losses"], out["1"]["losses"], rtol=rtol)
     np.testing.assert_allclose(out["4"]["head"], out["1"]["head"], rtol=1e-4, atol=1e-6)
     assert "not a multiple of the 4 devices" in out["error"]

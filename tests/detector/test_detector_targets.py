@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import gamma
 
 from mvpose_jax.detector.targets import (
     LOCREF_STDEV,
@@ -125,7 +126,11 @@ def test_loss_matches_numpy(seed):
     loss, m = detector_loss({"logits": jnp.asarray(logits)}, jnp.asarray(t), None, jnp.asarray(w))
     p = 1 / (1 + np.exp(-logits.astype(np.float64)))
     ce = -(t * np.log(p) + (1 - t) * np.log(1 - p))
-    np.testing.assert_allclose(float(loss), (ce * w).sum() / w.sum(), rtol=1e-5)
+    # float32 mean of logits.size terms >= 0 against float64: the sum's gamma(n) relative,
+    # plus a few rounded steps per term (log-sigmoid: XLA's exp / log1p within a few ulps
+    # each, weighting, the final division), counted as 16 operations
+    rtol = gamma(logits.size + 16)
+    np.testing.assert_allclose(float(loss), (ce * w).sum() / w.sum(), rtol=rtol)
     assert float(m["n_pos"]) == t.sum() and float(m["n_sel"]) == w.sum()
     # with location refinement: + weight * Huber on positives
     loc = rng.normal(size=(*logits.shape, 2)).astype(np.float32)
@@ -139,8 +144,9 @@ def test_loss_matches_numpy(seed):
     )
     d = np.abs(loc - loc_t)
     hub = np.where(d <= 1, 0.5 * d**2, d - 0.5).sum(-1)
-    np.testing.assert_allclose(float(m2["locref"]), (hub * t).sum() / t.sum(), rtol=1e-5)
-    np.testing.assert_allclose(float(loss2), float(loss) + 0.5 * float(m2["locref"]), rtol=1e-5)
+    np.testing.assert_allclose(float(m2["locref"]), (hub * t).sum() / t.sum(), rtol=rtol)
+    # both sides are float32 evaluations of the same non-negative sums
+    np.testing.assert_allclose(float(loss2), float(loss) + 0.5 * float(m2["locref"]), rtol=2 * rtol)
 
 
 def test_loss_and_target_errors():

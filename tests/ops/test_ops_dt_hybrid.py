@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 from test_ops_dt import assert_close_with_inf
+from tolerances import assert_within, sum_atol
 
 from mvpose_jax import ops
 from mvpose_jax.ops import distance_transform_1d, distance_transform_2d, dt
@@ -274,5 +275,11 @@ def test_hybrid_gradient_is_the_max_gradient(batched):
     grads = jax.grad(loss_b, argnums=(0, 1, 2))
     got = grads(jnp.asarray(f), 0.01, -0.3, "auto")
     want = grads(jnp.asarray(f), 0.01, -0.3, "dense")
-    for g1, g2 in zip(got, want):
-        np.testing.assert_allclose(np.asarray(g1), np.asarray(g2), rtol=1e-5, atol=1e-3)
+    # Each gradient is a float32 sum over the image's pixels (two orders): for f, of the w
+    # of the pixels whose maximum a source gives (all >= 0); for a, of -w * dy**2 (all one
+    # sign); for b, of -w * dy, whose |terms| sum to at most that of a's (|dy| <= dy**2 for
+    # integer offsets). So the sums of |terms| are |g_f|, |g_a| and |g_a|.
+    n = f.size  # every pixel of every image (an upper bound on the terms of each sum)
+    abs_sums = (np.abs(np.asarray(want[0])), np.abs(float(want[1])), np.abs(float(want[1])))
+    for name, g1, g2, s in zip(("f", "a", "b"), got, want, abs_sums):
+        assert_within(g1, g2, sum_atol(n, s, ops=2), f"gradient of {name}")

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import finite_abs_max, sum_atol
 
 from mvpose_jax import ops
 from mvpose_jax.ops import lattice
@@ -48,6 +49,15 @@ def _brute(u, t, parents, k):
     return out
 
 
+def _energy_atol(u, t, parents, b, evaluations=1) -> float:
+    """float32 bound of a minimum energy: n unary + (n - 1) pairwise terms, each at most the
+    largest finite |entry| of its table (tests/tolerances.py)."""
+    n = len(parents)
+    terms = finite_abs_max(u[:, :, b], 1).sum()
+    terms += sum(finite_abs_max(t[c, :, b]) for c, p in enumerate(parents) if p >= 0)
+    return float(sum_atol(2 * n - 1, terms, evaluations=evaluations))
+
+
 def _energy(u, t, parents, k, labels, b):
     K = 2 * k - 1
     g = lattice._grid(k)
@@ -75,9 +85,11 @@ def test_matches_bruteforce(parents, k, seed, ties):
         if np.isinf(best):
             assert np.isinf(emin[b])
             continue
-        np.testing.assert_allclose(emin[b], best, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(emin[b], best, rtol=0, atol=_energy_atol(u, t, parents, b))
         # The returned labelling attains the minimum.
-        np.testing.assert_allclose(energies[tuple(labels[:, b])], best, rtol=1e-5, atol=1e-5)
+        # (its exact energy is within the float32 error of the minimum on either side)
+        tol2 = _energy_atol(u, t, parents, b, evaluations=2)
+        np.testing.assert_allclose(energies[tuple(labels[:, b])], best, rtol=0, atol=tol2)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -91,12 +103,13 @@ def test_matches_dense_tree_min_sum(seed):
     dense = np.asarray(lattice.lattice_dense_tables(t, k))  # (N, B, L, L)
     for b in range(B):
         e_ref, s_ref = ops.tree_min_sum(u[:, :, b], dense[:, b], parents)
-        np.testing.assert_allclose(float(emin[b]), float(e_ref), rtol=1e-5, atol=1e-5)
+        tol2 = _energy_atol(u, t, parents, b, evaluations=2)  # two float32 evaluations
+        np.testing.assert_allclose(float(emin[b]), float(e_ref), rtol=0, atol=tol2)
         np.testing.assert_allclose(
             _energy(u, t, parents, k, np.asarray(labels[:, b]), b),
             float(e_ref),
-            rtol=1e-5,
-            atol=1e-5,
+            rtol=0,
+            atol=_energy_atol(u, t, parents, b, evaluations=3),  # labels' + e_ref's rounding
         )
 
 
@@ -124,8 +137,9 @@ def test_batch_of_one_and_no_retrace():
     fn = jax.jit(lambda u, t: lattice.lattice_tree_min_sum(u, t, parents, k))
     emin, labels = fn(u, t)
     best, energies = _brute(u, t, parents, k)[0]
-    np.testing.assert_allclose(float(emin[0]), best, rtol=1e-5)
-    np.testing.assert_allclose(energies[tuple(np.asarray(labels[:, 0]))], best, rtol=1e-5)
+    np.testing.assert_allclose(float(emin[0]), best, rtol=0, atol=_energy_atol(u, t, parents, 0))
+    tol2 = _energy_atol(u, t, parents, 0, evaluations=2)
+    np.testing.assert_allclose(energies[tuple(np.asarray(labels[:, 0]))], best, rtol=0, atol=tol2)
     before = ops.trace_counts().get("lattice_tree_min_sum", 0)
     fn(u + 1.0, t)
     assert ops.trace_counts().get("lattice_tree_min_sum", 0) == before

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import finite_abs_max, sum_atol
 
 from mvpose_jax import ops
 from mvpose_jax.ops import (
@@ -59,6 +60,11 @@ def brute_force(u, pw, parents, mask):
     return best
 
 
+def _abs_terms(u, pw) -> float:
+    """Bound on the sum of |terms| of any configuration's score (tests/tolerances.py)."""
+    return float(finite_abs_max(u, 1).sum() + finite_abs_max(pw, (1, 2)).sum())
+
+
 def score_np(u, pw, parents, mask, states):
     um = u if mask is None else np.where(mask, u, -np.inf)
     total = sum(float(um[i, states[i]]) for i in range(len(states)))
@@ -89,15 +95,16 @@ def test_max_product_matches_brute_force(seed):
     for i in range(3):
         mi = None if mask is None else mask[i]
         expected = brute_force(u[i], pw[i], parents, mi)
-        np.testing.assert_allclose(
-            np.asarray(batched.root_scores[i]), expected, rtol=1e-5, atol=1e-5
-        )
+        # float32 max of sums of n unary + (n - 1) pairwise terms vs the exact enumeration
+        tol = sum_atol(2 * n - 1, _abs_terms(u[i], pw[i]), evaluations=1)
+        np.testing.assert_allclose(np.asarray(batched.root_scores[i]), expected, rtol=0, atol=tol)
         for r in range(s):
             states = all_states[i, r]
             assert states[batched.root] == r
             got = score_np(u[i], pw[i], parents, mi, states)
             if np.isfinite(expected[r]):
-                np.testing.assert_allclose(got, expected[r], rtol=1e-5, atol=1e-5)
+                # the decoded states' exact score: optimal up to the float32 error, both ways
+                np.testing.assert_allclose(got, expected[r], rtol=0, atol=2 * tol)
                 if mi is not None:
                     assert mi[np.arange(n), states].all()
             else:
@@ -204,11 +211,12 @@ def test_vmap_over_problems_and_root_states():
     assert states.shape == (p, s, n)
     for i in range(p):
         exp = brute_force(u[i], pw[i], parents, None)
-        np.testing.assert_allclose(np.asarray(res.root_scores[i]), exp, rtol=1e-5, atol=1e-5)
+        tol = sum_atol(2 * n - 1, _abs_terms(u[i], pw[i]), evaluations=1)
+        np.testing.assert_allclose(np.asarray(res.root_scores[i]), exp, rtol=0, atol=tol)
         for r in range(s):
             if np.isfinite(exp[r]):
                 np.testing.assert_allclose(
-                    score_np(u[i], pw[i], parents, None, states[i, r]), exp[r], rtol=1e-5
+                    score_np(u[i], pw[i], parents, None, states[i, r]), exp[r], rtol=0, atol=2 * tol
                 )
 
 
