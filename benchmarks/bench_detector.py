@@ -25,7 +25,6 @@ and layer 4's convolution as one im2col matrix product in each framework's GEMM.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import statistics
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from benchmarks.machine import write_json
 from configs.detector import get_config
 from mvpose_jax.detector import predict_scores
 from mvpose_jax.detector.model import create_detector
@@ -320,7 +320,7 @@ def main(out_dir: pathlib.Path):
         results["rows"].append(row)
     results["conv_layers"] = bench_conv_layers(have_torch)
     results["loadavg_after"] = os.getloadavg()
-    (out_dir / "detector.json").write_text(json.dumps(results, indent=2))
+    write_json(out_dir / "detector.json", results, indent=2)
     print(f"detector ResNet-18 stride 8, input {B}x{H}x{W}x4, CPU ({jax.device_count()} device)")
     print(
         f"{'width':>6} {'flax fwd img/s':>15} {'torch fwd img/s':>16} {'ratio':>6} "

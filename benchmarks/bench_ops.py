@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import pathlib
 import platform
@@ -33,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.machine import write_json
 from mvpose_jax import ops
 from mvpose_jax.skeleton import PARENTS
 
@@ -525,7 +525,7 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     }
     res["machine"]["load_average_at_end"] = os.getloadavg()
     res["machine"]["seconds"] = time.perf_counter() - started
-    (out_dir / "ops.json").write_text(json.dumps(res, indent=2))
+    write_json(out_dir / "ops.json", res, indent=2)
     print_tables(res)
     machine = res["machine"]
     print(

@@ -21,7 +21,6 @@ reference's.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import time
@@ -29,6 +28,7 @@ import time
 import jax
 import numpy as np
 
+from benchmarks.machine import write_json
 from mvpose_jax.pictorial import PSConfig, detect, detect_views, init_params, reference, toy
 from mvpose_jax.skeleton import NUM_JOINTS
 
@@ -194,7 +194,7 @@ def main(out_dir: pathlib.Path) -> dict:
         "timing": f"interleaved: {ROUNDS} rounds x {CALLS} back-to-back calls of each, best call",
         "load_average_1min": [load_before, load_after],
     }
-    (out_dir / "pictorial.json").write_text(json.dumps(result, indent=2))
+    write_json(out_dir / "pictorial.json", result, indent=2)
     print(
         f"pictorial inference, K={config.num_candidates} x m={config.num_types} states/part, "
         f"640x480, people found per view {result['people_found']}, outputs agree: {agree}"

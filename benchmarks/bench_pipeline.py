@@ -20,7 +20,6 @@ Sized for ~2-4 minutes on 2 cores: 6 + 12 + 12 timed frames.
 
 from __future__ import annotations
 
-import json
 import pathlib
 import shutil
 import tempfile
@@ -28,6 +27,7 @@ import time
 
 import jax
 
+from benchmarks.machine import write_json
 from experiments.common import load_config
 from mvpose_jax import pipeline, viz
 
@@ -208,7 +208,7 @@ def main(out_dir: pathlib.Path) -> dict:
         "views": views,
         "seconds_total": time.perf_counter() - t_start,
     }
-    (out_dir / "pipeline.json").write_text(json.dumps(result, indent=1))
+    write_json(out_dir / "pipeline.json", result, indent=1)
 
     for name, xs, sweep, xlabel in (
         ("people", PEOPLE, people, "clinicians in the frame (3 views)"),

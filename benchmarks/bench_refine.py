@@ -16,7 +16,6 @@ are small enough for a shared 2-core machine; the counts actually run are record
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import platform
@@ -26,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.machine import write_json
 from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
@@ -237,7 +237,7 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     res["machine"]["load_average_at_end"] = os.getloadavg()
     res["machine"]["seconds"] = time.perf_counter() - started
     res["machine"]["cpu_seconds"] = time.process_time() - cpu0
-    (out_dir / "refine.json").write_text(json.dumps(res, indent=2))
+    write_json(out_dir / "refine.json", res, indent=2)
     print_table(res)
     return res
 

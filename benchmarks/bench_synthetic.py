@@ -19,7 +19,6 @@ per frame are recorded too, since the 2 cores are shared with other work.
 
 from __future__ import annotations
 
-import json
 import os
 import pathlib
 import time
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.machine import write_json
 from configs.synthetic import get_config
 from mvpose_jax.data.synthetic import generate as G
 from mvpose_jax.data.synthetic import render as R
@@ -199,7 +199,7 @@ def main(out_dir: pathlib.Path) -> dict:
             pixels=int(differ.size),
         ),
     )
-    (out_dir / "synthetic.json").write_text(json.dumps(result, indent=2))
+    write_json(out_dir / "synthetic.json", result, indent=2)
     print(f"synthetic renderer, 3 views (load average {load_before:.1f} on {os.cpu_count()} cores)")
     print(
         f"{'axis':<11}{'people':>7}{'size':>10}{'prims':>7}{'pairs':>8}{'ms/frame':>10}"

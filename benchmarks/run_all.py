@@ -7,18 +7,21 @@ Usage::
 Each ``benchmarks/bench_<name>.py`` module exposes ``main(out_dir: pathlib.Path)``, writes
 ``<name>.json`` into ``out_dir`` and prints its own side-by-side table. A module that fails
 to import or raises is reported with its traceback and does not stop the others; the exit
-status is 1 when any module failed. The summary is also written to ``out_dir/summary.json``.
+status is 1 when any module failed. The summary is also written to ``out_dir/summary.json``
+(``{"cpu": ..., "benchmarks": [...]}``). Every JSON records the machine once under ``"cpu"``
+(model, flags, cores: :mod:`benchmarks.machine`); a module's JSON without it gets it here.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import pathlib
 import sys
 import time
 import traceback
+
+from benchmarks import machine
 
 BENCH_DIR = pathlib.Path(__file__).resolve().parent
 
@@ -57,6 +60,10 @@ def run_module(name: str, out_dir: pathlib.Path, package: str = "benchmarks") ->
     out_json = out_dir / f"{short}.json"
     if out_json.exists() and out_json.stat().st_mtime >= started - 1.0:
         record["json"] = str(out_json)
+        try:
+            machine.stamp_json(out_json)
+        except (OSError, ValueError) as exc:  # a result that is not a JSON object stays
+            record["cpu_stamp_error"] = f"{type(exc).__name__}: {exc}"
     return record
 
 
@@ -109,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     records = run_all(out_dir, args.only)
     print_summary(records)
     summary = [{k: v for k, v in r.items() if k != "traceback"} for r in records]
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    machine.write_json(out_dir / "summary.json", {"benchmarks": summary})
     return 0 if all(r["status"] == "ok" for r in records) else 1
 
 
