@@ -45,6 +45,16 @@ def run_script(
     app.run(main)
 
 
+def pyplot():
+    """``matplotlib.pyplot`` on the display-free Agg backend (chosen before pyplot loads)."""
+    import matplotlib  # the backend must be chosen before pyplot is imported
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def load_config(path, variant: str | None = None):
     """Loads ``get_config(variant)`` of a config file (``configs/<name>.py``).
 
@@ -295,27 +305,6 @@ def skeleton_source_note(config) -> str:
             "and back-projected with depth; NOT the paper's pictorial-structures input)"
         )
     return "skeletons: pictorial (shipped detector + single-view 3DPS)"
-
-
-def _prepare(config, workdir):
-    workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    ds = load_dataset(config.data)
-    frames = collect_skeletons(ds, config, progress=False)
-    table = crossval.skeleton_table(frames)
-    info = {
-        "dataset": getattr(ds, "source", "?"),
-        "num_frames": len(frames),
-        "days": sorted(int(d) for d in np.unique(table.day)),
-        "num_skeletons": len(table),
-        "positive_rate": float(table.labels.mean()),
-        "spurious_generated": int(table.spurious.sum()),
-        "skeleton_source": config.skeletons,
-        "note": skeleton_source_note(config),
-        "seconds_data": time.perf_counter() - t0,
-    }
-    return workdir, frames, table, info
 
 
 def prior_experiment_data(config, workdir):

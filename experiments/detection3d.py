@@ -139,10 +139,7 @@ def predictions3d(frames, fused) -> list[dict]:
 
 def run_detection3d(config, workdir) -> dict:
     """Figure 4(b): writes ``metrics.json``, ``figure4b.png`` and the 3D predictions."""
-    import matplotlib  # pyplot only once the display-free backend is chosen
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = common.pyplot()
 
     workdir, frames, table, info = common.prior_experiment_data(config, workdir)
     t0 = time.perf_counter()

@@ -63,10 +63,7 @@ def figure4a(table: SkeletonTable, forest_cfg, *, max_layers: int, flips=(False,
 
 def run_prior(config, workdir) -> dict:
     """Figure 4(a): writes ``metrics.json``, ``figure4a.png`` and a trained forest."""
-    import matplotlib  # pyplot only once the display-free backend is chosen
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = common.pyplot()
 
     workdir, frames, table, info = common.prior_experiment_data(config, workdir)
     t0 = time.perf_counter()

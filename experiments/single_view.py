@@ -149,10 +149,7 @@ def format_table(rows: dict[str, dict], title: str) -> str:
 def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], list]], dpi: int = 90):
     """Figure: rows = sample views, columns = settings; skeletons drawn over the image
     (valid ones), annotated joints as white crosses."""
-    import matplotlib  # pyplot only once the display-free backend is chosen
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = common.pyplot()
 
     names = list(samples[0][1]) if samples else []
     fig, axes = plt.subplots(
@@ -289,17 +286,20 @@ def write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, t
     return table
 
 
-def run_one_setting(
-    setting,
-    base: PSConfig,
-    train_views,
-    test_views,
-    test_ds,
-    extra_views,
-    sample_ids,
-    config,
-    provenance,
-):
+@dataclasses.dataclass
+class ModalityViews:
+    """The views of one detector modality: training and test views (with the test
+    dataset), the extra datasets' views, the figure's image ids and the fits' provenance."""
+
+    train: list[ViewData]
+    test: list[ViewData]
+    test_ds: object
+    extra: dict
+    sample_ids: list[int]
+    provenance: dict
+
+
+def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     """Fits one setting and scores it on the test views and the extra datasets.
 
     Returns:
@@ -309,14 +309,14 @@ def run_one_setting(
     cfg = dataclasses.replace(base, mode=mode)
     pck_thresh = float(config.eval.pck_thresh)
     t0 = time.time()
-    params, hist = fit_setting(setting, cfg, train_views, config, provenance)
+    params, hist = fit_setting(setting, cfg, views.train, config, views.provenance)
     fit_s = time.time() - t0
     t0 = time.time()
     eval_cfg = params.config
     if config.eval.threshold is not None and mode != "argmax":
         eval_cfg = dataclasses.replace(eval_cfg, threshold=float(config.eval.threshold))
-    results, skels = run_setting(params, test_views, eval_cfg)
-    report = evaluate.pck2d(test_ds, results, thresh=pck_thresh)
+    results, skels = run_setting(params, views.test, eval_cfg)
+    report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh)
     row = pck_row(report)
     record = {
         "setting": setting,
@@ -328,9 +328,9 @@ def run_one_setting(
         "pck_report": _jsonable(report),
     }
     print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{config.eval.pck_thresh}"))
-    samples = operating_point_samples(params, test_views, skels, sample_ids)
+    samples = operating_point_samples(params, views.test, skels, views.sample_ids)
     extras = {}
-    for e_name, (e_views, e_ann, e_root) in extra_views.items():
+    for e_name, (e_views, e_ann, e_root) in views.extra.items():
         e_res, _ = run_setting(params, e_views, eval_cfg)
         e_rep = evaluate.pck2d(mvor.load_mvor(e_ann, e_root), e_res, thresh=pck_thresh)
         extras[e_name] = pck_row(e_rep)
@@ -377,19 +377,19 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             )
             for e_ann, e_root, e_name in extra
         }
-        provenance = {"detector": det_dir, "annotations": ann, "train_days": train_days}
+        views = ModalityViews(
+            train_views,
+            test_views,
+            test_ds,
+            extra_views,
+            sample_ids,
+            {"detector": det_dir, "annotations": ann, "train_days": train_days},
+        )
+        scaled = dataclasses.replace(base, input_scale=scale)
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
             rows[name], fits[name], figure_samples[name], extras = run_one_setting(
-                setting,
-                dataclasses.replace(base, input_scale=scale),
-                train_views,
-                test_views,
-                test_ds,
-                extra_views,
-                sample_ids,
-                config,
-                provenance,
+                setting, scaled, views, config
             )
             for e_name, row in extras.items():
                 extra_rows[e_name][name] = row
