@@ -191,7 +191,7 @@ def prepare_maps(score_maps, depth, config: EnergyConfig = EnergyConfig()) -> Pr
     if jnp.issubdtype(depth.dtype, jnp.integer):
         # Integer depth (MVOR's uint16 mm) is filtered as it is: the filter returns one of
         # the window's readings, so the values equal those of filtering it as float32, and
-        # the integer filter is about 3x faster on CPU.
+        # the integer filter is faster on CPU (docs/refine.md).
         filt = ops.masked_median_filter(jnp.maximum(depth, 0), size=config.median_size)
     else:
         depth = jnp.where(jnp.isfinite(depth.astype(jnp.float32)), depth.astype(jnp.float32), 0.0)

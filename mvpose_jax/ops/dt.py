@@ -314,7 +314,7 @@ def _resolve_method(method: str, n: int, return_argmax: bool) -> str:
         if n >= HYBRID_MIN_LENGTH:
             return "hybrid"
         # A dense argmax is a variadic reduction that XLA's CPU backend does not
-        # vectorise (about 20x slower than the dense max), so argmaxes use the envelope.
+        # vectorise (far slower than the dense max; docs/kernels.md), so argmaxes use the envelope.
         return "envelope" if return_argmax else "dense"
     return method
 

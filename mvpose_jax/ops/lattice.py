@@ -105,8 +105,8 @@ def _minplus(table: jax.Array, cost: jax.Array, k: int) -> jax.Array:
             win = jax.lax.dynamic_slice(table, (0, c - bx, c - by, c - bz, 0), (n, k, k, k, B))
             cand = win + cost[:, bx, by, bz, None, None, None]
             # A compare and select, not jnp.minimum: XLA:CPU lowers the select to one
-            # vector min instruction, while minimum carries NaN propagation (about 1.6x
-            # slower here). A NaN candidate is thus never taken (it acts as +inf).
+            # vector min instruction, while minimum carries NaN propagation (slower; see
+            # docs/kernels.md). A NaN candidate is thus never taken (it acts as +inf).
             out = jnp.where(cand < out, cand, out)
         return out
 

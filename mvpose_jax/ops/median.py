@@ -118,7 +118,7 @@ def _median_impl(depth, *, size: int):
     valid = depth != 0
     if depth.dtype == jnp.float32:
         # The network runs on order-preserving int32 keys of the floats: integer min / max
-        # are single instructions, float ones carry NaN handling (about 3x slower on CPU).
+        # are single instructions, float ones carry NaN handling (slower on CPU).
         # Exact for every non-NaN float (NaN input is refused by the caller).
         keys, count = _median_network(_float_keys(depth), valid, size=size)
         return jnp.where(count > 0, _from_float_keys(keys), jnp.float32(0))

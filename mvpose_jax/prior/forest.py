@@ -44,9 +44,8 @@ class PackedForest:
     ``predict_proba`` gives bit for bit what scikit-learn's gives (float32 features compared
     with float64 thresholds, each tree's leaf counts normalised, the trees' probabilities
     added in tree order and divided by their number), without scikit-learn's per-tree call
-    overhead: about 20 ms for 4 layers of 100 trees on a few skeletons in scikit-learn
-    against well under 1 ms here. Inputs with NaN are passed to scikit-learn (its trees
-    route missing values themselves).
+    overhead (docs/prior_fusion.md gives the times). Inputs with NaN are passed to
+    scikit-learn (its trees route missing values themselves).
     """
 
     def __init__(self, model: RandomForestClassifier):
