@@ -177,13 +177,17 @@ def _stack_cameras(cams):
     return jax.tree.map(lambda *x: jnp.stack(x), *cams)
 
 
-def _positive_masks(kps, types, full, views, pv, k: int, m: int, radius_frac, min_radius_px):
+def _positive_masks(
+    kps, types, full, views, pv, k: int, m: int, radius_frac, min_radius_px, latent: bool = True
+):
     """(gt_mask, aug_mask, delta), each (n, J, K + 1, m), of the positive examples.
 
-    ``gt_mask`` marks the annotated state (the appended ground-truth candidate, of its
-    type when known; an unannotated joint may take any detected candidate), ``aug_mask`` the
-    states the loss-augmented decode may use (not another person's joint), ``delta`` the
-    Hamming loss of a candidate farther than the joint's radius from the annotation.
+    ``gt_mask`` marks the states the positive configuration may take: the appended
+    ground-truth candidate and, with ``latent``, every detected candidate within the
+    joint's radius of the annotation (those with zero loss), of the joint's type when known;
+    an unannotated joint may take any detected candidate. ``aug_mask`` marks the states the
+    loss-augmented decode may use (not another person's joint), ``delta`` the Hamming loss
+    of a candidate farther than the joint's radius from the annotation.
     """
     n = len(kps)
     gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
@@ -199,11 +203,12 @@ def _positive_masks(kps, types, full, views, pv, k: int, m: int, radius_frac, mi
             allowed = valid[j].copy()
             if kp[j, 2] > 0:
                 t = types[i, j]
-                if t >= 0:
-                    gt_mask[i, j, k, t] = True
-                else:
-                    gt_mask[i, j, k, :] = True
+                tsel = slice(t, t + 1) if t >= 0 else slice(None)
                 dist = np.linalg.norm(uv[j] - kp[j, :2], axis=-1)
+                gt_mask[i, j, k, tsel] = True
+                if latent:
+                    near = valid[j, :k] & (dist[:k] <= r)
+                    gt_mask[i, j, :k, tsel] |= near[:, None]
                 delta[i, j] = (dist > r)[:, None] / NUM_JOINTS
                 for o in others:
                     if o[j, 2] <= 0 or np.allclose(o, kp):
@@ -247,7 +252,16 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
     n = len(pos_kp)
     s = (k + 1) * m
     gt_mask, aug_mask, delta = _positive_masks(
-        kps, types, full, views, pv, k, m, kw["radius_frac"], kw["min_radius_px"]
+        kps,
+        types,
+        full,
+        views,
+        pv,
+        k,
+        m,
+        kw["radius_frac"],
+        kw["min_radius_px"],
+        kw["positives"] == "latent",
     )
     return Examples(
         full,
@@ -296,8 +310,18 @@ def build_examples(
     min_radius_px: float = 6.0,
     box_pad_px: float = 16.0,
     min_joints: int = 4,
+    positives: str = "latent",
 ):
     """Positive (per annotated person) and negative (per view) examples.
+
+    Args:
+      positives: "latent" (the positive configuration is the best one whose annotated
+        joints lie at candidates within their radius of the annotation or at the annotation
+        itself) or "annotated" (only the annotation, its detector score read bilinearly).
+        A detected candidate near a joint carries its cell's peak score, more than the
+        bilinear score at the annotation, and the same zero loss; with "annotated" the
+        structured hinge is then violated whenever the appearance weight is positive, which
+        drives it to zero. "latent" makes the positive what inference would decode there.
 
     Returns:
       (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
@@ -305,6 +329,10 @@ def build_examples(
     """
     if not views:
         raise ValueError("build_examples: no training views")
+    if positives not in ("latent", "annotated"):
+        raise ValueError(
+            f"build_examples: positives must be 'latent' or 'annotated', got {positives!r}"
+        )
     shapes = {(v.scores.shape, np.asarray(v.depth).shape) for v in views}
     if len(shapes) != 1:
         raise ValueError(
@@ -325,6 +353,7 @@ def build_examples(
         radius_frac=radius_frac,
         min_radius_px=min_radius_px,
         min_joints=min_joints,
+        positives=positives,
     )
     neg = _negatives(views, config, cand, box_pad_px)
     as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
@@ -442,6 +471,7 @@ def fit(
     seed: int = 0,
     init: PSParams | None = None,
     train_candidates: int | None = None,
+    positives: str = "latent",
     verbose: bool = False,
 ):
     """Fits the weights on annotated views by the structured SVM above.
@@ -458,6 +488,7 @@ def fit(
       train_candidates: candidates per part during training (default: config's K). The
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
         shrink quadratically) at the price of fewer hard negatives per view.
+      positives: "latent" or "annotated" (see :func:`build_examples`).
 
     Returns:
       (params with ``trained=True``, history dict of per-step loss terms).
@@ -469,7 +500,7 @@ def fit(
     train_config = config
     if train_candidates is not None:
         train_config = dataclasses.replace(config, num_candidates=int(train_candidates))
-    pos, neg = build_examples(views, init, train_config)
+    pos, neg = build_examples(views, init, train_config, positives=positives)
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
     weights = init.weights()

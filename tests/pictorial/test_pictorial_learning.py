@@ -122,22 +122,30 @@ def test_subgradient_of_the_max_is_the_argmax_features():
     np.testing.assert_allclose(np.asarray(g["b_edge"]), edge, atol=1e-6)
 
 
-def test_learning_increases_the_margin():
+@pytest.mark.parametrize("positives", ["annotated", "latent"])
+def test_learning_increases_the_margin(positives):
     views = toy_views(2)
     init = initial_params(views, CFG)
-    pos, neg = build_examples(views, init, CFG)
+    pos, neg = build_examples(views, init, CFG, positives=positives)
     assert pos.weight.shape[0] == 6 and float(neg.weight.sum()) >= 2
     before = loss_terms(init, pos, neg, CFG, 8)
     m0 = margins(init, pos, neg, CFG)
-    params, hist = fit(views, CFG, steps=40, learning_rate=0.05, batch_size=8, seed=0)
+    params, hist = fit(
+        views, CFG, steps=40, learning_rate=0.05, batch_size=8, seed=0, positives=positives
+    )
     after = loss_terms(params, pos, neg, CFG, 8)
     m1 = margins(params, pos, neg, CFG)
     assert params.trained and not init.trained
-    assert sum(map(float, after)) < 0.5 * sum(map(float, before))
-    assert m1["structured"].mean() > m0["structured"].mean()
-    assert m1["structured"].min() > m0["structured"].min()
     assert np.all(m1["negative"] > 1.0) and np.all(m1["positive"] > 0.0)
-    assert hist["loss"][-1] < hist["loss"][0] and hist["num_positives"] == 6
+    assert hist["num_positives"] == 6
+    if positives == "annotated":
+        assert sum(map(float, after)) < 0.5 * sum(map(float, before))
+        assert m1["structured"].mean() > m0["structured"].mean()
+        assert m1["structured"].min() > m0["structured"].min()
+        assert hist["loss"][-1] < hist["loss"][0]
+    else:  # the neutral start already separates this toy set; learning keeps it so
+        assert sum(map(float, after)) <= sum(map(float, before)) + 1e-6
+        assert m1["structured"].min() >= 0.0
 
 
 def test_learning_rejects_bad_setups():
@@ -156,3 +164,18 @@ def test_learning_rejects_bad_setups():
         TrainView(bad, views[1].depth, views[1].camera, views[1].keypoints)
     with pytest.raises(ValueError, match="does not match"):
         TrainView(views[1].scores, views[1].depth[:10], views[1].camera, views[1].keypoints)
+
+
+def test_latent_positives_keep_the_detector_evidence():
+    """With the annotation alone as the positive, candidates next to it carry their cell's
+    peak score and zero loss, so the hinge pushes every appearance weight below zero; latent
+    positives (the best candidate within the radius) keep them positive."""
+    views = toy_views(4, n=12)
+    kw = dict(steps=60, learning_rate=0.05, batch_size=16, seed=0)
+    latent, _ = fit(views, CFG, positives="latent", **kw)
+    annotated, _ = fit(views, CFG, positives="annotated", **kw)
+    assert np.all(np.asarray(latent.alpha) > 0.5), np.asarray(latent.alpha)
+    assert np.all(np.asarray(annotated.alpha) < np.asarray(latent.alpha))
+    assert np.mean(np.asarray(annotated.alpha)) < 0.2
+    with pytest.raises(ValueError, match="positives must be"):
+        build_examples(views, latent, CFG, positives="truth")
