@@ -90,6 +90,7 @@ from mvpose_jax.skeleton import (
 __all__ = [
     "box_coverage",
     "coco17_to_mvor10_eval",
+    "detect2d",
     "detect3d",
     "detections_from_arrays",
     "errors3d",
@@ -315,7 +316,9 @@ def _pck_columns(per_joint: np.ndarray) -> dict[str, float]:
     return {name: float(np.mean(per_joint[list(PCK_GROUPS[name])])) for name in PCK_COLUMNS}
 
 
-def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
+def pck2d(
+    gt, detections, thresh: float = 0.2, *, overlap: float = 0.3, return_rows: bool = False
+) -> dict:
     """MVOR's 2D PCK of detections against the ground truth (see the module docstring).
 
     Args:
@@ -323,6 +326,8 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
       detections: path of a JSON results list, or the list itself.
       thresh: PCK threshold as a fraction of the person size.
       overlap: box coverage a detection needs to be matched to a person.
+      return_rows: also return ``rows``: per ground-truth person its ``image_ids`` and
+        ``correct`` (P, J) joints, e.g. for bootstrap intervals over images.
 
     Returns:
       dict with the five columns ``Head Shou Hip Elbo Wris`` and ``mean`` in percent,
@@ -352,7 +357,7 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
             )
         joints, box_pts = _parse_detection(e, where)
         per_image.setdefault(iid, []).append((joints, box_pts, _score(e, where)))
-    rows, matched = [], 0
+    rows, row_images, matched = [], [], 0
     for iid in ds.images:
         cand = per_image.get(iid, [])
         boxes = np.array(
@@ -366,6 +371,7 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
             if person.only_bbox or not person.valid.any():
                 continue
             k = match_detection(_gt_box(person), boxes, scores, overlap)
+            row_images.append(iid)
             if k < 0:
                 rows.append(np.zeros(NUM_JOINTS, bool))
             else:
@@ -381,7 +387,78 @@ def pck2d(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
     out.update(
         num_persons=len(rows), num_matched=matched, num_detections=len(dets), thresh=float(thresh)
     )
+    if return_rows:
+        out["rows"] = {"image_ids": np.asarray(row_images, np.int64), "correct": np.stack(rows)}
     return out
+
+
+def detect2d(
+    gt, detections, thresh: float = 0.2, *, overlap: float = 0.3, min_correct: float = 0.5
+) -> dict:
+    """Precision-recall of 2D person detection, with PCK-correct joints deciding a match.
+
+    Detections of all images are ranked by decreasing score (stable). Each is a true
+    positive when its keypoint box covers more than ``overlap`` of a not-yet-matched
+    ground-truth person's box and at least ``min_correct`` of that person's annotated joints
+    are correct by MVOR's PCK rule (:func:`pck_per_joint`); of several such people the one
+    with the most correct joints is taken. Every person with keypoints counts in the recall.
+
+    Returns:
+      dict with ``precision``, ``recall``, ``scores`` (the ranked detections' scores),
+      ``f1``, ``ap`` (:func:`average_precision`), ``num_gt``, ``num_predictions``.
+    """
+    ds = _as_dataset(gt)
+    dets, source = _as_list(detections, "detections")
+    parsed = []
+    for i, e in enumerate(dets):
+        where = f"{source}[{i}]"
+        if not isinstance(e, dict) or "image_id" not in e:
+            raise ValueError(f"{where}: missing key 'image_id'")
+        iid = int(e["image_id"])
+        if iid not in ds.images:
+            raise ValueError(
+                f"{where}: image_id {iid} is not an image of the ground truth {ds.source}"
+            )
+        joints, box_pts = _parse_detection(e, where)
+        parsed.append((iid, joints, keypoint_box(box_pts), _score(e, where)))
+    people: dict[int, list[Person2D]] = {
+        iid: [p for p in ds.persons2d(iid) if not p.only_bbox and p.valid.any()]
+        for iid in ds.images
+    }
+    num_gt = sum(len(v) for v in people.values())
+    used = {iid: np.zeros(len(v), bool) for iid, v in people.items()}
+    order = sorted(range(len(parsed)), key=lambda i: -parsed[i][3])
+    tp = np.zeros(len(order), bool)
+    for rank, i in enumerate(order):
+        iid, joints, box, _ = parsed[i]
+        if box is None:
+            continue
+        best, best_n = -1, -1
+        for k, person in enumerate(people[iid]):
+            if used[iid][k] or box_coverage(box[None], _gt_box(person))[0] <= overlap:
+                continue
+            correct = pck_per_joint(joints, person.keypoints, thresh)
+            n_ann = int(person.valid.sum())
+            n = int(correct.sum())
+            if n >= min_correct * n_ann and n > best_n:
+                best, best_n = k, n
+        if best >= 0:
+            used[iid][best] = True
+            tp[rank] = True
+    ctp = np.cumsum(tp)
+    recall = ctp / max(num_gt, 1)
+    precision = ctp / np.arange(1, len(order) + 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f1 = np.where(ctp > 0, 2 * precision * recall / (precision + recall), 0.0)
+    return {
+        "precision": precision,
+        "recall": recall,
+        "scores": np.array([parsed[i][3] for i in order]),
+        "f1": f1,
+        "ap": average_precision(recall, precision) if len(order) else 0.0,
+        "num_gt": num_gt,
+        "num_predictions": len(order),
+    }
 
 
 def _gt_box(person: Person2D) -> np.ndarray:

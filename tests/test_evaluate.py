@@ -770,3 +770,32 @@ def test_sample_3d_ground_truth_as_predictions_in_mvor_layout(mvor_sample):
     assert res["num_matched"] == len(preds) == res["num_gt"]
     assert res["all"]["parts"]["avg"]["mean"] == 0.0
     assert detect3d(mvor_sample, preds)["ap"] == 1.0
+
+
+def test_pck_rows_and_detect2d_known_curve():
+    from mvpose_jax.evaluate import detect2d
+
+    a, b = person(np.random.default_rng(1)), person(np.random.default_rng(2), lo=400, hi=500)
+    gt = gt_json([[a, b], [a]])
+    wrong = a.copy()
+    wrong[:, :2] += 300  # far from every person
+    half = a.copy()
+    half[:6, :2] += 80  # 4 of 10 joints correct: under min_correct
+    dets = [
+        det(0, a, 0.9),  # TP (person a of image 0)
+        det(0, a, 0.8),  # duplicate of a: FP (a is used)
+        det(1, wrong, 0.7),  # FP
+        det(0, b, 0.6),  # TP (person b)
+        det(1, half, 0.5),  # covers a of image 1 but only 4 correct joints: FP
+    ]
+    r = detect2d(gt, dets)
+    assert r["num_gt"] == 3 and r["num_predictions"] == 5
+    np.testing.assert_allclose(r["precision"], [1, 1 / 2, 1 / 3, 2 / 4, 2 / 5])
+    np.testing.assert_allclose(r["recall"], [1 / 3, 1 / 3, 1 / 3, 2 / 3, 2 / 3])
+    np.testing.assert_allclose(r["scores"], [0.9, 0.8, 0.7, 0.6, 0.5])
+    assert r["f1"].max() == pytest.approx(2 * 0.5 * (2 / 3) / (0.5 + 2 / 3))
+    assert detect2d(gt, dets, min_correct=0.4)["recall"][-1] == pytest.approx(1.0)
+    rep = pck2d(gt, dets, return_rows=True)
+    assert rep["rows"]["correct"].shape == (3, NUM_JOINTS)
+    assert list(rep["rows"]["image_ids"]) == [image_id_of(1, 1, 0)] * 2 + [image_id_of(1, 1, 1)]
+    assert rep["rows"]["correct"][:2].all()
