@@ -22,17 +22,23 @@ from configs import synthetic
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     smoke = arg == "smoke"
+    if arg not in (None, "", "smoke", "corpus"):
+        raise ValueError(f"configs/single_view.py: unknown variant {arg!r}")
     c = ml_collections.ConfigDict()
     c.data = ml_collections.ConfigDict()
+    c.data.corpus = ""  # a corpus manifest: its fit / val / test rigs replace the days below
     c.data.annotations = ""  # MVOR-layout JSON; "" = synthetic
     c.data.root = ""  # its image root (holds dayN/)
     c.data.train_days = (1,)
+    c.data.val_days = (1,)  # the operating point is chosen on these days
     c.data.test_days = (2,)
     c.data.synthetic = synthetic.get_config("smoke" if smoke else None)
     c.data.synthetic.frames = 6 if smoke else 80
     c.data.synthetic.days = 2
     c.data.synthetic.seed = 101
 
+    if arg == "corpus":
+        c.data.corpus = "outputs/corpus/corpus.json"
     c.detectors = ml_collections.ConfigDict(
         dict(
             rgbd="mvpose_jax/assets/detector_rgbd",
@@ -75,12 +81,26 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             neg_weight=1.0,
             candidates=8 if smoke else 12,
             seed=0,
+            positives="latent",  # or "annotated" (see pictorial.learning.build_examples)
         )
     )
-    # PCK scores each annotated person by its best-scoring overlapping detection, so every
-    # decoded skeleton (after NMS, up to max_people) is submitted: threshold -1e9; set it to
-    # pictorial.threshold (0, the SSVM margin) to score the operating point instead.
-    c.eval = ml_collections.ConfigDict(dict(pck_thresh=0.2, threshold=-1e9))
+    # Every setting is scored at its operating point: the root threshold and skeleton
+    # limit with the best F1 of 2D person detection on the validation views
+    # (mvpose_jax.evaluate.best_operating_point), saved with the shipped parameters.
+    c.operating_point = ml_collections.ConfigDict(dict(limits=(1, 2, 3, 4, 5, 6, 7, 8)))
+    c.eval = ml_collections.ConfigDict(
+        dict(
+            pck_thresh=0.2,
+            n_boot=200 if smoke else 2000,
+            seed=0,
+            compare=(
+                ("3dps:rgbd", "2dps:rgbd"),
+                ("2dps:rgbd", "argmax:rgbd"),
+                ("3dps:rgbd", "3dps:rgb"),
+                ("3dps:rgbd", "3dps:depth"),
+            ),
+        )
+    )
     c.figure = ml_collections.ConfigDict(dict(num_views=4 if not smoke else 2))
     # Further MVOR-layout datasets to evaluate on: list of {name, annotations, root}.
     c.extra = []

@@ -538,6 +538,7 @@ class PictorialSource:
         data = dcfg.get("data", {}) if hasattr(dcfg, "get") else {}
         self.modality = modality or str(data.get("modality", "rgbd"))
         self.scale = float(scale) or float(data.get("scale", 1.0))
+        self.depth_norm = str(data.get("depth_norm", "metres") or "metres")
 
     def frame(self, frame, *, label_thresh: float = 0.2) -> sources.FrameSkeletons:
         """The frame's detector + 3DPS skeletons, in the room frame, with their labels."""
@@ -546,7 +547,9 @@ class PictorialSource:
                 f"pictorial: frame {frame.frame_id} has no images; load the "
                 "dataset with its image root"
             )
-        inputs = detector.prepare_inputs(frame.color, frame.depth, self.modality, self.scale)
+        inputs = detector.prepare_inputs(
+            frame.color, frame.depth, self.modality, self.scale, self.depth_norm
+        )
         scores = detector.predict_scores(self._detector, inputs)
         config = dataclasses.replace(self._params.config, input_scale=self.scale)
         sk = jax.device_get(

@@ -162,7 +162,8 @@ class ChainSource:
         init = np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in sk])
         ivalid = np.array([s["valid"] for s in sk], bool)
         support = np.array([s["support"] for s in sk], np.int64)
-        images = det.prepare_inputs(fi.color, fi.depth, self.pipeline.modality, self.pipeline.scale)
+        pl = self.pipeline
+        images = det.prepare_inputs(fi.color, fi.depth, pl.modality, pl.scale, pl.depth_norm)
         scores = np.asarray(det.predict_scores(self._model, images))
         return dict(
             gt=gt,

@@ -23,13 +23,14 @@ import jax
 import numpy as np
 
 from experiments import common
-from mvpose_jax import detector, evaluate
+from mvpose_jax import detector, evaluate, stats
 from mvpose_jax.data import mvor, synthetic
+from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.pictorial.config import PSConfig
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
 from mvpose_jax.pictorial.learning import TrainView, fit
 from mvpose_jax.pictorial.model import argmax_params, save_params
-from mvpose_jax.skeleton import DRAW_EDGES, NUM_JOINTS
+from mvpose_jax.skeleton import DRAW_EDGES, NUM_JOINTS, PCK_GROUPS
 
 TABLE_GROUPS = ("Head", "Shld", "Elbow", "Wrist", "Hip")
 _MODES = ("3dps", "2dps", "argmax")
@@ -80,6 +81,7 @@ def collect_views(
     *,
     keep_color: bool = False,
     frames: list[int] | None = None,
+    depth_norm: str = "metres",
 ) -> list[ViewData]:
     """Runs the detector over frames of an MVOR-layout dataset (images loaded lazily)."""
     out = []
@@ -88,7 +90,7 @@ def collect_views(
         frame = dataset[fi]
         if frame.color is None or frame.depth is None:
             raise ValueError(f"frame {frame.frame_id} has no images: give the dataset's image root")
-        inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale)
+        inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale, depth_norm)
         scores = np.asarray(jax.device_get(detector.predict_scores(model, inputs)))
         for v in range(frame.num_views):
             tv = TrainView(
@@ -180,8 +182,20 @@ def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], lis
 
 
 def table1_data(config, workdir: pathlib.Path):
-    """(annotation file, MVOR-layout dataset, train split, test split) of ``config.data``;
-    without an annotation file the synthetic one is generated into ``workdir/data`` once."""
+    """(test annotation file, fit split, validation split, test split) of ``config.data``.
+
+    With ``data.corpus`` (a corpus manifest): its ``fit``, ``val`` and ``test`` rigs, none of
+    which trained the detector. Otherwise days of one MVOR-layout dataset (``train_days``
+    fit the model, ``val_days`` choose the operating point, ``test_days`` are the test);
+    without an annotation file a synthetic one is generated into ``workdir/data`` once.
+    """
+    if config.data.get("corpus", ""):
+        manifest = read_manifest(config.data.corpus)
+        splits = []
+        for split in ("fit", "val", "test"):
+            ann, root = dataset_paths(manifest, split)
+            splits.append((str(ann), mvor.load_mvor(ann, root)))
+        return splits[2][0], splits[0][1], splits[1][1], splits[2][1]
     ann = str(config.data.annotations)
     root = str(config.data.root) or None
     if not ann:
@@ -195,15 +209,17 @@ def table1_data(config, workdir: pathlib.Path):
             ann = str(synthetic.generate_dataset(data_dir, scfg))
         ann, root = str(ann_file), str(data_dir)
     dataset = mvor.load_mvor(ann, root)
-    train_days = [int(d) for d in config.data.train_days]
-    test_days = [int(d) for d in config.data.test_days]
-    train_ds, test_ds = dataset.split(train_days), dataset.split(test_days)
-    if len(train_ds) == 0 or len(test_ds) == 0:
+    days = {
+        k: [int(d) for d in config.data.get(f"{k}_days", config.data.train_days)]
+        for k in ("train", "val", "test")
+    }
+    split = {k: dataset.split(v) for k, v in days.items()}
+    if any(len(v) == 0 for v in split.values()):
         raise ValueError(
-            f"single_view: empty split (train days {train_days}: {len(train_ds)} "
-            f"frames, test days {test_days}: {len(test_ds)}; dataset days {dataset.days})"
+            f"single_view: empty split ({ {k: len(v) for k, v in split.items()} } frames for "
+            f"days {days}; dataset days {dataset.days})"
         )
-    return ann, dataset, train_ds, test_ds
+    return ann, split["train"], split["val"], split["test"]
 
 
 def figure_views(test_views: list[ViewData], num_views: int) -> list[int]:
@@ -219,9 +235,8 @@ def figure_views(test_views: list[ViewData], num_views: int) -> list[int]:
     return [test_views[i].image_id for i in sorted(pick)]
 
 
-def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config, provenance: dict):
-    """(parameters, training history) of one setting; a fitted one is saved under
-    ``config.ship_dir`` when that is set (with ``provenance`` in its metadata)."""
+def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config):
+    """(parameters, training history) of one setting, fitted on ``train_views``."""
     mode, modality = parse_setting(setting)
     if mode == "argmax":
         return argmax_params(cfg), {}
@@ -236,19 +251,9 @@ def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config, pro
         seed=int(tc.seed),
         neg_weight=float(tc.neg_weight),
         train_candidates=int(tc.candidates) or None,
+        positives=str(tc.get("positives", "latent")),
         verbose=True,
     )
-    if config.ship_dir:
-        ship = pathlib.Path(str(config.ship_dir))
-        out = ship / (f"pictorial_{modality}" if mode == "3dps" else f"pictorial_{mode}_{modality}")
-        metadata = {
-            "setting": setting,
-            **provenance,
-            "train_views": len(train_views),
-            "steps": int(tc.steps),
-            "final_loss": hist["loss"][-1],
-        }
-        save_params(params, out, metadata=metadata)
     return params, hist
 
 
@@ -288,53 +293,207 @@ def write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, t
 
 @dataclasses.dataclass
 class ModalityViews:
-    """The views of one detector modality: training and test views (with the test
-    dataset), the extra datasets' views, the figure's image ids and the fits' provenance."""
+    """The views of one detector modality: fit, validation and test views (with the
+    validation and test datasets), the extra datasets' views, the figure's image ids and
+    the fits' provenance."""
 
     train: list[ViewData]
+    val: list[ViewData]
     test: list[ViewData]
+    val_ds: object
     test_ds: object
     extra: dict
     sample_ids: list[int]
     provenance: dict
 
 
+#: every decoded skeleton (after suppression, up to max_people): for the precision-recall
+#: curves and the choice of the operating point.
+_ALL = -1e9
+
+
+def choose_operating_point(params, views: ModalityViews, config):
+    """Parameters whose threshold and skeleton limit are the validation rigs' best F1
+    (:func:`mvpose_jax.evaluate.best_operating_point`), and that choice."""
+    if params.config.mode == "argmax":
+        return params, {"threshold": None, "max_per_image": 1, "criterion": "one per view"}
+    limits = tuple(int(x) for x in config.operating_point.limits)
+    cfg = dataclasses.replace(params.config, threshold=_ALL, max_people=max(limits))
+    results, _ = run_setting(params, views.val, cfg)
+    op = evaluate.best_operating_point(
+        views.val_ds, results, limits=limits, thresh=float(config.eval.pck_thresh)
+    )
+    chosen = dataclasses.replace(
+        params.config, threshold=op["threshold"], max_people=op["max_per_image"]
+    )
+    return dataclasses.replace(params, config=chosen), op
+
+
+def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
+    """(estimate, low, high) per Table 1 column from pck2d's rows, resampling test images."""
+    rows = report["rows"]
+    ids, correct = rows["image_ids"], rows["correct"]
+    images, inv = np.unique(ids, return_inverse=True)
+    out = {}
+    for name in TABLE_GROUPS + ("Avg",):
+        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
+        hits = np.bincount(inv, weights=correct[:, joints].sum(1), minlength=len(images))
+        counts = np.bincount(inv, minlength=len(images)) * len(joints)
+        est, lo, hi = stats.bootstrap_ratio(hits, counts, n_boot=n_boot, seed=seed)
+        out[name] = (100 * est, 100 * lo, 100 * hi)
+    return out
+
+
+def pck_differences(rep_a: dict, rep_b: dict, n_boot: int, seed: int) -> dict:
+    """Paired (estimate, low, high) of PCK(a) - PCK(b) per column, resampling test images."""
+    ra, rb = rep_a["rows"], rep_b["rows"]
+    if not np.array_equal(ra["image_ids"], rb["image_ids"]):
+        raise ValueError("pck_differences: the reports hold different people")
+    images, inv = np.unique(ra["image_ids"], return_inverse=True)
+    out = {}
+    for name in TABLE_GROUPS + ("Avg",):
+        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
+        counts = np.bincount(inv, minlength=len(images)) * len(joints)
+        ha, hb = (
+            np.bincount(inv, weights=r["correct"][:, joints].sum(1), minlength=len(images))
+            for r in (ra, rb)
+        )
+        est, lo, hi = stats.bootstrap_ratio_difference(
+            ha, counts, hb, counts, n_boot=n_boot, seed=seed
+        )
+        out[name] = (100 * est, 100 * lo, 100 * hi)
+    return out
+
+
+_GROUP = {"Head": "Head", "Shld": "Shou", "Elbow": "Elbo", "Wrist": "Wris", "Hip": "Hip"}
+
+
 def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
-    """Fits one setting and scores it on the test views and the extra datasets.
+    """Fits one setting, chooses its operating point on the validation views and scores it
+    on the test views (and the extra datasets) at that point.
 
     Returns:
-      (Table 1 row, fit and test record, figure samples, {extra dataset: row}).
+      (Table 1 row, fit and test record, figure samples, {extra dataset: row}, report).
     """
     mode = parse_setting(setting)[0]
     cfg = dataclasses.replace(base, mode=mode)
     pck_thresh = float(config.eval.pck_thresh)
+    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
     t0 = time.time()
-    params, hist = fit_setting(setting, cfg, views.train, config, views.provenance)
+    params, hist = fit_setting(setting, cfg, views.train, config)
+    params, op = choose_operating_point(params, views, config)
+    if config.ship_dir:
+        ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
     t0 = time.time()
-    eval_cfg = params.config
-    if config.eval.threshold is not None and mode != "argmax":
-        eval_cfg = dataclasses.replace(eval_cfg, threshold=float(config.eval.threshold))
-    results, skels = run_setting(params, views.test, eval_cfg)
-    report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh)
+    results, skels = run_setting(params, views.test, params.config)
+    report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh, return_rows=True)
     row = pck_row(report)
+    all_cfg = params.config
+    if mode != "argmax":
+        all_cfg = dataclasses.replace(params.config, threshold=_ALL, max_people=base.max_people)
+    all_results, _ = run_setting(params, views.test, all_cfg)
+    all_report = evaluate.pck2d(views.test_ds, all_results, thresh=pck_thresh)
+    pr = evaluate.detect2d(views.test_ds, all_results, pck_thresh)
+    at_op = evaluate.detect2d(views.test_ds, results, pck_thresh)
     record = {
         "setting": setting,
         "fit_seconds": fit_s,
         "test_seconds": time.time() - t0,
+        "operating_point": op,
         "detections": len(results),
+        "persons": report["num_persons"],
+        "test_images": len({v.image_id for v in views.test}),
+        "pck_interval": pck_intervals(report, **boot),
+        "pck_all_decoded": pck_row(all_report),
+        "test_precision_recall": {
+            "precision": pr["precision"],
+            "recall": pr["recall"],
+            "scores": pr["scores"],
+            "ap": pr["ap"],
+            "at_operating_point": {
+                "precision": float(at_op["precision"][-1]) if len(results) else 0.0,
+                "recall": float(at_op["recall"][-1]) if len(results) else 0.0,
+            },
+        },
         "final_loss": hist.get("loss", [None])[-1],
         "num_positives": hist.get("num_positives"),
-        "pck_report": _jsonable(report),
+        "weights": _weights_summary(params),
+        "pck_report": _jsonable({k: v for k, v in report.items() if k != "rows"}),
     }
-    print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{config.eval.pck_thresh}"))
+    print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{pck_thresh}"))
     samples = operating_point_samples(params, views.test, skels, views.sample_ids)
     extras = {}
     for e_name, (e_views, e_ann, e_root) in views.extra.items():
-        e_res, _ = run_setting(params, e_views, eval_cfg)
+        e_res, _ = run_setting(params, e_views, params.config)
         e_rep = evaluate.pck2d(mvor.load_mvor(e_ann, e_root), e_res, thresh=pck_thresh)
         extras[e_name] = pck_row(e_rep)
-    return row, record, samples, extras
+    return row, record, samples, extras, report
+
+
+def _weights_summary(params) -> dict:
+    """The learned weights per part: alpha, and per edge the mean 3D and displacement weights."""
+    if params.config.mode == "argmax":
+        return {}
+    w = np.asarray(params.w)
+    return {
+        "alpha": np.asarray(params.alpha).tolist(),
+        "w_d3": w[..., 0].mean(axis=(1, 2)).tolist(),
+        "w_disp": w[..., 1:].mean(axis=(1, 2)).tolist(),
+    }
+
+
+def ship_setting(setting, params, hist, views: ModalityViews, config, op) -> None:
+    """Saves a fitted setting (with its operating point) under ``config.ship_dir``."""
+    mode, modality = parse_setting(setting)
+    if mode == "argmax":
+        return
+    ship = pathlib.Path(str(config.ship_dir))
+    out = ship / (f"pictorial_{modality}" if mode == "3dps" else f"pictorial_{mode}_{modality}")
+    metadata = {
+        "setting": setting,
+        **views.provenance,
+        "train_views": len(views.train),
+        "steps": int(config.train.steps),
+        "final_loss": hist["loss"][-1],
+        "operating_point": _jsonable(op),
+    }
+    save_params(params, out, metadata=metadata)
+
+
+def format_intervals(records: dict, order, title: str) -> str:
+    lines = [title, f"{'Setting':26s}" + "".join(f"{g:>20s}" for g in TABLE_GROUPS + ("Avg",))]
+    for name in order:
+        iv = records[name]
+        cells = "".join(f"{stats.format_ci(*(x / 100 for x in iv[g])):>20s}" for g in iv)
+        lines.append(f"{name:26s}{cells}")
+    return "\n".join(lines)
+
+
+def draw_pr_curves(path, records: dict, order) -> None:
+    plt = common.pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    for k, name in enumerate(order):
+        pr = records[name]["test_precision_recall"]
+        if len(pr["recall"]) == 0:
+            continue
+        ax.plot(
+            pr["recall"],
+            pr["precision"],
+            "-",
+            color=plt.cm.tab10.colors[k % 10],
+            label=f"{name} (AP {pr['ap']:.2f})",
+        )
+        p = pr["at_operating_point"]
+        ax.plot([p["recall"]], [p["precision"]], "o", color=plt.cm.tab10.colors[k % 10])
+    ax.set_xlabel("recall (people)")
+    ax.set_ylabel("precision")
+    ax.set_title("2D person detection on the test rigs (dots: operating point)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def run_table1(config, workdir: str | os.PathLike) -> dict:
@@ -346,32 +505,32 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    ann, _, train_ds, test_ds = table1_data(config, workdir)
-    train_days = [int(d) for d in config.data.train_days]
-    test_days = [int(d) for d in config.data.test_days]
+    ann, train_ds, val_ds, test_ds = table1_data(config, workdir)
     extra = [
         (str(e.annotations), str(e.root) or None, str(e.name)) for e in config.get("extra", [])
     ]
     settings = list(config.settings)
     base = PSConfig.from_mapping(config.pictorial)
-    rows, fits, extra_rows, figure_samples = {}, {}, {e[2]: {} for e in extra}, {}
+    rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
     sample_ids = None
     for modality in sorted({parse_setting(s)[1] for s in settings}):
         det_dir = str(config.detectors[modality])
         model, dcfg = detector.load_detector(det_dir)
         scale = float(config.detector_scale) or float(dcfg.get("data", {}).get("scale", 1.0))
+        kw = dict(depth_norm=str(dcfg.get("data", {}).get("depth_norm", "metres") or "metres"))
         t0 = time.time()
-        train_views = collect_views(train_ds, model, modality, scale)
-        test_views = collect_views(test_ds, model, modality, scale, keep_color=True)
+        train_views = collect_views(train_ds, model, modality, scale, **kw)
+        val_views = collect_views(val_ds, model, modality, scale, **kw)
+        test_views = collect_views(test_ds, model, modality, scale, keep_color=True, **kw)
         print(
-            f"[{modality}] detector on {len(train_views)} train + {len(test_views)} test views "
-            f"({time.time() - t0:.0f}s)"
+            f"[{modality}] detector on {len(train_views)} fit + {len(val_views)} validation + "
+            f"{len(test_views)} test views ({time.time() - t0:.0f}s)"
         )
         if sample_ids is None:
             sample_ids = figure_views(test_views, config.figure.num_views)
         extra_views = {
             e_name: (
-                collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale),
+                collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale, **kw),
                 e_ann,
                 e_root,
             )
@@ -379,43 +538,76 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         }
         views = ModalityViews(
             train_views,
+            val_views,
             test_views,
+            val_ds,
             test_ds,
             extra_views,
             sample_ids,
-            {"detector": det_dir, "annotations": ann, "train_days": train_days},
+            {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
         )
         scaled = dataclasses.replace(base, input_scale=scale)
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
-            rows[name], fits[name], figure_samples[name], extras = run_one_setting(
+            rows[name], fits[name], figure_samples[name], extras, reports[name] = run_one_setting(
                 setting, scaled, views, config
             )
             for e_name, row in extras.items():
                 extra_rows[e_name][name] = row
     order = [setting_name(s) for s in settings]
     rows = {n: rows[n] for n in order}
+    persons = next(iter(fits.values()))["persons"]
+    images = next(iter(fits.values()))["test_images"]
     title = (
-        f"Table 1 (single-view PCK@{config.eval.pck_thresh}, %), test days {test_days} of "
-        f"{ann} ({len(test_ds)} frames, {len(test_ds) * test_ds[0].num_views} views)"
+        f"Table 1 (single-view PCK@{config.eval.pck_thresh}, %, each setting at its "
+        f"operating point chosen on the validation rigs), {len(test_ds)} test frames, "
+        f"{images} views, {persons} annotated persons"
     )
     write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title)
+    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
+    intervals = format_intervals(
+        {n: fits[n]["pck_interval"] for n in order}, order, "95 % bootstrap intervals over views"
+    )
+    diffs = {}
+    for a, b in config.eval.compare:
+        na, nb = setting_name(a), setting_name(b)
+        if na in reports and nb in reports:
+            diffs[f"{na} - {nb}"] = pck_differences(reports[na], reports[nb], **boot)
+    diff_text = format_intervals(diffs, list(diffs), "paired differences (points)")
+    print(intervals + "\n\n" + diff_text)
+    with (workdir / "table.txt").open("a") as f:
+        f.write("\n" + intervals + "\n\n" + diff_text + "\n")
+    draw_pr_curves(workdir / "precision_recall.png", fits, order)
     metrics = {
         "table1": rows,
+        "intervals": {n: fits[n]["pck_interval"] for n in order},
+        "differences": diffs,
         "extra": extra_rows,
         "settings": fits,
         "data": {
-            "annotations": ann,
-            "train_days": train_days,
-            "test_days": test_days,
-            "train_frames": len(train_ds),
+            "description": _data_description(config),
+            "test_annotations": ann,
+            "fit_frames": len(train_ds),
+            "val_frames": len(val_ds),
             "test_frames": len(test_ds),
+            "test_views": images,
+            "test_persons": persons,
         },
         "pictorial_config": base.to_dict(),
         "seconds": time.time() - t_start,
     }
     (workdir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
     return metrics
+
+
+def _data_description(config) -> str:
+    if config.data.get("corpus", ""):
+        return f"corpus {config.data.corpus}: fit / val / test rigs"
+    d = config.data
+    return (
+        f"{d.annotations or 'synthetic'}: fit days {tuple(d.train_days)}, validation days "
+        f"{tuple(d.get('val_days', d.train_days))}, test days {tuple(d.test_days)}"
+    )
 
 
 def _jsonable(x):

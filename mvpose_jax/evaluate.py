@@ -88,6 +88,7 @@ from mvpose_jax.skeleton import (
 )
 
 __all__ = [
+    "best_operating_point",
     "box_coverage",
     "coco17_to_mvor10_eval",
     "detect2d",
@@ -938,6 +939,62 @@ def detect3d(gt, predictions, *, max_dist_mm: float = MAX_DIST_MM) -> dict:
         "max_recall": float(recall[-1]) if len(recall) else 0.0,
         "max_dist_mm": float(max_dist_mm),
     }
+
+
+def best_operating_point(
+    gt,
+    detections: list[dict],
+    *,
+    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
+    thresh: float = 0.2,
+    overlap: float = 0.3,
+    min_correct: float = 0.5,
+) -> dict:
+    """The score threshold and per-image detection limit with the highest F1 of
+    :func:`detect2d`.
+
+    For every limit L the ``L`` best-scoring detections of each image are kept and the
+    threshold that maximises F1 along the ranking is found; the (threshold, L) pair with the
+    best F1 wins (ties: the smaller L). The threshold lies half-way between the scores of the
+    last kept and the first dropped detection, so ``score > threshold`` reproduces the choice.
+
+    Returns:
+      dict with ``threshold``, ``max_per_image``, ``f1``, ``precision``, ``recall``,
+      ``criterion`` and ``per_limit`` (the best F1 of each limit).
+    """
+    if not detections:
+        raise ValueError("best_operating_point: no detections")
+    by_image: dict[int, list[dict]] = {}
+    for e in detections:
+        by_image.setdefault(int(e["image_id"]), []).append(e)
+    best, per_limit = None, {}
+    for limit in sorted({int(x) for x in limits}):
+        if limit < 1:
+            raise ValueError(f"best_operating_point: limits must be >= 1, got {limit}")
+        kept = [
+            e
+            for dets in by_image.values()
+            for e in sorted(dets, key=lambda d: -float(d["score"]))[:limit]
+        ]
+        r = detect2d(gt, kept, thresh, overlap=overlap, min_correct=min_correct)
+        i = int(np.argmax(r["f1"]))
+        per_limit[limit] = float(r["f1"][i])
+        if best is None or r["f1"][i] > best["f1"] + 1e-12:
+            sc = r["scores"]
+            t = (sc[i] + sc[i + 1]) / 2 if i + 1 < len(sc) else sc[i] - 1.0
+            best = {
+                "threshold": float(t),
+                "max_per_image": limit,
+                "f1": float(r["f1"][i]),
+                "precision": float(r["precision"][i]),
+                "recall": float(r["recall"][i]),
+            }
+    best["criterion"] = (
+        f"max F1 of 2D person detection (a match: box coverage > {overlap}, at least "
+        f"{min_correct:g} of the person's annotated joints PCK@{thresh}-correct)"
+    )
+    best["per_limit"] = per_limit
+    return best
 
 
 def average_precision(recall: Sequence[float], precision: Sequence[float]) -> float:

@@ -126,7 +126,7 @@ print("stages skipped:", pl.skipped or "none")
 # %%
 from mvpose_jax import detector  # noqa: E402
 
-images = detector.prepare_inputs(frame.color, frame.depth, pl.modality, pl.scale)
+images = detector.prepare_inputs(frame.color, frame.depth, pl.modality, pl.scale, pl.depth_norm)
 model = pl.detector_model()
 scores = np.asarray(detector.predict_scores(model, images))
 print(

@@ -799,3 +799,20 @@ def test_pck_rows_and_detect2d_known_curve():
     assert rep["rows"]["correct"].shape == (3, NUM_JOINTS)
     assert list(rep["rows"]["image_ids"]) == [image_id_of(1, 1, 0)] * 2 + [image_id_of(1, 1, 1)]
     assert rep["rows"]["correct"][:2].all()
+
+
+def test_best_operating_point():
+    from mvpose_jax.evaluate import best_operating_point
+
+    a, b = person(np.random.default_rng(1)), person(np.random.default_rng(2), lo=400, hi=500)
+    gt = gt_json([[a, b], [a]])
+    wrong = a.copy()
+    wrong[:, :2] += 300
+    dets = [det(0, a, 5.0), det(0, b, 3.0), det(1, wrong, 4.0), det(1, a, 1.0), det(1, wrong, 0.5)]
+    op = best_operating_point(gt, dets, limits=(1, 2, 3))
+    # limit 2: ranking a(5) TP, wrong(4) FP, b(3) TP, a1(1) TP -> F1 = 6/7 with everything kept
+    assert op["max_per_image"] == 2 and op["f1"] == pytest.approx(6 / 7)
+    assert op["threshold"] < 1.0 and op["recall"] == pytest.approx(1.0)
+    assert set(op["per_limit"]) == {1, 2, 3}
+    with pytest.raises(ValueError, match="no detections"):
+        best_operating_point(gt, [])

@@ -120,6 +120,7 @@ class Pipeline:
         self.detector_config = det_cfg
         self.modality = str(cfg.detector.modality or _cfg_get(det_cfg, "data.modality", "rgbd"))
         self.scale = float(cfg.detector.scale or _cfg_get(det_cfg, "data.scale", 1.0))
+        self.depth_norm = str(_cfg_get(det_cfg, "data.depth_norm", "metres") or "metres")
         detector.eval()
         self._det_graph, self._det_state = nnx.split(detector)
         if pictorial_params is None:
@@ -290,7 +291,12 @@ class Pipeline:
         t0 = time.perf_counter()
         nv = len(inputs[0].views)
         images = np.concatenate(
-            [det_mod.prepare_inputs(fi.color, fi.depth, self.modality, self.scale) for fi in inputs]
+            [
+                det_mod.prepare_inputs(
+                    fi.color, fi.depth, self.modality, self.scale, self.depth_norm
+                )
+                for fi in inputs
+            ]
         )
         depth_views = np.concatenate([fi.depth for fi in inputs])
         cameras = jax.tree.map(

@@ -47,8 +47,15 @@ def test_table1_smoke_end_to_end(tmp_path):
     for row in metrics["table1"].values():
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
     saved = json.loads((tmp_path / "work" / "metrics.json").read_text())
-    assert saved["data"]["test_days"] == [2]
+    assert saved["data"]["test_frames"] == 2 and saved["data"]["test_persons"] > 0
+    for name, iv in saved["intervals"].items():
+        for est, lo, hi in iv.values():
+            assert lo <= est <= hi
     assert (tmp_path / "work" / "table.txt").exists()
+    assert (tmp_path / "work" / "precision_recall.png").exists()
     params, meta = load_params(tmp_path / "ship" / "pictorial_rgbd")
     assert params.trained and meta["setting"] == "3dps:rgbd"
+    op = meta["operating_point"]
+    assert params.config.threshold == pytest.approx(op["threshold"])
+    assert params.config.max_people == op["max_per_image"]
     assert np.all(np.isfinite(np.asarray(params.w)))
