@@ -25,3 +25,8 @@ def test_subpackage_all_names_exist(name):
     assert mod.__all__ and len(set(mod.__all__)) == len(mod.__all__)
     for attr in mod.__all__:
         assert hasattr(mod, attr), f"mvpose_jax.{name}.__all__ names missing {attr!r}"
+    # a re-exported name equal to a submodule's would hide the submodule from
+    # ``from mvpose_jax.<name> import <submodule>``
+    submodules = {p.stem for p in (REPO / "mvpose_jax" / name).glob("*.py")}
+    submodules |= {p.name for p in (REPO / "mvpose_jax" / name).iterdir() if p.is_dir()}
+    assert not submodules & set(mod.__all__)

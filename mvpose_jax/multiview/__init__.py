@@ -12,12 +12,11 @@ from mvpose_jax.multiview.energy import (
     DEFAULT_PART_LENGTHS_MM,
     EnergyConfig,
     PreparedMaps,
-    energy,
     energy_terms,
     mean_part_lengths,
     prepare_maps,
 )
-from mvpose_jax.multiview.fuse import FusedSkeleton, FuseStats, fuse, fuse_with_stats
+from mvpose_jax.multiview.fuse import FusedSkeleton, FuseStats, fuse_with_stats
 from mvpose_jax.multiview.refine import (
     FIXED_JOINTS,
     PAPER_SCHEDULE,
@@ -27,7 +26,8 @@ from mvpose_jax.multiview.refine import (
     refine_prepared,
 )
 
-# ``refine`` (one skeleton from raw maps) stays in its module: the name is the submodule's.
+# ``energy``, ``fuse`` and ``refine`` (the functions) stay in their modules: the names are
+# the submodules'.
 __all__ = [
     "DEFAULT_ENERGY_CONFIG",
     "DEFAULT_PART_LENGTHS_MM",
@@ -38,9 +38,7 @@ __all__ = [
     "FusedSkeleton",
     "PreparedMaps",
     "RefineResult",
-    "energy",
     "energy_terms",
-    "fuse",
     "fuse_with_stats",
     "mean_part_lengths",
     "prepare_maps",
