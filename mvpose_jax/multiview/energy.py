@@ -31,11 +31,29 @@ class EnergyConfig:
     """Static (hashable) settings of the energy (docs/refine.md defines the terms).
 
     Attributes:
-      stride: score-map stride in pixels.
-      offset: pixel coordinate of the centre of score cell 0.
-      dt_a: (ay, ax) quadratic coefficients of the distance transform, per cell**2.
+      stride: score-map stride in original-image pixels.
+      offset: original-image pixel coordinate of the centre of score cell 0.
+      dt_a: (ay, ax) quadratic coefficients of the distance transform, per cell**2; used
+        when ``dt_reach_px`` is 0.
       dt_b: (by, bx) linear coefficients of the distance transform, per cell.
-      tau_m: truncation of the depth residual, metres; also the cost of missing depth.
+      dt_reach_px: > 0: the distance transform's reach in original-image pixels, whatever
+        the stride: a score of 1 at a cell gives confidence 1 - (d / reach)**2 at d pixels
+        from it (``dt_a = (stride / reach)**2``).
+      tau_m: truncation of the depth residual, metres. "symmetric": on both sides, and the
+        cost of missing depth. "visibility": on the occluded side only (a point that far
+        behind the observed surface may be hidden by it).
+      depth_mode: "symmetric" (the paper's ``min(|D - Z|, tau)``, missing depth and views
+        that do not see the point cost tau) or "visibility": a point in front of the
+        observed surface, in space the sensor saw empty, costs ``min(D - Z, free_cap_m)``;
+        one behind it ``min(Z - D, tau_m)``; missing depth and views that do not see the
+        point cost ``depth_missing_m``.
+      free_cap_m: "visibility": cap of the free-space residual, metres.
+      depth_missing_m: "visibility": cost of a view without a depth reading at the point
+        (or into which it does not project), metres.
+      occlusion_m: > 0 ("visibility" only): a view whose observed surface lies more than
+        this in front of the point is occluded there: it gives no confidence evidence (the
+        confidence term takes its no-evidence value 1, as outside the image), so another
+        person's or object's detections in front never pull the joint.
       near_mm: points closer than this in front of a camera count as outside that view.
       median_size: side of the masked median filter applied to depth, pixels.
     """
@@ -44,9 +62,36 @@ class EnergyConfig:
     offset: float = 3.5
     dt_a: tuple[float, float] = (0.01, 0.01)
     dt_b: tuple[float, float] = (0.0, 0.0)
+    dt_reach_px: float = 0.0
     tau_m: float = 0.3
+    depth_mode: str = "symmetric"
+    free_cap_m: float = 1.0
+    depth_missing_m: float = 0.3
+    occlusion_m: float = 0.0
     near_mm: float = 100.0
     median_size: int = 7
+
+    def __post_init__(self):
+        if self.depth_mode not in ("symmetric", "visibility"):
+            raise ValueError(
+                f"EnergyConfig: depth_mode must be 'symmetric' or 'visibility', "
+                f"got {self.depth_mode!r}"
+            )
+        if not self.dt_reach_px >= 0 or not self.stride > 0:
+            raise ValueError(
+                f"EnergyConfig: dt_reach_px must be >= 0 and stride > 0, got "
+                f"{self.dt_reach_px}, {self.stride}"
+            )
+        for name in ("tau_m", "free_cap_m", "depth_missing_m", "occlusion_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"EnergyConfig: {name} must be >= 0, got {getattr(self, name)}")
+
+    def dt_coefficients(self) -> tuple[float, float]:
+        """(ay, ax) of the distance transform per cell**2."""
+        if self.dt_reach_px > 0:
+            a = (float(self.stride) / float(self.dt_reach_px)) ** 2
+            return (a, a)
+        return tuple(float(x) for x in self.dt_a)
 
 
 #: the energy settings used when none are given (score maps at the detector's stride 8).
@@ -186,7 +231,7 @@ def prepare_maps(score_maps, depth, config: EnergyConfig = EnergyConfig()) -> Pr
             f"prepare_maps: depth must be (V={score_maps.shape[0]}, H, W), got {depth.shape}"
         )
     conf = ops.distance_transform_2d(
-        jnp.clip(jnp.nan_to_num(score_maps), 0.0, 1.0), a=config.dt_a, b=config.dt_b
+        jnp.clip(jnp.nan_to_num(score_maps), 0.0, 1.0), a=config.dt_coefficients(), b=config.dt_b
     )
     if jnp.issubdtype(depth.dtype, jnp.integer):
         # Integer depth (MVOR's uint16 mm) is filtered as it is: the filter returns one of
@@ -277,15 +322,27 @@ def _unary_costs_xyz(
             w,
         )
         conf = sum(a * b for a, b in zip(vals, wts))
-        conf_cost = conf_cost + 1.0 - jnp.where(inside, conf, 0.0)
         # Depth over the neighbouring pixels that have a reading.
         vals, wts = _bilinear_take(depth_flat, v * H * W, u, vv, H, W)
         wsum = sum(jnp.where(a > 0, b, 0.0) for a, b in zip(vals, wts))
         dsum = sum(a * b for a, b in zip(vals, wts))  # missing pixels hold 0
         has = inside & (wsum > 1e-6)
         d = dsum / jnp.where(has, wsum, 1.0)
-        resid = jnp.minimum(jnp.abs(d - zc) * 1e-3, config.tau_m)
-        return conf_cost, depth_cost + jnp.where(has, resid, config.tau_m)
+        if config.depth_mode == "symmetric":
+            seen = inside
+            resid = jnp.minimum(jnp.abs(d - zc) * 1e-3, config.tau_m)
+            missing = config.tau_m
+        else:
+            behind = (zc - d) * 1e-3  # > 0: the point lies behind the observed surface
+            seen = inside & ~(has & (behind > config.occlusion_m)) if config.occlusion_m else inside
+            resid = jnp.where(
+                behind < 0,
+                jnp.minimum(-behind, config.free_cap_m),
+                jnp.minimum(behind, config.tau_m),
+            )
+            missing = config.depth_missing_m
+        conf_cost = conf_cost + 1.0 - jnp.where(seen, conf, 0.0)
+        return conf_cost, depth_cost + jnp.where(has, resid, missing)
 
     # A loop over views (not unrolled): its carry is materialised, so consumers of the
     # costs never re-run the sampling (XLA:CPU would otherwise fuse it into each of them).

@@ -63,14 +63,25 @@ def unary_np(points, joint, conf, depth, rig_arr, cfg):
             (uv[:, 0] - cfg.offset) / cfg.stride,
             (uv[:, 1] - cfg.offset) / cfg.stride,
         )
-        cv = np.where(inside, (vals * wts).sum((1, 2)), 0.0)
-        cc += 1.0 - cv
+        cv = (vals * wts).sum((1, 2))
         vals, wts = _bilinear_np(depth[v], uv[:, 0], uv[:, 1])
         ok = vals > 0
         wsum = (wts * ok).sum((1, 2))
         has = (wsum > 1e-6) & inside
         d = (wts * vals * ok).sum((1, 2)) / np.where(wsum > 1e-6, wsum, 1.0)
-        dc += np.where(has, np.minimum(np.abs(d - z) * 1e-3, cfg.tau_m), cfg.tau_m)
+        if cfg.depth_mode == "symmetric":
+            seen = inside
+            resid = np.minimum(np.abs(d - z) * 1e-3, cfg.tau_m)
+            missing = cfg.tau_m
+        else:
+            behind = (z - d) * 1e-3
+            seen = inside & ~(has & (behind > cfg.occlusion_m)) if cfg.occlusion_m else inside
+            resid = np.where(
+                behind < 0, np.minimum(-behind, cfg.free_cap_m), np.minimum(behind, cfg.tau_m)
+            )
+            missing = cfg.depth_missing_m
+        cc += 1.0 - np.where(seen, cv, 0.0)
+        dc += np.where(has, resid, missing)
     return cc, dc
 
 
