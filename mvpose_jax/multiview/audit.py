@@ -1,0 +1,184 @@
+"""Energy audit of the refinement: each term at the truth, the initial skeleton and every stage."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mvpose_jax import geometry
+from mvpose_jax.multiview.energy import (
+    DEFAULT_ENERGY_CONFIG,
+    EnergyConfig,
+    PreparedMaps,
+    energy_terms,
+)
+from mvpose_jax.multiview.refine import FIXED_JOINTS, PAPER_SCHEDULE, refine_batch
+from mvpose_jax.skeleton import NUM_JOINTS
+
+__all__ = ["EnergyAudit", "audit_frame", "summarize_audits"]
+
+
+@dataclasses.dataclass
+class EnergyAudit:
+    """One frame's skeletons, audited (N skeletons, S stages; energies are Eq. (2)).
+
+    Attributes:
+      energy_truth, energy_initial, energy_solution: (N,) the energy at the matched truth (its
+        missing joints taken from the initial skeleton), at the initial skeleton and at the
+        refinement's solution.
+      terms: {"truth" | "initial" | "solution": {"conf" (N,), "depth" (N,), "pair" (N,)}}, the
+        three weighted terms (λ1 Σ conf, λ2 Σ depth, Σ pair) of each energy.
+      stage_joints: (S + 1, N, J, 3) the joints before the first and after every stage.
+      error_mm: (S + 1, N) mean error over the truth's valid free joints after each stage.
+      displacement_mm: (S, N) mean move of the free joints in each stage.
+      support: (N,) supporting views of each skeleton.
+    """
+
+    energy_truth: np.ndarray
+    energy_initial: np.ndarray
+    energy_solution: np.ndarray
+    terms: dict
+    stage_joints: np.ndarray
+    error_mm: np.ndarray
+    displacement_mm: np.ndarray
+    support: np.ndarray
+
+
+@jax.jit(static_argnames=("config",))
+def _terms_batch(joints, maps, rig, lambdas, part_lengths, config):
+    t = jax.vmap(lambda x: energy_terms(x, maps, rig, part_lengths, config))(joints)
+    return {
+        "conf": lambdas[0] * jnp.sum(t["conf"], -1),
+        "depth": lambdas[1] * jnp.sum(t["depth"], -1),
+        "pair": jnp.sum(t["pair"], -1),
+    }
+
+
+def audit_frame(
+    init,
+    init_valid,
+    truth,
+    truth_valid,
+    maps: PreparedMaps,
+    rig: geometry.Rig,
+    lambdas=(2.0, 0.5),
+    *,
+    part_lengths=None,
+    schedule=PAPER_SCHEDULE,
+    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
+    support=None,
+    fixed: tuple[int, ...] = FIXED_JOINTS,
+) -> EnergyAudit:
+    """Audits the refinement of one frame's skeletons that have a matched truth.
+
+    The stages run one at a time (each from the previous one's joints, which is what the
+    schedule does in one call), so every stage's joints are kept.
+
+    Args:
+      init: (N, J, 3) initial skeletons, room mm; init_valid: (N, J) bool.
+      truth: (N, J, 3) the truth matched to each skeleton, room mm; truth_valid: (N, J).
+      maps, rig, lambdas, part_lengths, schedule, config, fixed: as for
+        :func:`mvpose_jax.multiview.refine.refine_batch`.
+      support: (N,) supporting views (for the summary's groups).
+    """
+    init = np.asarray(init, np.float32).reshape(-1, NUM_JOINTS, 3)
+    init_valid = np.asarray(init_valid, bool).reshape(-1, NUM_JOINTS)
+    truth = np.asarray(truth, np.float32).reshape(-1, NUM_JOINTS, 3)
+    truth_valid = np.asarray(truth_valid, bool).reshape(-1, NUM_JOINTS) & np.all(
+        np.isfinite(truth), -1
+    )
+    n = len(init)
+    if truth.shape[0] != n:
+        raise ValueError(f"audit_frame: {n} skeletons but {truth.shape[0]} truths")
+    lam = jnp.asarray(lambdas, jnp.float32)
+    mu = None if part_lengths is None else jnp.asarray(part_lengths, jnp.float32)
+    stages = [init]
+    x, v = init, init_valid
+    for k, step in schedule:
+        res = refine_batch(
+            x, v, maps, rig, lam, part_lengths=mu, schedule=((k, step),), config=config, fixed=fixed
+        )
+        x = np.asarray(res.joints, np.float32)
+        v = np.ones_like(v)
+        stages.append(x)
+    stage_joints = np.stack(stages)
+    free = np.array([j not in fixed for j in range(NUM_JOINTS)])
+    scored = truth_valid & free
+    err = np.linalg.norm(stage_joints - truth[None], axis=-1)  # (S+1, N, J)
+    with np.errstate(invalid="ignore"):
+        error_mm = np.where(scored[None], err, 0).sum(-1) / np.maximum(scored.sum(-1), 1)
+        disp = np.linalg.norm(np.diff(stage_joints, axis=0), axis=-1)[..., free].mean(-1)
+    truth_full = np.where(truth_valid[..., None], truth, stage_joints[0])
+    terms = {}
+    for name, joints in (
+        ("truth", truth_full),
+        ("initial", stage_joints[0]),
+        ("solution", stage_joints[-1]),
+    ):
+        t = jax.device_get(_terms_batch(jnp.asarray(joints), maps, rig, lam, mu, config))
+        terms[name] = {k: np.asarray(val, np.float64) for k, val in t.items()}
+    total = {k: sum(t.values()) for k, t in terms.items()}
+    return EnergyAudit(
+        energy_truth=total["truth"],
+        energy_initial=total["initial"],
+        energy_solution=total["solution"],
+        terms=terms,
+        stage_joints=stage_joints,
+        error_mm=error_mm,
+        displacement_mm=disp,
+        support=np.ones(n, np.int64) if support is None else np.asarray(support, np.int64),
+    )
+
+
+def summarize_audits(audits: list[EnergyAudit]) -> dict:
+    """The audit's figures over many frames, overall and per supporting-view count.
+
+    Returns:
+      dict with, per group ("all", "1", "2", ...): ``skeletons``; ``truth_below_initial``
+      (share whose truth has a lower energy than the initial skeleton);
+      ``truth_below_solution`` (the solver could have gone lower at the truth: the energy
+      is not at fault there); ``solution_closer`` (share whose solution is closer to the
+      truth than the initial skeleton); mean errors before and after (mm); per stage the mean
+      displacement and error; and the mean of each term at truth / initial / solution.
+    """
+    if not audits:
+        raise ValueError("summarize_audits: no audits")
+    cat = lambda f: np.concatenate([f(a) for a in audits])
+    et, ei, es = (
+        cat(lambda a: a.energy_truth),
+        cat(lambda a: a.energy_initial),
+        cat(lambda a: a.energy_solution),
+    )
+    err = np.concatenate([a.error_mm for a in audits], axis=1)  # (S+1, N)
+    disp = np.concatenate([a.displacement_mm for a in audits], axis=1)
+    support = cat(lambda a: a.support)
+    terms = {
+        w: {k: cat(lambda a, w=w, k=k: a.terms[w][k]) for k in ("conf", "depth", "pair")}
+        for w in ("truth", "initial", "solution")
+    }
+    out = {}
+    groups = {"all": np.ones(len(et), bool)}
+    groups.update({str(s): support == s for s in sorted(set(support.tolist()))})
+    for g, m in groups.items():
+        if not m.any():
+            continue
+        out[g] = {
+            "skeletons": int(m.sum()),
+            "truth_below_initial": float(np.mean(et[m] < ei[m])),
+            "truth_below_solution": float(np.mean(et[m] < es[m])),
+            "solution_closer": float(np.mean(err[-1, m] < err[0, m])),
+            "error_initial_mm": float(err[0, m].mean()),
+            "error_solution_mm": float(err[-1, m].mean()),
+            "stage_error_mm": err[:, m].mean(1).tolist(),
+            "stage_displacement_mm": disp[:, m].mean(1).tolist(),
+            "terms": {w: {k: float(v[m].mean()) for k, v in t.items()} for w, t in terms.items()},
+            "energy": {
+                "truth": float(et[m].mean()),
+                "initial": float(ei[m].mean()),
+                "solution": float(es[m].mean()),
+            },
+        }
+    return out
