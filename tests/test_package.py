@@ -10,7 +10,7 @@ import pytest
 import mvpose_jax
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-SUBPACKAGES = ["ops", "data", "detector", "pictorial", "prior", "multiview", "pipeline"]
+SUBPACKAGES = ["ops", "data", "detector", "pictorial", "prior", "multiview", "pipeline", "evaluate"]
 
 
 def test_version_matches_pyproject():

@@ -1,0 +1,59 @@
+"""Evaluation protocols: MVOR's 2D PCK, 3D part error by supporting views, 3D detection AP.
+
+- :mod:`~mvpose_jax.evaluate.results`: the ground truth and the result lists, read and built.
+- :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
+- :mod:`~mvpose_jax.evaluate.match3d`: 3D skeletons matched by head and neck distance.
+- :mod:`~mvpose_jax.evaluate.part_errors`: 3D part error by supporting views (Table 2).
+- :mod:`~mvpose_jax.evaluate.detection3d`: 3D detection precision-recall and AP.
+- :mod:`~mvpose_jax.evaluate.ranking`: average precision of a ranking.
+- :mod:`~mvpose_jax.evaluate.cli`: ``python -m mvpose_jax.evaluate pck2d|errors3d|detect3d``.
+"""
+
+from mvpose_jax.evaluate.cli import main
+from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
+from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
+from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
+from mvpose_jax.evaluate.pck import (
+    PCK_COLUMNS,
+    best_operating_point,
+    box_coverage,
+    detect2d,
+    format_pck,
+    keypoint_box,
+    match_detection,
+    pck2d,
+    pck_per_joint,
+)
+from mvpose_jax.evaluate.ranking import average_precision
+from mvpose_jax.evaluate.results import (
+    coco17_to_mvor10_eval,
+    detections_from_arrays,
+    parse_keypoints3d,
+    predictions3d_from_arrays,
+)
+
+__all__ = [
+    "ERROR_PARTS",
+    "MAX_DIST_MM",
+    "MVOR_PARTS",
+    "PCK_COLUMNS",
+    "average_precision",
+    "best_operating_point",
+    "box_coverage",
+    "coco17_to_mvor10_eval",
+    "detect2d",
+    "detect3d",
+    "detections_from_arrays",
+    "errors3d",
+    "format_detect3d",
+    "format_errors3d",
+    "format_pck",
+    "keypoint_box",
+    "main",
+    "match_detection",
+    "match_frame3d",
+    "parse_keypoints3d",
+    "pck2d",
+    "pck_per_joint",
+    "predictions3d_from_arrays",
+]
