@@ -9,7 +9,7 @@ import pathlib
 __all__ = ["write_json_atomic"]
 
 
-def write_json_atomic(path, data, **dumps_kwargs) -> pathlib.Path:
+def write_json_atomic(path, data, *, fsync: bool = False, **dumps_kwargs) -> pathlib.Path:
     """Writes ``json.dumps(data, **dumps_kwargs)`` to ``path`` through a temporary file.
 
     The text goes to a temporary file in the same folder, which ``os.replace`` then renames
@@ -19,6 +19,8 @@ def write_json_atomic(path, data, **dumps_kwargs) -> pathlib.Path:
       path: the destination.
       data: anything ``json.dumps`` accepts with ``dumps_kwargs`` (e.g. ``indent``,
         ``default``).
+      fsync: flush the temporary file to the disk before the rename, so that the new file
+        also survives a crash of the machine.
 
     Returns:
       ``path`` as a ``pathlib.Path``.
@@ -28,7 +30,11 @@ def write_json_atomic(path, data, **dumps_kwargs) -> pathlib.Path:
     text = json.dumps(data, **dumps_kwargs)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text)
+        with open(tmp, "w") as f:
+            f.write(text)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():

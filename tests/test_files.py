@@ -2,6 +2,7 @@
 cannot be serialised leaves the previous file as it was."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -24,3 +25,20 @@ def test_unserialisable_data_keeps_the_old_file(tmp_path):
         write_json_atomic(path, {"x": object()})
     assert json.loads(path.read_text()) == [1, 2]
     assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
+
+
+def test_fsync_flushes_the_new_file_before_the_rename(tmp_path, monkeypatch):
+    path = tmp_path / "m.json"
+    synced = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append(os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    write_json_atomic(path, {"a": 1})
+    assert synced == []
+    write_json_atomic(path, {"a": 2}, fsync=True)
+    assert len(synced) == 1 and synced[0] != "m.json"
+    assert json.loads(path.read_text()) == {"a": 2}
