@@ -3,6 +3,7 @@
 - :mod:`~mvpose_jax.data.types`: frames, 2D / 3D annotations, skeletons (host-side).
 - :mod:`~mvpose_jax.data.mvor`: MVOR-layout JSON + PNG reading and writing.
 - :mod:`~mvpose_jax.data.surface`: 3D joints re-annotated on the depth surface.
+- :mod:`~mvpose_jax.data.importer`, :mod:`~mvpose_jax.data.camera_file`: one's own recordings.
 - :mod:`~mvpose_jax.data.synthetic`: the synthetic operating-room generator and renderer.
 """
 
