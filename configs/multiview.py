@@ -22,6 +22,9 @@ from configs import PAPER_SCHEDULE, SMOKE_SCHEDULE
 
 def data_config() -> ml_collections.ConfigDict:
     d = ml_collections.ConfigDict()
+    d.corpus = ""  # a corpus manifest: train_split / test_split rigs replace the days below
+    d.train_split = "fit"
+    d.test_split = "test"
     d.annotations = ""  # an MVOR-layout annotation JSON; "" = synthetic data
     d.root = ""
     d.days = ()
@@ -77,6 +80,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     )
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
+    c.n_boot = 2000  # bootstrap resamples of the intervals
     variants = (arg or "").split("_")
     if "chain" in variants:  # the real chain: detector score maps, pipeline skeletons
         c.init = "pipeline"
@@ -84,13 +88,16 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.max_frames = 0  # every test frame (40 on the synthetic day 4)
     if "surface" in variants:
         c.data.truth = "surface"
+    if "corpus" in variants:  # held-out rigs of the rendered corpus
+        c.data.corpus = "outputs/corpus/corpus.json"
     if "smoke" in variants:
         c.max_frames = 1 if "chain" in variants else 3
         c.num_figures = 1
         c.polish_steps = 5
         c.schedule = SMOKE_SCHEDULE
+        c.n_boot = 100
         c.diagnostic_schedules = ml_collections.ConfigDict(dict(opt_no_50cm_stage=((3, 100.0),)))
-    if any(v not in ("", "chain", "smoke", "surface") for v in variants):
+    if any(v not in ("", "chain", "smoke", "surface", "corpus") for v in variants):
         raise ValueError(
             f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "
             f"'chain', 'surface' or '_'-joined ones such as 'chain_smoke')"

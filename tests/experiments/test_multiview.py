@@ -198,7 +198,11 @@ def test_chain_smoke(one_frame_dataset):
     ec = inp["energy_config"]
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
-    metrics, preds, examples, _ = run_table2(ds, mu, cfg, progress=None, chain=chain)
+    metrics, preds, examples, _, intervals = run_table2(ds, mu, cfg, progress=None, chain=chain)
+    for group in intervals.values():
+        for cell in group["parts"].values():
+            est, lo, hi = cell["after_opt - initial"]
+            assert np.isnan(est) or lo <= est <= hi
     assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "opt_no_50cm_stage"}
     assert len(preds["initial"]) == n and len(examples) == 1
     m0 = metrics["initial"]
