@@ -1,0 +1,169 @@
+"""Audits the refinement's energy on the real chain: is the truth's energy below the initial
+skeleton's, does the solution move toward the truth, which term pulls where.
+
+    python -m experiments.audit_energy --config=configs/audit_energy.py \
+        --workdir=outputs/audit_energy
+
+Writes ``metrics.json`` (per variant and supporting-view count: the audit summary of
+:func:`mvpose_jax.multiview.audit.summarize_audits`), ``audit.txt``, ``energy_gap.png``
+(histograms of E(truth) - E(initial)) and ``stage_error.png`` (mean error after each stage).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+
+import numpy as np
+
+from experiments import common
+from experiments.multiview import ChainSource
+from mvpose_jax import viz
+from mvpose_jax.data.mvor import load_mvor
+from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.evaluate import match_frame3d
+from mvpose_jax.multiview import audit as A
+from mvpose_jax.multiview import refine as R
+
+
+def energy_variant(base: R.EnergyConfig, spec) -> tuple[R.EnergyConfig, tuple, tuple]:
+    """(energy config, λ, schedule) of one named variant (energy fields over ``base``)."""
+    energy = dict(spec.get("energy", {}))
+    unknown = set(energy) - {f.name for f in dataclasses.fields(R.EnergyConfig)}
+    if unknown:
+        raise ValueError(f"audit variant: unknown energy settings {sorted(unknown)}")
+    for k in ("dt_a", "dt_b"):
+        if k in energy:
+            energy[k] = tuple(energy[k])
+    cfg = dataclasses.replace(base, **energy)
+    return cfg, tuple(float(x) for x in spec.lambdas), tuple(tuple(s) for s in spec.schedule)
+
+
+def matched_inputs(inp):
+    """The frame's skeletons that match a truth (errors3d's rule) and their truths."""
+    pairs = match_frame3d(
+        inp["init"],
+        inp["init_valid"],
+        inp.get("score", np.ones(len(inp["init"]))),
+        inp["gt"],
+        inp["valid"],
+    )
+    if not pairs:
+        return None
+    p = np.array([a for a, _ in pairs])
+    g = np.array([b for _, b in pairs])
+    return dict(
+        init=inp["init"][p],
+        init_valid=inp["init_valid"][p],
+        truth=inp["gt"][g],
+        truth_valid=inp["valid"][g],
+        support=inp["support"][p],
+    )
+
+
+def run(config, workdir):
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    manifest = read_manifest(config.data.corpus)
+    ann, root = dataset_paths(manifest, config.data.split)
+    ds = common.with_truth(load_mvor(ann, root=root), config.data)
+    fit_ann, fit_root = dataset_paths(manifest, config.data.train_split)
+    fit = load_mvor(fit_ann, root=fit_root)
+    mu = R.mean_part_lengths([fit.frame(f, load_images=False) for f in fit.frame_ids])
+    chain = ChainSource(config)
+    audits = {name: [] for name in config.variants}
+    frame_ids = ds.frame_ids[: config.max_frames] if config.max_frames else ds.frame_ids
+    t0 = time.time()
+    for i, fid in enumerate(frame_ids):
+        inp = chain.frame_inputs(ds.frame(fid))
+        m = None if inp is None else matched_inputs(inp)
+        if m is None:
+            continue
+        for name, spec in config.variants.items():
+            ecfg, lam, sched = energy_variant(inp["energy_config"], spec)
+            maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+            audits[name].append(
+                A.audit_frame(
+                    m["init"],
+                    m["init_valid"],
+                    m["truth"],
+                    m["truth_valid"],
+                    maps,
+                    inp["rig"],
+                    lam,
+                    part_lengths=mu,
+                    schedule=sched,
+                    config=ecfg,
+                    support=m["support"],
+                )
+            )
+        if (i + 1) % 10 == 0:
+            print(f"  {i + 1}/{len(frame_ids)} frames, {time.time() - t0:.0f} s")
+    summary = {name: A.summarize_audits(a) for name, a in audits.items() if a}
+    text = format_summary(summary)
+    print(text)
+    (workdir / "audit.txt").write_text(text + "\n")
+    _figures(audits, summary, workdir)
+    common.write_json(
+        workdir / "metrics.json",
+        {
+            "split": config.data.split,
+            "frames": len(frame_ids),
+            "truth": config.data.get("truth", "centres"),
+            "summary": summary,
+            "variants": config.variants.to_dict(),
+            "seconds": time.time() - t0,
+        },
+    )
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lines = [
+        f"{'variant':<22}{'support':>8}{'skel':>6}{'E(truth)<E(init)':>18}"
+        f"{'closer':>8}{'init cm':>9}{'refined cm':>11}   terms init (conf/depth/pair) -> truth"
+    ]
+    for name, groups in summary.items():
+        for g, s in groups.items():
+            ti, tt = s["terms"]["initial"], s["terms"]["truth"]
+            lines.append(
+                f"{name:<22}{g:>8}{s['skeletons']:>6}{100 * s['truth_below_initial']:>17.0f}%"
+                f"{100 * s['solution_closer']:>7.0f}%{s['error_initial_mm'] / 10:>9.1f}"
+                f"{s['error_solution_mm'] / 10:>11.1f}   "
+                f"{ti['conf']:.2f}/{ti['depth']:.2f}/{ti['pair']:.2f} -> "
+                f"{tt['conf']:.2f}/{tt['depth']:.2f}/{tt['pair']:.2f}"
+            )
+    return "\n".join(lines)
+
+
+def _figures(audits, summary, workdir) -> None:
+    plt = common.pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, (name, a) in enumerate(audits.items()):
+        if not a:
+            continue
+        gap = np.concatenate([x.energy_truth - x.energy_initial for x in a])
+        ax.hist(gap, bins=40, alpha=0.5, color=viz.person_color(k), label=name)
+    ax.axvline(0, color="k", lw=1)
+    ax.set_xlabel("E(truth) - E(initial)  (< 0: the energy prefers the truth)")
+    ax.set_ylabel("skeletons")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(workdir / "energy_gap.png", dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, (name, groups) in enumerate(summary.items()):
+        e = np.asarray(groups["all"]["stage_error_mm"]) / 10
+        ax.plot(range(len(e)), e, "o-", color=viz.person_color(k), label=name)
+    ax.set_xlabel("stage (0 = initial)")
+    ax.set_ylabel("mean error of the free joints (cm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(workdir / "stage_error.png", dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    common.run_script(run, "configs/audit_energy.py", "outputs/audit_energy", "output folder")
