@@ -23,15 +23,19 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.max_frames = 50  # the paper's 50 frames
     c.lambda1_values = tuple(0.5 * i for i in range(11))  # 0 .. 5
     c.lambda2_values = tuple(0.25 * i for i in range(11))  # 0 .. 2.5
+    c.energy = ml_collections.ConfigDict()  # EnergyConfig fields over the scores' reading
     variants = (arg or "").split("_")
     if "surface" in variants:
         c.data.truth = "surface"
+    if "chain" in variants:  # the real chain's skeletons on the corpus's fitting rigs
+        c.init, c.scores = "pipeline", "detector"
+        c.data.corpus = "outputs/corpus/corpus.json"
     if "smoke" in variants:
         c.max_frames = 2
         c.lambda1_values = (0.0, 2.0)
         c.lambda2_values = (0.0, 0.5)
         c.schedule = SMOKE_SCHEDULE
-    if any(v not in ("", "smoke", "surface") for v in variants):
+    if any(v not in ("", "smoke", "surface", "chain") for v in variants):
         raise ValueError(
             f"configs/sweep_lambdas.py: unknown variant {arg!r} (use 'smoke', "
             f"'surface' or 'surface_smoke')"

@@ -37,7 +37,8 @@ def energy_variant(base: R.EnergyConfig, spec) -> tuple[R.EnergyConfig, tuple, t
         if k in energy:
             energy[k] = tuple(energy[k])
     cfg = dataclasses.replace(base, **energy)
-    return cfg, tuple(float(x) for x in spec.lambdas), tuple(tuple(s) for s in spec.schedule)
+    lambdas = tuple(float(x) for x in spec["lambdas"])
+    return cfg, lambdas, tuple(tuple(s) for s in spec["schedule"])
 
 
 def matched_inputs(inp):

@@ -11,7 +11,11 @@ import time
 import numpy as np
 
 from experiments import common
+from experiments.audit_energy import energy_variant, matched_inputs
+from experiments.multiview import ChainSource
 from mvpose_jax import viz
+from mvpose_jax.data.mvor import load_mvor
+from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK
 
@@ -31,13 +35,31 @@ def run_sweep(dataset, mu, config, progress=print):
     count = 0
     t0 = time.perf_counter()
     frame_ids = dataset.frame_ids[: config.max_frames]
+    chain = ChainSource(config) if config.init == "pipeline" else None
     for i, fid in enumerate(frame_ids):
         frame = dataset.frame(fid)
-        inp = common.frame_inputs(frame, rng, config)
+        if chain is not None:  # the chain's skeletons that match a truth, with that truth
+            inp = chain.frame_inputs(frame)
+            m = None if inp is None else matched_inputs(inp)
+            if m is None:
+                continue
+            inp = dict(
+                inp,
+                init=m["init"],
+                init_valid=m["init_valid"],
+                gt=m["truth"],
+                valid=m["truth_valid"],
+            )
+        else:
+            inp = common.frame_inputs(frame, rng, config)
         if inp is None:
             continue
         n = len(inp["init"])
-        maps = R.prepare_maps(inp["scores"], inp["depth"], R.EnergyConfig())
+        ecfg, _, _ = energy_variant(
+            inp.get("energy_config", R.EnergyConfig()),
+            {"energy": config.get("energy", {}), "lambdas": (0, 0), "schedule": ()},
+        )
+        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
         size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
         x = common.pad(inp["init"].astype(np.float32), size, 0.0)
         v = common.pad(inp["init_valid"], size, False)
@@ -49,6 +71,7 @@ def run_sweep(dataset, mu, config, progress=print):
             grid,
             part_lengths=mu,
             schedule=tuple(tuple(s) for s in config.schedule),
+            config=ecfg,
         )
         J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)
         err = np.linalg.norm(J - inp["gt"][None], axis=-1)  # (G, n, J)
@@ -77,7 +100,11 @@ def run_sweep_lambdas(config, workdir) -> dict:
     """The grid search: writes ``metrics.json`` and ``lambda_heatmap.png`` into ``workdir``."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    ds = common.load_dataset(config.data).split(list(config.sweep_days))
+    if config.data.get("corpus", ""):  # the corpus's fitting rigs (never a test rig)
+        ann, root = dataset_paths(read_manifest(config.data.corpus), config.data.train_split)
+        ds = load_mvor(ann, root=root)
+    else:
+        ds = common.load_dataset(config.data).split(list(config.sweep_days))
     ds = common.with_truth(ds, config.data)
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
