@@ -300,12 +300,10 @@ def train(
     mesh = make_mesh() if mesh is None else mesh
     total = int(config.train.steps)
     stop = total if stop_at_step is None else min(int(stop_at_step), total)
-    modality = config.data.modality
     ckpts = TrainCheckpoints(workdir / "checkpoints", max_to_keep=int(config.train.max_to_keep))
     graphdef, state = _start_state(config, ckpts, mesh, init_model)
     step_fn = make_train_step(graphdef, config, mesh)
     it = _batches(config, train_data, state)
-    depth_norm = config.data.get("depth_norm", "metres")
     start = int(jax.device_get(state["step"]))
     last_train, last_val = {}, {}
     log_every, eval_every = int(config.train.log_every), int(config.train.eval_every)
@@ -326,15 +324,7 @@ def train(
                 _log(log, {"kind": "train", **last_train})
                 bar.set_postfix(loss=f"{last_train['loss']:.4f}")
             if val_data is not None and (step % eval_every == 0 or step == total):
-                gd = _eval_graphdef(graphdef, state)
-                last_val = evaluate_pck(
-                    gd,
-                    state["params"],
-                    state["batch_stats"],
-                    val_data,
-                    modality,
-                    depth_norm=depth_norm,
-                )
+                last_val = _validate(graphdef, state, val_data, config)
                 _log(
                     log,
                     {"kind": "val", "step": step, **{f"pck/{k}": v for k, v in last_val.items()}},
@@ -350,6 +340,18 @@ def train(
         model.eval()
         export_detector(model, config, workdir / "export")
     return {"train": last_train, "val": last_val, "step": stop}
+
+
+def _validate(graphdef, state, val_data: DetectorData, config) -> dict:
+    """Per-part peak PCK of the current state on the validation images (eval mode)."""
+    return evaluate_pck(
+        _eval_graphdef(graphdef, state),
+        state["params"],
+        state["batch_stats"],
+        val_data,
+        config.data.modality,
+        depth_norm=config.data.get("depth_norm", "metres"),
+    )
 
 
 def _start_state(config, ckpts: TrainCheckpoints, mesh, init_model):
