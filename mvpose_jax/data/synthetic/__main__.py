@@ -1,10 +1,4 @@
-"""Command line: synthetic MVOR-layout datasets.
-
-    python -m mvpose_jax.data.synthetic generate --out DIR --frames N --seed S [--days D] \
-        [--preview PNG] [--config configs/synthetic.py[:smoke]] [--config.KEY=VALUE ...]
-    python -m mvpose_jax.data.synthetic render-mvor --annotations ANN.json --out DIR \
-        [--frames N] [--seed S] [--preview PNG]
-"""
+"""``python -m mvpose_jax.data.synthetic generate|render-mvor``: synthetic MVOR-layout datasets."""
 
 from __future__ import annotations
 
@@ -13,10 +7,19 @@ from pathlib import Path
 from absl import app, flags
 from ml_collections import config_flags
 
-_DEFAULT_CONFIG = str(Path(__file__).resolve().parents[3] / "configs" / "synthetic.py")
+from mvpose_jax.data.synthetic import config as config_lib
+from mvpose_jax.data.synthetic.generate import generate_dataset
+from mvpose_jax.data.synthetic.mvor_render import render_mvor
+
+# The library's own settings file, so that the command runs without --config wherever the
+# package is installed.
+_DEFAULT_CONFIG = str(Path(config_lib.__file__).resolve())
 
 _CONFIG = config_flags.DEFINE_config_file(
-    "config", _DEFAULT_CONFIG, "synthetic config file (configs/synthetic.py)", lock_config=True
+    "config",
+    _DEFAULT_CONFIG,
+    "synthetic config file[:variant] (default: the library's mvpose_jax/data/synthetic/config.py)",
+    lock_config=True,
 )
 _OUT = flags.DEFINE_string("out", None, "output dataset root")
 _FRAMES = flags.DEFINE_integer(
@@ -54,8 +57,6 @@ def main(argv):
             if _DAYS.value is not None:
                 cfg.days = _DAYS.value
     if argv[1] == "generate":
-        from mvpose_jax.data.synthetic.generate import generate_dataset
-
         path = generate_dataset(
             _OUT.value,
             cfg,
@@ -67,8 +68,6 @@ def main(argv):
     else:
         if not _ANN.value:
             raise app.UsageError("render-mvor needs --annotations ANN.json")
-        from mvpose_jax.data.synthetic.mvor_render import render_mvor
-
         path = render_mvor(
             _ANN.value,
             _OUT.value,
