@@ -14,6 +14,7 @@ from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.synthetic import body as B
 from mvpose_jax.data.synthetic import generate as G
 from mvpose_jax.data.synthetic import poses as P
+from mvpose_jax.data.synthetic import primitives as PR
 from mvpose_jax.data.synthetic import render as R
 from mvpose_jax.data.synthetic import scene as S
 from mvpose_jax.data.synthetic.mvor_render import estimate_floor, render_mvor
@@ -138,7 +139,7 @@ def _person_scene(occluder: bool):
     if occluder:
         # A board in front of the head, between the camera (at -y) and the person.
         head = sk.joints[HEAD]
-        prims.append(R.stack_primitives([R.box(head + [0, -600, 0], np.eye(3), [150, 10, 150])]))
+        prims.append(PR.stack_primitives([PR.box(head + [0, -600, 0], np.eye(3), [150, 10, 150])]))
     eye = np.array([0.0, -3000.0, 500.0])
     cam = make_camera([60, 60], [31.5, 23.5], look_at(eye, [0, 0, 0.0]), width=64, height=48)
     far = make_camera(
@@ -150,7 +151,7 @@ def _person_scene(occluder: bool):
     )
     rig = make_rig([cam, far])
     sample = S.SceneSample(
-        R.Scene(R.Primitives.concatenate(prims)),
+        PR.Scene(PR.Primitives.concatenate(prims)),
         [S.PersonSample(sk.joints, sk.legs, 1750.0, "clinician", 1, 0, "standing")],
         S.Lighting(0.3, np.array([[0, -2000.0, 1500]]), np.array([0.5])),
     )

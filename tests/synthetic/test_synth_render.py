@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from mvpose_jax.data.synthetic import primitives as PR
 from mvpose_jax.data.synthetic import render as R
 from mvpose_jax.data.synthetic import shade as SH
 from mvpose_jax.geometry import Camera, look_at, make_camera, make_rig
@@ -34,17 +35,17 @@ def _rays(rig, v=0):
     return np.stack([(uu - c[0]) / f[0], (vv - c[1]) / f[1], np.ones_like(uu)], -1)
 
 
-def _inside(prims: R.Primitives, k: int, p: np.ndarray) -> np.ndarray:
+def _inside(prims: PR.Primitives, k: int, p: np.ndarray) -> np.ndarray:
     """Brute-force membership of camera-frame (= room-frame here) points p (..., 3)."""
     q = (p - prims.center[k]) @ prims.rotation[k] / prims.scale[k]
-    if prims.kind[k] == R.BOX:
+    if prims.kind[k] == PR.BOX:
         return np.all(np.abs(q) <= 1.0, axis=-1)
     L = prims.half_length[k]
     qz = np.clip(q[..., 2], -L, L)
     return (q[..., 0] ** 2 + q[..., 1] ** 2 + (q[..., 2] - qz) ** 2) <= 1.0
 
 
-def _march(prims: R.Primitives, d: np.ndarray, t_max: float, steps: int = 1500):
+def _march(prims: PR.Primitives, d: np.ndarray, t_max: float, steps: int = 1500):
     """First-hit depth and id by dense marching + bisection (the O(steps) oracle)."""
     shape = d.shape[:-1]
     best = np.full(shape, np.inf)
@@ -74,8 +75,8 @@ def test_sphere_depth_is_analytic(seed):
     rig = _rig(rng)
     c = np.array([rng.uniform(-300, 300), rng.uniform(-200, 200), rng.uniform(1500, 3000)])
     r = rng.uniform(200, 600)
-    prims = R.stack_primitives([R.ellipsoid(c, np.eye(3), [r, r, r])])
-    g = R.cast(R.Scene(prims), rig)
+    prims = PR.stack_primitives([PR.ellipsoid(c, np.eye(3), [r, r, r])])
+    g = R.cast(PR.Scene(prims), rig)
     d = _rays(rig)
     dc = d @ c
     dd = (d * d).sum(-1)
@@ -98,16 +99,16 @@ def test_plane_and_tilted_plane(seed):
     rig = _rig(rng)
     dist = rng.uniform(1000, 4000)
     # A huge box whose front face is the plane z = dist.
-    prims = R.stack_primitives([R.box([0, 0, dist + 500], np.eye(3), [1e5, 1e5, 500])])
-    depth = np.asarray(R.cast(R.Scene(prims), rig).depth)[0]
+    prims = PR.stack_primitives([PR.box([0, 0, dist + 500], np.eye(3), [1e5, 1e5, 500])])
+    depth = np.asarray(R.cast(PR.Scene(prims), rig).depth)[0]
     np.testing.assert_allclose(depth, dist, atol=0.07)
     # Tilted about the x axis: the plane n . p = n . p0 with n the box's local z axis.
     a = np.deg2rad(rng.uniform(-40, 40))
     rot = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     p0 = np.array([0, 0, dist])
     n = rot[:, 2]
-    prims = R.stack_primitives([R.box(p0 + n * 500, rot, [1e5, 1e5, 500])])
-    depth = np.asarray(R.cast(R.Scene(prims), rig).depth)[0]
+    prims = PR.stack_primitives([PR.box(p0 + n * 500, rot, [1e5, 1e5, 500])])
+    depth = np.asarray(R.cast(PR.Scene(prims), rig).depth)[0]
     d = _rays(rig)
     z = (n @ p0) / (d @ n)
     np.testing.assert_allclose(depth, z, rtol=2e-5, atol=0.1)
@@ -120,16 +121,16 @@ def test_random_primitives_match_ray_marching(seed):
     items = []
     for k in range(5):
         c = np.array([rng.uniform(-500, 500), rng.uniform(-400, 400), rng.uniform(1500, 2500)])
-        rot = R.frame_from_axis(rng.normal(size=3))
+        rot = PR.frame_from_axis(rng.normal(size=3))
         kind = k % 3
         if kind == 0:
-            items.append(R.capsule(c - rot[:, 2] * 200, c + rot[:, 2] * 200, rng.uniform(60, 150)))
+            items.append(PR.capsule(c - rot[:, 2] * 200, c + rot[:, 2] * 200, rng.uniform(60, 150)))
         elif kind == 1:
-            items.append(R.ellipsoid(c, rot, rng.uniform(80, 250, 3)))
+            items.append(PR.ellipsoid(c, rot, rng.uniform(80, 250, 3)))
         else:
-            items.append(R.box(c, rot, rng.uniform(60, 250, 3)))
-    prims = R.stack_primitives(items)
-    g = R.cast(R.Scene(prims), rig)
+            items.append(PR.box(c, rot, rng.uniform(60, 250, 3)))
+    prims = PR.stack_primitives(items)
+    g = R.cast(PR.Scene(prims), rig)
     d = _rays(rig)[::3, ::3]
     t, ids = _march(prims, d, 4000.0)
     depth = np.asarray(g.depth)[0][::3, ::3]
@@ -147,11 +148,11 @@ def test_random_primitives_match_ray_marching(seed):
 def test_occlusion_order_and_tile_independence():
     rng = np.random.default_rng(7)
     rig = _rig(rng)
-    near = R.ellipsoid([0, 0, 1500], np.eye(3), [300, 300, 300])
-    far = R.box([100, 0, 2500], np.eye(3), [800, 600, 200])
-    a = R.cast(R.Scene(R.stack_primitives([near, far])), rig)
-    b = R.cast(R.Scene(R.stack_primitives([far, near])), rig, tile=8)
-    c = R.cast(R.Scene(R.stack_primitives([near, far])), rig, tile=4)
+    near = PR.ellipsoid([0, 0, 1500], np.eye(3), [300, 300, 300])
+    far = PR.box([100, 0, 2500], np.eye(3), [800, 600, 200])
+    a = R.cast(PR.Scene(PR.stack_primitives([near, far])), rig)
+    b = R.cast(PR.Scene(PR.stack_primitives([far, near])), rig, tile=8)
+    c = R.cast(PR.Scene(PR.stack_primitives([near, far])), rig, tile=4)
     pa, pb = np.asarray(a.prim)[0], np.asarray(b.prim)[0]
     centre = (
         int(round(float(rig.cameras.principal[0, 1]))),
@@ -170,8 +171,8 @@ def test_room_shell_depth_and_faces():
     eye = np.array([500.0, -800.0, 1500.0])
     rig = _rig(rng, look_at(eye, [0, 0, -1000.0]))
     lo, hi = np.array([-3000.0, -2500.0, -1000.0]), np.array([3500.0, 3000.0, 2000.0])
-    room = R.Room(lo, hi, np.full((6, 3), 0.5), np.zeros((6, 2)))
-    g = R.cast(R.Scene(R.Primitives.empty(), room), rig)
+    room = PR.Room(lo, hi, np.full((6, 3), 0.5), np.zeros((6, 2)))
+    g = R.cast(PR.Scene(PR.Primitives.empty(), room), rig)
     cam = rig.camera(0)
     rt = np.asarray(cam.cam_from_world, np.float64)[:3, :3].T
     dw = _rays(rig) @ rt.T
@@ -197,10 +198,10 @@ def test_shade_sphere_normals_and_ids():
     rig = _rig(rng)
     c = np.array([50.0, -30.0, 2000.0])
     r = 400.0
-    prims = R.stack_primitives(
-        [R.ellipsoid(c, np.eye(3), [r, r, r])], instance=3, part=5, albedo=(0.2, 0.4, 0.6)
+    prims = PR.stack_primitives(
+        [PR.ellipsoid(c, np.eye(3), [r, r, r])], instance=3, part=5, albedo=(0.2, 0.4, 0.6)
     )
-    scene = R.Scene(prims)
+    scene = PR.Scene(prims)
     g = R.cast(scene, rig)
     light = SH.Lighting(
         ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]), intensities=np.array([0.5])
@@ -226,30 +227,30 @@ def test_shade_sphere_normals_and_ids():
 def test_bad_input():
     rng = np.random.default_rng(0)
     rig = _rig(rng, look_at([0, 0, -1500.0], [0, 1000, -1500.0]))
-    room = R.Room(
+    room = PR.Room(
         np.array([-3000.0, -3000.0, -1000.0]),
         np.array([3000.0, 3000.0, 2000.0]),
         np.full((6, 3), 0.5),
         np.zeros((6, 2)),
     )
     with pytest.raises(ValueError, match="below the floor"):
-        R.cast(R.Scene(R.Primitives.empty(), room), rig)
+        R.cast(PR.Scene(PR.Primitives.empty(), room), rig)
     bad = make_rig([make_camera([60, 60], [31.5, 23.5], np.eye(4), width=W, height=H)])
     nan_t = bad.cameras.cam_from_world.at[0, 0, 3].set(np.nan)
     cam = dataclasses.replace(bad.cameras, cam_from_world=nan_t)
     with pytest.raises(ValueError, match="non-finite"):
-        R.cast(R.Scene(R.Primitives.empty()), dataclasses.replace(bad, cameras=cam))
-    prims = R.stack_primitives([R.ellipsoid([0, 0, np.nan], np.eye(3), [1, 1, 1])])
+        R.cast(PR.Scene(PR.Primitives.empty()), dataclasses.replace(bad, cameras=cam))
+    prims = PR.stack_primitives([PR.ellipsoid([0, 0, np.nan], np.eye(3), [1, 1, 1])])
     with pytest.raises(ValueError, match="center: non-finite"):
-        R.cast(R.Scene(prims), bad)
-    prims = R.stack_primitives([R.ellipsoid([0, 0, 1000], np.eye(3), [1, -1, 1])])
+        R.cast(PR.Scene(prims), bad)
+    prims = PR.stack_primitives([PR.ellipsoid([0, 0, 1000], np.eye(3), [1, -1, 1])])
     with pytest.raises(ValueError, match="non-positive scale"):
-        R.cast(R.Scene(prims), bad)
-    many = R.stack_primitives([R.ellipsoid([0, 0, 1000], np.eye(3), [1, 1, 1])] * 600)
+        R.cast(PR.Scene(prims), bad)
+    many = PR.stack_primitives([PR.ellipsoid([0, 0, 1000], np.eye(3), [1, 1, 1])] * 600)
     with pytest.raises(ValueError, match="at most"):
-        R.cast(R.Scene(many), bad)
+        R.cast(PR.Scene(many), bad)
     with pytest.raises(ValueError, match="tile"):
-        R.cast(R.Scene(R.Primitives.empty()), bad, tile=0)
+        R.cast(PR.Scene(PR.Primitives.empty()), bad, tile=0)
     assert isinstance(bad.cameras, Camera)
 
 
@@ -261,13 +262,13 @@ def test_depth_gradient_normals_match_analytic_inside_surfaces():
     rng = np.random.default_rng(12)
     rig = _rig(rng)
     c = np.array([0.0, 0.0, 2000.0])
-    prims = R.stack_primitives(
+    prims = PR.stack_primitives(
         [
-            R.ellipsoid(c, np.eye(3), [700, 700, 700]),
-            R.box([0, 0, 3500], np.eye(3), [5000, 5000, 100]),
+            PR.ellipsoid(c, np.eye(3), [700, 700, 700]),
+            PR.box([0, 0, 3500], np.eye(3), [5000, 5000, 100]),
         ]
     )
-    scene = R.Scene(prims)
+    scene = PR.Scene(prims)
     g = R.cast(scene, rig)
     light = SH.Lighting(
         ambient=0.3, positions=np.array([[0.0, 0.0, 0.0]]), intensities=np.array([0.5])

@@ -10,7 +10,7 @@ import pytest
 from configs.synthetic import get_config
 from mvpose_jax.data.synthetic import body as B
 from mvpose_jax.data.synthetic import poses as P
-from mvpose_jax.data.synthetic import render as R
+from mvpose_jax.data.synthetic import primitives as PR
 from mvpose_jax.data.synthetic import scene as S
 from mvpose_jax.data.synthetic.cameras import sample_rig
 from mvpose_jax.skeleton import (
@@ -167,7 +167,7 @@ def _core_points(prims, k, n=40, rng=None):
     rng = rng or np.random.default_rng(0)
     q = rng.normal(size=(n, 3))
     q = q / np.linalg.norm(q, axis=1, keepdims=True) * rng.uniform(0, 0.6, (n, 1))
-    if prims.kind[k] != R.BOX:
+    if prims.kind[k] != PR.BOX:
         q[:, 2] += rng.uniform(-1, 1, n) * prims.half_length[k]
     return prims.center[k] + (q * prims.scale[k]) @ prims.rotation[k].T
 
@@ -175,7 +175,7 @@ def _core_points(prims, k, n=40, rng=None):
 def _inside_any(prims, idx, p):
     for k in idx:
         q = (p - prims.center[k]) @ prims.rotation[k] / prims.scale[k]
-        if prims.kind[k] == R.BOX:
+        if prims.kind[k] == PR.BOX:
             if np.any(np.all(np.abs(q) <= 1, axis=1)):
                 return True
         else:
@@ -198,7 +198,7 @@ def test_scene_people_do_not_interpenetrate(seed):
     for p in clin:
         assert 1550 <= p.height <= 1950
     people = [np.nonzero(prims.instance == p.instance)[0] for p in clin]
-    scenery = np.nonzero((prims.instance == 0) & (prims.kind == R.BOX))[0]
+    scenery = np.nonzero((prims.instance == 0) & (prims.kind == PR.BOX))[0]
     for a in range(len(people)):
         pts = np.concatenate([_core_points(prims, k) for k in people[a]])
         for b in range(len(people)):

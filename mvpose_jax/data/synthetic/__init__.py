@@ -2,7 +2,8 @@
 
 Entry points: :func:`generate_dataset` (and ``python -m mvpose_jax.data.synthetic
 generate``), :func:`render_mvor` (``render-mvor``), the renderer :func:`render.cast`, the
-scene sampler :func:`scene.sample_scene`, the body builder :func:`body.build_body`.
+scene sampler :func:`scene.sample_scene`, the body builder :func:`body.build_body`; the
+settings :func:`config.get_config`. Modules: docs/synthetic.md.
 """
 
 from mvpose_jax.data.synthetic.body import build_body, fill_missing_joints
@@ -14,7 +15,8 @@ from mvpose_jax.data.synthetic.generate import (
     render_scene,
     synth_frame,
 )
-from mvpose_jax.data.synthetic.render import Primitives, Room, Scene, cast
+from mvpose_jax.data.synthetic.primitives import Primitives, Room, Scene
+from mvpose_jax.data.synthetic.render import cast
 from mvpose_jax.data.synthetic.scene import sample_scene
 
 __all__ = [

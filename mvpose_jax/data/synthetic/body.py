@@ -1,17 +1,4 @@
-"""A renderable body built from a 10-joint upper-body skeleton (room frame, mm, z up).
-
-The body is a set of capsules, ellipsoids and elliptic capsules whose radii scale with the
-body size (estimated from the skeleton, or given): head with a surgical cap and an optional
-mask, neck, shoulder bar, torso, pelvis, upper arms, forearms, gloved hands, thighs, shins,
-shoes, and — for a sterile gown — a thick skirt-like lower part. Legs come either from the
-pose sampler (knees and ankles) or are generated down to the floor from the hips, so the
-same builder renders any skeleton, MVOR's annotations included.
-
-Head joint convention (as in MVOR): the head keypoint sits about 0.06 H above the neck (H
-the body height), inside the lower half of the head; the head ellipsoid's centre is 0.03 H
-further along the neck → head direction, and its top is the "head top" point written as
-the 12th 3D keypoint.
-"""
+"""A renderable body built from a 10-joint upper-body skeleton (room frame, mm, z up)."""
 
 from __future__ import annotations
 
@@ -19,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from mvpose_jax.data.synthetic.render import (
+from mvpose_jax.data.synthetic.primitives import (
     Primitives,
     capsule,
     cross3,
@@ -158,19 +145,30 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
             f"(valid: {np.nonzero(valid)[0].tolist()})"
         )
     h = 1750.0
-    up = _UP
+    _mirror_partners(j, valid, have, h)
+    _fill_missing_pairs(j, valid, h)
+    h = estimate_height(np.where(valid[:, None], j, 0.0)) if valid[NECK] else h
+    _fill_head_and_arms(j, valid, h)
+    return j, filled
 
-    def mid_plane():
-        if LSHO in have and RSHO in have:
-            return (j[LSHO] + j[RSHO]) / 2, _unit(j[LSHO] - j[RSHO])
-        if LHIP in have and RHIP in have:
-            return (j[LHIP] + j[RHIP]) / 2, _unit(j[LHIP] - j[RHIP])
-        return None, None
 
+def _mid_plane(j: np.ndarray, have: set[int]):
+    """(point, lateral unit normal) of the body's mid-plane from a pair of shoulders or hips
+    both in ``have``, else (None, None)."""
+    if LSHO in have and RSHO in have:
+        return (j[LSHO] + j[RSHO]) / 2, _unit(j[LSHO] - j[RSHO])
+    if LHIP in have and RHIP in have:
+        return (j[LHIP] + j[RHIP]) / 2, _unit(j[LHIP] - j[RHIP])
+    return None, None
+
+
+def _mirror_partners(j: np.ndarray, valid: np.ndarray, have: set[int], h: float) -> None:
+    """Places a missing shoulder (hip) whose partner is there by mirroring the partner
+    through the body's mid-plane (in place; ``have``: the torso joints given)."""
     for a, b in ((LSHO, RSHO), (LHIP, RHIP)):
         if valid[a] != valid[b]:
             src, dst = (a, b) if valid[a] else (b, a)
-            centre, lat = mid_plane()
+            centre, lat = _mid_plane(j, have)
             if centre is None:
                 # Use the partner pair's lateral direction, the neck as the mid-plane point.
                 other = (LHIP, RHIP) if a == LSHO else (LSHO, RSHO)
@@ -186,6 +184,12 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
             if abs(off) < 30:
                 j[dst] = j[src] - (0.17 * h / 2 * 2) * lat * (1 if src in (LSHO, LHIP) else -1)
             valid[dst] = True
+
+
+def _fill_missing_pairs(j: np.ndarray, valid: np.ndarray, h: float) -> None:
+    """Places both shoulders from the hips (and the neck), or both hips from the shoulders,
+    when the whole pair is missing (in place)."""
+    up = _UP
     if not valid[LSHO] and not valid[RSHO]:
         hip_c = (j[LHIP] + j[RHIP]) / 2
         lat = _unit(j[LHIP] - j[RHIP])
@@ -199,7 +203,11 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
         j[LHIP] = sho_c - 0.29 * h * up + 0.075 * h * lat
         j[RHIP] = sho_c - 0.29 * h * up - 0.075 * h * lat
         valid[LHIP] = valid[RHIP] = True
-    h = estimate_height(np.where(valid[:, None], j, 0.0)) if valid[NECK] else h
+
+
+def _fill_head_and_arms(j: np.ndarray, valid: np.ndarray, h: float) -> None:
+    """Places a missing neck and head along the trunk and missing elbows and wrists hanging
+    below their parents (in place; the torso is complete)."""
     hip_c = (j[LHIP] + j[RHIP]) / 2
     sho_c = (j[LSHO] + j[RSHO]) / 2
     trunk_up = _unit(sho_c - hip_c)
@@ -218,7 +226,6 @@ def fill_missing_joints(joints, valid) -> tuple[np.ndarray, np.ndarray]:
         if not valid[child]:
             j[child] = j[parent] - length * h * _UP
             valid[child] = True
-    return j, filled
 
 
 def generate_legs(joints: np.ndarray, floor_z: float, height: float | None = None) -> np.ndarray:
@@ -257,7 +264,13 @@ def _two_bone(root, end, l1, l2, bend_dir):
 
 
 def head_geometry(joints: np.ndarray, height: float):
-    """(centre (3,), rotation (3, 3), radii (3,)) of the head ellipsoid."""
+    """(centre (3,), rotation (3, 3), radii (3,)) of the head ellipsoid.
+
+    As in MVOR, the head keypoint sits about 0.06 H above the neck (H the body height),
+    inside the lower half of the head; the ellipsoid's centre is 0.03 H further along the
+    neck → head direction, and its top is the "head top" point written as the 12th 3D
+    keypoint (:func:`extra_points`).
+    """
     forward, left, up = body_frame(joints)
     hd = _unit(joints[HEAD] - joints[NECK], up)
     fwd = _unit(forward - np.dot(forward, hd) * hd, cross3(left, hd))
@@ -287,6 +300,12 @@ def build_body(
 ) -> Primitives:
     """Primitives of one person.
 
+    Capsules, ellipsoids and elliptic capsules whose radii scale with the body height: head
+    with a surgical cap and an optional mask, neck, shoulder bar, torso, pelvis, upper arms,
+    forearms, gloved hands, thighs, shins, shoes, and for a sterile gown a thick skirt-like
+    lower part. Legs come from ``legs`` (the pose sampler's knees and ankles) or are
+    generated down to the floor from the hips, so any skeleton renders, MVOR's included.
+
     Args:
       joints: (10, 3) room-frame skeleton, mm (all finite; see :func:`fill_missing_joints`).
       appearance: colours and clothing.
@@ -314,72 +333,118 @@ def build_body(
         raise ValueError(f"build_body: legs must be finite (4, 3), got {legs.shape}")
     ap = appearance
     tex = (ap.texture_amp, 60.0)
-    forward, left, up = body_frame(j)
-    hip_c = (j[LHIP] + j[RHIP]) / 2
-    sho_c = (j[LSHO] + j[RSHO]) / 2
-    gown_extra = 0.012 * h if ap.sterile_gown else 0.004 * h
-    items = []
+    _, left, up = body_frame(j)
+    lat = _unit(left - np.dot(left, up) * up)
+    frame = _Trunk(
+        h=h,
+        up=up,
+        lat=lat,
+        fwd=cross3(lat, up),
+        hip_c=(j[LHIP] + j[RHIP]) / 2,
+        sho_c=(j[LSHO] + j[RSHO]) / 2,
+        half_w=max(np.linalg.norm(j[LSHO] - j[RSHO]), np.linalg.norm(j[LHIP] - j[RHIP])) / 2,
+        pel_lat=_unit(j[LHIP] - j[RHIP]),
+        gown_extra=0.012 * h if ap.sterile_gown else 0.004 * h,
+    )
+    items = (
+        _head_items(j, frame, ap, tex)
+        + _torso_items(j, frame, ap, tex)
+        + _arm_items(j, frame, ap, tex)
+        + _leg_items(j, legs, frame, ap, tex, lying)
+    )
+    if ap.sterile_gown and not lying:
+        items += _skirt_items(legs, frame, ap, tex)
+    return stack_primitives(items, instance=instance)
 
-    def add(d, part, color, texture=tex, ir=0.0):
-        d.update(albedo=np.asarray(color), part=PARTS[part], texture=texture, ir_dropout=ir)
-        items.append(d)
 
-    # Head, cap, mask.
+@dataclasses.dataclass(frozen=True)
+class _Trunk:
+    """The body size and trunk geometry the parts of :func:`build_body` are placed by."""
+
+    h: float  # body height, mm
+    up: np.ndarray  # trunk up (hips -> shoulders)
+    lat: np.ndarray  # left, orthogonal to ``up``
+    fwd: np.ndarray  # forward, completing (lat, fwd, up)
+    hip_c: np.ndarray  # hip centre
+    sho_c: np.ndarray  # shoulder centre
+    half_w: float  # half the larger of shoulder and hip widths
+    pel_lat: np.ndarray  # right hip -> left hip
+    gown_extra: float  # thickness the gown adds, mm
+
+
+def _part(d: dict, part: str, color, texture, ir: float = 0.0) -> dict:
+    """A primitive dict with its colour, :data:`PARTS` code, texture and IR dropout."""
+    d.update(albedo=np.asarray(color), part=PARTS[part], texture=texture, ir_dropout=ir)
+    return d
+
+
+def _head_items(j, b: _Trunk, ap: Appearance, tex) -> list[dict]:
+    """Head, cap, optional mask and neck."""
+    h, up = b.h, b.up
     hc, hrot, hr = head_geometry(j, h)
-    add(ellipsoid(hc, hrot, hr), "head", ap.skin, (0.03, 40.0))
+    items = [_part(ellipsoid(hc, hrot, hr), "head", ap.skin, (0.03, 40.0))]
     cap_c = hc + hrot[:, 2] * 0.3 * hr[2] - hrot[:, 1] * 0.05 * hr[1]
-    add(ellipsoid(cap_c, hrot, hr * np.array([1.07, 1.07, 0.78])), "cap", ap.cap)
+    items.append(
+        _part(ellipsoid(cap_c, hrot, hr * np.array([1.07, 1.07, 0.78])), "cap", ap.cap, tex)
+    )
     if ap.mask is not None:
         mc = hc + hrot[:, 1] * 0.72 * hr[1] - hrot[:, 2] * 0.3 * hr[2]
-        add(ellipsoid(mc, hrot, hr * np.array([0.78, 0.4, 0.42])), "mask", ap.mask)
-    add(
-        capsule(j[NECK] - 0.01 * h * up, hc - hrot[:, 2] * 0.4 * hr[2], 0.028 * h),
-        "neck",
-        ap.skin,
-        (0.03, 40.0),
+        items.append(
+            _part(ellipsoid(mc, hrot, hr * np.array([0.78, 0.4, 0.42])), "mask", ap.mask, tex)
+        )
+    items.append(
+        _part(
+            capsule(j[NECK] - 0.01 * h * up, hc - hrot[:, 2] * 0.4 * hr[2], 0.028 * h),
+            "neck",
+            ap.skin,
+            (0.03, 40.0),
+        )
     )
-    # Torso: an elliptic capsule between hips and shoulders, plus a shoulder bar.
-    half_w = max(np.linalg.norm(j[LSHO] - j[RSHO]), np.linalg.norm(j[LHIP] - j[RHIP])) / 2
-    lat = _unit(left - np.dot(left, up) * up)
-    fwd = cross3(lat, up)
-    rot = np.stack([lat, fwd, up], axis=1)
-    depth_r = 0.062 * h + gown_extra
-    top = sho_c - 0.035 * h * up
-    bottom = hip_c + 0.02 * h * up
+    return items
+
+
+def _torso_items(j, b: _Trunk, ap: Appearance, tex) -> list[dict]:
+    """Torso (an elliptic capsule between hips and shoulders), shoulder bar and pelvis."""
+    h, up, ge = b.h, b.up, b.gown_extra
+    rot = np.stack([b.lat, b.fwd, up], axis=1)
+    depth_r = 0.062 * h + ge
+    top = b.sho_c - 0.035 * h * up
+    bottom = b.hip_c + 0.02 * h * up
     length = np.linalg.norm(top - bottom)
-    sx, sy, sz = half_w * 0.92 + gown_extra, depth_r, depth_r
-    add(
-        dict(
-            kind=0,
-            center=(top + bottom) / 2,
-            rotation=rot,
-            scale=np.array([sx, sy, sz]),
-            half_length=max(length / 2 / sz, 0.0),
-        ),
-        "torso",
-        ap.gown,
+    sx, sy, sz = b.half_w * 0.92 + ge, depth_r, depth_r
+    torso = dict(
+        kind=0,
+        center=(top + bottom) / 2,
+        rotation=rot,
+        scale=np.array([sx, sy, sz]),
+        half_length=max(length / 2 / sz, 0.0),
     )
-    add(capsule(j[LSHO], j[RSHO], 0.032 * h + gown_extra), "shoulders", ap.gown)
-    pel_lat = _unit(j[LHIP] - j[RHIP])
+    items = [_part(torso, "torso", ap.gown, tex)]
+    items.append(_part(capsule(j[LSHO], j[RSHO], 0.032 * h + ge), "shoulders", ap.gown, tex))
+    pel_lat = b.pel_lat
     pel_up = _unit(up - np.dot(up, pel_lat) * pel_lat)
     prot = np.stack([pel_lat, cross3(pel_up, pel_lat), pel_up], axis=1)
     lower = ap.gown if ap.sterile_gown else ap.trousers
-    add(
-        ellipsoid(
-            hip_c, prot, np.array([half_w * 0.95 + gown_extra, 0.06 * h + gown_extra, 0.06 * h])
-        ),
-        "pelvis",
-        lower,
-    )
-    # Arms.
+    radii = np.array([b.half_w * 0.95 + ge, 0.06 * h + ge, 0.06 * h])
+    items.append(_part(ellipsoid(b.hip_c, prot, radii), "pelvis", lower, tex))
+    return items
+
+
+def _arm_items(j, b: _Trunk, ap: Appearance, tex) -> list[dict]:
+    """Upper arms, forearms and gloved hands, left then right."""
+    h, up, lat, ge = b.h, b.up, b.lat, b.gown_extra
     sleeve = ap.gown
     fore = ap.gown if ap.long_sleeves else ap.skin
+    items = []
     for s, e, w_ in ((LSHO, LELB, LWRI), (RSHO, RELB, RWRI)):
-        add(capsule(j[s], j[e], 0.026 * h + 0.5 * gown_extra), "upper_arm", sleeve)
-        add(
-            capsule(j[e], j[w_], 0.02 * h + (0.4 * gown_extra if ap.long_sleeves else 0.0)),
-            "forearm",
-            fore,
+        items.append(_part(capsule(j[s], j[e], 0.026 * h + 0.5 * ge), "upper_arm", sleeve, tex))
+        items.append(
+            _part(
+                capsule(j[e], j[w_], 0.02 * h + (0.4 * ge if ap.long_sleeves else 0.0)),
+                "forearm",
+                fore,
+                tex,
+            )
         )
         hand_dir = _unit(j[w_] - j[e], -up)
         hand_len = 0.1 * h
@@ -391,27 +456,28 @@ def build_body(
             ],
             1,
         )
-        add(
-            ellipsoid(
-                j[w_] + hand_dir * 0.4 * hand_len,
-                hrot2,
-                np.array([0.026 * h, 0.013 * h, 0.5 * hand_len]),
-            ),
-            "hand",
-            ap.gloves,
-            (0.02, 30.0),
+        hand = ellipsoid(
+            j[w_] + hand_dir * 0.4 * hand_len,
+            hrot2,
+            np.array([0.026 * h, 0.013 * h, 0.5 * hand_len]),
         )
-    # Legs.
+        items.append(_part(hand, "hand", ap.gloves, (0.02, 30.0)))
+    return items
+
+
+def _leg_items(j, legs, b: _Trunk, ap: Appearance, tex, lying: bool) -> list[dict]:
+    """Thighs, shins and shoes, left then right (the feet of a lying body point up)."""
+    h, lat = b.h, b.lat
     lk, rk, la, ra = legs
+    items = []
     for hip, knee, ankle in ((j[LHIP], lk, la), (j[RHIP], rk, ra)):
-        hip_in = hip + (hip_c - hip) * 0.3
-        add(capsule(hip_in, knee, 0.034 * h), "thigh", ap.trousers)
-        add(capsule(knee, ankle, 0.026 * h), "shin", ap.trousers)
+        hip_in = hip + (b.hip_c - hip) * 0.3
+        items.append(_part(capsule(hip_in, knee, 0.034 * h), "thigh", ap.trousers, tex))
+        items.append(_part(capsule(knee, ankle, 0.026 * h), "shin", ap.trousers, tex))
         if lying:
-            foot_dir = _unit(up, [0.0, 0.0, 1.0])
             foot_dir = np.array([0.0, 0.0, 1.0])
         else:
-            foot_dir = _unit(fwd - np.dot(fwd, _UP) * _UP, [1.0, 0, 0])
+            foot_dir = _unit(b.fwd - np.dot(b.fwd, _UP) * _UP, [1.0, 0, 0])
         fc = ankle + foot_dir * 0.045 * h - (0 if lying else 1) * 0.02 * h * _UP
         frot = np.stack(
             [
@@ -421,31 +487,28 @@ def build_body(
             ],
             1,
         )
-        add(
-            ellipsoid(fc, frot, np.array([0.028 * h, 0.022 * h, 0.07 * h])),
-            "foot",
-            ap.shoes,
-            (0.02, 30.0),
-            ir=0.2,
-        )
-    if ap.sterile_gown and not lying:
-        knee_c = (lk + rk) / 2
-        skirt_top = hip_c - 0.02 * h * up
-        skirt_bot = knee_c - 0.03 * h * _UP
-        sdir = _unit(skirt_top - skirt_bot)
-        slat = _unit(pel_lat - np.dot(pel_lat, sdir) * sdir)
-        srot = np.stack([slat, cross3(sdir, slat), sdir], axis=1)
-        rr = np.array([half_w * 0.95 + gown_extra, 0.07 * h + gown_extra, 0.07 * h])
-        sl = np.linalg.norm(skirt_top - skirt_bot)
-        add(
-            dict(
-                kind=0,
-                center=(skirt_top + skirt_bot) / 2,
-                rotation=srot,
-                scale=rr,
-                half_length=max(sl / 2 / rr[2] - 0.5, 0.0),
-            ),
-            "skirt",
-            ap.gown,
-        )
-    return stack_primitives(items, instance=instance)
+        foot = ellipsoid(fc, frot, np.array([0.028 * h, 0.022 * h, 0.07 * h]))
+        items.append(_part(foot, "foot", ap.shoes, (0.02, 30.0), ir=0.2))
+    return items
+
+
+def _skirt_items(legs, b: _Trunk, ap: Appearance, tex) -> list[dict]:
+    """The thick skirt-like lower part of a sterile gown, from the hips to the knees."""
+    h, up, pel_lat, ge = b.h, b.up, b.pel_lat, b.gown_extra
+    lk, rk, _, _ = legs
+    knee_c = (lk + rk) / 2
+    skirt_top = b.hip_c - 0.02 * h * up
+    skirt_bot = knee_c - 0.03 * h * _UP
+    sdir = _unit(skirt_top - skirt_bot)
+    slat = _unit(pel_lat - np.dot(pel_lat, sdir) * sdir)
+    srot = np.stack([slat, cross3(sdir, slat), sdir], axis=1)
+    rr = np.array([b.half_w * 0.95 + ge, 0.07 * h + ge, 0.07 * h])
+    sl = np.linalg.norm(skirt_top - skirt_bot)
+    skirt = dict(
+        kind=0,
+        center=(skirt_top + skirt_bot) / 2,
+        rotation=srot,
+        scale=rr,
+        half_length=max(sl / 2 / rr[2] - 0.5, 0.0),
+    )
+    return [_part(skirt, "skirt", ap.gown, tex)]

@@ -1,11 +1,4 @@
-"""The default rig: three ceiling-mounted RGB-D cameras looking at the table from three sides.
-
-Placement follows MVOR's calibration: cameras 2.4–2.8 m above the floor, 2–3.5 m from the
-table horizontally, at azimuths near 156°, 34° and 103° (counter-clockwise from the room's
-+x axis, i.e. the table's long axis), looking down at the table; focal lengths 535–540 px
-and principal points within a few pixels of the image centre. Camera 1 is the reference
-camera of the 3D ground truth.
-"""
+"""The default rig: three ceiling-mounted RGB-D cameras looking at the table from three sides."""
 
 from __future__ import annotations
 
@@ -16,7 +9,14 @@ from mvpose_jax.geometry import Rig, look_at, make_camera, make_rig
 
 
 def sample_rig(rng: np.random.Generator, cfg: ml_collections.ConfigDict) -> Rig:
-    """Draws a rig from ``cfg.camera`` (see ``configs/synthetic.py``) for ``cfg.image`` size.
+    """Draws a rig from ``cfg.camera`` (:mod:`~mvpose_jax.data.synthetic.config`) for
+    ``cfg.image`` size.
+
+    Placement follows MVOR's calibration: cameras 2.4–2.8 m above the floor, 2–3.5 m from
+    the table horizontally, at azimuths near 156°, 34° and 103° (counter-clockwise from the
+    room's +x axis, i.e. the table's long axis), looking down at the table; focal lengths
+    535–540 px and principal points within a few pixels of the image centre. Camera 1 is
+    the reference camera of the 3D ground truth.
 
     Raises:
       ValueError: on a camera below the floor or above the ceiling, or a bad image size.

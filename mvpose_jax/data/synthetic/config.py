@@ -12,7 +12,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     ``arg="smoke"`` shrinks images to 160 x 120 and the scene to little equipment, for tests
     and CI. The module is also a config file for ``ml_collections.config_flags`` (the
-    command line's default ``--config``), so it imports nothing of the package.
+    command line's default ``--config``), so it imports nothing of the package. Long, and
+    kept whole: a declaration of settings, read top to bottom.
     """
     c = ml_collections.ConfigDict()
     c.seed = 0

@@ -1,27 +1,10 @@
-"""Rendering frames, deriving their ground truth, and writing MVOR-layout datasets.
-
-Ground truth of a rendered frame:
-
-* 3D (``annotations3D``): the 10 joints of every clinician in the reference (camera 1)
-  frame, mm, followed by 2 extra points, the hip centre and the head top (12 points, as
-  MVOR). 3D visibility is 2 when the joint is visible in at least one view, else 1.
-* 2D (``annotations``), per view and person with at least ``annotation.min_pixels`` visible
-  pixels (scaled to the image area): the projection of the 3D joints (pinhole, as MVOR's
-  tools) with visibility 2 (visible), 1 (occluded: the first surface along the joint's ray
-  is more than ``annotation.visibility_tol_mm`` in front of it, or in front of it and not
-  that person) or 0 with (0, 0) for a joint outside the image (MVOR annotates only inside
-  the image). The box is the bounding box of the person's visible pixels. People with fewer
-  than 3 joints inside the image get a box only (``only_bbox``). The patient gets a box
-  only, ``person_role`` "patient" and ``person_id`` -1, as in MVOR.
-"""
+"""Rendering frames, deriving their ground truth, and writing MVOR-layout datasets."""
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
-import tempfile
 from pathlib import Path
 
 import jax
@@ -34,6 +17,8 @@ from mvpose_jax.data.mvor import MVORWriter, image_id_of, multiview_id
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import cameras as cameras_lib
 from mvpose_jax.data.synthetic import scene as scene_lib
+from mvpose_jax.data.synthetic.palette import ROOM_PARTS
+from mvpose_jax.data.synthetic.preview import contact_sheet
 from mvpose_jax.data.synthetic.render import _cast, cast_inputs, check_rig_for_room
 from mvpose_jax.data.synthetic.sensor import _sense, sensor_statics
 from mvpose_jax.data.synthetic.shade import _surface, shade_inputs
@@ -53,7 +38,7 @@ class RenderedFrame:
       depth: (V, H, W) uint16 mm, 0 = no reading.
       depth_clean: (V, H, W) float32 noise-free camera z, mm (0 = nothing hit).
       instance: (V, H, W) int32 (0 scenery, k >= 1 person instance k, -1 nothing).
-      part: (V, H, W) int32 part codes (:data:`body.PARTS`, :data:`scene.SCENERY_PARTS`).
+      part: (V, H, W) int32 part codes (:data:`body.PARTS`, :data:`palette.SCENERY_PARTS`).
     """
 
     color: np.ndarray
@@ -68,7 +53,7 @@ def render_scene(
 ) -> RenderedFrame:
     """Ray-casts, shades and applies the sensor model to one scene seen by ``rig``."""
     cast_args, cast_static = cast_inputs(sample.scene, rig, int(cfg.render.tile))
-    shade_args = shade_inputs(sample.scene, rig, sample.lighting, scene_lib.ROOM_PARTS)
+    shade_args = shade_inputs(sample.scene, rig, sample.lighting, ROOM_PARTS)
     # Three compiled stages: fused into one, XLA's layout and fusion choices slow the
     # per-pixel work down (about 2x on CPU).
     depth, ids, face = _cast(*cast_args, **cast_static)
@@ -154,7 +139,21 @@ def annotate_frame(
     cfg: ml_collections.ConfigDict,
     keep_3d: list[Person3D] | None = None,
 ):
-    """2D and 3D ground truth of a rendered frame (see the module docstring).
+    """2D and 3D ground truth of a rendered frame, in MVOR's conventions.
+
+    3D (``annotations3D``): the 10 joints of every clinician in the reference (camera 1)
+    frame, mm, followed by 2 extra points, the hip centre and the head top
+    (:data:`EXTRA_POINTS`; 12 points, as MVOR). 3D visibility is 2 when the joint is visible
+    in at least one view, else 1.
+
+    2D (``annotations``), per view and person with at least ``annotation.min_pixels``
+    visible pixels (scaled to the image area): the projection of the 3D joints (pinhole, as
+    MVOR's tools) with visibility 2 (visible), 1 (occluded: the first surface along the
+    joint's ray is more than ``annotation.visibility_tol_mm`` in front of it, or in front of
+    it and not that person) or 0 with (0, 0) for a joint outside the image (MVOR annotates
+    only inside the image). The box is the bounding box of the person's visible pixels.
+    People with fewer than 3 joints inside the image get a box only (``only_bbox``). The
+    patient gets a box only, ``person_role`` "patient" and ``person_id`` -1, as in MVOR.
 
     Args:
       keep_3d: when given (re-rendering an annotated file), these 3D annotations are
@@ -181,49 +180,54 @@ def annotate_frame(
             cfg.annotation.visibility_tol_mm,
         )
         for v in range(nv):
-            if counts[v] < min_px:
-                continue
-            rows = np.nonzero(mask[v].any(1))[0]
-            cols = np.nonzero(mask[v].any(0))[0]
-            bbox = np.array(
-                [cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1], np.float64
-            )
-            kp = np.zeros((10, 3))
-            only_bbox = p.role == "patient" or int((vis[v] > 0).sum()) < 3
-            if not only_bbox:
-                ok = vis[v] > 0
-                kp[ok, :2] = uv[v, ok]
-                kp[ok, 2] = vis[v, ok]
-            persons2d[v].append(
-                Person2D(
-                    image_id=int(image_ids[v]),
-                    person_id=int(p.person_id),
-                    role=p.role,
-                    keypoints=kp,
-                    bbox=bbox,
-                    only_bbox=bool(only_bbox),
-                )
-            )
+            if counts[v] >= min_px:
+                persons2d[v].append(_person2d(p, mask[v], uv[v], vis[v], image_ids[v]))
         if p.role != "clinician" or keep_3d is not None:
             continue
-        vis3 = np.where((vis == 2).any(0), 2, 1).astype(np.int32)
-        kp3 = p.joints @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
-        extra = body_lib.extra_points(p.joints, p.height)
-        extra_ref = extra @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
-        extra_v = np.array([min(vis3[4], vis3[5]), vis3[0]], np.float64)
-        persons3d.append(
-            Person3D(
-                frame_id=fid,
-                person_id=int(p.person_id),
-                keypoints=kp3,
-                visibility=vis3,
-                role="clinician",
-                extra_keypoints=np.concatenate([extra_ref, extra_v[:, None]], 1),
-            )
-        )
+        persons3d.append(_person3d(p, vis, ref_from_world, fid))
     if keep_3d is not None:
         persons3d = list(keep_3d)
     return persons2d, persons3d
+
+
+def _person2d(p: scene_lib.PersonSample, mask, uv, vis, image_id: int) -> Person2D:
+    """One view's 2D annotation of a person: the box of its pixels ``mask`` (H, W), its
+    joints ``uv`` (J, 2) with visibility ``vis`` (J,) unless it gets a box only."""
+    rows = np.nonzero(mask.any(1))[0]
+    cols = np.nonzero(mask.any(0))[0]
+    bbox = np.array([cols[0], rows[0], cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1], np.float64)
+    kp = np.zeros((10, 3))
+    only_bbox = p.role == "patient" or int((vis > 0).sum()) < 3
+    if not only_bbox:
+        ok = vis > 0
+        kp[ok, :2] = uv[ok]
+        kp[ok, 2] = vis[ok]
+    return Person2D(
+        image_id=int(image_id),
+        person_id=int(p.person_id),
+        role=p.role,
+        keypoints=kp,
+        bbox=bbox,
+        only_bbox=bool(only_bbox),
+    )
+
+
+def _person3d(p: scene_lib.PersonSample, vis, ref_from_world, fid: str) -> Person3D:
+    """A clinician's 3D annotation in the reference camera's frame, with the extra points;
+    ``vis`` (V, J) its per-view visibility."""
+    vis3 = np.where((vis == 2).any(0), 2, 1).astype(np.int32)
+    kp3 = p.joints @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
+    extra = body_lib.extra_points(p.joints, p.height)
+    extra_ref = extra @ ref_from_world[:3, :3].T + ref_from_world[:3, 3]
+    extra_v = np.array([min(vis3[4], vis3[5]), vis3[0]], np.float64)
+    return Person3D(
+        frame_id=fid,
+        person_id=int(p.person_id),
+        keypoints=kp3,
+        visibility=vis3,
+        role="clinician",
+        extra_keypoints=np.concatenate([extra_ref, extra_v[:, None]], 1),
+    )
 
 
 def frame_keys(seed: int, index: int):
@@ -306,7 +310,7 @@ def generate_dataset(
     Args:
       out_dir: dataset root (``dayN/camM/{color,depth}/NNNNNN.png`` and
         ``annotations/mvor.json``).
-      config: the synthetic config (``configs/synthetic.py``).
+      config: the synthetic config (:func:`config.get_config`).
       preview: optional PNG path of a contact sheet of the first frames.
       preview_width, preview_frames: width of each sheet image (pixels) and rows.
       progress: show a tqdm progress bar.
@@ -314,8 +318,6 @@ def generate_dataset(
     Returns:
       The annotation JSON path.
     """
-    from mvpose_jax.data.synthetic.preview import contact_sheet
-
     cfg = config
     _check_config(cfg)
     rig = dataset_rig(cfg)
@@ -349,20 +351,6 @@ def generate_dataset(
     return path
 
 
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Writes JSON through a temporary file and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 __all__ = [
     "RenderedFrame",
     "annotate_frame",
@@ -374,6 +362,5 @@ __all__ = [
     "project_points",
     "render_scene",
     "synth_frame",
-    "write_json_atomic",
     "EXTRA_POINTS",
 ]

@@ -1,22 +1,4 @@
-"""Re-rendering an MVOR annotation file: its 3D people, in their poses, seen by its cameras.
-
-For every multi-view frame of the file that has 3D annotations, a synthetic room is built
-around the file's rig (table at the room origin as in MVOR, a patient and equipment as in
-:func:`scene.sample_scene`), the annotated skeletons are turned into bodies
-(:func:`body.build_body`, legs generated down to the floor) and the frame is rendered with
-the sensor model. The output dataset keeps the input's image ids, file names and 3D ground
-truth (unchanged, missing joints still visibility 0) and holds the rendered 2D ground truth.
-
-Missing joints (visibility 0 or coordinates (0, 0, 0)) are filled by
-:func:`body.fill_missing_joints` so that a whole body can be drawn; they are flagged, never
-passed off as annotations: every 3D and 2D entry of such a person carries
-``filled_joints`` (the names of the filled joints), their 3D visibility stays 0 and their 2D
-keypoints are left unannotated (0, 0, 0).
-
-The floor of MVOR's room frame is not in the file: ``cfg.mvor.floor_z`` gives it, or, when
-NaN, it is estimated as the median hip height minus 930 mm (the hip height of a standing
-1.75 m person), kept at least 500 mm below every annotated joint.
-"""
+"""Re-rendering an MVOR annotation file: its 3D people, in their poses, seen by its cameras."""
 
 from __future__ import annotations
 
@@ -33,14 +15,12 @@ from mvpose_jax.data.mvor import MVORWriter, load_mvor
 from mvpose_jax.data.synthetic import body as body_lib
 from mvpose_jax.data.synthetic import cameras as cameras_lib
 from mvpose_jax.data.synthetic import scene as scene_lib
-from mvpose_jax.data.synthetic.generate import (
-    annotate_frame,
-    frame_keys,
-    render_scene,
-    write_json_atomic,
-)
-from mvpose_jax.data.synthetic.render import Primitives, Scene, check_rig_for_room
+from mvpose_jax.data.synthetic.generate import annotate_frame, frame_keys, render_scene
+from mvpose_jax.data.synthetic.preview import contact_sheet
+from mvpose_jax.data.synthetic.primitives import Primitives, Scene
+from mvpose_jax.data.synthetic.render import check_rig_for_room
 from mvpose_jax.data.types import MultiViewFrame, Person3D
+from mvpose_jax.files import write_json_atomic
 from mvpose_jax.geometry import Rig
 from mvpose_jax.skeleton import JOINT_NAMES, LHIP, RHIP
 
@@ -51,7 +31,12 @@ def _room_points(rig: Rig, p: Person3D) -> np.ndarray:
 
 
 def estimate_floor(skeletons_room: list[np.ndarray], valid: list[np.ndarray]) -> float:
-    """Floor height (mm) of MVOR's room frame from annotated skeletons (see module docstring)."""
+    """Floor height (mm) of MVOR's room frame from annotated skeletons.
+
+    MVOR's files do not hold the floor: it is taken as the median hip height minus 930 mm
+    (the hip height of a standing 1.75 m person), kept at least 500 mm below every
+    annotated joint (without hips: 900 mm below the lowest joint, at most).
+    """
     hips, lowest = [], []
     for j, v in zip(skeletons_room, valid):
         if v[LHIP] or v[RHIP]:
@@ -142,7 +127,19 @@ def render_mvor(
     preview_frames: int = 3,
     progress: bool = True,
 ) -> Path:
-    """Renders the annotated frames of an MVOR annotation file (see the module docstring).
+    """Renders the annotated frames of an MVOR annotation file.
+
+    For every multi-view frame with 3D annotations, a synthetic room is built around the
+    file's rig (table at the room origin as in MVOR, a patient and equipment as in
+    :func:`scene.sample_scene`), the annotated skeletons become bodies
+    (:func:`body.build_body`, legs generated down to the floor) and the frame is rendered
+    with the sensor model. The output keeps the input's image ids, file names and 3D ground
+    truth (unchanged, missing joints still visibility 0) and holds the rendered 2D ground
+    truth. Missing joints are filled by :func:`body.fill_missing_joints` so that a whole
+    body can be drawn, and flagged, never passed off as annotations: every 3D and 2D entry
+    of such a person carries ``filled_joints`` (their names), their 3D visibility stays 0
+    and their 2D keypoints are left unannotated (0, 0, 0). The floor is
+    ``config.mvor.floor_z``, or :func:`estimate_floor` when that is NaN.
 
     Args:
       annotations: the input annotation JSON.
@@ -160,8 +157,6 @@ def render_mvor(
       ValueError: when the file cannot be read or parsed, has no 3D annotations, or a camera
         lies below the floor.
     """
-    from mvpose_jax.data.synthetic.preview import contact_sheet
-
     try:
         ds = load_mvor(annotations)
     except (OSError, UnicodeDecodeError) as err:
@@ -184,53 +179,8 @@ def render_mvor(
     sheet = []
     try:
         for i, fid in enumerate(tqdm(fids, desc="render-mvor", disable=not progress)):
-            rig = ds.rig_for(fid)
-            h, w = rig.image_size
-            if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
-                rig = cameras_lib.scale_rig(rig, int(cfg.image.width), int(cfg.image.height))
-            p3d = ds.persons3d(fid)
-            skels = [_room_points(rig, p) for p in p3d]
-            valid = [p.visibility > 0 for p in p3d]
-            floor = cfg.mvor.floor_z
-            if not np.isfinite(floor):
-                floor = estimate_floor(skels, valid)
-            centres = np.asarray(rig.cameras.center, np.float64)
-            for v, c in enumerate(centres):
-                if c[2] <= floor + 300.0:
-                    raise ValueError(
-                        f"render-mvor: frame {fid}: camera {v + 1} "
-                        f"(z = {c[2]:.0f} mm) is not above the floor "
-                        f"(z = {floor:.0f} mm)"
-                    )
-            rng, key = frame_keys(cfg.seed, i)
-            people = [(s, v, p.person_id, p.role) for s, v, p in zip(skels, valid, p3d)]
-            sample, filled = scene_from_skeletons(rng, cfg, rig, people, floor)
-            check_rig_for_room(rig, sample.scene.room)
-            rendered = render_scene(sample, rig, key, cfg)
-            ids = ds.image_ids_of(fid)
-            p2d, _ = annotate_frame(sample, rig, rendered, ids, cfg, keep_3d=p3d)
-            annotated = {p.person_id: f for p, f in zip(sample.persons, filled) if p.person_id >= 0}
-            for view in p2d:
-                for p in view:
-                    f = annotated.get(p.person_id)
-                    if f is not None and f.any():
-                        p.keypoints[f] = 0.0
-            for p, f in zip(p3d, filled[: len(p3d)]):
-                if f.any():
-                    filled_records[(fid, p.person_id)] = [JOINT_NAMES[k] for k in np.nonzero(f)[0]]
-            frame = MultiViewFrame(
-                frame_id=fid,
-                image_ids=ids,
-                day=ds.day_of(fid),
-                rig=rig,
-                color=rendered.color,
-                depth=rendered.depth,
-                persons2d=p2d,
-                persons3d=list(p3d),
-                images=[ds.images[k] for k in ids],
-            )
-            if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
-                frame.images = []
+            frame, filled = _render_frame(ds, fid, i, cfg)
+            filled_records.update(filled)
             writer.add(frame)
             if preview is not None and len(sheet) < preview_frames:
                 sheet.append(frame)
@@ -240,6 +190,60 @@ def render_mvor(
     if preview is not None:
         contact_sheet(sheet, preview, tile_width=preview_width)
     return path
+
+
+def _render_frame(ds, fid: str, index: int, cfg: ml_collections.ConfigDict):
+    """Frame ``fid`` of ``ds`` rendered (frame ``index`` of the output, for its random keys):
+    (the MultiViewFrame, {(frame id, person id): names of the filled joints})."""
+    rig = ds.rig_for(fid)
+    h, w = rig.image_size
+    if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
+        rig = cameras_lib.scale_rig(rig, int(cfg.image.width), int(cfg.image.height))
+    p3d = ds.persons3d(fid)
+    skels = [_room_points(rig, p) for p in p3d]
+    valid = [p.visibility > 0 for p in p3d]
+    floor = cfg.mvor.floor_z
+    if not np.isfinite(floor):
+        floor = estimate_floor(skels, valid)
+    centres = np.asarray(rig.cameras.center, np.float64)
+    for v, c in enumerate(centres):
+        if c[2] <= floor + 300.0:
+            raise ValueError(
+                f"render-mvor: frame {fid}: camera {v + 1} "
+                f"(z = {c[2]:.0f} mm) is not above the floor "
+                f"(z = {floor:.0f} mm)"
+            )
+    rng, key = frame_keys(cfg.seed, index)
+    people = [(s, v, p.person_id, p.role) for s, v, p in zip(skels, valid, p3d)]
+    sample, filled = scene_from_skeletons(rng, cfg, rig, people, floor)
+    check_rig_for_room(rig, sample.scene.room)
+    rendered = render_scene(sample, rig, key, cfg)
+    ids = ds.image_ids_of(fid)
+    p2d, _ = annotate_frame(sample, rig, rendered, ids, cfg, keep_3d=p3d)
+    annotated = {p.person_id: f for p, f in zip(sample.persons, filled) if p.person_id >= 0}
+    for view in p2d:
+        for p in view:
+            f = annotated.get(p.person_id)
+            if f is not None and f.any():
+                p.keypoints[f] = 0.0
+    records = {}
+    for p, f in zip(p3d, filled[: len(p3d)]):
+        if f.any():
+            records[(fid, p.person_id)] = [JOINT_NAMES[k] for k in np.nonzero(f)[0]]
+    frame = MultiViewFrame(
+        frame_id=fid,
+        image_ids=ids,
+        day=ds.day_of(fid),
+        rig=rig,
+        color=rendered.color,
+        depth=rendered.depth,
+        persons2d=p2d,
+        persons3d=list(p3d),
+        images=[ds.images[k] for k in ids],
+    )
+    if (w, h) != (int(cfg.image.width), int(cfg.image.height)):
+        frame.images = []
+    return frame, records
 
 
 def _add_filled_fields(path: Path, filled: dict[tuple[str, int], list[str]]) -> None:

@@ -1,16 +1,4 @@
-"""Clinician poses of an operating room, by forward kinematics with joint-angle limits.
-
-A pose is a set of angles (degrees) in a person's frame (forward f, left l, up u = room z):
-trunk pitch (forward lean), roll and twist; head pitch and yaw; per arm shoulder flexion
-(forward swing from hanging), abduction (sideways), elbow flexion and the direction of the
-elbow bend (0 = the forearm swings forward, positive = toward the body's midline); legs
-with a stride and a knee flexion. Body proportions follow standard anthropometric ratios of
-the body height H (hip joint 0.53 H, neck 0.84 H, upper arm 0.186 H, forearm 0.146 H, thigh
-0.245 H, shin 0.246 H).
-
-Pose kinds (the clinician repertoire): ``standing``, ``leaning`` (over the table),
-``reaching``, ``arms_raised``, ``arms_crossed``, ``bending`` and ``walking``.
-"""
+"""Clinician poses of an operating room, by forward kinematics with joint-angle limits."""
 
 from __future__ import annotations
 
@@ -18,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from mvpose_jax.data.synthetic.render import cross3
+from mvpose_jax.data.synthetic.primitives import cross3
 from mvpose_jax.skeleton import (
     HEAD,
     LELB,
@@ -62,7 +50,18 @@ _UP = np.array([0.0, 0.0, 1.0])
 
 @dataclasses.dataclass
 class PoseParams:
-    """Angles in degrees (see the module docstring) and a stride as a fraction of H."""
+    """Angles in degrees and a stride as a fraction of the body height H.
+
+    The angles are in a person's frame (forward f, left l, up u = room z): trunk pitch
+    (forward lean), roll and twist; head pitch and yaw; per arm shoulder flexion (forward
+    swing from hanging), abduction (sideways), elbow flexion and the direction of the elbow
+    bend (0 = the forearm swings forward, positive = toward the body's midline); legs with a
+    stride and a knee flexion. Body proportions follow standard anthropometric ratios of H
+    (hip joint 0.53 H, neck 0.84 H, upper arm 0.186 H, forearm 0.146 H, thigh 0.245 H, shin
+    0.246 H). The pose kinds (:data:`POSE_KINDS`, the clinician repertoire): ``standing``,
+    ``leaning`` (over the table), ``reaching``, ``arms_raised``, ``arms_crossed``,
+    ``bending`` and ``walking``.
+    """
 
     trunk_pitch: float = 0.0
     trunk_roll: float = 0.0

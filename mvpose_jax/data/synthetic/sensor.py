@@ -1,26 +1,4 @@
-"""A Kinect-like RGB-D sensor model applied to noise-free renders (JAX, jitted).
-
-Depth (structured-light sensor, after Khoshelham & Elberink 2012):
-
-* axial noise: Gaussian with standard deviation ``noise_coeff * z**2`` (z in mm; the
-  default 1.5e-6 gives about 13 mm at 3 m);
-* disparity quantisation: depth is converted to disparity ``d = f * b / z`` (focal f px,
-  baseline b mm), rounded to ``1 / subpixel`` pixel, and converted back, which makes steps
-  of about ``z**2 / (f * b * subpixel)`` (about 26 mm at 3 m);
-* missing readings (0): at silhouette edges (a jump of more than ``edge_jump_mm`` plus
-  ``edge_jump_rel * z`` to a 4-neighbour, dropped with probability ``edge_prob``), in the
-  projector's shadow (a band left of every foreground edge, as wide as the disparity
-  jump, up to ``shadow_max_px``), on
-  grazing surfaces (angle to the viewing ray above ``grazing_deg``), on dark or
-  IR-absorbing materials (albedo luminance below ``dark_luma``, or the material's own
-  dropout probability), and outside ``[min_range_mm, max_range_mm]``;
-
-Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, gamma
-encoding (:func:`gamma_encode`), additive noise of standard deviation ``noise_sigma``
-(triangular distribution, :func:`_triangular_rgb`) and 8-bit quantisation.
-
-Each effect is switched by the config (:func:`configs.synthetic.get_config`, ``sensor``).
-"""
+"""A Kinect-like RGB-D sensor model applied to noise-free renders (JAX, jitted)."""
 
 from __future__ import annotations
 
@@ -244,13 +222,35 @@ def apply_sensor(
 ):
     """Turns a noise-free render into sensor images.
 
+    Depth (structured-light sensor, after Khoshelham & Elberink 2012):
+
+    * axial noise: Gaussian with standard deviation ``noise_coeff * z**2`` (z in mm; the
+      default 1.5e-6 gives about 13 mm at 3 m);
+    * disparity quantisation: depth is converted to disparity ``d = f * b / z`` (focal f px,
+      baseline b mm), rounded to ``1 / subpixel`` pixel, and converted back, which makes steps
+      of about ``z**2 / (f * b * subpixel)`` (about 26 mm at 3 m);
+    * missing readings (0): at silhouette edges (a jump of more than ``edge_jump_mm`` plus
+      ``edge_jump_rel * z`` to a 4-neighbour, dropped with probability ``edge_prob``), in the
+      projector's shadow (a band left of every foreground edge, as wide as the disparity
+      jump, up to ``shadow_max_px``), on grazing surfaces (angle to the viewing ray above
+      ``grazing_deg``), on dark or IR-absorbing materials (albedo luminance below
+      ``dark_luma``, or the material's own dropout probability), and outside
+      ``[min_range_mm, max_range_mm]``.
+
+    Colour: per-view exposure gain (log-normal) and white balance, Gaussian blur, gamma
+    encoding (:func:`gamma_encode`), additive noise of standard deviation ``noise_sigma``
+    (triangular distribution, :func:`_triangular_rgb`) and 8-bit quantisation.
+
+    Each effect is switched by the config (``sensor`` of
+    :func:`~mvpose_jax.data.synthetic.config.get_config`).
+
     Args:
       key: a ``jax.random.key``.
       surface: shading of the render.
       depth: (V, H, W) float32 noise-free depth, mm (0 = nothing hit).
       focal_x: (V,) focal lengths in pixels (the disparity model uses them).
       cfg: the ``sensor`` config with ``depth`` and ``color`` sub-dicts (an ``enabled`` flag
-        each, plus the switches and parameters documented in the module).
+        each, plus the switches and parameters above).
 
     Returns:
       color (V, H, W, 3) uint8 RGB and depth (V, H, W) uint16 mm (0 = no reading).

@@ -1,13 +1,4 @@
-"""Surface attributes and shading of a ray-cast G-buffer (JAX, jitted).
-
-From the nearest hit of every pixel (:func:`render.cast`) this module recovers the surface
-normal analytically, the room-frame hit point, the albedo with a procedural texture, and a
-shaded linear-RGB colour: ambient light plus a few lights, each treated as a directional
-(Lambertian) light arriving from its position toward the lighting's focus point (the
-table), with intensity ``2 I / (1 + (r / falloff_mm)**2)`` for its distance r to that point.
-Directional lights keep shading cheap per pixel; no shadows (an operating room's ceiling
-lights are many and diffuse).
-"""
+"""Surface attributes and shading of a ray-cast G-buffer (JAX, jitted)."""
 
 from __future__ import annotations
 
@@ -17,7 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mvpose_jax.data.synthetic.render import BOX, GBuffer, Scene, _camera_local_maps, pad_primitives
+from mvpose_jax.data.synthetic.primitives import BOX, Scene, pad_primitives
+from mvpose_jax.data.synthetic.render import GBuffer, _camera_local_maps
 from mvpose_jax.geometry import Rig
 
 #: the most point lights a scene may have.
@@ -31,11 +23,17 @@ _ROOM_NORMALS = np.array(
 class Lighting:
     """Ambient level and point lights (room frame).
 
+    The shaded colour is ambient light plus a few lights, each treated as a directional
+    (Lambertian) light arriving from its position toward ``focus`` (the table), with
+    intensity ``2 I / (1 + (r / falloff_mm)**2)`` for its distance r to that point.
+    Directional lights keep shading cheap per pixel; there are no shadows (an operating
+    room's ceiling lights are many and diffuse).
+
     Attributes:
       ambient: scalar in [0, 1].
       positions: (K, 3) light positions, mm.
       intensities: (K,) light intensities.
-      falloff_mm: distance scale of the intensity falloff (see the module docstring).
+      falloff_mm: distance scale of the intensity falloff, mm.
       focus: (3,) room point the lights are aimed at, mm.
     """
 
@@ -102,6 +100,139 @@ def _texture(p, amp, period, seed):
     return 1.0 + amp * (0.7 * wr + 0.6 * (noise - 0.5))
 
 
+def _pixel_points(depth, focal, principal):
+    """Ray directions (dx, dy, 1) of every pixel and its camera-frame hit point (px, py, pz)."""
+    nviews, height, width = depth.shape
+    vv, uu = jnp.meshgrid(
+        jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
+    )
+    dx = (uu[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
+    dy = (vv[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
+    return dx, dy, (dx * depth, dy * depth, depth)
+
+
+def _primitive_fields(pidx, cam_from_world, shapes, materials, *, exact_normals):
+    """Per-pixel fields of the primitive hit, one (V, H, W) array each: with exact normals
+    the canonical map M (9) and o (3), L and kind first; always albedo (3), texture (2), IR
+    dropout, instance and part.
+
+    Args:
+      pidx: (V, H, W) index of the primitive hit (0 where none).
+      cam_from_world: (V, 4, 4).
+      shapes: the primitives' (kind, center, rotation, scale, half_length).
+      materials: their (albedo, texture, ir_dropout, instance, part).
+    """
+    kind, center, rotation, scale, half_length = shapes
+    albedo, texture, ir_dropout, instance, part = materials
+    nviews = pidx.shape[0]
+    nprim = kind.shape[0]
+    per_prim = [
+        albedo,
+        texture,
+        ir_dropout[:, None],
+        instance[:, None].astype(jnp.float32),
+        part[:, None].astype(jnp.float32),
+    ]
+    if exact_normals:
+        per_prim = [half_length[:, None], kind[:, None].astype(jnp.float32)] + per_prim
+    per_prim = jnp.broadcast_to(
+        jnp.concatenate(per_prim, axis=1)[None], (nviews, nprim, sum(x.shape[1] for x in per_prim))
+    )
+    if exact_normals:
+        m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
+        table = jnp.concatenate([m.reshape(nviews, nprim, 9), o, per_prim], axis=2)
+    else:
+        table = per_prim
+    # Gather every field separately from a small (V * P,) table: per-pixel arrays stay
+    # contiguous (structure of arrays), which XLA vectorises far better than rows.
+    flat = jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx
+    fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
+    return jax.lax.optimization_barrier([fields[k][flat] for k in range(table.shape[-1])])
+
+
+def _analytic_normals(row, p):
+    """Camera-frame normals (unnormalised) of the primitives hit at points ``p``, from the
+    first 14 fields of :func:`_primitive_fields`; returns (normal, the remaining fields)."""
+    px, py, pz = p
+    mm = row[:9]
+    q = [mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i] for i in range(3)]
+    hl = row[12]
+    is_box = row[13] == BOX
+    # Canonical gradients: capsule = q minus its closest axis point; box = face normal.
+    aq = [jnp.abs(c) for c in q]
+    bx = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
+    by = ~bx & (aq[1] >= aq[2])
+    bz = ~bx & ~by
+    gb = [jnp.where(b, jnp.sign(c), 0.0) for b, c in zip((bx, by, bz), q)]
+    gc = [q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl)]
+    g = [jnp.where(is_box, b, c) for b, c in zip(gb, gc)]
+    return [mm[i] * g[0] + mm[3 + i] * g[1] + mm[6 + i] * g[2] for i in range(3)], row[14:]
+
+
+def _depth_normals(p):
+    """Normals (unnormalised) from the depth image: the cross product of central differences
+    of the back-projected points ``p`` (wrong only across depth discontinuities)."""
+
+    def diff(c, axis):
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 1)
+        cp = jnp.pad(c, pad, mode="edge")
+        hi = jax.lax.slice_in_dim(cp, 2, cp.shape[axis], axis=axis)
+        lo = jax.lax.slice_in_dim(cp, 0, cp.shape[axis] - 2, axis=axis)
+        return hi - lo
+
+    du = [diff(c, 2) for c in p]
+    dv = [diff(c, 1) for c in p]
+    return [
+        du[1] * dv[2] - du[2] * dv[1],
+        du[2] * dv[0] - du[0] * dv[2],
+        du[0] * dv[1] - du[1] * dv[0],
+    ]
+
+
+def _facing_normals(n_prim, face, on_prim, rot, dx, dy, *, exact_normals):
+    """Unit camera-frame normals facing the camera and the cosine to the viewing ray."""
+    # Room faces are axis-aligned: the camera-frame normal of face f is a column of R.
+    rn = jnp.asarray(_ROOM_NORMALS)
+    n_room_w = [rn[:, j][face] for j in range(3)]
+    n_room = [sum(rot[:, i, j, None, None] * n_room_w[j] for j in range(3)) for i in range(3)]
+    if not exact_normals:
+        n_room = n_prim
+    n = [jnp.where(on_prim, a, b) for a, b in zip(n_prim, n_room)]
+    inv = jax.lax.rsqrt(jnp.maximum(n[0] ** 2 + n[1] ** 2 + n[2] ** 2, 1e-24))
+    n = [c * inv for c in n]
+    dinv = jax.lax.rsqrt(dx * dx + dy * dy + 1.0)
+    cos_view = -(n[0] * dx + n[1] * dy + n[2]) * dinv
+    flip = jnp.where(cos_view < 0, -1.0, 1.0)
+    n = [c * flip for c in n]
+    cos_view = jnp.abs(cos_view)
+    # Barriers make XLA materialise values used by several outputs once, instead of
+    # fusing (and recomputing) their whole producer chain into every consumer.
+    return jax.lax.optimization_barrier((n, cos_view))
+
+
+def _room_points(rot, cam_from_world, p_cam):
+    """Room-frame hit points (x, y, z arrays, mm) of camera-frame points ``p_cam``."""
+    rt = jnp.swapaxes(rot, -1, -2)
+    eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
+    pw = [
+        sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
+        for i in range(3)
+    ]
+    return jax.lax.optimization_barrier(pw)
+
+
+def _textured_albedo(row, on_prim, face, pidx, pw, room_albedo, room_texture):
+    """The (r, g, b) albedo at every hit point, with the procedural texture applied."""
+    ralb = jnp.moveaxis(room_albedo, -1, 0)
+    rtex = jnp.moveaxis(room_texture, -1, 0)
+    alb = [jnp.where(on_prim, row[c], ralb[c][face]) for c in range(3)]
+    tex = [jnp.where(on_prim, row[3 + c], rtex[c][face]) for c in range(2)]
+    seed = jnp.where(on_prim, pidx.astype(jnp.float32) * 0.37, face.astype(jnp.float32) * 1.3)
+    factor = _texture(pw, tex[0], jnp.maximum(tex[1], 1.0), seed)
+    return jax.lax.optimization_barrier([jnp.clip(a * factor, 0.0, 1.0) for a in alb])
+
+
 def _surface(
     depth,
     prim,
@@ -128,110 +259,27 @@ def _surface(
     *,
     exact_normals=True,
 ):
-    nviews, height, width = depth.shape
+    """The fields of :class:`Surface` (normals as three arrays) of a G-buffer, traced inside
+    the jitted stages; arguments: the G-buffer then :func:`shade_inputs`."""
     hit = depth > 0
     on_prim = prim >= 0
     pidx = jnp.maximum(prim, 0)
-    vv, uu = jnp.meshgrid(
-        jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
-    )
-    dx = (uu[None] - principal[:, 0, None, None]) / focal[:, 0, None, None]
-    dy = (vv[None] - principal[:, 1, None, None]) / focal[:, 1, None, None]
-    px, py, pz = dx * depth, dy * depth, depth
-    # Per (view, primitive) fields: with exact normals M (9) and o (3) of the canonical
-    # map, then L, kind; always albedo (3), texture (2), ir dropout, instance, part.
-    nprim = kind.shape[0]
-    per_prim = [
-        albedo,
-        texture,
-        ir_dropout[:, None],
-        instance[:, None].astype(jnp.float32),
-        part[:, None].astype(jnp.float32),
-    ]
-    if exact_normals:
-        per_prim = [half_length[:, None], kind[:, None].astype(jnp.float32)] + per_prim
-    per_prim = jnp.broadcast_to(
-        jnp.concatenate(per_prim, axis=1)[None], (nviews, nprim, sum(x.shape[1] for x in per_prim))
+    dx, dy, p_cam = _pixel_points(depth, focal, principal)
+    row = _primitive_fields(
+        pidx,
+        cam_from_world,
+        (kind, center, rotation, scale, half_length),
+        (albedo, texture, ir_dropout, instance, part),
+        exact_normals=exact_normals,
     )
     if exact_normals:
-        m, o = _camera_local_maps(cam_from_world, center, rotation, scale)
-        table = jnp.concatenate([m.reshape(nviews, nprim, 9), o, per_prim], axis=2)
+        n_prim, row = _analytic_normals(row, p_cam)
     else:
-        table = per_prim
-    # Gather every field separately from a small (V * P,) table: per-pixel arrays stay
-    # contiguous (structure of arrays), which XLA vectorises far better than rows.
-    flat = jnp.arange(nviews, dtype=jnp.int32)[:, None, None] * nprim + pidx
-    fields = jnp.moveaxis(table, -1, 0).reshape(table.shape[-1], nviews * nprim)
-    row = jax.lax.optimization_barrier([fields[k][flat] for k in range(table.shape[-1])])
-    if exact_normals:
-        mm = row[:9]
-        q = [
-            mm[3 * i] * px + mm[3 * i + 1] * py + mm[3 * i + 2] * pz + row[9 + i] for i in range(3)
-        ]
-        hl = row[12]
-        is_box = row[13] == BOX
-        row = row[14:]
-        # Canonical gradients: capsule = q minus its closest axis point; box = face normal.
-        aq = [jnp.abs(c) for c in q]
-        bx = (aq[0] >= aq[1]) & (aq[0] >= aq[2])
-        by = ~bx & (aq[1] >= aq[2])
-        bz = ~bx & ~by
-        gb = [jnp.where(b, jnp.sign(c), 0.0) for b, c in zip((bx, by, bz), q)]
-        gc = [q[0], q[1], q[2] - jnp.clip(q[2], -hl, hl)]
-        g = [jnp.where(is_box, b, c) for b, c in zip(gb, gc)]
-        n_prim = [mm[i] * g[0] + mm[3 + i] * g[1] + mm[6 + i] * g[2] for i in range(3)]
-    else:
-        # Normals from the depth image: the cross product of central differences of the
-        # back-projected points (wrong only across depth discontinuities).
-        def diff(c, axis):
-            pad = [(0, 0)] * 3
-            pad[axis] = (1, 1)
-            cp = jnp.pad(c, pad, mode="edge")
-            hi = jax.lax.slice_in_dim(cp, 2, cp.shape[axis], axis=axis)
-            lo = jax.lax.slice_in_dim(cp, 0, cp.shape[axis] - 2, axis=axis)
-            return hi - lo
-
-        du = [diff(c, 2) for c in (px, py, pz)]
-        dv = [diff(c, 1) for c in (px, py, pz)]
-        n_prim = [
-            du[1] * dv[2] - du[2] * dv[1],
-            du[2] * dv[0] - du[0] * dv[2],
-            du[0] * dv[1] - du[1] * dv[0],
-        ]
+        n_prim = _depth_normals(p_cam)
     rot = cam_from_world[:, :3, :3]
-    # Room faces are axis-aligned: the camera-frame normal of face f is a column of R.
-    rn = jnp.asarray(_ROOM_NORMALS)
-    n_room_w = [rn[:, j][face] for j in range(3)]
-    n_room = [sum(rot[:, i, j, None, None] * n_room_w[j] for j in range(3)) for i in range(3)]
-    if not exact_normals:
-        n_room = n_prim
-    n = [jnp.where(on_prim, a, b) for a, b in zip(n_prim, n_room)]
-    inv = jax.lax.rsqrt(jnp.maximum(n[0] ** 2 + n[1] ** 2 + n[2] ** 2, 1e-24))
-    n = [c * inv for c in n]
-    dinv = jax.lax.rsqrt(dx * dx + dy * dy + 1.0)
-    cos_view = -(n[0] * dx + n[1] * dy + n[2]) * dinv
-    flip = jnp.where(cos_view < 0, -1.0, 1.0)
-    n = [c * flip for c in n]
-    cos_view = jnp.abs(cos_view)
-    # Barriers make XLA materialise values used by several outputs once, instead of
-    # fusing (and recomputing) their whole producer chain into every consumer.
-    n, cos_view = jax.lax.optimization_barrier((n, cos_view))
-    # Room-frame hit point and normal (for texture and lights).
-    rt = jnp.swapaxes(rot, -1, -2)
-    eye = -jnp.einsum("vij,vj->vi", rt, cam_from_world[:, :3, 3])
-    p_cam = (px, py, pz)
-    pw = [
-        sum(rt[:, i, j, None, None] * p_cam[j] for j in range(3)) + eye[:, i, None, None]
-        for i in range(3)
-    ]
-    pw = jax.lax.optimization_barrier(pw)
-    ralb = jnp.moveaxis(room_albedo, -1, 0)
-    rtex = jnp.moveaxis(room_texture, -1, 0)
-    alb = [jnp.where(on_prim, row[c], ralb[c][face]) for c in range(3)]
-    tex = [jnp.where(on_prim, row[3 + c], rtex[c][face]) for c in range(2)]
-    seed = jnp.where(on_prim, pidx.astype(jnp.float32) * 0.37, face.astype(jnp.float32) * 1.3)
-    factor = _texture(pw, tex[0], jnp.maximum(tex[1], 1.0), seed)
-    alb = jax.lax.optimization_barrier([jnp.clip(a * factor, 0.0, 1.0) for a in alb])
+    n, cos_view = _facing_normals(n_prim, face, on_prim, rot, dx, dy, exact_normals=exact_normals)
+    pw = _room_points(rot, cam_from_world, p_cam)
+    alb = _textured_albedo(row, on_prim, face, pidx, pw, room_albedo, room_texture)
     lum = ambient
     for k in range(light_dir.shape[1]):
         lam = (
