@@ -58,7 +58,7 @@ def _load_mapping(path: Path) -> dict:
                 f"{path}: an OpenCV FileStorage file (%YAML:1.0) is not read; write the "
                 f"cameras with the keys of mvpose_jax.data.importer (K, dist, R or rvec, t)"
             )
-        import yaml  # PyYAML comes with flax and ml_collections
+        import yaml  # not a declared dependency (flax and ml_collections bring it): YAML only
 
         try:
             data = yaml.safe_load(text)
