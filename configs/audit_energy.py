@@ -18,14 +18,27 @@ def get_config(arg=None):
     c = multiview.get_config("chain_corpus")
     c.data.split = "val"  # the variants are compared on validation rigs
     c.max_frames = 0
+    vis = dict(depth_mode="visibility", occlusion_m=0.3, depth_missing_m=0.05)
+    undo = ((3, 150.0), (5, 60.0), (7, 20.0), (7, 6.0))  # later stages reach 19.8 cm > 15
     c.variants = ml_collections.ConfigDict(
         {
             "paper": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy={}),
+            "reach40": dict(
+                lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=dict(dt_reach_px=40.0)
+            ),
+            "visibility": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=vis),
+            "reach40_vis": dict(
+                lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=dict(vis, dt_reach_px=40.0)
+            ),
+            "reach40_vis_undo": dict(
+                lambdas=(2.0, 0.5), schedule=undo, energy=dict(vis, dt_reach_px=40.0)
+            ),
         }
     )
     if arg == "smoke":
         c.max_frames = 2
-        c.variants.paper.schedule = ((3, 500.0), (3, 100.0))
+        for v in c.variants.values():
+            v.schedule = ((3, 500.0), (3, 100.0))
     elif arg not in (None, ""):
         raise ValueError(f"configs/audit_energy.py: unknown variant {arg!r}")
     return c

@@ -71,11 +71,13 @@ def audit_frame(
     config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
     support=None,
     fixed: tuple[int, ...] = FIXED_JOINTS,
+    pad_to: int = 8,
 ) -> EnergyAudit:
     """Audits the refinement of one frame's skeletons that have a matched truth.
 
     The stages run one at a time (each from the previous one's joints, which is what the
-    schedule does in one call), so every stage's joints are kept.
+    schedule does in one call), so every stage's joints are kept. Skeletons are padded to a
+    multiple of ``pad_to`` so that frames with different counts share compiled programs.
 
     Args:
       init: (N, J, 3) initial skeletons, room mm; init_valid: (N, J) bool.
@@ -95,15 +97,17 @@ def audit_frame(
         raise ValueError(f"audit_frame: {n} skeletons but {truth.shape[0]} truths")
     lam = jnp.asarray(lambdas, jnp.float32)
     mu = None if part_lengths is None else jnp.asarray(part_lengths, jnp.float32)
+    size = max(pad_to, -(-n // pad_to) * pad_to)
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])
     stages = [init]
-    x, v = init, init_valid
+    x, v = pad(init), pad(init_valid)
     for k, step in schedule:
         res = refine_batch(
             x, v, maps, rig, lam, part_lengths=mu, schedule=((k, step),), config=config, fixed=fixed
         )
         x = np.asarray(res.joints, np.float32)
         v = np.ones_like(v)
-        stages.append(x)
+        stages.append(x[:n])
     stage_joints = np.stack(stages)
     free = np.array([j not in fixed for j in range(NUM_JOINTS)])
     scored = truth_valid & free
@@ -118,8 +122,8 @@ def audit_frame(
         ("initial", stage_joints[0]),
         ("solution", stage_joints[-1]),
     ):
-        t = jax.device_get(_terms_batch(jnp.asarray(joints), maps, rig, lam, mu, config))
-        terms[name] = {k: np.asarray(val, np.float64) for k, val in t.items()}
+        t = jax.device_get(_terms_batch(jnp.asarray(pad(joints)), maps, rig, lam, mu, config))
+        terms[name] = {k: np.asarray(val, np.float64)[:n] for k, val in t.items()}
     total = {k: sum(t.values()) for k, t in terms.items()}
     return EnergyAudit(
         energy_truth=total["truth"],
