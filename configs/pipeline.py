@@ -7,7 +7,10 @@
     python -m experiments.crossval --config=configs/pipeline.py [--config.data.annotations=...]
 
 ``data.train_days`` fits the prior and the part lengths on those days and tests on the
-others (or on ``data.days``); without it ``models.prior`` must name a forest file.
+others (or on ``data.days``); without it the prior is ``models.prior`` (by default the
+shipped forest, ``mvpose_jax/assets/prior_rgbd``, fitted by ``experiments/fit_prior.py`` on
+the shipped detector's and 3DPS's skeletons) and the part lengths the refinement's
+defaults, so a recording without any annotation runs as it is.
 Variants: ``configs/pipeline.py:smoke`` (a few frames, small refinement schedule and forest).
 """
 
@@ -34,7 +37,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.models = ml_collections.ConfigDict()
     c.models.detector = "assets/detector_rgbd"
     c.models.pictorial = "assets/pictorial_rgbd"
-    c.models.prior = ""  # a forest file (AutoContextForest.save); "" = fit on data.train_days
+    # The prior's forest (AutoContextForest.save) when no data.train_days are given (with
+    # them it is fitted on those days); the shipped one belongs to the shipped detector + 3DPS.
+    c.models.prior = "assets/prior_rgbd/forest.skops"
 
     c.stages = ml_collections.ConfigDict()
     c.stages.prior = True

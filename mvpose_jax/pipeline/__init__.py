@@ -7,13 +7,20 @@
 * :mod:`~mvpose_jax.pipeline.results` — :func:`run_dataset` / :func:`run_batch` (durable,
   resumable), the result files (:func:`export_predictions`) and their scores
   (:func:`evaluate_records`, :func:`format_report`).
+* :mod:`~mvpose_jax.pipeline.assets` — model paths (:func:`resolve_asset`) and what a
+  shipped prior was fitted with (:func:`prior_model_mismatch`).
 * :mod:`~mvpose_jax.pipeline.training` — :func:`fit_prior` and :func:`gt_part_lengths` from
   training results.
 
 The stages, the result format and the runner are described in docs/pipeline.md.
 """
 
-from mvpose_jax.pipeline.assets import resolve_asset
+from mvpose_jax.pipeline.assets import (
+    PROVENANCE_NAME,
+    asset_digest,
+    prior_model_mismatch,
+    resolve_asset,
+)
 from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
 from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open_dataset, sub_rig
 from mvpose_jax.pipeline.results import (
@@ -32,6 +39,7 @@ from mvpose_jax.pipeline.results import (
 from mvpose_jax.pipeline.training import fit_prior, gt_part_lengths, prior_training_set
 
 __all__ = [
+    "PROVENANCE_NAME",
     "RESULTS_NAME",
     "STAGES",
     "FrameInput",
@@ -39,6 +47,7 @@ __all__ = [
     "ResultsWriter",
     "RunSummary",
     "StageTimes",
+    "asset_digest",
     "check_frame",
     "collect_results",
     "evaluate_records",
@@ -48,6 +57,7 @@ __all__ = [
     "gt_part_lengths",
     "load_frame",
     "open_dataset",
+    "prior_model_mismatch",
     "prior_training_set",
     "read_results",
     "resolve_asset",

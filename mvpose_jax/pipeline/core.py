@@ -80,7 +80,9 @@ class Pipeline:
         ``refine.part_lengths`` of the config, else the refinement's built-in defaults.
       mesh: the device mesh of the batched stages (default: all local devices).
 
-    Call :meth:`run` on a list of frames; :meth:`run_one` on one.
+    Call :meth:`run` on a list of frames; :meth:`run_one` on one. ``model_paths`` says which
+    file each model ("detector", "pictorial", "prior") was loaded from (None for one passed
+    in or set later).
     """
 
     def __init__(
@@ -113,8 +115,12 @@ class Pipeline:
     # ------------------------------------------------------------------ models
     def _load_models(self, detector, pictorial_params, forest, part_lengths):
         cfg = self.config
+        # Where each model came from (None: passed in as an object), e.g. to check that a
+        # saved prior was fitted on this detector's skeletons (prior_model_mismatch).
+        self.model_paths = {"detector": None, "pictorial": None, "prior": None}
         if detector is None:
-            detector, det_cfg = det_mod.load_detector(resolve_asset(cfg.models.detector))
+            self.model_paths["detector"] = resolve_asset(cfg.models.detector)
+            detector, det_cfg = det_mod.load_detector(self.model_paths["detector"])
         else:
             detector, det_cfg = detector
         self.detector_config = det_cfg
@@ -124,7 +130,8 @@ class Pipeline:
         detector.eval()
         self._det_graph, self._det_state = nnx.split(detector)
         if pictorial_params is None:
-            pictorial_params, _ = ps_mod.load_params(resolve_asset(cfg.models.pictorial))
+            self.model_paths["pictorial"] = resolve_asset(cfg.models.pictorial)
+            pictorial_params, _ = ps_mod.load_params(self.model_paths["pictorial"])
         self.pictorial_params = pictorial_params
         # The score maps' geometry is the detector's: override the input scale, keep the
         # rest of the parameters' own inference settings unless the config changes them.
@@ -145,7 +152,8 @@ class Pipeline:
         self.forest = None
         if self.use_prior:
             if forest is None and cfg.models.prior:
-                forest = AutoContextForest.load(resolve_asset(cfg.models.prior))
+                self.model_paths["prior"] = resolve_asset(cfg.models.prior)
+                forest = AutoContextForest.load(self.model_paths["prior"])
             self.forest = forest
 
     def fingerprint(self, **run_kwargs) -> str:
@@ -178,6 +186,7 @@ class Pipeline:
         if forest is not None and not forest.is_fitted:
             raise ValueError("set_forest: the forest is not fitted")
         self.forest = forest
+        self.model_paths["prior"] = None
 
     def set_part_lengths(self, part_lengths) -> None:
         """Replaces the refinement's mean part lengths: (9,) mm, one per ``TREE_EDGES`` edge

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import zipfile
 
 import numpy as np
 import skops.io as sio
@@ -331,7 +332,11 @@ class AutoContextForest:
         return path.with_name(path.name + ".json")
 
     def save(self, path) -> pathlib.Path:
-        """Writes ``path`` (skops) and ``path.json`` (hyper-parameters, feature layout)."""
+        """Writes ``path`` (skops) and ``path.json`` (hyper-parameters, feature layout).
+
+        The skops archive is deflate-compressed: most of an uncompressed one is its JSON
+        schema, which compresses well (sizes in docs/prior_fusion.md).
+        """
         if not self.is_fitted:
             raise ValueError("AutoContextForest.save: the model is not fitted")
         path = pathlib.Path(path)
@@ -343,7 +348,12 @@ class AutoContextForest:
             "feature_layout": self.feature_layout(),
         }
         for target, write in (
-            (path, lambda p: sio.dump(list(self.layers_), p)),
+            (
+                path,
+                lambda p: sio.dump(
+                    list(self.layers_), p, compression=zipfile.ZIP_DEFLATED, compresslevel=9
+                ),
+            ),
             (self._sidecar(path), lambda p: p.write_text(json.dumps(meta, indent=1))),
         ):
             tmp = target.with_name(target.name + ".tmp")
