@@ -31,7 +31,9 @@ def run_script(
     run: Callable, default_config: str, default_workdir: str | None, workdir_help: str
 ) -> None:
     """The command line of an experiment: ``--config`` (a config file, locked) and
-    ``--workdir``; calls ``run(config, workdir)`` under ``absl.app``."""
+    ``--workdir``; calls ``run(config, workdir)`` under ``absl.app``. A run in which every
+    frame failed (:class:`mvpose_jax.pipeline.FramesFailedError`) prints its first error and
+    exits with status 1."""
     config = config_flags.DEFINE_config_file("config", default_config, lock_config=True)
     workdir = flags.DEFINE_string("workdir", default_workdir, workdir_help)
 
@@ -40,7 +42,11 @@ def run_script(
             raise app.UsageError(f"unexpected arguments {argv[1:]}")
         runtime.configure()  # CPU-only: no accelerator probe; persistent compilation cache
         logging.set_verbosity(logging.WARNING)  # checkpoint-library chatter
-        run(config.value, workdir.value)
+        try:
+            run(config.value, workdir.value)
+        except pipeline.FramesFailedError as exc:
+            # Not a bug to trace but a run without results: the first error, exit status 1.
+            raise SystemExit(f"error: {exc}") from None
 
     app.run(main)
 
@@ -73,12 +79,31 @@ def load_config(path, variant: str | None = None):
     return mod.get_config(variant)
 
 
-def load_dataset(data_cfg):
-    """The configured MVOR-layout dataset, generating the synthetic one when needed."""
+def load_dataset(data_cfg, *, images: bool = True):
+    """The configured MVOR-layout dataset, generating the synthetic one when needed.
+
+    Args:
+      data_cfg: ``annotations`` ("" = the synthetic dataset of ``synthetic``), ``root``
+        ("" = two levels above the annotation file, MVOR's layout), ``days``.
+      images: whether the caller reads images; True checks the image root now (a root
+        without the images' ``dayN/camM/{color,depth}`` folders is refused, naming the
+        folder looked for), False opens the annotations without checking it (for
+        experiments that read the ground truth only).
+    """
     if data_cfg.annotations:
         ann = pathlib.Path(data_cfg.annotations)
         root = pathlib.Path(data_cfg.root) if data_cfg.root else ann.parent.parent
-        ds = load_mvor(ann, root=root)
+        ds = load_mvor(ann, root=root, check_root=False)
+        if images:
+            try:
+                ds.check_root()
+            except ValueError as exc:
+                if data_cfg.root:
+                    raise
+                raise ValueError(
+                    f"{exc} (data.root is not set, so the image root was taken as {root}, "
+                    "two levels above the annotation file; set data.root)"
+                ) from None
     else:
         syn = data_cfg.synthetic
         out = pathlib.Path(syn.out)
@@ -95,7 +120,7 @@ def load_dataset(data_cfg):
                 if key in scfg:
                     scfg[key] = value
             ann = pathlib.Path(generate_dataset(out, scfg))
-        ds = load_mvor(ann, root=ann.parent.parent)
+        ds = load_mvor(ann, root=ann.parent.parent, check_root=images)
     if data_cfg.days:
         ds = ds.split(list(data_cfg.days))
     return ds
@@ -142,7 +167,7 @@ def short_metrics(m: dict) -> dict:
     """Metrics without the long per-prediction lists (kept in the evaluate outputs)."""
     out = dict(m)
     for key in ("detect3d", "detect3d_initial"):
-        if key in out:
+        if out.get(key) is not None:
             out[key] = {
                 k: v
                 for k, v in out[key].items()
@@ -160,6 +185,24 @@ def build_pipeline(config, **models):
     return pl
 
 
+def prior_mismatch(pl) -> list[str]:
+    """Lines on the pipeline's models that its loaded prior was not fitted with (a forest
+    judges the skeletons of the chain it was fitted on; ``experiments/fit_prior.py`` refits
+    the shipped one); empty when they agree or when it cannot tell."""
+    paths = pl.model_paths
+    if paths["prior"] is None:
+        return []
+    models = {k: paths[k] for k in ("detector", "pictorial") if paths[k] is not None}
+    lines = pipeline.prior_model_mismatch(paths["prior"], **models)
+    if lines:
+        lines.append(
+            f"the prior {paths['prior']} may misjudge these skeletons: refit it "
+            "(python -m experiments.fit_prior --config=configs/fit_prior.py) or give "
+            "data.train_days"
+        )
+    return lines
+
+
 def train_and_test(
     pl, train_ds, test_ds, workdir, config, *, progress: bool = True, train_dir=None
 ) -> dict:
@@ -174,14 +217,33 @@ def train_and_test(
       train_dir: where the training frames' single-view skeletons are (or go): a results
         folder of runs with ``prior=False, refine=False``; default ``workdir/train``. Frames
         already there are reused, so folds of a cross-validation share one pass.
+
+    Returns:
+      :func:`mvpose_jax.pipeline.evaluate_records`'s metrics (None where the test frames
+      lack the truth) with ``run`` (timings, counts, failed frames, where the prior came
+      from), ``stage_seconds`` and ``skipped_stages``. Failed frames are counted on stdout
+      with the file that lists their errors.
+
+    Raises:
+      mvpose_jax.pipeline.FramesFailedError: every training or every test frame failed.
     """
     workdir = pathlib.Path(workdir)
     train_dir = workdir / "train" if train_dir is None else pathlib.Path(train_dir)
     info = {}
     prior_ok = True
     t0 = time.perf_counter()
+    if train_ds is None and pl.use_prior:
+        info["prior"] = pl.model_paths["prior"] or "given"
+        info["prior_notes"] = prior_mismatch(pl)
+        for line in info["prior_notes"]:
+            print(f"[pipeline] note: {line}")
     if train_ds is not None and pl.use_prior:
-        pipeline.run_dataset(pl, train_ds, train_dir, progress=progress, prior=False, refine=False)
+        s = pipeline.run_dataset(
+            pl, train_ds, train_dir, progress=progress, prior=False, refine=False
+        )
+        if s.frames_failed:
+            print(f"[pipeline] training frames: {s.failure_note()}")
+        info["train_frames_failed"] = s.frames_failed
         distributed.barrier("train_skeletons")  # every process's share is on disk
         wanted = set(train_ds.frame_ids)
         train_recs = [r for r in pipeline.collect_results(train_dir) if r["frame_id"] in wanted]
@@ -190,6 +252,7 @@ def train_and_test(
                 train_recs, train_ds, config.prior.forest
             )
             pl.set_forest(forest)
+            info["prior"] = f"fitted on {len(train_ds)} training frames"
         except ValueError as exc:
             # Documented degradation: a training set the forest cannot learn from (no
             # skeletons, or only one class) runs the test frames without the prior.
@@ -197,7 +260,10 @@ def train_and_test(
             print(f"[pipeline] prior not trained, test frames run without it: {exc}")
             prior_ok = False
     if train_ds is not None and pl.use_refine and not len(config.refine.part_lengths):
-        pl.set_part_lengths(pipeline.gt_part_lengths(train_ds))
+        if pipeline.truth_present(train_ds)["3d"]:
+            pl.set_part_lengths(pipeline.gt_part_lengths(train_ds))
+        else:
+            print("[pipeline] the training frames have no 3D truth: default part lengths")
         info["part_lengths_mm"] = pl.part_lengths.round(1).tolist()
     info["seconds_train"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -211,6 +277,12 @@ def train_and_test(
     info["frames_resumed"] = summary.frames_done_before
     records = pipeline.collect_results(workdir)
     metrics = pipeline.evaluate_records(test_ds, records, workdir)
+    if metrics["num_failed_frames"]:
+        first = next(r for r in records if r["frame_id"] == metrics["failed_frames"][0])
+        print(
+            f"[pipeline] {pipeline.failure_line(metrics)}; first, frame {first['frame_id']}: "
+            f"{first['error']}"
+        )
     metrics["run"] = info
     metrics["stage_seconds"] = dict(pl.times.seconds)
     metrics["skipped_stages"] = dict(pl.skipped)
@@ -225,7 +297,8 @@ def make_figures(
     """Figures of a run: projections into every view, a 3D plot, the PR curve.
 
     Frames drawn: the first ``num_frames`` (in frame-id order) that have both predictions and
-    ground truth, else the first ones with predictions.
+    ground truth, then ones with predictions, then any that ran (a recording without truth
+    or without detections still shows its views).
 
     Returns:
       The paths written.
@@ -234,6 +307,7 @@ def make_figures(
     ok = [r for r in sorted(records, key=lambda r: r["frame_id"]) if "error" not in r]
     chosen = [r for r in ok if r["skeletons"] and dataset.persons3d(r["frame_id"])]
     chosen += [r for r in ok if r["skeletons"] and r not in chosen]
+    chosen += [r for r in ok if r not in chosen]
     paths = []
     for rec in chosen[:num_frames]:
         fid = rec["frame_id"]
@@ -241,8 +315,8 @@ def make_figures(
         fi = pipeline.load_frame(dataset, fid)
         sk = np.array(
             [np.reshape(s["keypoints3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]
-        )
-        valid = np.array([s["valid"] for s in rec["skeletons"]], bool)
+        ).reshape(-1, NUM_JOINTS, 3)
+        valid = np.array([s["valid"] for s in rec["skeletons"]], bool).reshape(-1, NUM_JOINTS)
         uv, vis = viz.project_skeletons(rig, sk, valid)
         images = [None] * rig.num_views
         for k, v in enumerate(fi.views):
@@ -271,7 +345,7 @@ def make_figures(
             allj,
             allv,
             colors=colors,
-            labels=labels,
+            labels=labels or None,  # nothing to draw: no legend
             styles=styles,
             rig=rig,
             title=f"frame {fid} (room frame)",

@@ -4,7 +4,12 @@
         --config.data.annotations=DIR/annotations/mvor.json [--config.data.root=DIR] \
         [--config.data.train_days=1] [--config.output=outputs/pipeline]
 
-Interrupted runs continue where they stopped (``results.jsonl`` in the output folder).
+Without ``data.train_days`` the shipped prior and the refinement's default part lengths are
+used, so a recording without annotations (``python -m mvpose_jax.data.importer``) runs as
+it is; metrics are computed where the dataset has the truth they need. Interrupted runs
+continue where they stopped (``results.jsonl`` in the output folder); failed frames are
+counted and listed in ``errors.json``, and a run in which every frame failed exits with
+status 1 and its first error.
 """
 
 import pathlib
@@ -19,9 +24,12 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     """``experiments/run_pipeline.py``: the pipeline on ``config.data`` with metrics.
 
     With ``data.train_days`` set, the prior and part lengths are fitted on those days and
-    the remaining days (or ``data.days``) are the test frames; otherwise the shipped
-    models are used as they are (``models.prior`` must then name a forest, or the prior is
-    skipped when ``stages.prior`` is False).
+    the remaining days (or ``data.days``) are the test frames; otherwise the models of
+    ``config.models`` are used as they are (by default the shipped ones, prior included).
+
+    Raises:
+      mvpose_jax.pipeline.FramesFailedError: every frame failed (the command line prints
+        the first error and exits with status 1).
     """
     distributed.initialize_distributed(config.distributed)
     workdir = pathlib.Path(workdir or config.output)

@@ -5,7 +5,8 @@
 * :mod:`~mvpose_jax.pipeline.core` — :class:`Pipeline` (detector → pictorial structures →
   prior → fusion → refinement) and :func:`score_map_energy_config`.
 * :mod:`~mvpose_jax.pipeline.results` — :func:`run_dataset` / :func:`run_batch` (durable,
-  resumable), the result files (:func:`export_predictions`) and their scores
+  resumable; :class:`FramesFailedError` when no frame has a result), the result files
+  (:func:`export_predictions`) and their scores where the dataset has truth
   (:func:`evaluate_records`, :func:`format_report`).
 * :mod:`~mvpose_jax.pipeline.assets` — model paths (:func:`resolve_asset`) and what a
   shipped prior was fitted with (:func:`prior_model_mismatch`).
@@ -24,25 +25,32 @@ from mvpose_jax.pipeline.assets import (
 from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
 from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open_dataset, sub_rig
 from mvpose_jax.pipeline.results import (
+    ERRORS_NAME,
     RESULTS_NAME,
+    FramesFailedError,
     ResultsWriter,
     RunSummary,
     collect_results,
     evaluate_records,
     export_predictions,
+    failure_line,
     format_report,
+    latest_records,
     read_results,
     results_path,
     run_batch,
     run_dataset,
+    truth_present,
 )
 from mvpose_jax.pipeline.training import fit_prior, gt_part_lengths, prior_training_set
 
 __all__ = [
+    "ERRORS_NAME",
     "PROVENANCE_NAME",
     "RESULTS_NAME",
     "STAGES",
     "FrameInput",
+    "FramesFailedError",
     "Pipeline",
     "ResultsWriter",
     "RunSummary",
@@ -52,9 +60,11 @@ __all__ = [
     "collect_results",
     "evaluate_records",
     "export_predictions",
+    "failure_line",
     "fit_prior",
     "format_report",
     "gt_part_lengths",
+    "latest_records",
     "load_frame",
     "open_dataset",
     "prior_model_mismatch",
@@ -66,4 +76,5 @@ __all__ = [
     "run_dataset",
     "score_map_energy_config",
     "sub_rig",
+    "truth_present",
 ]

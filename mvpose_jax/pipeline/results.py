@@ -19,20 +19,39 @@ from mvpose_jax.pipeline.core import STAGES, Pipeline
 from mvpose_jax.pipeline.frames import load_frame
 
 __all__ = [
+    "ERRORS_NAME",
     "RESULTS_NAME",
+    "FramesFailedError",
     "ResultsWriter",
     "RunSummary",
     "collect_results",
     "evaluate_records",
     "export_predictions",
+    "failure_line",
     "format_report",
+    "latest_records",
     "read_results",
     "results_path",
     "run_batch",
     "run_dataset",
+    "truth_present",
 ]
 
 RESULTS_NAME = "results.jsonl"
+#: the failed frames of a run and their errors, written by :func:`evaluate_records`.
+ERRORS_NAME = "errors.json"
+
+
+class FramesFailedError(RuntimeError):
+    """Every frame of a run failed: there is no result to evaluate.
+
+    Attributes:
+      summary: the :class:`RunSummary` of the run (None when raised on results read back).
+    """
+
+    def __init__(self, message: str, summary: RunSummary | None = None):
+        super().__init__(message)
+        self.summary = summary
 
 
 def read_results(path) -> tuple[list[dict], int]:
@@ -69,14 +88,23 @@ class ResultsWriter:
     """Appends one JSON line per finished frame, durably (flush + fsync per line).
 
     Opening an existing file keeps its complete lines and cuts a torn last line, so a run
-    killed at any point resumes from exactly the frames it had finished.
+    killed at any point resumes from exactly the frames it had finished. A frame whose
+    latest line is an error (``{"frame_id", "error"}``) is not finished: a resumed run tries
+    it again, and a later result supersedes the error line (:func:`latest_records`).
+
+    Attributes:
+      done: ids of the frames with a result.
+      failed: id → error text of the frames whose latest line is an error.
     """
 
     def __init__(self, path):
         self.path = pathlib.Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         records, good = read_results(self.path)
-        self.done = {r["frame_id"] for r in records}
+        self.done: set[str] = set()
+        self.failed: dict[str, str] = {}
+        for rec in records:
+            self._note(rec)
         if self.path.exists() and self.path.stat().st_size != good:
             with open(self.path, "r+b") as f:
                 f.truncate(good)
@@ -84,12 +112,21 @@ class ResultsWriter:
                 os.fsync(f.fileno())
         self._f = open(self.path, "ab")
 
+    def _note(self, rec: dict) -> None:
+        fid = rec["frame_id"]
+        if "error" in rec:
+            if fid not in self.done:
+                self.failed[fid] = str(rec["error"])
+        else:
+            self.done.add(fid)
+            self.failed.pop(fid, None)
+
     def write(self, record: dict) -> None:
         line = json.dumps(record, separators=(",", ":")).encode() + b"\n"
         self._f.write(line)
         self._f.flush()
         os.fsync(self._f.fileno())
-        self.done.add(record["frame_id"])
+        self._note(record)
 
     def close(self) -> None:
         if not self._f.closed:
@@ -104,7 +141,18 @@ class ResultsWriter:
 
 @dataclasses.dataclass
 class RunSummary:
-    """What a batch run did."""
+    """What a batch run did.
+
+    Attributes:
+      results_path: the results file.
+      frames_total: frames asked for.
+      frames_done_before: of those, frames with a result before the run.
+      frames_run: frames this run tried.
+      seconds: wall-clock time of the run.
+      errors: (frame id, error) of the frames that failed in this run.
+      frames_failed: frames asked for whose latest record is an error, after the run.
+      first_error: (frame id, error) of the first of those in input order, or None.
+    """
 
     results_path: str
     frames_total: int
@@ -112,6 +160,18 @@ class RunSummary:
     frames_run: int
     seconds: float
     errors: list = dataclasses.field(default_factory=list)
+    frames_failed: int = 0
+    first_error: tuple[str, str] | None = None
+
+    def failure_note(self) -> str:
+        """One line on the failed frames ("" when none failed)."""
+        if not self.frames_failed:
+            return ""
+        fid, err = self.first_error
+        return (
+            f"{self.frames_failed} of {self.frames_total} frames failed; first, frame {fid}: "
+            f'{err} (every error: the lines with an "error" key in {self.results_path})'
+        )
 
 
 def run_batch(
@@ -141,9 +201,14 @@ def run_batch(
       max_frames: stop after this many newly processed frames (None = all).
       on_error: "raise" stops at the first failing frame (finished frames stay written);
         "record" writes ``{"frame_id", "error"}`` for a frame that fails to load and goes on.
+        Frames whose latest line is an error are tried again.
 
     Returns:
-      A :class:`RunSummary`.
+      A :class:`RunSummary` (``frames_failed`` and ``failure_note()`` say what failed).
+
+    Raises:
+      FramesFailedError: no frame of ``frame_ids`` has a result and some failed; the
+        message holds the first error and names the results file.
     """
     if on_error not in ("raise", "record"):
         raise ValueError(f"run_batch: on_error must be 'raise' or 'record', got {on_error!r}")
@@ -177,9 +242,29 @@ def run_batch(
         finally:
             if bar is not None:
                 bar.close()
-    return RunSummary(
-        str(results_path), len(frame_ids), before, run, time.perf_counter() - t0, errors
+        failed = [(f, writer.failed[f]) for f in frame_ids if f in writer.failed]
+        succeeded = len(writer.done & set(frame_ids))
+    summary = RunSummary(
+        str(results_path),
+        len(frame_ids),
+        before,
+        run,
+        time.perf_counter() - t0,
+        errors,
+        frames_failed=len(failed),
+        first_error=failed[0] if failed else None,
     )
+    if failed and not succeeded:
+        fid, err = failed[0]
+        untried = len(frame_ids) - len(failed)
+        raise FramesFailedError(
+            f"no frame has a result: {len(failed)} of {len(frame_ids)} frames failed"
+            + (f" and {untried} were not run" if untried else "")
+            + f". First error, frame {fid}: {err} (every error: the lines with an "
+            f'"error" key in {results_path})',
+            summary,
+        )
+    return summary
 
 
 def _load_frames(ids, load, writer: ResultsWriter, errors: list, on_error: str):
@@ -292,19 +377,30 @@ def results_path(
     return pathlib.Path(out_dir) / name
 
 
+def latest_records(records: Iterable[dict]) -> list[dict]:
+    """One record per frame, in first-appearance order: the first result of a frame, else
+    its latest error line (a frame that failed and then ran has its result)."""
+    best: dict[str, dict] = {}
+    for rec in records:
+        fid = rec["frame_id"]
+        if fid not in best or "error" in best[fid]:
+            best[fid] = rec
+    return list(best.values())
+
+
 def collect_results(out_dir) -> list[dict]:
     """All complete records of every results file in ``out_dir``, sorted by frame id.
 
-    A frame written by several files (a run repeated with another process count) is taken
-    once, from the first file in name order.
+    One record per frame (:func:`latest_records` over the files in name order): a frame
+    written by several files (a run repeated with another process count) is taken from the
+    first that has a result for it.
     """
-    seen, out = set(), []
-    for p in sorted(pathlib.Path(out_dir).glob("results*.jsonl")):
-        for rec in read_results(p)[0]:
-            if rec["frame_id"] not in seen:
-                seen.add(rec["frame_id"])
-                out.append(rec)
-    return sorted(out, key=lambda r: r["frame_id"])
+    records = [
+        rec
+        for p in sorted(pathlib.Path(out_dir).glob("results*.jsonl"))
+        for rec in read_results(p)[0]
+    ]
+    return sorted(latest_records(records), key=lambda r: r["frame_id"])
 
 
 def run_dataset(
@@ -339,6 +435,10 @@ def run_dataset(
 
     Returns:
       The :class:`RunSummary` of this process.
+
+    Raises:
+      FramesFailedError: none of this process's frames has a result and some failed (see
+        :func:`run_batch`).
     """
     ids = list(dataset.frame_ids if frame_ids is None else frame_ids)
     if not ids:
@@ -377,51 +477,108 @@ def run_dataset(
     )
 
 
+def truth_present(dataset) -> dict[str, bool]:
+    """Which ground truth a dataset holds: {"2d": some image has a person with annotated
+    keypoints, "3d": some frame has a 3D person}. A recording of one's own cameras
+    (``mvpose_jax.data.importer``) holds neither."""
+    has2d = any(
+        not p.only_bbox and p.valid.any() for iid in dataset.images for p in dataset.persons2d(iid)
+    )
+    has3d = any(dataset.persons3d(fid) for fid in dataset.frame_ids)
+    return {"2d": bool(has2d), "3d": bool(has3d)}
+
+
 def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     """The paper's metrics of pipeline results on the frames of ``dataset``.
 
-    Writes the predictions files into ``out_dir`` and scores them with
-    :mod:`mvpose_jax.evaluate` exactly as its CLI would.
+    Writes the predictions files and ``errors.json`` (the failed frames and their errors,
+    ``[]`` when none failed) into ``out_dir`` and scores the predictions with
+    :mod:`mvpose_jax.evaluate` exactly as its CLI would, where the dataset has the truth
+    to score against (:func:`truth_present`): 2D PCK needs annotated 2D keypoints, the 3D
+    measures 3D persons; a measure without its truth is None.
 
     Returns:
-      {"pck2d", "errors3d_initial", "errors3d", "detect3d", "detect3d_initial",
-       "num_frames", "num_failed_frames", "stages", "files"}.
+      {"pck2d", "errors3d_initial", "errors3d", "detect3d", "detect3d_initial", "truth",
+       "num_frames", "num_failed_frames", "failed_frames", "num_skeletons" (3D, final),
+       "num_detections2d" (single-view), "errors_file", "stages", "files"}.
+
+    Raises:
+      FramesFailedError: the records of the dataset's frames are all errors.
     """
-    records = [r for r in records if r["frame_id"] in set(dataset.frame_ids)]
-    failed = [r["frame_id"] for r in records if "error" in r]
-    paths = export_predictions(records, out_dir)
+    wanted = set(dataset.frame_ids)
+    records = [r for r in latest_records(records) if r["frame_id"] in wanted]
+    failed = [r for r in records if "error" in r]
     ok = [r for r in records if "error" not in r]
+    errors_file = write_json_atomic(
+        pathlib.Path(out_dir) / ERRORS_NAME,
+        [{"frame_id": r["frame_id"], "error": r["error"]} for r in failed],
+        indent=1,
+    )
+    if failed and not ok:
+        raise FramesFailedError(
+            f"no frame has a result: all {len(failed)} frames failed. First error, frame "
+            f"{failed[0]['frame_id']}: {failed[0]['error']} (every error: {errors_file})"
+        )
+    paths = export_predictions(records, out_dir)
     stages = sorted({s for r in ok for s in r["stages"]}, key=STAGES.index)
-    return {
-        "pck2d": evaluate.pck2d(dataset, paths["detections2d"]),
-        "errors3d_initial": evaluate.errors3d(dataset, paths["predictions3d_initial"]),
-        "errors3d": evaluate.errors3d(dataset, paths["predictions3d"]),
-        "detect3d": evaluate.detect3d(dataset, paths["predictions3d"]),
-        "detect3d_initial": evaluate.detect3d(dataset, paths["predictions3d_initial"]),
+    truth = truth_present(dataset)
+    metrics = {
+        "pck2d": evaluate.pck2d(dataset, paths["detections2d"]) if truth["2d"] else None,
+        "truth": truth,
         "num_frames": len(ok),
         "num_failed_frames": len(failed),
-        "failed_frames": failed,
+        "failed_frames": [r["frame_id"] for r in failed],
+        "num_skeletons": sum(len(r["skeletons"]) for r in ok),
+        "num_detections2d": sum(len(r["detections2d"]) for r in ok),
+        "errors_file": str(errors_file),
         "stages": stages,
         "files": paths,
     }
+    for key, name in (
+        ("errors3d_initial", "predictions3d_initial"),
+        ("errors3d", "predictions3d"),
+        ("detect3d", "predictions3d"),
+        ("detect3d_initial", "predictions3d_initial"),
+    ):
+        fn = evaluate.errors3d if key.startswith("errors") else evaluate.detect3d
+        metrics[key] = fn(dataset, paths[name]) if truth["3d"] else None
+    return metrics
+
+
+def failure_line(metrics: dict) -> str:
+    """One line on the failed frames of :func:`evaluate_records`'s metrics ("" if none)."""
+    n = metrics.get("num_failed_frames", 0)
+    if not n:
+        return ""
+    total = n + metrics["num_frames"]
+    return f"{n} of {total} frames failed: their errors are in {metrics['errors_file']}"
 
 
 def format_report(metrics: dict, title: str = "") -> str:
-    """The paper-style tables of :func:`evaluate_records`'s metrics."""
+    """The paper-style tables of :func:`evaluate_records`'s metrics (a table whose ground
+    truth the dataset lacks is replaced by a line saying so)."""
     refined = "refine" in metrics["stages"]
     lines = []
     if title:
         lines += [title, "=" * len(title)]
+    failed = failure_line(metrics)
     lines.append(
         f"stages run: {' -> '.join(metrics['stages'])}   frames: {metrics['num_frames']}"
-        + (f" ({metrics['num_failed_frames']} failed)" if metrics["num_failed_frames"] else "")
+        + (f" ({failed})" if failed else "")
     )
-    lines += [
-        "",
-        "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)",
-        evaluate.format_pck(metrics["pck2d"]),
-        "",
-    ]
+    lines += ["", "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)"]
+    if metrics["pck2d"] is None:
+        lines += ["(no 2D keypoint annotations in the dataset: no PCK)", ""]
+    else:
+        lines += [evaluate.format_pck(metrics["pck2d"]), ""]
+    if metrics["errors3d"] is None:
+        lines += [
+            "(no 3D annotations in the dataset: no 3D error or detection tables; "
+            f"{metrics['num_skeletons']} 3D skeletons and {metrics['num_detections2d']} "
+            f"single-view skeletons written to {metrics['files']['predictions3d']} and "
+            f"{metrics['files']['detections2d']})"
+        ]
+        return "\n".join(lines)
     lines += [
         "Initial 3D skeletons (after fusion)",
         evaluate.format_errors3d(metrics["errors3d_initial"]),

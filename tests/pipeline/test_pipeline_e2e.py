@@ -335,3 +335,67 @@ def test_resume_never_mixes_results_of_other_settings(tiny, tmp_path):
         tiny.config.fuse.threshold_mm = old
     assert tiny.fingerprint() == fp
     assert tiny.fingerprint(prior=False) != fp
+
+
+def _break_images(ds, frame_id):
+    """Overwrites every colour PNG of a frame with bytes no decoder reads."""
+    for iid in ds.image_ids_of(frame_id):
+        ds.color_path(iid).write_bytes(b"not a png")
+
+
+def test_failed_frames_are_counted_and_listed_in_errors_json(tiny, tmp_path):
+    frames = tiny_frames(3, seed=70)
+    ds = pipeline.open_dataset(str(_write_dataset(tmp_path / "ds", frames)))
+    _break_images(ds, frames[1].frame_id)
+    out = tmp_path / "run"
+    s = pipeline.run_dataset(tiny, ds, out, progress=False)
+    assert s.frames_failed == 1 and s.first_error[0] == frames[1].frame_id
+    m = pipeline.evaluate_records(ds, pipeline.collect_results(out), out)
+    assert m["num_frames"] == 2 and m["num_failed_frames"] == 1
+    errors = json.loads(pathlib.Path(m["errors_file"]).read_text())
+    assert [e["frame_id"] for e in errors] == [frames[1].frame_id]
+    assert "cannot decode colour image" in errors[0]["error"]
+    text = pipeline.format_report(m)
+    assert f"1 of 3 frames failed: their errors are in {m['errors_file']}" in text
+    # The predictions of the frames that ran are scored.
+    assert m["pck2d"]["num_persons"] == 9 and m["detect3d"]["num_gt"] == 3
+
+
+def test_a_dataset_run_where_every_frame_failed_raises(tiny, tmp_path):
+    frames = tiny_frames(2, seed=80)
+    ds = pipeline.open_dataset(str(_write_dataset(tmp_path / "ds", frames)))
+    for f in frames:
+        _break_images(ds, f.frame_id)
+    with pytest.raises(pipeline.FramesFailedError, match="cannot decode colour image") as info:
+        pipeline.run_dataset(tiny, ds, tmp_path / "run", progress=False)
+    assert "2 of 2 frames failed" in str(info.value)
+    recs = pipeline.collect_results(tmp_path / "run")
+    with pytest.raises(pipeline.FramesFailedError, match="all 2 frames failed"):
+        pipeline.evaluate_records(ds, recs, tmp_path / "run")
+
+
+def test_a_recording_without_truth_is_run_and_drawn_without_metrics(tiny, tmp_path):
+    frames = tiny_frames(2, seed=90)
+    for f in frames:
+        f.persons2d = [[] for _ in f.image_ids]
+        f.persons3d = []
+    ds = pipeline.open_dataset(str(_write_dataset(tmp_path / "ds", frames)))
+    assert pipeline.truth_present(ds) == {"2d": False, "3d": False}
+    out = tmp_path / "run"
+    pipeline.run_dataset(tiny, ds, out, progress=False)
+    recs = pipeline.collect_results(out)
+    m = pipeline.evaluate_records(ds, recs, out)
+    assert m["truth"] == {"2d": False, "3d": False} and m["num_frames"] == 2
+    for key in ("pck2d", "errors3d", "errors3d_initial", "detect3d", "detect3d_initial"):
+        assert m[key] is None
+    pred = json.loads(pathlib.Path(m["files"]["predictions3d"]).read_text())
+    assert len(pred) == m["num_skeletons"] > 0
+    text = pipeline.format_report(m)
+    assert "no 2D keypoint annotations" in text and "no 3D annotations" in text
+    paths = make_figures(ds, recs, out, m, num_frames=2)
+    names = sorted(pathlib.Path(p).name for p in paths)
+    assert len(names) == 4 and names[0].startswith("skeletons3d_")  # views + 3D per frame
+    assert all(pathlib.Path(p).stat().st_size > 0 for p in paths)
+    # Frames without any skeleton are still drawn.
+    empty = [r | {"skeletons": []} for r in recs]
+    assert len(make_figures(ds, empty, tmp_path / "empty", m, num_frames=1)) == 2

@@ -137,6 +137,75 @@ def test_max_frames_and_load_errors(tmp_path):
         pipeline.run_batch(Counter(), FRAMES, load, tmp_path / "y.jsonl", batch_size=0)
 
 
+def _failing_load(bad):
+    def load(fid):
+        if fid in bad:
+            raise ValueError(f"cannot decode colour image of {fid}")
+        return fid
+
+    return load
+
+
+def test_a_run_where_every_frame_failed_raises_the_first_error(tmp_path):
+    path = tmp_path / "r.jsonl"
+    with pytest.raises(pipeline.FramesFailedError) as info:
+        pipeline.run_batch(
+            Counter(), FRAMES, _failing_load(set(FRAMES)), path, progress=False, on_error="record"
+        )
+    msg = str(info.value)
+    assert f"{len(FRAMES)} of {len(FRAMES)} frames failed" in msg
+    assert f"cannot decode colour image of {FRAMES[0]}" in msg and str(path) in msg
+    s = info.value.summary
+    assert s.frames_failed == len(FRAMES) and s.first_error[0] == FRAMES[0]
+    # Every error is on disk; a run of the first frames only says the others did not run.
+    assert len(pipeline.read_results(path)[0]) == len(FRAMES)
+    with pytest.raises(pipeline.FramesFailedError, match="2 of 11 frames failed and 9 were not"):
+        pipeline.run_batch(
+            Counter(),
+            FRAMES,
+            _failing_load(set(FRAMES)),
+            tmp_path / "b.jsonl",
+            progress=False,
+            on_error="record",
+            max_frames=2,
+        )
+
+
+def test_a_run_where_some_frames_failed_counts_them(tmp_path):
+    path = tmp_path / "r.jsonl"
+    bad = {FRAMES[3], FRAMES[7]}
+    s = pipeline.run_batch(
+        Counter(), FRAMES, _failing_load(bad), path, progress=False, on_error="record"
+    )
+    assert s.frames_failed == 2 and s.first_error[0] == FRAMES[3]
+    note = s.failure_note()
+    assert note.startswith(f"2 of {len(FRAMES)} frames failed") and str(path) in note
+    assert f"cannot decode colour image of {FRAMES[3]}" in note
+    ok = pipeline.run_batch(
+        Counter(), FRAMES[:2], lambda f: f, tmp_path / "ok.jsonl", progress=False
+    )
+    assert ok.frames_failed == 0 and ok.failure_note() == ""
+
+
+def test_failed_frames_are_retried_on_resume_and_their_results_replace_the_errors(tmp_path):
+    path = tmp_path / pipeline.RESULTS_NAME
+    bad = {FRAMES[2]}
+    pipeline.run_batch(
+        Counter(), FRAMES[:4], _failing_load(bad), path, progress=False, on_error="record"
+    )
+    again = Counter()
+    s = pipeline.run_batch(again, FRAMES[:4], lambda f: f, path, progress=False)
+    assert again.calls == [FRAMES[2]] and s.frames_done_before == 3 and s.frames_failed == 0
+    raw = pipeline.read_results(path)[0]
+    assert [r["frame_id"] for r in raw].count(FRAMES[2]) == 2  # the error line stays
+    recs = pipeline.collect_results(tmp_path)
+    assert [r["frame_id"] for r in recs] == FRAMES[:4] and not any("error" in r for r in recs)
+    # Read back in any order, a frame's result wins over its error line.
+    err = {"frame_id": FRAMES[0], "error": "x"}
+    assert pipeline.latest_records([_record(FRAMES[0]), err]) == [_record(FRAMES[0])]
+    assert pipeline.latest_records([err, err | {"error": "y"}]) == [err | {"error": "y"}]
+
+
 def test_export_predictions_formats(tmp_path):
     recs = [_record(f) for f in FRAMES[:6]] + [{"frame_id": "1_2_3", "error": "x"}]
     paths = pipeline.export_predictions(recs, tmp_path)
