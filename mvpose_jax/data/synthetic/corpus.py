@@ -30,11 +30,9 @@ import numpy as np
 from tqdm import tqdm
 
 from mvpose_jax.data import shards as shards_lib
-from mvpose_jax.data.mvor import MVORWriter, image_id_of, load_mvor, multiview_id
+from mvpose_jax.data.mvor import MVORWriter, load_mvor
 from mvpose_jax.data.synthetic import scene as scene_lib
-from mvpose_jax.data.synthetic.generate import EXTRA_POINTS, annotate_frame, render_scene
-from mvpose_jax.data.synthetic.render import check_rig_for_room
-from mvpose_jax.data.types import MultiViewFrame
+from mvpose_jax.data.synthetic.generate import EXTRA_POINTS, render_frame
 from mvpose_jax.geometry import Rig, look_at, make_camera, make_rig
 
 SPLITS = ("train", "fit", "val", "test")
@@ -171,20 +169,7 @@ def render_rig_frame(cfg, rig: Rig, room, split: str, rig_index: int, frame: int
         except ValueError:
             if attempt == 4:
                 raise
-    check_rig_for_room(rig, sample.scene.room)
-    rendered = render_scene(sample, rig, key, cfg)
-    image_ids = tuple(image_id_of(day, v + 1, frame) for v in range(rig.num_views))
-    p2d, p3d = annotate_frame(sample, rig, rendered, image_ids, cfg)
-    return MultiViewFrame(
-        frame_id=multiview_id(image_ids),
-        image_ids=image_ids,
-        day=day,
-        rig=rig,
-        color=rendered.color,
-        depth=rendered.depth,
-        persons2d=p2d,
-        persons3d=p3d,
-    )
+    return render_frame(sample, rig, key, cfg, day, frame)[0]
 
 
 def _check(config) -> None:

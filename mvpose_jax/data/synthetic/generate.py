@@ -255,6 +255,16 @@ def synth_frame(
     sample = scene_lib.sample_scene(
         rng, cfg, num_people=num_people, cameras=np.asarray(rig.cameras.center, np.float64)
     )
+    frame, rendered = render_frame(sample, rig, key, cfg, day, day_index)
+    return frame, sample, rendered
+
+
+def render_frame(sample, rig: Rig, key: jax.Array, cfg, day: int, day_index: int):
+    """Renders and annotates a sampled scene as frame ``day_index`` of recording ``day``.
+
+    Returns:
+      (MultiViewFrame with images and annotations, RenderedFrame).
+    """
     check_rig_for_room(rig, sample.scene.room)
     rendered = render_scene(sample, rig, key, cfg)
     image_ids = tuple(image_id_of(day, v + 1, day_index) for v in range(rig.num_views))
@@ -269,7 +279,7 @@ def synth_frame(
         persons2d=p2d,
         persons3d=p3d,
     )
-    return frame, sample, rendered
+    return frame, rendered
 
 
 def dataset_rig(cfg: ml_collections.ConfigDict) -> Rig:
@@ -357,6 +367,7 @@ __all__ = [
     "dataset_rig",
     "day_schedule",
     "frame_keys",
+    "render_frame",
     "generate_dataset",
     "joint_visibility",
     "project_points",
