@@ -29,7 +29,7 @@ from mvpose_jax.multiview import refine as R
 
 def energy_variant(base: R.EnergyConfig, spec) -> tuple[R.EnergyConfig, tuple, tuple]:
     """(energy config, λ, schedule) of one named variant (energy fields over ``base``)."""
-    energy = dict(spec.get("energy", {}))
+    energy = {k: v for k, v in dict(spec.get("energy", {})).items() if v is not None}
     unknown = set(energy) - {f.name for f in dataclasses.fields(R.EnergyConfig)}
     if unknown:
         raise ValueError(f"audit variant: unknown energy settings {sorted(unknown)}")
