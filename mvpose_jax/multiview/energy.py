@@ -50,6 +50,9 @@ class EnergyConfig:
       free_cap_m: "visibility": cap of the free-space residual, metres.
       depth_missing_m: "visibility": cost of a view without a depth reading at the point
         (or into which it does not project), metres.
+      joint_depth_mm: how far behind the observed surface a joint is expected to lie, mm
+        (0 for joints annotated on the depth surface, as MVOR's; a joint centre lies a limb's
+        radius, a few centimetres, behind it); the depth residual is measured from there.
       occlusion_m: > 0 ("visibility" only): a view whose observed surface lies more than
         this in front of the point is occluded there: it gives no confidence evidence (the
         confidence term takes its no-evidence value 1, as outside the image), so another
@@ -68,6 +71,7 @@ class EnergyConfig:
     free_cap_m: float = 1.0
     depth_missing_m: float = 0.3
     occlusion_m: float = 0.0
+    joint_depth_mm: float = 0.0
     near_mm: float = 100.0
     median_size: int = 7
 
@@ -328,6 +332,8 @@ def _unary_costs_xyz(
         dsum = sum(a * b for a, b in zip(vals, wts))  # missing pixels hold 0
         has = inside & (wsum > 1e-6)
         d = dsum / jnp.where(has, wsum, 1.0)
+        if config.joint_depth_mm:
+            d = d + config.joint_depth_mm
         if config.depth_mode == "symmetric":
             seen = inside
             resid = jnp.minimum(jnp.abs(d - zc) * 1e-3, config.tau_m)

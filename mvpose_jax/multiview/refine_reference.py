@@ -68,7 +68,7 @@ def unary_np(points, joint, conf, depth, rig_arr, cfg):
         ok = vals > 0
         wsum = (wts * ok).sum((1, 2))
         has = (wsum > 1e-6) & inside
-        d = (wts * vals * ok).sum((1, 2)) / np.where(wsum > 1e-6, wsum, 1.0)
+        d = (wts * vals * ok).sum((1, 2)) / np.where(wsum > 1e-6, wsum, 1.0) + cfg.joint_depth_mm
         if cfg.depth_mode == "symmetric":
             seen = inside
             resid = np.minimum(np.abs(d - z) * 1e-3, cfg.tau_m)

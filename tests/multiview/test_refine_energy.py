@@ -15,7 +15,12 @@ from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 W, H, STRIDE = 320, 240, 8
 VIS = R.EnergyConfig(depth_mode="visibility", tau_m=0.3, depth_missing_m=0.05, occlusion_m=0.3)
-CONFIGS = [R.EnergyConfig(), VIS, R.EnergyConfig(depth_mode="visibility", free_cap_m=0.5)]
+CONFIGS = [
+    R.EnergyConfig(),
+    VIS,
+    R.EnergyConfig(depth_mode="visibility", free_cap_m=0.5),
+    R.EnergyConfig(joint_depth_mm=50.0),
+]
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +30,7 @@ def scene():
     return sc, maps, R.mean_part_lengths(sc.people)
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=["symmetric", "visibility", "free-cap"])
+@pytest.mark.parametrize("config", CONFIGS, ids=["symmetric", "visibility", "free-cap", "offset"])
 def test_energy_matches_numpy(scene, config):
     sc, maps, mu = scene
     rng = np.random.default_rng(0)
@@ -111,6 +116,10 @@ def test_visibility_depth_term_semantics():
     # ... and once occluded, the view gives no confidence evidence
     assert _terms(3100.0, 3000.0)[0] == pytest.approx(1 - 0.8, abs=1e-5)
     assert _terms(3400.0, 3000.0)[0] == pytest.approx(1.0, abs=1e-5)
+    # a joint expected 5 cm behind the surface: measured from there
+    offset = R.EnergyConfig(depth_mode="visibility", joint_depth_mm=50.0)
+    assert _terms(3050.0, 3000.0, config=offset)[1] == pytest.approx(0.0, abs=1e-4)
+    assert _terms(3000.0, 3000.0, config=offset)[1] == pytest.approx(0.05, abs=1e-4)
     # missing depth costs depth_missing_m and keeps the confidence
     c, d = _terms(3000.0, 0.0)
     assert d == pytest.approx(0.05) and c == pytest.approx(0.2, abs=1e-5)
