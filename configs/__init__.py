@@ -8,3 +8,44 @@ Values several configs share live here.
 PAPER_SCHEDULE = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))
 #: the two-stage schedule of the smoke variants.
 SMOKE_SCHEDULE = ((3, 500.0), (3, 100.0))
+
+# The refinement the pipeline, the demo and Table 2 use, chosen on the corpus's fit (λ grid)
+# and val (energy audit) rigs, never its test rigs (docs/refine.md gives the measurements):
+#: stages whose later moves (±12, ±6, ±1.8 cm: 19.8 cm) can undo the first one's 15 cm step.
+REFINE_SCHEDULE = ((3, 150.0), (5, 60.0), (7, 20.0), (7, 6.0))
+#: (λ1, λ2): the λ grid's minimum on the fit rigs.
+REFINE_LAMBDAS = (1.5, 0.25)
+#: EnergyConfig fields over the detector's reading of its score maps: the distance
+#: transform's reach in image pixels, the visibility depth term, missing depth at 5 cm.
+REFINE_ENERGY = dict(dt_reach_px=40.0, depth_mode="visibility", depth_missing_m=0.05)
+#: the paper's energy, as EnergyConfig fields (a diagnostic column of Table 2).
+PAPER_ENERGY = dict(
+    dt_reach_px=0.0,
+    depth_mode="symmetric",
+    depth_missing_m=0.3,
+    occlusion_m=0.0,
+    joint_depth_mm=0.0,
+    tau_m=0.3,
+)
+
+
+def energy_settings(**values):
+    """A ConfigDict of the EnergyConfig fields one may set (None: the default), with
+    ``values`` set; command lines can then override any of them."""
+    import ml_collections
+
+    ph = ml_collections.config_dict.placeholder
+    c = ml_collections.ConfigDict(
+        dict(
+            dt_reach_px=ph(float),
+            depth_mode=ph(str),
+            tau_m=ph(float),
+            free_cap_m=ph(float),
+            depth_missing_m=ph(float),
+            occlusion_m=ph(float),
+            joint_depth_mm=ph(float),
+        )
+    )
+    for k, v in values.items():
+        c[k] = v
+    return c

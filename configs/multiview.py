@@ -17,7 +17,15 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import PAPER_SCHEDULE, SMOKE_SCHEDULE
+from configs import (
+    PAPER_ENERGY,
+    PAPER_SCHEDULE,
+    REFINE_ENERGY,
+    REFINE_LAMBDAS,
+    REFINE_SCHEDULE,
+    SMOKE_SCHEDULE,
+    energy_settings,
+)
 
 
 def data_config() -> ml_collections.ConfigDict:
@@ -56,7 +64,8 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.blob_miss = 0.1
     c.clutter_blobs = 2
     c.max_people = 8  # skeletons per frame are padded to this (one compilation)
-    c.schedule = PAPER_SCHEDULE  # (k, step mm)
+    c.schedule = REFINE_SCHEDULE  # (k, step mm)
+    c.energy = energy_settings(**REFINE_ENERGY)  # EnergyConfig fields (None: default)
     # The real chain (init = "pipeline", scores = "detector"): shipped models, optional prior.
     c.chain = ml_collections.ConfigDict()
     c.chain.detector = "assets/detector_rgbd"
@@ -71,12 +80,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.data = data_config()
     source_config(c)
-    c.lambdas = (2.0, 0.5)
+    c.lambdas = REFINE_LAMBDAS
     c.polish_steps = 30
-    # Extra columns: the paper's schedule without its first, +-50 cm stage (a diagnosis of
-    # the outliers, not the paper's method).
-    c.diagnostic_schedules = ml_collections.ConfigDict(
-        dict(opt_no_50cm_stage=((5, 100.0), (7, 20.0), (7, 10.0)))
+    # Extra columns: the paper's refinement (energy, λ and schedule) beside the one used.
+    c.diagnostic = ml_collections.ConfigDict(
+        dict(paper=dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY))
     )
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
@@ -96,7 +104,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.polish_steps = 5
         c.schedule = SMOKE_SCHEDULE
         c.n_boot = 100
-        c.diagnostic_schedules = ml_collections.ConfigDict(dict(opt_no_50cm_stage=((3, 100.0),)))
+        c.diagnostic = ml_collections.ConfigDict(
+            dict(paper=dict(lambdas=(2.0, 0.5), schedule=((3, 500.0),), energy=PAPER_ENERGY))
+        )
     if any(v not in ("", "chain", "smoke", "surface", "corpus") for v in variants):
         raise ValueError(
             f"configs/multiview.py: unknown variant {arg!r} (use 'smoke', "

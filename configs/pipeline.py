@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import PAPER_SCHEDULE, SMOKE_SCHEDULE
+from configs import REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE, SMOKE_SCHEDULE, energy_settings
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -75,8 +75,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.fuse.threshold_mm = 300.0  # T_s: heads and necks closer than this merge
 
     c.refine = ml_collections.ConfigDict()
-    c.refine.lambdas = (2.0, 0.5)  # (lambda1, lambda2) of Eq. (2)
-    c.refine.schedule = PAPER_SCHEDULE  # (k, step mm), coarse to fine
+    c.refine.lambdas = REFINE_LAMBDAS  # (lambda1, lambda2) of Eq. (2)
+    c.refine.schedule = REFINE_SCHEDULE  # (k, step mm), coarse to fine
+    c.refine.energy = energy_settings(**REFINE_ENERGY)  # EnergyConfig fields (None: default)
     c.refine.part_lengths = ()  # (9,) mm per tree edge; () = training data, else defaults
     c.refine.polish_steps = 0  # continuous Adam stage after the discrete ones (0 = off)
     c.refine.max_skeletons = 8  # skeletons per frame per device program (padded)

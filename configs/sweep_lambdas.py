@@ -14,21 +14,6 @@ from configs import SMOKE_SCHEDULE
 from configs.multiview import data_config, source_config
 
 
-def energy_overrides() -> ml_collections.ConfigDict:
-    """EnergyConfig fields one may set (None: the detector reading's own value)."""
-    ph = ml_collections.config_dict.placeholder
-    return ml_collections.ConfigDict(
-        dict(
-            dt_reach_px=ph(float),
-            depth_mode=ph(str),
-            tau_m=ph(float),
-            free_cap_m=ph(float),
-            depth_missing_m=ph(float),
-            occlusion_m=ph(float),
-        )
-    )
-
-
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.data = data_config()
@@ -38,7 +23,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.max_frames = 50  # the paper's 50 frames
     c.lambda1_values = tuple(0.5 * i for i in range(11))  # 0 .. 5
     c.lambda2_values = tuple(0.25 * i for i in range(11))  # 0 .. 2.5
-    c.energy = energy_overrides()  # EnergyConfig fields over the scores' reading
     variants = (arg or "").split("_")
     if "surface" in variants:
         c.data.truth = "surface"

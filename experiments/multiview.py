@@ -18,6 +18,7 @@ Depth is always the dataset's own depth images; the 3D truth is the dataset's ow
 :func:`experiments.common.with_truth`); ``metrics.json`` → ``sources`` names them.
 """
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -181,16 +182,20 @@ class ChainSource:
         )
 
 
-def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None):
+def refine_frame(
+    inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None, energy=None
+):
     """Refines a frame's skeletons in padded chunks of ``config.max_people``.
 
-    ``schedule`` overrides ``config.schedule`` (a diagnostic column); ``maps`` are the
-    frame's :func:`refine.prepare_maps` when the caller already has them.
+    ``schedule`` overrides ``config.schedule`` (a diagnostic column); ``energy`` is the
+    :class:`refine.EnergyConfig` (default: the inputs' own reading of the score maps with
+    ``config.energy``); ``maps`` are the frame's :func:`refine.prepare_maps` for it when the
+    caller already has them.
 
     Returns:
       (N, J, 3) room mm (unpadded) and the last chunk's :class:`refine.RefineResult`.
     """
-    ecfg = inp.get("energy_config", R.EnergyConfig())
+    ecfg = energy if energy is not None else energy_of(inp, config.get("energy", {}))
     if maps is None:
         maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
     m = int(config.max_people)
@@ -211,6 +216,37 @@ def refine_frame(inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, m
         )
         out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
     return np.concatenate(out), res
+
+
+def energy_of(inp, settings) -> R.EnergyConfig:
+    """The inputs' reading of their score maps (stride, offset) with the energy ``settings``
+    (EnergyConfig fields; None values keep the reading's own)."""
+    base = inp.get("energy_config", R.EnergyConfig())
+    extra = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(settings).items()}
+    return dataclasses.replace(base, **{k: v for k, v in extra.items() if v is not None})
+
+
+def table2_columns(config) -> dict:
+    """The columns of Table 2: None for the initial skeletons, else (λ, polish steps,
+    schedule, energy settings): the configured refinement, without Φdepth, with the polish,
+    and the ``config.diagnostic`` columns (e.g. the paper's energy and schedule)."""
+    energy = dict(config.get("energy", {}))
+    sched = tuple(tuple(s) for s in config.schedule)
+    cols = {
+        "initial": None,
+        "after_opt": (tuple(config.lambdas), 0, sched, energy),
+        "opt_no_depth": ((config.lambdas[0], 0.0), 0, sched, energy),
+    }
+    if config.polish_steps > 0:
+        cols["after_opt_polish"] = (tuple(config.lambdas), config.polish_steps, sched, energy)
+    for name, spec in dict(config.get("diagnostic", {})).items():
+        cols[name] = (
+            tuple(spec["lambdas"]),
+            0,
+            tuple(tuple(s) for s in spec["schedule"]),
+            dict(energy, **dict(spec.get("energy", {}))),
+        )
+    return cols
 
 
 def to_predictions(frame, joints_room, valid, support, score=None):
@@ -316,15 +352,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         chain = ChainSource(config)
     elif config.init != "pipeline":
         chain = None
-    variants = {
-        "initial": None,
-        "after_opt": (config.lambdas, 0),
-        "opt_no_depth": ((config.lambdas[0], 0.0), 0),
-    }
-    if config.polish_steps > 0:
-        variants["after_opt_polish"] = (config.lambdas, config.polish_steps)
-    for name, sched in dict(config.get("diagnostic_schedules", {})).items():
-        variants[name] = (config.lambdas, 0, sched)
+    variants = table2_columns(config)
     preds = {k: [] for k in variants}
     records = []  # per matched skeleton: support and per-joint errors of every column
     examples = []
@@ -335,14 +363,15 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         inp = chain.frame_inputs(frame) if chain else common.frame_inputs(frame, rng, config)
         if inp is None:
             continue
-        maps = R.prepare_maps(
-            inp["scores"], inp["depth"], inp.get("energy_config", R.EnergyConfig())
-        )  # once per frame
+        maps = {}  # once per frame and energy reading
         out = {}
         for name, spec in variants.items():
             if spec is None:
                 joints = inp["init"]
             else:
+                ecfg = energy_of(inp, spec[3])
+                if ecfg not in maps:
+                    maps[ecfg] = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
                 joints, _ = refine_frame(
                     inp,
                     inp["rig"],
@@ -350,8 +379,9 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
                     mu,
                     config,
                     polish_steps=spec[1],
-                    schedule=spec[2] if len(spec) > 2 else None,
-                    maps=maps,
+                    schedule=spec[2],
+                    maps=maps[ecfg],
+                    energy=ecfg,
                 )
             out[name] = joints
             preds[name] += to_predictions(

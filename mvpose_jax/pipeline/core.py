@@ -32,13 +32,20 @@ __all__ = ["STAGES", "Pipeline", "StageTimes", "score_map_energy_config"]
 STAGES = ("detector", "pictorial", "prior", "fuse", "refine")
 
 
-def score_map_energy_config(scale: float) -> refine_mod.EnergyConfig:
+def score_map_energy_config(scale: float, **settings) -> refine_mod.EnergyConfig:
     """The refinement's reading of detector score maps made at input ``scale``.
 
     Score cell (r, c) is centred at original-image pixel ((8c + 3.5) / scale,
     (8r + 3.5) / scale): the detector's stride and cell offset in original pixels.
+    ``settings`` are further :class:`~mvpose_jax.multiview.energy.EnergyConfig` fields
+    (None values are left at their defaults).
     """
-    return refine_mod.EnergyConfig(stride=OUTPUT_STRIDE / scale, offset=CELL_OFFSET / scale)
+    extra = {k: (tuple(v) if isinstance(v, list) else v) for k, v in settings.items()}
+    return refine_mod.EnergyConfig(
+        stride=OUTPUT_STRIDE / scale,
+        offset=CELL_OFFSET / scale,
+        **{k: v for k, v in extra.items() if v is not None},
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,7 +148,9 @@ class Pipeline:
         }
         self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
         if self.use_refine:
-            self.energy_config = score_map_energy_config(self.scale)
+            self.energy_config = score_map_energy_config(
+                self.scale, **dict(cfg.refine.get("energy", {}))
+            )
             if part_lengths is None:
                 part_lengths = (
                     refine_mod.DEFAULT_PART_LENGTHS_MM

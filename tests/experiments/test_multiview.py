@@ -203,7 +203,7 @@ def test_chain_smoke(one_frame_dataset):
         for cell in group["parts"].values():
             est, lo, hi = cell["after_opt - initial"]
             assert np.isnan(est) or lo <= est <= hi
-    assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "opt_no_50cm_stage"}
+    assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "paper"}
     assert len(preds["initial"]) == n and len(examples) == 1
     m0 = metrics["initial"]
     assert m0["num_predictions"] == n
