@@ -16,6 +16,7 @@ are small enough for a shared 2-core machine; the counts actually run are record
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import platform
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.machine import write_json
+from configs import REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE
 from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
@@ -61,6 +63,36 @@ def bench_throughput(scene, maps, mu, batches, repeats):
         t = _best(lambda x=x, v=v: R.refine_batch(x, v, maps, scene.rig, part_lengths=mu), repeats)
         out[str(b)] = {"seconds": t, "skeletons_per_s": b / t, "first_call_s": first}
     return out
+
+
+def bench_configured(scene, mu, batch, repeats):
+    """The refinement the pipeline runs (configs: REFINE_SCHEDULE, REFINE_LAMBDAS,
+    REFINE_ENERGY over the toy's score-map reading), at one batch size."""
+    ecfg = dataclasses.replace(R.EnergyConfig(), **REFINE_ENERGY)
+    maps = R.prepare_maps(scene.scores, scene.depth, ecfg)
+    x, v = _skeletons(scene.people, batch, batch)
+
+    def run():
+        return R.refine_batch(
+            x,
+            v,
+            maps,
+            scene.rig,
+            REFINE_LAMBDAS,
+            part_lengths=mu,
+            schedule=REFINE_SCHEDULE,
+            config=ecfg,
+        )
+
+    t = _best(run, repeats)
+    return {
+        "batch": batch,
+        "seconds": t,
+        "skeletons_per_s": batch / t,
+        "schedule": REFINE_SCHEDULE,
+        "lambdas": REFINE_LAMBDAS,
+        "energy": REFINE_ENERGY,
+    }
 
 
 def bench_numpy(scene, maps, mu, n):
@@ -228,6 +260,7 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     res["prepare_maps_seconds"] = _best(lambda: R.prepare_maps(scene.scores, scene.depth), 2)
     batches = (1, 16) if quick else (1, 16, 256)
     res["jax"] = bench_throughput(scene, maps, mu, batches, 5)
+    res["configured"] = bench_configured(scene, mu, batches[-1], 5)
     res["numpy"] = bench_numpy(scene, maps, mu, 1 if quick else 3)
     res["pgmax"] = bench_pgmax(scene, maps, mu, 1 if quick else 2, 16 if quick else 64, 2)
     nf = 2 if quick else 3
@@ -250,6 +283,12 @@ def print_table(res: dict) -> None:
         print(
             f"  {b:>6} {r['skeletons_per_s']:10.1f} {n['skeletons_per_s']:10.2f} "
             f"{r['skeletons_per_s'] / n['skeletons_per_s']:10.1f}"
+        )
+    c = res.get("configured")
+    if c:
+        print(
+            f"  configured refinement (configs.REFINE_*), batch {c['batch']}: "
+            f"{c['skeletons_per_s']:.1f} skeletons/s"
         )
     p = res["pgmax"]
     pg = p.get("pgmax_problems_per_s")

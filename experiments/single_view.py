@@ -329,6 +329,16 @@ def choose_operating_point(params, views: ModalityViews, config):
     return dataclasses.replace(params, config=chosen), op
 
 
+def worst_views(report: dict, num: int) -> list[int]:
+    """Image ids of the ``num`` test views with the most wrong joints (ties: more people)."""
+    ids, correct = report["rows"]["image_ids"], report["rows"]["correct"]
+    images, inv = np.unique(ids, return_inverse=True)
+    wrong = np.bincount(inv, weights=(~correct).sum(1), minlength=len(images))
+    people = np.bincount(inv, minlength=len(images))
+    order = np.lexsort((-people, -wrong))
+    return [int(images[i]) for i in order[:num]]
+
+
 def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
     """(estimate, low, high) per Table 1 column from pck2d's rows, resampling test images."""
     rows = report["rows"]
@@ -422,7 +432,9 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         "pck_report": _jsonable({k: v for k, v in report.items() if k != "rows"}),
     }
     print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{pck_thresh}"))
-    samples = operating_point_samples(params, views.test, skels, views.sample_ids)
+    worst = worst_views(report, int(config.figure.num_views))
+    record["worst_views"] = worst
+    samples = operating_point_samples(params, views.test, skels, set(views.sample_ids) | set(worst))
     extras = {}
     for e_name, (e_views, e_ann, e_root) in views.extra.items():
         e_res, _ = run_setting(params, e_views, params.config)
@@ -578,6 +590,17 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     with (workdir / "table.txt").open("a") as f:
         f.write("\n" + intervals + "\n\n" + diff_text + "\n")
     draw_pr_curves(workdir / "precision_recall.png", fits, order)
+    first = order[0]
+    worst = [
+        (
+            figure_samples[first][i][0],
+            {first: figure_samples[first][i][1]},
+            list(figure_samples[first][i][2]),
+        )
+        for i in fits[first]["worst_views"]
+    ]
+    if worst:
+        draw_detections(workdir / "worst_views.png", worst)
     metrics = {
         "table1": rows,
         "intervals": {n: fits[n]["pck_interval"] for n in order},

@@ -53,6 +53,7 @@ def test_table1_smoke_end_to_end(tmp_path):
             assert lo <= est <= hi
     assert (tmp_path / "work" / "table.txt").exists()
     assert (tmp_path / "work" / "precision_recall.png").exists()
+    assert (tmp_path / "work" / "worst_views.png").exists()
     params, meta = load_params(tmp_path / "ship" / "pictorial_rgbd")
     assert params.trained and meta["setting"] == "3dps:rgbd"
     op = meta["operating_point"]
