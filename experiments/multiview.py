@@ -32,9 +32,14 @@ from mvpose_jax import detector as det
 from mvpose_jax import geometry, pipeline, stats, viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
-from mvpose_jax.evaluate import errors3d, match_frame3d, predictions3d_from_arrays
+from mvpose_jax.evaluate import (
+    error_intervals,
+    errors3d,
+    paired_errors3d,
+    predictions3d_from_arrays,
+)
 from mvpose_jax.multiview import refine as R
-from mvpose_jax.skeleton import LELB, LHIP, LSHO, LWRI, NUM_JOINTS, RELB, RHIP, RSHO, RWRI
+from mvpose_jax.skeleton import NUM_JOINTS
 
 GROUPS = ("Head", "Neck", "Shld", "Hip", "Elbow", "Wrist", "avg")
 
@@ -256,66 +261,6 @@ def to_predictions(frame, joints_room, valid, support, score=None):
     return predictions3d_from_arrays(frame.frame_id, ref, valid, score, support)
 
 
-def skeleton_errors(inp, out) -> list[dict]:
-    """Per skeleton matched to the truth (errors3d's rule on the initial skeletons, which
-    the refinement keeps for head and neck): its support and each column's (J,) errors, mm
-    (NaN where the skeleton or the truth lacks the joint)."""
-    pairs = match_frame3d(
-        inp["init"],
-        inp["init_valid"],
-        inp.get("score", np.ones(len(inp["init"]))),
-        inp["gt"],
-        inp["valid"],
-    )
-    recs = []
-    for pi, gi in pairs:
-        both = inp["init_valid"][pi] & inp["valid"][gi]
-        errs = {
-            name: np.where(both, np.linalg.norm(j[pi] - inp["gt"][gi], axis=-1), np.nan)
-            for name, j in out.items()
-        }
-        recs.append({"support": int(inp["support"][pi]), "errors": errs})
-    return recs
-
-
-#: joints of each Table 2 part group (avg: every free joint).
-_GROUP_JOINTS = {
-    "Shld": (LSHO, RSHO),
-    "Hip": (LHIP, RHIP),
-    "Elbow": (LELB, RELB),
-    "Wrist": (LWRI, RWRI),
-    "avg": (LSHO, RSHO, LHIP, RHIP, LELB, RELB, LWRI, RWRI),
-}
-
-
-def error_intervals(records: list[dict], columns: list[str], config) -> dict:
-    """Mean error (cm) of each column per support and part group with a 95 % bootstrap
-    interval over skeletons, and each column's paired difference from ``initial``."""
-    n_boot, seed = int(config.get("n_boot", 2000)), int(config.seed)
-    out = {}
-    supports = sorted({r["support"] for r in records})
-    for s in ["all"] + [str(x) for x in supports]:
-        recs = [r for r in records if s == "all" or r["support"] == int(s)]
-        if not recs:
-            continue
-        group = {"skeletons": len(recs), "parts": {}}
-        for g, joints in _GROUP_JOINTS.items():
-            cols = {}
-            for c in columns:
-                e = np.array([r["errors"][c][list(joints)] for r in recs]) / 10.0
-                ok = np.isfinite(e)
-                cols[c] = (np.where(ok, e, 0).sum(1), ok.sum(1))
-            cell = {c: stats.bootstrap_ratio(*cols[c], n_boot=n_boot, seed=seed) for c in cols}
-            for c in columns:
-                if c != "initial":
-                    cell[f"{c} - initial"] = stats.bootstrap_ratio_difference(
-                        *cols[c], *cols["initial"], n_boot=n_boot, seed=seed
-                    )
-            group["parts"][g] = cell
-        out[s] = group
-    return out
-
-
 def format_intervals(intervals: dict, columns: list[str]) -> str:
     """The avg† row of Table 2 with 95 % intervals, per supporting-view count."""
     lines = ["avg† error (cm), 95 % bootstrap intervals over skeletons"]
@@ -354,7 +299,6 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         chain = None
     variants = table2_columns(config)
     preds = {k: [] for k in variants}
-    records = []  # per matched skeleton: support and per-joint errors of every column
     examples = []
     t0 = time.perf_counter()
     frame_ids = dataset.frame_ids[: config.max_frames] if config.max_frames else dataset.frame_ids
@@ -387,14 +331,19 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             preds[name] += to_predictions(
                 frame, joints, inp["init_valid"], inp["support"], inp.get("score")
             )
-        records += skeleton_errors(inp, out)
         if len(examples) < config.num_figures:
             examples.append(dict(frame=frame, inp=inp, out=out))
         if progress and (i + 1) % 10 == 0:
             progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
     run = dataset.subset(frame_ids)  # missed people counted on the frames run only
     metrics = {k: errors3d(run, p) for k, p in preds.items()}
-    intervals = error_intervals(records, list(variants), config)
+    intervals = error_intervals(
+        paired_errors3d(run, preds, "initial"),
+        list(variants),
+        "initial",
+        n_boot=int(config.get("n_boot", 2000)),
+        seed=int(config.seed),
+    )
     if chain is not None:
         for m in metrics.values():
             m["chain"] = dict(prior=chain.uses_prior, prior_file=str(config.chain.prior))

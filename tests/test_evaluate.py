@@ -816,3 +816,28 @@ def test_best_operating_point():
     assert set(op["per_limit"]) == {1, 2, 3}
     with pytest.raises(ValueError, match="no detections"):
         best_operating_point(gt, [])
+
+
+def test_paired_errors3d_and_intervals():
+    from mvpose_jax.evaluate import error_intervals, paired_errors3d
+
+    rng = np.random.default_rng(3)
+    truths = [[skel(rng=rng)] for _ in range(40)]
+    gt = gt_json(frames3d=truths)
+    initial, refined = [], []
+    for i, (t,) in enumerate(truths):
+        a = t + rng.normal(0, 80, t.shape)
+        a[:2] = t[:2] + 10.0  # head and neck within the matching distance
+        b = t + (a - t) * 0.5  # every joint halfway to the truth
+        initial.append(pred3(i, a, support=1 + i % 2))
+        refined.append(pred3(i, b, support=1 + i % 2))
+    recs = paired_errors3d(gt, {"initial": initial, "refined": refined}, "initial")
+    assert len(recs) == 40 and {r["support"] for r in recs} == {1, 2}
+    np.testing.assert_allclose(recs[0]["errors"]["refined"], recs[0]["errors"]["initial"] / 2)
+    iv = error_intervals(recs, ("initial", "refined"), "initial", n_boot=300)
+    est, lo, hi = iv["all"]["parts"]["avg"]["refined - initial"]
+    assert hi < 0 and lo <= est <= hi and iv["1"]["skeletons"] == 20
+    with pytest.raises(ValueError, match="differ in length"):
+        paired_errors3d(gt, {"initial": initial, "refined": refined[:-1]}, "initial")
+    with pytest.raises(ValueError, match="no prediction set named"):
+        paired_errors3d(gt, {"initial": initial}, "refined")

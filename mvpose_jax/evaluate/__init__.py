@@ -4,6 +4,8 @@
 - :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
 - :mod:`~mvpose_jax.evaluate.match3d`: 3D skeletons matched by head and neck distance.
 - :mod:`~mvpose_jax.evaluate.part_errors`: 3D part error by supporting views (Table 2).
+- :mod:`~mvpose_jax.evaluate.paired`: errors of several prediction sets on the same matched
+  skeletons, with paired bootstrap intervals.
 - :mod:`~mvpose_jax.evaluate.detection3d`: 3D detection precision-recall and AP.
 - :mod:`~mvpose_jax.evaluate.ranking`: average precision of a ranking.
 - :mod:`~mvpose_jax.evaluate.cli`: ``python -m mvpose_jax.evaluate pck2d|errors3d|detect3d``.
@@ -12,6 +14,7 @@
 from mvpose_jax.evaluate.cli import main
 from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
+from mvpose_jax.evaluate.paired import PAIRED_GROUPS, error_intervals, paired_errors3d
 from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import (
     PCK_COLUMNS,
@@ -36,6 +39,7 @@ __all__ = [
     "ERROR_PARTS",
     "MAX_DIST_MM",
     "MVOR_PARTS",
+    "PAIRED_GROUPS",
     "PCK_COLUMNS",
     "average_precision",
     "best_operating_point",
@@ -44,6 +48,7 @@ __all__ = [
     "detect2d",
     "detect3d",
     "detections_from_arrays",
+    "error_intervals",
     "errors3d",
     "format_detect3d",
     "format_errors3d",
@@ -52,6 +57,7 @@ __all__ = [
     "main",
     "match_detection",
     "match_frame3d",
+    "paired_errors3d",
     "parse_keypoints3d",
     "pck2d",
     "pck_per_joint",

@@ -24,6 +24,7 @@ from mvpose_jax.pipeline.assets import (
 )
 from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
 from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open_dataset, sub_rig
+from mvpose_jax.pipeline.report import failure_line, format_change, format_report
 from mvpose_jax.pipeline.results import (
     ERRORS_NAME,
     RESULTS_NAME,
@@ -33,8 +34,6 @@ from mvpose_jax.pipeline.results import (
     collect_results,
     evaluate_records,
     export_predictions,
-    failure_line,
-    format_report,
     latest_records,
     read_results,
     results_path,
@@ -61,6 +60,7 @@ __all__ = [
     "evaluate_records",
     "export_predictions",
     "failure_line",
+    "format_change",
     "fit_prior",
     "format_report",
     "gt_part_lengths",

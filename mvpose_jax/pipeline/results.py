@@ -27,8 +27,6 @@ __all__ = [
     "collect_results",
     "evaluate_records",
     "export_predictions",
-    "failure_line",
-    "format_report",
     "latest_records",
     "read_results",
     "results_path",
@@ -500,7 +498,9 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     Returns:
       {"pck2d", "errors3d_initial", "errors3d", "detect3d", "detect3d_initial", "truth",
        "num_frames", "num_failed_frames", "failed_frames", "num_skeletons" (3D, final),
-       "num_detections2d" (single-view), "errors_file", "stages", "files"}.
+       "num_detections2d" (single-view), "errors_file", "stages", "files",
+       "refinement_change" (:func:`mvpose_jax.evaluate.error_intervals` of the skeletons
+       before and after refinement, paired; None without refinement or 3D truth)}.
 
     Raises:
       FramesFailedError: the records of the dataset's frames are all errors.
@@ -542,54 +542,14 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     ):
         fn = evaluate.errors3d if key.startswith("errors") else evaluate.detect3d
         metrics[key] = fn(dataset, paths[name]) if truth["3d"] else None
+    metrics["refinement_change"] = None
+    if truth["3d"] and "refine" in stages:
+        pairs = evaluate.paired_errors3d(
+            dataset,
+            {"initial": paths["predictions3d_initial"], "refined": paths["predictions3d"]},
+            "initial",
+        )
+        metrics["refinement_change"] = evaluate.error_intervals(
+            pairs, ("initial", "refined"), "initial"
+        )
     return metrics
-
-
-def failure_line(metrics: dict) -> str:
-    """One line on the failed frames of :func:`evaluate_records`'s metrics ("" if none)."""
-    n = metrics.get("num_failed_frames", 0)
-    if not n:
-        return ""
-    total = n + metrics["num_frames"]
-    return f"{n} of {total} frames failed: their errors are in {metrics['errors_file']}"
-
-
-def format_report(metrics: dict, title: str = "") -> str:
-    """The paper-style tables of :func:`evaluate_records`'s metrics (a table whose ground
-    truth the dataset lacks is replaced by a line saying so)."""
-    refined = "refine" in metrics["stages"]
-    lines = []
-    if title:
-        lines += [title, "=" * len(title)]
-    failed = failure_line(metrics)
-    lines.append(
-        f"stages run: {' -> '.join(metrics['stages'])}   frames: {metrics['num_frames']}"
-        + (f" ({failed})" if failed else "")
-    )
-    lines += ["", "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)"]
-    if metrics["pck2d"] is None:
-        lines += ["(no 2D keypoint annotations in the dataset: no PCK)", ""]
-    else:
-        lines += [evaluate.format_pck(metrics["pck2d"]), ""]
-    if metrics["errors3d"] is None:
-        lines += [
-            "(no 3D annotations in the dataset: no 3D error or detection tables; "
-            f"{metrics['num_skeletons']} 3D skeletons and {metrics['num_detections2d']} "
-            f"single-view skeletons written to {metrics['files']['predictions3d']} and "
-            f"{metrics['files']['detections2d']})"
-        ]
-        return "\n".join(lines)
-    lines += [
-        "Initial 3D skeletons (after fusion)",
-        evaluate.format_errors3d(metrics["errors3d_initial"]),
-        "",
-    ]
-    if refined:
-        lines += ["After multi-view refinement", evaluate.format_errors3d(metrics["errors3d"]), ""]
-    else:
-        lines += ["(refinement did not run: no 'after' table)", ""]
-    lines += [
-        "3D detection after fusion" + (" and refinement" if refined else ""),
-        evaluate.format_detect3d(metrics["detect3d"]),
-    ]
-    return "\n".join(lines)

@@ -1,0 +1,108 @@
+"""3D errors of several prediction sets on the same matched skeletons, with paired intervals."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from mvpose_jax.evaluate.match3d import MAX_DIST_MM, gt_skeletons, match_frame3d
+from mvpose_jax.evaluate.results import as_dataset, parse_predictions3d
+from mvpose_jax.skeleton import LELB, LHIP, LSHO, LWRI, RELB, RHIP, RSHO, RWRI
+from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
+
+__all__ = ["PAIRED_GROUPS", "error_intervals", "paired_errors3d"]
+
+#: joints of each part group of Table 2 (avg: every refined joint, all but head and neck).
+PAIRED_GROUPS = {
+    "Shld": (LSHO, RSHO),
+    "Hip": (LHIP, RHIP),
+    "Elbow": (LELB, RELB),
+    "Wrist": (LWRI, RWRI),
+    "avg": (LSHO, RSHO, LHIP, RHIP, LELB, RELB, LWRI, RWRI),
+}
+
+
+def paired_errors3d(
+    gt, predictions: Mapping[str, list], reference: str, *, max_dist_mm: float = MAX_DIST_MM
+) -> list[dict]:
+    """Per skeleton of ``predictions[reference]`` matched to the truth (errors3d's rule), the
+    per-joint errors of every prediction set at the same index of the same frame.
+
+    The sets must list the same skeletons in the same order (e.g. the fused skeletons before
+    and after refinement, which keeps head and neck): the match of the reference set decides
+    for all of them, so their differences are paired.
+
+    Returns:
+      [{"frame_id", "support", "errors": {name: (10,) mm, NaN where a side lacks the joint}}].
+    """
+    ds = as_dataset(gt)
+    if reference not in predictions:
+        raise ValueError(f"paired_errors3d: no prediction set named {reference!r}")
+    parsed = {k: parse_predictions3d(ds, p, need_support=True) for k, p in predictions.items()}
+    n = {k: len(v) for k, v in parsed.items()}
+    if len(set(n.values())) > 1:
+        raise ValueError(f"paired_errors3d: the prediction sets differ in length {n}")
+    by_frame: dict[str, list[int]] = {}
+    for i, p in enumerate(parsed[reference]):
+        by_frame.setdefault(p.frame_id, []).append(i)
+    out = []
+    for fid in ds.frame_ids:
+        idx = by_frame.get(fid, [])
+        if not idx:
+            continue
+        gj, gv = gt_skeletons(ds, fid)
+        ref = [parsed[reference][i] for i in idx]
+        for pi, gi in match_frame3d(
+            np.stack([p.joints for p in ref]),
+            np.stack([p.valid for p in ref]),
+            [p.score for p in ref],
+            gj,
+            gv,
+            max_dist_mm,
+        ):
+            errors = {}
+            for name, preds in parsed.items():
+                p = preds[idx[pi]]
+                if p.frame_id != fid:
+                    raise ValueError(
+                        f"paired_errors3d: set {name!r} lists frame {p.frame_id} where "
+                        f"{reference!r} lists {fid}"
+                    )
+                both = p.valid & gv[gi]
+                errors[name] = np.where(both, np.linalg.norm(p.joints - gj[gi], axis=-1), np.nan)
+            out.append({"frame_id": fid, "support": int(ref[pi].support), "errors": errors})
+    return out
+
+
+def error_intervals(
+    records: list[dict], columns, reference: str, *, n_boot: int = 2000, seed: int = 0
+) -> dict:
+    """Mean error (cm) of each column per support ("all", "1", ...) and part group, with a 95 %
+    bootstrap interval over skeletons and the paired difference ``column - reference``.
+
+    Returns:
+      {support: {"skeletons", "parts": {group: {column: (est, lo, hi), "c - ref": ...}}}}.
+    """
+    out = {}
+    supports = sorted({r["support"] for r in records})
+    for s in ["all"] + [str(x) for x in supports]:
+        recs = [r for r in records if s == "all" or r["support"] == int(s)]
+        if not recs:
+            continue
+        group = {"skeletons": len(recs), "parts": {}}
+        for g, joints in PAIRED_GROUPS.items():
+            cols = {}
+            for c in columns:
+                e = np.array([r["errors"][c][list(joints)] for r in recs]) / 10.0
+                ok = np.isfinite(e)
+                cols[c] = (np.where(ok, e, 0).sum(1), ok.sum(1))
+            cell = {c: bootstrap_ratio(*cols[c], n_boot=n_boot, seed=seed) for c in cols}
+            for c in columns:
+                if c != reference:
+                    cell[f"{c} - {reference}"] = bootstrap_ratio_difference(
+                        *cols[c], *cols[reference], n_boot=n_boot, seed=seed
+                    )
+            group["parts"][g] = cell
+        out[s] = group
+    return out
