@@ -3,9 +3,11 @@
     python -m experiments.demo                      # = make demo (a few minutes on 2 cores)
     python -m experiments.demo --config=configs/demo.py:smoke   # tiny images, seconds
 
-Renders ``synthetic.frames`` frames over two recording days, fits the prior and the part
-lengths on day 1, runs the pipeline on day 2 and prints the paper-style tables; figures and
-``metrics.json`` go to ``output``.
+Renders ``synthetic.frames`` frames of an operating room whose camera rig no shipped model
+saw in training, runs the pipeline with the shipped models (detector, 3DPS with its
+operating point, prior, refinement settings) on every frame and prints the paper-style
+tables with their intervals; figures and ``metrics.json`` go to ``output``. Setting
+``train_days`` fits the prior and the part lengths on those days instead.
 """
 
 from __future__ import annotations
@@ -20,12 +22,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.output = "outputs/demo"
     c.synthetic = ml_collections.ConfigDict()
     c.synthetic.out = "outputs/demo/data"  # generated once, then reused
-    c.synthetic.frames = 36
-    c.synthetic.days = 2
+    c.synthetic.frames = 48
+    c.synthetic.days = 1
     c.synthetic.seed = 7
     c.synthetic.variant = ""  # configs/synthetic.py variant ("" = 640 x 480)
-    c.train_days = (1,)
-    c.test_days = (2,)
+    c.train_days = ()  # () = the shipped prior and part lengths; else fitted on these days
+    c.test_days = (1,)
     c.pipeline = pipeline_config()
     c.pipeline.output = c.output
     c.figures = ml_collections.ConfigDict()

@@ -20,11 +20,17 @@ def run_demo(config, workdir: str | None = None) -> dict:
     )
     ann = common.synthetic_dataset(config.synthetic)
     ds = pipeline.open_dataset(str(ann))
-    train_ds = ds.split([int(d) for d in config.train_days])
+    train_ds = ds.split([int(d) for d in config.train_days]) if config.train_days else None
     test_ds = ds.split([int(d) for d in config.test_days])
+    fitted = (
+        f"the prior and part lengths fitted on days {list(config.train_days)} "
+        f"({len(train_ds)} frames)"
+        if train_ds is not None
+        else "the shipped prior"
+    )
     print(
-        f"[demo] 2/4 loading the shipped models; train days {list(config.train_days)} "
-        f"({len(train_ds)} frames), test days {list(config.test_days)} ({len(test_ds)} frames)"
+        f"[demo] 2/4 loading the shipped models, {fitted}; test days "
+        f"{list(config.test_days)} ({len(test_ds)} frames)"
     )
     models, notes = {}, []
     try:
@@ -47,7 +53,7 @@ def run_demo(config, workdir: str | None = None) -> dict:
             "parameters: experiments/single_view.py); point --config.pipeline.models.detector "
             "/ .pictorial at your own to use others"
         ) from None
-    print("[demo] 3/4 fitting the prior on the training day, then running the test day")
+    print("[demo] 3/4 running the pipeline on the test frames")
     metrics = common.train_and_test(
         pl,
         train_ds,
