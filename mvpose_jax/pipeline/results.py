@@ -208,13 +208,7 @@ def run_batch(
       FramesFailedError: no frame of ``frame_ids`` has a result and some failed; the
         message holds the first error and names the results file.
     """
-    if on_error not in ("raise", "record"):
-        raise ValueError(f"run_batch: on_error must be 'raise' or 'record', got {on_error!r}")
-    if batch_size < 1:
-        raise ValueError(f"run_batch: batch_size must be >= 1, got {batch_size}")
-    frame_ids = [str(f) for f in frame_ids]
-    if len(set(frame_ids)) != len(frame_ids):
-        raise ValueError("run_batch: frame ids are not unique")
+    frame_ids = _check_run_args(frame_ids, batch_size, on_error)
     t0 = time.perf_counter()
     errors = []
     with ResultsWriter(results_path) as writer:
@@ -227,16 +221,8 @@ def run_batch(
             bar = tqdm(
                 total=len(frame_ids), initial=before, desc=desc, unit="frame", dynamic_ncols=True
             )
-        run = 0
         try:
-            for start in range(0, len(todo), batch_size):
-                ids = todo[start : start + batch_size]
-                frames, ok_ids = _load_frames(ids, load, writer, errors, on_error)
-                out = process(frames) if frames else []
-                _write_results(writer, ok_ids, out)
-                run += len(ids)
-                if bar is not None:
-                    bar.update(len(ids))
+            run = _process_batches(process, todo, load, writer, errors, batch_size, on_error, bar)
         finally:
             if bar is not None:
                 bar.close()
@@ -263,6 +249,31 @@ def run_batch(
             summary,
         )
     return summary
+
+
+def _process_batches(process, todo, load, writer, errors, batch_size, on_error, bar) -> int:
+    """Loads, processes and writes ``todo`` in batches; returns the number of frames run."""
+    run = 0
+    for start in range(0, len(todo), batch_size):
+        ids = todo[start : start + batch_size]
+        frames, ok_ids = _load_frames(ids, load, writer, errors, on_error)
+        out = process(frames) if frames else []
+        _write_results(writer, ok_ids, out)
+        run += len(ids)
+        if bar is not None:
+            bar.update(len(ids))
+    return run
+
+
+def _check_run_args(frame_ids, batch_size: int, on_error: str) -> list[str]:
+    if on_error not in ("raise", "record"):
+        raise ValueError(f"run_batch: on_error must be 'raise' or 'record', got {on_error!r}")
+    if batch_size < 1:
+        raise ValueError(f"run_batch: batch_size must be >= 1, got {batch_size}")
+    frame_ids = [str(f) for f in frame_ids]
+    if len(set(frame_ids)) != len(frame_ids):
+        raise ValueError("run_batch: frame ids are not unique")
+    return frame_ids
 
 
 def _load_frames(ids, load, writer: ResultsWriter, errors: list, on_error: str):
