@@ -35,10 +35,30 @@ def get_config(arg=None):
             ),
         }
     )
+    if arg == "tuning":  # the settings around the chosen one, at the swept lambda
+        lam = (1.5, 0.25)
+        c.variants = ml_collections.ConfigDict(
+            {
+                "chosen": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=40.0)),
+                "reach25": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=25.0)),
+                "reach60": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=60.0)),
+                "no_occlusion": dict(
+                    lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=40.0, occlusion_m=0.0)
+                ),
+                "joint_depth50": dict(
+                    lambdas=lam,
+                    schedule=undo,
+                    energy=dict(vis, dt_reach_px=40.0, joint_depth_mm=50.0),
+                ),
+                "paper_lambda": dict(
+                    lambdas=(2.0, 0.5), schedule=undo, energy=dict(vis, dt_reach_px=40.0)
+                ),
+            }
+        )
     if arg == "smoke":
         c.max_frames = 2
         for v in c.variants.values():
             v.schedule = ((3, 500.0), (3, 100.0))
-    elif arg not in (None, ""):
+    elif arg not in (None, "", "tuning"):
         raise ValueError(f"configs/audit_energy.py: unknown variant {arg!r}")
     return c
