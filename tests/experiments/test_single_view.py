@@ -48,7 +48,7 @@ def test_table1_smoke_end_to_end(tmp_path):
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
     saved = json.loads((tmp_path / "work" / "metrics.json").read_text())
     assert saved["data"]["test_frames"] == 2 and saved["data"]["test_persons"] > 0
-    for name, iv in saved["intervals"].items():
+    for iv in saved["intervals"].values():
         for est, lo, hi in iv.values():
             assert lo <= est <= hi
     assert (tmp_path / "work" / "table.txt").exists()
