@@ -178,7 +178,17 @@ def _stack_cameras(cams):
 
 
 def _positive_masks(
-    kps, types, full, views, pv, k: int, m: int, radius_frac, min_radius_px, latent: bool = True
+    kps,
+    types,
+    full,
+    views,
+    pv,
+    k: int,
+    m: int,
+    radius_frac,
+    min_radius_px,
+    latent: bool = True,
+    occluded_latent: bool = False,
 ):
     """(gt_mask, aug_mask, delta), each (n, J, K + 1, m), of the positive examples.
 
@@ -187,7 +197,8 @@ def _positive_masks(
     joint's radius of the annotation (those with zero loss), of the joint's type when known;
     an unannotated joint may take any detected candidate. ``aug_mask`` marks the states the
     loss-augmented decode may use (not another person's joint), ``delta`` the Hamming loss
-    of a candidate farther than the joint's radius from the annotation.
+    of a candidate farther than the joint's radius from the annotation. With
+    ``occluded_latent`` an occluded joint (visibility 1) is treated as unannotated.
     """
     n = len(kps)
     gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
@@ -201,7 +212,8 @@ def _positive_masks(
         uv = full.uv[i]
         for j in range(NUM_JOINTS):
             allowed = valid[j].copy()
-            if kp[j, 2] > 0:
+            anchored = kp[j, 2] > (1 if occluded_latent else 0)
+            if anchored:
                 t = types[i, j]
                 tsel = slice(t, t + 1) if t >= 0 else slice(None)
                 dist = np.linalg.norm(uv[j] - kp[j, :2], axis=-1)
@@ -262,6 +274,7 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
         kw["radius_frac"],
         kw["min_radius_px"],
         kw["positives"] == "latent",
+        kw["occluded"] == "latent",
     )
     return Examples(
         full,
@@ -311,6 +324,7 @@ def build_examples(
     box_pad_px: float = 16.0,
     min_joints: int = 4,
     positives: str = "latent",
+    occluded: str = "annotated",
 ):
     """Positive (per annotated person) and negative (per view) examples.
 
@@ -322,6 +336,10 @@ def build_examples(
         bilinear score at the annotation, and the same zero loss; with "annotated" the
         structured hinge is then violated whenever the appearance weight is positive, which
         drives it to zero. "latent" makes the positive what inference would decode there.
+      occluded: "annotated" (an occluded joint anchors the positive like a visible one) or
+        "latent" (it is free, like an unannotated joint, and carries no loss): the detector
+        cannot see an occluded joint, and asking its weak score to win drives the
+        appearance weights below zero.
 
     Returns:
       (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
@@ -332,6 +350,10 @@ def build_examples(
     if positives not in ("latent", "annotated"):
         raise ValueError(
             f"build_examples: positives must be 'latent' or 'annotated', got {positives!r}"
+        )
+    if occluded not in ("latent", "annotated"):
+        raise ValueError(
+            f"build_examples: occluded must be 'latent' or 'annotated', got {occluded!r}"
         )
     shapes = {(v.scores.shape, np.asarray(v.depth).shape) for v in views}
     if len(shapes) != 1:
@@ -354,6 +376,7 @@ def build_examples(
         min_radius_px=min_radius_px,
         min_joints=min_joints,
         positives=positives,
+        occluded=occluded,
     )
     neg = _negatives(views, config, cand, box_pad_px)
     as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
@@ -431,7 +454,19 @@ def _reg(weights, ref):
     )
 
 
-def _ssvm_step(init: PSParams, pos, neg, config, tx, *, l2, neg_weight, num_neg_roots, batch_size):
+def _ssvm_step(
+    init: PSParams,
+    pos,
+    neg,
+    config,
+    tx,
+    *,
+    l2,
+    neg_weight,
+    num_neg_roots,
+    batch_size,
+    nonneg_alpha=False,
+):
     """The jitted SSVM step ``(weights, optimiser state, key) -> (weights, state, loss,
     (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``."""
     ref = init.weights()
@@ -453,7 +488,10 @@ def _ssvm_step(init: PSParams, pos, neg, config, tx, *, l2, neg_weight, num_neg_
         neg_b = jax.tree.map(lambda x: x[inn], neg)
         (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(w, pos_b, neg_b)
         updates, state = tx.update(g, state, w)
-        return optax.apply_updates(w, updates), state, loss, aux
+        w = optax.apply_updates(w, updates)
+        if nonneg_alpha:  # projected step: appearance evidence never counts against a part
+            w = dict(w, alpha=jnp.maximum(w["alpha"], 0.0))
+        return w, state, loss, aux
 
     return step
 
@@ -472,6 +510,8 @@ def fit(
     init: PSParams | None = None,
     train_candidates: int | None = None,
     positives: str = "latent",
+    occluded: str = "annotated",
+    nonneg_alpha: bool = False,
     verbose: bool = False,
 ):
     """Fits the weights on annotated views by the structured SVM above.
@@ -488,7 +528,8 @@ def fit(
       train_candidates: candidates per part during training (default: config's K). The
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
         shrink quadratically) at the price of fewer hard negatives per view.
-      positives: "latent" or "annotated" (see :func:`build_examples`).
+      positives, occluded: see :func:`build_examples`.
+      nonneg_alpha: keep the appearance weights >= 0 (each step projected onto it).
 
     Returns:
       (params with ``trained=True``, history dict of per-step loss terms).
@@ -500,7 +541,7 @@ def fit(
     train_config = config
     if train_candidates is not None:
         train_config = dataclasses.replace(config, num_candidates=int(train_candidates))
-    pos, neg = build_examples(views, init, train_config, positives=positives)
+    pos, neg = build_examples(views, init, train_config, positives=positives, occluded=occluded)
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
     weights = init.weights()
@@ -517,6 +558,7 @@ def fit(
         neg_weight=neg_weight,
         num_neg_roots=num_neg_roots,
         batch_size=batch_size,
+        nonneg_alpha=nonneg_alpha,
     )
     key = jax.random.key(seed)
     hist = {"loss": [], "hinge_det": [], "hinge_struct": [], "hinge_neg": [], "reg": []}

@@ -179,3 +179,36 @@ def test_latent_positives_keep_the_detector_evidence():
     assert np.mean(np.asarray(annotated.alpha)) < 0.2
     with pytest.raises(ValueError, match="positives must be"):
         build_examples(views, latent, CFG, positives="truth")
+
+
+def test_occluded_joints_can_be_latent():
+    """occluded="latent" frees an occluded joint exactly as if it were unannotated (no anchor,
+    no loss); "annotated" anchors it like a visible one."""
+    views = toy_views(5, n=3)
+    v = views[1]  # one person
+    occ, unann = v.keypoints.copy(), v.keypoints.copy()
+    occ[0, 3, 2], unann[0, 3, 2] = 1.0, 0.0
+    as_occ = [TrainView(v.scores, v.depth, v.camera, occ)]
+    as_unann = [TrainView(v.scores, v.depth, v.camera, unann)]
+    init = initial_params(toy_views(5), CFG)
+    free, _ = build_examples(as_occ, init, CFG, occluded="latent")
+    ref, _ = build_examples(as_unann, init, CFG)
+    anchored, _ = build_examples(as_occ, init, CFG, occluded="annotated")
+    k, m = CFG.num_candidates, CFG.num_types  # states: (K detected + 1 annotated) x types
+    mask = lambda ex: np.asarray(ex.gt_mask)[0, 3].reshape(k + 1, m)[:k]
+    np.testing.assert_array_equal(mask(free), mask(ref))  # every detected candidate allowed
+    assert mask(free).sum() > 0
+    np.testing.assert_array_equal(np.asarray(free.delta)[0, 3], np.asarray(ref.delta)[0, 3])
+    assert np.asarray(anchored.gt_mask)[0, 3].sum() < np.asarray(free.gt_mask)[0, 3].sum()
+    assert np.asarray(anchored.delta)[0, 3].max() > 0 == np.asarray(free.delta)[0, 3].max()
+    with pytest.raises(ValueError, match="occluded must be"):
+        build_examples(as_occ, init, CFG, occluded="visible")
+
+
+def test_nonneg_alpha_projects_the_appearance_weights():
+    views = toy_views(4, n=12)
+    kw = dict(steps=60, learning_rate=0.05, batch_size=16, seed=0, positives="annotated")
+    free, _ = fit(views, CFG, **kw)
+    projected, _ = fit(views, CFG, nonneg_alpha=True, **kw)
+    assert np.asarray(free.alpha).min() < 0.0, np.asarray(free.alpha)
+    assert np.asarray(projected.alpha).min() >= 0.0
