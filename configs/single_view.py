@@ -82,6 +82,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             candidates=8 if smoke else 12,
             seed=0,
             positives="latent",  # or "annotated" (see pictorial.learning.build_examples)
+            occluded="annotated",  # or "latent": occluded joints free in the positives
+            min_alpha=0.6,  # alpha >= this (projected steps, bound chosen on val); -1e9: free
         )
     )
     # Every setting is scored at its operating point: the root threshold and skeleton

@@ -235,6 +235,12 @@ def figure_views(test_views: list[ViewData], num_views: int) -> list[int]:
     return [test_views[i].image_id for i in sorted(pick)]
 
 
+def _min_alpha(train_config):
+    """The configured lower bound on the appearance weights (None: free)."""
+    v = float(train_config.get("min_alpha", -1e9))
+    return None if v <= -1e8 else v
+
+
 def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config):
     """(parameters, training history) of one setting, fitted on ``train_views``."""
     mode, modality = parse_setting(setting)
@@ -252,6 +258,8 @@ def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config):
         neg_weight=float(tc.neg_weight),
         train_candidates=int(tc.candidates) or None,
         positives=str(tc.get("positives", "latent")),
+        occluded=str(tc.get("occluded", "annotated")),
+        min_alpha=_min_alpha(tc),
         verbose=True,
     )
     return params, hist

@@ -465,7 +465,7 @@ def _ssvm_step(
     neg_weight,
     num_neg_roots,
     batch_size,
-    nonneg_alpha=False,
+    min_alpha=None,
 ):
     """The jitted SSVM step ``(weights, optimiser state, key) -> (weights, state, loss,
     (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``."""
@@ -489,8 +489,8 @@ def _ssvm_step(
         (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(w, pos_b, neg_b)
         updates, state = tx.update(g, state, w)
         w = optax.apply_updates(w, updates)
-        if nonneg_alpha:  # projected step: appearance evidence never counts against a part
-            w = dict(w, alpha=jnp.maximum(w["alpha"], 0.0))
+        if min_alpha is not None:  # projected step: the evidence never counts against a part
+            w = dict(w, alpha=jnp.maximum(w["alpha"], min_alpha))
         return w, state, loss, aux
 
     return step
@@ -511,7 +511,7 @@ def fit(
     train_candidates: int | None = None,
     positives: str = "latent",
     occluded: str = "annotated",
-    nonneg_alpha: bool = False,
+    min_alpha: float | None = None,
     verbose: bool = False,
 ):
     """Fits the weights on annotated views by the structured SVM above.
@@ -529,7 +529,9 @@ def fit(
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
         shrink quadratically) at the price of fewer hard negatives per view.
       positives, occluded: see :func:`build_examples`.
-      nonneg_alpha: keep the appearance weights >= 0 (each step projected onto it).
+      min_alpha: a lower bound on the appearance weights (each step projected onto
+        alpha >= min_alpha); None leaves them free. A positive bound makes every part's
+        detector score count for it.
 
     Returns:
       (params with ``trained=True``, history dict of per-step loss terms).
@@ -558,7 +560,7 @@ def fit(
         neg_weight=neg_weight,
         num_neg_roots=num_neg_roots,
         batch_size=batch_size,
-        nonneg_alpha=nonneg_alpha,
+        min_alpha=None if min_alpha is None else float(min_alpha),
     )
     key = jax.random.key(seed)
     hist = {"loss": [], "hinge_det": [], "hinge_struct": [], "hinge_neg": [], "reg": []}

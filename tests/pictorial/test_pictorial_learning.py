@@ -205,10 +205,10 @@ def test_occluded_joints_can_be_latent():
         build_examples(as_occ, init, CFG, occluded="visible")
 
 
-def test_nonneg_alpha_projects_the_appearance_weights():
+def test_min_alpha_bounds_the_appearance_weights():
     views = toy_views(4, n=12)
     kw = dict(steps=60, learning_rate=0.05, batch_size=16, seed=0, positives="annotated")
     free, _ = fit(views, CFG, **kw)
-    projected, _ = fit(views, CFG, nonneg_alpha=True, **kw)
-    assert np.asarray(free.alpha).min() < 0.0, np.asarray(free.alpha)
-    assert np.asarray(projected.alpha).min() >= 0.0
+    projected, _ = fit(views, CFG, min_alpha=0.1, **kw)
+    assert np.asarray(free.alpha).min() < 0.1, np.asarray(free.alpha)
+    assert np.asarray(projected.alpha).min() >= 0.1
