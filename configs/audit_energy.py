@@ -11,7 +11,14 @@ skeletons matched to the truth. ``:smoke`` audits two frames.
 
 import ml_collections
 
-from configs import PAPER_SCHEDULE, multiview
+from configs import (
+    PAPER_ENERGY,
+    PAPER_SCHEDULE,
+    REFINE_ENERGY,
+    REFINE_LAMBDAS,
+    REFINE_SCHEDULE,
+    multiview,
+)
 
 
 def get_config(arg=None):
@@ -35,24 +42,20 @@ def get_config(arg=None):
             ),
         }
     )
-    if arg == "tuning":  # the settings around the chosen one, at the swept lambda
-        lam = (1.5, 0.25)
+    if arg == "tuning":  # the chosen refinement (configs.REFINE_*) and settings around it
+        lam, sch, chosen = REFINE_LAMBDAS, REFINE_SCHEDULE, dict(REFINE_ENERGY)
+        around = {
+            "reach25": dict(chosen, dt_reach_px=25.0),
+            "reach60": dict(chosen, dt_reach_px=60.0),
+            "occlusion30": dict(chosen, occlusion_m=0.3),
+            "joint_depth50": dict(chosen, joint_depth_mm=50.0),
+        }
         c.variants = ml_collections.ConfigDict(
             {
-                "chosen": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=40.0)),
-                "reach25": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=25.0)),
-                "reach60": dict(lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=60.0)),
-                "no_occlusion": dict(
-                    lambdas=lam, schedule=undo, energy=dict(vis, dt_reach_px=40.0, occlusion_m=0.0)
-                ),
-                "joint_depth50": dict(
-                    lambdas=lam,
-                    schedule=undo,
-                    energy=dict(vis, dt_reach_px=40.0, joint_depth_mm=50.0),
-                ),
-                "paper_lambda": dict(
-                    lambdas=(2.0, 0.5), schedule=undo, energy=dict(vis, dt_reach_px=40.0)
-                ),
+                "chosen": dict(lambdas=lam, schedule=sch, energy=chosen),
+                **{k: dict(lambdas=lam, schedule=sch, energy=e) for k, e in around.items()},
+                "paper_lambda": dict(lambdas=(2.0, 0.5), schedule=sch, energy=chosen),
+                "paper": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY),
             }
         )
     if arg == "smoke":
