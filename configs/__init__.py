@@ -13,8 +13,9 @@ SMOKE_SCHEDULE = ((3, 500.0), (3, 100.0))
 # and val (energy audit) rigs, never its test rigs (docs/refine.md gives the measurements):
 #: stages whose later moves (±12, ±6, ±1.8 cm: 19.8 cm) can undo the first one's 15 cm step.
 REFINE_SCHEDULE = ((3, 150.0), (5, 60.0), (7, 20.0), (7, 6.0))
-#: (λ1, λ2): the λ grid's minimum on the fit rigs.
-REFINE_LAMBDAS = (1.5, 0.25)
+#: (λ1, λ2): the λ grid's minimum on the fit rigs against the surface-annotated truth (the
+#: truth MVOR's annotation gives), within 0.1 cm of the minimum against joint centres.
+REFINE_LAMBDAS = (0.5, 0.25)
 #: EnergyConfig fields over the detector's reading of its score maps: the distance
 #: transform's reach in image pixels, the visibility depth term, missing depth at 5 cm.
 REFINE_ENERGY = dict(dt_reach_px=40.0, depth_mode="visibility", depth_missing_m=0.05)
