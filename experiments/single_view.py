@@ -436,6 +436,7 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         },
         "final_loss": hist.get("loss", [None])[-1],
         "num_positives": hist.get("num_positives"),
+        "positive_coverage": hist.get("positive_coverage"),
         "weights": _weights_summary(params),
         "pck_report": _jsonable({k: v for k, v in report.items() if k != "rows"}),
     }

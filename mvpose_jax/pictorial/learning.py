@@ -18,7 +18,7 @@ from mvpose_jax.pictorial.candidates import (
     points_as_candidates,
 )
 from mvpose_jax.pictorial.config import PSConfig
-from mvpose_jax.pictorial.model import PSParams, potentials
+from mvpose_jax.pictorial.model import PSParams, appearance, potentials
 from mvpose_jax.pictorial.training_views import (
     TrainView,
     assign_types,
@@ -43,6 +43,7 @@ __all__ = [
     "margins",
     "negative_roots",
     "part_lengths",
+    "positive_coverage",
     "positive_terms",
 ]
 
@@ -357,6 +358,35 @@ def margins(params: PSParams, pos: Examples, neg: Examples, config: PSConfig | N
     }
 
 
+def positive_coverage(pos: Examples, config: PSConfig) -> dict:
+    """Host-side diagnostic of what the positives offer the appearance term, per joint.
+
+    Returns a dict of (J,) lists over the positives' annotated joints: ``detected``, the
+    share with a detected candidate (not only the annotation's own slot) among their
+    zero-loss states; ``outscored``, the share where a candidate with loss scores higher
+    than every zero-loss one (where a positive appearance weight favours a wrong state).
+    """
+    m = config.num_types
+    n, nj, _ = pos.gt_mask.shape
+    phi = np.asarray(appearance(pos.cand.score, config))  # (N, J, K + 1)
+    k1 = phi.shape[-1]
+    valid = np.asarray(pos.cand.valid)
+    gt = np.asarray(pos.gt_mask).reshape(n, nj, k1, m).any(-1) & valid
+    wrong = (np.asarray(pos.delta).reshape(n, nj, k1, m).max(-1) > 0) & valid
+    wrong &= np.asarray(pos.aug_mask).reshape(n, nj, k1, m).any(-1)
+    anchored = wrong.any(-1) & gt.any(-1) & (np.asarray(pos.weight)[:, None] > 0)
+    best_gt = np.where(gt, phi, -np.inf).max(-1)
+    best_wrong = np.where(wrong, phi, -np.inf).max(-1)
+    share = lambda x: [
+        float(np.mean(x[anchored[:, j], j])) if anchored[:, j].any() else 0.0 for j in range(nj)
+    ]
+    return {
+        "detected": share(gt[..., : k1 - 1].any(-1)),
+        "outscored": share(best_wrong > best_gt),
+        "joints": [int(a) for a in anchored.sum(0)],
+    }
+
+
 def _reg(weights, ref):
     return sum(
         jnp.sum((a - b) ** 2) for a, b in zip(jax.tree.leaves(weights), jax.tree.leaves(ref))
@@ -492,5 +522,6 @@ def fit(
     weights, hist = _run_steps(step, weights, opt_state, jax.random.key(seed), steps, verbose)
     hist["num_positives"] = int(npos)
     hist["num_negative_views"] = int(np.sum(np.asarray(neg.weight) > 0))
+    hist["positive_coverage"] = positive_coverage(pos, train_config)
     hist["seconds"] = time.time() - t0
     return init.with_weights(weights, trained=True), hist

@@ -18,6 +18,7 @@ from mvpose_jax.pictorial.learning import (
     initial_params,
     loss_terms,
     margins,
+    positive_coverage,
 )
 from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
 
@@ -212,3 +213,29 @@ def test_min_alpha_bounds_the_appearance_weights():
     projected, _ = fit(views, CFG, min_alpha=0.1, **kw)
     assert np.asarray(free.alpha).min() < 0.1, np.asarray(free.alpha)
     assert np.asarray(projected.alpha).min() >= 0.1
+
+
+def test_positive_coverage_reads_what_the_positives_offer():
+    views = toy_views(2)
+    init = initial_params(views, CFG)
+    pos, _ = build_examples(views, init, CFG)
+    cov = positive_coverage(pos, CFG)
+    assert sum(cov["joints"]) > 0 and len(cov["detected"]) == NUM_JOINTS
+    # The toy maps peak at every annotated joint: each has a detected zero-loss candidate.
+    for j, n in enumerate(cov["joints"]):
+        if n:
+            assert cov["detected"][j] == 1.0 and 0.0 <= cov["outscored"][j] < 1.0
+    # Erase the maps around the annotations: nothing detected there; clutter outscores.
+    blank = []
+    for v in views:
+        s = v.scores.copy()
+        for kp in v.keypoints:
+            for j in range(NUM_JOINTS):
+                c, r = (kp[j, :2] * CFG.input_scale - CFG.offset) / CFG.stride
+                r0, c0 = int(round(r)), int(round(c))
+                s[j, max(r0 - 2, 0) : r0 + 3, max(c0 - 2, 0) : c0 + 3] = 0.0
+        blank.append(TrainView(s, v.depth, v.camera, v.keypoints))
+    pos_b, _ = build_examples(blank, init, CFG)
+    cov_b = positive_coverage(pos_b, CFG)
+    assert np.mean(cov_b["detected"]) < 0.5 * np.mean(cov["detected"])
+    assert np.mean(cov_b["outscored"]) > np.mean(cov["outscored"])
