@@ -47,6 +47,7 @@ def test_notebook_is_valid_jupytext():
     assert kinds.count("markdown") >= 5 and kinds.count("code") >= 8
 
 
+@pytest.mark.slow  # a minute; `make test-slow` runs it
 def test_walkthrough_runs_in_smoke_setting(tmp_path):
     env = dict(os.environ, MVPOSE_SMOKE="1", MPLBACKEND="Agg", MVPOSE_OUT=str(tmp_path / "out"))
     env.update(_models(tmp_path))

@@ -256,7 +256,7 @@ def test_hybrid_vmap_with_per_example_coefficients():
         assert_close_with_inf(got[i], brute_1d(f[i], float(a[i]), 0.0))
 
 
-@pytest.mark.parametrize("batched", [False, True])
+@pytest.mark.parametrize("batched", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_hybrid_gradient_is_the_max_gradient(batched):
     """The hybrid's custom gradient equals autodiff through the dense method."""
     f = _mixed_batch(3)[:2] if batched else _mixed_batch(3)[0]

@@ -123,7 +123,7 @@ def test_subgradient_of_the_max_is_the_argmax_features():
     np.testing.assert_allclose(np.asarray(g["b_edge"]), edge, atol=1e-6)
 
 
-@pytest.mark.parametrize("positives", ["annotated", "latent"])
+@pytest.mark.parametrize("positives", [pytest.param("annotated", marks=pytest.mark.slow), "latent"])
 def test_learning_increases_the_margin(positives):
     views = toy_views(2)
     init = initial_params(views, CFG)

@@ -54,6 +54,7 @@ print("SHARDED_OK", len(r4), sum(len(r["skeletons"]) for r in r4))
 """
 
 
+@pytest.mark.slow  # a minute; the detector's 4-device test stays in `make test`
 def test_sharded_equals_single_device_with_4_forced_cpu_devices():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
