@@ -248,8 +248,8 @@ def build_examples(
         drives it to zero. "latent" makes the positive what inference would decode there.
       occluded: "annotated" (an occluded joint anchors the positive like a visible one) or
         "latent" (it is free, like an unannotated joint, and carries no loss): the detector
-        cannot see an occluded joint, and asking its weak score to win drives the
-        appearance weights below zero.
+        cannot see an occluded joint, and asking its weak score to win pushes the
+        appearance weights down (docs/pictorial.md measures both).
 
     Returns:
       (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
