@@ -21,6 +21,7 @@ reference's.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import time
@@ -131,6 +132,16 @@ def main(out_dir: pathlib.Path) -> dict:
     )
     # Four frames per call, from host arrays: a sweep over a recorded dataset.
     run_12 = lambda: jax.block_until_ready(detect_views(params, sv12, dv12, cams12))
+    # The shipped models' decoding: one max-product pass per skeleton slot.
+    exclusive = dataclasses.replace(config, decoding="exclusive")
+    run_exc = lambda: jax.block_until_ready(
+        detect_views(params, sv, dv, cams, config=exclusive, batching="vmap")
+    )
+    refs_exc = [
+        reference.detect(params, s, d, np.asarray(c.focal), np.asarray(c.principal), exclusive)
+        for c, s, d in views[:3]
+    ]
+    out_exc = jax.device_get(run_exc())
     outs = {
         "map": jax.device_get(run_views()),
         "vmap": jax.device_get(run_vmap()),
@@ -152,6 +163,7 @@ def main(out_dir: pathlib.Path) -> dict:
             "vmap": run_vmap,
             "dev": run_dev,
             "batch": run_12,
+            "exclusive": run_exc,
         },
         rounds=ROUNDS,
         calls=CALLS,
@@ -160,18 +172,21 @@ def main(out_dir: pathlib.Path) -> dict:
     ref_s, jax_s = best["ref"] / 3, best["jax"]
     views_s, vmap_s, dev_s = best["map"] / 3, best["vmap"] / 3, best["dev"] / 3
     batch_s = best["batch"] / BATCH
+    exc_s = best["exclusive"] / 3
 
     agree = _same(out, refs[0]) and all(
         _same(o, refs[i], i)
         for name, o in outs.items()
         for i in range(BATCH if name == "batch" else 3)
     )
+    agree = agree and all(_same(out_exc, refs_exc[i], i) for i in range(3))
     per_s = {
         "detect": jax_s,
         "views_map": views_s,
         "views_vmap": vmap_s,
         "views_vmap_device_inputs": dev_s,
         "views_vmap_12": batch_s,
+        "views_vmap_exclusive": exc_s,
     }
     result = {
         "state_space": {
@@ -182,6 +197,7 @@ def main(out_dir: pathlib.Path) -> dict:
             "image": [480, 640],
         },
         "people_found": [int(np.sum(r["valid"])) for r in refs],
+        "exclusive_over_nms_time": exc_s / vmap_s,
         "outputs_agree": agree,
         "jax_compile_s": compile_s,
         "numpy_ms_per_view": 1e3 * ref_s,
@@ -207,9 +223,12 @@ def main(out_dir: pathlib.Path) -> dict:
         ("detect_views (3, vmap)", vmap_s),
         ("  same, inputs on device", dev_s),
         (f"detect_views ({BATCH}, vmap)", batch_s),
+        ("detect_views (3, exclusive)", exc_s),
     )
     for label, t in rows:
         print(f"{label:28s}{1e3 * t:10.2f}{1 / t:10.1f}{ref_s / t:8.1f}")
+    print("(ratios against the NumPy reference of nms decoding; exclusive decoding runs one")
+    print(f" max-product pass per skeleton slot: {exc_s / vmap_s:.2f}x the nms time here)")
     return result
 
 

@@ -3,12 +3,17 @@
     python -m experiments.single_view --config=configs/single_view.py[:smoke] \
         [--workdir=outputs/single_view]
 
-A setting is "<mode>:<modality>" with mode in {"3dps", "2dps", "argmax"} and modality one of
-the detector checkpoints' ("rgbd", "rgb", "depth"). For each modality the detector runs once
-over the training and test views; each 3DPS/2DPS setting is fitted by the structured SVM
-(:func:`mvpose_jax.pictorial.learning.fit`) on the training views; every setting is then
-run on each test view as a single image and scored with the MVOR PCK protocol
-(:func:`mvpose_jax.evaluate.pck2d`).
+A setting is "<mode>:<modality>[:<decoding>]" with mode in {"3dps", "2dps", "argmax"},
+modality one of the detector checkpoints' ("rgbd", "rgb", "depth") and an optional
+multi-person decoding ("nms" or "exclusive", :class:`~mvpose_jax.pictorial.PSConfig`) that
+overrides ``config.pictorial.decoding`` for that setting (such a setting is never shipped).
+For each modality the detector runs once over the training and test views; each 3DPS/2DPS
+setting is fitted by the structured SVM (:func:`mvpose_jax.pictorial.learning.fit`) on the
+training views; every setting is then run on each test view as a single image and scored
+with the MVOR PCK protocol (:func:`mvpose_jax.evaluate.pck2d`). Two ceilings computed from
+the test truth follow the table (:mod:`mvpose_jax.evaluate.ceilings`): the annotated
+skeletons themselves, and per detector of a 3DPS setting the best skeleton of each person
+that its candidates allow.
 """
 
 from __future__ import annotations
@@ -26,7 +31,8 @@ from experiments import common
 from mvpose_jax import detector, evaluate, stats
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
-from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.pictorial.candidates import extract_candidates
+from mvpose_jax.pictorial.config import DECODINGS, PSConfig
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
 from mvpose_jax.pictorial.learning import TrainView, fit
 from mvpose_jax.pictorial.model import argmax_params, save_params
@@ -48,10 +54,11 @@ class ViewData:
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
-    """ "3dps:rgbd" → ("3dps", "rgbd") with checks."""
+    """ "3dps:rgbd" (or "3dps:rgbd:nms") → ("3dps", "rgbd") with checks."""
     if ":" not in setting:
-        raise ValueError(f"setting {setting!r} must be '<mode>:<modality>'")
-    mode, modality = setting.split(":", 1)
+        raise ValueError(f"setting {setting!r} must be '<mode>:<modality>[:<decoding>]'")
+    mode, modality = setting.split(":")[:2]
+    setting_decoding(setting)
     if mode not in _MODES:
         raise ValueError(f"setting {setting!r}: mode must be one of {_MODES}")
     if modality not in ("rgbd", "rgb", "depth"):
@@ -59,12 +66,22 @@ def parse_setting(setting: str) -> tuple[str, str]:
     return mode, modality
 
 
+def setting_decoding(setting: str) -> str | None:
+    """The decoding a setting names ("3dps:rgbd:nms" → "nms"), or None."""
+    parts = setting.split(":")
+    if len(parts) > 3 or (len(parts) == 3 and parts[2] not in DECODINGS):
+        raise ValueError(f"setting {setting!r}: a third field must be one of {DECODINGS}")
+    return parts[2] if len(parts) == 3 else None
+
+
 def setting_name(setting: str) -> str:
-    """The table's name of a setting: "3dps:rgbd" → "Deep3DPS (RGB-D)"."""
+    """The table's name of a setting: "3dps:rgbd" → "Deep3DPS (RGB-D)", "3dps:rgbd:nms" →
+    "Deep3DPS (RGB-D, nms)"."""
     mode, modality = parse_setting(setting)
     names = {"rgbd": "RGB-D", "rgb": "RGB", "depth": "Depth"}
     label = {"3dps": "Deep3DPS", "2dps": "Deep2DPS", "argmax": "Argmax"}[mode]
-    return f"{label} ({names[modality]})"
+    decoding = setting_decoding(setting)
+    return f"{label} ({names[modality]}{', ' + decoding if decoding else ''})"
 
 
 def keypoints_of(persons) -> np.ndarray:
@@ -142,9 +159,10 @@ def pck_row(report: dict) -> dict:
 
 def format_table(rows: dict[str, dict], title: str) -> str:
     """The paper's Table 1 layout: one row per setting, PCK per part group and average."""
-    lines = [title, f"{'Setting':26s}" + "".join(f"{g:>7s}" for g in TABLE_GROUPS + ("Avg",))]
+    w = max([26] + [len(n) + 1 for n in rows])
+    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>7s}" for g in TABLE_GROUPS + ("Avg",))]
     for name, row in rows.items():
-        lines.append(f"{name:26s}" + "".join(f"{row[g]:7.1f}" for g in TABLE_GROUPS + ("Avg",)))
+        lines.append(f"{name:{w}s}" + "".join(f"{row[g]:7.1f}" for g in TABLE_GROUPS + ("Avg",)))
     return "\n".join(lines)
 
 
@@ -394,13 +412,13 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
       (Table 1 row, fit and test record, figure samples, {extra dataset: row}, report).
     """
     mode = parse_setting(setting)[0]
-    cfg = dataclasses.replace(base, mode=mode)
+    cfg = dataclasses.replace(base, mode=mode, decoding=setting_decoding(setting) or base.decoding)
     pck_thresh = float(config.eval.pck_thresh)
     boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
     t0 = time.time()
     params, hist = fit_setting(setting, cfg, views.train, config)
     params, op = choose_operating_point(params, views, config)
-    if config.ship_dir:
+    if config.ship_dir and setting_decoding(setting) is None:
         ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
     t0 = time.time()
@@ -452,6 +470,27 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     return row, record, samples, extras, report
 
 
+def ceiling_reports(test_views: list[ViewData], test_ds, cfg: PSConfig, name: str, config):
+    """pck2d reports (with rows) of the ceilings of :mod:`mvpose_jax.evaluate.ceilings` on the
+    test views: the truth skeletons, and the best skeletons of ``cfg``'s candidates on the
+    views' score maps (``name``: the detector's modality)."""
+    find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
+    items = []
+    for v in test_views:
+        scores = np.asarray(v.train.scores, np.float32)
+        cand = jax.device_get(find(scores, np.asarray(v.train.depth), v.train.camera))
+        items.append((v.image_id, v.train.keypoints, np.asarray(cand.uv), np.asarray(cand.valid)))
+    thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
+    truth = evaluate.truth_detections([(i, k) for i, k, _, _ in items], seed)
+    best = evaluate.best_candidate_detections(items, thresh, seed)
+    return {
+        "Ceiling: truth skeletons": evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True),
+        f"Ceiling: K={cfg.num_candidates} candidates, {name}": evaluate.pck2d(
+            test_ds, best, thresh=thresh, return_rows=True
+        ),
+    }
+
+
 def _weights_summary(params) -> dict:
     """The learned weights per part: alpha, and per edge the mean 3D and displacement weights."""
     if params.config.mode == "argmax":
@@ -483,11 +522,12 @@ def ship_setting(setting, params, hist, views: ModalityViews, config, op) -> Non
 
 
 def format_intervals(records: dict, order, title: str) -> str:
-    lines = [title, f"{'Setting':26s}" + "".join(f"{g:>20s}" for g in TABLE_GROUPS + ("Avg",))]
+    w = max([26] + [len(n) + 1 for n in order])
+    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>20s}" for g in TABLE_GROUPS + ("Avg",))]
     for name in order:
         iv = records[name]
         cells = "".join(f"{stats.format_ci(*(x / 100 for x in iv[g])):>20s}" for g in iv)
-        lines.append(f"{name:26s}{cells}")
+        lines.append(f"{name:{w}s}{cells}")
     return "\n".join(lines)
 
 
@@ -533,7 +573,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     settings = list(config.settings)
     base = PSConfig.from_mapping(config.pictorial)
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
-    sample_ids = None
+    sample_ids, ceilings = None, {}
     for modality in sorted({parse_setting(s)[1] for s in settings}):
         det_dir = str(config.detectors[modality])
         model, dcfg = detector.load_detector(det_dir)
@@ -568,6 +608,8 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
         )
         scaled = dataclasses.replace(base, input_scale=scale)
+        if any(s.startswith(f"3dps:{modality}") for s in settings):
+            ceilings.update(ceiling_reports(test_views, test_ds, scaled, modality, config))
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
             rows[name], fits[name], figure_samples[name], extras, reports[name] = run_one_setting(
@@ -598,6 +640,21 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     print(intervals + "\n\n" + diff_text)
     with (workdir / "table.txt").open("a") as f:
         f.write("\n" + intervals + "\n\n" + diff_text + "\n")
+    ceiling_rows = {n: pck_row(r) for n, r in ceilings.items()}
+    ceiling_intervals = {n: pck_intervals(r, **boot) for n, r in ceilings.items()}
+    if ceilings:
+        ceiling_text = (
+            format_table(
+                ceiling_rows, "Ceilings of the protocol on the test rigs (random score order)"
+            )
+            + "\n\n"
+            + format_intervals(
+                ceiling_intervals, list(ceilings), "95 % bootstrap intervals over views"
+            )
+        )
+        print(ceiling_text)
+        with (workdir / "table.txt").open("a") as f:
+            f.write("\n" + ceiling_text + "\n")
     draw_pr_curves(workdir / "precision_recall.png", fits, order)
     first = order[0]
     worst = [
@@ -614,6 +671,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         "table1": rows,
         "intervals": {n: fits[n]["pck_interval"] for n in order},
         "differences": diffs,
+        "ceilings": {"table": ceiling_rows, "intervals": ceiling_intervals},
         "extra": extra_rows,
         "settings": fits,
         "data": {

@@ -15,6 +15,7 @@ from mvpose_jax.data.mvor import MVORWriter, image_id_of, load_mvor, multiview_i
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.evaluate import (
     average_precision,
+    best_candidate_detections,
     box_coverage,
     coco17_to_mvor10_eval,
     detect3d,
@@ -26,8 +27,10 @@ from mvpose_jax.evaluate import (
     pck2d,
     pck_per_joint,
     predictions3d_from_arrays,
+    truth_detections,
 )
-from mvpose_jax.skeleton import NUM_JOINTS, coco17_to_mvor10
+from mvpose_jax.evaluate.ceilings import OUTSIDE
+from mvpose_jax.skeleton import FLIP_PERM, JOINT_NAMES, LR_PAIRS, NUM_JOINTS, coco17_to_mvor10
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = geo.make_rig([geo.make_camera([500.0, 500.0], [320.0, 240.0], np.eye(4))])
@@ -841,3 +844,88 @@ def test_paired_errors3d_and_intervals():
         paired_errors3d(gt, {"initial": initial, "refined": refined[:-1]}, "initial")
     with pytest.raises(ValueError, match="no prediction set named"):
         paired_errors3d(gt, {"initial": initial}, "refined")
+    with pytest.raises(ValueError, match="sides"):
+        paired_errors3d(gt, {"initial": initial}, "initial", sides="mirror")
+
+
+def test_paired_errors3d_side_agnostic_reads_a_mirrored_skeleton_as_its_truth():
+    from mvpose_jax.evaluate import paired_errors3d
+
+    rng = np.random.default_rng(4)
+    truths = [[skel(rng=rng)] for _ in range(6)]
+    gt = gt_json(frames3d=truths)
+    mirrored, exact = [], []
+    for i, (t,) in enumerate(truths):
+        mirrored.append(pred3(i, t[FLIP_PERM]))  # every left/right label wrong
+        exact.append(pred3(i, t))
+    preds = {"mirrored": mirrored, "exact": exact}
+    labelled = paired_errors3d(gt, preds, "exact")
+    agnostic = paired_errors3d(gt, preds, "exact", sides="shoulders")
+    body = [j for a, b in LR_PAIRS for j in (a, b)]
+    for lab, agn in zip(labelled, agnostic):
+        assert np.all(lab["errors"]["mirrored"][body] > 1.0)  # the sides differ by > 1 mm
+        np.testing.assert_allclose(agn["errors"]["mirrored"], 0.0, atol=1e-6)
+        np.testing.assert_allclose(agn["errors"]["exact"], lab["errors"]["exact"])
+
+
+# ============================================================================= ceilings
+
+
+def test_truth_detections_score_the_annotated_share_when_people_are_apart():
+    a = person(np.random.default_rng(1), 100, 200, missing=(3, 7))
+    b = person(np.random.default_rng(2), 400, 500)
+    gt = gt_json([[a, b]])
+    dets = truth_detections([(image_id_of(1, 1, 0), np.stack([a, b]))])
+    assert len(dets) == 2
+    r = pck2d(gt, dets)
+    assert r["num_matched"] == 2
+    assert np.mean(list(r["per_joint"].values())) == pytest.approx(100 * 18 / 20)
+
+
+def test_truth_detections_lose_a_person_inside_a_neighbours_box():
+    """MVOR's matching gives a person the best-scoring detection covering > 0.3 of its box:
+    a small person inside a larger one's box takes the larger skeleton when that one scores
+    higher, so the truth itself scores below 100 %."""
+    big = person(np.random.default_rng(3), 100, 400)
+    small = person(np.random.default_rng(4), 200, 260)
+    gt = gt_json([[big, small]])
+    iid = image_id_of(1, 1, 0)
+    outcomes = set()
+    for seed in range(8):
+        dets = truth_detections([(iid, np.stack([big, small]))], seed=seed)
+        big_first = dets[0]["score"] > dets[1]["score"]
+        outcomes.add((big_first, pck2d(gt, dets)["mean"] == pytest.approx(100.0)))
+    assert outcomes == {(True, False), (False, True)}
+
+
+def test_best_candidate_detections_hit_only_within_the_radius():
+    kp = person(np.random.default_rng(5), 100, 300)
+    g = kp[:, :2]
+    radius = 0.2 * np.max(g.max(0) - g.min(0) + 1)
+    cand = np.full((NUM_JOINTS, 3, 2), 5000.0)
+    ok = np.ones((NUM_JOINTS, 3), bool)
+    cand[:4, 0] = g[:4] + [0.5 * radius, 0.0]  # in reach
+    cand[4:6, 1] = g[4:6] + [0.0, 1.01 * radius]  # just out of reach
+    cand[6:8, 2] = g[6:8]  # exact, but not a valid candidate
+    ok[6:8, 2] = False
+    iid = image_id_of(1, 1, 0)
+    dets = best_candidate_detections([(iid, kp[None], cand, ok)])
+    r = pck2d(gt_json([[kp]]), dets)
+    correct = np.array([r["per_joint"][n] for n in JOINT_NAMES]) > 50
+    np.testing.assert_array_equal(correct, np.arange(NUM_JOINTS) < 4)
+    # the person's box is the truth's: a wrong joint sits just outside its radius
+    uv = np.asarray(dets[0]["keypoints"]).reshape(NUM_JOINTS, 3)[:, :2]
+    np.testing.assert_allclose(np.linalg.norm(uv[4:] - g[4:], axis=1), OUTSIDE * radius)
+
+
+def test_best_candidate_detections_bad_shapes():
+    kp = person()
+    iid = image_id_of(1, 1, 0)
+    with pytest.raises(ValueError, match="candidate pixels"):
+        best_candidate_detections([(iid, kp[None], np.zeros((NUM_JOINTS, 2)), np.ones(2, bool))])
+    with pytest.raises(ValueError, match="validity"):
+        best_candidate_detections(
+            [(iid, kp[None], np.zeros((NUM_JOINTS, 2, 2)), np.ones((NUM_JOINTS, 3), bool))]
+        )
+    with pytest.raises(ValueError, match="keypoints"):
+        truth_detections([(iid, kp)])

@@ -2,6 +2,8 @@
 
 - :mod:`~mvpose_jax.evaluate.results`: the ground truth and the result lists, read and built.
 - :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
+- :mod:`~mvpose_jax.evaluate.ceilings`: detections built from the truth (the truth itself, the
+  best skeleton of given candidates), the ceilings of a 2D PCK result.
 - :mod:`~mvpose_jax.evaluate.match3d`: 3D skeletons matched by head and neck distance.
 - :mod:`~mvpose_jax.evaluate.part_errors`: 3D part error by supporting views (Table 2).
 - :mod:`~mvpose_jax.evaluate.paired`: errors of several prediction sets on the same matched
@@ -11,6 +13,7 @@
 - :mod:`~mvpose_jax.evaluate.cli`: ``python -m mvpose_jax.evaluate pck2d|errors3d|detect3d``.
 """
 
+from mvpose_jax.evaluate.ceilings import best_candidate_detections, truth_detections
 from mvpose_jax.evaluate.cli import main
 from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
@@ -42,6 +45,7 @@ __all__ = [
     "PAIRED_GROUPS",
     "PCK_COLUMNS",
     "average_precision",
+    "best_candidate_detections",
     "best_operating_point",
     "box_coverage",
     "coco17_to_mvor10_eval",
@@ -62,4 +66,5 @@ __all__ = [
     "pck2d",
     "pck_per_joint",
     "predictions3d_from_arrays",
+    "truth_detections",
 ]

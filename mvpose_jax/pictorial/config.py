@@ -6,6 +6,7 @@ import dataclasses
 from collections.abc import Mapping
 
 MODES = ("3dps", "2dps", "argmax")
+DECODINGS = ("nms", "exclusive")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,8 +50,18 @@ class PSConfig:
         Set it very large for the untruncated feature.
 
     Decoding:
+      decoding: how several people come out of one max-product model.
+        "nms": the ``num_roots`` best root states are decoded in one backtracking pass and
+        greedy non-maximum suppression on part boxes keeps the first ``max_people``; two
+        skeletons may share a candidate (a neighbour's wrist), and a person whose root
+        state ranks below other people's duplicates is never decoded.
+        "exclusive": ``max_people`` passes; each decodes the best configuration among the
+        candidates that no earlier skeleton uses (exact max-product with those candidates
+        masked out), so every candidate serves at most one skeleton. Box suppression still
+        applies. Costs one max-product pass per slot.
       max_people: P, skeletons returned per view (validity mask for the rest).
-      num_roots: root states decoded by backtracking before suppression (>= max_people).
+      num_roots: root states decoded by backtracking before suppression (>= max_people;
+        "nms" decoding only).
       threshold: root max-marginals below it are not decoded.
       part_box_px: side of the square box around each joint (original pixels).
       nms_overlap: a skeleton is suppressed when its mean part-box IoU with a better kept
@@ -74,6 +85,7 @@ class PSConfig:
     search_step: int = 4
     missing_depth_m: float = 0.3
     max_d3_m: float = 1.0
+    decoding: str = "nms"
     max_people: int = 8
     num_roots: int = 32
     threshold: float = 0.0
@@ -84,6 +96,8 @@ class PSConfig:
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"PSConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.decoding not in DECODINGS:
+            raise ValueError(f"PSConfig.decoding must be one of {DECODINGS}, got {self.decoding!r}")
         for name in (
             "num_types",
             "num_candidates",

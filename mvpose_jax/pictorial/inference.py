@@ -181,32 +181,15 @@ def _unaries(params: PSParams, cand: Candidates, config: PSConfig):
     return unaries.reshape(nj, k * m), mask
 
 
-def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
-    """Max-product, multi-root backtracking and NMS for one view's candidates."""
-    m = params.num_types
-    unaries, mask = _unaries(params, cand, config)
-    tables = edge_tables(params, cand, config)
-    # The tables feed both the upward pass and the argmax table below. Without the barrier
-    # XLA:CPU fuses the whole table expression into each of their reductions and computes
-    # it once per consumer.
-    kept = iter(jax.lax.optimization_barrier([t for t in tables if t is not None]))
-    tables = tuple(None if t is None else next(kept) for t in tables)
-    result = tree_max_product(unaries, tables, _PARENTS, state_mask=mask)
-    # The best child state for every parent state (the full argmax table, built with the
-    # states leading) costs less here than gathering the 32 decodes' rows level by level.
-    result = dataclasses.replace(result, best_child=result.argmax)
-    num_states = unaries.shape[1]
-    r = min(config.num_roots, num_states)
-    top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
-    ok = jnp.isfinite(top_vals) & (top_vals > config.threshold)
-    states = tree_backtrack(result, top_idx)  # (R, J), all roots decoded together
-    k_idx, types = states // m, states % m
-    j = jnp.arange(NUM_JOINTS)[None, :]
-    uv = cand.uv[j, k_idx]
-    overlap = part_box_overlap(uv[:, None], uv[None, :], config.part_box_px)
-    keep = greedy_nms(top_vals, ok, overlap, config.nms_overlap)
+def _slots(cand: Candidates, k_idx, types, scores, keep, p: int) -> Skeletons2D:
+    """The first ``p`` kept items (given in decreasing score order) as P skeleton slots.
+
+    Args:
+      k_idx, types: (R, J) candidate index and type of every joint of R decoded items.
+      scores: (R,) their scores; keep: (R,) bool.
+    """
+    r = keep.shape[0]
     # The first P kept items (already in score order): one top_k of their negated positions.
-    p = config.max_people
     order = jnp.where(keep, -jnp.arange(r), -(r + jnp.arange(r)))
     if r >= p:
         _, pick = jax.lax.top_k(order, p)
@@ -222,14 +205,72 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
         return jnp.where(slot_ok.reshape(shape), x, jnp.asarray(fill, x.dtype))
 
     return Skeletons2D(
-        uv=put(uv[pick], 0.0),
+        uv=put(cand.uv[jj, sel_k], 0.0),
         xyz_cam=jnp.where(dvalid[..., None], cand.xyz[jj, sel_k], 0.0),
         joint_valid=dvalid,
         types=put(types[pick].astype(jnp.int32), 0),
         part_scores=put(cand.score[jj, sel_k], 0.0),
-        score=put(top_vals[pick], -jnp.inf),
+        score=put(scores[pick], -jnp.inf),
         valid=slot_ok,
     )
+
+
+def _decode_nms(unaries, mask, tables, cand: Candidates, config: PSConfig, m: int):
+    """``decoding="nms"``: the top root states, backtracked together, then box NMS."""
+    # The tables feed both the upward pass and the argmax table below. Without the barrier
+    # XLA:CPU fuses the whole table expression into each of their reductions and computes
+    # it once per consumer.
+    kept = iter(jax.lax.optimization_barrier([t for t in tables if t is not None]))
+    tables = tuple(None if t is None else next(kept) for t in tables)
+    result = tree_max_product(unaries, tables, _PARENTS, state_mask=mask)
+    # The best child state for every parent state (the full argmax table, built with the
+    # states leading) costs less here than gathering the 32 decodes' rows level by level.
+    result = dataclasses.replace(result, best_child=result.argmax)
+    num_states = unaries.shape[1]
+    r = min(config.num_roots, num_states)
+    top_vals, top_idx = jax.lax.top_k(result.root_scores, r)
+    ok = jnp.isfinite(top_vals) & (top_vals > config.threshold)
+    states = tree_backtrack(result, top_idx)  # (R, J), all roots decoded together
+    return states // m, states % m, top_vals, ok
+
+
+def _decode_exclusive(unaries, mask, tables, cand: Candidates, config: PSConfig, m: int):
+    """``decoding="exclusive"``: P max-product passes, each over the candidates that the
+    skeletons of the earlier passes left free.
+
+    A pass's best score can only fall as candidates are removed, so the P results come out
+    in decreasing score order, and once a pass finds nothing above the threshold neither
+    does any later one (it removes nothing).
+    """
+    k = cand.score.shape[1]
+
+    def one_pass(free, _):
+        result = tree_max_product(
+            unaries, tables, _PARENTS, state_mask=mask & jnp.repeat(free, m, axis=1)
+        )
+        best, root = jax.lax.top_k(result.root_scores, 1)
+        states = tree_backtrack(result, root)[0]  # (J,)
+        ok = jnp.isfinite(best[0]) & (best[0] > config.threshold)
+        used = jnp.arange(k)[None, :] == (states // m)[:, None]  # (J, K)
+        return free & ~(used & ok), (states, best[0], ok)
+
+    _, (states, scores, ok) = jax.lax.scan(one_pass, cand.valid, None, length=config.max_people)
+    return states // m, states % m, scores, ok
+
+
+def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
+    """Max-product, multi-person decoding (``config.decoding``) and NMS for one view."""
+    m = params.num_types
+    unaries, mask = _unaries(params, cand, config)
+    tables = edge_tables(params, cand, config)
+    if config.decoding == "exclusive":
+        k_idx, types, scores, ok = _decode_exclusive(unaries, mask, tables, cand, config, m)
+    else:
+        k_idx, types, scores, ok = _decode_nms(unaries, mask, tables, cand, config, m)
+    uv = cand.uv[jnp.arange(NUM_JOINTS)[None, :], k_idx]
+    overlap = part_box_overlap(uv[:, None], uv[None, :], config.part_box_px)
+    keep = greedy_nms(scores, ok, overlap, config.nms_overlap)
+    return _slots(cand, k_idx, types, scores, keep, config.max_people)
 
 
 def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:

@@ -156,24 +156,48 @@ def max_product(unaries, pairwise, mask):
     return belief[ROOT], argmax
 
 
+def _backtrack(argmax, root_state: int) -> np.ndarray:
+    states = np.zeros(NUM_JOINTS, np.int64)
+    states[ROOT] = root_state
+    for c in _top_down()[1:]:
+        states[c] = argmax[c, states[PARENTS[c]]]
+    return states
+
+
+def _decoded(cand, config, unaries, pairwise, mask):
+    """(root score, states) of the decoded configurations in decreasing score order."""
+    m = unaries.shape[1] // cand["score"].shape[1]
+    if config.decoding == "exclusive":
+        free = np.asarray(cand["valid"], bool).copy()
+        out = []
+        for _ in range(config.max_people):
+            root_scores, argmax = max_product(unaries, pairwise, mask & np.repeat(free, m, 1))
+            best = int(np.argmax(root_scores))
+            val = root_scores[best]
+            if not (np.isfinite(val) and val > config.threshold):
+                break
+            states = _backtrack(argmax, best)
+            free[np.arange(NUM_JOINTS), states // m] = False
+            out.append((float(val), states))
+        return out
+    root_scores, argmax = max_product(unaries, pairwise, mask)
+    r = min(config.num_roots, len(root_scores))
+    order = np.argsort(-root_scores, kind="stable")[:r]
+    return [
+        (float(root_scores[s]), _backtrack(argmax, s))
+        for s in order
+        if np.isfinite(root_scores[s]) and root_scores[s] > config.threshold
+    ]
+
+
 def detect(params, scores, depth, focal, principal, config: PSConfig) -> dict:
     """Reference of :func:`.inference.detect`; returns a dict of the Skeletons2D fields."""
     cand = candidates(scores, depth, focal, principal, config)
     unaries, pairwise, mask = potentials(params, cand, config)
-    root_scores, argmax = max_product(unaries, pairwise, mask)
     m = unaries.shape[1] // cand["score"].shape[1]
-    r = min(config.num_roots, len(root_scores))
-    order = np.argsort(-root_scores, kind="stable")[:r]
     kept = []
     box = config.part_box_px
-    for root_state in order:
-        val = root_scores[root_state]
-        if not (np.isfinite(val) and val > config.threshold):
-            continue
-        states = np.zeros(NUM_JOINTS, np.int64)
-        states[ROOT] = root_state
-        for c in _top_down()[1:]:
-            states[c] = argmax[c, states[PARENTS[c]]]
+    for val, states in _decoded(cand, config, unaries, pairwise, mask):
         kk = states // m
         uv = cand["uv"][np.arange(NUM_JOINTS), kk]
         suppressed = False
@@ -194,7 +218,7 @@ def detect(params, scores, depth, focal, principal, config: PSConfig) -> dict:
                 "joint_valid": dv,
                 "types": states % m,
                 "part_scores": cand["score"][j, kk],
-                "score": float(val),
+                "score": val,
             }
         )
         if len(kept) == config.max_people:

@@ -7,7 +7,13 @@ import pytest
 
 from configs import detector as detector_configs
 from configs import single_view
-from experiments.single_view import format_table, parse_setting, pck_row, setting_name
+from experiments.single_view import (
+    format_table,
+    parse_setting,
+    pck_row,
+    setting_decoding,
+    setting_name,
+)
 
 
 def test_setting_names_and_rows():
@@ -19,6 +25,11 @@ def test_setting_names_and_rows():
         parse_setting("3dps:ir")
     with pytest.raises(ValueError, match="<mode>:<modality>"):
         parse_setting("3dps")
+    assert parse_setting("3dps:rgbd:nms") == ("3dps", "rgbd")
+    assert setting_decoding("3dps:rgbd:nms") == "nms" and setting_decoding("3dps:rgbd") is None
+    assert setting_name("3dps:rgbd:exclusive") == "Deep3DPS (RGB-D, exclusive)"
+    with pytest.raises(ValueError, match="third field"):
+        parse_setting("3dps:rgbd:greedy")
     row = pck_row({"Head": 90.0, "Shou": 80.0, "Elbo": 70.0, "Wris": 60.0, "Hip": 50.0})
     assert row["Avg"] == pytest.approx(70.0) and row["Shld"] == 80.0
     assert "Deep3DPS" in format_table({"Deep3DPS (RGB)": row}, "t")
@@ -39,11 +50,13 @@ def test_table1_smoke_end_to_end(tmp_path):
     cfg = single_view.get_config("smoke")
     cfg.data.synthetic.frames = 4
     cfg.detectors.rgbd = str(tmp_path / "det")
-    cfg.settings = ("3dps:rgbd", "argmax:rgbd")
+    cfg.settings = ("3dps:rgbd", "argmax:rgbd", "3dps:rgbd:nms")
     cfg.train.steps = 3
     cfg.ship_dir = str(tmp_path / "ship")
     metrics = run_table1(cfg, tmp_path / "work")
-    assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)"}
+    assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)", "Deep3DPS (RGB-D, nms)"}
+    ceilings = metrics["ceilings"]["table"]
+    assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
     for row in metrics["table1"].values():
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
     saved = json.loads((tmp_path / "work" / "metrics.json").read_text())

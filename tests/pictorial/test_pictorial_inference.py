@@ -115,14 +115,15 @@ def test_max_marginals_equal_brute_force(seed, mode):
         assert total == pytest.approx(brute[r], rel=1e-4, abs=1e-3)
 
 
+@pytest.mark.parametrize("decoding", ["nms", "exclusive"])
 @pytest.mark.parametrize("seed", range(3))
-def test_detect_equals_numpy_reference(seed):
+def test_detect_equals_numpy_reference(seed, decoding):
     rng = np.random.default_rng(10 + seed)
     cam = toy.toy_camera()
-    cfg = dataclasses.replace(SMALL, threshold=-1e9)
+    cfg = dataclasses.replace(SMALL, threshold=-1e9, decoding=decoding)
     params = random_params(cfg, rng)
     scores, depth = random_view(rng, cam, (30, 40))
-    out = jax.device_get(detect(params, scores, depth, cam))
+    out = jax.device_get(detect(params, scores, depth, cam, config=cfg))
     ref = reference.detect(params, scores, depth, cam.focal, cam.principal, cfg)
     np.testing.assert_array_equal(out.valid, ref["valid"])
     v = ref["valid"]
@@ -134,6 +135,44 @@ def test_detect_equals_numpy_reference(seed):
     np.testing.assert_array_equal(out.joint_valid[v], ref["joint_valid"][v])
     np.testing.assert_allclose(out.part_scores[v], ref["part_scores"][v], atol=1e-5)
     assert np.all(np.diff(out.score[v]) <= 1e-5)
+
+
+def _shared_candidates(sk) -> int:
+    """Pairs of valid skeletons that put some joint on the same candidate pixel."""
+    uv = np.asarray(sk.uv)[np.asarray(sk.valid)]
+    same = np.all(np.abs(uv[:, None] - uv[None, :]) < 1e-6, axis=-1).any(-1)
+    return int(np.triu(same, 1).sum())
+
+
+def test_exclusive_decoding_gives_every_candidate_to_one_skeleton():
+    """With "nms" decoding random models reuse candidates across skeletons (a wrist shared
+    by neighbours); with "exclusive" decoding no two skeletons share one, the first
+    skeleton is the same (the model's best configuration) and scores do not increase."""
+    shared_nms = 0
+    for seed in range(4):
+        rng = np.random.default_rng(40 + seed)
+        cam = toy.toy_camera()
+        cfg = dataclasses.replace(SMALL, threshold=-1e9, nms_overlap=1.0)
+        params = random_params(cfg, rng)
+        scores, depth = random_view(rng, cam, (30, 40))
+        nms = jax.device_get(detect(params, scores, depth, cam, config=cfg))
+        exc = jax.device_get(
+            detect(
+                params, scores, depth, cam, config=dataclasses.replace(cfg, decoding="exclusive")
+            )
+        )
+        shared_nms += _shared_candidates(nms)
+        assert exc.num_valid == cfg.max_people
+        assert _shared_candidates(exc) == 0
+        np.testing.assert_allclose(exc.uv[0], nms.uv[0], atol=1e-4)
+        assert exc.score[0] == pytest.approx(float(nms.score[0]), rel=1e-5)
+        assert np.all(np.diff(exc.score) <= 1e-5)
+    assert shared_nms > 0
+
+
+def test_bad_decoding_is_rejected():
+    with pytest.raises(ValueError, match="decoding"):
+        PSConfig(decoding="greedy")
 
 
 def test_depth_at_is_masked_median_with_fallback():
