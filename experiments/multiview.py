@@ -261,9 +261,13 @@ def to_predictions(frame, joints_room, valid, support, score=None):
     return predictions3d_from_arrays(frame.frame_id, ref, valid, score, support)
 
 
-def format_intervals(intervals: dict, columns: list[str]) -> str:
+def format_intervals(
+    intervals: dict,
+    columns: list[str],
+    title: str = "avg† error (cm), 95 % bootstrap intervals over skeletons",
+) -> str:
     """The avg† row of Table 2 with 95 % intervals, per supporting-view count."""
-    lines = ["avg† error (cm), 95 % bootstrap intervals over skeletons"]
+    lines = [title]
     for s, g in intervals.items():
         cell = g["parts"]["avg"]
         parts = [f"{c} {stats.format_ci(*cell[c], scale=1.0)}" for c in columns]
@@ -289,7 +293,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
 
     Returns:
       (metrics per column, predictions per column, figure examples, seconds, intervals:
-      :func:`error_intervals` of the matched skeletons).
+      :func:`error_intervals` of the matched skeletons, with the same under ``"sides"`` for
+      left/right labels re-assigned by the truth's shoulders).
     """
     common.check_sources(config)
     rng = np.random.default_rng(config.seed)
@@ -337,12 +342,15 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             progress(f"  {i + 1}/{len(frame_ids)} frames, {time.perf_counter() - t0:.0f} s")
     run = dataset.subset(frame_ids)  # missed people counted on the frames run only
     metrics = {k: errors3d(run, p) for k, p in preds.items()}
+    boot = dict(n_boot=int(config.get("n_boot", 2000)), seed=int(config.seed))
     intervals = error_intervals(
-        paired_errors3d(run, preds, "initial"),
+        paired_errors3d(run, preds, "initial"), list(variants), "initial", **boot
+    )
+    intervals["sides"] = error_intervals(
+        paired_errors3d(run, preds, "initial", sides="shoulders"),
         list(variants),
         "initial",
-        n_boot=int(config.get("n_boot", 2000)),
-        seed=int(config.seed),
+        **boot,
     )
     if chain is not None:
         for m in metrics.values():
@@ -376,7 +384,18 @@ def run_multiview(config, workdir) -> dict:
     print(f"{where}: {len(test)} test frames; part lengths (mm) {np.round(mu).tolist()}")
     metrics, _, examples, seconds, intervals = run_table2(test, mu, config)
     columns = list(metrics)
-    table = format_table(metrics, columns) + "\n\n" + format_intervals(intervals, columns)
+    by_sides = intervals.pop("sides")
+    table = (
+        format_table(metrics, columns)
+        + "\n\n"
+        + format_intervals(intervals, columns)
+        + "\n\n"
+        + format_intervals(
+            by_sides,
+            columns,
+            "the same with left/right labels re-assigned by the truth's shoulders (side-agnostic)",
+        )
+    )
     print(table)
     (workdir / "table2.txt").write_text(table + "\n")
     figs = figures(examples, workdir)
@@ -384,6 +403,7 @@ def run_multiview(config, workdir) -> dict:
         columns=columns,
         errors3d=metrics,
         intervals=intervals,
+        intervals_side_agnostic=by_sides,
         part_lengths_mm=mu.tolist(),
         seconds=seconds,
         figures=figs,

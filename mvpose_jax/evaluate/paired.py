@@ -8,10 +8,13 @@ import numpy as np
 
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, gt_skeletons, match_frame3d
 from mvpose_jax.evaluate.results import as_dataset, parse_predictions3d
-from mvpose_jax.skeleton import LELB, LHIP, LSHO, LWRI, RELB, RHIP, RSHO, RWRI
+from mvpose_jax.skeleton import FLIP_PERM, LELB, LHIP, LSHO, LWRI, RELB, RHIP, RSHO, RWRI
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
 
-__all__ = ["PAIRED_GROUPS", "error_intervals", "paired_errors3d"]
+__all__ = ["PAIRED_GROUPS", "SIDES", "error_intervals", "paired_errors3d"]
+
+#: how a prediction's left/right labels are read: as predicted, or re-assigned by the truth.
+SIDES = ("labelled", "shoulders")
 
 #: joints of each part group of Table 2 (avg: every refined joint, all but head and neck).
 PAIRED_GROUPS = {
@@ -23,8 +26,30 @@ PAIRED_GROUPS = {
 }
 
 
+def _side_errors(joints, valid, truth, truth_valid, sides: str) -> np.ndarray:
+    """(10,) joint errors (mm, NaN where either lacks the joint) with the prediction's
+    left/right labels as given or, for ``sides="shoulders"``, swapped wholesale when the
+    swapped shoulders lie closer to the truth's (the paper's side-agnostic reading)."""
+    both = valid & truth_valid
+    err = np.where(both, np.linalg.norm(joints - truth, axis=-1), np.nan)
+    if sides == "labelled":
+        return err
+    fj, fv = joints[FLIP_PERM], valid[FLIP_PERM]
+    fboth = fv & truth_valid
+    ferr = np.where(fboth, np.linalg.norm(fj - truth, axis=-1), np.nan)
+    sh = [LSHO, RSHO]
+    if np.all(both[sh]) and np.all(fboth[sh]) and ferr[sh].sum() < err[sh].sum():
+        return ferr
+    return err
+
+
 def paired_errors3d(
-    gt, predictions: Mapping[str, list], reference: str, *, max_dist_mm: float = MAX_DIST_MM
+    gt,
+    predictions: Mapping[str, list],
+    reference: str,
+    *,
+    max_dist_mm: float = MAX_DIST_MM,
+    sides: str = "labelled",
 ) -> list[dict]:
     """Per skeleton of ``predictions[reference]`` matched to the truth (errors3d's rule), the
     per-joint errors of every prediction set at the same index of the same frame.
@@ -33,10 +58,17 @@ def paired_errors3d(
     and after refinement, which keeps head and neck): the match of the reference set decides
     for all of them, so their differences are paired.
 
+    ``sides="shoulders"`` ignores the predicted left/right labels as the paper's Table 2
+    discussion does: each prediction is read with its labels swapped wherever that brings
+    both shoulders closer to the truth's (decided per set and skeleton). It measures how much
+    of the error is side labelling; the default reads the labels as predicted.
+
     Returns:
       [{"frame_id", "support", "errors": {name: (10,) mm, NaN where a side lacks the joint}}].
     """
     ds = as_dataset(gt)
+    if sides not in SIDES:
+        raise ValueError(f"paired_errors3d: sides must be one of {SIDES}, got {sides!r}")
     if reference not in predictions:
         raise ValueError(f"paired_errors3d: no prediction set named {reference!r}")
     parsed = {k: parse_predictions3d(ds, p, need_support=True) for k, p in predictions.items()}
@@ -69,8 +101,7 @@ def paired_errors3d(
                         f"paired_errors3d: set {name!r} lists frame {p.frame_id} where "
                         f"{reference!r} lists {fid}"
                     )
-                both = p.valid & gv[gi]
-                errors[name] = np.where(both, np.linalg.norm(p.joints - gj[gi], axis=-1), np.nan)
+                errors[name] = _side_errors(p.joints, p.valid, gj[gi], gv[gi], sides)
             out.append({"frame_id": fid, "support": int(ref[pi].support), "errors": errors})
     return out
 

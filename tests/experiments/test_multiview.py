@@ -199,7 +199,9 @@ def test_chain_smoke(one_frame_dataset):
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
     metrics, preds, examples, _, intervals = run_table2(ds, mu, cfg, progress=None, chain=chain)
-    for group in intervals.values():
+    by_sides = intervals.pop("sides")
+    assert set(by_sides) == set(intervals)
+    for group in [*intervals.values(), *by_sides.values()]:
         for cell in group["parts"].values():
             est, lo, hi = cell["after_opt - initial"]
             assert np.isnan(est) or lo <= est <= hi
