@@ -34,6 +34,7 @@ from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.evaluate import (
     error_intervals,
+    error_spread,
     errors3d,
     paired_errors3d,
     predictions3d_from_arrays,
@@ -280,6 +281,18 @@ def format_intervals(
     return "\n".join(lines)
 
 
+def format_spread(spread: dict, columns: list[str]) -> str:
+    """Median, 90th percentile and share of gross (> 50 cm) errors of the avg† joints."""
+    lines = ["avg† joint errors: median / 90th percentile (cm), share of joints off by > 50 cm"]
+    for s, cell in spread.items():
+        parts = []
+        for c in columns:
+            m = cell[c]
+            parts.append(f"{c} {m['median']:.1f} / {m['p90']:.1f}, {100 * m['gross_share']:.1f} %")
+        lines.append(f"  support {s} ({cell['joints']} joints): " + "; ".join(parts))
+    return "\n".join(lines)
+
+
 def run_table2(dataset, mu, config, progress=print, chain=None):
     """Initial / after opt. / opt. without Phi_depth (/ + polish) predictions and errors3d.
 
@@ -294,7 +307,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     Returns:
       (metrics per column, predictions per column, figure examples, seconds, intervals:
       :func:`error_intervals` of the matched skeletons, with the same under ``"sides"`` for
-      left/right labels re-assigned by the truth's shoulders).
+      left/right labels re-assigned by the truth's shoulders and :func:`error_spread` under
+      ``"spread"``).
     """
     common.check_sources(config)
     rng = np.random.default_rng(config.seed)
@@ -343,9 +357,9 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     run = dataset.subset(frame_ids)  # missed people counted on the frames run only
     metrics = {k: errors3d(run, p) for k, p in preds.items()}
     boot = dict(n_boot=int(config.get("n_boot", 2000)), seed=int(config.seed))
-    intervals = error_intervals(
-        paired_errors3d(run, preds, "initial"), list(variants), "initial", **boot
-    )
+    records = paired_errors3d(run, preds, "initial")
+    intervals = error_intervals(records, list(variants), "initial", **boot)
+    intervals["spread"] = error_spread(records, list(variants))
     intervals["sides"] = error_intervals(
         paired_errors3d(run, preds, "initial", sides="shoulders"),
         list(variants),
@@ -385,6 +399,7 @@ def run_multiview(config, workdir) -> dict:
     metrics, _, examples, seconds, intervals = run_table2(test, mu, config)
     columns = list(metrics)
     by_sides = intervals.pop("sides")
+    spread = intervals.pop("spread")
     table = (
         format_table(metrics, columns)
         + "\n\n"
@@ -395,6 +410,8 @@ def run_multiview(config, workdir) -> dict:
             columns,
             "the same with left/right labels re-assigned by the truth's shoulders (side-agnostic)",
         )
+        + "\n\n"
+        + format_spread(spread, columns)
     )
     print(table)
     (workdir / "table2.txt").write_text(table + "\n")
@@ -404,6 +421,7 @@ def run_multiview(config, workdir) -> dict:
         errors3d=metrics,
         intervals=intervals,
         intervals_side_agnostic=by_sides,
+        spread=spread,
         part_lengths_mm=mu.tolist(),
         seconds=seconds,
         figures=figs,

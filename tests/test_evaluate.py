@@ -822,7 +822,7 @@ def test_best_operating_point():
 
 
 def test_paired_errors3d_and_intervals():
-    from mvpose_jax.evaluate import error_intervals, paired_errors3d
+    from mvpose_jax.evaluate import PAIRED_GROUPS, error_intervals, error_spread, paired_errors3d
 
     rng = np.random.default_rng(3)
     truths = [[skel(rng=rng)] for _ in range(40)]
@@ -846,6 +846,13 @@ def test_paired_errors3d_and_intervals():
         paired_errors3d(gt, {"initial": initial}, "refined")
     with pytest.raises(ValueError, match="sides"):
         paired_errors3d(gt, {"initial": initial}, "initial", sides="mirror")
+    spread = error_spread(recs, ("initial", "refined"), gross_mm=100.0)
+    body = list(PAIRED_GROUPS["avg"])
+    e = np.concatenate([r["errors"]["initial"][body] for r in recs])
+    assert spread["all"]["joints"] == e.size
+    assert spread["all"]["initial"]["median"] == pytest.approx(np.median(e) / 10)
+    assert spread["all"]["initial"]["gross_share"] == pytest.approx(np.mean(e > 100.0))
+    assert spread["all"]["refined"]["median"] == pytest.approx(np.median(e) / 20)
 
 
 def test_paired_errors3d_side_agnostic_reads_a_mirrored_skeleton_as_its_truth():

@@ -17,7 +17,12 @@ from mvpose_jax.evaluate.ceilings import best_candidate_detections, truth_detect
 from mvpose_jax.evaluate.cli import main
 from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
-from mvpose_jax.evaluate.paired import PAIRED_GROUPS, error_intervals, paired_errors3d
+from mvpose_jax.evaluate.paired import (
+    PAIRED_GROUPS,
+    error_intervals,
+    error_spread,
+    paired_errors3d,
+)
 from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import (
     PCK_COLUMNS,
@@ -53,6 +58,7 @@ __all__ = [
     "detect3d",
     "detections_from_arrays",
     "error_intervals",
+    "error_spread",
     "errors3d",
     "format_detect3d",
     "format_errors3d",

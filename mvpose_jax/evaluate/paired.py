@@ -11,7 +11,7 @@ from mvpose_jax.evaluate.results import as_dataset, parse_predictions3d
 from mvpose_jax.skeleton import FLIP_PERM, LELB, LHIP, LSHO, LWRI, RELB, RHIP, RSHO, RWRI
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
 
-__all__ = ["PAIRED_GROUPS", "SIDES", "error_intervals", "paired_errors3d"]
+__all__ = ["PAIRED_GROUPS", "SIDES", "error_intervals", "error_spread", "paired_errors3d"]
 
 #: how a prediction's left/right labels are read: as predicted, or re-assigned by the truth.
 SIDES = ("labelled", "shoulders")
@@ -136,4 +136,33 @@ def error_intervals(
                     )
             group["parts"][g] = cell
         out[s] = group
+    return out
+
+
+def error_spread(records: list[dict], columns, *, gross_mm: float = 500.0) -> dict:
+    """How the avg† joint errors spread, per support ("all", "1", ...) and column: median and
+    90th percentile (cm) and the share of joints off by more than ``gross_mm`` (a joint on
+    the wrong limb or person, beyond the refinement's reach), over every refined joint.
+
+    Returns:
+      {support: {"joints": n, column: {"median", "p90", "gross_share"}}}.
+    """
+    joints = list(PAIRED_GROUPS["avg"])
+    out = {}
+    supports = sorted({r["support"] for r in records})
+    for s in ["all"] + [str(x) for x in supports]:
+        recs = [r for r in records if s == "all" or r["support"] == int(s)]
+        if not recs:
+            continue
+        cell = {}
+        for c in columns:
+            e = np.concatenate([r["errors"][c][joints] for r in recs])
+            e = e[np.isfinite(e)]
+            cell["joints"] = int(e.size)
+            cell[c] = {
+                "median": float(np.median(e) / 10) if e.size else float("nan"),
+                "p90": float(np.percentile(e, 90) / 10) if e.size else float("nan"),
+                "gross_share": float(np.mean(e > gross_mm)) if e.size else float("nan"),
+            }
+        out[s] = cell
     return out

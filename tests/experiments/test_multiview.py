@@ -200,7 +200,11 @@ def test_chain_smoke(one_frame_dataset):
     mu = R.DEFAULT_PART_LENGTHS_MM
     metrics, preds, examples, _, intervals = run_table2(ds, mu, cfg, progress=None, chain=chain)
     by_sides = intervals.pop("sides")
-    assert set(by_sides) == set(intervals)
+    spread = intervals.pop("spread")
+    assert set(by_sides) == set(intervals) == set(spread)
+    for cell in spread.values():
+        assert 0.0 <= cell["after_opt"]["gross_share"] <= 1.0
+        assert cell["after_opt"]["median"] <= cell["after_opt"]["p90"]
     for group in [*intervals.values(), *by_sides.values()]:
         for cell in group["parts"].values():
             est, lo, hi = cell["after_opt - initial"]
