@@ -293,6 +293,17 @@ def format_spread(spread: dict, columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+def format_ablation(ablation: dict) -> str:
+    """The paired avg† difference of the refinement without Φdepth and with it."""
+    lines = ["Φdepth ablation: opt_no_depth - after_opt, avg† (cm), 95 % paired interval"]
+    for s, g in ablation.items():
+        est = g["parts"]["avg"]["opt_no_depth - after_opt"]
+        lines.append(
+            f"  support {s} ({g['skeletons']} skeletons): {stats.format_ci(*est, scale=1.0)}"
+        )
+    return "\n".join(lines)
+
+
 def run_table2(dataset, mu, config, progress=print, chain=None):
     """Initial / after opt. / opt. without Phi_depth (/ + polish) predictions and errors3d.
 
@@ -307,8 +318,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     Returns:
       (metrics per column, predictions per column, figure examples, seconds, intervals:
       :func:`error_intervals` of the matched skeletons, with the same under ``"sides"`` for
-      left/right labels re-assigned by the truth's shoulders and :func:`error_spread` under
-      ``"spread"``).
+      left/right labels re-assigned by the truth's shoulders, :func:`error_spread` under
+      ``"spread"`` and the paired ``opt_no_depth - after_opt`` under ``"ablation"``).
     """
     common.check_sources(config)
     rng = np.random.default_rng(config.seed)
@@ -360,6 +371,10 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     records = paired_errors3d(run, preds, "initial")
     intervals = error_intervals(records, list(variants), "initial", **boot)
     intervals["spread"] = error_spread(records, list(variants))
+    # The ablation of Phi_depth, paired: the refinement without it minus with it.
+    intervals["ablation"] = error_intervals(
+        records, ["after_opt", "opt_no_depth"], "after_opt", **boot
+    )
     intervals["sides"] = error_intervals(
         paired_errors3d(run, preds, "initial", sides="shoulders"),
         list(variants),
@@ -400,6 +415,7 @@ def run_multiview(config, workdir) -> dict:
     columns = list(metrics)
     by_sides = intervals.pop("sides")
     spread = intervals.pop("spread")
+    ablation = intervals.pop("ablation")
     table = (
         format_table(metrics, columns)
         + "\n\n"
@@ -412,6 +428,8 @@ def run_multiview(config, workdir) -> dict:
         )
         + "\n\n"
         + format_spread(spread, columns)
+        + "\n\n"
+        + format_ablation(ablation)
     )
     print(table)
     (workdir / "table2.txt").write_text(table + "\n")
@@ -422,6 +440,7 @@ def run_multiview(config, workdir) -> dict:
         intervals=intervals,
         intervals_side_agnostic=by_sides,
         spread=spread,
+        ablation_depth=ablation,
         part_lengths_mm=mu.tolist(),
         seconds=seconds,
         figures=figs,

@@ -3,6 +3,8 @@ from visibility, and the real chain (shipped detector → pictorial → fusion) 
 
 from __future__ import annotations
 
+import json
+
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -201,7 +203,11 @@ def test_chain_smoke(one_frame_dataset):
     metrics, preds, examples, _, intervals = run_table2(ds, mu, cfg, progress=None, chain=chain)
     by_sides = intervals.pop("sides")
     spread = intervals.pop("spread")
-    assert set(by_sides) == set(intervals) == set(spread)
+    ablation = intervals.pop("ablation")
+    assert set(by_sides) == set(intervals) == set(spread) == set(ablation)
+    for g in ablation.values():
+        est, lo, hi = g["parts"]["avg"]["opt_no_depth - after_opt"]
+        assert np.isnan(est) or lo <= est <= hi
     for cell in spread.values():
         assert 0.0 <= cell["after_opt"]["gross_share"] <= 1.0
         assert cell["after_opt"]["median"] <= cell["after_opt"]["p90"]
@@ -224,3 +230,17 @@ def test_chain_smoke(one_frame_dataset):
         inp["init"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
         atol=1e-3,
     )
+
+
+def test_run_multiview_smoke_writes_every_table(tmp_path):
+    """The script's whole path on the synthetic smoke variant: Table 2, its intervals, the
+    side-agnostic rows, the error spread and the Φdepth ablation reach table2.txt."""
+    from configs.multiview import get_config
+    from experiments.multiview import run_multiview
+
+    out = run_multiview(get_config("smoke"), tmp_path)
+    text = (tmp_path / "table2.txt").read_text()
+    for heading in ("avg† error", "side-agnostic", "90th percentile", "Φdepth ablation"):
+        assert heading in text
+    assert set(out["ablation_depth"]) == set(out["intervals"]) == set(out["spread"])
+    assert json.loads((tmp_path / "metrics.json").read_text())["columns"] == out["columns"]
