@@ -457,6 +457,7 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         "positive_coverage": hist.get("positive_coverage"),
         "weights": _weights_summary(params),
         "pck_report": _jsonable({k: v for k, v in report.items() if k != "rows"}),
+        "failures": evaluate.pck_failures(views.test_ds, results, pck_thresh),
     }
     print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{pck_thresh}"))
     worst = worst_views(report, int(config.figure.num_views))
@@ -640,6 +641,12 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     print(intervals + "\n\n" + diff_text)
     with (workdir / "table.txt").open("a") as f:
         f.write("\n" + intervals + "\n\n" + diff_text + "\n")
+    failures = evaluate.format_failures(
+        fits[order[0]]["failures"], f"Where {order[0]} loses its points on the test rigs"
+    )
+    print(failures)
+    with (workdir / "table.txt").open("a") as f:
+        f.write("\n" + failures + "\n")
     ceiling_rows = {n: pck_row(r) for n, r in ceilings.items()}
     ceiling_intervals = {n: pck_intervals(r, **boot) for n, r in ceilings.items()}
     if ceilings:

@@ -21,16 +21,28 @@ from mvpose_jax.evaluate import (
     detect3d,
     detections_from_arrays,
     errors3d,
+    format_failures,
     keypoint_box,
     match_detection,
     match_frame3d,
     pck2d,
+    pck_failures,
     pck_per_joint,
     predictions3d_from_arrays,
     truth_detections,
 )
 from mvpose_jax.evaluate.ceilings import OUTSIDE
-from mvpose_jax.skeleton import FLIP_PERM, JOINT_NAMES, LR_PAIRS, NUM_JOINTS, coco17_to_mvor10
+from mvpose_jax.skeleton import (
+    FLIP_PERM,
+    HEAD,
+    JOINT_NAMES,
+    LELB,
+    LR_PAIRS,
+    LWRI,
+    NUM_JOINTS,
+    RWRI,
+    coco17_to_mvor10,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = geo.make_rig([geo.make_camera([500.0, 500.0], [320.0, 240.0], np.eye(4))])
@@ -936,3 +948,41 @@ def test_best_candidate_detections_bad_shapes():
         )
     with pytest.raises(ValueError, match="keypoints"):
         truth_detections([(iid, kp)])
+
+
+# ============================================================================= failures
+
+
+def test_pck_failures_sorts_people_and_joints():
+    """Three people: one without a detection, one matched to its own skeleton whose left
+    wrist sits on its right wrist and whose left elbow sits on a neighbour, one matched to
+    the neighbour's skeleton (a higher-scoring detection covers its box)."""
+    a = person(np.random.default_rng(1), 100, 200)
+    a[LWRI, :2], a[RWRI, :2] = (102.0, 104.0), (198.0, 196.0)  # wrists far apart
+    b = person(np.random.default_rng(2), 400, 500)
+    c = person(np.random.default_rng(3), 150, 180)  # inside a's box
+    far = person(np.random.default_rng(4), 2000, 2100)
+    gt = gt_json([[a, b, c, far]])
+    pred_a = a.copy()
+    pred_a[LWRI, :2] = a[RWRI, :2]
+    pred_a[LELB, :2] = b[HEAD, :2]
+    dets = [det(0, pred_a, 2.0), det(0, b, 1.0)]
+    f = pck_failures(gt, dets)
+    assert f["persons"] == 4
+    assert f["outcomes"] == pytest.approx(
+        {"unmatched": 0.25, "neighbour's skeleton": 0.25, "own skeleton": 0.5}
+    )
+    assert f["joints"]["left_wrist"]["other side"] == pytest.approx(0.5)  # a's, of a and b
+    assert f["joints"]["left_elbow"]["on a neighbour"] == pytest.approx(0.5)
+    assert f["joints"]["head"]["correct"] == pytest.approx(1.0)
+    assert f["pck"]["mean"] == pytest.approx(pck2d(gt, dets)["mean"])
+    assert f["pck_side_agnostic"]["mean"] >= f["pck"]["mean"]
+    assert "neighbour's skeleton 25.0 %" in format_failures(f, "t")
+
+
+def test_pck_failures_side_agnostic_reads_a_mirrored_skeleton_as_correct():
+    a = person(np.random.default_rng(5), 100, 300)
+    gt = gt_json([[a]])
+    f = pck_failures(gt, [det(0, a[FLIP_PERM])])
+    assert f["pck_side_agnostic"]["mean"] == pytest.approx(100.0)
+    assert f["pck"]["mean"] < 100.0

@@ -4,6 +4,8 @@
 - :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
 - :mod:`~mvpose_jax.evaluate.ceilings`: detections built from the truth (the truth itself, the
   best skeleton of given candidates), the ceilings of a 2D PCK result.
+- :mod:`~mvpose_jax.evaluate.failures`: where the 2D PCK loses its points (unmatched people,
+  neighbours' skeletons, joints on the other side or on a neighbour).
 - :mod:`~mvpose_jax.evaluate.match3d`: 3D skeletons matched by head and neck distance.
 - :mod:`~mvpose_jax.evaluate.part_errors`: 3D part error by supporting views (Table 2).
 - :mod:`~mvpose_jax.evaluate.paired`: errors of several prediction sets on the same matched
@@ -16,6 +18,7 @@
 from mvpose_jax.evaluate.ceilings import best_candidate_detections, truth_detections
 from mvpose_jax.evaluate.cli import main
 from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
+from mvpose_jax.evaluate.failures import format_failures, pck_failures
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
 from mvpose_jax.evaluate.paired import (
     PAIRED_GROUPS,
@@ -62,6 +65,7 @@ __all__ = [
     "errors3d",
     "format_detect3d",
     "format_errors3d",
+    "format_failures",
     "format_pck",
     "keypoint_box",
     "main",
@@ -70,6 +74,7 @@ __all__ = [
     "paired_errors3d",
     "parse_keypoints3d",
     "pck2d",
+    "pck_failures",
     "pck_per_joint",
     "predictions3d_from_arrays",
     "truth_detections",

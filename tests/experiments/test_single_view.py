@@ -55,6 +55,9 @@ def test_table1_smoke_end_to_end(tmp_path):
     cfg.ship_dir = str(tmp_path / "ship")
     metrics = run_table1(cfg, tmp_path / "work")
     assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)", "Deep3DPS (RGB-D, nms)"}
+    fail = metrics["settings"]["Deep3DPS (RGB-D)"]["failures"]
+    assert sum(fail["outcomes"].values()) == pytest.approx(1.0)
+    assert "loses its points" in (tmp_path / "work" / "table.txt").read_text()
     ceilings = metrics["ceilings"]["table"]
     assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
     for row in metrics["table1"].values():
