@@ -36,6 +36,7 @@ from mvpose_jax.evaluate import (
     error_intervals,
     error_spread,
     errors3d,
+    median_difference,
     paired_errors3d,
     predictions3d_from_arrays,
 )
@@ -295,12 +296,17 @@ def format_spread(spread: dict, columns: list[str]) -> str:
 
 def format_ablation(ablation: dict) -> str:
     """The paired avg† difference of the refinement without Φdepth and with it."""
-    lines = ["Φdepth ablation: opt_no_depth - after_opt, avg† (cm), 95 % paired interval"]
+    lines = [
+        "Φdepth ablation: opt_no_depth - after_opt, avg† (cm), 95 % paired intervals over "
+        "skeletons: of the mean; of the median joint error"
+    ]
     for s, g in ablation.items():
         est = g["parts"]["avg"]["opt_no_depth - after_opt"]
-        lines.append(
-            f"  support {s} ({g['skeletons']} skeletons): {stats.format_ci(*est, scale=1.0)}"
-        )
+        med = g.get("median_difference")
+        cell = f"mean {stats.format_ci(*est, scale=1.0)}"
+        if med is not None:
+            cell += f"; median {stats.format_ci(*med, scale=1.0)}"
+        lines.append(f"  support {s} ({g['skeletons']} skeletons): {cell}")
     return "\n".join(lines)
 
 
@@ -375,6 +381,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     intervals["ablation"] = error_intervals(
         records, ["after_opt", "opt_no_depth"], "after_opt", **boot
     )
+    for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
+        intervals["ablation"][s]["median_difference"] = med
     intervals["sides"] = error_intervals(
         paired_errors3d(run, preds, "initial", sides="shoulders"),
         list(variants),

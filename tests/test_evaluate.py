@@ -834,7 +834,13 @@ def test_best_operating_point():
 
 
 def test_paired_errors3d_and_intervals():
-    from mvpose_jax.evaluate import PAIRED_GROUPS, error_intervals, error_spread, paired_errors3d
+    from mvpose_jax.evaluate import (
+        PAIRED_GROUPS,
+        error_intervals,
+        error_spread,
+        median_difference,
+        paired_errors3d,
+    )
 
     rng = np.random.default_rng(3)
     truths = [[skel(rng=rng)] for _ in range(40)]
@@ -865,6 +871,10 @@ def test_paired_errors3d_and_intervals():
     assert spread["all"]["initial"]["median"] == pytest.approx(np.median(e) / 10)
     assert spread["all"]["initial"]["gross_share"] == pytest.approx(np.mean(e > 100.0))
     assert spread["all"]["refined"]["median"] == pytest.approx(np.median(e) / 20)
+    med = median_difference(recs, "refined", "initial", n_boot=200)
+    est, lo, hi = med["all"]
+    assert est == pytest.approx(-np.median(e) / 20) and lo <= est <= hi < 0
+    assert set(med) == {"all", "1", "2"}
 
 
 def test_paired_errors3d_side_agnostic_reads_a_mirrored_skeleton_as_its_truth():

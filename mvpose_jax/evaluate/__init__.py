@@ -24,6 +24,7 @@ from mvpose_jax.evaluate.paired import (
     PAIRED_GROUPS,
     error_intervals,
     error_spread,
+    median_difference,
     paired_errors3d,
 )
 from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
@@ -71,6 +72,7 @@ __all__ = [
     "main",
     "match_detection",
     "match_frame3d",
+    "median_difference",
     "paired_errors3d",
     "parse_keypoints3d",
     "pck2d",

@@ -11,7 +11,14 @@ from mvpose_jax.evaluate.results import as_dataset, parse_predictions3d
 from mvpose_jax.skeleton import FLIP_PERM, LELB, LHIP, LSHO, LWRI, RELB, RHIP, RSHO, RWRI
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
 
-__all__ = ["PAIRED_GROUPS", "SIDES", "error_intervals", "error_spread", "paired_errors3d"]
+__all__ = [
+    "PAIRED_GROUPS",
+    "SIDES",
+    "error_intervals",
+    "error_spread",
+    "median_difference",
+    "paired_errors3d",
+]
 
 #: how a prediction's left/right labels are read: as predicted, or re-assigned by the truth.
 SIDES = ("labelled", "shoulders")
@@ -165,4 +172,42 @@ def error_spread(records: list[dict], columns, *, gross_mm: float = 500.0) -> di
                 "gross_share": float(np.mean(e > gross_mm)) if e.size else float("nan"),
             }
         out[s] = cell
+    return out
+
+
+def median_difference(
+    records: list[dict], column: str, reference: str, *, n_boot: int = 2000, seed: int = 0
+) -> dict:
+    """Median avg† joint error of ``column`` minus that of ``reference`` (cm), per support
+    ("all", "1", ...), over the joints both have, with a 95 % bootstrap interval that
+    resamples skeletons (their joints move together, so the pairing is kept).
+
+    Returns:
+      {support: (estimate, low, high)}.
+    """
+    joints = list(PAIRED_GROUPS["avg"])
+    rng = np.random.default_rng(seed)
+    out = {}
+    supports = sorted({r["support"] for r in records})
+    for s in ["all"] + [str(x) for x in supports]:
+        recs = [r for r in records if s == "all" or r["support"] == int(s)]
+        pairs = []
+        for r in recs:
+            a, b = r["errors"][column][joints], r["errors"][reference][joints]
+            ok = np.isfinite(a) & np.isfinite(b)
+            if ok.any():
+                pairs.append((a[ok] / 10.0, b[ok] / 10.0))
+        if not pairs:
+            continue
+        a_all = np.concatenate([p[0] for p in pairs])
+        b_all = np.concatenate([p[1] for p in pairs])
+        est = float(np.median(a_all) - np.median(b_all))
+        boots = np.empty(n_boot)
+        for i in range(n_boot):
+            pick = rng.integers(0, len(pairs), len(pairs))
+            boots[i] = np.median(np.concatenate([pairs[k][0] for k in pick])) - np.median(
+                np.concatenate([pairs[k][1] for k in pick])
+            )
+        lo, hi = np.percentile(boots, [2.5, 97.5])
+        out[s] = (est, float(lo), float(hi))
     return out

@@ -208,6 +208,8 @@ def test_chain_smoke(one_frame_dataset):
     for g in ablation.values():
         est, lo, hi = g["parts"]["avg"]["opt_no_depth - after_opt"]
         assert np.isnan(est) or lo <= est <= hi
+        est, lo, hi = g["median_difference"]
+        assert np.isfinite(est) and lo <= hi
     for cell in spread.values():
         assert 0.0 <= cell["after_opt"]["gross_share"] <= 1.0
         assert cell["after_opt"]["median"] <= cell["after_opt"]["p90"]
