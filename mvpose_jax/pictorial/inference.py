@@ -181,11 +181,12 @@ def _unaries(params: PSParams, cand: Candidates, config: PSConfig):
     return unaries.reshape(nj, k * m), mask
 
 
-def _slots(cand: Candidates, k_idx, types, scores, keep, p: int) -> Skeletons2D:
+def _slots(cand: Candidates, uv, k_idx, types, scores, keep, p: int) -> Skeletons2D:
     """The first ``p`` kept items (given in decreasing score order) as P skeleton slots.
 
     Args:
-      k_idx, types: (R, J) candidate index and type of every joint of R decoded items.
+      uv: (R, J, 2) joint pixels of R decoded items; k_idx, types: (R, J) their candidate
+        index and type per joint.
       scores: (R,) their scores; keep: (R,) bool.
     """
     r = keep.shape[0]
@@ -205,7 +206,7 @@ def _slots(cand: Candidates, k_idx, types, scores, keep, p: int) -> Skeletons2D:
         return jnp.where(slot_ok.reshape(shape), x, jnp.asarray(fill, x.dtype))
 
     return Skeletons2D(
-        uv=put(cand.uv[jj, sel_k], 0.0),
+        uv=put(uv[pick], 0.0),
         xyz_cam=jnp.where(dvalid[..., None], cand.xyz[jj, sel_k], 0.0),
         joint_valid=dvalid,
         types=put(types[pick].astype(jnp.int32), 0),
@@ -270,7 +271,7 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     uv = cand.uv[jnp.arange(NUM_JOINTS)[None, :], k_idx]
     overlap = part_box_overlap(uv[:, None], uv[None, :], config.part_box_px)
     keep = greedy_nms(scores, ok, overlap, config.nms_overlap)
-    return _slots(cand, k_idx, types, scores, keep, config.max_people)
+    return _slots(cand, uv, k_idx, types, scores, keep, config.max_people)
 
 
 def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
