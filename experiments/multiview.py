@@ -33,6 +33,7 @@ from mvpose_jax import geometry, pipeline, stats, viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.evaluate import (
+    PAIRED_GROUPS,
     error_intervals,
     error_spread,
     errors3d,
@@ -77,8 +78,13 @@ def format_table(metrics: dict, columns: list[str]) -> str:
 def figures(examples, workdir: pathlib.Path) -> list[str]:
     """3D plots (truth, initial, refined) and projections into every view of the examples."""
     paths = []
-    for n, ex in enumerate(examples):
+    counts: dict[str, int] = {}
+    for ex in examples:
         frame, inp, out = ex["frame"], ex["inp"], ex["out"]
+        tag = ex.get("tag", "")
+        n = counts.get(tag, 0)
+        counts[tag] = n + 1
+        prefix = f"{tag}_" if tag else ""
         P, N = len(inp["gt"]), len(inp["init"])
         joints = np.concatenate([inp["gt"], out["initial"], out["after_opt"]])
         valid = np.concatenate([inp["valid"], inp["init_valid"], inp["init_valid"]])
@@ -98,9 +104,10 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
             styles=styles,
             labels=labels,
             rig=frame.rig,
-            title=f"{frame.frame_id}: -- truth, : initial, - refined",
+            title=f"{frame.frame_id}: -- truth, : initial, - refined"
+            + (" (among the worst refined)" if tag == "worst" else ""),
         )
-        paths.append(viz.save_figure(fig, workdir / f"skeletons3d_{n}.png"))
+        paths.append(viz.save_figure(fig, workdir / f"{prefix}skeletons3d_{n}.png"))
         uv, vis = viz.project_skeletons(
             frame.rig,
             np.concatenate([out["initial"], out["after_opt"]]),
@@ -114,7 +121,7 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
             colors=cols,
             titles=[f"view {v + 1}: grey initial, colour refined" for v in range(frame.num_views)],
         )
-        paths.append(viz.save_figure(fig, workdir / f"projections_{n}.png"))
+        paths.append(viz.save_figure(fig, workdir / f"{prefix}projections_{n}.png"))
     return paths
 
 
@@ -310,6 +317,46 @@ def format_ablation(ablation: dict) -> str:
     return "\n".join(lines)
 
 
+def frame_columns(inp, variants: dict, mu, config) -> dict:
+    """One frame's skeletons (N, J, 3) per Table 2 column (:func:`table2_columns`)."""
+    maps = {}  # once per frame and energy reading
+    out = {}
+    for name, spec in variants.items():
+        if spec is None:
+            out[name] = inp["init"]
+            continue
+        ecfg = energy_of(inp, spec[3])
+        if ecfg not in maps:
+            maps[ecfg] = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+        out[name], _ = refine_frame(
+            inp,
+            inp["rig"],
+            np.asarray(spec[0], np.float32),
+            mu,
+            config,
+            polish_steps=spec[1],
+            schedule=spec[2],
+            maps=maps[ecfg],
+            energy=ecfg,
+        )
+    return out
+
+
+def worst_frames(records: list[dict], num: int, column: str = "after_opt") -> list[str]:
+    """Frame ids with the largest mean avg† joint error of ``column`` over their matched
+    skeletons (paired records), worst first."""
+    joints = list(PAIRED_GROUPS["avg"])
+    by_frame: dict[str, list[np.ndarray]] = {}
+    for r in records:
+        by_frame.setdefault(r["frame_id"], []).append(r["errors"][column][joints])
+    means = {}
+    for fid, errs in by_frame.items():
+        e = np.concatenate(errs)
+        if np.isfinite(e).any():
+            means[fid] = float(np.nanmean(e))
+    return sorted(means, key=lambda f: -means[f])[:num]
+
+
 def run_table2(dataset, mu, config, progress=print, chain=None):
     """Initial / after opt. / opt. without Phi_depth (/ + polish) predictions and errors3d.
 
@@ -326,6 +373,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
       :func:`error_intervals` of the matched skeletons, with the same under ``"sides"`` for
       left/right labels re-assigned by the truth's shoulders, :func:`error_spread` under
       ``"spread"`` and the paired ``opt_no_depth - after_opt`` under ``"ablation"``).
+      On the real chain the examples are the first ``config.num_figures`` frames and then,
+      tagged ``"worst"``, the frames with the largest refined error (run again).
     """
     common.check_sources(config)
     rng = np.random.default_rng(config.seed)
@@ -343,27 +392,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         inp = chain.frame_inputs(frame) if chain else common.frame_inputs(frame, rng, config)
         if inp is None:
             continue
-        maps = {}  # once per frame and energy reading
-        out = {}
-        for name, spec in variants.items():
-            if spec is None:
-                joints = inp["init"]
-            else:
-                ecfg = energy_of(inp, spec[3])
-                if ecfg not in maps:
-                    maps[ecfg] = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
-                joints, _ = refine_frame(
-                    inp,
-                    inp["rig"],
-                    np.asarray(spec[0], np.float32),
-                    mu,
-                    config,
-                    polish_steps=spec[1],
-                    schedule=spec[2],
-                    maps=maps[ecfg],
-                    energy=ecfg,
-                )
-            out[name] = joints
+        out = frame_columns(inp, variants, mu, config)
+        for name, joints in out.items():
             preds[name] += to_predictions(
                 frame, joints, inp["init_valid"], inp["support"], inp.get("score")
             )
@@ -383,6 +413,13 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     )
     for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
         intervals["ablation"][s]["median_difference"] = med
+    if chain is not None:  # the chain is deterministic: the worst frames can be run again
+        two = {k: variants[k] for k in ("initial", "after_opt")}
+        for fid in worst_frames(records, int(config.num_figures)):
+            frame = dataset.frame(fid)
+            inp = chain.frame_inputs(frame)
+            out = frame_columns(inp, two, mu, config)
+            examples.append(dict(frame=frame, inp=inp, out=out, tag="worst"))
     intervals["sides"] = error_intervals(
         paired_errors3d(run, preds, "initial", sides="shoulders"),
         list(variants),

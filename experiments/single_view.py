@@ -421,6 +421,8 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     if config.ship_dir and setting_decoding(setting) is None:
         ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
+    val_results, _ = run_setting(params, views.val, params.config)
+    val_pck = pck_row(evaluate.pck2d(views.val_ds, val_results, thresh=pck_thresh))
     t0 = time.time()
     results, skels = run_setting(params, views.test, params.config)
     report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh, return_rows=True)
@@ -437,6 +439,7 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         "fit_seconds": fit_s,
         "test_seconds": time.time() - t0,
         "operating_point": op,
+        "val_pck": val_pck,
         "detections": len(results),
         "persons": report["num_persons"],
         "test_images": len({v.image_id for v in views.test}),

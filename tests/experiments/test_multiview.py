@@ -218,7 +218,12 @@ def test_chain_smoke(one_frame_dataset):
             est, lo, hi = cell["after_opt - initial"]
             assert np.isnan(est) or lo <= est <= hi
     assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "paper"}
-    assert len(preds["initial"]) == n and len(examples) == 1
+    first = [e for e in examples if "tag" not in e]
+    worst = [e for e in examples if e.get("tag") == "worst"]
+    assert len(preds["initial"]) == n and len(first) == 1
+    assert len(worst) <= cfg.num_figures  # the chain's worst matched frames, run again
+    for w in worst:
+        np.testing.assert_allclose(w["out"]["initial"], w["inp"]["init"])
     m0 = metrics["initial"]
     assert m0["num_predictions"] == n
     assert m0["num_gt"] == len(ds.persons3d(ds.frame_ids[0]))
@@ -246,3 +251,18 @@ def test_run_multiview_smoke_writes_every_table(tmp_path):
         assert heading in text
     assert set(out["ablation_depth"]) == set(out["intervals"]) == set(out["spread"])
     assert json.loads((tmp_path / "metrics.json").read_text())["columns"] == out["columns"]
+
+
+def test_worst_frames_ranks_frames_by_their_mean_refined_error():
+    from experiments.multiview import worst_frames
+
+    def rec(fid, err):
+        e = np.full(NUM_JOINTS, float(err))
+        e[[HEAD, NECK]] = 1e6  # head and neck are not refined: never counted
+        return {"frame_id": fid, "support": 1, "errors": {"after_opt": e}}
+
+    nan = rec("c", 0.0)
+    nan["errors"]["after_opt"][:] = np.nan
+    records = [rec("a", 100.0), rec("b", 250.0), rec("a", 500.0), nan]
+    assert worst_frames(records, 2) == ["a", "b"]  # a's two skeletons: mean 300
+    assert worst_frames(records, 5) == ["a", "b"]  # c has no finite error

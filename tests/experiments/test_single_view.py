@@ -55,6 +55,7 @@ def test_table1_smoke_end_to_end(tmp_path):
     cfg.ship_dir = str(tmp_path / "ship")
     metrics = run_table1(cfg, tmp_path / "work")
     assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)", "Deep3DPS (RGB-D, nms)"}
+    assert 0.0 <= metrics["settings"]["Deep3DPS (RGB-D)"]["val_pck"]["Avg"] <= 100.0
     fail = metrics["settings"]["Deep3DPS (RGB-D)"]["failures"]
     assert sum(fail["outcomes"].values()) == pytest.approx(1.0)
     assert "loses its points" in (tmp_path / "work" / "table.txt").read_text()
