@@ -47,7 +47,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         )
     )
     c.detector_scale = 0.0  # 0 = the detector checkpoint's own input scale
-    c.settings = ("3dps:rgbd", "3dps:rgb", "3dps:depth", "2dps:rgbd", "argmax:rgbd")
+    c.settings = (
+        "3dps:rgbd",
+        "3dps:rgb",
+        "3dps:depth",
+        "2dps:rgbd",
+        "argmax:rgbd",
+        "3dps:rgbd:nms",  # the same fits decoded the other way (see c.pictorial.decoding)
+        "2dps:rgbd:nms",
+    )
     if smoke:
         c.settings = ("3dps:rgbd", "2dps:rgbd", "argmax:rgbd")
 
@@ -63,6 +71,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             missing_depth_m=0.3,
             nms_overlap=0.3,
             part_box_px=32.0,
+            # "exclusive": each candidate serves one skeleton. Chosen on the validation rigs
+            # with the shipped RGB-D detector: val PCK of 3DPS 62.2 against 60.7 for "nms"
+            # (each at its best-F1 operating point; 2DPS 59.8 against 58.9). Table 1's
+            # ":nms" settings and their val_pck in metrics.json repeat the comparison.
+            decoding="exclusive",
         )
     )
     if smoke:
@@ -100,6 +113,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 ("2dps:rgbd", "argmax:rgbd"),
                 ("3dps:rgbd", "3dps:rgb"),
                 ("3dps:rgbd", "3dps:depth"),
+                ("3dps:rgbd", "3dps:rgbd:nms"),
+                ("2dps:rgbd", "2dps:rgbd:nms"),
             ),
         )
     )
