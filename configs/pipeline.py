@@ -56,6 +56,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.pictorial.max_people = ph(int)  # skeletons per view
     c.pictorial.num_candidates = ph(int)  # candidates per part (state space K x types)
     c.pictorial.nms_overlap = ph(float)  # part-box IoU of suppression
+    c.pictorial.decoding = ph(str)  # "nms" or "exclusive" (PSConfig.decoding)
 
     c.prior = ml_collections.ConfigDict()
     c.prior.threshold = 0.5  # keep a skeleton when P(real) >= threshold

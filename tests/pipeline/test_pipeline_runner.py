@@ -366,3 +366,16 @@ def test_bench_driver_reports_failures_without_stopping(tmp_path, monkeypatch, c
         r["name"] for r in run_all.run_all(out, only=["a"], package="fakebench", bench_dir=pkg)
     ] == ["a"]
     assert set(run_all.discover()) >= {"bench_pipeline"}
+
+
+def test_pictorial_overrides_reach_the_single_view_config():
+    from configs.pipeline import get_config
+    from mvpose_jax.pipeline import Pipeline
+
+    assert Pipeline(get_config()).pictorial_config.decoding == "exclusive"  # the shipped one
+    cfg = get_config()
+    cfg.pictorial.decoding = "nms"
+    assert Pipeline(cfg).pictorial_config.decoding == "nms"
+    cfg.pictorial.decoding = "greedy"
+    with pytest.raises(ValueError, match="decoding"):
+        Pipeline(cfg)
