@@ -245,12 +245,19 @@ def test_run_multiview_smoke_writes_every_table(tmp_path):
     from configs.multiview import get_config
     from experiments.multiview import run_multiview
 
-    out = run_multiview(get_config("smoke"), tmp_path)
-    text = (tmp_path / "table2.txt").read_text()
+    cfg = get_config("smoke")
+    # A dataset of its own: 8 small frames over 4 days (day 4 is the test split), rendered
+    # into tmp_path, not the 160-frame one the variant shares with the scripts.
+    cfg.data.synthetic.out = str(tmp_path / "data")
+    cfg.data.synthetic.variant = "smoke"
+    cfg.data.synthetic.frames = 8
+    out = run_multiview(cfg, tmp_path / "work")
+    text = (tmp_path / "work" / "table2.txt").read_text()
     for heading in ("avg† error", "side-agnostic", "90th percentile", "Φdepth ablation"):
         assert heading in text
     assert set(out["ablation_depth"]) == set(out["intervals"]) == set(out["spread"])
-    assert json.loads((tmp_path / "metrics.json").read_text())["columns"] == out["columns"]
+    metrics = json.loads((tmp_path / "work" / "metrics.json").read_text())
+    assert metrics["columns"] == out["columns"]
 
 
 def test_worst_frames_ranks_frames_by_their_mean_refined_error():
