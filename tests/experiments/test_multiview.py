@@ -251,13 +251,15 @@ def test_run_multiview_smoke_writes_every_table(tmp_path):
     cfg.data.synthetic.out = str(tmp_path / "data")
     cfg.data.synthetic.variant = "smoke"
     cfg.data.synthetic.frames = 8
+    cfg.polish_steps = 0  # the three columns every run has: fewer programs to compile
+    cfg.diagnostic = {}
     out = run_multiview(cfg, tmp_path / "work")
     text = (tmp_path / "work" / "table2.txt").read_text()
     for heading in ("avg† error", "side-agnostic", "90th percentile", "Φdepth ablation"):
         assert heading in text
     assert set(out["ablation_depth"]) == set(out["intervals"]) == set(out["spread"])
     metrics = json.loads((tmp_path / "work" / "metrics.json").read_text())
-    assert metrics["columns"] == out["columns"]
+    assert metrics["columns"] == out["columns"] == ["initial", "after_opt", "opt_no_depth"]
 
 
 def test_worst_frames_ranks_frames_by_their_mean_refined_error():
