@@ -370,9 +370,10 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
 
     Returns:
       (metrics per column, predictions per column, figure examples, seconds, intervals:
-      :func:`error_intervals` of the matched skeletons, with the same under ``"sides"`` for
-      left/right labels re-assigned by the truth's shoulders, :func:`error_spread` under
-      ``"spread"`` and the paired ``opt_no_depth - after_opt`` under ``"ablation"``).
+      :func:`error_intervals` of the matched skeletons, analysis: ``"sides"`` the same with
+      left/right labels re-assigned by the truth's shoulders, ``"spread"``
+      :func:`error_spread`, ``"ablation"`` the paired ``opt_no_depth - after_opt`` of the
+      mean and the median).
       On the real chain the examples are the first ``config.num_figures`` frames and then,
       tagged ``"worst"``, the frames with the largest refined error (run again).
     """
@@ -406,13 +407,20 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     boot = dict(n_boot=int(config.get("n_boot", 2000)), seed=int(config.seed))
     records = paired_errors3d(run, preds, "initial")
     intervals = error_intervals(records, list(variants), "initial", **boot)
-    intervals["spread"] = error_spread(records, list(variants))
     # The ablation of Phi_depth, paired: the refinement without it minus with it.
-    intervals["ablation"] = error_intervals(
-        records, ["after_opt", "opt_no_depth"], "after_opt", **boot
-    )
+    ablation = error_intervals(records, ["after_opt", "opt_no_depth"], "after_opt", **boot)
     for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
-        intervals["ablation"][s]["median_difference"] = med
+        ablation[s]["median_difference"] = med
+    analysis = {
+        "sides": error_intervals(
+            paired_errors3d(run, preds, "initial", sides="shoulders"),
+            list(variants),
+            "initial",
+            **boot,
+        ),
+        "spread": error_spread(records, list(variants)),
+        "ablation": ablation,
+    }
     if chain is not None:  # the chain is deterministic: the worst frames can be run again
         two = {k: variants[k] for k in ("initial", "after_opt")}
         for fid in worst_frames(records, int(config.num_figures)):
@@ -420,16 +428,9 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             inp = chain.frame_inputs(frame)
             out = frame_columns(inp, two, mu, config)
             examples.append(dict(frame=frame, inp=inp, out=out, tag="worst"))
-    intervals["sides"] = error_intervals(
-        paired_errors3d(run, preds, "initial", sides="shoulders"),
-        list(variants),
-        "initial",
-        **boot,
-    )
-    if chain is not None:
         for m in metrics.values():
             m["chain"] = dict(prior=chain.uses_prior, prior_file=str(config.chain.prior))
-    return metrics, preds, examples, time.perf_counter() - t0, intervals
+    return metrics, preds, examples, time.perf_counter() - t0, intervals, analysis
 
 
 def table2_data(config):
@@ -456,11 +457,9 @@ def run_multiview(config, workdir) -> dict:
     train, test, where = table2_data(config)
     mu = R.mean_part_lengths([train.frame(f, load_images=False) for f in train.frame_ids])
     print(f"{where}: {len(test)} test frames; part lengths (mm) {np.round(mu).tolist()}")
-    metrics, _, examples, seconds, intervals = run_table2(test, mu, config)
+    metrics, _, examples, seconds, intervals, analysis = run_table2(test, mu, config)
     columns = list(metrics)
-    by_sides = intervals.pop("sides")
-    spread = intervals.pop("spread")
-    ablation = intervals.pop("ablation")
+    by_sides, spread, ablation = analysis["sides"], analysis["spread"], analysis["ablation"]
     table = (
         format_table(metrics, columns)
         + "\n\n"

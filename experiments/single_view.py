@@ -474,25 +474,29 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     return row, record, samples, extras, report
 
 
-def ceiling_reports(test_views: list[ViewData], test_ds, cfg: PSConfig, name: str, config):
-    """pck2d reports (with rows) of the ceilings of :mod:`mvpose_jax.evaluate.ceilings` on the
-    test views: the truth skeletons, and the best skeletons of ``cfg``'s candidates on the
-    views' score maps (``name``: the detector's modality)."""
+def truth_ceiling(test_views: list[ViewData], test_ds, config) -> dict:
+    """{name: pck2d report (with rows)} of the test truth's own skeletons as detections
+    (:func:`mvpose_jax.evaluate.truth_detections`)."""
+    thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
+    truth = evaluate.truth_detections([(v.image_id, v.train.keypoints) for v in test_views], seed)
+    report = evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True)
+    return {"Ceiling: truth skeletons": report}
+
+
+def candidate_ceiling(test_views: list[ViewData], test_ds, cfg: PSConfig, name, config) -> dict:
+    """{name: pck2d report (with rows)} of the best skeletons of ``cfg``'s candidates on the
+    test views' score maps (:func:`mvpose_jax.evaluate.best_candidate_detections`; ``name``:
+    the detector's modality)."""
+    thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
     find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
     items = []
     for v in test_views:
         scores = np.asarray(v.train.scores, np.float32)
         cand = jax.device_get(find(scores, np.asarray(v.train.depth), v.train.camera))
         items.append((v.image_id, v.train.keypoints, np.asarray(cand.uv), np.asarray(cand.valid)))
-    thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
-    truth = evaluate.truth_detections([(i, k) for i, k, _, _ in items], seed)
     best = evaluate.best_candidate_detections(items, thresh, seed)
-    return {
-        "Ceiling: truth skeletons": evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True),
-        f"Ceiling: K={cfg.num_candidates} candidates, {name}": evaluate.pck2d(
-            test_ds, best, thresh=thresh, return_rows=True
-        ),
-    }
+    report = evaluate.pck2d(test_ds, best, thresh=thresh, return_rows=True)
+    return {f"Ceiling: K={cfg.num_candidates} candidates, {name}": report}
 
 
 def _weights_summary(params) -> dict:
@@ -613,7 +617,9 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         )
         scaled = dataclasses.replace(base, input_scale=scale)
         if any(s.startswith(f"3dps:{modality}") for s in settings):
-            ceilings.update(ceiling_reports(test_views, test_ds, scaled, modality, config))
+            if not ceilings:  # the truth's ceiling: the same for every detector
+                ceilings.update(truth_ceiling(test_views, test_ds, config))
+            ceilings.update(candidate_ceiling(test_views, test_ds, scaled, modality, config))
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
             rows[name], fits[name], figure_samples[name], extras, reports[name] = run_one_setting(
@@ -641,19 +647,16 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         if na in reports and nb in reports:
             diffs[f"{na} - {nb}"] = pck_differences(reports[na], reports[nb], **boot)
     diff_text = format_intervals(diffs, list(diffs), "paired differences (points)")
-    print(intervals + "\n\n" + diff_text)
-    with (workdir / "table.txt").open("a") as f:
-        f.write("\n" + intervals + "\n\n" + diff_text + "\n")
-    failures = evaluate.format_failures(
-        fits[order[0]]["failures"], f"Where {order[0]} loses its points on the test rigs"
-    )
-    print(failures)
-    with (workdir / "table.txt").open("a") as f:
-        f.write("\n" + failures + "\n")
+    sections = [
+        intervals + "\n\n" + diff_text,
+        evaluate.format_failures(
+            fits[order[0]]["failures"], f"Where {order[0]} loses its points on the test rigs"
+        ),
+    ]
     ceiling_rows = {n: pck_row(r) for n, r in ceilings.items()}
     ceiling_intervals = {n: pck_intervals(r, **boot) for n, r in ceilings.items()}
     if ceilings:
-        ceiling_text = (
+        sections.append(
             format_table(
                 ceiling_rows, "Ceilings of the protocol on the test rigs (random score order)"
             )
@@ -662,9 +665,10 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
                 ceiling_intervals, list(ceilings), "95 % bootstrap intervals over views"
             )
         )
-        print(ceiling_text)
-        with (workdir / "table.txt").open("a") as f:
-            f.write("\n" + ceiling_text + "\n")
+    text = "\n\n".join(sections)
+    print(text)
+    with (workdir / "table.txt").open("a") as f:
+        f.write("\n" + text + "\n")
     draw_pr_curves(workdir / "precision_recall.png", fits, order)
     first = order[0]
     worst = [

@@ -9,8 +9,8 @@ from mvpose_jax.evaluate.pck import (
     PCK_COLUMNS,
     _detections_per_image,
     _gt_box,
+    _image_detections,
     _pck_columns,
-    keypoint_box,
     match_detection,
     pck_per_joint,
 )
@@ -76,14 +76,7 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
     kinds = np.zeros((NUM_JOINTS, len(JOINT_KINDS)))
     rows, rows_any = [], []
     for iid in ds.images:
-        cand = per_image.get(iid, [])
-        boxes = np.array(
-            [
-                keypoint_box(b) if keypoint_box(b) is not None else np.full(4, np.nan)
-                for _, b, _ in cand
-            ]
-        ).reshape(-1, 4)
-        scores = np.array([s for _, _, s in cand])
+        cand, boxes, scores = _image_detections(per_image, iid)
         people = [p for p in ds.persons2d(iid) if not p.only_bbox and p.valid.any()]
         kps = [np.asarray(p.keypoints, np.float64) for p in people]
         for i, person in enumerate(people):

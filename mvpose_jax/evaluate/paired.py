@@ -113,6 +113,14 @@ def paired_errors3d(
     return out
 
 
+def _support_groups(records: list[dict]):
+    """("all", every record), then ("1", the one-view records), ("2", ...), ... (non-empty)."""
+    if records:
+        yield "all", records
+    for x in sorted({r["support"] for r in records}):
+        yield str(x), [r for r in records if r["support"] == x]
+
+
 def error_intervals(
     records: list[dict], columns, reference: str, *, n_boot: int = 2000, seed: int = 0
 ) -> dict:
@@ -123,11 +131,7 @@ def error_intervals(
       {support: {"skeletons", "parts": {group: {column: (est, lo, hi), "c - ref": ...}}}}.
     """
     out = {}
-    supports = sorted({r["support"] for r in records})
-    for s in ["all"] + [str(x) for x in supports]:
-        recs = [r for r in records if s == "all" or r["support"] == int(s)]
-        if not recs:
-            continue
+    for s, recs in _support_groups(records):
         group = {"skeletons": len(recs), "parts": {}}
         for g, joints in PAIRED_GROUPS.items():
             cols = {}
@@ -156,11 +160,7 @@ def error_spread(records: list[dict], columns, *, gross_mm: float = 500.0) -> di
     """
     joints = list(PAIRED_GROUPS["avg"])
     out = {}
-    supports = sorted({r["support"] for r in records})
-    for s in ["all"] + [str(x) for x in supports]:
-        recs = [r for r in records if s == "all" or r["support"] == int(s)]
-        if not recs:
-            continue
+    for s, recs in _support_groups(records):
         cell = {}
         for c in columns:
             e = np.concatenate([r["errors"][c][joints] for r in recs])
@@ -188,9 +188,7 @@ def median_difference(
     joints = list(PAIRED_GROUPS["avg"])
     rng = np.random.default_rng(seed)
     out = {}
-    supports = sorted({r["support"] for r in records})
-    for s in ["all"] + [str(x) for x in supports]:
-        recs = [r for r in records if s == "all" or r["support"] == int(s)]
+    for s, recs in _support_groups(records):
         pairs = []
         for r in recs:
             a, b = r["errors"][column][joints], r["errors"][reference][joints]

@@ -138,6 +138,16 @@ def _detections_per_image(ds: MVORDataset, dets: list, source: str) -> dict[int,
     return per_image
 
 
+def _image_detections(per_image: dict[int, list], iid: int):
+    """(detections, (D, 4) keypoint boxes with NaN rows where there is none, (D,) scores) of
+    one image of :func:`_detections_per_image`'s result."""
+    cand = per_image.get(iid, [])
+    boxes = np.array(
+        [keypoint_box(b) if keypoint_box(b) is not None else np.full(4, np.nan) for _, b, _ in cand]
+    ).reshape(-1, 4)
+    return cand, boxes, np.array([s for _, _, s in cand])
+
+
 def pck2d(
     gt, detections, thresh: float = 0.2, *, overlap: float = 0.3, return_rows: bool = False
 ) -> dict:
@@ -178,14 +188,7 @@ def pck2d(
     per_image = _detections_per_image(ds, dets, source)
     rows, row_images, matched = [], [], 0
     for iid in ds.images:
-        cand = per_image.get(iid, [])
-        boxes = np.array(
-            [
-                keypoint_box(b) if keypoint_box(b) is not None else np.full(4, np.nan)
-                for _, b, _ in cand
-            ]
-        ).reshape(-1, 4)
-        scores = np.array([s for _, _, s in cand])
+        cand, boxes, scores = _image_detections(per_image, iid)
         for person in ds.persons2d(iid):
             if person.only_bbox or not person.valid.any():
                 continue

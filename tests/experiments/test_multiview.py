@@ -200,10 +200,10 @@ def test_chain_smoke(one_frame_dataset):
     ec = inp["energy_config"]
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
-    metrics, preds, examples, _, intervals = run_table2(ds, mu, cfg, progress=None, chain=chain)
-    by_sides = intervals.pop("sides")
-    spread = intervals.pop("spread")
-    ablation = intervals.pop("ablation")
+    metrics, preds, examples, _, intervals, analysis = run_table2(
+        ds, mu, cfg, progress=None, chain=chain
+    )
+    by_sides, spread, ablation = analysis["sides"], analysis["spread"], analysis["ablation"]
     assert set(by_sides) == set(intervals) == set(spread) == set(ablation)
     for g in ablation.values():
         est, lo, hi = g["parts"]["avg"]["opt_no_depth - after_opt"]
