@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import pathlib
@@ -325,6 +326,21 @@ class AutoContextForest:
                 f"{self.n_layers}], got {layer}"
             )
         return self.predict_all_layers(features)[layer - 1]
+
+    def digest(self) -> str:
+        """SHA-256 of the fitted trees (structure, thresholds, leaf values): equal for equal
+        forests whatever process built or loaded them (a pickle is not: it differs between
+        two loads of the same file)."""
+        if not self.is_fitted:
+            raise ValueError("AutoContextForest.digest: the model is not fitted")
+        h = hashlib.sha256()
+        for layer in self.layers_:
+            h.update(np.asarray(layer.classes_).tobytes())
+            for est in layer.estimators_:
+                t = est.tree_
+                for a in (t.children_left, t.children_right, t.feature, t.threshold, t.value):
+                    h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
 
     # ------------------------------------------------------------------ persistence
     @staticmethod
