@@ -110,6 +110,56 @@ def flip_keypoints(kpts: np.ndarray) -> np.ndarray:
     return kpts[..., FLIP_PERM, :]
 
 
+#: MVOR joint → its COCO-17 index, for the joints both skeletons have (not head, neck).
+_COCO_OF_JOINT: dict[int, int] = {
+    LSHO: COCO_NAMES.index("left_shoulder"),
+    RSHO: COCO_NAMES.index("right_shoulder"),
+    LHIP: COCO_NAMES.index("left_hip"),
+    RHIP: COCO_NAMES.index("right_hip"),
+    LELB: COCO_NAMES.index("left_elbow"),
+    RELB: COCO_NAMES.index("right_elbow"),
+    LWRI: COCO_NAMES.index("left_wrist"),
+    RWRI: COCO_NAMES.index("right_wrist"),
+}
+#: where the MVOR head is written among the COCO joints: both eyes (their mid-point is the
+#: head that MVOR's script reads back) and the nose.
+_COCO_HEAD = tuple(COCO_NAMES.index(n) for n in ("nose", "left_eye", "right_eye"))
+
+
+def mvor10_to_coco17(joints: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """The 10 MVOR joints as COCO-17 (x, y, v), read back by :func:`coco17_to_mvor10`.
+
+    The head goes to the nose and both eyes, so MVOR's script (head = mid-point of the
+    eyes) reads it unchanged; the eight limb joints map directly; ears, knees and ankles
+    and every absent joint are (0, 0, 0) (MVOR's "absent"); present joints get v = 2. COCO
+    has no neck: MVOR's script puts it at the shoulders' mid-point, so a predicted neck is
+    not carried.
+
+    Args:
+      joints: (10, 2) or (N, 10, 2) pixels (a trailing third column is ignored).
+      valid: (10,) or (N, 10) bool; default: every joint present.
+
+    Returns:
+      (17, 3) or (N, 17, 3) float array.
+    """
+    joints = np.asarray(joints, np.float64)
+    single = joints.ndim == 2
+    if single:
+        joints = joints[None]
+    if joints.ndim != 3 or joints.shape[1] != NUM_JOINTS or joints.shape[2] < 2:
+        raise ValueError(f"mvor10_to_coco17: expected (10, 2) or (N, 10, 2), got {joints.shape}")
+    ok = np.ones(joints.shape[:2], bool) if valid is None else np.asarray(valid, bool)
+    if ok.ndim == 1:
+        ok = ok[None]
+    if ok.shape != joints.shape[:2]:
+        raise ValueError(f"mvor10_to_coco17: valid {ok.shape} for joints {joints.shape}")
+    out = np.zeros((joints.shape[0], len(COCO_NAMES), 3))
+    for j, ci in [(HEAD, ci) for ci in _COCO_HEAD] + list(_COCO_OF_JOINT.items()):
+        out[:, ci, :2] = np.where(ok[:, j, None], joints[:, j, :2], 0.0)
+        out[:, ci, 2] = np.where(ok[:, j], 2.0, 0.0)
+    return out[0] if single else out
+
+
 def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
     """Converts COCO-17 keypoints to the 10 MVOR joints, as MVOR's evaluation does.
 
@@ -132,16 +182,7 @@ def coco17_to_mvor10(coco: np.ndarray) -> np.ndarray:
         raise ValueError(f"coco17_to_mvor10: expected (17, 3) or (N, 17, 3), got {coco.shape}")
     out = np.zeros((coco.shape[0], NUM_JOINTS, 3))
     c = {name: i for i, name in enumerate(COCO_NAMES)}
-    direct = {
-        LSHO: c["left_shoulder"],
-        RSHO: c["right_shoulder"],
-        LHIP: c["left_hip"],
-        RHIP: c["right_hip"],
-        LELB: c["left_elbow"],
-        RELB: c["right_elbow"],
-        LWRI: c["left_wrist"],
-        RWRI: c["right_wrist"],
-    }
+    direct = _COCO_OF_JOINT
     for n, person in enumerate(coco):
         present = person[:, 2] > 0
 

@@ -2,6 +2,8 @@
 
 - :mod:`~mvpose_jax.evaluate.results`: the ground truth and the result lists, read and built.
 - :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
+- :mod:`~mvpose_jax.evaluate.pck_intervals`: bootstrap intervals of a 2D PCK over test
+  images, alone and paired.
 - :mod:`~mvpose_jax.evaluate.ceilings`: detections built from the truth (the truth itself, the
   best skeleton of given candidates), the ceilings of a 2D PCK result.
 - :mod:`~mvpose_jax.evaluate.failures`: where the 2D PCK loses its points (unmatched people,
@@ -26,6 +28,7 @@ from mvpose_jax.evaluate.paired import (
     error_spread,
     median_difference,
     paired_errors3d,
+    truth_paired_errors3d,
 )
 from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import (
@@ -38,6 +41,11 @@ from mvpose_jax.evaluate.pck import (
     match_detection,
     pck2d,
     pck_per_joint,
+)
+from mvpose_jax.evaluate.pck_intervals import (
+    PCK_INTERVAL_COLUMNS,
+    pck_differences,
+    pck_intervals,
 )
 from mvpose_jax.evaluate.ranking import average_precision
 from mvpose_jax.evaluate.results import (
@@ -53,6 +61,7 @@ __all__ = [
     "MVOR_PARTS",
     "PAIRED_GROUPS",
     "PCK_COLUMNS",
+    "PCK_INTERVAL_COLUMNS",
     "average_precision",
     "best_candidate_detections",
     "best_operating_point",
@@ -76,8 +85,11 @@ __all__ = [
     "paired_errors3d",
     "parse_keypoints3d",
     "pck2d",
+    "pck_differences",
     "pck_failures",
+    "pck_intervals",
     "pck_per_joint",
+    "truth_paired_errors3d",
     "predictions3d_from_arrays",
     "truth_detections",
 ]

@@ -10,6 +10,7 @@ from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM
 from mvpose_jax.evaluate.part_errors import errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import format_pck, pck2d
+from mvpose_jax.evaluate.results import KEYPOINT_SOURCES
 from mvpose_jax.files import write_json_atomic
 
 __all__ = ["main"]
@@ -24,6 +25,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--gt", required=True, help="MVOR annotation JSON")
     p.add_argument("--dt", required=True, help="COCO-style detection results JSON")
     p.add_argument("--thresh", type=float, default=0.2)
+    p.add_argument(
+        "--keypoints",
+        choices=KEYPOINT_SOURCES,
+        default="auto",
+        help="which keypoints of an entry to read: auto = coco_keypoints when present (as "
+        "MVOR's script, neck at the shoulders' mid-point), else keypoints (10 joints)",
+    )
     p.add_argument("--json", default=None, help="write the numbers here")
     for name, text in (
         ("errors3d", "3D part error by supporting views (Table 2)"),
@@ -45,7 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "pck2d":
-            res = pck2d(args.gt, args.dt, args.thresh)
+            res = pck2d(args.gt, args.dt, args.thresh, keypoints=args.keypoints)
             print(format_pck(res))
         elif args.command == "errors3d":
             res = errors3d(args.gt, args.pred, max_dist_mm=args.max_dist)

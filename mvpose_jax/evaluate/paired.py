@@ -18,6 +18,7 @@ __all__ = [
     "error_spread",
     "median_difference",
     "paired_errors3d",
+    "truth_paired_errors3d",
 ]
 
 #: how a prediction's left/right labels are read: as predicted, or re-assigned by the truth.
@@ -110,6 +111,70 @@ def paired_errors3d(
                     )
                 errors[name] = _side_errors(p.joints, p.valid, gj[gi], gv[gi], sides)
             out.append({"frame_id": fid, "support": int(ref[pi].support), "errors": errors})
+    return out
+
+
+def truth_paired_errors3d(
+    gt,
+    predictions: Mapping[str, list],
+    support_from: str,
+    *,
+    max_dist_mm: float = MAX_DIST_MM,
+) -> list[dict]:
+    """Per annotated 3D person that every prediction set matches (errors3d's rule, each set
+    matched on its own), the per-joint errors of each set's skeleton: paired by the truth,
+    for sets that list different skeletons (e.g. the outputs of two models).
+
+    Args:
+      gt: the ground truth (path, dict or dataset).
+      predictions: {name: 3D predictions (path or list)}.
+      support_from: the set whose skeleton's supporting views give the record's
+        ``support`` (the others' are in ``supports``).
+
+    Returns:
+      [{"frame_id", "support", "supports": {name: int}, "errors": {name: (10,) mm}}], in
+      frame order and, within a frame, the truth's order; a person some set misses is left
+      out.
+    """
+    ds = as_dataset(gt)
+    if support_from not in predictions:
+        raise ValueError(f"truth_paired_errors3d: no prediction set named {support_from!r}")
+    by_frame: dict[str, dict[str, list]] = {}
+    for name, preds in predictions.items():
+        for p in parse_predictions3d(ds, preds, need_support=True):
+            by_frame.setdefault(p.frame_id, {}).setdefault(name, []).append(p)
+    out = []
+    for fid in ds.frame_ids:
+        sets = by_frame.get(fid, {})
+        if len(sets) < len(predictions):
+            continue
+        gj, gv = gt_skeletons(ds, fid)
+        owner: dict[str, dict[int, object]] = {}
+        for name, preds in sets.items():
+            pairs = match_frame3d(
+                np.stack([p.joints for p in preds]),
+                np.stack([p.valid for p in preds]),
+                [p.score for p in preds],
+                gj,
+                gv,
+                max_dist_mm,
+            )
+            owner[name] = {gi: preds[pi] for pi, gi in pairs}
+        for gi in range(len(gj)):
+            if not all(gi in owner[n] for n in predictions):
+                continue
+            picked = {n: owner[n][gi] for n in predictions}
+            out.append(
+                {
+                    "frame_id": fid,
+                    "support": int(picked[support_from].support),
+                    "supports": {n: int(p.support) for n, p in picked.items()},
+                    "errors": {
+                        n: _side_errors(p.joints, p.valid, gj[gi], gv[gi], "labelled")
+                        for n, p in picked.items()
+                    },
+                }
+            )
     return out
 
 

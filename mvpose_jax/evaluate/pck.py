@@ -118,7 +118,9 @@ def _gt_box(person: Person2D) -> np.ndarray:
     return keypoint_box(np.where(person.valid[:, None], person.keypoints[:, :2], np.nan))
 
 
-def _detections_per_image(ds: MVORDataset, dets: list, source: str) -> dict[int, list]:
+def _detections_per_image(
+    ds: MVORDataset, dets: list, source: str, keypoints: str = "auto"
+) -> dict[int, list]:
     """image id → [(joints (10, 2), box points (K, 2), score)] of a detections list."""
     per_image: dict[int, list[tuple[np.ndarray, np.ndarray, float]]] = {}
     for i, e in enumerate(dets):
@@ -133,7 +135,7 @@ def _detections_per_image(ds: MVORDataset, dets: list, source: str) -> dict[int,
             raise ValueError(
                 f"{where}: image_id {iid} is not an image of the ground truth {ds.source}"
             )
-        joints, box_pts = parse_detection(e, where)
+        joints, box_pts = parse_detection(e, where, keypoints)
         per_image.setdefault(iid, []).append((joints, box_pts, score_of(e, where)))
     return per_image
 
@@ -149,7 +151,13 @@ def _image_detections(per_image: dict[int, list], iid: int):
 
 
 def pck2d(
-    gt, detections, thresh: float = 0.2, *, overlap: float = 0.3, return_rows: bool = False
+    gt,
+    detections,
+    thresh: float = 0.2,
+    *,
+    overlap: float = 0.3,
+    return_rows: bool = False,
+    keypoints: str = "auto",
 ) -> dict:
     """MVOR's 2D PCK of detections against the ground truth (``eval_pck_2dpose.py``).
 
@@ -171,6 +179,9 @@ def pck2d(
       overlap: box coverage a detection needs to be matched to a person.
       return_rows: also return ``rows``: per ground-truth person its ``image_ids`` and
         ``correct`` (P, J) joints, e.g. for bootstrap intervals over images.
+      keypoints: which keys of an entry are read: "auto" (``coco_keypoints`` when present,
+        as MVOR's script), "keypoints" (the 10 joints, a predicted neck included) or
+        "coco_keypoints" (:func:`~mvpose_jax.evaluate.results.parse_detection`).
 
     Returns:
       dict with the five columns ``Head Shou Hip Elbo Wris`` and ``mean`` in percent,
@@ -185,7 +196,7 @@ def pck2d(
     dets, source = as_list(detections, "detections")
     if not thresh > 0:
         raise ValueError(f"pck2d: thresh must be > 0, got {thresh}")
-    per_image = _detections_per_image(ds, dets, source)
+    per_image = _detections_per_image(ds, dets, source, keypoints)
     rows, row_images, matched = [], [], 0
     for iid in ds.images:
         cand, boxes, scores = _image_detections(per_image, iid)

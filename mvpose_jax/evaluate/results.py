@@ -18,6 +18,7 @@ __all__ = [
     "as_list",
     "coco17_to_mvor10_eval",
     "detections_from_arrays",
+    "KEYPOINT_SOURCES",
     "parse_detection",
     "parse_keypoints3d",
     "parse_predictions3d",
@@ -121,28 +122,45 @@ def _keypoint_list(e: dict, key: str, n: int, where: str) -> np.ndarray | None:
     return kp.reshape(n, 3)
 
 
-def parse_detection(e: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
+#: which keypoints of a detection entry are read (:func:`parse_detection`).
+KEYPOINT_SOURCES = ("auto", "keypoints", "coco_keypoints")
+
+
+def parse_detection(e: dict, where: str, source: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """(joints10 (10, 2) NaN = absent, box points (K, 2)) of one 2D detection entry.
 
-    ``coco_keypoints`` (17 x (x, y, v), COCO order) wins over ``keypoints`` (10 x (x, y, v),
-    MVOR order) when both hold values (MVOR's published result files carry both and MVOR's
-    script reads the COCO ones); an empty list counts as absent. Both keys are checked for
-    their length when present. A point at (0, 0) is absent (MVOR's convention; ``v`` is not
-    read).
+    With ``source="auto"``, ``coco_keypoints`` (17 x (x, y, v), COCO order) wins over
+    ``keypoints`` (10 x (x, y, v), MVOR order) when both hold values (MVOR's published result
+    files carry both and MVOR's script reads the COCO ones); an empty list counts as absent.
+    ``source="keypoints"`` or ``"coco_keypoints"`` reads that key only (the COCO joints give
+    no neck: MVOR's script, and this reader, put it at the shoulders' mid-point). Both keys
+    are checked for their length when present. A point at (0, 0) is absent (MVOR's
+    convention; ``v`` is not read).
     """
+    if source not in KEYPOINT_SOURCES:
+        raise ValueError(
+            f"parse_detection: source must be one of {KEYPOINT_SOURCES}, got {source!r}"
+        )
     if not isinstance(e, dict):
         raise ValueError(f"{where}: expected an object, got {type(e).__name__}")
     kp10 = _keypoint_list(e, "keypoints", NUM_JOINTS, where)
     kp17 = _keypoint_list(e, "coco_keypoints", 17, where)
+    if source == "keypoints":
+        kp17 = None
+    elif source == "coco_keypoints":
+        kp10 = None
     if kp17 is not None:
         key, kp = "coco_keypoints", kp17
     elif kp10 is not None:
         key, kp = "keypoints", kp10
     else:
-        raise ValueError(
-            f"{where}: no keypoints: give 'keypoints' (10 x (x, y, v), MVOR order) or "
-            f"'coco_keypoints' (17 x (x, y, v)); both are missing or empty"
-        )
+        wanted = {
+            "auto": "give 'keypoints' (10 x (x, y, v), MVOR order) or 'coco_keypoints' "
+            "(17 x (x, y, v)); both are missing or empty",
+            "keypoints": "'keypoints' (10 x (x, y, v), MVOR order) is missing or empty",
+            "coco_keypoints": "'coco_keypoints' (17 x (x, y, v)) is missing or empty",
+        }[source]
+        raise ValueError(f"{where}: no keypoints: {wanted}")
     xy = kp[:, :2].copy()
     xy[(xy[:, 0] == 0) & (xy[:, 1] == 0)] = np.nan
     if not np.all(np.isfinite(xy) | np.isnan(xy)):

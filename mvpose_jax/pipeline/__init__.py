@@ -23,7 +23,16 @@ from mvpose_jax.pipeline.assets import (
     resolve_asset,
 )
 from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
-from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open_dataset, sub_rig
+from mvpose_jax.pipeline.frames import (
+    MIN_DEPTH_SHARE,
+    FrameInput,
+    check_frame,
+    format_view_quality,
+    load_frame,
+    open_dataset,
+    sub_rig,
+    view_quality,
+)
 from mvpose_jax.pipeline.report import failure_line, format_change, format_report
 from mvpose_jax.pipeline.results import (
     ERRORS_NAME,
@@ -45,6 +54,7 @@ from mvpose_jax.pipeline.training import fit_prior, gt_part_lengths, prior_train
 
 __all__ = [
     "ERRORS_NAME",
+    "MIN_DEPTH_SHARE",
     "PROVENANCE_NAME",
     "RESULTS_NAME",
     "STAGES",
@@ -63,6 +73,7 @@ __all__ = [
     "format_change",
     "fit_prior",
     "format_report",
+    "format_view_quality",
     "gt_part_lengths",
     "latest_records",
     "load_frame",
@@ -77,4 +88,5 @@ __all__ = [
     "score_map_energy_config",
     "sub_rig",
     "truth_present",
+    "view_quality",
 ]

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import pickle
 import time
 from collections.abc import Sequence
 
@@ -183,7 +182,7 @@ class Pipeline:
         if self.use_refine:
             h.update(np.asarray(self.part_lengths, np.float32).tobytes())
         if self.forest is not None and run_kwargs.get("prior", True):
-            h.update(pickle.dumps(self.forest.layers_))
+            h.update(self.forest.digest().encode())
         return h.hexdigest()
 
     def detector_model(self):
@@ -504,6 +503,7 @@ class Pipeline:
             "image_ids": [int(i) for i in fi.image_ids],
             "views": list(fi.views),
             "missing_views": list(fi.missing_views),
+            "depth_valid": [float(x) for x in fi.depth_valid],
             "day": fi.day,
             "stages": stages,
             "skeletons": skeletons,

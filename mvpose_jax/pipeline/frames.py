@@ -13,7 +13,21 @@ from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.types import MultiViewFrame
 from mvpose_jax.geometry import Rig
 
-__all__ = ["FrameInput", "check_frame", "load_frame", "open_dataset", "sub_rig"]
+__all__ = [
+    "MIN_DEPTH_SHARE",
+    "FrameInput",
+    "check_frame",
+    "format_view_quality",
+    "load_frame",
+    "open_dataset",
+    "sub_rig",
+    "view_quality",
+]
+
+#: a view whose share of pixels with a depth reading is below this counts as "low depth"
+#: (a Kinect-like sensor indoors reads most of the image; a camera that reads under a
+#: quarter of it is occluded, mis-registered or failing).
+MIN_DEPTH_SHARE = 0.25
 
 
 @dataclasses.dataclass
@@ -30,6 +44,7 @@ class FrameInput:
       depth: (V', H, W) uint16 mm, 0 = no reading.
       missing_views: indices of the dropped views.
       day: the recording day (0 when the frame does not say).
+      depth_valid: (V',) share of each present view's pixels with a depth reading.
     """
 
     frame_id: str
@@ -41,6 +56,7 @@ class FrameInput:
     depth: np.ndarray
     missing_views: tuple[int, ...] = ()
     day: int = 0
+    depth_valid: tuple[float, ...] = ()
 
 
 def sub_rig(rig: Rig, views: Sequence[int]) -> Rig:
@@ -139,6 +155,7 @@ def check_frame(frame, *, color=None, depth=None) -> FrameInput:
         depth=depth_arr,
         missing_views=tuple(missing),
         day=int(getattr(frame, "day", 0) or 0),
+        depth_valid=tuple(float(np.count_nonzero(d)) / d.size for d in depth_arr),
     )
 
 
@@ -195,3 +212,55 @@ def load_frame(dataset, frame_id: str) -> FrameInput:
         rig=dataset.rig_for(frame_id),
     )
     return check_frame(frame, color=colors, depth=depths)
+
+
+def view_quality(records, *, min_depth_share: float = MIN_DEPTH_SHARE) -> dict:
+    """Per camera, what the frames of a run lacked: views dropped (a missing PNG), views
+    without any depth reading, and views with a depth share below ``min_depth_share``.
+
+    Args:
+      records: result records (``results.jsonl`` lines: ``views``, ``missing_views``,
+        ``depth_valid``, ``image_ids``) or frame summaries of the same keys; error lines
+        are skipped.
+
+    Returns:
+      {"min_depth_share", "cameras": {"cam<k>": {"frames", "dropped", "no_depth",
+      "low_depth", "median_depth_share"}}} with cameras numbered from 1 (MVOR's cam_id).
+    """
+    cams: dict[int, dict] = {}
+    for rec in records:
+        if "error" in rec:
+            continue
+        present = list(rec.get("views", []))
+        shares = list(rec.get("depth_valid", []))
+        for v in list(present) + list(rec.get("missing_views", [])):
+            cams.setdefault(int(v), {"frames": 0, "dropped": 0, "shares": []})["frames"] += 1
+        for v in rec.get("missing_views", []):
+            cams[int(v)]["dropped"] += 1
+        for v, share in zip(present, shares):
+            cams[int(v)]["shares"].append(float(share))
+    out = {}
+    for v in sorted(cams):
+        c = cams[v]
+        sh = np.asarray(c.pop("shares"), np.float64)
+        c["no_depth"] = int(np.sum(sh == 0))
+        c["low_depth"] = int(np.sum(sh < float(min_depth_share)))
+        c["median_depth_share"] = float(np.median(sh)) if sh.size else None
+        out[f"cam{v + 1}"] = c
+    return {"min_depth_share": float(min_depth_share), "cameras": out}
+
+
+def format_view_quality(quality: dict) -> str:
+    """Lines on the cameras whose views were dropped or lack depth ("" when none did)."""
+    bound = quality["min_depth_share"]
+    lines = []
+    for cam, c in quality["cameras"].items():
+        if c["dropped"] or c["low_depth"]:
+            lines.append(
+                f"  {cam}: {c['dropped']} of {c['frames']} views dropped (image missing), "
+                f"{c['no_depth']} without any depth reading, {c['low_depth']} with depth on "
+                f"< {100 * bound:.0f} % of the pixels (median share {c['median_depth_share']})"
+            )
+    if not lines:
+        return ""
+    return "\n".join(["Views the frames lack (per camera):"] + lines)

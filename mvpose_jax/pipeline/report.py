@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from mvpose_jax import evaluate
+from mvpose_jax.pipeline.frames import format_view_quality
 from mvpose_jax.stats import format_ci
 
 __all__ = ["failure_line", "format_change", "format_report"]
@@ -43,6 +44,9 @@ def format_report(metrics: dict, title: str = "") -> str:
         f"stages run: {' -> '.join(metrics['stages'])}   frames: {metrics['num_frames']}"
         + (f" ({failed})" if failed else "")
     )
+    quality = format_view_quality(metrics["view_quality"]) if metrics.get("view_quality") else ""
+    if quality:
+        lines += [quality]
     lines += ["", "Single-view PCK@0.2 (MVOR protocol), every single-view skeleton (Table 1)"]
     if metrics["pck2d"] is None:
         lines += ["(no 2D keypoint annotations in the dataset: no PCK)", ""]

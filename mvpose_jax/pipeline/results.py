@@ -11,12 +11,14 @@ from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import jax
+import numpy as np
 from tqdm.auto import tqdm
 
 from mvpose_jax import distributed, evaluate
 from mvpose_jax.files import write_json_atomic
 from mvpose_jax.pipeline.core import STAGES, Pipeline
-from mvpose_jax.pipeline.frames import load_frame
+from mvpose_jax.pipeline.frames import load_frame, view_quality
+from mvpose_jax.skeleton import NUM_JOINTS, mvor10_to_coco17
 
 __all__ = [
     "ERRORS_NAME",
@@ -313,7 +315,10 @@ def export_predictions(records: Iterable[dict], out_dir) -> dict[str, str]:
         camera-1 frame, "score", "support"} (plus "valid").
       predictions3d_initial.json: the same for the fused skeletons before refinement.
       detections2d.json: every single-view skeleton as a COCO-style keypoint result
-        {"image_id", "score", "keypoints": 10 × (u, v, s) flat} — the ``pck2d`` format.
+        {"image_id", "score", "keypoints": 10 × (u, v, s) flat, "coco_keypoints": 17 ×
+        (u, v, 2 or 0) flat} — the ``pck2d`` format; ``coco_keypoints``
+        (:func:`mvpose_jax.skeleton.mvor10_to_coco17`) is what MVOR's own
+        ``eval_pck_2dpose.py`` reads (its neck is the shoulders' mid-point).
       skeletons_room.json: per frame, the final skeletons in the room frame with support
         and views.
 
@@ -355,12 +360,14 @@ def export_predictions(records: Iterable[dict], out_dir) -> dict[str, str]:
             }
         )
         for d in rec["detections2d"]:
+            kp10 = np.asarray(d["keypoints"], np.float64).reshape(NUM_JOINTS, 3)
             dets.append(
                 {
                     "image_id": d["image_id"],
                     "category_id": 1,
                     "score": d["score"],
                     "keypoints": d["keypoints"],
+                    "coco_keypoints": mvor10_to_coco17(kp10).reshape(-1).tolist(),
                     "prior": d.get("prior"),
                     "kept": d.get("kept", True),
                 }
@@ -507,7 +514,10 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     measures 3D persons; a measure without its truth is None.
 
     Returns:
-      {"pck2d", "errors3d_initial", "errors3d", "detect3d", "detect3d_initial", "truth",
+      {"pck2d" (the 10 joints), "pck2d_coco" (the same file as MVOR's script reads it:
+       ``coco_keypoints``, the neck at the shoulders' mid-point), "view_quality"
+       (:func:`~mvpose_jax.pipeline.frames.view_quality`: per camera, dropped views and views
+       without depth), "errors3d_initial", "errors3d", "detect3d", "detect3d_initial", "truth",
        "num_frames", "num_failed_frames", "failed_frames", "num_skeletons" (3D, final),
        "num_detections2d" (single-view), "errors_file", "stages", "files",
        "refinement_change" (:func:`mvpose_jax.evaluate.error_intervals` of the skeletons
@@ -534,7 +544,19 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     stages = sorted({s for r in ok for s in r["stages"]}, key=STAGES.index)
     truth = truth_present(dataset)
     metrics = {
-        "pck2d": evaluate.pck2d(dataset, paths["detections2d"]) if truth["2d"] else None,
+        # The method's own 10 joints (its predicted neck), and as MVOR's script reads the
+        # same file (coco_keypoints: the neck at the shoulders' mid-point).
+        "pck2d": (
+            evaluate.pck2d(dataset, paths["detections2d"], keypoints="keypoints")
+            if truth["2d"]
+            else None
+        ),
+        "pck2d_coco": (
+            evaluate.pck2d(dataset, paths["detections2d"], keypoints="coco_keypoints")
+            if truth["2d"]
+            else None
+        ),
+        "view_quality": view_quality(ok),
         "truth": truth,
         "num_frames": len(ok),
         "num_failed_frames": len(failed),
