@@ -24,6 +24,7 @@ def get_config(arg=None):
     c.data.root = ""  # dataset root with dayN/camM/{color,depth}/
     c.data.modality = "rgbd"  # "rgbd" | "rgb" | "depth"
     c.data.scale = 0.85  # input scale (the paper's 85 %)
+    c.data.days = ()  # with annotations: only these recording days are read; () = all
     c.data.val_days = (-1,)  # days held out for validation; -1 = the last day
     c.data.val_fraction = 0.15  # with a single day: the last fraction of frames
     c.data.max_persons = 8

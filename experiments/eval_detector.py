@@ -12,7 +12,6 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
-from flax import nnx
 from matplotlib.figure import Figure
 
 from experiments.common import run_script, write_json
@@ -23,60 +22,18 @@ from mvpose_jax.detector import load_detector, load_shipped_detector
 from mvpose_jax.detector.calibration import (
     apply_calibration,
     expected_calibration_error,
-    peak_events,
     reliability,
 )
-from mvpose_jax.detector.data import data_from_mvor
-from mvpose_jax.detector.train import (
-    image_logits,
-    original_keypoints,
-    peak_hits,
-    peak_locations,
-    read_metrics,
-)
-from mvpose_jax.skeleton import PCK_GROUPS
+from mvpose_jax.detector.evaluation import PEAK_PCK_COLUMNS as COLUMNS
+from mvpose_jax.detector.evaluation import peak_pck_columns, peak_results
+from mvpose_jax.detector.train import read_metrics
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference, format_ci
-
-COLUMNS = (*PCK_GROUPS, "mean")
 
 
 def _load(spec: str):
     if spec.startswith("shipped:"):
         return load_shipped_detector(spec.split(":", 1)[1])
     return load_detector(spec)
-
-
-def _columns(hit: np.ndarray, counted: np.ndarray) -> dict:
-    """Per-image (hits, counts) of each table column."""
-    out = {}
-    for g, joints in PCK_GROUPS.items():
-        out[g] = (hit[:, list(joints)].sum(1), counted[:, list(joints)].sum(1))
-    out["mean"] = ((hit & counted).sum(1), counted.sum(1))
-    return out
-
-
-def evaluate_detector(model, cfg, dataset, max_frames: int, radius: float) -> dict:
-    """Peak hits and calibration events of one detector on a dataset's views."""
-    data = data_from_mvor(
-        dataset,
-        scale=float(cfg.data.scale),
-        modality=cfg.data.modality,
-        max_persons=int(cfg.data.get("max_persons", 8)),
-        max_frames=None if max_frames <= 0 else max_frames,
-    )
-    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
-    logits = image_logits(
-        graphdef,
-        params,
-        batch_stats,
-        data,
-        cfg.data.modality,
-        depth_norm=cfg.data.get("depth_norm", "metres"),
-    )
-    gt = original_keypoints(data)
-    hit, counted = peak_hits(peak_locations(logits, data.scale)[0], gt)
-    peak, event = peak_events(logits, gt, data.scale, radius / data.scale)
-    return {"hit": hit, "counted": counted, "peak": peak, "event": event, "images": len(data)}
 
 
 def run(config, workdir):
@@ -88,9 +45,9 @@ def run(config, workdir):
     results, metrics = {}, {"split": config.split, "corpus": str(config.corpus), "models": {}}
     for name, spec in config.detectors.items():
         model, cfg = _load(spec)
-        r = evaluate_detector(model, cfg, dataset, int(config.max_frames), float(cfg.train.radius))
+        r = peak_results(model, cfg, dataset, int(config.max_frames), float(cfg.train.radius))
         results[name] = r
-        cols = _columns(r["hit"], r["counted"])
+        cols = peak_pck_columns(r["hit"], r["counted"])
         probs = apply_calibration(r["peak"], (1.0, 0.0))  # logits already carry the calibration
         rel = reliability(probs, r["event"], int(config.bins))
         metrics["models"][name] = {
@@ -107,8 +64,8 @@ def run(config, workdir):
     diffs = {}
     for a, b in config.compare:
         if a in results and b in results:
-            ca = _columns(results[a]["hit"], results[a]["counted"])
-            cb = _columns(results[b]["hit"], results[b]["counted"])
+            ca = peak_pck_columns(results[a]["hit"], results[a]["counted"])
+            cb = peak_pck_columns(results[b]["hit"], results[b]["counted"])
             diffs[f"{a} - {b}"] = {
                 c: bootstrap_ratio_difference(*ca[c], *cb[c], **boot) for c in COLUMNS
             }

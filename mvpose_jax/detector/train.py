@@ -452,7 +452,8 @@ def _load_splits(config):
 
     With ``data.corpus`` (a corpus manifest, :mod:`mvpose_jax.data.synthetic.corpus`): the
     training shards, and the corpus's ``val`` split (rigs and rooms never used for
-    training) at ``data.scale``. Otherwise one MVOR-layout dataset split by day.
+    training) at ``data.scale``. Otherwise one MVOR-layout dataset (its ``data.days``, or
+    every day) split by day.
     """
     kw = dict(
         scale=float(config.data.scale),
@@ -481,6 +482,15 @@ def _load_splits(config):
             "config.data.annotations (an MVOR-layout JSON)"
         )
     ds = load_mvor(config.data.annotations, root=config.data.root or None)
+    keep = [int(d) for d in config.data.get("days", ())]
+    if keep:
+        missing = sorted(set(keep) - set(ds.days))
+        if missing:
+            raise ValueError(
+                f"train_and_evaluate: data.days {missing} not in {config.data.annotations}, "
+                f"whose days are {list(ds.days)}"
+            )
+        ds = ds.split(keep)
     days = [ds.day_of(f) for f in ds.frame_ids]
     tr, va = split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
     if max_frames > 0:
