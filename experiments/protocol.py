@@ -1,0 +1,592 @@
+"""The paper's protocol on one's own annotated recordings: fine-tune, learn, fit, test.
+
+    python -m experiments.protocol --config=configs/protocol.py \
+        --config.data.annotations=DIR/annotations/mvor.json --config.data.root=DIR \
+        --config.data.train_days=1,2,3 --config.data.test_days=4 \
+        [--config.data.val_days=3] [--config.detector.train.steps=N] --workdir=W
+
+Per fold (the given days, or with ``--config.protocol.folds=all`` every leave-one-day-out
+split), each stage cached in the workdir so that a rerun continues where it stopped:
+
+1. ``data_report.json``: the days' truth (2D keypoints and 3D persons are required on the
+   training days) and, per camera, views whose images are missing or lack depth.
+2. ``detector/``: the shipped detector fine-tuned on the fit days (training days less the
+   validation days), validated and calibrated on the validation days; resumes from its
+   checkpoints.
+3. ``models/pictorial_rgbd``: 3DPS weights learned on the fit days from the shipped ones,
+   operating point chosen on the validation days.
+4. ``runs/{shipped,detector,adapted}/``: the pipeline on the test days with the shipped
+   models; with the fine-tuned detector and the shipped 3DPS; with every stage adapted. The
+   last two fit the prior and the part lengths on the training days; every run resumes
+   from its ``results.jsonl``.
+
+``W/metrics.json`` holds, for each run, single-view PCK per group, 3D error by support
+(mean with its interval, median, share of joints off by more than 50 cm), 3D detection AP,
+and the paired differences (adapted − shipped, adapted − detector) with 95 % intervals,
+pooled over the folds. The adapted models are in ``W/models/`` (one fold) or
+``W/fold_*/models/`` and load into ``experiments/run_pipeline.py`` with the overrides the
+report prints.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import pathlib
+import shutil
+import time
+
+import numpy as np
+
+from experiments import common
+from mvpose_jax import evaluate, pipeline
+from mvpose_jax.data.mvor import load_mvor
+from mvpose_jax.detector import load_detector
+from mvpose_jax.detector.evaluation import PEAK_PCK_COLUMNS, peak_pck_columns, peak_results
+from mvpose_jax.detector.train import train_and_evaluate
+from mvpose_jax.pictorial.model import load_params, save_params
+from mvpose_jax.pipeline import adapt
+from mvpose_jax.prior import AutoContextForest
+from mvpose_jax.skeleton import NUM_JOINTS, PCK_GROUPS
+from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
+
+#: the pipeline runs compared on the test days: (detector adapted, 3DPS adapted, prior and
+#: part lengths fitted on the training days).
+RUNS = {
+    "shipped": (False, False, False),
+    "detector": (True, False, True),
+    "adapted": (True, True, True),
+}
+#: the paired differences reported.
+DIFFERENCES = (("adapted", "shipped"), ("adapted", "detector"), ("detector", "shipped"))
+STAGES = ("data", "detector", "pictorial", "detector_pck", "runs")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fold:
+    """One split of the recording days."""
+
+    fit: tuple[int, ...]  # the detector and the 3DPS learn on these
+    val: tuple[int, ...]  # the detector's checks and calibration, the 3DPS operating point
+    test: tuple[int, ...]
+
+    @property
+    def train(self) -> tuple[int, ...]:
+        """Every training day (the prior and the part lengths are fitted on them)."""
+        return tuple(sorted(set(self.fit) | set(self.val)))
+
+    @property
+    def name(self) -> str:
+        return "fold_test" + "_".join(str(d) for d in self.test)
+
+
+def _days(value, what: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(d) for d in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"data.{what} must be a list of day numbers, got {value!r}") from None
+
+
+def make_folds(config, days: list[int]) -> list[Fold]:
+    """The folds of ``config.data`` / ``config.protocol.folds`` over the dataset's ``days``.
+
+    Raises:
+      ValueError: a day the dataset does not have (the message lists its days), a test day
+        that is also a training day, no test day, or no validation day to be had.
+    """
+    have = sorted(int(d) for d in days)
+    if config.protocol.folds == "all":
+        if len(have) < 3:
+            raise ValueError(
+                f"protocol.folds=all needs at least 3 recording days (a fit, a validation and "
+                f"a test day per fold); the dataset has days {have}"
+            )
+        return [
+            Fold(
+                tuple(d for d in have if d != t)[:-1], (tuple(d for d in have if d != t)[-1],), (t,)
+            )
+            for t in have
+        ]
+    if config.protocol.folds:
+        raise ValueError(f"protocol.folds must be '' or 'all', got {config.protocol.folds!r}")
+    train = _days(config.data.train_days, "train_days")
+    val = _days(config.data.val_days, "val_days")
+    test = _days(config.data.test_days, "test_days")
+    for what, given in (("train_days", train), ("val_days", val), ("test_days", test)):
+        unknown = sorted(set(given) - set(have))
+        if unknown:
+            raise ValueError(
+                f"data.{what}: day(s) {unknown} not in the dataset, whose days are {have}"
+            )
+    if not train:
+        raise ValueError(
+            f"data.train_days is empty: name the training days (the dataset has {have})"
+        )
+    if not val:
+        if len(train) < 2:
+            raise ValueError(
+                f"one training day ({list(train)}) and no data.val_days: name a validation day "
+                f"(the dataset has days {have})"
+            )
+        val = train[-1:]
+    fit = tuple(d for d in train if d not in val)
+    if not fit:
+        raise ValueError(f"every training day {list(train)} is a validation day: nothing to fit on")
+    test = test or tuple(d for d in have if d not in train and d not in val)
+    overlap = sorted(set(test) & (set(train) | set(val)))
+    if overlap:
+        raise ValueError(f"data.test_days {overlap} are also training or validation days")
+    if not test:
+        raise ValueError(
+            f"no test day: the dataset's days {have} are all training or validation days"
+        )
+    return [Fold(fit, val, tuple(sorted(test)))]
+
+
+def recording_report(ds, fold: Fold, min_depth_share: float) -> dict:
+    """The truth of the fold's days and, per camera, dropped views and views without depth
+    (every frame loaded once: the PNGs are read).
+
+    Raises:
+      ValueError: the training days lack 2D keypoints or 3D persons (naming which).
+    """
+    truth = {}
+    for what, days in (("train", fold.train), ("test", fold.test)):
+        truth[what] = pipeline.truth_present(ds.split(list(days)))
+    missing = [k for k in ("2d", "3d") if not truth["train"][k]]
+    if missing:
+        needs = {
+            "2d": "2D keypoints ('annotations' with 'keypoints', not only_bbox): the detector "
+            "and the 3DPS learn from them",
+            "3d": "3D persons ('annotations3D'): the prior's labels and the part lengths need them",
+        }
+        raise ValueError(
+            f"{ds.source}: the training days {list(fold.train)} have no "
+            + "; no ".join(needs[k] for k in missing)
+        )
+    frames = []
+    sub = ds.split(list(fold.train) + list(fold.test))
+    for fid in sub.frame_ids:
+        try:
+            fi = pipeline.load_frame(sub, fid)
+        except ValueError:  # no view with both images
+            n = len(sub.image_ids_of(fid))
+            frames.append({"views": [], "missing_views": list(range(n)), "depth_valid": []})
+            continue
+        frames.append(
+            {
+                "views": list(fi.views),
+                "missing_views": list(fi.missing_views),
+                "depth_valid": list(fi.depth_valid),
+            }
+        )
+    quality = pipeline.view_quality(frames, min_depth_share=min_depth_share)
+    return {"truth": truth, "view_quality": quality, "frames": len(frames)}
+
+
+def _stage_done(path: pathlib.Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def finetune_detector(config, ds, fold: Fold, fold_dir: pathlib.Path) -> pathlib.Path:
+    """The shipped detector fine-tuned on ``fold.fit``, checked and calibrated on
+    ``fold.val``; returns its export. A finished run is reused, an interrupted one resumed."""
+    out = fold_dir / "detector"
+    shipped_path = pipeline.resolve_asset(config.shipped.detector)
+    _, shipped = load_detector(shipped_path)
+    cfg = copy.deepcopy(config.detector)
+    with cfg.unlocked():
+        cfg.data.annotations = str(config.data.annotations)
+        cfg.data.root = str(ds.root)
+        cfg.data.corpus = ""
+        cfg.data.days = fold.train
+        cfg.data.val_days = fold.val
+        # What the warm start needs to match: the shipped model and its inputs.
+        for key in ("modality", "scale", "depth_norm"):
+            cfg.data[key] = shipped.data.get(key, cfg.data.get(key))
+        for key in ("arch", "width", "locref"):
+            cfg.model[key] = shipped.model[key]
+        cfg.model.init_from = shipped_path
+    done = _stage_done(out / "metrics.json")
+    if not (done and done.get("step") == int(cfg.train.steps)):
+        print(f"[protocol] {fold.name}: fine-tuning {shipped_path} for {cfg.train.steps} steps")
+        train_and_evaluate(cfg, out, progress=False)
+    return out / "export"
+
+
+def detector_peaks(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> dict:
+    """Per test image and part, whether the shipped and the fine-tuned detectors' peak is on
+    an annotated joint (peak PCK); saved at ``out`` (reused when there)."""
+    saved = _stage_done(out)
+    if saved is None:
+        test_ds = ds.split(list(fold.test))
+        saved = {}
+        for name, path in (
+            ("shipped", pipeline.resolve_asset(config.shipped.detector)),
+            ("adapted", str(detector_dir)),
+        ):
+            r = peak_results(*load_detector(path), test_ds)
+            saved[name] = {"hit": r["hit"].tolist(), "counted": r["counted"].tolist()}
+        common.write_json(out, saved)
+    return saved
+
+
+def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> pathlib.Path:
+    """3DPS weights learned on ``fold.fit`` with the fine-tuned detector, from the shipped
+    weights, at the operating point of ``fold.val``; saved at ``out`` (reused when there)."""
+    if (out / "params.json").is_file():
+        return out
+    model, dcfg = load_detector(detector_dir)
+    kw = dict(depth_norm=dcfg.data.get("depth_norm", "metres"))
+    modality, scale = dcfg.data.modality, float(dcfg.data.scale)
+    fit_ds, val_ds = ds.split(list(fold.fit)), ds.split(list(fold.val))
+    fit_views = adapt.collect_views(fit_ds, model, modality, scale, **kw)
+    val_views = adapt.collect_views(val_ds, model, modality, scale, **kw)
+    shipped, _ = load_params(pipeline.resolve_asset(config.shipped.pictorial))
+    params, hist, op = adapt.learn_pictorial(
+        fit_views,
+        val_views,
+        val_ds,
+        shipped.config,
+        config.pictorial.train.to_dict(),
+        init=shipped if config.pictorial.warm_start else None,
+        limits=tuple(config.pictorial.operating_point.limits),
+        pck_thresh=float(config.eval.pck_thresh),
+    )
+    save_params(
+        params,
+        out,
+        metadata={
+            "fit_days": list(fold.fit),
+            "val_days": list(fold.val),
+            "detector": str(detector_dir),
+            "warm_start": str(config.shipped.pictorial) if config.pictorial.warm_start else None,
+            "train_views": len(fit_views),
+            "num_positives": hist.get("num_positives"),
+            "final_loss": hist["loss"][-1],
+            "operating_point": {k: op[k] for k in ("threshold", "max_per_image", "f1")},
+        },
+    )
+    return out
+
+
+def _fit_chain_models(pl, train_ds, run_dir: pathlib.Path, models_dir: pathlib.Path, config):
+    """The prior and the part lengths fitted on the training days (reused when saved).
+
+    Returns:
+      None, or why the prior could not be fitted (e.g. training skeletons of one class
+      only); the test frames then run without it, as ``run_pipeline`` does.
+    """
+    prior_path = models_dir / "prior_rgbd" / "forest.skops"
+    lengths_path = models_dir / "part_lengths.json"
+    saved = _stage_done(lengths_path)
+    if saved is None:
+        train_dir = run_dir / "train"
+        pipeline.run_dataset(pl, train_ds, train_dir, progress=False, prior=False, refine=False)
+        records = pipeline.collect_results(train_dir)
+        lengths = pipeline.gt_part_lengths(train_ds).astype(np.float64)
+        saved = {"part_lengths_mm": lengths.round(1).tolist()}
+        try:
+            forest, saved["prior_training"] = pipeline.fit_prior(
+                records, train_ds, config.pipeline.prior.forest
+            )
+            prior_path.parent.mkdir(parents=True, exist_ok=True)
+            forest.save(prior_path)
+        except ValueError as exc:
+            saved["prior_skipped"] = str(exc)
+        common.write_json(lengths_path, saved)
+    pl.set_part_lengths(np.asarray(saved["part_lengths_mm"], np.float32))
+    if "prior_skipped" in saved:
+        print(
+            f"[protocol] prior not fitted, the test frames run without it: {saved['prior_skipped']}"
+        )
+        return saved["prior_skipped"]
+    pl.set_forest(AutoContextForest.load(prior_path))
+    return None
+
+
+def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_dir, models_dir):
+    """One pipeline run of :data:`RUNS` on the fold's test days; returns its metrics."""
+    adapt_det, adapt_ps, fit_chain = RUNS[name]
+    cfg = copy.deepcopy(config.pipeline)
+    with cfg.unlocked():
+        cfg.models.detector = str(detector_dir) if adapt_det else config.shipped.detector
+        cfg.models.pictorial = str(pictorial_dir) if adapt_ps else config.shipped.pictorial
+        cfg.models.prior = config.shipped.prior
+    run_dir = fold_dir / "runs" / name
+    pl = common.build_pipeline(cfg)
+    skipped = None
+    if fit_chain:
+        own = models_dir if name == "adapted" else run_dir / "models"
+        skipped = _fit_chain_models(pl, ds.split(list(fold.train)), run_dir, own, config)
+    test_ds = ds.split(list(fold.test))
+    extra = {"prior": False} if skipped else {}
+    pipeline.run_dataset(pl, test_ds, run_dir, progress=False, **extra)
+    metrics = pipeline.evaluate_records(test_ds, pipeline.collect_results(run_dir), run_dir)
+    metrics["prior_skipped"] = skipped
+    common.write_json(run_dir / "metrics.json", common.short_metrics(metrics))
+    return metrics
+
+
+def _load_list(path) -> list:
+    return json.loads(pathlib.Path(path).read_text())
+
+
+def _pooled_peaks(workdir: pathlib.Path, folds: list[Fold], boot: dict) -> dict:
+    """Detector peak PCK (%) of the shipped and fine-tuned detectors over the folds' test
+    images, with intervals and the paired difference."""
+    cols = {}
+    for name in ("shipped", "adapted"):
+        hit, counted = [], []
+        for f in folds:
+            saved = json.loads((workdir / f.name / "peaks.json").read_text())[name]
+            hit.append(np.asarray(saved["hit"], bool).reshape(-1, NUM_JOINTS))
+            counted.append(np.asarray(saved["counted"], bool).reshape(hit[-1].shape))
+        cols[name] = peak_pck_columns(np.concatenate(hit), np.concatenate(counted))
+    out = {
+        name: {c: _percent(bootstrap_ratio(*cols[name][c], **boot)) for c in PEAK_PCK_COLUMNS}
+        for name in cols
+    }
+    out["adapted - shipped"] = {
+        c: _percent(bootstrap_ratio_difference(*cols["adapted"][c], *cols["shipped"][c], **boot))
+        for c in PEAK_PCK_COLUMNS
+    }
+    out["images"] = int(len(cols["shipped"]["mean"][0]))
+    return out
+
+
+def _percent(t) -> tuple[float, float, float]:
+    return tuple(100.0 * float(x) for x in t)
+
+
+def _support_table(records: list[dict], name: str, config) -> dict:
+    """Per support: skeletons, mean avg† error (cm) with its interval, median, gross share."""
+    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
+    means = evaluate.error_intervals(records, (name,), name, **boot)
+    spread = evaluate.error_spread(records, (name,), gross_mm=float(config.eval.gross_mm))
+    return {
+        s: {
+            "skeletons": means[s]["skeletons"],
+            "mean_cm": means[s]["parts"]["avg"][name],
+            "median_cm": spread[s][name]["median"],
+            "gross_share": spread[s][name]["gross_share"],
+        }
+        for s in means
+    }
+
+
+def summarise(ds, folds: list[Fold], workdir: pathlib.Path, config) -> dict:
+    """The runs' measures pooled over the folds' test days, and their paired differences."""
+    test_days = sorted({d for f in folds for d in f.test})
+    test_ds = ds.split(test_days)
+    thresh = float(config.eval.pck_thresh)
+    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
+    dets = {r: [] for r in RUNS}
+    preds = {r: [] for r in RUNS}
+    for f in folds:
+        for r in RUNS:
+            run_dir = workdir / f.name / "runs" / r
+            dets[r] += _load_list(run_dir / "detections2d.json")
+            preds[r] += _load_list(run_dir / "predictions3d.json")
+    reports, runs = {}, {}
+    for r in RUNS:
+        reports[r] = evaluate.pck2d(
+            test_ds, dets[r], thresh, keypoints="keypoints", return_rows=True
+        )
+        records = evaluate.paired_errors3d(test_ds, {r: preds[r]}, r)
+        det3d = evaluate.detect3d(test_ds, preds[r])
+        runs[r] = {
+            "pck": {k: reports[r][k] for k in (*PCK_GROUPS, "mean")},
+            "pck_interval": evaluate.pck_intervals(reports[r], **boot),
+            "persons": reports[r]["num_persons"],
+            "errors3d": _support_table(records, r, config),
+            "ap3d": det3d["ap"],
+        }
+    paired = evaluate.truth_paired_errors3d(test_ds, preds, "adapted")
+    peaks = _pooled_peaks(workdir, folds, boot)
+    diffs = {}
+    for a, b in DIFFERENCES:
+        iv = evaluate.error_intervals(paired, (a, b), b, **boot)
+        diffs[f"{a} - {b}"] = {
+            "pck": evaluate.pck_differences(reports[a], reports[b], **boot),
+            "error3d_cm": {
+                s: {"skeletons": g["skeletons"], "mean": g["parts"]["avg"][f"{a} - {b}"]}
+                for s, g in iv.items()
+            },
+            "median3d_cm": evaluate.median_difference(paired, a, b, **boot),
+        }
+    return {
+        "test_days": test_days,
+        "detector_peak_pck": peaks,
+        "runs": runs,
+        "differences": diffs,
+        "paired_persons3d": len(paired),
+        "note": (
+            f"pck: every single-view skeleton, MVOR's PCK@{thresh} on the 10 joints; "
+            "errors3d: avg† (every joint but head and neck), each run's own matched skeletons "
+            "by its support; "
+            "differences: pck paired by person (intervals over test images), 3D paired by "
+            "annotated person matched in every run, grouped by the adapted run's support"
+        ),
+    }
+
+
+def _ci(t, digits=1) -> str:
+    est, lo, hi = t
+    return f"{est:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def format_summary(summary: dict) -> str:
+    """The protocol's tables: single-view PCK, 3D error by support, AP, paired differences."""
+    runs = summary["runs"]
+    peaks = summary["detector_peak_pck"]
+    cols = (*PCK_GROUPS, "mean")
+    lines = [f"Test days {summary['test_days']}", "", "Detector peak PCK@0.2 (%)"]
+    for name in ("shipped", "adapted", "adapted - shipped"):
+        lines.append(
+            f"{name:<18}"
+            + "".join(f"{peaks[name][c][0]:8.1f}" for c in cols)
+            + f"   mean {_ci(peaks[name]['mean'])}"
+        )
+    lines += ["", "Single-view PCK@0.2 (%)"]
+    lines.append(f"{'run':<10}" + "".join(f"{c:>8}" for c in cols) + "   mean, 95 % interval")
+    for r, m in runs.items():
+        lines.append(
+            f"{r:<10}"
+            + "".join(f"{m['pck'][c]:8.1f}" for c in cols)
+            + f"   {_ci(m['pck_interval']['mean'])} ({m['persons']} persons)"
+        )
+    lines += ["", "3D error of the refined parts (avg†, cm): mean [95 %], median, share > 50 cm"]
+    for r, m in runs.items():
+        for s, g in m["errors3d"].items():
+            lines.append(
+                f"{r:<10} support {s:>3} ({g['skeletons']:>4} skeletons): {_ci(g['mean_cm'])}, "
+                f"median {g['median_cm']:.1f}, {100 * g['gross_share']:.1f} %"
+            )
+        lines.append(f"{r:<10} 3D detection AP {m['ap3d']:.3f}")
+    lines += ["", f"Paired differences ({summary['paired_persons3d']} 3D persons in every run)"]
+    for name, d in summary["differences"].items():
+        lines.append(f"{name}: PCK mean {_ci(d['pck']['mean'])} points")
+        for s, g in d["error3d_cm"].items():
+            med = d["median3d_cm"].get(s)
+            lines.append(
+                f"    3D support {s:>3} ({g['skeletons']:>4}): mean {_ci(g['mean'])} cm"
+                + (f", median {_ci(med)} cm" if med else "")
+            )
+    return "\n".join(lines)
+
+
+def _pipeline_overrides(models_dir: pathlib.Path) -> str:
+    """The ``run_pipeline`` flags that load the adapted models."""
+    saved = json.loads((models_dir / "part_lengths.json").read_text())
+    prior = models_dir / "prior_rgbd" / "forest.skops"
+    return (
+        f"--config.models.detector={models_dir / 'detector_rgbd'} "
+        f"--config.models.pictorial={models_dir / 'pictorial_rgbd'} "
+        + (f"--config.models.prior={prior} " if prior.is_file() else "--config.stages.prior=False ")
+        + f"--config.refine.part_lengths='{tuple(saved['part_lengths_mm'])}'"
+    )
+
+
+def run_fold(config, ds, fold: Fold, workdir: pathlib.Path, models_dir: pathlib.Path) -> dict:
+    """Every stage of one fold, each reused when its output is there; returns its record."""
+    fold_dir = workdir / fold.name
+    fold_dir.mkdir(parents=True, exist_ok=True)
+    times_path = fold_dir / "stage_seconds.json"
+    times = _stage_done(times_path) or {}
+
+    def timed(stage, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(stage, time.perf_counter() - t0)  # the first (real) run's time
+        common.write_json(times_path, times)
+        if config.protocol.get("stop_after", "") == stage:
+            raise SystemExit(f"[protocol] stopped after stage {stage!r} (protocol.stop_after)")
+        return out
+
+    def data_stage():
+        path = fold_dir / "data_report.json"
+        rep = _stage_done(path)
+        if rep is None:
+            rep = recording_report(ds, fold, float(config.protocol.min_depth_share))
+            common.write_json(path, rep)
+        note = pipeline.format_view_quality(rep["view_quality"])
+        if note:
+            print(f"[protocol] {fold.name}: the recording lacks views or depth\n{note}")
+        return rep
+
+    report = timed("data", data_stage)
+    export = timed("detector", lambda: finetune_detector(config, ds, fold, fold_dir))
+    det_dir = models_dir / "detector_rgbd"
+    if not (det_dir / "config.json").is_file():
+        shutil.copytree(export, det_dir, dirs_exist_ok=True)
+    ps_dir = timed(
+        "pictorial",
+        lambda: learn_pictorial(config, ds, fold, det_dir, models_dir / "pictorial_rgbd"),
+    )
+    timed(
+        "detector_pck", lambda: detector_peaks(config, ds, fold, det_dir, fold_dir / "peaks.json")
+    )
+
+    def runs_stage():
+        return {
+            r: common.short_metrics(
+                run_chain(r, config, ds, fold, fold_dir, det_dir, ps_dir, models_dir)
+            )
+            for r in RUNS
+        }
+
+    metrics = timed("runs", runs_stage)
+    return {
+        "fold": dataclasses.asdict(fold),
+        "data_report": report,
+        "detector": _stage_done(fold_dir / "detector" / "metrics.json"),
+        "pictorial": json.loads((ps_dir / "params.json").read_text()).get("metadata"),
+        "runs": {
+            r: {
+                k: m.get(k)
+                for k in ("pck2d", "pck2d_coco", "errors3d", "num_frames", "prior_skipped")
+            }
+            for r, m in metrics.items()
+        },
+        "stage_seconds": times,
+        "run_pipeline_overrides": _pipeline_overrides(models_dir),
+    }
+
+
+def run_protocol(config, workdir: str | None = None) -> dict:
+    """``experiments/protocol.py``: every fold, then the pooled summary in ``metrics.json``."""
+    if not config.data.annotations:
+        raise ValueError("set config.data.annotations (the dataset's annotation JSON)")
+    workdir = pathlib.Path(workdir or "outputs/protocol")
+    ann = pathlib.Path(config.data.annotations)
+    if not ann.is_file():
+        raise FileNotFoundError(f"annotation file not found: {ann}")
+    root = pathlib.Path(config.data.root) if config.data.root else ann.resolve().parent.parent
+    ds = load_mvor(ann, root=root)
+    folds = make_folds(config, list(ds.days))
+    t0 = time.perf_counter()
+    records = []
+    for f in folds:
+        models_dir = workdir / ("models" if len(folds) == 1 else f"{f.name}/models")
+        records.append(run_fold(config, ds, f, workdir, models_dir))
+    summary = summarise(ds, folds, workdir, config)
+    metrics = {
+        "dataset": {"annotations": str(ann), "root": str(root), "days": list(ds.days)},
+        "folds": records,
+        **summary,
+        "seconds_this_run": time.perf_counter() - t0,
+        "config": config.to_dict(),
+    }
+    common.write_json(workdir / "metrics.json", metrics)
+    print(format_summary(summary))
+    for r in records:
+        print(
+            f"\n{r['fold']}: run_pipeline with the adapted models:\n  {r['run_pipeline_overrides']}"
+        )
+    return metrics
+
+
+if __name__ == "__main__":
+    common.run_script(run_protocol, "configs/protocol.py", "outputs/protocol", "output folder")

@@ -1,0 +1,200 @@
+"""The single-view stage learned on annotated views: detector views, 3DPS fit, operating point.
+
+The pieces the paper's protocol runs on each training split, shared by Table 1
+(``experiments/single_view.py``) and the one-command protocol (``experiments/protocol.py``):
+
+* :func:`collect_views` — the detector's score maps of every view of some frames, with the
+  view's depth, camera and annotated people (:class:`ViewData`).
+* :func:`run_views` — every view's skeletons under some pictorial parameters (batched,
+  one compiled shape), as COCO-style results.
+* :func:`choose_operating_point` — the score threshold and skeleton limit with the best
+  F1 on validation views.
+* :func:`learn_pictorial` — the structured SVM fit (:func:`mvpose_jax.pictorial.learning.fit`)
+  from given parameters, then the operating point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+
+import jax
+import numpy as np
+
+from mvpose_jax import detector, evaluate
+from mvpose_jax.pictorial.inference import detect_views, to_coco_results
+from mvpose_jax.pictorial.learning import TrainView, fit
+from mvpose_jax.pictorial.model import PSParams
+from mvpose_jax.skeleton import NUM_JOINTS
+
+__all__ = [
+    "ALL_SKELETONS",
+    "ViewData",
+    "choose_operating_point",
+    "collect_views",
+    "keypoints_of",
+    "learn_pictorial",
+    "run_views",
+]
+
+#: a threshold below every root score: every decoded skeleton is kept.
+ALL_SKELETONS = -1e9
+
+
+@dataclasses.dataclass
+class ViewData:
+    """One view as the single-view stage sees it (host arrays)."""
+
+    image_id: int
+    frame_index: int
+    view: int
+    train: TrainView
+    color: np.ndarray | None = None
+
+
+def keypoints_of(persons) -> np.ndarray:
+    """(P, J, 3) (u, v, visibility) of the annotated (not box-only) people of a view."""
+    kps = [np.asarray(p.keypoints, np.float64) for p in persons if not p.only_bbox]
+    return np.stack(kps) if kps else np.zeros((0, NUM_JOINTS, 3))
+
+
+def collect_views(
+    dataset,
+    model,
+    modality: str,
+    scale: float,
+    *,
+    keep_color: bool = False,
+    frames: Sequence[int] | None = None,
+    depth_norm: str = "metres",
+) -> list[ViewData]:
+    """Runs the detector over frames of an MVOR-layout dataset (images loaded lazily).
+
+    Args:
+      dataset: an ``MVORDataset`` with its image root.
+      model: the detector (eval mode); modality, scale, depth_norm: its inputs.
+      keep_color: keep each view's colour image (for figures).
+      frames: frame indices (default: all).
+
+    Raises:
+      ValueError: a frame without images (the image root is missing).
+    """
+    out = []
+    indices = range(len(dataset)) if frames is None else frames
+    for fi in indices:
+        frame = dataset[fi]
+        if frame.color is None or frame.depth is None:
+            raise ValueError(f"frame {frame.frame_id} has no images: give the dataset's image root")
+        inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale, depth_norm)
+        scores = np.asarray(jax.device_get(detector.predict_scores(model, inputs)))
+        for v in range(frame.num_views):
+            tv = TrainView(
+                scores[v], frame.depth[v], frame.rig.camera(v), keypoints_of(frame.persons2d[v])
+            )
+            out.append(
+                ViewData(int(frame.image_ids[v]), fi, v, tv, frame.color[v] if keep_color else None)
+            )
+    return out
+
+
+def run_views(params: PSParams, views: Sequence[ViewData], config=None, *, batch: int = 3):
+    """Detections of every view (vmapped over batches of views) → (COCO results, skeletons).
+
+    ``config`` (a :class:`~mvpose_jax.pictorial.PSConfig`) defaults to the parameters' own.
+    """
+    config = params.config if config is None else config
+    results, skeletons = [], []
+    for start in range(0, len(views), batch):
+        chunk = list(views[start : start + batch])
+        if len(chunk) < batch:  # pad to keep one compiled shape
+            chunk = chunk + [chunk[-1]] * (batch - len(chunk))
+        scores = np.stack([v.train.scores for v in chunk])
+        depth = np.stack([np.asarray(v.train.depth) for v in chunk])
+        cams = jax.tree.map(lambda *x: np.stack(x), *[v.train.camera for v in chunk])
+        sk = jax.device_get(detect_views(params, scores, depth, cams, config=config))
+        for i, v in enumerate(views[start : start + batch]):
+            one = jax.tree.map(lambda x, i=i: x[i], sk)
+            skeletons.append(one)
+            results += to_coco_results(one, v.image_id)
+    return results, skeletons
+
+
+def choose_operating_point(
+    params: PSParams,
+    val_views: Sequence[ViewData],
+    val_ds,
+    *,
+    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
+    pck_thresh: float = 0.2,
+):
+    """Parameters whose threshold and skeleton limit are the validation views' best F1
+    (:func:`mvpose_jax.evaluate.best_operating_point`), and that choice.
+
+    The argmax baseline keeps its one skeleton per view.
+    """
+    if params.config.mode == "argmax":
+        return params, {"threshold": None, "max_per_image": 1, "criterion": "one per view"}
+    limits = tuple(int(x) for x in limits)
+    cfg = dataclasses.replace(params.config, threshold=ALL_SKELETONS, max_people=max(limits))
+    results, _ = run_views(params, val_views, cfg)
+    op = evaluate.best_operating_point(val_ds, results, limits=limits, thresh=float(pck_thresh))
+    chosen = dataclasses.replace(
+        params.config, threshold=op["threshold"], max_people=op["max_per_image"]
+    )
+    return dataclasses.replace(params, config=chosen), op
+
+
+def learn_pictorial(
+    train_views: Sequence[ViewData],
+    val_views: Sequence[ViewData],
+    val_ds,
+    config,
+    train: Mapping,
+    *,
+    init: PSParams | None = None,
+    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
+    pck_thresh: float = 0.2,
+    verbose: bool = False,
+):
+    """Fits pictorial parameters on training views, then their operating point on
+    validation views.
+
+    Args:
+      train_views, val_views, val_ds: the fit views, the validation views and the dataset
+        (ground truth) of the latter.
+      config: the :class:`~mvpose_jax.pictorial.PSConfig` (structure, decoding).
+      train: the fit's settings (``steps``, ``learning_rate``, ``l2``, ``batch_size``,
+        ``seed``, ``neg_weight``, ``candidates`` (0 = the config's K), optional
+        ``positives``, ``occluded`` and ``min_alpha`` (<= -1e8: free)), as in
+        ``configs/single_view.py``'s ``train`` block.
+      init: parameters to start from (and to regularise towards), e.g. shipped ones; default
+        the neutral start.
+
+    Returns:
+      (parameters at their operating point, fit history, operating point).
+    """
+    if not train_views:
+        raise ValueError("learn_pictorial: no training views")
+    if not val_views:
+        raise ValueError("learn_pictorial: no validation views")
+    min_alpha = float(train.get("min_alpha", -1e9))
+    params, hist = fit(
+        [v.train for v in train_views],
+        config,
+        steps=int(train["steps"]),
+        learning_rate=float(train["learning_rate"]),
+        l2=float(train["l2"]),
+        batch_size=int(train["batch_size"]),
+        seed=int(train["seed"]),
+        neg_weight=float(train["neg_weight"]),
+        init=init,
+        train_candidates=int(train["candidates"]) or None,
+        positives=str(train.get("positives", "latent")),
+        occluded=str(train.get("occluded", "annotated")),
+        min_alpha=None if min_alpha <= -1e8 else min_alpha,
+        verbose=verbose,
+    )
+    params, op = choose_operating_point(
+        params, val_views, val_ds, limits=limits, pck_thresh=pck_thresh
+    )
+    return params, hist, op
