@@ -8,7 +8,7 @@ layers, the ``test_layer``-th used) is trained on the other days and applied to 
 held-out day; the skeletons it keeps (probability >= ``threshold``) are fused per frame, and
 so are all skeletons for the "no prior" curve. A fused skeleton is a true positive when its
 head and its neck are both within ``tp_mm`` of a not yet matched ground-truth person
-(:func:`mvpose_jax.prior.crossval.detection_pr`). The fused skeletons are ranked by their
+(:func:`mvpose_jax.evaluate.detection_pr`). The fused skeletons are ranked by their
 score: the highest single-view detection score of their supporting skeletons ("no prior"
 and "prior"), or the highest prior probability of their supporting skeletons ("prior,
 ranked by P").
@@ -86,11 +86,12 @@ def figure4b(
     get_prob = lambda fi, v, i: lookup[(fi, v, i)]
     fused_none = fuse_frames(frames, keep_all, threshold_mm=threshold_mm, prob=get_prob)
     fused_prior = fuse_frames(frames, keep_prior, threshold_mm=threshold_mm, prob=get_prob)
+    truth = [(fr.gt_room, fr.gt_valid) for fr in frames]
     curves = {
-        "no_prior": crossval.detection_pr(frames, fused_none, tp_mm=tp_mm),
-        "prior": crossval.detection_pr(frames, fused_prior, tp_mm=tp_mm),
-        "prior_ranked_by_probability": crossval.detection_pr(
-            frames, fused_prior, tp_mm=tp_mm, score_key="prob_score"
+        "no_prior": evaluate.detection_pr(truth, fused_none, tp_mm=tp_mm),
+        "prior": evaluate.detection_pr(truth, fused_prior, tp_mm=tp_mm),
+        "prior_ranked_by_probability": evaluate.detection_pr(
+            truth, fused_prior, tp_mm=tp_mm, score_key="prob_score"
         ),
     }
     kept = prob >= threshold
@@ -166,7 +167,7 @@ def run_detection3d(config, workdir) -> dict:
     for r in (0.3, 0.5, 0.7, 0.9, common_recall):
         key = f"precision_at_recall_{r:.3f}"
         for name, c in curves.items():
-            summary[name][key] = crossval.precision_at_recall(c, r)
+            summary[name][key] = evaluate.precision_at_recall(c, r)
     res["summary"] = summary
     res["common_max_recall"] = common_recall
     for name, f in fused.items():

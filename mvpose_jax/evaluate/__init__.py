@@ -10,14 +10,21 @@
 - :mod:`~mvpose_jax.evaluate.part_errors`: 3D part error by supporting views (Table 2).
 - :mod:`~mvpose_jax.evaluate.paired`: errors of several prediction sets on the same matched
   skeletons, with paired bootstrap intervals.
-- :mod:`~mvpose_jax.evaluate.detection3d`: 3D detection precision-recall and AP.
+- :mod:`~mvpose_jax.evaluate.detection3d`: 3D detection precision-recall and AP (one
+  matcher for the predictions files and the prior's fused detections).
 - :mod:`~mvpose_jax.evaluate.ranking`: average precision of a ranking.
 - :mod:`~mvpose_jax.evaluate.cli`: ``python -m mvpose_jax.evaluate pck2d|errors3d|detect3d``.
 """
 
 from mvpose_jax.evaluate.ceilings import best_candidate_detections, truth_detections
 from mvpose_jax.evaluate.cli import main
-from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
+from mvpose_jax.evaluate.detection3d import (
+    detect3d,
+    detection_pr,
+    format_detect3d,
+    match_detections3d,
+    precision_at_recall,
+)
 from mvpose_jax.evaluate.failures import format_failures, pck_failures
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
 from mvpose_jax.evaluate.paired import (
@@ -60,6 +67,7 @@ __all__ = [
     "coco17_to_mvor10_eval",
     "detect2d",
     "detect3d",
+    "detection_pr",
     "detections_from_arrays",
     "error_intervals",
     "error_spread",
@@ -71,6 +79,7 @@ __all__ = [
     "keypoint_box",
     "main",
     "match_detection",
+    "match_detections3d",
     "match_frame3d",
     "median_difference",
     "paired_errors3d",
@@ -78,6 +87,7 @@ __all__ = [
     "pck2d",
     "pck_failures",
     "pck_per_joint",
+    "precision_at_recall",
     "predictions3d_from_arrays",
     "truth_detections",
 ]

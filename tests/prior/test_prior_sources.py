@@ -1,4 +1,5 @@
-"""Skeleton sources (gt_noisy), the cross-validation table and PR/AP of fused detections."""
+"""Skeleton sources (gt_noisy), the cross-validation table and PR/AP of fused detections
+(:func:`mvpose_jax.evaluate.detection_pr`)."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -6,10 +7,9 @@ import pytest
 
 from configs.detection3d import get_config as det_config
 from configs.prior import get_config as prior_config
-from mvpose_jax import geometry
+from mvpose_jax import evaluate, geometry
 from mvpose_jax.data.mvor import MVORWriter, image_id_of, multiview_id
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
-from mvpose_jax.prior import crossval
 from mvpose_jax.prior.sources import (
     FrameSkeletons,
     backproject_to_room,
@@ -212,10 +212,10 @@ def test_gt_noisy_corruptions_and_spurious():
 
 def test_average_precision_and_pr_by_definition():
     # perfect ranking: AP 1; one false positive ranked first: AP = area under interpolated PR
-    assert crossval.average_precision([1.0, 1.0], [0.5, 1.0]) == pytest.approx(1.0)
+    assert evaluate.average_precision([0.5, 1.0], [1.0, 1.0]) == pytest.approx(1.0)
     p = np.array([0.0, 0.5, 2 / 3])
     r = np.array([0.0, 0.5, 1.0])
-    assert crossval.average_precision(p, r) == pytest.approx(0.5 * 2 / 3 + 0.5 * 2 / 3)
+    assert evaluate.average_precision(r, p) == pytest.approx(0.5 * 2 / 3 + 0.5 * 2 / 3)
     gt = np.stack([TEMPLATE, TEMPLATE + [2000, 0, 0]])
     frame = FrameSkeletons("f", 1, [], gt, np.ones((2, NUM_JOINTS), bool), np.eye(4))
     ok = np.ones(NUM_JOINTS, bool)
@@ -230,11 +230,11 @@ def test_average_precision_and_pr_by_definition():
     no_head = ok.copy()
     no_head[HEAD] = False
     dets[0].append({"joints": TEMPLATE, "valid": no_head, "score": 0.5})  # no head: FP
-    pr = crossval.detection_pr([frame], dets, tp_mm=300.0)
+    pr = evaluate.detection_pr([(frame.gt_room, frame.gt_valid)], dets, tp_mm=300.0)
     np.testing.assert_allclose(pr["precision"], [1, 0.5, 1 / 3, 0.5, 0.4])
     np.testing.assert_allclose(pr["recall"], [0.5, 0.5, 0.5, 1.0, 1.0])
     assert pr["num_tp"] == 2 and pr["ap"] == pytest.approx(0.5 + 0.5 * 0.5)
-    assert crossval.precision_at_recall(pr, 0.9) == pytest.approx(0.5)
+    assert evaluate.precision_at_recall(pr, 0.9) == pytest.approx(0.5)
 
 
 def _dataset(tmp_path, n_frames=8, days=(1, 2)):
