@@ -101,7 +101,15 @@ def bench_numpy(scene, maps, mu, n):
     t0 = time.perf_counter()
     res = [
         RR.refine_np(
-            x[i], v[i], conf, depth, scene.rig, (2.0, 0.5), mu, R.PAPER_SCHEDULE, R.EnergyConfig()
+            x[i],
+            v[i],
+            conf,
+            depth,
+            scene.rig,
+            R.PAPER_LAMBDAS,
+            mu,
+            R.PAPER_SCHEDULE,
+            R.EnergyConfig(),
         )
         for i in range(n)
     ]
@@ -115,7 +123,7 @@ def _stage_mrf(scene, maps, mu, x, k, step):
     """Unaries (8, L) and dense pair tables (6, L, L) of one stage, for PGMax (energies)."""
     tree = R._build_tree(R.FIXED_JOINTS)
     disp = R.label_offsets(k, step)
-    lam = np.array([2.0, 0.5])
+    lam = np.array(R.PAPER_LAMBDAS)
     cfg = R.EnergyConfig()
     pts = np.stack([x[j] + disp for j in tree.free])  # (8, L, 3)
     c, d = RE._unary_costs(jnp.asarray(pts), tree.free, maps, scene.rig, cfg)
@@ -138,7 +146,7 @@ def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
     # Our jitted k = 7 stage alone.
     x, _ = _skeletons(scene.people, ours_batch, 3)
     X = jnp.asarray(np.moveaxis(x, 0, -1))
-    lam = jnp.broadcast_to(jnp.asarray([2.0, 0.5], jnp.float32)[:, None], (2, ours_batch))
+    lam = jnp.broadcast_to(jnp.asarray(R.PAPER_LAMBDAS, jnp.float32)[:, None], (2, ours_batch))
     const = jnp.zeros((ours_batch,), jnp.float32)
     stage = jax.jit(
         lambda X, lam: R._stage(

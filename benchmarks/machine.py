@@ -13,6 +13,8 @@ import os
 import pathlib
 import platform
 
+from mvpose_jax import files
+
 __all__ = ["cpu_info", "stamp_json", "write_json"]
 
 
@@ -62,7 +64,7 @@ def stamp_json(path: str | os.PathLike) -> bool:
     data = json.loads(path.read_text())
     if not isinstance(data, dict) or "cpu" in data:
         return False
-    path.write_text(json.dumps({"cpu": cpu_info(), **data}, indent=2))
+    files.write_json(path, {"cpu": cpu_info(), **data}, indent=2)
     return True
 
 
@@ -70,5 +72,4 @@ def write_json(path: str | os.PathLike, data: dict, indent: int = 2) -> pathlib.
     """Writes a benchmark's result object with ``"cpu"`` (unless it already has one)."""
     path = pathlib.Path(path)
     out = data if "cpu" in data else {"cpu": cpu_info(), **data}
-    path.write_text(json.dumps(out, indent=indent))
-    return path
+    return files.write_json(path, out, indent=indent)

@@ -3,9 +3,22 @@
 Values several configs share live here.
 """
 
-#: the paper's label schedule of the refinement, (k, step mm): {(3, 50), (5, 10), (7, 2),
-#: (7, 1)} in cm (the library's default, ``mvpose_jax.multiview.refine.PAPER_SCHEDULE``).
-PAPER_SCHEDULE = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))
+from mvpose_jax.multiview.refine import PAPER_LAMBDAS, PAPER_SCHEDULE
+
+# PAPER_SCHEDULE: the paper's label schedule of the refinement, (k, step mm), and
+# PAPER_LAMBDAS: its (λ1, λ2); both the library's defaults, owned by mvpose_jax.multiview.
+
+__all__ = [
+    "PAPER_ENERGY",
+    "PAPER_LAMBDAS",
+    "PAPER_SCHEDULE",
+    "REFINE_ENERGY",
+    "REFINE_LAMBDAS",
+    "REFINE_SCHEDULE",
+    "SMOKE_SCHEDULE",
+    "energy_settings",
+]
+
 #: the two-stage schedule of the smoke variants.
 SMOKE_SCHEDULE = ((3, 500.0), (3, 100.0))
 

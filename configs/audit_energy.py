@@ -13,6 +13,7 @@ import ml_collections
 
 from configs import (
     PAPER_ENERGY,
+    PAPER_LAMBDAS,
     PAPER_SCHEDULE,
     REFINE_ENERGY,
     REFINE_LAMBDAS,
@@ -29,16 +30,16 @@ def get_config(arg=None):
     undo = ((3, 150.0), (5, 60.0), (7, 20.0), (7, 6.0))  # later stages reach 19.8 cm > 15
     c.variants = ml_collections.ConfigDict(
         {
-            "paper": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy={}),
+            "paper": dict(lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy={}),
             "reach40": dict(
-                lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=dict(dt_reach_px=40.0)
+                lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy=dict(dt_reach_px=40.0)
             ),
-            "visibility": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=vis),
+            "visibility": dict(lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy=vis),
             "reach40_vis": dict(
-                lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=dict(vis, dt_reach_px=40.0)
+                lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy=dict(vis, dt_reach_px=40.0)
             ),
             "reach40_vis_undo": dict(
-                lambdas=(2.0, 0.5), schedule=undo, energy=dict(vis, dt_reach_px=40.0)
+                lambdas=PAPER_LAMBDAS, schedule=undo, energy=dict(vis, dt_reach_px=40.0)
             ),
         }
     )
@@ -54,8 +55,8 @@ def get_config(arg=None):
             {
                 "chosen": dict(lambdas=lam, schedule=sch, energy=chosen),
                 **{k: dict(lambdas=lam, schedule=sch, energy=e) for k, e in around.items()},
-                "paper_lambda": dict(lambdas=(2.0, 0.5), schedule=sch, energy=chosen),
-                "paper": dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY),
+                "paper_lambda": dict(lambdas=PAPER_LAMBDAS, schedule=sch, energy=chosen),
+                "paper": dict(lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY),
             }
         )
     if arg == "smoke":

@@ -19,6 +19,7 @@ import ml_collections
 
 from configs import (
     PAPER_ENERGY,
+    PAPER_LAMBDAS,
     PAPER_SCHEDULE,
     REFINE_ENERGY,
     REFINE_LAMBDAS,
@@ -84,7 +85,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.polish_steps = 30
     # Extra columns: the paper's refinement (energy, λ and schedule) beside the one used.
     c.diagnostic = ml_collections.ConfigDict(
-        dict(paper=dict(lambdas=(2.0, 0.5), schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY))
+        dict(paper=dict(lambdas=PAPER_LAMBDAS, schedule=PAPER_SCHEDULE, energy=PAPER_ENERGY))
     )
     c.max_frames = 0  # 0 = every test frame
     c.num_figures = 2
@@ -105,7 +106,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.schedule = SMOKE_SCHEDULE
         c.n_boot = 100
         c.diagnostic = ml_collections.ConfigDict(
-            dict(paper=dict(lambdas=(2.0, 0.5), schedule=((3, 500.0),), energy=PAPER_ENERGY))
+            dict(paper=dict(lambdas=PAPER_LAMBDAS, schedule=((3, 500.0),), energy=PAPER_ENERGY))
         )
     if any(v not in ("", "chain", "smoke", "surface", "corpus") for v in variants):
         raise ValueError(

@@ -23,6 +23,7 @@ from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.evaluate import match_frame3d
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview import audit as A
 from mvpose_jax.multiview import refine as R
 
@@ -106,7 +107,7 @@ def run(config, workdir):
     print(text)
     (workdir / "audit.txt").write_text(text + "\n")
     _figures(audits, summary, workdir)
-    common.write_json(
+    write_json(
         workdir / "metrics.json",
         {
             "split": config.data.split,

@@ -21,7 +21,7 @@ from mvpose_jax import detector, distributed, geometry, pictorial, pipeline, run
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.surface import surface_annotations
 from mvpose_jax.data.synthetic import generate_dataset
-from mvpose_jax.files import write_json_atomic
+from mvpose_jax.data.types import stack_persons3d
 from mvpose_jax.multiview import refine
 from mvpose_jax.prior import crossval, label_skeletons, sources
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
@@ -147,20 +147,6 @@ def synthetic_dataset(syn_cfg, *, progress: bool = True) -> pathlib.Path:
     scfg.days = int(syn_cfg.days)
     scfg.seed = int(syn_cfg.seed)
     return pathlib.Path(generate_dataset(out, scfg, progress=progress))
-
-
-def write_json(path, data) -> pathlib.Path:
-    """Writes an experiment's JSON output atomically (indented, NumPy values converted)."""
-    return write_json_atomic(path, data, indent=1, default=json_default)
-
-
-def json_default(x):
-    """``json.dumps`` fallback: NumPy scalars and arrays as Python values, the rest as str."""
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
 
 
 def short_metrics(m: dict) -> dict:
@@ -423,10 +409,10 @@ def with_truth(dataset, data_config, progress=print):
 
 def gt_room(frame):
     """(P, J, 3) room-frame ground truth and (P, J) validity of a frame's 3D annotations."""
-    if not frame.persons3d:
-        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool)
-    ref = np.stack([p.keypoints for p in frame.persons3d]).astype(np.float32)
-    valid = np.stack([p.valid for p in frame.persons3d])
+    ref, valid = stack_persons3d(frame.persons3d)
+    if not len(ref):
+        return ref, valid
+    ref = ref.astype(np.float32)
     room = np.asarray(geometry.ref_to_world(frame.rig, jnp.asarray(ref)), np.float64)
     return room, valid
 
@@ -442,14 +428,8 @@ def views_seeing(rig, gt, valid, near_mm=100.0):
     for v in range(rig.num_views):
         uv, z = geometry.project(rig.camera(v), jnp.asarray(gt[:, [HEAD, NECK]], jnp.float32))
         uv, z = np.asarray(uv), np.asarray(z)
-        ok = (
-            (uv[..., 0] >= 0)
-            & (uv[..., 0] <= W - 1)
-            & (uv[..., 1] >= 0)
-            & (uv[..., 1] <= H - 1)
-            & (z > near_mm)
-            & valid[:, [HEAD, NECK]]
-        )
+        ok = geometry.in_image_bounds(uv[..., 0], uv[..., 1], W, H)
+        ok &= (z > near_mm) & valid[:, [HEAD, NECK]]
         seen += np.all(ok, -1)
     return seen
 
@@ -483,7 +463,7 @@ def perturbed_init(gt, valid, rng, config, seen=None):
     return gt + noise, valid.copy(), support
 
 
-def blob_scores(rig, gt, valid, rng, config, stride=8, offset=3.5):
+def blob_scores(rig, gt, valid, rng, config, stride=8, offset=detector.CELL_OFFSET):
     """(V, J, h, w) float32 stand-in score maps (``scores = "gt_blobs"``).
 
     Gaussian blobs (peak ``config.blob_peak``, sigma ``config.blob_sigma_cells``) at the
@@ -639,12 +619,7 @@ class PictorialSource:
             xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
             room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
             h, w = frame.depth.shape[1:]
-            placed = (
-                (uv[..., 0] >= 0)
-                & (uv[..., 0] <= w - 1)
-                & (uv[..., 1] >= 0)
-                & (uv[..., 1] <= h - 1)
-            )
+            placed = geometry.in_image_bounds(uv[..., 0], uv[..., 1], w, h)
             kps, boxes = sources.view_targets(frame.persons2d[v])
             views.append(
                 sources.ViewSkeletons(

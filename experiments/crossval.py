@@ -11,6 +11,7 @@ import pathlib
 
 from experiments import common
 from mvpose_jax import pipeline
+from mvpose_jax.files import write_json
 
 
 def run_crossval(config, workdir: str | None = None) -> dict:
@@ -67,7 +68,7 @@ def run_crossval(config, workdir: str | None = None) -> dict:
     pooled["figures"] = common.make_figures(
         tested, records, workdir, pooled, num_frames=int(config.figures.num_frames)
     )
-    common.write_json(workdir / "metrics.json", common.short_metrics(pooled))
+    write_json(workdir / "metrics.json", common.short_metrics(pooled))
     print(
         pipeline.format_report(
             pooled, f"{len(days)}-fold leave-one-day-out cross-validation (pooled over folds)"

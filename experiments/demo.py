@@ -8,6 +8,7 @@ import time
 
 from experiments import common
 from mvpose_jax import pictorial, pipeline
+from mvpose_jax.files import write_json
 
 
 def run_demo(config, workdir: str | None = None) -> dict:
@@ -69,7 +70,7 @@ def run_demo(config, workdir: str | None = None) -> dict:
     metrics["seconds_total"] = time.perf_counter() - t_all
     metrics["notes"] = notes
     metrics["config"] = config.to_dict()
-    common.write_json(workdir / "metrics.json", common.short_metrics(metrics))
+    write_json(workdir / "metrics.json", common.short_metrics(metrics))
     print()
     print(
         pipeline.format_report(

@@ -21,6 +21,7 @@ import numpy as np
 from experiments import common
 from mvpose_jax import evaluate
 from mvpose_jax.data.types import Skeleton3D
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview.fuse import fuse
 from mvpose_jax.prior import crossval
 from mvpose_jax.prior.crossval import SkeletonTable
@@ -171,7 +172,7 @@ def run_detection3d(config, workdir) -> dict:
     res["summary"] = summary
     res["common_max_recall"] = common_recall
     for name, f in fused.items():
-        common.write_json(
+        write_json(
             workdir / f"predictions3d_{name}.json", {"predictions": predictions3d(frames, f)}
         )
     metrics = {"experiment": "figure4b", "config": config.to_dict(), "data": info, **res}
@@ -209,7 +210,7 @@ def run_detection3d(config, workdir) -> dict:
     fig.tight_layout()
     fig.savefig(workdir / "figure4b.png", dpi=120)
     plt.close(fig)
-    common.write_json(workdir / "metrics.json", metrics)
+    write_json(workdir / "metrics.json", metrics)
     print(format_figure4b(metrics))
     return metrics
 

@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 from matplotlib.figure import Figure
 
-from experiments.common import run_script, write_json
+from experiments.common import run_script
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
@@ -34,6 +34,7 @@ from mvpose_jax.detector.train import (
     peak_locations,
     read_metrics,
 )
+from mvpose_jax.files import write_json
 from mvpose_jax.skeleton import PCK_GROUPS
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference, format_ci
 

@@ -23,6 +23,7 @@ import numpy as np
 from experiments import common
 from mvpose_jax import __version__, pipeline, stats
 from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.files import write_json
 from mvpose_jax.pipeline.assets import PROVENANCE_NAME, asset_digest
 
 FOREST_NAME = "forest.skops"
@@ -103,7 +104,7 @@ def write_asset(forest, provenance: dict, out_dir) -> pathlib.Path:
     provenance["files"] = {
         p.name: p.stat().st_size for p in (path, path.with_name(path.name + ".json"))
     }
-    common.write_json(path.with_name(PROVENANCE_NAME), provenance)
+    write_json(path.with_name(PROVENANCE_NAME), provenance)
     return path
 
 

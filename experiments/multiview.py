@@ -19,7 +19,6 @@ Depth is always the dataset's own depth images; the 3D truth is the dataset's ow
 """
 
 import dataclasses
-import json
 import pathlib
 import time
 
@@ -41,6 +40,7 @@ from mvpose_jax.evaluate import (
     paired_errors3d,
     predictions3d_from_arrays,
 )
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import NUM_JOINTS
 
@@ -497,7 +497,7 @@ def run_multiview(config, workdir) -> dict:
         ),
         config=config.to_dict(),
     )
-    (workdir / "metrics.json").write_text(json.dumps(out, indent=2, default=str))
+    write_json(workdir / "metrics.json", out, indent=2)
     print(f"wrote {workdir / 'metrics.json'} ({seconds:.0f} s)")
     return out
 

@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from experiments import common
+from mvpose_jax.files import write_json
 from mvpose_jax.prior import crossval
 from mvpose_jax.prior.crossval import SkeletonTable
 
@@ -104,7 +105,7 @@ def run_prior(config, workdir) -> dict:
         )
         forest.fit(table.features, table.labels, groups=table.frame)
         metrics["model"] = str(forest.save(workdir / "forest.skops"))
-    common.write_json(workdir / "metrics.json", metrics)
+    write_json(workdir / "metrics.json", metrics)
     print(format_figure4a(metrics))
     return metrics
 

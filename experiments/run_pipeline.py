@@ -18,6 +18,7 @@ import jax
 
 from experiments import common
 from mvpose_jax import distributed, pipeline
+from mvpose_jax.files import write_json
 
 
 def run_experiment(config, workdir: str | None = None) -> dict:
@@ -59,7 +60,7 @@ def run_experiment(config, workdir: str | None = None) -> dict:
             test_ds, workdir, metrics, num_frames=int(config.figures.num_frames)
         )
         metrics["config"] = config.to_dict()
-        common.write_json(workdir / "metrics.json", common.short_metrics(metrics))
+        write_json(workdir / "metrics.json", common.short_metrics(metrics))
         print(
             pipeline.format_report(
                 metrics, f"Pipeline on {config.data.annotations} (days {test_days})"

@@ -19,7 +19,6 @@ that its candidates allow.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import pathlib
 import time
@@ -31,6 +30,7 @@ from experiments import common
 from mvpose_jax import detector, evaluate, stats
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.config import DECODINGS, PSConfig
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
@@ -700,7 +700,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         "pictorial_config": base.to_dict(),
         "seconds": time.time() - t_start,
     }
-    (workdir / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
+    write_json(workdir / "metrics.json", _jsonable(metrics), indent=2)
     return metrics
 
 

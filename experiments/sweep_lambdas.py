@@ -4,7 +4,6 @@
         [--workdir=outputs/sweep_lambdas]
 """
 
-import json
 import pathlib
 import time
 
@@ -16,6 +15,7 @@ from experiments.multiview import ChainSource
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK
 
@@ -126,7 +126,7 @@ def run_sweep_lambdas(config, workdir) -> dict:
         truth=config.data.get("truth", "centres"),
     )
     res["config"] = config.to_dict()
-    (workdir / "metrics.json").write_text(json.dumps(res, indent=2, default=str))
+    write_json(workdir / "metrics.json", res, indent=2)
     print("lambda1 \\ lambda2 " + " ".join(f"{x:6g}" for x in res["lambda2"]))
     for a, row in zip(res["lambda1"], mean_cm):
         print(f"{a:17g} " + " ".join(f"{v:6.1f}" for v in row))

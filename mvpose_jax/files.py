@@ -6,7 +6,27 @@ import json
 import os
 import pathlib
 
-__all__ = ["write_json_atomic"]
+import numpy as np
+
+__all__ = ["json_default", "write_json", "write_json_atomic"]
+
+
+def write_json(path, data, *, indent: int = 1) -> pathlib.Path:
+    """Writes a result (metrics, provenance, a benchmark) as JSON: the one writer.
+
+    Atomic (:func:`write_json_atomic`), indented, NumPy values converted
+    (:func:`json_default`).
+    """
+    return write_json_atomic(path, data, indent=indent, default=json_default)
+
+
+def json_default(x):
+    """``json.dumps`` fallback: NumPy scalars and arrays as Python values, the rest as str."""
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
 
 
 def write_json_atomic(path, data, *, fsync: bool = False, **dumps_kwargs) -> pathlib.Path:

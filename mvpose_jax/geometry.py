@@ -354,15 +354,23 @@ def depth_to_points(cam: Camera, depth: jax.Array):
     return pts, depth > 0
 
 
+def in_image_bounds(u, v, width, height, margin=0):
+    """(...) bool: pixel coordinates inside [0, W-1] x [0, H-1] (shrunk by ``margin``).
+
+    The one in-image test: NumPy arrays in, NumPy out; JAX arrays in, JAX out (in or out of
+    jit); integer pixel indices as well as float coordinates. NaN is outside.
+
+    Args:
+      u, v: (...) column and row coordinates, pixels (pixel centres at integers).
+      width, height: the image size W, H.
+      margin: pixels kept clear of the border.
+    """
+    return (u >= margin) & (u <= width - 1 - margin) & (v >= margin) & (v <= height - 1 - margin)
+
+
 def in_image(cam: Camera, uv: jax.Array, margin: float = 0.0) -> jax.Array:
     """(...) bool: pixel coordinates inside [0, W-1] x [0, H-1] (shrunk by ``margin``)."""
-    u, v = uv[..., 0], uv[..., 1]
-    return (
-        (u >= margin)
-        & (u <= cam.width - 1 - margin)
-        & (v >= margin)
-        & (v <= cam.height - 1 - margin)
-    )
+    return in_image_bounds(uv[..., 0], uv[..., 1], cam.width, cam.height, margin)
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

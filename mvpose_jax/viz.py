@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from mvpose_jax import geometry
+from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import DRAW_EDGES, JOINT_NAMES, NUM_JOINTS
 
 #: one colour per person index (cycled), RGB in [0, 1].
@@ -423,7 +424,7 @@ def plot_score_maps(
     *,
     image=None,
     stride: int = 8,
-    offset: float = 3.5,
+    offset: float = CELL_OFFSET,
     names: Sequence[str] = JOINT_NAMES,
     ncols: int = 5,
     panel_size: float = 2.5,

@@ -138,7 +138,7 @@ print(
 )
 show(
     viz.plot_score_maps(
-        scores[0], image=frame.color[0], stride=8 / pl.scale, offset=3.5 / pl.scale
+        scores[0], image=frame.color[0], stride=8 / pl.scale, offset=detector.CELL_OFFSET / pl.scale
     ),
     "01_scores_view1",
 )
@@ -225,7 +225,7 @@ if len(final):
         ),
         "03_projected",
     )
-    gt = common.gt_room(ds, frame_id)
+    gt = common.gt_room(ds.frame(frame_id, load_images=False))
     n = len(final)
     show(
         viz.plot_skeletons_3d(

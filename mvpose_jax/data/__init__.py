@@ -14,6 +14,7 @@ from mvpose_jax.data.types import (
     Person3D,
     Skeleton3D,
     depth_file_name,
+    stack_persons3d,
 )
 
 __all__ = [
@@ -23,4 +24,5 @@ __all__ = [
     "Person3D",
     "Skeleton3D",
     "depth_file_name",
+    "stack_persons3d",
 ]

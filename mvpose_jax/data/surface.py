@@ -72,7 +72,7 @@ def surface_joints(
         cam = rig.camera(v)
         uv, z = (np.asarray(a, np.float64) for a in geometry.project(cam, pts))
         col, row = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-        inside = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        inside = (z > 0) & geometry.in_image_bounds(col, row, w, h)
         d = np.where(inside, filtered[v, np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)], 0.0)
         ok = inside & (d > 0) & (d >= z - in_front_mm) & (d <= z + behind_mm)
         on_surface = np.asarray(

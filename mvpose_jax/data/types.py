@@ -114,6 +114,21 @@ class Person3D:
         return self.visibility > 0
 
 
+def stack_persons3d(persons) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's 3D truth as arrays: the one place it is stacked.
+
+    Args:
+      persons: the frame's :class:`Person3D` annotations (any sequence, may be empty).
+
+    Returns:
+      keypoints (P, 10, 3) float64 mm in the reference camera's frame, valid (P, 10) bool;
+      (0, 10, 3) and (0, 10) for a frame without people.
+    """
+    if not persons:
+        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool)
+    return np.stack([p.keypoints for p in persons]), np.stack([p.valid for p in persons])
+
+
 @dataclasses.dataclass
 class ImageInfo:
     """An MVOR ``images`` entry.

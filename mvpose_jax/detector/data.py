@@ -11,6 +11,7 @@ import numpy as np
 
 from mvpose_jax.data.shards import ViewShard, keypoints_of, resize_view
 from mvpose_jax.detector.inputs import normalize_color, normalize_depth, reference_depth
+from mvpose_jax.geometry import in_image_bounds
 from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS
 
 
@@ -163,7 +164,7 @@ def _warp(color, depth, kp, m, out_hw, flip):
     uv1 = np.concatenate([kp[..., :2], np.ones_like(kp[..., :1])], -1)
     kp = kp.copy()
     kp[..., :2] = uv1 @ m.T
-    inside = (kp[..., 0] >= 0) & (kp[..., 0] <= w - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= h - 1)
+    inside = in_image_bounds(kp[..., 0], kp[..., 1], w, h)
     kp[~(vis & inside)] = 0.0
     if flip:
         kp = kp[:, FLIP_PERM]

@@ -43,6 +43,7 @@ from mvpose_jax.detector.state import (
 )
 from mvpose_jax.detector.targets import batch_targets, detector_loss, sample_negatives
 from mvpose_jax.detector.torch_import import load_torchvision_weights
+from mvpose_jax.files import write_json
 from mvpose_jax.skeleton import JOINT_NAMES, PCK_GROUPS
 
 
@@ -580,5 +581,5 @@ def train_and_evaluate(
     }
     if out["step"] == int(config.train.steps):
         result["calibration"] = calibrate_export(config, workdir, val_data)
-    pathlib.Path(workdir, "metrics.json").write_text(json.dumps(result, indent=2))
+    write_json(pathlib.Path(workdir, "metrics.json"), result, indent=2)
     return result

@@ -10,7 +10,7 @@ from mvpose_jax.evaluate.detection3d import detect3d, format_detect3d
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM
 from mvpose_jax.evaluate.part_errors import errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import format_pck, pck2d
-from mvpose_jax.files import write_json_atomic
+from mvpose_jax.files import write_json
 
 __all__ = ["main"]
 
@@ -57,5 +57,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.json:
-        write_json_atomic(args.json, res, indent=1)
+        write_json(args.json, res, indent=1)
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mvpose_jax.data.mvor import MVORDataset
+from mvpose_jax.data.types import stack_persons3d
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
 
 __all__ = ["MAX_DIST_MM", "gt_skeletons", "head_neck_distances", "match_frame3d"]
@@ -15,10 +16,7 @@ MAX_DIST_MM = 300.0
 
 def gt_skeletons(ds: MVORDataset, fid: str) -> tuple[np.ndarray, np.ndarray]:
     """(joints (G, 10, 3) mm in camera 1's frame, valid (G, 10)) of a frame's 3D truth."""
-    people = ds.persons3d(fid)
-    if not people:
-        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool)
-    return np.stack([p.keypoints for p in people]), np.stack([p.valid for p in people])
+    return stack_persons3d(ds.persons3d(fid))
 
 
 def head_neck_distances(pred_joints, pred_valid, gt_joints, gt_valid) -> np.ndarray:

@@ -19,6 +19,7 @@ from mvpose_jax.multiview.energy import (
 from mvpose_jax.multiview.fuse import FusedSkeleton, FuseStats, fuse_with_stats
 from mvpose_jax.multiview.refine import (
     FIXED_JOINTS,
+    PAPER_LAMBDAS,
     PAPER_SCHEDULE,
     RefineResult,
     refine_batch,
@@ -32,6 +33,7 @@ __all__ = [
     "DEFAULT_ENERGY_CONFIG",
     "DEFAULT_PART_LENGTHS_MM",
     "FIXED_JOINTS",
+    "PAPER_LAMBDAS",
     "PAPER_SCHEDULE",
     "EnergyConfig",
     "FuseStats",

@@ -15,7 +15,7 @@ from mvpose_jax.multiview.energy import (
     PreparedMaps,
     energy_terms,
 )
-from mvpose_jax.multiview.refine import FIXED_JOINTS, PAPER_SCHEDULE, refine_batch
+from mvpose_jax.multiview.refine import FIXED_JOINTS, PAPER_LAMBDAS, PAPER_SCHEDULE, refine_batch
 from mvpose_jax.skeleton import NUM_JOINTS
 
 __all__ = ["EnergyAudit", "audit_frame", "summarize_audits"]
@@ -64,7 +64,7 @@ def audit_frame(
     truth_valid,
     maps: PreparedMaps,
     rig: geometry.Rig,
-    lambdas=(2.0, 0.5),
+    lambdas=PAPER_LAMBDAS,
     *,
     part_lengths=None,
     schedule=PAPER_SCHEDULE,

@@ -10,11 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax import geometry, ops
+from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
 
 __all__ = [
     "DEFAULT_ENERGY_CONFIG",
     "DEFAULT_PART_LENGTHS_MM",
+    "PAPER_LAMBDAS",
     "EnergyConfig",
     "PreparedMaps",
     "energy",
@@ -24,6 +26,8 @@ __all__ = [
 ]
 
 NUM_EDGES = len(TREE_EDGES)
+#: the paper's weights (λ1, λ2) of the depth and the pairwise terms in Eq. (2).
+PAPER_LAMBDAS: tuple[float, float] = (2.0, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +66,7 @@ class EnergyConfig:
     """
 
     stride: float = 8.0
-    offset: float = 3.5
+    offset: float = CELL_OFFSET
     dt_a: tuple[float, float] = (0.01, 0.01)
     dt_b: tuple[float, float] = (0.0, 0.0)
     dt_reach_px: float = 0.0
@@ -264,7 +268,7 @@ def _project_views(rig: geometry.Rig, points: jax.Array):
     uv, z = jax.vmap(one)(cams)
     H, W = rig.image_size
     u, v = uv[..., 0], uv[..., 1]
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    inside = geometry.in_image_bounds(u, v, W, H)
     return uv, z, inside
 
 
@@ -314,7 +318,7 @@ def _unary_costs_xyz(
         inv = 1.0 / jnp.where(front, zc, 1.0)
         u = f[v, 0] * xc * inv + c[v, 0]
         vv = f[v, 1] * yc * inv + c[v, 1]
-        inside = front & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
+        inside = front & geometry.in_image_bounds(u, vv, W, H)
         # Confidence of the joint's own part, bilinear in score cells.
         base = ((v * J + joints) * h * w).reshape(bshape)
         vals, wts = _bilinear_take(
@@ -416,7 +420,7 @@ def energy(
     joints: jax.Array,
     maps: PreparedMaps,
     rig: geometry.Rig,
-    lambdas=(2.0, 0.5),
+    lambdas=PAPER_LAMBDAS,
     part_lengths=None,
     config: EnergyConfig = EnergyConfig(),
 ) -> jax.Array:

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 
 from mvpose_jax import geometry
+from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import NUM_JOINTS
 
 #: a standing upper body (room frame, mm, facing +y), joint order of skeleton.JOINT_NAMES.
@@ -116,7 +117,7 @@ def render_scores(
     rig: geometry.Rig,
     people: np.ndarray,
     stride: int = 8,
-    offset: float = 3.5,
+    offset: float = CELL_OFFSET,
     sigma_cells: float = 1.0,
 ) -> np.ndarray:
     """(V, J, h, w) float32 Gaussian blobs (peak 1) at every joint's projection."""

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mvpose_jax.geometry import in_image_bounds
 from mvpose_jax.ops._tracing import count_trace
 
 __all__ = ["bilinear_sample", "nearest_sample"]
@@ -40,10 +41,6 @@ def _check(image, points, invalid_value):
     return image, points.astype(jnp.float32), invalid_value
 
 
-def _in_bounds(u, v, h, w):
-    return (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-
-
 def _missing(pixels, invalid_value, channels: bool):
     if invalid_value is None:
         return None
@@ -56,7 +53,7 @@ def _bilinear_impl(image, points, *, invalid_value):
     h, w = image.shape[:2]
     channels = image.ndim == 3
     u, v = points[..., 0], points[..., 1]
-    valid = _in_bounds(u, v, h, w)  # False for NaN as well
+    valid = in_image_bounds(u, v, w, h)  # False for NaN as well
     u = jnp.where(valid, u, 0.0)
     v = jnp.where(valid, v, 0.0)
     x0 = jnp.clip(jnp.floor(u), 0, max(w - 2, 0)).astype(jnp.int32)
@@ -90,7 +87,7 @@ def _nearest_impl(image, points, *, invalid_value):
     h, w = image.shape[:2]
     channels = image.ndim == 3
     u, v = points[..., 0], points[..., 1]
-    valid = _in_bounds(u, v, h, w)
+    valid = in_image_bounds(u, v, w, h)
     # Round half up: floor(x + 0.5).
     x = jnp.clip(jnp.floor(jnp.where(valid, u, 0.0) + 0.5), 0, w - 1).astype(jnp.int32)
     y = jnp.clip(jnp.floor(jnp.where(valid, v, 0.0) + 0.5), 0, h - 1).astype(jnp.int32)

@@ -145,7 +145,7 @@ def depth_at(depth: jax.Array, uv: jax.Array, config: PSConfig) -> jax.Array:
     def body(state):
         i, z, found = state
         q = windows[i][:, None, :] + pix[None]  # (size, P, 2)
-        inside = (q[..., 0] >= 0) & (q[..., 0] < w) & (q[..., 1] >= 0) & (q[..., 1] < h)
+        inside = geometry.in_image_bounds(q[..., 0], q[..., 1], w, h)
         vals = depth[jnp.clip(q[..., 1], 0, h - 1), jnp.clip(q[..., 0], 0, w - 1)]
         med, ok = masked_median(jnp.where(inside, vals, jnp.zeros((), vals.dtype)), axis=0)
         return i + 1, jnp.where(found, z, med), found | ok

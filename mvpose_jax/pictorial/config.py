@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
+from mvpose_jax.detector.inputs import CELL_OFFSET
+
 MODES = ("3dps", "2dps", "argmax")
 DECODINGS = ("nms", "exclusive")
 
@@ -78,7 +80,7 @@ class PSConfig:
     min_keep: int = 3
     subcell: bool = True
     stride: int = 8
-    offset: float = 3.5
+    offset: float = CELL_OFFSET
     input_scale: float = 1.0
     median_size: int = 7
     search_size: int = 25

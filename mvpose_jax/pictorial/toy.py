@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mvpose_jax import geometry
+from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
 
 #: an upright person facing the camera, camera frame offsets (mm) from the neck (x right,
@@ -53,7 +54,7 @@ def score_maps(
     shape_hw,
     *,
     stride: int = 8,
-    offset: float = 3.5,
+    offset: float = CELL_OFFSET,
     sigma_px: float = 8.0,
     peak: float = 0.95,
     clutter: int = 0,

@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 
+from mvpose_jax.data.types import stack_persons3d
+from mvpose_jax.geometry import in_image_bounds
 from mvpose_jax.prior.labels import label_skeletons
 from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS
 
@@ -219,7 +221,7 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
             np.zeros(0, bool),
         )
     uv = np.stack(uvs)
-    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    inside = in_image_bounds(uv[..., 0], uv[..., 1], w, h)
     return uv, np.stack(placed) & inside, np.array(scores, np.float64), np.array(spurious)
 
 
@@ -227,10 +229,9 @@ def room_ground_truth(frame):
     """(P, J, 3) room-frame 3D truth (zeros where invalid), (P, J) validity and the frame's
     world_from_ref (4, 4)."""
     wfr = np.asarray(frame.rig.world_from_ref, np.float64)
-    if not frame.persons3d:
-        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool), wfr
-    ref = np.stack([p.keypoints for p in frame.persons3d])
-    valid = np.stack([p.valid for p in frame.persons3d])
+    ref, valid = stack_persons3d(frame.persons3d)
+    if not len(ref):
+        return ref, valid, wfr
     room = ref @ wfr[:3, :3].T + wfr[:3, 3]
     return np.where(valid[..., None], room, 0.0), valid, wfr
 

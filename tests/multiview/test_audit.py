@@ -46,7 +46,7 @@ def test_audit_matches_the_schedule_and_its_energies(scene):
     )
     assert a.stage_joints.shape == (3, 2, NUM_JOINTS, 3) and a.displacement_mm.shape == (2, 2)
     t_full = np.where(tv[..., None], truth, init)
-    e = [float(R.energy(t_full[i], maps, sc.rig, (2.0, 0.5), mu)) for i in range(2)]
+    e = [float(R.energy(t_full[i], maps, sc.rig, R.PAPER_LAMBDAS, mu)) for i in range(2)]
     np.testing.assert_allclose(a.energy_truth, e, rtol=1e-5, atol=1e-5)
     err0 = np.linalg.norm(init - truth, axis=-1)[:, 2:]
     np.testing.assert_allclose(a.error_mm[0, 1], err0[1].mean(), rtol=1e-5)

@@ -129,7 +129,7 @@ def test_full_schedule_matches_numpy_reference(scene, seed):
     """All four stages, 8 free joints: same joints and stage energies as the NumPy reference."""
     sc, maps, mu = scene
     x0 = _perturbed(sc.people[seed % 2], seed)
-    lam = (2.0, 0.5)
+    lam = R.PAPER_LAMBDAS
     xb, vb = _batch(x0[None])
     out = jax.tree.map(lambda a: a[0], R.refine_batch(xb, vb, maps, sc.rig, lam, part_lengths=mu))
     Xn, es = RR.refine_np(
@@ -162,7 +162,7 @@ def test_energy_matches_numpy(scene):
     for seed in range(3):
         x = _perturbed(sc.people[0], seed, 200.0)
         x[LWRI] = (1e5, 0.0, 100.0)  # outside every view
-        for lam in ((2.0, 0.5), (0.0, 1.0), (3.0, 0.0)):
+        for lam in (R.PAPER_LAMBDAS, (0.0, 1.0), (3.0, 0.0)):
             e = float(R.energy(x, maps, sc.rig, lam, mu))
             e_np = RR.energy_np(
                 x, np.asarray(maps.conf), np.asarray(maps.depth), sc.rig, lam, mu, CFG
@@ -219,7 +219,7 @@ def test_polish_never_raises_energy(scene):
     pol = R.refine_batch(x0, valid, maps, sc.rig, part_lengths=mu, schedule=SMALL, polish_steps=10)
     np.testing.assert_allclose(np.asarray(pol.discrete_energy), np.asarray(base.energy), rtol=1e-6)
     assert np.all(np.asarray(pol.energy) <= np.asarray(base.energy) + 1e-6)
-    e_direct = jax.vmap(lambda x: R.energy(x, maps, sc.rig, (2.0, 0.5), mu))(pol.joints)
+    e_direct = jax.vmap(lambda x: R.energy(x, maps, sc.rig, R.PAPER_LAMBDAS, mu))(pol.joints)
     np.testing.assert_allclose(np.asarray(pol.energy), np.asarray(e_direct), rtol=1e-4, atol=1e-4)
     kept = np.asarray(pol.polished)
     np.testing.assert_array_equal(np.asarray(pol.energy) < np.asarray(base.energy) - 1e-6, kept)
@@ -371,7 +371,7 @@ def test_all_depth_missing_is_constant_term(scene):
     empty = R.PreparedMaps(maps.conf, jnp.zeros_like(maps.depth))
     x0 = np.stack([_perturbed(sc.people[0], s) for s in range(N4)])
     valid = np.ones((N4, NUM_JOINTS), bool)
-    a = R.refine_batch(x0, valid, empty, sc.rig, (2.0, 0.5), part_lengths=mu, schedule=SMALL)
+    a = R.refine_batch(x0, valid, empty, sc.rig, R.PAPER_LAMBDAS, part_lengths=mu, schedule=SMALL)
     b = R.refine_batch(x0, valid, maps, sc.rig, (2.0, 0.0), part_lengths=mu, schedule=SMALL)
     assert np.all(np.isfinite(np.asarray(a.energy)))
     np.testing.assert_allclose(np.asarray(a.joints), np.asarray(b.joints), atol=1e-3)

@@ -37,7 +37,7 @@ def test_energy_matches_numpy(scene, config):
     for _ in range(3):
         x = sc.people[0] + rng.normal(0, 200, (NUM_JOINTS, 3))
         x[0] = (1e5, 0.0, 100.0)  # outside every view
-        for lam in ((2.0, 0.5), (0.0, 1.0)):
+        for lam in (R.PAPER_LAMBDAS, (0.0, 1.0)):
             e = float(R.energy(x, maps, sc.rig, lam, mu, config))
             e_np = RR.energy_np(
                 x, np.asarray(maps.conf), np.asarray(maps.depth), sc.rig, lam, mu, config
@@ -56,7 +56,7 @@ def test_full_schedule_matches_numpy_reference_visibility(scene):
         np.ones((1, NUM_JOINTS), bool),
         maps,
         sc.rig,
-        (2.0, 0.5),
+        R.PAPER_LAMBDAS,
         part_lengths=mu,
         schedule=sched,
         config=VIS,
@@ -67,7 +67,7 @@ def test_full_schedule_matches_numpy_reference_visibility(scene):
         np.asarray(maps.conf),
         np.asarray(maps.depth),
         sc.rig,
-        (2.0, 0.5),
+        R.PAPER_LAMBDAS,
         mu,
         sched,
         VIS,

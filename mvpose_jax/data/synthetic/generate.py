@@ -23,7 +23,7 @@ from mvpose_jax.data.synthetic.render import _cast, cast_inputs, check_rig_for_r
 from mvpose_jax.data.synthetic.sensor import _sense, sensor_statics
 from mvpose_jax.data.synthetic.shade import _surface, shade_inputs
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
-from mvpose_jax.geometry import Rig
+from mvpose_jax.geometry import Rig, in_image_bounds
 
 #: the 3D points after the 10 joints in ``keypoints3D``.
 EXTRA_POINTS = ("hip_centre", "head_top")
@@ -113,13 +113,7 @@ def joint_visibility(
     """
     uv, z = project_points(rig, joints_world)
     nv, h, w = instance.shape
-    inside = (
-        (z > 0)
-        & (uv[..., 0] >= 0)
-        & (uv[..., 0] <= w - 1)
-        & (uv[..., 1] >= 0)
-        & (uv[..., 1] <= h - 1)
-    )
+    inside = (z > 0) & in_image_bounds(uv[..., 0], uv[..., 1], w, h)
     col = np.clip(np.round(uv[..., 0]), 0, w - 1).astype(int)
     row = np.clip(np.round(uv[..., 1]), 0, h - 1).astype(int)
     vidx = np.arange(nv)[:, None]
