@@ -28,7 +28,7 @@ import time
 import jax
 
 from benchmarks.machine import write_json
-from experiments.common import load_config
+from configs.loader import load_config
 from mvpose_jax import pipeline, viz
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -10,7 +10,7 @@
 Without ``data.annotations`` the synthetic operating room (``outputs/synthetic_or``, 4 days)
 is generated once; the test split is ``data.test_days`` and the part lengths come from
 ``data.train_days``. ``init`` and ``scores`` name the sources of the refinement's inputs
-(see ``experiments/multiview.py`` and ``experiments/common.py``).
+(see ``experiments/multiview.py`` and ``experiments/refine_inputs.py``).
 """
 
 from __future__ import annotations

@@ -8,9 +8,10 @@
 
 Without ``data.annotations`` the synthetic operating room is generated once into
 ``data.synthetic.out`` (4 days, so the 4 folds are the 4 days as in the paper).
-``skeletons`` picks the single-view skeleton source (``experiments.common.collect_skeletons``):
-"pictorial" (the shipped detector + 3DPS; the default) or "gt_noisy" (a simulated detector
-for development and the ``smoke`` variant; its numbers are not the method's).
+``skeletons`` picks the single-view skeleton source
+(``mvpose_jax.prior.sources.collect_skeletons``): "pictorial" (the shipped detector + 3DPS;
+the default) or "gt_noisy" (a simulated detector for development and the ``smoke`` variant;
+its numbers are not the method's).
 """
 
 from __future__ import annotations

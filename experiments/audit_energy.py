@@ -11,57 +11,19 @@ Writes ``metrics.json`` (per variant and supporting-view count: the audit summar
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 import time
 
 import numpy as np
 
-from experiments import common
-from experiments.multiview import ChainSource
+from experiments import cli, datasets, figures
+from experiments.refine_inputs import ChainSource, energy_variant, matched_inputs
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
-from mvpose_jax.evaluate import match_frame3d
 from mvpose_jax.files import write_json
 from mvpose_jax.multiview import audit as A
 from mvpose_jax.multiview import refine as R
-
-
-def energy_variant(base: R.EnergyConfig, spec) -> tuple[R.EnergyConfig, tuple, tuple]:
-    """(energy config, λ, schedule) of one named variant (energy fields over ``base``)."""
-    energy = {k: v for k, v in dict(spec.get("energy", {})).items() if v is not None}
-    unknown = set(energy) - {f.name for f in dataclasses.fields(R.EnergyConfig)}
-    if unknown:
-        raise ValueError(f"audit variant: unknown energy settings {sorted(unknown)}")
-    for k in ("dt_a", "dt_b"):
-        if k in energy:
-            energy[k] = tuple(energy[k])
-    cfg = dataclasses.replace(base, **energy)
-    lambdas = tuple(float(x) for x in spec["lambdas"])
-    return cfg, lambdas, tuple(tuple(s) for s in spec["schedule"])
-
-
-def matched_inputs(inp):
-    """The frame's skeletons that match a truth (errors3d's rule) and their truths."""
-    pairs = match_frame3d(
-        inp["init"],
-        inp["init_valid"],
-        inp.get("score", np.ones(len(inp["init"]))),
-        inp["gt"],
-        inp["valid"],
-    )
-    if not pairs:
-        return None
-    p = np.array([a for a, _ in pairs])
-    g = np.array([b for _, b in pairs])
-    return dict(
-        init=inp["init"][p],
-        init_valid=inp["init_valid"][p],
-        truth=inp["gt"][g],
-        truth_valid=inp["valid"][g],
-        support=inp["support"][p],
-    )
 
 
 def run(config, workdir):
@@ -69,7 +31,7 @@ def run(config, workdir):
     workdir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(config.data.corpus)
     ann, root = dataset_paths(manifest, config.data.split)
-    ds = common.with_truth(load_mvor(ann, root=root), config.data)
+    ds = datasets.with_truth(load_mvor(ann, root=root), config.data)
     fit_ann, fit_root = dataset_paths(manifest, config.data.train_split)
     fit = load_mvor(fit_ann, root=fit_root)
     mu = R.mean_part_lengths([fit.frame(f, load_images=False) for f in fit.frame_ids])
@@ -140,7 +102,7 @@ def format_summary(summary: dict) -> str:
 
 
 def _figures(audits, summary, workdir) -> None:
-    plt = common.pyplot()
+    plt = figures.pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for k, (name, a) in enumerate(audits.items()):
         if not a:
@@ -168,4 +130,4 @@ def _figures(audits, summary, workdir) -> None:
 
 
 if __name__ == "__main__":
-    common.run_script(run, "configs/audit_energy.py", "outputs/audit_energy", "output folder")
+    cli.run_script(run, "configs/audit_energy.py", "outputs/audit_energy", "output folder")

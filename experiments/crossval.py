@@ -9,7 +9,7 @@ generated once and reused.
 
 import pathlib
 
-from experiments import common
+from experiments import cli, datasets, figures, runs
 from mvpose_jax import pipeline
 from mvpose_jax.files import write_json
 
@@ -32,13 +32,13 @@ def run_crossval(config, workdir: str | None = None) -> dict:
     if config.data.annotations:
         ds = pipeline.open_dataset(config.data.annotations, config.data.root, config.data.days)
     else:
-        ds = pipeline.open_dataset(str(common.synthetic_dataset(config.synthetic)))
+        ds = pipeline.open_dataset(str(datasets.synthetic_dataset(config.synthetic)))
     days = ds.days
     if len(days) < 2:
         raise ValueError(f"cross-validation needs at least 2 days, the dataset has {days}")
     cap = int(config.crossval.max_frames_per_day)
     by_day = {d: ds.split([d]).frame_ids[: cap or None] for d in days}
-    pl = common.build_pipeline(config)
+    pl = runs.build_pipeline(config)
     folds, records = {}, []
     for d in days:
         train_days = [x for x in days if x != d]
@@ -46,7 +46,7 @@ def run_crossval(config, workdir: str | None = None) -> dict:
         test_ds = ds.subset(by_day[d])
         train_ds = ds.subset(f for x in train_days for f in by_day[x])
         fold_dir = workdir / f"fold_{d}"
-        m = common.train_and_test(
+        m = runs.train_and_test(
             pl,
             train_ds,
             test_ds,
@@ -56,7 +56,7 @@ def run_crossval(config, workdir: str | None = None) -> dict:
             progress=bool(config.runner.progress),
         )
         m["train_days"], m["test_day"] = train_days, d
-        folds[str(d)] = common.short_metrics(m)
+        folds[str(d)] = runs.short_metrics(m)
         print(pipeline.format_report(m, f"fold: test day {d}"))
         records += [
             r for r in pipeline.collect_results(fold_dir) if r["frame_id"] in set(by_day[d])
@@ -65,10 +65,10 @@ def run_crossval(config, workdir: str | None = None) -> dict:
     pooled = pipeline.evaluate_records(tested, records, workdir)
     pooled["folds"] = folds
     pooled["config"] = config.to_dict()
-    pooled["figures"] = common.make_figures(
+    pooled["figures"] = figures.make_figures(
         tested, records, workdir, pooled, num_frames=int(config.figures.num_frames)
     )
-    write_json(workdir / "metrics.json", common.short_metrics(pooled))
+    write_json(workdir / "metrics.json", runs.short_metrics(pooled))
     print(
         pipeline.format_report(
             pooled, f"{len(days)}-fold leave-one-day-out cross-validation (pooled over folds)"
@@ -78,4 +78,4 @@ def run_crossval(config, workdir: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(run_crossval, "configs/pipeline.py", "outputs/crossval", "output folder")
+    cli.run_script(run_crossval, "configs/pipeline.py", "outputs/crossval", "output folder")

@@ -6,7 +6,7 @@ python -m experiments.demo [--config=configs/demo.py[:smoke]] [--workdir=outputs
 import pathlib
 import time
 
-from experiments import common
+from experiments import cli, datasets, figures, runs
 from mvpose_jax import pictorial, pipeline
 from mvpose_jax.files import write_json
 
@@ -19,7 +19,7 @@ def run_demo(config, workdir: str | None = None) -> dict:
         f"[demo] 1/4 rendering a synthetic operating room ({config.synthetic.frames} frames, "
         f"{config.synthetic.days} days) into {config.synthetic.out}"
     )
-    ann = common.synthetic_dataset(config.synthetic)
+    ann = datasets.synthetic_dataset(config.synthetic)
     ds = pipeline.open_dataset(str(ann))
     train_ds = ds.split([int(d) for d in config.train_days]) if config.train_days else None
     test_ds = ds.split([int(d) for d in config.test_days])
@@ -46,7 +46,7 @@ def run_demo(config, workdir: str | None = None) -> dict:
         )
         print(f"[demo] {notes[-1]}")
     try:
-        pl = common.build_pipeline(config.pipeline, **models)
+        pl = runs.build_pipeline(config.pipeline, **models)
     except FileNotFoundError as exc:
         raise FileNotFoundError(
             f"{exc}. The demo uses the models shipped in mvpose_jax/assets (detector: "
@@ -55,7 +55,7 @@ def run_demo(config, workdir: str | None = None) -> dict:
             "/ .pictorial at your own to use others"
         ) from None
     print("[demo] 3/4 running the pipeline on the test frames")
-    metrics = common.train_and_test(
+    metrics = runs.train_and_test(
         pl,
         train_ds,
         test_ds,
@@ -64,13 +64,13 @@ def run_demo(config, workdir: str | None = None) -> dict:
         progress=bool(config.pipeline.runner.progress),
     )
     print("[demo] 4/4 figures")
-    metrics["figures"] = common.run_figures(
+    metrics["figures"] = figures.run_figures(
         test_ds, workdir, metrics, num_frames=int(config.figures.num_frames)
     )
     metrics["seconds_total"] = time.perf_counter() - t_all
     metrics["notes"] = notes
     metrics["config"] = config.to_dict()
-    write_json(workdir / "metrics.json", common.short_metrics(metrics))
+    write_json(workdir / "metrics.json", runs.short_metrics(metrics))
     print()
     print(
         pipeline.format_report(
@@ -85,4 +85,4 @@ def run_demo(config, workdir: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(run_demo, "configs/demo.py", None, "output folder (default: config.output)")
+    cli.run_script(run_demo, "configs/demo.py", None, "output folder (default: config.output)")

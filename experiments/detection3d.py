@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from experiments import common
+from experiments import cli, datasets, figures, prior_data
 from mvpose_jax import evaluate
 from mvpose_jax.data.types import Skeleton3D
 from mvpose_jax.files import write_json
@@ -141,9 +141,9 @@ def predictions3d(frames, fused) -> list[dict]:
 
 def run_detection3d(config, workdir) -> dict:
     """Figure 4(b): writes ``metrics.json``, ``figure4b.png`` and the 3D predictions."""
-    plt = common.pyplot()
+    plt = figures.pyplot()
 
-    workdir, frames, table, info = common.prior_experiment_data(config, workdir)
+    workdir, frames, table, info = prior_data.prior_experiment_data(config, workdir)
     t0 = time.perf_counter()
     res = figure4b(
         frames,
@@ -177,7 +177,7 @@ def run_detection3d(config, workdir) -> dict:
         )
     metrics = {"experiment": "figure4b", "config": config.to_dict(), "data": info, **res}
     try:  # cross-check against the project's evaluator
-        ds = common.load_dataset(config.data)
+        ds = datasets.load_dataset(config.data)
         metrics["evaluate_detect3d"] = {
             name: {
                 k: v
@@ -241,7 +241,7 @@ def format_figure4b(metrics: dict) -> str:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_detection3d,
         "configs/detection3d.py",
         "outputs/detection3d",

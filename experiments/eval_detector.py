@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 from matplotlib.figure import Figure
 
-from experiments.common import run_script
+from experiments.cli import run_script
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest

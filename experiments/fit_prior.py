@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from experiments import common
+from experiments import cli, runs
 from mvpose_jax import __version__, pipeline, stats
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
@@ -124,7 +124,7 @@ def run_fit_prior(config, workdir: str | None = None) -> dict:
     fit_ds = split_dataset(config, config.data.fit_split)
     val_ds = split_dataset(config, config.data.val_split)
     pcfg = config.pipeline
-    pl = common.build_pipeline(pcfg)
+    pl = runs.build_pipeline(pcfg)
     progress = bool(pcfg.runner.progress)
     print(f"[fit_prior] chain skeletons of {len(fit_ds)} fit and {len(val_ds)} val frames")
     fit_recs = chain_records(pl, fit_ds, workdir / "fit", progress=progress)
@@ -196,6 +196,6 @@ def format_provenance(p: dict) -> str:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_fit_prior, "configs/fit_prior.py", None, "output folder (default: config.output)"
     )

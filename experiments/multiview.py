@@ -10,25 +10,23 @@ Writes ``metrics.json``, ``table2.txt``, ``skeletons3d_*.png`` (before / after /
 
 Inputs of the refinement per frame come from a named source pairing (``config.init``,
 ``config.scores``): the stand-ins ``("perturbed_gt", "gt_blobs")``
-(:func:`experiments.common.frame_inputs`) or the real chain ``("pipeline", "detector")``
+(:func:`experiments.refine_inputs.frame_inputs`) or the real chain ``("pipeline", "detector")``
 (:class:`ChainSource`). ``errors3d`` matches predictions to the ground truth (head and neck
 within 10 cm, one to one); unmatched predictions and missed people are counted, not scored.
 Depth is always the dataset's own depth images; the 3D truth is the dataset's own
 (``data.truth = "centres"``) or re-annotated on the depth surface (``"surface"``,
-:func:`experiments.common.with_truth`); ``metrics.json`` → ``sources`` names them.
+:func:`experiments.datasets.with_truth`); ``metrics.json`` → ``sources`` names them.
 """
 
-import dataclasses
 import pathlib
 import time
 
 import jax.numpy as jnp
 import numpy as np
 
-from configs.pipeline import get_config as pipeline_config
-from experiments import common
-from mvpose_jax import detector as det
-from mvpose_jax import geometry, pipeline, stats, viz
+from experiments import cli, datasets, refine_inputs
+from experiments.refine_inputs import ChainSource, energy_of
+from mvpose_jax import geometry, stats, viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.evaluate import (
@@ -42,7 +40,6 @@ from mvpose_jax.evaluate import (
 )
 from mvpose_jax.files import write_json
 from mvpose_jax.multiview import refine as R
-from mvpose_jax.skeleton import NUM_JOINTS
 
 GROUPS = ("Head", "Neck", "Shld", "Hip", "Elbow", "Wrist", "avg")
 
@@ -125,77 +122,6 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
     return paths
 
 
-class ChainSource:
-    """Refinement inputs from the real chain (``init = "pipeline"``, ``scores = "detector"``).
-
-    The shipped RGB-D detector's score maps of every view, and initial skeletons from the
-    detector → pictorial structures → prior (when ``config.chain.prior`` names a forest) →
-    fusion chain of :mod:`mvpose_jax.pipeline`, with the number of supporting views the
-    fusion reports. The energy reads the score maps at the detector's stride and offset.
-
-    Args:
-      config: the experiment config; reads ``config.chain`` (``detector``, ``pictorial``:
-        shipped asset paths; ``prior``: a forest file or "" to run without the prior;
-        ``prior_threshold``; ``fuse_threshold_mm``; ``pictorial_threshold``: the root
-        max-marginal a skeleton must exceed, None = the pictorial parameters' own).
-    """
-
-    def __init__(self, config):
-        common.check_sources(config)
-        pc = pipeline_config()
-        ch = config.chain
-        pc.models.detector = str(ch.detector)
-        pc.models.pictorial = str(ch.pictorial)
-        pc.models.prior = str(ch.prior)
-        pc.stages.prior = bool(ch.prior)
-        pc.stages.refine = False  # the experiment refines, with and without Phi_depth
-        pc.prior.threshold = float(ch.prior_threshold)
-        pc.fuse.threshold_mm = float(ch.fuse_threshold_mm)
-        if ch.get("pictorial_threshold") is not None:
-            pc.pictorial.threshold = float(ch.pictorial_threshold)
-        self.pipeline = pipeline.Pipeline(pc)
-        self.uses_prior = self.pipeline.use_prior
-        self._model = self.pipeline.detector_model()
-
-    def energy_config(self) -> R.EnergyConfig:
-        """Score cells at the detector's stride and offset in original pixels."""
-        return pipeline.score_map_energy_config(self.pipeline.scale)
-
-    def frame_inputs(self, frame):
-        """The chain's inputs for one frame, or None when the chain finds no skeleton.
-
-        Returns:
-          dict with the keys of :func:`common.frame_inputs` (``init`` (N, J, 3) the fused
-          skeletons, ``support`` (N,) their supporting views, ``gt`` (P, J, 3) every
-          annotated person; ``scores``, ``depth`` and ``rig`` of the views that had both
-          images) and ``score`` (N,) the fused skeletons' scores.
-        """
-        fi = pipeline.check_frame(frame)
-        rec = self.pipeline.run([fi])[0]
-        gt, valid = common.gt_room(frame)
-        sk = rec["skeletons"]
-        if not sk:
-            return None
-        init = np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in sk])
-        ivalid = np.array([s["valid"] for s in sk], bool)
-        support = np.array([s["support"] for s in sk], np.int64)
-        pl = self.pipeline
-        images = det.prepare_inputs(fi.color, fi.depth, pl.modality, pl.scale, pl.depth_norm)
-        scores = np.asarray(det.predict_scores(self._model, images))
-        return dict(
-            gt=gt,
-            valid=valid,
-            init=init,
-            init_valid=ivalid,
-            support=support,
-            scores=scores,
-            depth=fi.depth,
-            rig=fi.rig,
-            energy_config=self.energy_config(),
-            score=np.array([s["score"] for s in sk]),
-        )
-
-
 def refine_frame(
     inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None, energy=None
 ):
@@ -215,8 +141,8 @@ def refine_frame(
     m = int(config.max_people)
     out, res = [], None
     for start in range(0, len(inp["init"]), m):
-        x = common.pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
-        v = common.pad(inp["init_valid"][start : start + m], m, False)
+        x = refine_inputs.pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
+        v = refine_inputs.pad(inp["init_valid"][start : start + m], m, False)
         res = R.refine_batch(
             x,
             v,
@@ -230,14 +156,6 @@ def refine_frame(
         )
         out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
     return np.concatenate(out), res
-
-
-def energy_of(inp, settings) -> R.EnergyConfig:
-    """The inputs' reading of their score maps (stride, offset) with the energy ``settings``
-    (EnergyConfig fields; None values keep the reading's own)."""
-    base = inp.get("energy_config", R.EnergyConfig())
-    extra = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(settings).items()}
-    return dataclasses.replace(base, **{k: v for k, v in extra.items() if v is not None})
 
 
 def table2_columns(config) -> dict:
@@ -377,7 +295,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
       On the real chain the examples are the first ``config.num_figures`` frames and then,
       tagged ``"worst"``, the frames with the largest refined error (run again).
     """
-    common.check_sources(config)
+    refine_inputs.check_sources(config)
     rng = np.random.default_rng(config.seed)
     if config.init == "pipeline" and chain is None:
         chain = ChainSource(config)
@@ -390,7 +308,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     frame_ids = dataset.frame_ids[: config.max_frames] if config.max_frames else dataset.frame_ids
     for i, fid in enumerate(frame_ids):
         frame = dataset.frame(fid)
-        inp = chain.frame_inputs(frame) if chain else common.frame_inputs(frame, rng, config)
+        inp = chain.frame_inputs(frame) if chain else refine_inputs.frame_inputs(frame, rng, config)
         if inp is None:
             continue
         out = frame_columns(inp, variants, mu, config)
@@ -443,10 +361,10 @@ def table2_data(config):
         for split in (d.train_split, d.test_split):
             ann, root = dataset_paths(manifest, split)
             splits.append(load_mvor(ann, root=root))
-        train, test = splits[0], common.with_truth(splits[1], d)
+        train, test = splits[0], datasets.with_truth(splits[1], d)
         return train, test, f"corpus {d.corpus} ({d.test_split} rigs)"
-    ds = common.load_dataset(d)
-    ds = common.with_truth(ds.split(list(d.train_days) + list(d.test_days)), d)
+    ds = datasets.load_dataset(d)
+    ds = datasets.with_truth(ds.split(list(d.train_days) + list(d.test_days)), d)
     return ds.split(list(d.train_days)), ds.split(list(d.test_days)), f"days {list(d.test_days)}"
 
 
@@ -503,6 +421,4 @@ def run_multiview(config, workdir) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(
-        run_multiview, "configs/multiview.py", "outputs/multiview", "where results go"
-    )
+    cli.run_script(run_multiview, "configs/multiview.py", "outputs/multiview", "where results go")

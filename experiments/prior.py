@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from experiments import common
+from experiments import cli, figures, prior_data
 from mvpose_jax.files import write_json
 from mvpose_jax.prior import crossval
 from mvpose_jax.prior.crossval import SkeletonTable
@@ -64,9 +64,9 @@ def figure4a(table: SkeletonTable, forest_cfg, *, max_layers: int, flips=(False,
 
 def run_prior(config, workdir) -> dict:
     """Figure 4(a): writes ``metrics.json``, ``figure4a.png`` and a trained forest."""
-    plt = common.pyplot()
+    plt = figures.pyplot()
 
-    workdir, frames, table, info = common.prior_experiment_data(config, workdir)
+    workdir, frames, table, info = prior_data.prior_experiment_data(config, workdir)
     t0 = time.perf_counter()
     res = figure4a(
         table,
@@ -131,6 +131,6 @@ def format_figure4a(metrics: dict) -> str:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_prior, "configs/prior.py", "outputs/prior", "where metrics.json and figures go"
     )

@@ -16,7 +16,7 @@ import pathlib
 
 import jax
 
-from experiments import common
+from experiments import cli, figures, runs
 from mvpose_jax import distributed, pipeline
 from mvpose_jax.files import write_json
 
@@ -46,8 +46,8 @@ def run_experiment(config, workdir: str | None = None) -> dict:
     if config.data.max_frames:
         keep = set(test_ds.frame_ids[: int(config.data.max_frames)])
         test_ds = test_ds.subset(keep)
-    pl = common.build_pipeline(config)
-    metrics = common.train_and_test(
+    pl = runs.build_pipeline(config)
+    metrics = runs.train_and_test(
         pl, train_ds, test_ds, workdir, config, progress=bool(config.runner.progress)
     )
     if jax.process_index() == 0:
@@ -56,11 +56,11 @@ def run_experiment(config, workdir: str | None = None) -> dict:
             "test_days": test_days,
             "train_days": train_days,
         }
-        metrics["figures"] = common.run_figures(
+        metrics["figures"] = figures.run_figures(
             test_ds, workdir, metrics, num_frames=int(config.figures.num_frames)
         )
         metrics["config"] = config.to_dict()
-        write_json(workdir / "metrics.json", common.short_metrics(metrics))
+        write_json(workdir / "metrics.json", runs.short_metrics(metrics))
         print(
             pipeline.format_report(
                 metrics, f"Pipeline on {config.data.annotations} (days {test_days})"
@@ -70,6 +70,6 @@ def run_experiment(config, workdir: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_experiment, "configs/pipeline.py", None, "output folder (default: config.output)"
     )

@@ -26,7 +26,7 @@ import time
 import jax
 import numpy as np
 
-from experiments import common
+from experiments import cli, figures
 from mvpose_jax import detector, evaluate, stats
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
@@ -169,7 +169,7 @@ def format_table(rows: dict[str, dict], title: str) -> str:
 def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], list]], dpi: int = 90):
     """Figure: rows = sample views, columns = settings; skeletons drawn over the image
     (valid ones), annotated joints as white crosses."""
-    plt = common.pyplot()
+    plt = figures.pyplot()
 
     names = list(samples[0][1]) if samples else []
     fig, axes = plt.subplots(
@@ -540,7 +540,7 @@ def format_intervals(records: dict, order, title: str) -> str:
 
 
 def draw_pr_curves(path, records: dict, order) -> None:
-    plt = common.pyplot()
+    plt = figures.pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4.5))
     for k, name in enumerate(order):
         pr = records[name]["test_precision_recall"]
@@ -729,7 +729,7 @@ def _jsonable(x):
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_table1,
         "configs/single_view.py",
         "outputs/single_view",

@@ -9,9 +9,8 @@ import time
 
 import numpy as np
 
-from experiments import common
-from experiments.audit_energy import energy_variant, matched_inputs
-from experiments.multiview import ChainSource
+from experiments import cli, datasets, refine_inputs
+from experiments.refine_inputs import ChainSource, energy_variant, matched_inputs
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
@@ -51,7 +50,7 @@ def run_sweep(dataset, mu, config, progress=print):
                 valid=m["truth_valid"],
             )
         else:
-            inp = common.frame_inputs(frame, rng, config)
+            inp = refine_inputs.frame_inputs(frame, rng, config)
         if inp is None:
             continue
         n = len(inp["init"])
@@ -61,8 +60,8 @@ def run_sweep(dataset, mu, config, progress=print):
         )
         maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
         size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
-        x = common.pad(inp["init"].astype(np.float32), size, 0.0)
-        v = common.pad(inp["init_valid"], size, False)
+        x = refine_inputs.pad(inp["init"].astype(np.float32), size, 0.0)
+        v = refine_inputs.pad(inp["init_valid"], size, False)
         res = R.refine_grid(
             x,
             v,
@@ -104,8 +103,8 @@ def run_sweep_lambdas(config, workdir) -> dict:
         ann, root = dataset_paths(read_manifest(config.data.corpus), config.data.train_split)
         ds = load_mvor(ann, root=root)
     else:
-        ds = common.load_dataset(config.data).split(list(config.sweep_days))
-    ds = common.with_truth(ds, config.data)
+        ds = datasets.load_dataset(config.data).split(list(config.sweep_days))
+    ds = datasets.with_truth(ds, config.data)
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
     mean_cm = np.asarray(res["mean_error_mm"]) / 10.0
@@ -139,6 +138,6 @@ def run_sweep_lambdas(config, workdir) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_sweep_lambdas, "configs/sweep_lambdas.py", "outputs/sweep_lambdas", "where results go"
     )

@@ -42,14 +42,15 @@ while not (REPO / "configs").is_dir() and REPO != REPO.parent:
     REPO = REPO.parent
 sys.path.insert(0, str(REPO))
 
-from experiments import common  # noqa: E402
+from configs import loader  # noqa: E402
+from experiments import datasets, refine_inputs  # noqa: E402
 from mvpose_jax import geometry, pipeline, viz  # noqa: E402
 
 SMOKE = os.environ.get("MVPOSE_SMOKE", "") not in ("", "0")
 OUT = pathlib.Path(os.environ.get("MVPOSE_OUT", REPO / "outputs" / "walkthrough"))
 OUT.mkdir(parents=True, exist_ok=True)
 
-config = common.load_config(REPO / "configs" / "demo.py", "smoke" if SMOKE else None)
+config = loader.load_config(REPO / "configs" / "demo.py", "smoke" if SMOKE else None)
 config.synthetic.out = str(OUT / "data")
 for key, env in (
     ("detector", "MVPOSE_DETECTOR"),
@@ -79,7 +80,7 @@ def show(fig, name):
 # annotation file exactly as the public MVOR dataset does. Real MVOR loads the same way.
 
 # %%
-ann = common.synthetic_dataset(config.synthetic, progress=False)
+ann = datasets.synthetic_dataset(config.synthetic, progress=False)
 ds = pipeline.open_dataset(str(ann))
 train_ds = ds.split(list(config.train_days))
 test_ds = ds.split(list(config.test_days))
@@ -225,7 +226,7 @@ if len(final):
         ),
         "03_projected",
     )
-    gt = common.gt_room(ds.frame(frame_id, load_images=False))
+    gt = refine_inputs.gt_room(ds.frame(frame_id, load_images=False))
     n = len(final)
     show(
         viz.plot_skeletons_3d(

@@ -42,3 +42,11 @@ def test_fsync_flushes_the_new_file_before_the_rename(tmp_path, monkeypatch):
     write_json_atomic(path, {"a": 2}, fsync=True)
     assert len(synced) == 1 and synced[0] != "m.json"
     assert json.loads(path.read_text()) == {"a": 2}
+
+
+def test_write_json_converts_numpy_values(tmp_path):
+    from mvpose_jax.files import write_json
+
+    path = write_json(tmp_path / "m.json", {"a": np.float32(0.5), "b": np.arange(3)}, indent=2)
+    assert json.loads(path.read_text()) == {"a": 0.5, "b": [0, 1, 2]}
+    assert path.read_text().startswith('{\n  "a"')  # the indent asked for

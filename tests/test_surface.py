@@ -95,7 +95,8 @@ def test_bad_inputs():
 
 def test_surface_annotations_of_a_synthetic_frame(tmp_path):
     from configs.synthetic import get_config as synth_config
-    from experiments.common import gt_room, with_truth
+    from experiments.datasets import with_truth
+    from experiments.refine_inputs import gt_room
     from mvpose_jax.data.mvor import load_mvor
     from mvpose_jax.data.synthetic import generate_dataset
 

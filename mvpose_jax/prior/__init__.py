@@ -1,6 +1,8 @@
 """The random-forest operating-room prior (paper Section 3.2): features, labels, forests.
 
-Host-side (NumPy + scikit-learn); nothing here is jitted.
+Host-side (NumPy + scikit-learn); nothing here is jitted. The skeleton sources
+(:mod:`~mvpose_jax.prior.sources`) also run the detector and the single-view pictorial
+stage (``PictorialSource``).
 """
 
 from mvpose_jax.prior.features import (

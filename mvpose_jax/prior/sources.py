@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
+import tqdm
 
+from mvpose_jax import detector, pictorial
 from mvpose_jax.data.types import stack_persons3d
 from mvpose_jax.geometry import in_image_bounds
 from mvpose_jax.prior.labels import label_skeletons
@@ -279,3 +282,107 @@ def gt_noisy_frame(
         )
     gt, gv, wfr = room_ground_truth(frame)
     return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
+
+
+#: the skeleton sources of the prior experiments (``config.skeletons``).
+SKELETON_SOURCES = ("gt_noisy", "pictorial")
+
+
+class PictorialSource:
+    """The detector + single-view pictorial stage as a skeleton source.
+
+    Args:
+      detector_dir: a detector export (see :func:`mvpose_jax.detector.load_detector`).
+      pictorial_dir: pictorial parameters (see :func:`mvpose_jax.pictorial.load_params`).
+      modality, scale: detector input; "" / 0 take the checkpoint's values.
+    """
+
+    def __init__(
+        self, detector_dir: str, pictorial_dir: str, modality: str = "", scale: float = 0.0
+    ):
+        self._detector, dcfg = detector.load_detector(detector_dir)
+        self._params, _ = pictorial.load_params(pictorial_dir)
+        data = dcfg.get("data", {}) if hasattr(dcfg, "get") else {}
+        self.modality = modality or str(data.get("modality", "rgbd"))
+        self.scale = float(scale) or float(data.get("scale", 1.0))
+        self.depth_norm = str(data.get("depth_norm", "metres") or "metres")
+
+    def frame(self, frame, *, label_thresh: float = 0.2) -> FrameSkeletons:
+        """The frame's detector + 3DPS skeletons, in the room frame, with their labels."""
+        if frame.depth is None or frame.color is None:
+            raise ValueError(
+                f"pictorial: frame {frame.frame_id} has no images; load the "
+                "dataset with its image root"
+            )
+        inputs = detector.prepare_inputs(
+            frame.color, frame.depth, self.modality, self.scale, self.depth_norm
+        )
+        scores = detector.predict_scores(self._detector, inputs)
+        config = dataclasses.replace(self._params.config, input_scale=self.scale)
+        sk = jax.device_get(
+            pictorial.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
+        )
+        arrays = rig_arrays(frame.rig)
+        focal, principal, world_from_cam = arrays
+        views = []
+        for v in range(frame.num_views):
+            keep = np.asarray(sk.valid[v], bool)
+            uv = np.asarray(sk.uv[v], np.float64)[keep]
+            jv = np.asarray(sk.joint_valid[v], bool)[keep]
+            xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
+            room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
+            h, w = frame.depth.shape[1:]
+            placed = in_image_bounds(uv[..., 0], uv[..., 1], w, h)
+            kps, boxes = view_targets(frame.persons2d[v])
+            views.append(
+                ViewSkeletons(
+                    v,
+                    int(frame.image_ids[v]),
+                    uv,
+                    placed,
+                    np.where(jv[..., None], room, 0.0),
+                    jv,
+                    np.asarray(sk.score[v], np.float64)[keep],
+                    label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
+                    np.zeros(int(keep.sum()), bool),
+                )
+            )
+        gt, gv, wfr = room_ground_truth(frame)
+        return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
+
+
+def collect_skeletons(dataset, config, *, progress: bool = False) -> list[FrameSkeletons]:
+    """Runs the configured skeleton source over every frame of an MVOR-layout dataset.
+
+    Args:
+      dataset: an :class:`~mvpose_jax.data.mvor.MVORDataset` (or any iterable of
+        :class:`~mvpose_jax.data.types.MultiViewFrame`).
+      config: ``skeletons`` (one of :data:`SKELETON_SOURCES`), ``seed``, ``noise`` (gt_noisy),
+        ``models.detector`` / ``models.pictorial`` / ``detector.modality`` /
+        ``detector.scale`` (pictorial), ``label.thresh``.
+    """
+    name = config.skeletons
+    if name not in SKELETON_SOURCES:
+        raise ValueError(
+            f"collect_skeletons: config.skeletons must be one of {SKELETON_SOURCES}, got {name!r}"
+        )
+    thresh = float(config.label.thresh)
+    source = None
+    if name == "pictorial":
+        source = PictorialSource(
+            config.models.detector,
+            config.models.pictorial,
+            config.detector.modality,
+            config.detector.scale,
+        )
+    frames = []
+    iterator = iter(dataset)
+    if progress:
+        iterator = tqdm.tqdm(iterator, total=len(dataset), desc=f"skeletons ({name})")
+    for index, frame in enumerate(iterator):
+        if source is None:
+            rng = np.random.default_rng([int(config.seed), index])
+            frames.append(gt_noisy_frame(frame, rng, config.noise, label_thresh=thresh))
+        else:
+            frames.append(source.frame(frame, label_thresh=thresh))
+    return frames

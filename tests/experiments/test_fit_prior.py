@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+from configs.loader import load_config
 from experiments import fit_prior
-from experiments.common import load_config
 from mvpose_jax import pipeline
 from mvpose_jax.data.shards import write_manifest
 from mvpose_jax.prior import AutoContextForest

@@ -10,7 +10,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from experiments import common as E
+from experiments import refine_inputs
 from experiments.multiview import ChainSource, run_table2
 from mvpose_jax import geometry
 from mvpose_jax.multiview import refine_toy as toy
@@ -42,7 +42,7 @@ def test_perturbed_init_noise_follows_support():
     rng = np.random.default_rng(0)
     gt = np.zeros((6000, NUM_JOINTS, 3))
     valid = np.ones((6000, NUM_JOINTS), bool)
-    x, v, s = E.perturbed_init(gt, valid, rng, _cfg())
+    x, v, s = refine_inputs.perturbed_init(gt, valid, rng, _cfg())
     share = np.bincount(s, minlength=4)[1:] / len(s)
     np.testing.assert_allclose(share, [0.3, 0.43, 0.27], atol=0.02)
     for k, (sig, sig_hn) in enumerate(zip((180, 150, 110), (40, 30, 25)), start=1):
@@ -56,7 +56,7 @@ def test_blob_scores_peak_at_projections():
     sc = toy.make_toy_scene(1, seed=2, width=320, height=240)
     valid = np.ones((1, NUM_JOINTS), bool)
     valid[0, 5] = False
-    s = E.blob_scores(sc.rig, sc.people, valid, np.random.default_rng(0), _cfg())
+    s = refine_inputs.blob_scores(sc.rig, sc.people, valid, np.random.default_rng(0), _cfg())
     other = np.arange(NUM_JOINTS) != 5
     np.testing.assert_allclose(
         s[:, other], 0.95 * toy.render_scores(sc.rig, sc.people)[:, other], atol=1e-5
@@ -65,21 +65,21 @@ def test_blob_scores_peak_at_projections():
 
 
 def test_pad_and_unknown_sources():
-    assert E.pad(np.ones((2, 3)), 4, 0.0).shape == (4, 3)
+    assert refine_inputs.pad(np.ones((2, 3)), 4, 0.0).shape == (4, 3)
     with pytest.raises(ValueError, match="exceed max_people"):
-        E.pad(np.ones((5, 3)), 4, 0.0)
+        refine_inputs.pad(np.ones((5, 3)), 4, 0.0)
 
     class Frame:
         persons3d = []
 
-    assert E.frame_inputs(Frame(), np.random.default_rng(0), _cfg()) is None
+    assert refine_inputs.frame_inputs(Frame(), np.random.default_rng(0), _cfg()) is None
 
 
 def test_views_seeing_counts_views_with_head_and_neck():
     sc = toy.make_toy_scene(3, seed=1, width=320, height=240)
     gt = np.asarray(sc.people, np.float64)
     valid = np.ones(gt.shape[:2], bool)
-    seen = E.views_seeing(sc.rig, gt, valid)
+    seen = refine_inputs.views_seeing(sc.rig, gt, valid)
     H, W = sc.rig.image_size
     want = np.zeros(len(gt), int)
     for v in range(sc.rig.num_views):
@@ -99,10 +99,10 @@ def test_views_seeing_counts_views_with_head_and_neck():
     assert seen.max() == sc.rig.num_views
     far = gt.copy()
     far[0] += 1e5  # far outside every image
-    assert E.views_seeing(sc.rig, far, valid)[0] == 0
+    assert refine_inputs.views_seeing(sc.rig, far, valid)[0] == 0
     no_neck = valid.copy()
     no_neck[1, NECK] = False
-    assert E.views_seeing(sc.rig, gt, no_neck)[1] == 0
+    assert refine_inputs.views_seeing(sc.rig, gt, no_neck)[1] == 0
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -111,28 +111,30 @@ def test_perturbed_init_visible_support(seed):
     gt = rng.normal(size=(50, NUM_JOINTS, 3)) * 300
     valid = np.ones((50, NUM_JOINTS), bool)
     seen = rng.integers(1, 4, size=50)
-    x, v, s = E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen)
+    x, v, s = refine_inputs.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen)
     np.testing.assert_array_equal(s, seen)
     assert x.shape == gt.shape and np.all(np.isfinite(x))
     with pytest.raises(ValueError, match="seen"):
-        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), np.zeros(50, int))
+        refine_inputs.perturbed_init(
+            gt, valid, rng, _cfg(support_from="visible"), np.zeros(50, int)
+        )
     with pytest.raises(ValueError, match="seen"):
-        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"))
+        refine_inputs.perturbed_init(gt, valid, rng, _cfg(support_from="visible"))
     with pytest.raises(ValueError, match="support_from"):
-        E.perturbed_init(gt, valid, rng, _cfg(support_from="paper"), seen)
+        refine_inputs.perturbed_init(gt, valid, rng, _cfg(support_from="paper"), seen)
     # more than three views that see a person still count as the largest support group
     np.testing.assert_array_equal(
-        E.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen + 2)[2],
+        refine_inputs.perturbed_init(gt, valid, rng, _cfg(support_from="visible"), seen + 2)[2],
         np.minimum(seen + 2, 3),
     )
 
 
 def test_source_pairings():
-    E.check_sources(_cfg())
-    E.check_sources(_cfg(init="pipeline", scores="detector"))
+    refine_inputs.check_sources(_cfg())
+    refine_inputs.check_sources(_cfg(init="pipeline", scores="detector"))
     for init, scores in (("pipeline", "gt_blobs"), ("perturbed_gt", "detector"), ("x", "y")):
         with pytest.raises(ValueError, match="source pairing"):
-            E.check_sources(_cfg(init=init, scores=scores))
+            refine_inputs.check_sources(_cfg(init=init, scores=scores))
 
 
 def test_multiview_config_variants():

@@ -14,11 +14,11 @@ from mvpose_jax.skeleton import NUM_JOINTS
 
 @pytest.mark.slow
 def test_pictorial_source_on_a_synthetic_frame(tmp_path):
-    from experiments.common import PictorialSource
     from mvpose_jax import detector, pictorial
     from mvpose_jax.data.mvor import load_mvor
     from mvpose_jax.data.synthetic import generate_dataset
     from mvpose_jax.prior import skeleton_features
+    from mvpose_jax.prior.sources import PictorialSource
 
     scfg = importlib.import_module("configs.synthetic").get_config("smoke")
     scfg.frames, scfg.days = 1, 1

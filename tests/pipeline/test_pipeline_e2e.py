@@ -14,7 +14,8 @@ import ml_collections
 import numpy as np
 import pytest
 
-from experiments.common import load_config, make_figures
+from configs.loader import load_config
+from experiments.figures import make_figures
 from mvpose_jax import geometry, pipeline
 from mvpose_jax.data.types import MultiViewFrame, Person2D, Person3D
 from mvpose_jax.skeleton import NUM_JOINTS

@@ -257,7 +257,7 @@ def test_configs_and_variants():
     assert det_config().eval.tp_mm == 300.0
     cfg = prior_config()
     cfg.skeletons = "oracle"
-    from experiments.common import collect_skeletons
+    from mvpose_jax.prior.sources import collect_skeletons
 
     with pytest.raises(ValueError, match="must be one of"):
         collect_skeletons([], cfg)

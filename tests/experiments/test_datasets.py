@@ -1,4 +1,4 @@
-"""``experiments.common.load_dataset``: the image root is checked for experiments that read
+"""``experiments.datasets.load_dataset``: the image root is checked for experiments that read
 images (naming the guessed root when none was given) and skipped for those that read the
 ground truth only."""
 
@@ -9,7 +9,7 @@ import sys
 import ml_collections
 import pytest
 
-from experiments import common
+from experiments import datasets
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -26,13 +26,13 @@ def test_load_dataset_checks_the_image_root_only_when_images_are_read(tmp_path):
         sys.path.pop(0)
     frames = tiny_frames(2, seed=5)
     ann = _write_dataset(tmp_path / "ds", frames)
-    assert len(common.load_dataset(_data_cfg(ann))) == 2
+    assert len(datasets.load_dataset(_data_cfg(ann))) == 2
     shutil.rmtree(tmp_path / "ds" / "day1")  # annotations without their images
     with pytest.raises(ValueError, match="data.root is not set.*set data.root"):
-        common.load_dataset(_data_cfg(ann))
+        datasets.load_dataset(_data_cfg(ann))
     with pytest.raises(ValueError, match="day1") as info:
-        common.load_dataset(_data_cfg(ann, tmp_path / "ds"))
+        datasets.load_dataset(_data_cfg(ann, tmp_path / "ds"))
     assert "data.root is not set" not in str(info.value)
-    ds = common.load_dataset(_data_cfg(ann), images=False)
+    ds = datasets.load_dataset(_data_cfg(ann), images=False)
     assert ds.frame_ids == [f.frame_id for f in frames]
     assert [len(ds.persons3d(f.frame_id)) for f in frames] == [1, 1]
