@@ -45,21 +45,20 @@ def run(config, workdir):
         if m is None:
             continue
         for name, spec in config.variants.items():
-            ecfg, lam, sched = energy_variant(inp["energy_config"], spec)
-            maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+            ecfg, lam, sched = energy_variant(m.energy_config, spec)
+            maps = R.prepare_maps(m.scores, m.depth, ecfg)
+            settings = R.RefineSettings(part_lengths=mu, schedule=sched, config=ecfg)
             audits[name].append(
                 A.audit_frame(
-                    m["init"],
-                    m["init_valid"],
-                    m["truth"],
-                    m["truth_valid"],
+                    m.init,
+                    m.init_valid,
+                    m.gt,
+                    m.valid,
                     maps,
-                    inp["rig"],
+                    m.rig,
                     lam,
-                    part_lengths=mu,
-                    schedule=sched,
-                    config=ecfg,
-                    support=m["support"],
+                    settings,
+                    support=m.support,
                 )
             )
         if (i + 1) % 10 == 0:

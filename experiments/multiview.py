@@ -82,9 +82,9 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         n = counts.get(tag, 0)
         counts[tag] = n + 1
         prefix = f"{tag}_" if tag else ""
-        P, N = len(inp["gt"]), len(inp["init"])
-        joints = np.concatenate([inp["gt"], out["initial"], out["after_opt"]])
-        valid = np.concatenate([inp["valid"], inp["init_valid"], inp["init_valid"]])
+        P, N = len(inp.gt), len(inp.init)
+        joints = np.concatenate([inp.gt, out["initial"], out["after_opt"]])
+        valid = np.concatenate([inp.valid, inp.init_valid, inp.init_valid])
         colors = [viz.person_color(p) for p in range(P)] + [
             viz.person_color(p) for p in range(N)
         ] * 2
@@ -108,7 +108,7 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         uv, vis = viz.project_skeletons(
             frame.rig,
             np.concatenate([out["initial"], out["after_opt"]]),
-            np.concatenate([inp["init_valid"]] * 2),
+            np.concatenate([inp.init_valid] * 2),
         )
         cols = [(0.6, 0.6, 0.6)] * N + [viz.person_color(p) for p in range(N)]
         fig = viz.overlay_views(
@@ -137,24 +137,20 @@ def refine_frame(
     """
     ecfg = energy if energy is not None else energy_of(inp, config.get("energy", {}))
     if maps is None:
-        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+        maps = R.prepare_maps(inp.scores, inp.depth, ecfg)
+    settings = R.RefineSettings(
+        part_lengths=mu,
+        schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
+        config=ecfg,
+        polish_steps=polish_steps,
+    )
     m = int(config.max_people)
     out, res = [], None
-    for start in range(0, len(inp["init"]), m):
-        x = refine_inputs.pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
-        v = refine_inputs.pad(inp["init_valid"][start : start + m], m, False)
-        res = R.refine_batch(
-            x,
-            v,
-            maps,
-            rig,
-            lambdas,
-            part_lengths=mu,
-            config=ecfg,
-            schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
-            polish_steps=polish_steps,
-        )
-        out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
+    for start in range(0, len(inp.init), m):
+        x = refine_inputs.pad(inp.init[start : start + m].astype(np.float32), m, 0.0)
+        v = refine_inputs.pad(inp.init_valid[start : start + m], m, False)
+        res = R.refine_batch(x, v, maps, rig, lambdas, settings)
+        out.append(np.asarray(res.joints)[: min(m, len(inp.init) - start)])
     return np.concatenate(out), res
 
 
@@ -241,14 +237,14 @@ def frame_columns(inp, variants: dict, mu, config) -> dict:
     out = {}
     for name, spec in variants.items():
         if spec is None:
-            out[name] = inp["init"]
+            out[name] = inp.init
             continue
         ecfg = energy_of(inp, spec[3])
         if ecfg not in maps:
-            maps[ecfg] = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+            maps[ecfg] = R.prepare_maps(inp.scores, inp.depth, ecfg)
         out[name], _ = refine_frame(
             inp,
-            inp["rig"],
+            inp.rig,
             np.asarray(spec[0], np.float32),
             mu,
             config,
@@ -313,9 +309,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
             continue
         out = frame_columns(inp, variants, mu, config)
         for name, joints in out.items():
-            preds[name] += to_predictions(
-                frame, joints, inp["init_valid"], inp["support"], inp.get("score")
-            )
+            preds[name] += to_predictions(frame, joints, inp.init_valid, inp.support, inp.score)
         if len(examples) < config.num_figures:
             examples.append(dict(frame=frame, inp=inp, out=out))
         if progress and (i + 1) % 10 == 0:

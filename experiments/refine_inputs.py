@@ -5,7 +5,9 @@ or the real chain's (:class:`ChainSource`), and the variants of the energy they 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -15,6 +17,53 @@ from mvpose_jax.data.types import stack_persons3d
 from mvpose_jax.evaluate import match_frame3d
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["gt", "valid", "init", "init_valid", "support", "scores", "depth", "rig", "score"],
+    meta_fields=["energy_config"],
+)
+@dataclasses.dataclass(frozen=True)
+class FrameInputs:
+    """One frame's refinement inputs, whichever source made them (a pytree; the energy
+    config is static).
+
+    Attributes:
+      gt: (P, J, 3) room mm of the annotated people; valid: (P, J) bool.
+      init: (N, J, 3) room mm, the skeletons to refine; init_valid: (N, J) bool;
+        support: (N,) their supporting views.
+      scores: (V, J, h, w) score maps in [0, 1]; depth: (V, H, W) mm; rig: the V cameras.
+      energy_config: the :class:`~mvpose_jax.multiview.refine.EnergyConfig` that reads the
+        score maps (their stride and offset).
+      score: (N,) the skeletons' detection scores, or None (the stand-ins: none).
+    """
+
+    gt: np.ndarray
+    valid: np.ndarray
+    init: np.ndarray
+    init_valid: np.ndarray
+    support: np.ndarray
+    scores: np.ndarray
+    depth: np.ndarray
+    rig: geometry.Rig
+    energy_config: R.EnergyConfig
+    score: np.ndarray | None = None
+
+    def __post_init__(self):
+        n = len(self.init)
+        if self.init_valid.shape != self.init.shape[:-1] or len(self.support) != n:
+            raise ValueError(
+                f"FrameInputs: init {self.init.shape}, init_valid {self.init_valid.shape} and "
+                f"support {np.shape(self.support)} disagree"
+            )
+        if self.valid.shape != self.gt.shape[:-1]:
+            raise ValueError(f"FrameInputs: gt {self.gt.shape} but valid {self.valid.shape}")
+        if self.score is not None and len(self.score) != n:
+            raise ValueError(f"FrameInputs: {n} skeletons but {len(self.score)} scores")
+
+    def replace(self, **changes) -> FrameInputs:
+        return dataclasses.replace(self, **changes)
 
 
 def gt_room(frame):
@@ -125,10 +174,8 @@ def frame_inputs(frame, rng, config):
     """Stand-in inputs of the refinement for one frame, or None when it has no person.
 
     Returns:
-      dict with ``gt`` (P, J, 3) room mm and ``valid`` (P, J) of the annotated people,
-      ``init`` (N, J, 3), ``init_valid`` (N, J), ``support`` (N,) of the skeletons to refine
-      (here N = P, one per person), ``scores`` (V, J, h, w), ``depth`` (V, H, W), ``rig``
-      and the :class:`~mvpose_jax.multiview.refine.EnergyConfig` to read the score maps with.
+      :class:`FrameInputs` with one skeleton to refine per annotated person whose head and
+      neck some view sees (N = P), the default energy config, no scores.
 
     ``init = "perturbed_gt"``: the initial skeletons are the ground truth (room frame) with
     Gaussian noise whose scale depends on the number of supporting views (see
@@ -158,7 +205,7 @@ def frame_inputs(frame, rng, config):
             f"multiview experiment: frame {frame.frame_id} has no depth images "
             f"(load the dataset with its image root)"
         )
-    return dict(
+    return FrameInputs(
         gt=gt,
         valid=valid,
         init=init,
@@ -219,10 +266,10 @@ class ChainSource:
         """The chain's inputs for one frame, or None when the chain finds no skeleton.
 
         Returns:
-          dict with the keys of :func:`frame_inputs` (``init`` (N, J, 3) the fused
-          skeletons, ``support`` (N,) their supporting views, ``gt`` (P, J, 3) every
+          :class:`FrameInputs`: ``init`` (N, J, 3) the fused skeletons, ``support`` (N,)
+          their supporting views, ``score`` (N,) their scores, ``gt`` (P, J, 3) every
           annotated person; ``scores``, ``depth`` and ``rig`` of the views that had both
-          images) and ``score`` (N,) the fused skeletons' scores.
+          images.
         """
         fi = pipeline.check_frame(frame)
         rec = self.pipeline.run([fi])[0]
@@ -236,7 +283,7 @@ class ChainSource:
         pl = self.pipeline
         images = detector.prepare_inputs(fi.color, fi.depth, pl.modality, pl.scale, pl.depth_norm)
         scores = np.asarray(detector.predict_scores(self._model, images))
-        return dict(
+        return FrameInputs(
             gt=gt,
             valid=valid,
             init=init,
@@ -253,7 +300,7 @@ class ChainSource:
 def energy_of(inp, settings) -> R.EnergyConfig:
     """The inputs' reading of their score maps (stride, offset) with the energy ``settings``
     (EnergyConfig fields; None values keep the reading's own)."""
-    base = inp.get("energy_config", R.EnergyConfig())
+    base = inp.energy_config
     extra = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(settings).items()}
     return dataclasses.replace(base, **{k: v for k, v in extra.items() if v is not None})
 
@@ -272,23 +319,20 @@ def energy_variant(base: R.EnergyConfig, spec) -> tuple[R.EnergyConfig, tuple, t
     return cfg, lambdas, tuple(tuple(s) for s in spec["schedule"])
 
 
-def matched_inputs(inp):
-    """The frame's skeletons that match a truth (errors3d's rule) and their truths."""
-    pairs = match_frame3d(
-        inp["init"],
-        inp["init_valid"],
-        inp.get("score", np.ones(len(inp["init"]))),
-        inp["gt"],
-        inp["valid"],
-    )
+def matched_inputs(inp: FrameInputs) -> FrameInputs | None:
+    """The frame's skeletons that match a truth (errors3d's rule), each with its truth as
+    ``gt`` / ``valid`` (so P = N, in matching order); None when none matches."""
+    score = inp.score if inp.score is not None else np.ones(len(inp.init))
+    pairs = match_frame3d(inp.init, inp.init_valid, score, inp.gt, inp.valid)
     if not pairs:
         return None
     p = np.array([a for a, _ in pairs])
     g = np.array([b for _, b in pairs])
-    return dict(
-        init=inp["init"][p],
-        init_valid=inp["init_valid"][p],
-        truth=inp["gt"][g],
-        truth_valid=inp["valid"][g],
-        support=inp["support"][p],
+    return inp.replace(
+        init=inp.init[p],
+        init_valid=inp.init_valid[p],
+        support=inp.support[p],
+        score=None if inp.score is None else inp.score[p],
+        gt=inp.gt[g],
+        valid=inp.valid[g],
     )

@@ -39,42 +39,27 @@ def run_sweep(dataset, mu, config, progress=print):
         frame = dataset.frame(fid)
         if chain is not None:  # the chain's skeletons that match a truth, with that truth
             inp = chain.frame_inputs(frame)
-            m = None if inp is None else matched_inputs(inp)
-            if m is None:
-                continue
-            inp = dict(
-                inp,
-                init=m["init"],
-                init_valid=m["init_valid"],
-                gt=m["truth"],
-                valid=m["truth_valid"],
-            )
+            inp = None if inp is None else matched_inputs(inp)
         else:
             inp = refine_inputs.frame_inputs(frame, rng, config)
         if inp is None:
             continue
-        n = len(inp["init"])
+        n = len(inp.init)
         ecfg, _, _ = energy_variant(
-            inp.get("energy_config", R.EnergyConfig()),
+            inp.energy_config,
             {"energy": config.get("energy", {}), "lambdas": (0, 0), "schedule": ()},
         )
-        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+        maps = R.prepare_maps(inp.scores, inp.depth, ecfg)
         size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
-        x = refine_inputs.pad(inp["init"].astype(np.float32), size, 0.0)
-        v = refine_inputs.pad(inp["init_valid"], size, False)
-        res = R.refine_grid(
-            x,
-            v,
-            maps,
-            frame.rig,
-            grid,
-            part_lengths=mu,
-            schedule=tuple(tuple(s) for s in config.schedule),
-            config=ecfg,
+        x = refine_inputs.pad(inp.init.astype(np.float32), size, 0.0)
+        v = refine_inputs.pad(inp.init_valid, size, False)
+        settings = R.RefineSettings(
+            part_lengths=mu, schedule=tuple(tuple(s) for s in config.schedule), config=ecfg
         )
+        res = R.refine_grid(x, v, maps, frame.rig, grid, settings)
         J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)
-        err = np.linalg.norm(J - inp["gt"][None], axis=-1)  # (G, n, J)
-        m = inp["valid"].copy()
+        err = np.linalg.norm(J - inp.gt[None], axis=-1)  # (G, n, J)
+        m = inp.valid.copy()
         m[:, [HEAD, NECK]] = False
         total += (err * m[None]).sum((1, 2))
         count += int(m.sum())

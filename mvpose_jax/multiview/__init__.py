@@ -18,10 +18,12 @@ from mvpose_jax.multiview.energy import (
 )
 from mvpose_jax.multiview.fuse import FusedSkeleton, FuseStats, fuse_with_stats
 from mvpose_jax.multiview.refine import (
+    DEFAULT_SETTINGS,
     FIXED_JOINTS,
     PAPER_LAMBDAS,
     PAPER_SCHEDULE,
     RefineResult,
+    RefineSettings,
     refine_batch,
     refine_grid,
     refine_prepared,
@@ -31,6 +33,7 @@ from mvpose_jax.multiview.refine import (
 # the submodules'.
 __all__ = [
     "DEFAULT_ENERGY_CONFIG",
+    "DEFAULT_SETTINGS",
     "DEFAULT_PART_LENGTHS_MM",
     "FIXED_JOINTS",
     "PAPER_LAMBDAS",
@@ -40,6 +43,7 @@ __all__ = [
     "FusedSkeleton",
     "PreparedMaps",
     "RefineResult",
+    "RefineSettings",
     "energy_terms",
     "fuse_with_stats",
     "mean_part_lengths",

@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax import geometry
-from mvpose_jax.multiview.energy import (
-    DEFAULT_ENERGY_CONFIG,
-    EnergyConfig,
-    PreparedMaps,
-    energy_terms,
+from mvpose_jax.multiview.energy import PreparedMaps, energy_terms
+from mvpose_jax.multiview.refine import (
+    DEFAULT_SETTINGS,
+    PAPER_LAMBDAS,
+    RefineSettings,
+    refine_batch,
 )
-from mvpose_jax.multiview.refine import FIXED_JOINTS, PAPER_LAMBDAS, PAPER_SCHEDULE, refine_batch
 from mvpose_jax.skeleton import NUM_JOINTS
 
 __all__ = ["EnergyAudit", "audit_frame", "summarize_audits"]
@@ -65,13 +65,11 @@ def audit_frame(
     maps: PreparedMaps,
     rig: geometry.Rig,
     lambdas=PAPER_LAMBDAS,
+    settings: RefineSettings = DEFAULT_SETTINGS,
     *,
-    part_lengths=None,
-    schedule=PAPER_SCHEDULE,
-    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
     support=None,
-    fixed: tuple[int, ...] = FIXED_JOINTS,
     pad_to: int = 8,
+    **changes,
 ) -> EnergyAudit:
     """Audits the refinement of one frame's skeletons that have a matched truth.
 
@@ -82,10 +80,13 @@ def audit_frame(
     Args:
       init: (N, J, 3) initial skeletons, room mm; init_valid: (N, J) bool.
       truth: (N, J, 3) the truth matched to each skeleton, room mm; truth_valid: (N, J).
-      maps, rig, lambdas, part_lengths, schedule, config, fixed: as for
-        :func:`mvpose_jax.multiview.refine.refine_batch`.
+      maps, rig, lambdas, settings, changes: as for
+        :func:`mvpose_jax.multiview.refine.refine_batch` (the polish is not audited:
+        ``settings.polish_steps`` is not used).
       support: (N,) supporting views (for the summary's groups).
     """
+    settings = settings.replace(**changes)
+    part_lengths, config, fixed = settings.part_lengths, settings.config, settings.fixed
     init = np.asarray(init, np.float32).reshape(-1, NUM_JOINTS, 3)
     init_valid = np.asarray(init_valid, bool).reshape(-1, NUM_JOINTS)
     truth = np.asarray(truth, np.float32).reshape(-1, NUM_JOINTS, 3)
@@ -101,10 +102,9 @@ def audit_frame(
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])
     stages = [init]
     x, v = pad(init), pad(init_valid)
-    for k, step in schedule:
-        res = refine_batch(
-            x, v, maps, rig, lam, part_lengths=mu, schedule=((k, step),), config=config, fixed=fixed
-        )
+    for k, step in settings.schedule:  # one stage at a time, without the polish
+        one = RefineSettings(part_lengths=mu, schedule=((k, step),), config=config, fixed=fixed)
+        res = refine_batch(x, v, maps, rig, lam, one)
         x = np.asarray(res.joints, np.float32)
         v = np.ones_like(v)
         stages.append(x[:n])

@@ -34,6 +34,8 @@ __all__ = [
     "FIXED_JOINTS",
     "PAPER_LAMBDAS",
     "PAPER_SCHEDULE",
+    "DEFAULT_SETTINGS",
+    "RefineSettings",
     "TREE_EDGES",
     "EnergyConfig",
     "PreparedMaps",
@@ -53,6 +55,42 @@ __all__ = [
 PAPER_SCHEDULE: tuple[tuple[int, float], ...] = ((3, 500.0), (5, 100.0), (7, 20.0), (7, 10.0))
 #: joints the refinement does not move (the paper keeps head and neck).
 FIXED_JOINTS: tuple[int, ...] = (HEAD, NECK)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RefineSettings:
+    """How the refinement runs: everything but the skeletons, the maps, the rig and λ.
+
+    One value for the keywords every solver (:func:`refine`, :func:`refine_batch`,
+    :func:`refine_grid`, :func:`refine_prepared`) and the audit
+    (:func:`mvpose_jax.multiview.audit.audit_frame`) take. ``part_lengths`` is data (it may
+    be traced); the other fields are compile-time constants of the jitted solvers.
+
+    Attributes:
+      part_lengths: (9,) mean part lengths mm per ``TREE_EDGES`` edge, or None for
+        :data:`DEFAULT_PART_LENGTHS_MM` (pass :func:`mean_part_lengths` of the training
+        data).
+      schedule: ((k, step_mm), ...) label cubes, coarse to fine.
+      config: energy settings.
+      fixed: joints kept in place (default head and neck).
+      polish_steps: Adam steps of the continuous final stage (0 = off).
+      polish_lr: Adam learning rate, mm per step.
+    """
+
+    part_lengths: object = None
+    schedule: tuple[tuple[int, float], ...] = PAPER_SCHEDULE
+    config: EnergyConfig = DEFAULT_ENERGY_CONFIG
+    fixed: tuple[int, ...] = FIXED_JOINTS
+    polish_steps: int = 0
+    polish_lr: float = 2.0
+
+    def replace(self, **changes) -> RefineSettings:
+        """These settings with ``changes`` (field names; an unknown one is a TypeError)."""
+        return dataclasses.replace(self, **changes) if changes else self
+
+
+#: the solvers' default settings (the paper's schedule, head and neck fixed, no polish).
+DEFAULT_SETTINGS = RefineSettings()
 
 
 @jax.tree_util.register_dataclass
@@ -366,7 +404,7 @@ _refine_jit = jax.jit(_refine_core, static_argnames=_STATIC)
 # --------------------------------------------------------------------------- public API
 
 
-def _prep_inputs(joints, valid, maps, rig, lambdas, part_lengths, schedule, batch_ndim):
+def _prep_inputs(joints, valid, maps, rig, lambdas, settings, batch_ndim):
     joints = jnp.asarray(joints, jnp.float32)
     if joints.ndim != batch_ndim + 2 or joints.shape[-2:] != (NUM_JOINTS, 3):
         want = "(J, 3)" if batch_ndim == 0 else "(N, J, 3)"
@@ -378,19 +416,19 @@ def _prep_inputs(joints, valid, maps, rig, lambdas, part_lengths, schedule, batc
         )
     _check_maps(maps, rig)
     lam = _check_lambdas(lambdas)
-    mu = _check_part_lengths(part_lengths)
-    sched = _check_schedule(schedule)
+    mu = _check_part_lengths(settings.part_lengths)
+    sched = _check_schedule(settings.schedule)
     return joints, valid, lam, mu, sched
 
 
-def _static(sched, config, fixed, polish_steps, polish_lr) -> dict:
+def _static(sched, settings: RefineSettings) -> dict:
     """The static (compile-time) arguments of the jitted solvers."""
     return dict(
         schedule=sched,
-        config=config,
-        fixed=tuple(fixed),
-        polish_steps=int(polish_steps),
-        polish_lr=float(polish_lr),
+        config=settings.config,
+        fixed=tuple(settings.fixed),
+        polish_steps=int(settings.polish_steps),
+        polish_lr=float(settings.polish_lr),
     )
 
 
@@ -400,13 +438,8 @@ def refine_batch(
     maps: PreparedMaps,
     rig: geometry.Rig,
     lambdas=PAPER_LAMBDAS,
-    *,
-    part_lengths=None,
-    schedule=PAPER_SCHEDULE,
-    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
-    fixed: tuple[int, ...] = FIXED_JOINTS,
-    polish_steps: int = 0,
-    polish_lr: float = 2.0,
+    settings: RefineSettings = DEFAULT_SETTINGS,
+    **changes,
 ) -> RefineResult:
     """Refines N skeletons of one frame in one jitted call (the fast path).
 
@@ -416,21 +449,16 @@ def refine_batch(
       maps: :func:`prepare_maps` of the frame.
       rig: the frame's cameras (V views matching the maps).
       lambdas: (2,) shared, or (N, 2) per skeleton, (lambda1, lambda2) >= 0.
-      part_lengths: (9,) mean part lengths mm per ``TREE_EDGES`` edge
-        (default :data:`DEFAULT_PART_LENGTHS_MM`; pass :func:`mean_part_lengths` of the
-        training data).
-      schedule: ((k, step_mm), ...) label cubes, coarse to fine.
-      config: energy settings.
-      fixed: joints kept in place (default head and neck).
-      polish_steps: Adam steps of the continuous final stage (0 = off).
-      polish_lr: Adam learning rate, mm per step.
+      settings: :class:`RefineSettings` (part lengths, schedule, energy config, fixed
+        joints, polish).
+      **changes: :class:`RefineSettings` fields replacing those of ``settings``
+        (``polish_steps=50``).
 
     Returns:
       :class:`RefineResult` with leading axis N.
     """
-    joints, valid, lam, mu, sched = _prep_inputs(
-        joints, valid, maps, rig, lambdas, part_lengths, schedule, 1
-    )
+    settings = settings.replace(**changes)
+    joints, valid, lam, mu, sched = _prep_inputs(joints, valid, maps, rig, lambdas, settings, 1)
     N = joints.shape[0]
     if lam.ndim == 1:
         lam = jnp.broadcast_to(lam, (N, 2))
@@ -445,7 +473,7 @@ def refine_batch(
         rig,
         lam,
         mu,
-        **_static(sched, config, fixed, polish_steps, polish_lr),
+        **_static(sched, settings),
     )
 
 
@@ -455,27 +483,23 @@ def refine_grid(
     maps: PreparedMaps,
     rig: geometry.Rig,
     lambda_grid,
-    *,
-    part_lengths=None,
-    schedule=PAPER_SCHEDULE,
-    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
-    fixed: tuple[int, ...] = FIXED_JOINTS,
-    polish_steps: int = 0,
-    polish_lr: float = 2.0,
+    settings: RefineSettings = DEFAULT_SETTINGS,
+    **changes,
 ) -> RefineResult:
     """Refines N skeletons for every (lambda1, lambda2) of a grid (G, 2) in one jitted call.
 
     The G x N problems are solved as one batch (equal to ``jax.vmap`` over the grid).
 
-    Returns a :class:`RefineResult` with leading axes (G, N). Keyword arguments as in
-    :func:`refine_batch`.
+    Returns a :class:`RefineResult` with leading axes (G, N). ``settings`` and ``changes``
+    as in :func:`refine_batch`.
     """
+    settings = settings.replace(**changes)
     grid = _check_lambdas(lambda_grid)
     if grid.ndim != 2:
         raise ValueError(f"refine_grid: lambda_grid must be (G, 2), got {grid.shape}")
     joints = jnp.asarray(joints, jnp.float32)
     first = grid[0] if grid.shape[0] else (0.0, 0.0)
-    _, _, _, mu, sched = _prep_inputs(joints, valid, maps, rig, first, part_lengths, schedule, 1)
+    _, _, _, mu, sched = _prep_inputs(joints, valid, maps, rig, first, settings, 1)
     return _refine_grid_jit(
         joints,
         jnp.asarray(valid, bool),
@@ -483,7 +507,7 @@ def refine_grid(
         rig,
         grid,
         mu,
-        **_static(sched, config, fixed, polish_steps, polish_lr),
+        **_static(sched, settings),
     )
 
 
@@ -513,18 +537,12 @@ def refine_prepared(
     maps: PreparedMaps,
     rig: geometry.Rig,
     lambdas=PAPER_LAMBDAS,
-    *,
-    part_lengths=None,
-    schedule=PAPER_SCHEDULE,
-    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
-    fixed: tuple[int, ...] = FIXED_JOINTS,
-    polish_steps: int = 0,
-    polish_lr: float = 2.0,
+    settings: RefineSettings = DEFAULT_SETTINGS,
+    **changes,
 ) -> RefineResult:
     """One skeleton (J, 3) with prepared maps; pure and vmappable (see :func:`refine_batch`)."""
-    joints, valid, lam, mu, sched = _prep_inputs(
-        joints, valid, maps, rig, lambdas, part_lengths, schedule, 0
-    )
+    settings = settings.replace(**changes)
+    joints, valid, lam, mu, sched = _prep_inputs(joints, valid, maps, rig, lambdas, settings, 0)
     if lam.shape != (2,):
         raise ValueError(f"refine: lambdas must be (2,) for one skeleton, got {lam.shape}")
     out = _refine_jit(
@@ -534,7 +552,7 @@ def refine_prepared(
         rig,
         lam[None],
         mu,
-        **_static(sched, config, fixed, polish_steps, polish_lr),
+        **_static(sched, settings),
     )
     return jax.tree.map(lambda x: x[0], out)
 
@@ -546,40 +564,24 @@ def refine(
     depth,
     rig: geometry.Rig,
     lambdas=PAPER_LAMBDAS,
-    *,
-    part_lengths=None,
-    schedule=PAPER_SCHEDULE,
-    config: EnergyConfig = DEFAULT_ENERGY_CONFIG,
-    fixed: tuple[int, ...] = FIXED_JOINTS,
-    polish_steps: int = 0,
-    polish_lr: float = 2.0,
+    settings: RefineSettings = DEFAULT_SETTINGS,
+    **changes,
 ) -> RefineResult:
     """Refines one skeleton from raw score maps and depth (team interface; jittable).
 
     Args:
       joints: (J, 3) room frame, mm.
       valid: (J,) bool.
-      score_maps: (V, J, h, w) detector scores in [0, 1] at ``config.stride``.
+      score_maps: (V, J, h, w) detector scores in [0, 1] at ``settings.config.stride``.
       depth: (V, H, W) depth, mm, 0 = no reading.
       rig: V cameras.
       lambdas: (2,) (lambda1, lambda2) >= 0.
-      Other arguments as in :func:`refine_batch`.
+      settings, changes: as in :func:`refine_batch`.
 
     Returns:
       :class:`RefineResult` without batch axes. For many skeletons of a frame, call
       :func:`prepare_maps` once and :func:`refine_batch`.
     """
-    maps = prepare_maps(score_maps, depth, config)
-    return refine_prepared(
-        joints,
-        valid,
-        maps,
-        rig,
-        lambdas,
-        part_lengths=part_lengths,
-        schedule=schedule,
-        config=config,
-        fixed=fixed,
-        polish_steps=polish_steps,
-        polish_lr=polish_lr,
-    )
+    settings = settings.replace(**changes)
+    maps = prepare_maps(score_maps, depth, settings.config)
+    return refine_prepared(joints, valid, maps, rig, lambdas, settings)

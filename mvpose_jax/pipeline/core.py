@@ -232,29 +232,31 @@ class Pipeline:
         energy_cfg = self.energy_config
         return lambda scores, depth: refine_mod.prepare_maps(scores, depth, energy_cfg)
 
+    def refine_settings(self) -> refine_mod.RefineSettings:
+        """The refinement's :class:`~mvpose_jax.multiview.refine.RefineSettings` of this
+        pipeline: ``config.refine``'s schedule and polish steps, the energy's reading of the
+        detector's score maps, the current part lengths."""
+        rc = self.config.refine
+        return refine_mod.RefineSettings(
+            part_lengths=self.part_lengths,
+            schedule=tuple((int(k), float(step)) for k, step in rc.schedule),
+            config=self.energy_config,
+            polish_steps=int(rc.polish_steps),
+        )
+
     def _refine_fn(self):
         """Per frame: padded skeletons (N, J, 3), valid (N, J), prepared maps, rig → refined.
 
         The maps are prepared by a program of their own (:meth:`_maps_fn`; see
         docs/pipeline.md for why the two are not one program).
         """
-        rc = self.config.refine
-        lambdas = jnp.asarray(tuple(rc.lambdas), jnp.float32)
-        schedule = tuple((int(k), float(step)) for k, step in rc.schedule)
-        energy_cfg = self.energy_config
-        polish = int(rc.polish_steps)
+        lambdas = jnp.asarray(tuple(self.config.refine.lambdas), jnp.float32)
+        settings = self.refine_settings()
 
         def refined(mu, joints, valid, maps, rig):
+            # the part lengths travel as data (set_part_lengths changes them, not the program)
             res = refine_mod.refine_batch(
-                joints,
-                valid,
-                maps,
-                rig,
-                lambdas,
-                part_lengths=mu,
-                schedule=schedule,
-                config=energy_cfg,
-                polish_steps=polish,
+                joints, valid, maps, rig, lambdas, settings.replace(part_lengths=mu)
             )
             return res.joints, res.energy, res.initial_energy
 

@@ -191,15 +191,15 @@ def test_chain_smoke(one_frame_dataset):
     V = frame.rig.num_views
     H, W = frame.rig.image_size
     n = len(rec["skeletons"])
-    assert inp["init"].shape == (n, NUM_JOINTS, 3) and inp["support"].shape == (n,)
+    assert inp.init.shape == (n, NUM_JOINTS, 3) and inp.support.shape == (n,)
     np.testing.assert_allclose(
-        inp["init"],
+        inp.init,
         np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in rec["skeletons"]]),
     )
-    assert set(inp["support"]) <= {1, 2, 3}
-    assert inp["scores"].shape[:2] == (V, NUM_JOINTS)
-    assert np.all((inp["scores"] >= 0) & (inp["scores"] <= 1))
-    ec = inp["energy_config"]
+    assert set(inp.support) <= {1, 2, 3}
+    assert inp.scores.shape[:2] == (V, NUM_JOINTS)
+    assert np.all((inp.scores >= 0) & (inp.scores <= 1))
+    ec = inp.energy_config
     assert ec.stride == pytest.approx(8.0 / chain.pipeline.scale)
     mu = R.DEFAULT_PART_LENGTHS_MM
     metrics, preds, examples, _, intervals, analysis = run_table2(
@@ -233,10 +233,10 @@ def test_chain_smoke(one_frame_dataset):
     # refined skeletons stay finite and move only the free joints
     out = examples[0]["out"]
     assert np.all(np.isfinite(out["after_opt"]))
-    iv = inp["init_valid"]
+    iv = inp.init_valid
     np.testing.assert_allclose(
         out["after_opt"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
-        inp["init"][:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
+        inp.init[:, [HEAD, NECK]][iv[:, [HEAD, NECK]]],
         atol=1e-3,
     )
 

@@ -303,6 +303,26 @@ def test_no_recompilation_between_frames(scene):
     assert R._refine_jit._cache_size() == size
 
 
+def test_settings_travel_as_one_value(scene):
+    # RefineSettings passed whole gives the keywords' result from the same compiled
+    # program; changes on top replace its fields; new part lengths (data) do not recompile.
+    sc, maps, mu = scene
+    xb, vb = _batch(sc.people)
+    a = R.refine_batch(xb, vb, maps, sc.rig, part_lengths=mu, schedule=SMALL)
+    size = R._refine_jit._cache_size()
+    settings = R.RefineSettings(part_lengths=mu, schedule=SMALL)
+    b = R.refine_batch(xb, vb, maps, sc.rig, R.PAPER_LAMBDAS, settings)
+    c = R.refine_batch(xb, vb, maps, sc.rig, R.PAPER_LAMBDAS, R.DEFAULT_SETTINGS, **vars(settings))
+    d = R.refine_batch(xb, vb, maps, sc.rig, R.PAPER_LAMBDAS, settings.replace(part_lengths=mu + 1))
+    assert R._refine_jit._cache_size() == size
+    for other in (b, c):
+        np.testing.assert_array_equal(np.asarray(a.joints), np.asarray(other.joints))
+    assert np.asarray(d.energy).shape == np.asarray(a.energy).shape
+    assert settings.replace() is settings and R.DEFAULT_SETTINGS.schedule == R.PAPER_SCHEDULE
+    with pytest.raises(TypeError):
+        R.refine_batch(xb, vb, maps, sc.rig, part_length=mu)
+
+
 # ------------------------------------------------------------------ missing data, bad input
 
 
