@@ -4,10 +4,12 @@
   :func:`open_dataset`, :func:`load_frame`.
 * :mod:`~mvpose_jax.pipeline.core` — :class:`Pipeline` (detector → pictorial structures →
   prior → fusion → refinement) and :func:`score_map_energy_config`.
-* :mod:`~mvpose_jax.pipeline.results` — :func:`run_dataset` / :func:`run_batch` (durable,
-  resumable; :class:`FramesFailedError` when no frame has a result), the result files
-  (:func:`export_predictions`) and their scores where the dataset has truth
-  (:func:`evaluate_records`, :func:`format_report`).
+* :mod:`~mvpose_jax.pipeline.runner` — :func:`run_dataset` / :func:`run_batch` (durable,
+  resumable; :class:`FramesFailedError` when no frame has a result), :class:`ResultsWriter`,
+  :func:`collect_results`.
+* :mod:`~mvpose_jax.pipeline.results` — the result files (:func:`export_predictions`) and
+  their scores where the dataset has truth (:func:`evaluate_records`; :func:`format_report`
+  in :mod:`~mvpose_jax.pipeline.report`).
 * :mod:`~mvpose_jax.pipeline.assets` — model paths (:func:`resolve_asset`) and what a
   shipped prior was fitted with (:func:`prior_model_mismatch`).
 * :mod:`~mvpose_jax.pipeline.training` — :func:`fit_prior` and :func:`gt_part_lengths` from
@@ -27,19 +29,21 @@ from mvpose_jax.pipeline.frames import FrameInput, check_frame, load_frame, open
 from mvpose_jax.pipeline.report import failure_line, format_change, format_report
 from mvpose_jax.pipeline.results import (
     ERRORS_NAME,
+    evaluate_records,
+    export_predictions,
+    truth_present,
+)
+from mvpose_jax.pipeline.runner import (
     RESULTS_NAME,
     FramesFailedError,
     ResultsWriter,
     RunSummary,
     collect_results,
-    evaluate_records,
-    export_predictions,
     latest_records,
     read_results,
     results_path,
     run_batch,
     run_dataset,
-    truth_present,
 )
 from mvpose_jax.pipeline.training import fit_prior, gt_part_lengths, prior_training_set
 
