@@ -29,8 +29,8 @@ __all__ = [
     "rig_from_specs",
 ]
 
-COLOR_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-DEPTH_EXTENSIONS = (".png", ".tif", ".tiff", ".npy")
+_COLOR_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+_DEPTH_EXTENSIONS = (".png", ".tif", ".tiff", ".npy")
 _MAX_DEPTH_MM = np.iinfo(np.uint16).max
 
 
@@ -96,8 +96,8 @@ def list_recording(images: str | Path, names: Sequence[str]) -> list[list[tuple[
             raise FileNotFoundError(
                 f"camera {name!r} of the camera file has no folder {cam} (folders there: {present})"
             )
-        color = _files(cam / "color", COLOR_EXTENSIONS, "colour")
-        depth = _files(cam / "depth", DEPTH_EXTENSIONS, "depth")
+        color = _files(cam / "color", _COLOR_EXTENSIONS, "colour")
+        depth = _files(cam / "depth", _DEPTH_EXTENSIONS, "depth")
         if len(color) != len(depth):
             raise ValueError(
                 f"camera {name!r}: {len(color)} colour images in {cam / 'color'} but "

@@ -37,7 +37,7 @@ def pixel_to_cell(uv, scale: float = 1.0) -> np.ndarray:
     return (uv * float(scale) - CELL_OFFSET) / OUTPUT_STRIDE
 
 
-def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
+def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     """Network-input size (rounded to the nearest pixel) of an image resized by ``scale``."""
     if not scale > 0:
         raise ValueError(f"scale must be > 0, got {scale}")
@@ -51,7 +51,7 @@ def normalize_color(color: np.ndarray) -> np.ndarray:
 
 #: depth normalisations: "metres" (``mm / 1000``) or "centred" (metres minus the median of
 #: the view's valid readings, which removes the camera's distance to the scene).
-DEPTH_NORMS = ("metres", "centred")
+_DEPTH_NORMS = ("metres", "centred")
 
 
 def reference_depth(depth: np.ndarray) -> float:
@@ -71,8 +71,8 @@ def normalize_depth(depth: np.ndarray, norm: str = "metres", ref_mm=None) -> np.
         or an array broadcasting against ``depth``; computed from ``depth`` when None (one
         image).
     """
-    if norm not in DEPTH_NORMS:
-        raise ValueError(f"normalize_depth: norm must be one of {DEPTH_NORMS}, got {norm!r}")
+    if norm not in _DEPTH_NORMS:
+        raise ValueError(f"normalize_depth: norm must be one of {_DEPTH_NORMS}, got {norm!r}")
     d = np.asarray(depth, np.float32)
     if norm == "metres":
         return (d * DEPTH_SCALE)[..., None]
@@ -111,7 +111,7 @@ def prepare_inputs(
       scale: resize factor (the paper trains and tests at 0.85); colour uses area/linear
         interpolation, depth nearest-neighbour so missing readings never blend with valid
         ones.
-      depth_norm: :data:`DEPTH_NORMS` (the detector's ``config.data.depth_norm``; use
+      depth_norm: :data:`_DEPTH_NORMS` (the detector's ``config.data.depth_norm``; use
         :func:`inputs_for` to take every setting from a detector's config).
 
     Returns:
@@ -143,7 +143,7 @@ def prepare_inputs(
             )
         size = d.shape[1:3]
         parts.append(d)
-    h, w = scaled_size(size[0], size[1], scale)
+    h, w = _scaled_size(size[0], size[1], scale)
     out = []
     for b in range(parts[0].shape[0]):
         chans = []

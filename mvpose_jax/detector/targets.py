@@ -13,7 +13,7 @@ from mvpose_jax.detector.model import OUTPUT_STRIDE
 LOCREF_STDEV = 7.2801
 
 
-def cell_centers(h: int, w: int) -> jax.Array:
+def _cell_centers(h: int, w: int) -> jax.Array:
     """(h, w, 2) network-input pixel (u, v) of every cell centre."""
     r = jnp.arange(h, dtype=jnp.float32) * OUTPUT_STRIDE + CELL_OFFSET
     c = jnp.arange(w, dtype=jnp.float32) * OUTPUT_STRIDE + CELL_OFFSET
@@ -37,7 +37,7 @@ def make_targets(keypoints: jax.Array, out_hw: tuple[int, int], radius: float = 
     if keypoints.ndim != 3 or keypoints.shape[-1] != 3:
         raise ValueError(f"make_targets: keypoints must be (P, J, 3), got {keypoints.shape}")
     h, w = out_hw
-    centers = cell_centers(h, w)  # (h, w, 2)
+    centers = _cell_centers(h, w)  # (h, w, 2)
     kp = keypoints.astype(jnp.float32)
     diff = kp[None, None, :, :, :2] - centers[:, :, None, None, :]  # (h, w, P, J, 2)
     d2 = jnp.sum(diff**2, -1)

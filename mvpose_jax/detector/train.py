@@ -234,7 +234,7 @@ def image_logits(
     return np.concatenate(out)
 
 
-def evaluate_pck(
+def _evaluate_pck(
     graphdef_eval,
     params,
     batch_stats,
@@ -345,7 +345,7 @@ def train(
 
 def _validate(graphdef, state, val_data: DetectorData, config) -> dict:
     """Per-part peak PCK of the current state on the validation images (eval mode)."""
-    return evaluate_pck(
+    return _evaluate_pck(
         _eval_graphdef(graphdef, state),
         state["params"],
         state["batch_stats"],
@@ -398,7 +398,7 @@ def read_metrics(workdir) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def split_frames(days, val_days, val_fraction: float) -> tuple[list[int], list[int]]:
+def _split_frames(days, val_days, val_fraction: float) -> tuple[list[int], list[int]]:
     """(train indices, validation indices) of frames given each frame's recording day: by
     day, or by a final fraction when the dataset has a single day. ``val_days`` may use -1
     for the last day."""
@@ -483,7 +483,7 @@ def _load_splits(config):
         )
     ds = load_mvor(config.data.annotations, root=config.data.root or None)
     days = [ds.day_of(f) for f in ds.frame_ids]
-    tr, va = split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
+    tr, va = _split_frames(days, tuple(config.data.val_days), config.data.val_fraction)
     if max_frames > 0:
         tr = tr[:max_frames]
         va = va[: max(1, max_frames // 2)]
@@ -494,7 +494,7 @@ def _load_splits(config):
     )
 
 
-def initial_model(config):
+def _initial_model(config):
     """The model a fresh run starts from: ``model.init_from`` (a weights-only export, same
     architecture) or ``model.init_torchvision`` weights, else None (random init)."""
     if config.model.get("init_from", ""):
@@ -506,7 +506,7 @@ def initial_model(config):
     return None
 
 
-def calibrate_export(config, workdir, val_data: DetectorData) -> dict:
+def _calibrate_export(config, workdir, val_data: DetectorData) -> dict:
     """Fits the score calibration on the validation images and rewrites the export with it.
 
     Returns:
@@ -550,7 +550,7 @@ def train_and_evaluate(
     Data: see :func:`_load_splits` (``data.corpus`` or ``data.annotations``). Starts from
     ``model.init_from`` / ``model.init_torchvision`` when set (ignored when resuming),
     trains with :func:`train`, and, once the run reaches ``train.steps``, fits the score
-    calibration on the validation images (:func:`calibrate_export`). Writes
+    calibration on the validation images (:func:`_calibrate_export`). Writes
     ``<workdir>/metrics.json`` (validation per-part peak PCK, calibration, last training
     metrics, config).
     """
@@ -567,7 +567,7 @@ def train_and_evaluate(
         train_data,
         val_data,
         stop_at_step=stop_at_step,
-        init_model=initial_model(config),
+        init_model=_initial_model(config),
         progress=progress,
     )
     result = {
@@ -580,6 +580,6 @@ def train_and_evaluate(
         "config": config_to_dict(config),
     }
     if out["step"] == int(config.train.steps):
-        result["calibration"] = calibrate_export(config, workdir, val_data)
+        result["calibration"] = _calibrate_export(config, workdir, val_data)
     write_json(pathlib.Path(workdir, "metrics.json"), result, indent=2)
     return result

@@ -25,7 +25,7 @@ __all__ = [
 ]
 
 #: how the ground-truth person a detection takes is chosen among those within reach.
-CLOSEST = ("mean", "max")
+_CLOSEST = ("mean", "max")
 
 
 def match_detections3d(
@@ -58,8 +58,8 @@ def match_detections3d(
       (order: detection indices in ranking order, tp: (N,) bool in ranking order,
       num_gt: people with a head and a neck, num_gt_ignored: people without).
     """
-    if closest not in CLOSEST:
-        raise ValueError(f"match_detections3d: closest must be one of {CLOSEST}, got {closest!r}")
+    if closest not in _CLOSEST:
+        raise ValueError(f"match_detections3d: closest must be one of {_CLOSEST}, got {closest!r}")
     usable, num_gt, ignored = [], 0, 0
     for gj, gv in truth:
         gv = np.asarray(gv, bool)

@@ -25,7 +25,7 @@ __all__ = [
     "prepare_maps",
 ]
 
-NUM_EDGES = len(TREE_EDGES)
+_NUM_EDGES = len(TREE_EDGES)
 #: the paper's weights (λ1, λ2) of the depth and the pairwise terms in Eq. (2).
 PAPER_LAMBDAS: tuple[float, float] = (2.0, 0.5)
 
@@ -131,9 +131,9 @@ def _check_part_lengths(part_lengths) -> jax.Array:
     if part_lengths is None:
         part_lengths = DEFAULT_PART_LENGTHS_MM
     mu = jnp.asarray(part_lengths, jnp.float32)
-    if mu.shape != (NUM_EDGES,):
+    if mu.shape != (_NUM_EDGES,):
         raise ValueError(
-            f"refine: part_lengths must have shape ({NUM_EDGES},) (one per "
+            f"refine: part_lengths must have shape ({_NUM_EDGES},) (one per "
             f"skeleton.TREE_EDGES edge), got {mu.shape}"
         )
     if _is_concrete(part_lengths) and _is_concrete(mu):
@@ -205,7 +205,7 @@ def mean_part_lengths(data, valid=None) -> np.ndarray:
         joints = np.stack([np.asarray(p.keypoints, np.float64) for p in people])
         ok = np.stack([np.asarray(p.visibility) > 0 for p in people])
         ok &= np.all(np.isfinite(joints), -1)
-    out = np.zeros(NUM_EDGES, np.float32)
+    out = np.zeros(_NUM_EDGES, np.float32)
     for e, (i, j) in enumerate(TREE_EDGES):
         both = ok[:, i] & ok[:, j]
         if not np.any(both):

@@ -10,7 +10,7 @@ import numpy as np
 from mvpose_jax.skeleton import FLIP_PERM, HEAD, JOINT_NAMES, LSHO, NECK, NUM_JOINTS, RSHO
 
 #: a skeleton whose valid coordinates are all smaller than this (in magnitude) is in metres.
-METRES_SUSPECT_MM = 10.0
+_METRES_SUSPECT_MM = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,9 +112,9 @@ def _check_skeleton(s, v: int, i: int):
             f"{where}: non-finite coordinates on valid joints {names}; mark "
             "missing joints invalid instead"
         )
-    if np.any(valid) and np.max(np.abs(joints[valid])) < METRES_SUSPECT_MM:
+    if np.any(valid) and np.max(np.abs(joints[valid])) < _METRES_SUSPECT_MM:
         raise ValueError(
-            f"{where}: all valid coordinates are within {METRES_SUSPECT_MM:g} of the origin "
+            f"{where}: all valid coordinates are within {_METRES_SUSPECT_MM:g} of the origin "
             f"(max |x| = {np.max(np.abs(joints[valid])):.3g}); these look like metres, but "
             "fuse expects room-frame millimetres"
         )
@@ -142,7 +142,7 @@ def _check_settings(threshold_mm, room_bounds_mm) -> tuple[float, np.ndarray | N
     threshold_mm = float(threshold_mm)
     if not np.isfinite(threshold_mm) or threshold_mm <= 0:
         raise ValueError(f"fuse: threshold_mm must be finite and > 0, got {threshold_mm}")
-    if threshold_mm < METRES_SUSPECT_MM:
+    if threshold_mm < _METRES_SUSPECT_MM:
         raise ValueError(
             f"fuse: threshold_mm={threshold_mm:g} looks like metres; the "
             "threshold is in millimetres (the paper's T_s is 300 mm)"

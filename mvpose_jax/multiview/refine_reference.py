@@ -6,7 +6,7 @@ import numpy as np
 
 from mvpose_jax.skeleton import HEAD, LSHO, NECK, NUM_JOINTS, PARENTS, RSHO, TREE_EDGES
 
-EDGE_OF_CHILD = {c: e for e, (_, c) in enumerate(TREE_EDGES)}
+_EDGE_OF_CHILD = {c: e for e, (_, c) in enumerate(TREE_EDGES)}
 
 
 def _rig_arrays(rig):
@@ -39,7 +39,7 @@ def _bilinear_np(img, x, y):
     return vals, wts
 
 
-def unary_np(points, joint, conf, depth, rig_arr, cfg):
+def _unary_np(points, joint, conf, depth, rig_arr, cfg):
     """(conf_cost (M,), depth_cost (M,)) of joint ``joint`` at room points (M, 3) mm."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
     cc = np.zeros(len(points))
@@ -93,7 +93,7 @@ def energy_np(joints, conf, depth, rig, lambdas, mu, cfg) -> float:
     depth = np.asarray(depth, np.float64)
     e = 0.0
     for j in range(NUM_JOINTS):
-        cc, dc = unary_np(X[j][None], j, conf, depth, ra, cfg)
+        cc, dc = _unary_np(X[j][None], j, conf, depth, ra, cfg)
         e += lambdas[0] * cc[0] + lambdas[1] * dc[0]
     for m, (p, c) in enumerate(TREE_EDGES):
         e += abs(np.linalg.norm(X[p] - X[c]) - mu[m]) * 1e-3
@@ -123,7 +123,7 @@ def cube(k, step):
     return (g.reshape(-1, 3) - (k - 1) / 2.0) * step
 
 
-def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK)):
+def _stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK)):
     """One exact stage by min-sum over the tree; returns (new X (J, 3), min energy)."""
     ra = _rig_arrays(rig)
     disp = cube(k, step)
@@ -131,7 +131,7 @@ def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK))
     unary = []
     for j in range(NUM_JOINTS):
         s = X[j][None] if j in fixed else X[j][None] + disp
-        cc, dc = unary_np(s, j, conf, depth, ra, cfg)
+        cc, dc = _unary_np(s, j, conf, depth, ra, cfg)
         states.append(s)
         unary.append(lambdas[0] * cc + lambdas[1] * dc)
     # Children lists and an order with children before parents.
@@ -154,7 +154,7 @@ def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK))
             continue
         p = PARENTS[j]
         dist = np.linalg.norm(states[p][:, None, :] - states[j][None, :, :], axis=-1)
-        pair = np.abs(dist - mu[EDGE_OF_CHILD[j]]) * 1e-3  # (Lp, Lc)
+        pair = np.abs(dist - mu[_EDGE_OF_CHILD[j]]) * 1e-3  # (Lp, Lc)
         cand = pair + total[j][None, :]
         best_child[j] = np.argmin(cand, axis=1)
         total[p] = total[p] + cand.min(axis=1)
@@ -197,6 +197,6 @@ def refine_np(joints, valid, conf, depth, rig, lambdas, mu, schedule, cfg, fixed
         return X, [e0] * len(schedule)
     energies = []
     for k, step in schedule:
-        X, e = stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed)
+        X, e = _stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed)
         energies.append(e)
     return X, energies

@@ -11,7 +11,7 @@ from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import NUM_JOINTS
 
 #: a standing upper body (room frame, mm, facing +y), joint order of skeleton.JOINT_NAMES.
-TEMPLATE_MM = np.array(
+_TEMPLATE_MM = np.array(
     [
         [0.0, 0.0, 1700.0],  # head
         [0.0, 0.0, 1480.0],  # neck
@@ -37,7 +37,7 @@ class ToyScene:
     depth: np.ndarray
 
 
-def toy_rig(width: int = 640, height: int = 480, focal: float = 525.0) -> geometry.Rig:
+def _toy_rig(width: int = 640, height: int = 480, focal: float = 525.0) -> geometry.Rig:
     """Three cameras at 2.8 m height around the room centre, looking at (0, 0, 1.1 m)."""
     eyes = [(-2500.0, -2500.0, 2800.0), (2500.0, -2500.0, 2800.0), (0.0, 3200.0, 2800.0)]
     cams = [
@@ -53,7 +53,7 @@ def toy_rig(width: int = 640, height: int = 480, focal: float = 525.0) -> geomet
     return geometry.make_rig(cams)
 
 
-def toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) -> np.ndarray:
+def _toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) -> np.ndarray:
     """(P, J, 3) template skeletons rotated about z and placed in a 3 m x 3 m area.
 
     Necks are at least ``min_separation_mm`` apart (rejection sampling).
@@ -75,11 +75,11 @@ def toy_people(num_people: int, seed: int, min_separation_mm: float = 1000.0) ->
             )
         placed.append(t)
         jitter = rng.normal(0, 20.0, (NUM_JOINTS, 3))
-        out.append(TEMPLATE_MM @ R.T + t + jitter)
+        out.append(_TEMPLATE_MM @ R.T + t + jitter)
     return np.stack(out) if out else np.zeros((0, NUM_JOINTS, 3))
 
 
-def render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0) -> np.ndarray:
+def _render_depth(rig: geometry.Rig, people: np.ndarray, radius_mm: float = 80.0) -> np.ndarray:
     """(V, H, W) uint16 mm: spheres at the joints, the floor z = 0 and walls at |x|, |y| = 4 m."""
     H, W = rig.image_size
     vv, uu = np.meshgrid(
@@ -143,6 +143,6 @@ def make_toy_scene(
     num_people: int = 2, seed: int = 0, width: int = 640, height: int = 480, stride: int = 8
 ) -> ToyScene:
     """A whole :class:`ToyScene` (deterministic for a seed)."""
-    rig = toy_rig(width, height, focal=525.0 * width / 640)
-    people = toy_people(num_people, seed)
-    return ToyScene(rig, people, render_scores(rig, people, stride), render_depth(rig, people))
+    rig = _toy_rig(width, height, focal=525.0 * width / 640)
+    people = _toy_people(num_people, seed)
+    return ToyScene(rig, people, render_scores(rig, people, stride), _render_depth(rig, people))

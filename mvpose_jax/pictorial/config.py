@@ -7,7 +7,7 @@ from collections.abc import Mapping
 
 from mvpose_jax.detector.inputs import CELL_OFFSET
 
-MODES = ("3dps", "2dps", "argmax")
+_MODES = ("3dps", "2dps", "argmax")
 DECODINGS = ("nms", "exclusive")
 
 
@@ -96,8 +96,8 @@ class PSConfig:
     score_eps: float = 1e-4
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"PSConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"PSConfig.mode must be one of {_MODES}, got {self.mode!r}")
         if self.decoding not in DECODINGS:
             raise ValueError(f"PSConfig.decoding must be one of {DECODINGS}, got {self.decoding!r}")
         for name in (

@@ -296,7 +296,7 @@ def _detect_views_impl(
 _detect_views_jit = jax.jit(_detect_views_impl, static_argnames=("config", "batching"))
 
 
-def resolve_config(params: PSParams, config) -> PSConfig:
+def _resolve_config(params: PSParams, config) -> PSConfig:
     """The config to run ``params`` with: theirs, or an override of inference settings."""
     if not isinstance(params, PSParams):
         raise ValueError(f"params must be PSParams, got {type(params).__name__}")
@@ -325,7 +325,7 @@ def _host(x):
     return x
 
 
-def check_inputs(
+def _check_inputs(
     params: PSParams, scores, depth, camera: geometry.Camera, config: PSConfig, *, batched: bool
 ) -> None:
     """Raises ValueError for inputs inference cannot interpret (see :func:`detect`)."""
@@ -403,9 +403,9 @@ def detect(
       ValueError: untrained parameters, a config of another structure, scores/depth of
         incompatible sizes, NaN or out-of-range scores, negative depth.
     """
-    config = resolve_config(params, config)
+    config = _resolve_config(params, config)
     scores, depth = _host(scores), _host(depth)
-    check_inputs(params, scores, depth, camera, config, batched=False)
+    _check_inputs(params, scores, depth, camera, config, batched=False)
     return _detect_jit(params, scores, depth, camera, config=config)
 
 
@@ -430,11 +430,11 @@ def detect_views(
     Returns:
       :class:`Skeletons2D` with a leading V axis (V = 0 gives empty arrays).
     """
-    config = resolve_config(params, config)
+    config = _resolve_config(params, config)
     if isinstance(cameras, geometry.Rig):
         cameras = cameras.cameras
     scores, depth = _host(scores), _host(depth)
-    check_inputs(params, scores, depth, cameras, config, batched=True)
+    _check_inputs(params, scores, depth, cameras, config, batched=True)
     v = scores.shape[0]
     if cameras.focal.shape[0] != v:
         raise ValueError(f"{v} views of scores but {cameras.focal.shape[0]} cameras")

@@ -16,7 +16,7 @@ from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
 
 NUM_FEATURES = 5
 #: names of the learned arrays of :class:`PSParams` (the rest are training statistics).
-WEIGHT_FIELDS = ("alpha", "w", "b_node", "b_edge")
+_WEIGHT_FIELDS = ("alpha", "w", "b_node", "b_edge")
 _SAFE_PARENTS = np.where(PARENTS < 0, ROOT, PARENTS).astype(np.int32)
 _EDGE_MASK = (PARENTS >= 0).astype(np.float32)
 
@@ -56,7 +56,7 @@ class PSParams:
         return int(self.b_node.shape[1])
 
     def weights(self) -> dict:
-        return {k: getattr(self, k) for k in WEIGHT_FIELDS}
+        return {k: getattr(self, k) for k in _WEIGHT_FIELDS}
 
     def with_weights(self, weights: dict, *, trained: bool | None = None) -> PSParams:
         kw = dict(weights)
@@ -131,7 +131,7 @@ def appearance(score: jax.Array, config: PSConfig) -> jax.Array:
     return jnp.log(s) - jnp.log1p(-s)
 
 
-def edge_features(params: PSParams, cand: Candidates, config: PSConfig) -> jax.Array:
+def _edge_features(params: PSParams, cand: Candidates, config: PSConfig) -> jax.Array:
     """psi for every edge and state pair: (J, K_parent, K_child, m_child, 5).
 
     The root's row is meaningless (the caller zeroes its scores).
@@ -171,7 +171,7 @@ def potentials(params: PSParams, cand: Candidates, config: PSConfig):
     unaries = (params.alpha[:, None, None] * phi[:, :, None] + params.b_node[:, None, :]).reshape(
         nj, k * m
     )
-    psi = edge_features(params, cand, config)  # (J, Kp, Kc, mc, 5)
+    psi = _edge_features(params, cand, config)  # (J, Kp, Kc, mc, 5)
     e = jnp.einsum("jpcuf,jtuf->jptcu", psi, params.w)  # (J, Kp, mp, Kc, mc)
     e = e + params.b_edge[:, None, :, None, :]
     e = e * jnp.asarray(_EDGE_MASK)[:, None, None, None, None]

@@ -145,7 +145,7 @@ def potentials(params, cand: dict, config: PSConfig):
     return unaries, pairwise, mask
 
 
-def max_product(unaries, pairwise, mask):
+def _max_product(unaries, pairwise, mask):
     """Root max-marginals (S,) and argmax tables (J, S) by a bottom-up loop over nodes."""
     belief = np.where(mask, unaries, -np.inf)
     argmax = np.zeros(belief.shape, np.int64)
@@ -171,7 +171,7 @@ def _decoded(cand, config, unaries, pairwise, mask):
         free = np.asarray(cand["valid"], bool).copy()
         out = []
         for _ in range(config.max_people):
-            root_scores, argmax = max_product(unaries, pairwise, mask & np.repeat(free, m, 1))
+            root_scores, argmax = _max_product(unaries, pairwise, mask & np.repeat(free, m, 1))
             best = int(np.argmax(root_scores))
             val = root_scores[best]
             if not (np.isfinite(val) and val > config.threshold):
@@ -180,7 +180,7 @@ def _decoded(cand, config, unaries, pairwise, mask):
             free[np.arange(NUM_JOINTS), states // m] = False
             out.append((float(val), states))
         return out
-    root_scores, argmax = max_product(unaries, pairwise, mask)
+    root_scores, argmax = _max_product(unaries, pairwise, mask)
     r = min(config.num_roots, len(root_scores))
     order = np.argsort(-root_scores, kind="stable")[:r]
     return [

@@ -20,8 +20,8 @@ from mvpose_jax.prior.features import (
 
 #: types outside skops' built-in safe set that a saved prior may contain.
 TRUSTED_TYPES: tuple[str, ...] = ("sklearn.tree._tree.Tree",)
-FORMAT = "mvpose_jax.prior.AutoContextForest"
-FORMAT_VERSION = 1
+_FORMAT = "mvpose_jax.prior.AutoContextForest"
+_FORMAT_VERSION = 1
 
 
 def _seed_for(seed: int, layer: int, fold: int) -> int:
@@ -342,8 +342,8 @@ class AutoContextForest:
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
+            "format": _FORMAT,
+            "format_version": _FORMAT_VERSION,
             "hyperparameters": self.hyperparameters(),
             "feature_layout": self.feature_layout(),
         }
@@ -381,10 +381,10 @@ class AutoContextForest:
         if not side.is_file():
             raise ValueError(f"AutoContextForest.load: missing sidecar {side} (feature layout)")
         meta = json.loads(side.read_text())
-        if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        if meta.get("format") != _FORMAT or meta.get("format_version") != _FORMAT_VERSION:
             raise ValueError(
-                f"AutoContextForest.load: {side} is not a {FORMAT} v"
-                f"{FORMAT_VERSION} sidecar (got {meta.get('format')!r} v"
+                f"AutoContextForest.load: {side} is not a {_FORMAT} v"
+                f"{_FORMAT_VERSION} sidecar (got {meta.get('format')!r} v"
                 f"{meta.get('format_version')!r})"
             )
         layout = meta["feature_layout"]

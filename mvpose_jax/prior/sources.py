@@ -66,7 +66,7 @@ class FrameSkeletons:
     world_from_ref: np.ndarray
 
 
-def rig_arrays(rig):
+def _rig_arrays(rig):
     """(focal (V, 2), principal (V, 2), world_from_cam (V, 4, 4)) of a rig, float64."""
     focal = np.asarray(rig.cameras.focal, np.float64)
     principal = np.asarray(rig.cameras.principal, np.float64)
@@ -111,7 +111,7 @@ def backproject_to_room(uv, depth_mm, focal, principal, world_from_cam):
     return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
 
 
-def view_targets(persons):
+def _view_targets(persons):
     """Ground-truth keypoints (M, J, 3) and boxes (M, 4) of the clinicians of a view."""
     people = [p for p in persons if not p.only_bbox and p.role != "patient"]
     if not people:
@@ -170,7 +170,7 @@ def _spurious_skeletons(kps, boxes, hw, rng: np.random.Generator, noise) -> list
     return out
 
 
-def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) -> tuple:
+def _noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) -> tuple:
     """The ``gt_noisy`` detections of one view in pixels.
 
     Args:
@@ -187,7 +187,7 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
       uv (N, J, 2), placed (N, J) bool, scores (N,), spurious (N,) bool.
     """
     h, w = hw
-    kps, boxes = view_targets(persons)
+    kps, boxes = _view_targets(persons)
     uvs, placed, scores, spurious = [], [], [], []
     for kp, box in zip(kps, boxes):
         if rng.random() < noise.p_missed:
@@ -228,7 +228,7 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
     return uv, np.stack(placed) & inside, np.array(scores, np.float64), np.array(spurious)
 
 
-def room_ground_truth(frame):
+def _room_ground_truth(frame):
     """(P, J, 3) room-frame 3D truth (zeros where invalid), (P, J) validity and the frame's
     world_from_ref (4, 4)."""
     wfr = np.asarray(frame.rig.world_from_ref, np.float64)
@@ -244,7 +244,7 @@ def _view_result(v, image_id, uv, placed, depth_mm, scores, spurious, persons, a
     valid = placed & (depth_mm > 0)
     room = backproject_to_room(uv, depth_mm, focal[v], principal[v], world_from_cam[v])
     room = np.where(valid[..., None], room, 0.0)
-    kps, boxes = view_targets(persons)
+    kps, boxes = _view_targets(persons)
     labels = label_skeletons(uv, placed, kps, boxes, thresh=thresh)
     return ViewSkeletons(v, int(image_id), uv, placed, room, valid, scores, labels, spurious)
 
@@ -258,11 +258,11 @@ def gt_noisy_frame(
             f"gt_noisy: frame {frame.frame_id} has no depth images; load the "
             "dataset with its image root"
         )
-    arrays = rig_arrays(frame.rig)
+    arrays = _rig_arrays(frame.rig)
     views = []
     for v in range(frame.num_views):
         depth = np.asarray(frame.depth[v])
-        uv, placed, scores, spurious = noisy_view_skeletons(
+        uv, placed, scores, spurious = _noisy_view_skeletons(
             frame.persons2d[v], depth, depth.shape, rng, noise
         )
         d = depth_at_pixels(depth, uv, depth_window) * placed
@@ -280,7 +280,7 @@ def gt_noisy_frame(
                 label_thresh,
             )
         )
-    gt, gv, wfr = room_ground_truth(frame)
+    gt, gv, wfr = _room_ground_truth(frame)
     return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
 
 
@@ -322,7 +322,7 @@ class PictorialSource:
         sk = jax.device_get(
             pictorial.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
         )
-        arrays = rig_arrays(frame.rig)
+        arrays = _rig_arrays(frame.rig)
         focal, principal, world_from_cam = arrays
         views = []
         for v in range(frame.num_views):
@@ -333,7 +333,7 @@ class PictorialSource:
             room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
             h, w = frame.depth.shape[1:]
             placed = in_image_bounds(uv[..., 0], uv[..., 1], w, h)
-            kps, boxes = view_targets(frame.persons2d[v])
+            kps, boxes = _view_targets(frame.persons2d[v])
             views.append(
                 ViewSkeletons(
                     v,
@@ -347,7 +347,7 @@ class PictorialSource:
                     np.zeros(int(keep.sum()), bool),
                 )
             )
-        gt, gv, wfr = room_ground_truth(frame)
+        gt, gv, wfr = _room_ground_truth(frame)
         return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
 
 

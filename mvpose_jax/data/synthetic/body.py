@@ -69,7 +69,7 @@ def _unit(v, fallback=_UP):
     return v / n if n > 1e-9 else np.asarray(fallback, np.float64)
 
 
-def body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(forward, left, trunk_up) unit vectors of a skeleton (10, 3), room frame."""
     hip_c = (joints[LHIP] + joints[RHIP]) / 2
     sho_c = (joints[LSHO] + joints[RSHO]) / 2
@@ -236,7 +236,7 @@ def generate_legs(joints: np.ndarray, floor_z: float, height: float | None = Non
     are higher.
     """
     h = estimate_height(joints) if height is None else height
-    forward, left, _ = body_frame(joints)
+    forward, left, _ = _body_frame(joints)
     fwd = _unit(forward - np.dot(forward, _UP) * _UP, [1.0, 0, 0])
     lat = _unit(cross3(_UP, fwd))
     thigh, shin, ankle_h = 0.245 * h, 0.246 * h, 0.039 * h
@@ -263,7 +263,7 @@ def _two_bone(root, end, l1, l2, bend_dir):
     return root + axis * a + perp * r, end
 
 
-def head_geometry(joints: np.ndarray, height: float):
+def _head_geometry(joints: np.ndarray, height: float):
     """(centre (3,), rotation (3, 3), radii (3,)) of the head ellipsoid.
 
     As in MVOR, the head keypoint sits about 0.06 H above the neck (H the body height),
@@ -271,7 +271,7 @@ def head_geometry(joints: np.ndarray, height: float):
     neck → head direction, and its top is the "head top" point written as the 12th 3D
     keypoint (:func:`extra_points`).
     """
-    forward, left, up = body_frame(joints)
+    forward, left, up = _body_frame(joints)
     hd = _unit(joints[HEAD] - joints[NECK], up)
     fwd = _unit(forward - np.dot(forward, hd) * hd, cross3(left, hd))
     lat = cross3(hd, fwd)
@@ -284,7 +284,7 @@ def head_geometry(joints: np.ndarray, height: float):
 def extra_points(joints: np.ndarray, height: float | None = None) -> np.ndarray:
     """The two extra 3D keypoints written after the 10 joints: (hip centre, head top), (2, 3)."""
     h = estimate_height(joints) if height is None else height
-    centre, rot, radii = head_geometry(joints, h)
+    centre, rot, radii = _head_geometry(joints, h)
     return np.stack([(joints[LHIP] + joints[RHIP]) / 2, centre + rot[:, 2] * radii[2]])
 
 
@@ -333,7 +333,7 @@ def build_body(
         raise ValueError(f"build_body: legs must be finite (4, 3), got {legs.shape}")
     ap = appearance
     tex = (ap.texture_amp, 60.0)
-    _, left, up = body_frame(j)
+    _, left, up = _body_frame(j)
     lat = _unit(left - np.dot(left, up) * up)
     frame = _Trunk(
         h=h,
@@ -381,7 +381,7 @@ def _part(d: dict, part: str, color, texture, ir: float = 0.0) -> dict:
 def _head_items(j, b: _Trunk, ap: Appearance, tex) -> list[dict]:
     """Head, cap, optional mask and neck."""
     h, up = b.h, b.up
-    hc, hrot, hr = head_geometry(j, h)
+    hc, hrot, hr = _head_geometry(j, h)
     items = [_part(ellipsoid(hc, hrot, hr), "head", ap.skin, (0.03, 40.0))]
     cap_c = hc + hrot[:, 2] * 0.3 * hr[2] - hrot[:, 1] * 0.05 * hr[1]
     items.append(

@@ -22,9 +22,9 @@ from mvpose_jax.geometry import Rig
 __all__ = ["GBuffer", "build_pairs", "cast", "cast_inputs", "check_rig_for_room"]
 
 #: depth quantum of packed keys: 1/Z_SCALE mm.
-Z_SCALE = 16.0
+_Z_SCALE = 16.0
 #: the farthest depth a key can hold, mm.
-MAX_DEPTH_MM = float((2**31 - 1) // 2**ID_BITS) / Z_SCALE - 1.0
+_MAX_DEPTH_MM = float((2**31 - 1) // 2**ID_BITS) / _Z_SCALE - 1.0
 _NO_HIT = np.int32(2**31 - 1)
 _NEAR_MM = 10.0
 
@@ -274,7 +274,7 @@ def _cast_impl(
     pk = kind[pair_prim][:, None]
     pl = half_length[pair_prim][:, None]
     t = _canonical_hits(po[:, 0, None], po[:, 1, None], po[:, 2, None], *dq, pk, pl)
-    zq = jnp.round(jnp.clip(t, 0.0, MAX_DEPTH_MM) * Z_SCALE).astype(jnp.int32)
+    zq = jnp.round(jnp.clip(t, 0.0, _MAX_DEPTH_MM) * _Z_SCALE).astype(jnp.int32)
     keys = jnp.where(jnp.isfinite(t), zq * (2**ID_BITS) + (pair_prim[:, None] + 1), _NO_HIT)
     flat_tile = pair_view * (ntx * nty) + pair_tile
     buf = jnp.full((nviews * ntx * nty + 1, tile * tile), _NO_HIT, jnp.int32)
@@ -286,13 +286,13 @@ def _cast_impl(
     )
     if has_room:
         tr, face = _room_hits(cam_from_world, focal, principal, room_lo, room_hi, uu, vv)
-        zr = jnp.round(jnp.clip(tr, 0.0, MAX_DEPTH_MM) * Z_SCALE).astype(jnp.int32)
+        zr = jnp.round(jnp.clip(tr, 0.0, _MAX_DEPTH_MM) * _Z_SCALE).astype(jnp.int32)
         room_key = jnp.where(jnp.isfinite(tr) & (tr > 0), zr * (2**ID_BITS), _NO_HIT)
         img = jnp.minimum(img, room_key)
     else:
         face = jnp.zeros(img.shape, jnp.int32)
     hit = img != _NO_HIT
-    depth = jnp.where(hit, (img >> ID_BITS).astype(jnp.float32) / Z_SCALE, 0.0)
+    depth = jnp.where(hit, (img >> ID_BITS).astype(jnp.float32) / _Z_SCALE, 0.0)
     ids = jnp.where(hit, img & (2**ID_BITS - 1), -1)
     return depth, ids, face
 
@@ -326,7 +326,7 @@ def cast(scene: Scene, rig: Rig, *, tile: int = 16) -> GBuffer:
     (view, tile, primitive) triples whose projected bounding boxes overlap
     (:func:`build_pairs`, a conservative bound, so occlusion is exact); the device keeps the
     nearest hit per pixel with one scatter-min over packed keys ``zq * 2**ID_BITS + id``
-    (``zq`` = depth in 1/:data:`Z_SCALE` mm). The room shell, if any, is evaluated densely
+    (``zq`` = depth in 1/:data:`_Z_SCALE` mm). The room shell, if any, is evaluated densely
     for every pixel and takes id 0.
 
     Args:
