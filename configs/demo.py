@@ -1,6 +1,6 @@
 """`make demo`: a synthetic operating room, the shipped models, the whole pipeline.
 
-    python -m experiments.demo                      # = make demo (a few minutes on 2 cores)
+    python -m experiments.demo                      # = make demo
     python -m experiments.demo --config=configs/demo.py:smoke   # tiny images, seconds
 
 Renders ``synthetic.frames`` frames of an operating room whose camera rig no shipped model
