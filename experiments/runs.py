@@ -63,7 +63,7 @@ def train_and_test(
     workdir = pathlib.Path(workdir)
     train_dir = workdir / "train" if train_dir is None else pathlib.Path(train_dir)
     info = {}
-    prior_ok = True
+    prior_ok = True  # False: the training frames gave no prior, the test frames run without
     t0 = time.perf_counter()
     if train_ds is None and pl.use_prior:
         info["prior"] = pl.model_paths["prior"] or "given"
@@ -71,27 +71,7 @@ def train_and_test(
         for line in info["prior_notes"]:
             print(f"[pipeline] note: {line}")
     if train_ds is not None and pl.use_prior:
-        s = pipeline.run_dataset(
-            pl, train_ds, train_dir, progress=progress, prior=False, refine=False
-        )
-        if s.frames_failed:
-            print(f"[pipeline] training frames: {s.failure_note()}")
-        info["train_frames_failed"] = s.frames_failed
-        distributed.barrier("train_skeletons")  # every process's share is on disk
-        wanted = set(train_ds.frame_ids)
-        train_recs = [r for r in pipeline.collect_results(train_dir) if r["frame_id"] in wanted]
-        try:
-            forest, info["prior_training"] = pipeline.fit_prior(
-                train_recs, train_ds, config.prior.forest
-            )
-            pl.set_forest(forest)
-            info["prior"] = f"fitted on {len(train_ds)} training frames"
-        except ValueError as exc:
-            # Documented degradation: a training set the forest cannot learn from (no
-            # skeletons, or only one class) runs the test frames without the prior.
-            info["prior_skipped"] = str(exc)
-            print(f"[pipeline] prior not trained, test frames run without it: {exc}")
-            prior_ok = False
+        prior_ok = _fit_prior(pl, train_ds, train_dir, config, info, progress=progress)
     if train_ds is not None and pl.use_refine and not len(config.refine.part_lengths):
         if pipeline.truth_present(train_ds)["3d"]:
             pl.set_part_lengths(pipeline.gt_part_lengths(train_ds))
@@ -122,6 +102,32 @@ def train_and_test(
     if not prior_ok:
         metrics["skipped_stages"]["prior"] = info["prior_skipped"]
     return metrics
+
+
+def _fit_prior(pl, train_ds, train_dir, config, info: dict, *, progress: bool) -> bool:
+    """Runs the training frames without prior and refinement (frames already in
+    ``train_dir`` are reused), fits the prior on their skeletons and sets it on ``pl``;
+    records what happened in ``info``. Returns False where the forest could not be fitted."""
+    s = pipeline.run_dataset(pl, train_ds, train_dir, progress=progress, prior=False, refine=False)
+    if s.frames_failed:
+        print(f"[pipeline] training frames: {s.failure_note()}")
+    info["train_frames_failed"] = s.frames_failed
+    distributed.barrier("train_skeletons")  # every process's share is on disk
+    wanted = set(train_ds.frame_ids)
+    train_recs = [r for r in pipeline.collect_results(train_dir) if r["frame_id"] in wanted]
+    try:
+        forest, info["prior_training"] = pipeline.fit_prior(
+            train_recs, train_ds, config.prior.forest
+        )
+        pl.set_forest(forest)
+    except ValueError as exc:
+        # Documented degradation: a training set the forest cannot learn from (no
+        # skeletons, or only one class) runs the test frames without the prior.
+        info["prior_skipped"] = str(exc)
+        print(f"[pipeline] prior not trained, test frames run without it: {exc}")
+        return False
+    info["prior"] = f"fitted on {len(train_ds)} training frames"
+    return True
 
 
 def short_metrics(m: dict) -> dict:

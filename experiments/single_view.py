@@ -26,8 +26,20 @@ import time
 import jax
 import numpy as np
 
-from experiments import cli, figures
-from mvpose_jax import detector, evaluate, stats
+from experiments import cli
+from experiments.table1_report import (
+    draw_detections,
+    draw_pr_curves,
+    format_intervals,
+    format_table,
+    jsonable,
+    pck_differences,
+    pck_intervals,
+    pck_row,
+    worst_views,
+    write_table1,
+)
+from mvpose_jax import detector, evaluate
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
@@ -36,9 +48,8 @@ from mvpose_jax.pictorial.config import DECODINGS, PSConfig
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
 from mvpose_jax.pictorial.learning import TrainView, fit
 from mvpose_jax.pictorial.model import argmax_params, save_params
-from mvpose_jax.skeleton import DRAW_EDGES, NUM_JOINTS, PCK_GROUPS
+from mvpose_jax.skeleton import NUM_JOINTS
 
-TABLE_GROUPS = ("Head", "Shld", "Elbow", "Wrist", "Hip")
 _MODES = ("3dps", "2dps", "argmax")
 
 
@@ -135,68 +146,6 @@ def run_setting(params, views: list[ViewData], config: PSConfig, *, batch: int =
             skeletons.append(one)
             results += to_coco_results(one, v.image_id)
     return results, skeletons
-
-
-def pck_row(report: dict) -> dict:
-    """Table-1 groups (Head, Shld, Elbow, Wrist, Hip, Avg) from a pck2d report (already in %)."""
-    groups = report.get("groups", report)
-    aliases = {
-        "Head": ("Head",),
-        "Shld": ("Shld", "Shou"),
-        "Elbow": ("Elbow", "Elbo"),
-        "Wrist": ("Wrist", "Wris"),
-        "Hip": ("Hip",),
-    }
-    row = {}
-    for name, keys in aliases.items():
-        val = next((groups[k] for k in keys if k in groups), None)
-        if val is None:
-            raise ValueError(f"pck2d report has no group {name} (keys {sorted(groups)})")
-        row[name] = float(val)
-    row["Avg"] = float(np.mean([row[g] for g in TABLE_GROUPS]))
-    return row
-
-
-def format_table(rows: dict[str, dict], title: str) -> str:
-    """The paper's Table 1 layout: one row per setting, PCK per part group and average."""
-    w = max([26] + [len(n) + 1 for n in rows])
-    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>7s}" for g in TABLE_GROUPS + ("Avg",))]
-    for name, row in rows.items():
-        lines.append(f"{name:{w}s}" + "".join(f"{row[g]:7.1f}" for g in TABLE_GROUPS + ("Avg",)))
-    return "\n".join(lines)
-
-
-def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], list]], dpi: int = 90):
-    """Figure: rows = sample views, columns = settings; skeletons drawn over the image
-    (valid ones), annotated joints as white crosses."""
-    plt = figures.pyplot()
-
-    names = list(samples[0][1]) if samples else []
-    fig, axes = plt.subplots(
-        len(samples),
-        max(len(names), 1),
-        squeeze=False,
-        figsize=(3.2 * max(len(names), 1), 2.5 * len(samples)),
-    )
-    colors = plt.cm.tab10.colors
-    for r, (img, by_setting, gt) in enumerate(samples):
-        for c, name in enumerate(names):
-            ax = axes[r, c]
-            ax.imshow(img)
-            for kp in gt:
-                vis = kp[:, 2] > 0
-                ax.plot(kp[vis, 0], kp[vis, 1], "w+", ms=4)
-            sk = by_setting[name]
-            for p in np.flatnonzero(np.asarray(sk.valid)):
-                uv = np.asarray(sk.uv[p])
-                for a, b in DRAW_EDGES:
-                    ax.plot(uv[[a, b], 0], uv[[a, b], 1], "-", color=colors[p % 10], lw=1.5)
-            ax.set_axis_off()
-            if r == 0:
-                ax.set_title(name, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
 
 
 def table1_data(config, workdir: pathlib.Path):
@@ -298,25 +247,6 @@ def operating_point_samples(params, test_views, skels, sample_ids) -> dict:
     }
 
 
-def write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title) -> str:
-    """Prints and writes ``table.txt`` (and the extra datasets' tables) and the figure."""
-    table = format_table(rows, title)
-    for e_name, e_rows in extra_rows.items():
-        table += "\n\n" + format_table(
-            {n: e_rows[n] for n in order if n in e_rows}, f"Table 1 on {e_name}"
-        )
-    print(table)
-    (workdir / "table.txt").write_text(table + "\n")
-    if sample_ids:
-        samples = []
-        for iid in sample_ids:
-            by = {n: figure_samples[n][iid][1] for n in order if iid in figure_samples.get(n, {})}
-            first = figure_samples[order[0]][iid]
-            samples.append((first[0], by, list(first[2])))
-        draw_detections(workdir / "detections.png", samples)
-    return table
-
-
 @dataclasses.dataclass
 class ModalityViews:
     """The views of one detector modality: fit, validation and test views (with the
@@ -353,55 +283,6 @@ def choose_operating_point(params, views: ModalityViews, config):
         params.config, threshold=op["threshold"], max_people=op["max_per_image"]
     )
     return dataclasses.replace(params, config=chosen), op
-
-
-def worst_views(report: dict, num: int) -> list[int]:
-    """Image ids of the ``num`` test views with the most wrong joints (ties: more people)."""
-    ids, correct = report["rows"]["image_ids"], report["rows"]["correct"]
-    images, inv = np.unique(ids, return_inverse=True)
-    wrong = np.bincount(inv, weights=(~correct).sum(1), minlength=len(images))
-    people = np.bincount(inv, minlength=len(images))
-    order = np.lexsort((-people, -wrong))
-    return [int(images[i]) for i in order[:num]]
-
-
-def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
-    """(estimate, low, high) per Table 1 column from pck2d's rows, resampling test images."""
-    rows = report["rows"]
-    ids, correct = rows["image_ids"], rows["correct"]
-    images, inv = np.unique(ids, return_inverse=True)
-    out = {}
-    for name in TABLE_GROUPS + ("Avg",):
-        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
-        hits = np.bincount(inv, weights=correct[:, joints].sum(1), minlength=len(images))
-        counts = np.bincount(inv, minlength=len(images)) * len(joints)
-        est, lo, hi = stats.bootstrap_ratio(hits, counts, n_boot=n_boot, seed=seed)
-        out[name] = (100 * est, 100 * lo, 100 * hi)
-    return out
-
-
-def pck_differences(rep_a: dict, rep_b: dict, n_boot: int, seed: int) -> dict:
-    """Paired (estimate, low, high) of PCK(a) - PCK(b) per column, resampling test images."""
-    ra, rb = rep_a["rows"], rep_b["rows"]
-    if not np.array_equal(ra["image_ids"], rb["image_ids"]):
-        raise ValueError("pck_differences: the reports hold different people")
-    images, inv = np.unique(ra["image_ids"], return_inverse=True)
-    out = {}
-    for name in TABLE_GROUPS + ("Avg",):
-        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
-        counts = np.bincount(inv, minlength=len(images)) * len(joints)
-        ha, hb = (
-            np.bincount(inv, weights=r["correct"][:, joints].sum(1), minlength=len(images))
-            for r in (ra, rb)
-        )
-        est, lo, hi = stats.bootstrap_ratio_difference(
-            ha, counts, hb, counts, n_boot=n_boot, seed=seed
-        )
-        out[name] = (100 * est, 100 * lo, 100 * hi)
-    return out
-
-
-_GROUP = {"Head": "Head", "Shld": "Shou", "Elbow": "Elbo", "Wrist": "Wris", "Hip": "Hip"}
 
 
 def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
@@ -459,7 +340,7 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         "num_positives": hist.get("num_positives"),
         "positive_coverage": hist.get("positive_coverage"),
         "weights": _weights_summary(params),
-        "pck_report": _jsonable({k: v for k, v in report.items() if k != "rows"}),
+        "pck_report": jsonable({k: v for k, v in report.items() if k != "rows"}),
         "failures": evaluate.pck_failures(views.test_ds, results, pck_thresh),
     }
     print(format_table({setting_name(setting): row}, f"[{setting}] PCK@{pck_thresh}"))
@@ -524,45 +405,9 @@ def ship_setting(setting, params, hist, views: ModalityViews, config, op) -> Non
         "train_views": len(views.train),
         "steps": int(config.train.steps),
         "final_loss": hist["loss"][-1],
-        "operating_point": _jsonable(op),
+        "operating_point": jsonable(op),
     }
     save_params(params, out, metadata=metadata)
-
-
-def format_intervals(records: dict, order, title: str) -> str:
-    w = max([26] + [len(n) + 1 for n in order])
-    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>20s}" for g in TABLE_GROUPS + ("Avg",))]
-    for name in order:
-        iv = records[name]
-        cells = "".join(f"{stats.format_ci(*(x / 100 for x in iv[g])):>20s}" for g in iv)
-        lines.append(f"{name:{w}s}{cells}")
-    return "\n".join(lines)
-
-
-def draw_pr_curves(path, records: dict, order) -> None:
-    plt = figures.pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 4.5))
-    for k, name in enumerate(order):
-        pr = records[name]["test_precision_recall"]
-        if len(pr["recall"]) == 0:
-            continue
-        ax.plot(
-            pr["recall"],
-            pr["precision"],
-            "-",
-            color=plt.cm.tab10.colors[k % 10],
-            label=f"{name} (AP {pr['ap']:.2f})",
-        )
-        p = pr["at_operating_point"]
-        ax.plot([p["recall"]], [p["precision"]], "o", color=plt.cm.tab10.colors[k % 10])
-    ax.set_xlabel("recall (people)")
-    ax.set_ylabel("precision")
-    ax.set_title("2D person detection on the test rigs (dots: operating point)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def run_table1(config, workdir: str | os.PathLike) -> dict:
@@ -583,43 +428,15 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
     sample_ids, ceilings = None, {}
     for modality in sorted({parse_setting(s)[1] for s in settings}):
-        det_dir = str(config.detectors[modality])
-        model, dcfg = detector.load_detector(det_dir)
-        scale = float(config.detector_scale) or float(dcfg.get("data", {}).get("scale", 1.0))
-        kw = dict(depth_norm=str(dcfg.get("data", {}).get("depth_norm", "metres") or "metres"))
-        t0 = time.time()
-        train_views = collect_views(train_ds, model, modality, scale, **kw)
-        val_views = collect_views(val_ds, model, modality, scale, **kw)
-        test_views = collect_views(test_ds, model, modality, scale, keep_color=True, **kw)
-        print(
-            f"[{modality}] detector on {len(train_views)} fit + {len(val_views)} validation + "
-            f"{len(test_views)} test views ({time.time() - t0:.0f}s)"
+        views, scale = _modality_views(
+            modality, config, (train_ds, val_ds, test_ds), extra, sample_ids, ann
         )
-        if sample_ids is None:
-            sample_ids = figure_views(test_views, config.figure.num_views)
-        extra_views = {
-            e_name: (
-                collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale, **kw),
-                e_ann,
-                e_root,
-            )
-            for e_ann, e_root, e_name in extra
-        }
-        views = ModalityViews(
-            train_views,
-            val_views,
-            test_views,
-            val_ds,
-            test_ds,
-            extra_views,
-            sample_ids,
-            {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
-        )
+        sample_ids = views.sample_ids
         scaled = dataclasses.replace(base, input_scale=scale)
         if any(s.startswith(f"3dps:{modality}") for s in settings):
             if not ceilings:  # the truth's ceiling: the same for every detector
-                ceilings.update(truth_ceiling(test_views, test_ds, config))
-            ceilings.update(candidate_ceiling(test_views, test_ds, scaled, modality, config))
+                ceilings.update(truth_ceiling(views.test, test_ds, config))
+            ceilings.update(candidate_ceiling(views.test, test_ds, scaled, modality, config))
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
             rows[name], fits[name], figure_samples[name], extras, reports[name] = run_one_setting(
@@ -637,6 +454,76 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         f"{images} views, {persons} annotated persons"
     )
     write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title)
+    diffs, ceiling_rows, ceiling_intervals = _report_sections(
+        workdir, config, order, fits, reports, ceilings
+    )
+    _draw_worst_views(workdir, order[0], fits, figure_samples)
+    metrics = {
+        "table1": rows,
+        "intervals": {n: fits[n]["pck_interval"] for n in order},
+        "differences": diffs,
+        "ceilings": {"table": ceiling_rows, "intervals": ceiling_intervals},
+        "extra": extra_rows,
+        "settings": fits,
+        "data": {
+            "description": _data_description(config),
+            "test_annotations": ann,
+            "fit_frames": len(train_ds),
+            "val_frames": len(val_ds),
+            "test_frames": len(test_ds),
+            "test_views": images,
+            "test_persons": persons,
+        },
+        "pictorial_config": base.to_dict(),
+        "seconds": time.time() - t_start,
+    }
+    write_json(workdir / "metrics.json", jsonable(metrics), indent=2)
+    return metrics
+
+
+def _modality_views(modality, config, datasets, extra, sample_ids, ann):
+    """(:class:`ModalityViews`, detector input scale) of one modality: its detector run over
+    the fit, validation, test and extra views; the figure's views chosen on the first."""
+    train_ds, val_ds, test_ds = datasets
+    det_dir = str(config.detectors[modality])
+    model, dcfg = detector.load_detector(det_dir)
+    scale = float(config.detector_scale) or float(dcfg.get("data", {}).get("scale", 1.0))
+    kw = dict(depth_norm=str(dcfg.get("data", {}).get("depth_norm", "metres") or "metres"))
+    t0 = time.time()
+    train_views = collect_views(train_ds, model, modality, scale, **kw)
+    val_views = collect_views(val_ds, model, modality, scale, **kw)
+    test_views = collect_views(test_ds, model, modality, scale, keep_color=True, **kw)
+    print(
+        f"[{modality}] detector on {len(train_views)} fit + {len(val_views)} validation + "
+        f"{len(test_views)} test views ({time.time() - t0:.0f}s)"
+    )
+    if sample_ids is None:
+        sample_ids = figure_views(test_views, config.figure.num_views)
+    extra_views = {
+        e_name: (
+            collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale, **kw),
+            e_ann,
+            e_root,
+        )
+        for e_ann, e_root, e_name in extra
+    }
+    views = ModalityViews(
+        train_views,
+        val_views,
+        test_views,
+        val_ds,
+        test_ds,
+        extra_views,
+        sample_ids,
+        {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
+    )
+    return views, scale
+
+
+def _report_sections(workdir, config, order, fits, reports, ceilings):
+    """Prints and appends to ``table.txt`` the intervals, the paired differences, the first
+    setting's failures and the ceilings; returns (differences, ceiling rows, their
+    intervals)."""
     boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
     intervals = format_intervals(
         {n: fits[n]["pck_interval"] for n in order}, order, "95 % bootstrap intervals over views"
@@ -670,7 +557,11 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     with (workdir / "table.txt").open("a") as f:
         f.write("\n" + text + "\n")
     draw_pr_curves(workdir / "precision_recall.png", fits, order)
-    first = order[0]
+    return diffs, ceiling_rows, ceiling_intervals
+
+
+def _draw_worst_views(workdir, first, fits, figure_samples) -> None:
+    """``worst_views.png``: the first setting's test views with the most wrong joints."""
     worst = [
         (
             figure_samples[first][i][0],
@@ -681,27 +572,6 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     ]
     if worst:
         draw_detections(workdir / "worst_views.png", worst)
-    metrics = {
-        "table1": rows,
-        "intervals": {n: fits[n]["pck_interval"] for n in order},
-        "differences": diffs,
-        "ceilings": {"table": ceiling_rows, "intervals": ceiling_intervals},
-        "extra": extra_rows,
-        "settings": fits,
-        "data": {
-            "description": _data_description(config),
-            "test_annotations": ann,
-            "fit_frames": len(train_ds),
-            "val_frames": len(val_ds),
-            "test_frames": len(test_ds),
-            "test_views": images,
-            "test_persons": persons,
-        },
-        "pictorial_config": base.to_dict(),
-        "seconds": time.time() - t_start,
-    }
-    write_json(workdir / "metrics.json", _jsonable(metrics), indent=2)
-    return metrics
 
 
 def _data_description(config) -> str:
@@ -712,20 +582,6 @@ def _data_description(config) -> str:
         f"{d.annotations or 'synthetic'}: fit days {tuple(d.train_days)}, validation days "
         f"{tuple(d.get('val_days', d.train_days))}, test days {tuple(d.test_days)}"
     )
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    return x
 
 
 if __name__ == "__main__":

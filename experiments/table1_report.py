@@ -1,0 +1,193 @@
+"""Table 1's report: the paper's table layout, bootstrap intervals and paired differences
+over test views, and its figures (detections per setting, precision-recall curves)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import figures
+from mvpose_jax import stats
+from mvpose_jax.skeleton import DRAW_EDGES, NUM_JOINTS, PCK_GROUPS
+
+TABLE_GROUPS = ("Head", "Shld", "Elbow", "Wrist", "Hip")
+
+
+_GROUP = {"Head": "Head", "Shld": "Shou", "Elbow": "Elbo", "Wrist": "Wris", "Hip": "Hip"}
+
+
+def pck_row(report: dict) -> dict:
+    """Table-1 groups (Head, Shld, Elbow, Wrist, Hip, Avg) from a pck2d report (already in %)."""
+    groups = report.get("groups", report)
+    aliases = {
+        "Head": ("Head",),
+        "Shld": ("Shld", "Shou"),
+        "Elbow": ("Elbow", "Elbo"),
+        "Wrist": ("Wrist", "Wris"),
+        "Hip": ("Hip",),
+    }
+    row = {}
+    for name, keys in aliases.items():
+        val = next((groups[k] for k in keys if k in groups), None)
+        if val is None:
+            raise ValueError(f"pck2d report has no group {name} (keys {sorted(groups)})")
+        row[name] = float(val)
+    row["Avg"] = float(np.mean([row[g] for g in TABLE_GROUPS]))
+    return row
+
+
+def format_table(rows: dict[str, dict], title: str) -> str:
+    """The paper's Table 1 layout: one row per setting, PCK per part group and average."""
+    w = max([26] + [len(n) + 1 for n in rows])
+    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>7s}" for g in TABLE_GROUPS + ("Avg",))]
+    for name, row in rows.items():
+        lines.append(f"{name:{w}s}" + "".join(f"{row[g]:7.1f}" for g in TABLE_GROUPS + ("Avg",)))
+    return "\n".join(lines)
+
+
+def format_intervals(records: dict, order, title: str) -> str:
+    w = max([26] + [len(n) + 1 for n in order])
+    lines = [title, f"{'Setting':{w}s}" + "".join(f"{g:>20s}" for g in TABLE_GROUPS + ("Avg",))]
+    for name in order:
+        iv = records[name]
+        cells = "".join(f"{stats.format_ci(*(x / 100 for x in iv[g])):>20s}" for g in iv)
+        lines.append(f"{name:{w}s}{cells}")
+    return "\n".join(lines)
+
+
+def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
+    """(estimate, low, high) per Table 1 column from pck2d's rows, resampling test images."""
+    rows = report["rows"]
+    ids, correct = rows["image_ids"], rows["correct"]
+    images, inv = np.unique(ids, return_inverse=True)
+    out = {}
+    for name in TABLE_GROUPS + ("Avg",):
+        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
+        hits = np.bincount(inv, weights=correct[:, joints].sum(1), minlength=len(images))
+        counts = np.bincount(inv, minlength=len(images)) * len(joints)
+        est, lo, hi = stats.bootstrap_ratio(hits, counts, n_boot=n_boot, seed=seed)
+        out[name] = (100 * est, 100 * lo, 100 * hi)
+    return out
+
+
+def pck_differences(rep_a: dict, rep_b: dict, n_boot: int, seed: int) -> dict:
+    """Paired (estimate, low, high) of PCK(a) - PCK(b) per column, resampling test images."""
+    ra, rb = rep_a["rows"], rep_b["rows"]
+    if not np.array_equal(ra["image_ids"], rb["image_ids"]):
+        raise ValueError("pck_differences: the reports hold different people")
+    images, inv = np.unique(ra["image_ids"], return_inverse=True)
+    out = {}
+    for name in TABLE_GROUPS + ("Avg",):
+        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
+        counts = np.bincount(inv, minlength=len(images)) * len(joints)
+        ha, hb = (
+            np.bincount(inv, weights=r["correct"][:, joints].sum(1), minlength=len(images))
+            for r in (ra, rb)
+        )
+        est, lo, hi = stats.bootstrap_ratio_difference(
+            ha, counts, hb, counts, n_boot=n_boot, seed=seed
+        )
+        out[name] = (100 * est, 100 * lo, 100 * hi)
+    return out
+
+
+def worst_views(report: dict, num: int) -> list[int]:
+    """Image ids of the ``num`` test views with the most wrong joints (ties: more people)."""
+    ids, correct = report["rows"]["image_ids"], report["rows"]["correct"]
+    images, inv = np.unique(ids, return_inverse=True)
+    wrong = np.bincount(inv, weights=(~correct).sum(1), minlength=len(images))
+    people = np.bincount(inv, minlength=len(images))
+    order = np.lexsort((-people, -wrong))
+    return [int(images[i]) for i in order[:num]]
+
+
+def draw_detections(path, samples: list[tuple[np.ndarray, dict[str, object], list]], dpi: int = 90):
+    """Figure: rows = sample views, columns = settings; skeletons drawn over the image
+    (valid ones), annotated joints as white crosses."""
+    plt = figures.pyplot()
+
+    names = list(samples[0][1]) if samples else []
+    fig, axes = plt.subplots(
+        len(samples),
+        max(len(names), 1),
+        squeeze=False,
+        figsize=(3.2 * max(len(names), 1), 2.5 * len(samples)),
+    )
+    colors = plt.cm.tab10.colors
+    for r, (img, by_setting, gt) in enumerate(samples):
+        for c, name in enumerate(names):
+            ax = axes[r, c]
+            ax.imshow(img)
+            for kp in gt:
+                vis = kp[:, 2] > 0
+                ax.plot(kp[vis, 0], kp[vis, 1], "w+", ms=4)
+            sk = by_setting[name]
+            for p in np.flatnonzero(np.asarray(sk.valid)):
+                uv = np.asarray(sk.uv[p])
+                for a, b in DRAW_EDGES:
+                    ax.plot(uv[[a, b], 0], uv[[a, b], 1], "-", color=colors[p % 10], lw=1.5)
+            ax.set_axis_off()
+            if r == 0:
+                ax.set_title(name, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def draw_pr_curves(path, records: dict, order) -> None:
+    plt = figures.pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4.5))
+    for k, name in enumerate(order):
+        pr = records[name]["test_precision_recall"]
+        if len(pr["recall"]) == 0:
+            continue
+        ax.plot(
+            pr["recall"],
+            pr["precision"],
+            "-",
+            color=plt.cm.tab10.colors[k % 10],
+            label=f"{name} (AP {pr['ap']:.2f})",
+        )
+        p = pr["at_operating_point"]
+        ax.plot([p["recall"]], [p["precision"]], "o", color=plt.cm.tab10.colors[k % 10])
+    ax.set_xlabel("recall (people)")
+    ax.set_ylabel("precision")
+    ax.set_title("2D person detection on the test rigs (dots: operating point)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title) -> str:
+    """Prints and writes ``table.txt`` (and the extra datasets' tables) and the figure."""
+    table = format_table(rows, title)
+    for e_name, e_rows in extra_rows.items():
+        table += "\n\n" + format_table(
+            {n: e_rows[n] for n in order if n in e_rows}, f"Table 1 on {e_name}"
+        )
+    print(table)
+    (workdir / "table.txt").write_text(table + "\n")
+    if sample_ids:
+        samples = []
+        for iid in sample_ids:
+            by = {n: figure_samples[n][iid][1] for n in order if iid in figure_samples.get(n, {})}
+            first = figure_samples[order[0]][iid]
+            samples.append((first[0], by, list(first[2])))
+        draw_detections(workdir / "detections.png", samples)
+    return table
+
+
+def jsonable(x):
+    """``x`` with str keys, Python numbers and lists (NaN and inf as None): JSON as is."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    return x
