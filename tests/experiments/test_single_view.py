@@ -7,13 +7,8 @@ import pytest
 
 from configs import detector as detector_configs
 from configs import single_view
-from experiments.single_view import (
-    format_table,
-    parse_setting,
-    pck_row,
-    setting_decoding,
-    setting_name,
-)
+from experiments.single_view import parse_setting, setting_decoding, setting_name
+from experiments.table1_report import format_table, pck_row
 
 
 def test_setting_names_and_rows():
