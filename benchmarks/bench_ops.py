@@ -345,8 +345,17 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     )
     del peers, tj
 
-    # The stacked (N, S, S) layout: XLA copies each edge slice before reducing it.
-    stacked_count = min(problems, 128)
+    _stacked_layout(out, solve_batched, tables, uj, scores_ops, repeats)
+    _pgmax_peer(out, parents, s, unaries, tables, uj, scores_ops, pgmax_problems, repeats)
+    return out
+
+
+def _stacked_layout(out, solve_batched, tables, uj, scores_ops, repeats) -> None:
+    """The stacked (N, S, S) table layout's rate and agreement, into ``out``."""
+    n, s = len(tables), uj.shape[-1]
+    root = next(c for c, t in enumerate(tables) if t is None)
+    # XLA copies each edge slice before reducing it.
+    stacked_count = min(len(uj), 128)
     stacked = np.zeros((stacked_count, n, s, s), np.float32)
     for c in range(n):
         if c != root:
@@ -362,6 +371,10 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
     out["ops_stacked_table_problems_per_s"] = stacked_count / t
     del sj
 
+
+def _pgmax_peer(out, parents, s, unaries, tables, uj, scores_ops, pgmax_problems, repeats) -> None:
+    """PGMax's loopy max-product on the same trees (when installed): rate and agreement."""
+    root = int(np.flatnonzero(parents == -1)[0])
     built = pgmax_solver(parents, s)
     if built is None or isinstance(built, str):
         out["pgmax_problems_per_s"] = "not installed" if built is None else built
@@ -390,7 +403,6 @@ def bench_tree(rng, problems: int, pgmax_problems: int, repeats: int) -> dict:
         out["pgmax_map_score_matches"] = bool(
             np.allclose(pg_scores, ours.max(-1), rtol=1e-5, atol=1e-3)
         )
-    return out
 
 
 # -------------------------------------------------------------------------- median

@@ -96,6 +96,28 @@ def _same(a, b, i=None) -> bool:
     )
 
 
+def _view_calls(params, views, exclusive):
+    """The timed ``detect_views`` calls: 3 views by map, by vmap, by vmap on inputs already
+    on the device, 12 views per call, and 3 views with the exclusive decoding."""
+    sv, dv, cams = _stack(views[:3])
+    sv12, dv12, cams12 = _stack(views)
+    run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="map"))
+    run_vmap = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="vmap"))
+    # The same call on arrays already in device memory (as in the pipeline, where the score
+    # maps come out of the detector on the device): no host-to-device copy per call.
+    sv_d, dv_d, cams_d = jax.device_put((sv, dv, cams))
+    run_dev = lambda: jax.block_until_ready(
+        detect_views(params, sv_d, dv_d, cams_d, batching="vmap")
+    )
+    # Four frames per call, from host arrays: a sweep over a recorded dataset.
+    run_12 = lambda: jax.block_until_ready(detect_views(params, sv12, dv12, cams12))
+    # The shipped models' decoding: one max-product pass per skeleton slot.
+    run_exc = lambda: jax.block_until_ready(
+        detect_views(params, sv, dv, cams, config=exclusive, batching="vmap")
+    )
+    return run_views, run_vmap, run_dev, run_12, run_exc
+
+
 def main(out_dir: pathlib.Path) -> dict:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -120,23 +142,8 @@ def main(out_dir: pathlib.Path) -> dict:
     out = jax.device_get(run_jax())
     compile_s = time.perf_counter() - t0
 
-    sv, dv, cams = _stack(views[:3])
-    sv12, dv12, cams12 = _stack(views)
-    run_views = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="map"))
-    run_vmap = lambda: jax.block_until_ready(detect_views(params, sv, dv, cams, batching="vmap"))
-    # The same call on arrays already in device memory (as in the pipeline, where the score
-    # maps come out of the detector on the device): no host-to-device copy per call.
-    sv_d, dv_d, cams_d = jax.device_put((sv, dv, cams))
-    run_dev = lambda: jax.block_until_ready(
-        detect_views(params, sv_d, dv_d, cams_d, batching="vmap")
-    )
-    # Four frames per call, from host arrays: a sweep over a recorded dataset.
-    run_12 = lambda: jax.block_until_ready(detect_views(params, sv12, dv12, cams12))
-    # The shipped models' decoding: one max-product pass per skeleton slot.
     exclusive = dataclasses.replace(config, decoding="exclusive")
-    run_exc = lambda: jax.block_until_ready(
-        detect_views(params, sv, dv, cams, config=exclusive, batching="vmap")
-    )
+    run_views, run_vmap, run_dev, run_12, run_exc = _view_calls(params, views, exclusive)
     refs_exc = [
         reference.detect(params, s, d, np.asarray(c.focal), np.asarray(c.principal), exclusive)
         for c, s, d in views[:3]
@@ -169,10 +176,7 @@ def main(out_dir: pathlib.Path) -> dict:
         calls=CALLS,
     )
     load_after = _load_average()
-    ref_s, jax_s = best["ref"] / 3, best["jax"]
-    views_s, vmap_s, dev_s = best["map"] / 3, best["vmap"] / 3, best["dev"] / 3
-    batch_s = best["batch"] / BATCH
-    exc_s = best["exclusive"] / 3
+    ref_s = best["ref"] / 3
 
     agree = _same(out, refs[0]) and all(
         _same(o, refs[i], i)
@@ -180,15 +184,23 @@ def main(out_dir: pathlib.Path) -> dict:
         for i in range(BATCH if name == "batch" else 3)
     )
     agree = agree and all(_same(out_exc, refs_exc[i], i) for i in range(3))
-    per_s = {
-        "detect": jax_s,
-        "views_map": views_s,
-        "views_vmap": vmap_s,
-        "views_vmap_device_inputs": dev_s,
-        "views_vmap_12": batch_s,
-        "views_vmap_exclusive": exc_s,
+    per_s = {  # seconds per view
+        "detect": best["jax"],
+        "views_map": best["map"] / 3,
+        "views_vmap": best["vmap"] / 3,
+        "views_vmap_device_inputs": best["dev"] / 3,
+        "views_vmap_12": best["batch"] / BATCH,
+        "views_vmap_exclusive": best["exclusive"] / 3,
     }
-    result = {
+    result = _result(config, refs, agree, compile_s, ref_s, per_s, [load_before, load_after])
+    write_json(out_dir / "pictorial.json", result, indent=2)
+    _print_table(config, result, ref_s, per_s)
+    return result
+
+
+def _result(config, refs, agree, compile_s, ref_s, per_s, loads) -> dict:
+    """The benchmark's JSON: the state space, the seconds and rates of every call."""
+    return {
         "state_space": {
             "K": config.num_candidates,
             "m": config.num_types,
@@ -197,7 +209,7 @@ def main(out_dir: pathlib.Path) -> dict:
             "image": [480, 640],
         },
         "people_found": [int(np.sum(r["valid"])) for r in refs],
-        "exclusive_over_nms_time": exc_s / vmap_s,
+        "exclusive_over_nms_time": per_s["views_vmap_exclusive"] / per_s["views_vmap"],
         "outputs_agree": agree,
         "jax_compile_s": compile_s,
         "numpy_ms_per_view": 1e3 * ref_s,
@@ -208,28 +220,32 @@ def main(out_dir: pathlib.Path) -> dict:
         "depth": {"noise_mm": DEPTH_NOISE_MM, "missing_fraction": DEPTH_MISSING},
         "device": str(jax.devices()[0]),
         "timing": f"interleaved: {ROUNDS} rounds x {CALLS} back-to-back calls of each, best call",
-        "load_average_1min": [load_before, load_after],
+        "load_average_1min": loads,
     }
-    write_json(out_dir / "pictorial.json", result, indent=2)
+
+
+def _print_table(config, result: dict, ref_s: float, per_s: dict) -> None:
+    """The benchmark's table: ms and views per second of each call, ratio to NumPy."""
     print(
         f"pictorial inference, K={config.num_candidates} x m={config.num_types} states/part, "
-        f"640x480, people found per view {result['people_found']}, outputs agree: {agree}"
+        f"640x480, people found per view {result['people_found']}, "
+        f"outputs agree: {result['outputs_agree']}"
     )
     print(f"{'':28s}{'ms/view':>10s}{'views/s':>10s}{'ratio':>8s}")
     print(f"{'numpy reference':28s}{1e3 * ref_s:10.2f}{1 / ref_s:10.1f}{1.0:8.1f}")
     rows = (
-        ("jax detect (1 view)", jax_s),
-        ("detect_views (3, map)", views_s),
-        ("detect_views (3, vmap)", vmap_s),
-        ("  same, inputs on device", dev_s),
-        (f"detect_views ({BATCH}, vmap)", batch_s),
-        ("detect_views (3, exclusive)", exc_s),
+        ("jax detect (1 view)", per_s["detect"]),
+        ("detect_views (3, map)", per_s["views_map"]),
+        ("detect_views (3, vmap)", per_s["views_vmap"]),
+        ("  same, inputs on device", per_s["views_vmap_device_inputs"]),
+        (f"detect_views ({BATCH}, vmap)", per_s["views_vmap_12"]),
+        ("detect_views (3, exclusive)", per_s["views_vmap_exclusive"]),
     )
     for label, t in rows:
         print(f"{label:28s}{1e3 * t:10.2f}{1 / t:10.1f}{ref_s / t:8.1f}")
+    ratio = result["exclusive_over_nms_time"]
     print("(ratios against the NumPy reference of nms decoding; exclusive decoding runs one")
-    print(f" max-product pass per skeleton slot: {exc_s / vmap_s:.2f}x the nms time here)")
-    return result
+    print(f" max-product pass per skeleton slot: {ratio:.2f}x the nms time here)")
 
 
 if __name__ == "__main__":

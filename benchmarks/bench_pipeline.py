@@ -20,6 +20,7 @@ Sized for ~2-4 minutes on 2 cores: 6 + 12 + 12 timed frames.
 
 from __future__ import annotations
 
+import functools
 import pathlib
 import shutil
 import tempfile
@@ -115,19 +116,7 @@ def main(out_dir: pathlib.Path) -> dict:
     ds = pipeline.open_dataset(str(tmp / "annotations" / "mvor.json"))
     frames = {fid: pipeline.load_frame(ds, fid) for fid in ds.frame_ids}
 
-    def views_of(fid, nv):
-        f = frames[fid]
-        keep = list(range(nv))
-        return pipeline.FrameInput(
-            frame_id=f.frame_id,
-            image_ids=f.image_ids[:nv],
-            views=tuple(keep),
-            num_views=nv,
-            rig=pipeline.sub_rig(f.rig, keep),
-            color=f.color[:nv],
-            depth=f.depth[:nv],
-        )
-
+    views_of = functools.partial(_views_of, frames)
     models, model_note = _models()
     cfg = load_config(REPO / "configs" / "pipeline.py")
     pl = pipeline.Pipeline(cfg, **models)
@@ -160,6 +149,47 @@ def main(out_dir: pathlib.Path) -> dict:
         "skeletons_refined_per_frame": nsk / n,
     }
 
+    people = _people_sweep(pl, ids, views_of, use_prior)
+    views = _views_sweep(pl, ids, views_of, use_prior)
+
+    result = {
+        "benchmark": "pipeline",
+        "device": str(jax.devices()[0].device_kind),
+        "num_devices": jax.device_count(),
+        "image": "640x480",
+        "models": model_note,
+        "prior": prior_note,
+        "render_seconds": render_s,
+        "compile_seconds": compile_s,
+        "end_to_end": end_to_end,
+        "people": people,
+        "views": views,
+        "seconds_total": time.perf_counter() - t_start,
+    }
+    write_json(out_dir / "pipeline.json", result, indent=1)
+    _plot_sweeps(out_dir, people, views)
+    shutil.rmtree(tmp, ignore_errors=True)
+    print(format_table(result))
+    return result
+
+
+def _views_of(frames, fid, nv):
+    """The first ``nv`` views of a loaded frame as a :class:`pipeline.FrameInput`."""
+    f = frames[fid]
+    keep = list(range(nv))
+    return pipeline.FrameInput(
+        frame_id=f.frame_id,
+        image_ids=f.image_ids[:nv],
+        views=tuple(keep),
+        num_views=nv,
+        rig=pipeline.sub_rig(f.rig, keep),
+        color=f.color[:nv],
+        depth=f.depth[:nv],
+    )
+
+
+def _people_sweep(pl, ids, views_of, use_prior) -> dict:
+    """Time per frame (and per stage) against the number of clinicians, 3 views."""
     people = {
         "x": list(PEOPLE),
         "seconds_per_frame": [],
@@ -173,7 +203,11 @@ def main(out_dir: pathlib.Path) -> dict:
         people["stage_seconds_per_frame"].append({k: v / len(fr) for k, v in stages.items()})
         people["skeletons_refined_per_frame"].append(nsk / len(fr))
         print(f"[bench_pipeline] {p} people: {wall / len(fr):.2f} s/frame", flush=True)
+    return people
 
+
+def _views_sweep(pl, ids, views_of, use_prior) -> dict:
+    """Time per frame (and per stage) against the number of views, 2 clinicians."""
     views = {
         "x": list(VIEWS),
         "seconds_per_frame": [],
@@ -193,23 +227,11 @@ def main(out_dir: pathlib.Path) -> dict:
         views["stage_seconds_per_frame"].append({k: v / len(fr) for k, v in stages.items()})
         views["skeletons_refined_per_frame"].append(nsk / len(fr))
         print(f"[bench_pipeline] {nv} views: {wall / len(fr):.2f} s/frame", flush=True)
+    return views
 
-    result = {
-        "benchmark": "pipeline",
-        "device": str(jax.devices()[0].device_kind),
-        "num_devices": jax.device_count(),
-        "image": "640x480",
-        "models": model_note,
-        "prior": prior_note,
-        "render_seconds": render_s,
-        "compile_seconds": compile_s,
-        "end_to_end": end_to_end,
-        "people": people,
-        "views": views,
-        "seconds_total": time.perf_counter() - t_start,
-    }
-    write_json(out_dir / "pipeline.json", result, indent=1)
 
+def _plot_sweeps(out_dir, people: dict, views: dict) -> None:
+    """``pipeline_people.png`` and ``pipeline_views.png``: total and stage time per frame."""
     for name, xs, sweep, xlabel in (
         ("people", PEOPLE, people, "clinicians in the frame (3 views)"),
         ("views", VIEWS, views, "views (2 clinicians)"),
@@ -228,9 +250,6 @@ def main(out_dir: pathlib.Path) -> dict:
             title=f"pipeline time vs {name}",
         )
         viz.save_figure(fig, out_dir / f"pipeline_{name}.png")
-    shutil.rmtree(tmp, ignore_errors=True)
-    print(format_table(result))
-    return result
 
 
 def format_table(r: dict) -> str:

@@ -117,28 +117,7 @@ def main(out_dir: pathlib.Path) -> dict:
     load_before = os.getloadavg()[0]
     cfg = get_config()
     rig = G.dataset_rig(cfg)
-    rows = []
-    for n in PEOPLE:
-        samples = _scenes(cfg, rig, n, SCENES_PER_POINT, 1)
-        t, warm, cpu = _time_render(samples, rig, cfg)
-        prims = np.mean([len(s.scene.primitives) for s in samples])
-        pairs = np.mean(
-            [len(R.build_pairs(s.scene.primitives, rig, cfg.render.tile)) for s in samples]
-        )
-        rows.append(
-            dict(
-                axis="people",
-                people=n,
-                width=640,
-                height=480,
-                primitives=float(prims),
-                pairs=float(pairs),
-                seconds_per_frame=t,
-                fps=1.0 / t,
-                cpu_seconds_per_frame=cpu,
-                warmup_seconds=warm,
-            )
-        )
+    rows = _people_rows(cfg, rig)
     six = _scenes(cfg, rig, 6, SCENES_PER_POINT, 2)
     for w, h in SIZES:
         c = get_config()
@@ -200,6 +179,12 @@ def main(out_dir: pathlib.Path) -> dict:
         ),
     )
     write_json(out_dir / "synthetic.json", result, indent=2)
+    _print_table(result, rows, gen_t, load_before)
+    return result
+
+
+def _print_table(result: dict, rows: list[dict], gen_t: float, load_before: float) -> None:
+    """The benchmark's table: per row ms and fps, the generator, the dense peer."""
     print(f"synthetic renderer, 3 views (load average {load_before:.1f} on {os.cpu_count()} cores)")
     print(
         f"{'axis':<11}{'people':>7}{'size':>10}{'prims':>7}{'pairs':>8}{'ms/frame':>10}"
@@ -220,7 +205,33 @@ def main(out_dir: pathlib.Path) -> dict:
         f"{1e3 * d['culled_cast_seconds']:.0f} ms (x{d['speedup']:.1f}); pixels differing by "
         f"> 1 mm: {d['pixels_differing']} of {d['pixels']}"
     )
-    return result
+
+
+def _people_rows(cfg, rig) -> list[dict]:
+    """One row per number of people, 640 x 480: render time, primitives and tile pairs."""
+    rows = []
+    for n in PEOPLE:
+        samples = _scenes(cfg, rig, n, SCENES_PER_POINT, 1)
+        t, warm, cpu = _time_render(samples, rig, cfg)
+        prims = np.mean([len(s.scene.primitives) for s in samples])
+        pairs = np.mean(
+            [len(R.build_pairs(s.scene.primitives, rig, cfg.render.tile)) for s in samples]
+        )
+        rows.append(
+            dict(
+                axis="people",
+                people=n,
+                width=640,
+                height=480,
+                primitives=float(prims),
+                pairs=float(pairs),
+                seconds_per_frame=t,
+                fps=1.0 / t,
+                cpu_seconds_per_frame=cpu,
+                warmup_seconds=warm,
+            )
+        )
+    return rows
 
 
 if __name__ == "__main__":
