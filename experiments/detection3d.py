@@ -8,7 +8,7 @@ layers, the ``test_layer``-th used) is trained on the other days and applied to 
 held-out day; the skeletons it keeps (probability >= ``threshold``) are fused per frame, and
 so are all skeletons for the "no prior" curve. A fused skeleton is a true positive when its
 head and its neck are both within ``tp_mm`` of a not yet matched ground-truth person
-(:func:`mvpose_jax.prior.crossval.detection_pr`). The fused skeletons are ranked by their
+(:func:`mvpose_jax.evaluate.detection_pr`). The fused skeletons are ranked by their
 score: the highest single-view detection score of their supporting skeletons ("no prior"
 and "prior"), or the highest prior probability of their supporting skeletons ("prior,
 ranked by P").
@@ -18,9 +18,10 @@ import time
 
 import numpy as np
 
-from experiments import common
+from experiments import cli, datasets, figures, prior_data
 from mvpose_jax import evaluate
 from mvpose_jax.data.types import Skeleton3D
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview.fuse import fuse
 from mvpose_jax.prior import crossval
 from mvpose_jax.prior.crossval import SkeletonTable
@@ -86,11 +87,12 @@ def figure4b(
     get_prob = lambda fi, v, i: lookup[(fi, v, i)]
     fused_none = fuse_frames(frames, keep_all, threshold_mm=threshold_mm, prob=get_prob)
     fused_prior = fuse_frames(frames, keep_prior, threshold_mm=threshold_mm, prob=get_prob)
+    truth = [(fr.gt_room, fr.gt_valid) for fr in frames]
     curves = {
-        "no_prior": crossval.detection_pr(frames, fused_none, tp_mm=tp_mm),
-        "prior": crossval.detection_pr(frames, fused_prior, tp_mm=tp_mm),
-        "prior_ranked_by_probability": crossval.detection_pr(
-            frames, fused_prior, tp_mm=tp_mm, score_key="prob_score"
+        "no_prior": evaluate.detection_pr(truth, fused_none, tp_mm=tp_mm),
+        "prior": evaluate.detection_pr(truth, fused_prior, tp_mm=tp_mm),
+        "prior_ranked_by_probability": evaluate.detection_pr(
+            truth, fused_prior, tp_mm=tp_mm, score_key="prob_score"
         ),
     }
     kept = prob >= threshold
@@ -139,9 +141,9 @@ def predictions3d(frames, fused) -> list[dict]:
 
 def run_detection3d(config, workdir) -> dict:
     """Figure 4(b): writes ``metrics.json``, ``figure4b.png`` and the 3D predictions."""
-    plt = common.pyplot()
+    plt = figures.pyplot()
 
-    workdir, frames, table, info = common.prior_experiment_data(config, workdir)
+    workdir, frames, table, info = prior_data.prior_experiment_data(config, workdir)
     t0 = time.perf_counter()
     res = figure4b(
         frames,
@@ -166,16 +168,16 @@ def run_detection3d(config, workdir) -> dict:
     for r in (0.3, 0.5, 0.7, 0.9, common_recall):
         key = f"precision_at_recall_{r:.3f}"
         for name, c in curves.items():
-            summary[name][key] = crossval.precision_at_recall(c, r)
+            summary[name][key] = evaluate.precision_at_recall(c, r)
     res["summary"] = summary
     res["common_max_recall"] = common_recall
     for name, f in fused.items():
-        common.write_json(
+        write_json(
             workdir / f"predictions3d_{name}.json", {"predictions": predictions3d(frames, f)}
         )
     metrics = {"experiment": "figure4b", "config": config.to_dict(), "data": info, **res}
     try:  # cross-check against the project's evaluator
-        ds = common.load_dataset(config.data)
+        ds = datasets.load_dataset(config.data)
         metrics["evaluate_detect3d"] = {
             name: {
                 k: v
@@ -208,7 +210,7 @@ def run_detection3d(config, workdir) -> dict:
     fig.tight_layout()
     fig.savefig(workdir / "figure4b.png", dpi=120)
     plt.close(fig)
-    common.write_json(workdir / "metrics.json", metrics)
+    write_json(workdir / "metrics.json", metrics)
     print(format_figure4b(metrics))
     return metrics
 
@@ -239,7 +241,7 @@ def format_figure4b(metrics: dict) -> str:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_detection3d,
         "configs/detection3d.py",
         "outputs/detection3d",

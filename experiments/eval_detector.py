@@ -14,7 +14,7 @@ import pathlib
 import numpy as np
 from matplotlib.figure import Figure
 
-from experiments.common import run_script, write_json
+from experiments.cli import run_script
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
@@ -27,6 +27,7 @@ from mvpose_jax.detector.calibration import (
 from mvpose_jax.detector.evaluation import PEAK_PCK_COLUMNS as COLUMNS
 from mvpose_jax.detector.evaluation import peak_pck_columns, peak_results
 from mvpose_jax.detector.train import read_metrics
+from mvpose_jax.files import write_json
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference, format_ci
 
 

@@ -10,26 +10,23 @@ Writes ``metrics.json``, ``table2.txt``, ``skeletons3d_*.png`` (before / after /
 
 Inputs of the refinement per frame come from a named source pairing (``config.init``,
 ``config.scores``): the stand-ins ``("perturbed_gt", "gt_blobs")``
-(:func:`experiments.common.frame_inputs`) or the real chain ``("pipeline", "detector")``
+(:func:`experiments.refine_inputs.frame_inputs`) or the real chain ``("pipeline", "detector")``
 (:class:`ChainSource`). ``errors3d`` matches predictions to the ground truth (head and neck
 within 10 cm, one to one); unmatched predictions and missed people are counted, not scored.
 Depth is always the dataset's own depth images; the 3D truth is the dataset's own
 (``data.truth = "centres"``) or re-annotated on the depth surface (``"surface"``,
-:func:`experiments.common.with_truth`); ``metrics.json`` → ``sources`` names them.
+:func:`experiments.datasets.with_truth`); ``metrics.json`` → ``sources`` names them.
 """
 
-import dataclasses
-import json
 import pathlib
 import time
 
 import jax.numpy as jnp
 import numpy as np
 
-from configs.pipeline import get_config as pipeline_config
-from experiments import common
-from mvpose_jax import detector as det
-from mvpose_jax import geometry, pipeline, stats, viz
+from experiments import cli, datasets, refine_inputs
+from experiments.refine_inputs import ChainSource, energy_of
+from mvpose_jax import geometry, stats, viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.evaluate import (
@@ -41,8 +38,8 @@ from mvpose_jax.evaluate import (
     paired_errors3d,
     predictions3d_from_arrays,
 )
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview import refine as R
-from mvpose_jax.skeleton import NUM_JOINTS
 
 GROUPS = ("Head", "Neck", "Shld", "Hip", "Elbow", "Wrist", "avg")
 
@@ -85,9 +82,9 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         n = counts.get(tag, 0)
         counts[tag] = n + 1
         prefix = f"{tag}_" if tag else ""
-        P, N = len(inp["gt"]), len(inp["init"])
-        joints = np.concatenate([inp["gt"], out["initial"], out["after_opt"]])
-        valid = np.concatenate([inp["valid"], inp["init_valid"], inp["init_valid"]])
+        P, N = len(inp.gt), len(inp.init)
+        joints = np.concatenate([inp.gt, out["initial"], out["after_opt"]])
+        valid = np.concatenate([inp.valid, inp.init_valid, inp.init_valid])
         colors = [viz.person_color(p) for p in range(P)] + [
             viz.person_color(p) for p in range(N)
         ] * 2
@@ -111,7 +108,7 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         uv, vis = viz.project_skeletons(
             frame.rig,
             np.concatenate([out["initial"], out["after_opt"]]),
-            np.concatenate([inp["init_valid"]] * 2),
+            np.concatenate([inp.init_valid] * 2),
         )
         cols = [(0.6, 0.6, 0.6)] * N + [viz.person_color(p) for p in range(N)]
         fig = viz.overlay_views(
@@ -123,77 +120,6 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         )
         paths.append(viz.save_figure(fig, workdir / f"{prefix}projections_{n}.png"))
     return paths
-
-
-class ChainSource:
-    """Refinement inputs from the real chain (``init = "pipeline"``, ``scores = "detector"``).
-
-    The shipped RGB-D detector's score maps of every view, and initial skeletons from the
-    detector → pictorial structures → prior (when ``config.chain.prior`` names a forest) →
-    fusion chain of :mod:`mvpose_jax.pipeline`, with the number of supporting views the
-    fusion reports. The energy reads the score maps at the detector's stride and offset.
-
-    Args:
-      config: the experiment config; reads ``config.chain`` (``detector``, ``pictorial``:
-        shipped asset paths; ``prior``: a forest file or "" to run without the prior;
-        ``prior_threshold``; ``fuse_threshold_mm``; ``pictorial_threshold``: the root
-        max-marginal a skeleton must exceed, None = the pictorial parameters' own).
-    """
-
-    def __init__(self, config):
-        common.check_sources(config)
-        pc = pipeline_config()
-        ch = config.chain
-        pc.models.detector = str(ch.detector)
-        pc.models.pictorial = str(ch.pictorial)
-        pc.models.prior = str(ch.prior)
-        pc.stages.prior = bool(ch.prior)
-        pc.stages.refine = False  # the experiment refines, with and without Phi_depth
-        pc.prior.threshold = float(ch.prior_threshold)
-        pc.fuse.threshold_mm = float(ch.fuse_threshold_mm)
-        if ch.get("pictorial_threshold") is not None:
-            pc.pictorial.threshold = float(ch.pictorial_threshold)
-        self.pipeline = pipeline.Pipeline(pc)
-        self.uses_prior = self.pipeline.use_prior
-        self._model = self.pipeline.detector_model()
-
-    def energy_config(self) -> R.EnergyConfig:
-        """Score cells at the detector's stride and offset in original pixels."""
-        return pipeline.score_map_energy_config(self.pipeline.scale)
-
-    def frame_inputs(self, frame):
-        """The chain's inputs for one frame, or None when the chain finds no skeleton.
-
-        Returns:
-          dict with the keys of :func:`common.frame_inputs` (``init`` (N, J, 3) the fused
-          skeletons, ``support`` (N,) their supporting views, ``gt`` (P, J, 3) every
-          annotated person; ``scores``, ``depth`` and ``rig`` of the views that had both
-          images) and ``score`` (N,) the fused skeletons' scores.
-        """
-        fi = pipeline.check_frame(frame)
-        rec = self.pipeline.run([fi])[0]
-        gt, valid = common.gt_room(frame)
-        sk = rec["skeletons"]
-        if not sk:
-            return None
-        init = np.array([np.reshape(s["initial3D_room"], (NUM_JOINTS, 3)) for s in sk])
-        ivalid = np.array([s["valid"] for s in sk], bool)
-        support = np.array([s["support"] for s in sk], np.int64)
-        pl = self.pipeline
-        images = det.prepare_inputs(fi.color, fi.depth, pl.modality, pl.scale, pl.depth_norm)
-        scores = np.asarray(det.predict_scores(self._model, images))
-        return dict(
-            gt=gt,
-            valid=valid,
-            init=init,
-            init_valid=ivalid,
-            support=support,
-            scores=scores,
-            depth=fi.depth,
-            rig=fi.rig,
-            energy_config=self.energy_config(),
-            score=np.array([s["score"] for s in sk]),
-        )
 
 
 def refine_frame(
@@ -211,33 +137,21 @@ def refine_frame(
     """
     ecfg = energy if energy is not None else energy_of(inp, config.get("energy", {}))
     if maps is None:
-        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+        maps = R.prepare_maps(inp.scores, inp.depth, ecfg)
+    settings = R.RefineSettings(
+        part_lengths=mu,
+        schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
+        config=ecfg,
+        polish_steps=polish_steps,
+    )
     m = int(config.max_people)
     out, res = [], None
-    for start in range(0, len(inp["init"]), m):
-        x = common.pad(inp["init"][start : start + m].astype(np.float32), m, 0.0)
-        v = common.pad(inp["init_valid"][start : start + m], m, False)
-        res = R.refine_batch(
-            x,
-            v,
-            maps,
-            rig,
-            lambdas,
-            part_lengths=mu,
-            config=ecfg,
-            schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
-            polish_steps=polish_steps,
-        )
-        out.append(np.asarray(res.joints)[: min(m, len(inp["init"]) - start)])
+    for start in range(0, len(inp.init), m):
+        x = refine_inputs.pad(inp.init[start : start + m].astype(np.float32), m, 0.0)
+        v = refine_inputs.pad(inp.init_valid[start : start + m], m, False)
+        res = R.refine_batch(x, v, maps, rig, lambdas, settings)
+        out.append(np.asarray(res.joints)[: min(m, len(inp.init) - start)])
     return np.concatenate(out), res
-
-
-def energy_of(inp, settings) -> R.EnergyConfig:
-    """The inputs' reading of their score maps (stride, offset) with the energy ``settings``
-    (EnergyConfig fields; None values keep the reading's own)."""
-    base = inp.get("energy_config", R.EnergyConfig())
-    extra = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(settings).items()}
-    return dataclasses.replace(base, **{k: v for k, v in extra.items() if v is not None})
 
 
 def table2_columns(config) -> dict:
@@ -323,14 +237,14 @@ def frame_columns(inp, variants: dict, mu, config) -> dict:
     out = {}
     for name, spec in variants.items():
         if spec is None:
-            out[name] = inp["init"]
+            out[name] = inp.init
             continue
         ecfg = energy_of(inp, spec[3])
         if ecfg not in maps:
-            maps[ecfg] = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+            maps[ecfg] = R.prepare_maps(inp.scores, inp.depth, ecfg)
         out[name], _ = refine_frame(
             inp,
-            inp["rig"],
+            inp.rig,
             np.asarray(spec[0], np.float32),
             mu,
             config,
@@ -377,7 +291,7 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
       On the real chain the examples are the first ``config.num_figures`` frames and then,
       tagged ``"worst"``, the frames with the largest refined error (run again).
     """
-    common.check_sources(config)
+    refine_inputs.check_sources(config)
     rng = np.random.default_rng(config.seed)
     if config.init == "pipeline" and chain is None:
         chain = ChainSource(config)
@@ -390,14 +304,12 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     frame_ids = dataset.frame_ids[: config.max_frames] if config.max_frames else dataset.frame_ids
     for i, fid in enumerate(frame_ids):
         frame = dataset.frame(fid)
-        inp = chain.frame_inputs(frame) if chain else common.frame_inputs(frame, rng, config)
+        inp = chain.frame_inputs(frame) if chain else refine_inputs.frame_inputs(frame, rng, config)
         if inp is None:
             continue
         out = frame_columns(inp, variants, mu, config)
         for name, joints in out.items():
-            preds[name] += to_predictions(
-                frame, joints, inp["init_valid"], inp["support"], inp.get("score")
-            )
+            preds[name] += to_predictions(frame, joints, inp.init_valid, inp.support, inp.score)
         if len(examples) < config.num_figures:
             examples.append(dict(frame=frame, inp=inp, out=out))
         if progress and (i + 1) % 10 == 0:
@@ -443,10 +355,10 @@ def table2_data(config):
         for split in (d.train_split, d.test_split):
             ann, root = dataset_paths(manifest, split)
             splits.append(load_mvor(ann, root=root))
-        train, test = splits[0], common.with_truth(splits[1], d)
+        train, test = splits[0], datasets.with_truth(splits[1], d)
         return train, test, f"corpus {d.corpus} ({d.test_split} rigs)"
-    ds = common.load_dataset(d)
-    ds = common.with_truth(ds.split(list(d.train_days) + list(d.test_days)), d)
+    ds = datasets.load_dataset(d)
+    ds = datasets.with_truth(ds.split(list(d.train_days) + list(d.test_days)), d)
     return ds.split(list(d.train_days)), ds.split(list(d.test_days)), f"days {list(d.test_days)}"
 
 
@@ -497,12 +409,10 @@ def run_multiview(config, workdir) -> dict:
         ),
         config=config.to_dict(),
     )
-    (workdir / "metrics.json").write_text(json.dumps(out, indent=2, default=str))
+    write_json(workdir / "metrics.json", out, indent=2)
     print(f"wrote {workdir / 'metrics.json'} ({seconds:.0f} s)")
     return out
 
 
 if __name__ == "__main__":
-    common.run_script(
-        run_multiview, "configs/multiview.py", "outputs/multiview", "where results go"
-    )
+    cli.run_script(run_multiview, "configs/multiview.py", "outputs/multiview", "where results go")

@@ -39,12 +39,14 @@ import time
 
 import numpy as np
 
-from experiments import common
+from experiments.cli import run_script
+from experiments.runs import build_pipeline, short_metrics
 from mvpose_jax import evaluate, pipeline
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.detector import load_detector
 from mvpose_jax.detector.evaluation import PEAK_PCK_COLUMNS, peak_pck_columns, peak_results
 from mvpose_jax.detector.train import train_and_evaluate
+from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.model import load_params, save_params
 from mvpose_jax.pipeline import adapt
 from mvpose_jax.prior import AutoContextForest
@@ -228,7 +230,7 @@ def detector_peaks(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> d
         ):
             r = peak_results(*load_detector(path), test_ds)
             saved[name] = {"hit": r["hit"].tolist(), "counted": r["counted"].tolist()}
-        common.write_json(out, saved)
+        write_json(out, saved)
     return saved
 
 
@@ -295,7 +297,7 @@ def _fit_chain_models(pl, train_ds, run_dir: pathlib.Path, models_dir: pathlib.P
             forest.save(prior_path)
         except ValueError as exc:
             saved["prior_skipped"] = str(exc)
-        common.write_json(lengths_path, saved)
+        write_json(lengths_path, saved)
     pl.set_part_lengths(np.asarray(saved["part_lengths_mm"], np.float32))
     if "prior_skipped" in saved:
         print(
@@ -315,7 +317,7 @@ def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_di
         cfg.models.pictorial = str(pictorial_dir) if adapt_ps else config.shipped.pictorial
         cfg.models.prior = config.shipped.prior
     run_dir = fold_dir / "runs" / name
-    pl = common.build_pipeline(cfg)
+    pl = build_pipeline(cfg)
     skipped = None
     if fit_chain:
         own = models_dir if name == "adapted" else run_dir / "models"
@@ -325,7 +327,7 @@ def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_di
     pipeline.run_dataset(pl, test_ds, run_dir, progress=False, **extra)
     metrics = pipeline.evaluate_records(test_ds, pipeline.collect_results(run_dir), run_dir)
     metrics["prior_skipped"] = skipped
-    common.write_json(run_dir / "metrics.json", common.short_metrics(metrics))
+    write_json(run_dir / "metrics.json", short_metrics(metrics))
     return metrics
 
 
@@ -500,7 +502,7 @@ def run_fold(config, ds, fold: Fold, workdir: pathlib.Path, models_dir: pathlib.
         t0 = time.perf_counter()
         out = fn()
         times.setdefault(stage, time.perf_counter() - t0)  # the first (real) run's time
-        common.write_json(times_path, times)
+        write_json(times_path, times)
         if config.protocol.get("stop_after", "") == stage:
             raise SystemExit(f"[protocol] stopped after stage {stage!r} (protocol.stop_after)")
         return out
@@ -510,7 +512,7 @@ def run_fold(config, ds, fold: Fold, workdir: pathlib.Path, models_dir: pathlib.
         rep = _stage_done(path)
         if rep is None:
             rep = recording_report(ds, fold, float(config.protocol.min_depth_share))
-            common.write_json(path, rep)
+            write_json(path, rep)
         note = pipeline.format_view_quality(rep["view_quality"])
         if note:
             print(f"[protocol] {fold.name}: the recording lacks views or depth\n{note}")
@@ -531,9 +533,7 @@ def run_fold(config, ds, fold: Fold, workdir: pathlib.Path, models_dir: pathlib.
 
     def runs_stage():
         return {
-            r: common.short_metrics(
-                run_chain(r, config, ds, fold, fold_dir, det_dir, ps_dir, models_dir)
-            )
+            r: short_metrics(run_chain(r, config, ds, fold, fold_dir, det_dir, ps_dir, models_dir))
             for r in RUNS
         }
 
@@ -579,7 +579,7 @@ def run_protocol(config, workdir: str | None = None) -> dict:
         "seconds_this_run": time.perf_counter() - t0,
         "config": config.to_dict(),
     }
-    common.write_json(workdir / "metrics.json", metrics)
+    write_json(workdir / "metrics.json", metrics)
     print(format_summary(summary))
     for r in records:
         print(
@@ -589,4 +589,4 @@ def run_protocol(config, workdir: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(run_protocol, "configs/protocol.py", "outputs/protocol", "output folder")
+    run_script(run_protocol, "configs/protocol.py", "outputs/protocol", "output folder")

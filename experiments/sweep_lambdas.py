@@ -4,18 +4,17 @@
         [--workdir=outputs/sweep_lambdas]
 """
 
-import json
 import pathlib
 import time
 
 import numpy as np
 
-from experiments import common
-from experiments.audit_energy import energy_variant, matched_inputs
-from experiments.multiview import ChainSource
+from experiments import cli, datasets, refine_inputs
+from experiments.refine_inputs import ChainSource, energy_variant, matched_inputs
 from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.files import write_json
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK
 
@@ -40,42 +39,27 @@ def run_sweep(dataset, mu, config, progress=print):
         frame = dataset.frame(fid)
         if chain is not None:  # the chain's skeletons that match a truth, with that truth
             inp = chain.frame_inputs(frame)
-            m = None if inp is None else matched_inputs(inp)
-            if m is None:
-                continue
-            inp = dict(
-                inp,
-                init=m["init"],
-                init_valid=m["init_valid"],
-                gt=m["truth"],
-                valid=m["truth_valid"],
-            )
+            inp = None if inp is None else matched_inputs(inp)
         else:
-            inp = common.frame_inputs(frame, rng, config)
+            inp = refine_inputs.frame_inputs(frame, rng, config)
         if inp is None:
             continue
-        n = len(inp["init"])
+        n = len(inp.init)
         ecfg, _, _ = energy_variant(
-            inp.get("energy_config", R.EnergyConfig()),
+            inp.energy_config,
             {"energy": config.get("energy", {}), "lambdas": (0, 0), "schedule": ()},
         )
-        maps = R.prepare_maps(inp["scores"], inp["depth"], ecfg)
+        maps = R.prepare_maps(inp.scores, inp.depth, ecfg)
         size = 4 if n <= 4 else config.max_people  # two padded sizes, two compilations
-        x = common.pad(inp["init"].astype(np.float32), size, 0.0)
-        v = common.pad(inp["init_valid"], size, False)
-        res = R.refine_grid(
-            x,
-            v,
-            maps,
-            frame.rig,
-            grid,
-            part_lengths=mu,
-            schedule=tuple(tuple(s) for s in config.schedule),
-            config=ecfg,
+        x = refine_inputs.pad(inp.init.astype(np.float32), size, 0.0)
+        v = refine_inputs.pad(inp.init_valid, size, False)
+        settings = R.RefineSettings(
+            part_lengths=mu, schedule=tuple(tuple(s) for s in config.schedule), config=ecfg
         )
+        res = R.refine_grid(x, v, maps, frame.rig, grid, settings)
         J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)
-        err = np.linalg.norm(J - inp["gt"][None], axis=-1)  # (G, n, J)
-        m = inp["valid"].copy()
+        err = np.linalg.norm(J - inp.gt[None], axis=-1)  # (G, n, J)
+        m = inp.valid.copy()
         m[:, [HEAD, NECK]] = False
         total += (err * m[None]).sum((1, 2))
         count += int(m.sum())
@@ -104,8 +88,8 @@ def run_sweep_lambdas(config, workdir) -> dict:
         ann, root = dataset_paths(read_manifest(config.data.corpus), config.data.train_split)
         ds = load_mvor(ann, root=root)
     else:
-        ds = common.load_dataset(config.data).split(list(config.sweep_days))
-    ds = common.with_truth(ds, config.data)
+        ds = datasets.load_dataset(config.data).split(list(config.sweep_days))
+    ds = datasets.with_truth(ds, config.data)
     mu = R.mean_part_lengths([ds.frame(f, load_images=False) for f in ds.frame_ids])
     res = run_sweep(ds, mu, config)
     mean_cm = np.asarray(res["mean_error_mm"]) / 10.0
@@ -126,7 +110,7 @@ def run_sweep_lambdas(config, workdir) -> dict:
         truth=config.data.get("truth", "centres"),
     )
     res["config"] = config.to_dict()
-    (workdir / "metrics.json").write_text(json.dumps(res, indent=2, default=str))
+    write_json(workdir / "metrics.json", res, indent=2)
     print("lambda1 \\ lambda2 " + " ".join(f"{x:6g}" for x in res["lambda2"]))
     for a, row in zip(res["lambda1"], mean_cm):
         print(f"{a:17g} " + " ".join(f"{v:6.1f}" for v in row))
@@ -139,6 +123,6 @@ def run_sweep_lambdas(config, workdir) -> dict:
 
 
 if __name__ == "__main__":
-    common.run_script(
+    cli.run_script(
         run_sweep_lambdas, "configs/sweep_lambdas.py", "outputs/sweep_lambdas", "where results go"
     )

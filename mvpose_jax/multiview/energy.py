@@ -10,11 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mvpose_jax import geometry, ops
+from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
 
 __all__ = [
     "DEFAULT_ENERGY_CONFIG",
     "DEFAULT_PART_LENGTHS_MM",
+    "PAPER_LAMBDAS",
     "EnergyConfig",
     "PreparedMaps",
     "energy",
@@ -23,7 +25,9 @@ __all__ = [
     "prepare_maps",
 ]
 
-NUM_EDGES = len(TREE_EDGES)
+_NUM_EDGES = len(TREE_EDGES)
+#: the paper's weights (λ1, λ2) of the depth and the pairwise terms in Eq. (2).
+PAPER_LAMBDAS: tuple[float, float] = (2.0, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +66,7 @@ class EnergyConfig:
     """
 
     stride: float = 8.0
-    offset: float = 3.5
+    offset: float = CELL_OFFSET
     dt_a: tuple[float, float] = (0.01, 0.01)
     dt_b: tuple[float, float] = (0.0, 0.0)
     dt_reach_px: float = 0.0
@@ -127,9 +131,9 @@ def _check_part_lengths(part_lengths) -> jax.Array:
     if part_lengths is None:
         part_lengths = DEFAULT_PART_LENGTHS_MM
     mu = jnp.asarray(part_lengths, jnp.float32)
-    if mu.shape != (NUM_EDGES,):
+    if mu.shape != (_NUM_EDGES,):
         raise ValueError(
-            f"refine: part_lengths must have shape ({NUM_EDGES},) (one per "
+            f"refine: part_lengths must have shape ({_NUM_EDGES},) (one per "
             f"skeleton.TREE_EDGES edge), got {mu.shape}"
         )
     if _is_concrete(part_lengths) and _is_concrete(mu):
@@ -201,7 +205,7 @@ def mean_part_lengths(data, valid=None) -> np.ndarray:
         joints = np.stack([np.asarray(p.keypoints, np.float64) for p in people])
         ok = np.stack([np.asarray(p.visibility) > 0 for p in people])
         ok &= np.all(np.isfinite(joints), -1)
-    out = np.zeros(NUM_EDGES, np.float32)
+    out = np.zeros(_NUM_EDGES, np.float32)
     for e, (i, j) in enumerate(TREE_EDGES):
         both = ok[:, i] & ok[:, j]
         if not np.any(both):
@@ -264,7 +268,7 @@ def _project_views(rig: geometry.Rig, points: jax.Array):
     uv, z = jax.vmap(one)(cams)
     H, W = rig.image_size
     u, v = uv[..., 0], uv[..., 1]
-    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    inside = geometry.in_image_bounds(u, v, W, H)
     return uv, z, inside
 
 
@@ -314,7 +318,7 @@ def _unary_costs_xyz(
         inv = 1.0 / jnp.where(front, zc, 1.0)
         u = f[v, 0] * xc * inv + c[v, 0]
         vv = f[v, 1] * yc * inv + c[v, 1]
-        inside = front & (u >= 0) & (u <= W - 1) & (vv >= 0) & (vv <= H - 1)
+        inside = front & geometry.in_image_bounds(u, vv, W, H)
         # Confidence of the joint's own part, bilinear in score cells.
         base = ((v * J + joints) * h * w).reshape(bshape)
         vals, wts = _bilinear_take(
@@ -416,7 +420,7 @@ def energy(
     joints: jax.Array,
     maps: PreparedMaps,
     rig: geometry.Rig,
-    lambdas=(2.0, 0.5),
+    lambdas=PAPER_LAMBDAS,
     part_lengths=None,
     config: EnergyConfig = EnergyConfig(),
 ) -> jax.Array:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
-MODES = ("3dps", "2dps", "argmax")
+from mvpose_jax.detector.inputs import CELL_OFFSET
+
+_MODES = ("3dps", "2dps", "argmax")
 DECODINGS = ("nms", "exclusive")
 
 
@@ -78,7 +80,7 @@ class PSConfig:
     min_keep: int = 3
     subcell: bool = True
     stride: int = 8
-    offset: float = 3.5
+    offset: float = CELL_OFFSET
     input_scale: float = 1.0
     median_size: int = 7
     search_size: int = 25
@@ -94,8 +96,8 @@ class PSConfig:
     score_eps: float = 1e-4
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"PSConfig.mode must be one of {MODES}, got {self.mode!r}")
+        if self.mode not in _MODES:
+            raise ValueError(f"PSConfig.mode must be one of {_MODES}, got {self.mode!r}")
         if self.decoding not in DECODINGS:
             raise ValueError(f"PSConfig.decoding must be one of {DECODINGS}, got {self.decoding!r}")
         for name in (

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
+import tqdm
 
+from mvpose_jax import detector, pictorial
+from mvpose_jax.data.types import stack_persons3d
+from mvpose_jax.geometry import in_image_bounds
 from mvpose_jax.prior.labels import label_skeletons
 from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS
 
@@ -61,7 +66,7 @@ class FrameSkeletons:
     world_from_ref: np.ndarray
 
 
-def rig_arrays(rig):
+def _rig_arrays(rig):
     """(focal (V, 2), principal (V, 2), world_from_cam (V, 4, 4)) of a rig, float64."""
     focal = np.asarray(rig.cameras.focal, np.float64)
     principal = np.asarray(rig.cameras.principal, np.float64)
@@ -106,7 +111,7 @@ def backproject_to_room(uv, depth_mm, focal, principal, world_from_cam):
     return cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
 
 
-def view_targets(persons):
+def _view_targets(persons):
     """Ground-truth keypoints (M, J, 3) and boxes (M, 4) of the clinicians of a view."""
     people = [p for p in persons if not p.only_bbox and p.role != "patient"]
     if not people:
@@ -165,7 +170,7 @@ def _spurious_skeletons(kps, boxes, hw, rng: np.random.Generator, noise) -> list
     return out
 
 
-def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) -> tuple:
+def _noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) -> tuple:
     """The ``gt_noisy`` detections of one view in pixels.
 
     Args:
@@ -182,7 +187,7 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
       uv (N, J, 2), placed (N, J) bool, scores (N,), spurious (N,) bool.
     """
     h, w = hw
-    kps, boxes = view_targets(persons)
+    kps, boxes = _view_targets(persons)
     uvs, placed, scores, spurious = [], [], [], []
     for kp, box in zip(kps, boxes):
         if rng.random() < noise.p_missed:
@@ -219,18 +224,17 @@ def noisy_view_skeletons(persons, depth, hw, rng: np.random.Generator, noise) ->
             np.zeros(0, bool),
         )
     uv = np.stack(uvs)
-    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    inside = in_image_bounds(uv[..., 0], uv[..., 1], w, h)
     return uv, np.stack(placed) & inside, np.array(scores, np.float64), np.array(spurious)
 
 
-def room_ground_truth(frame):
+def _room_ground_truth(frame):
     """(P, J, 3) room-frame 3D truth (zeros where invalid), (P, J) validity and the frame's
     world_from_ref (4, 4)."""
     wfr = np.asarray(frame.rig.world_from_ref, np.float64)
-    if not frame.persons3d:
-        return np.zeros((0, NUM_JOINTS, 3)), np.zeros((0, NUM_JOINTS), bool), wfr
-    ref = np.stack([p.keypoints for p in frame.persons3d])
-    valid = np.stack([p.valid for p in frame.persons3d])
+    ref, valid = stack_persons3d(frame.persons3d)
+    if not len(ref):
+        return ref, valid, wfr
     room = ref @ wfr[:3, :3].T + wfr[:3, 3]
     return np.where(valid[..., None], room, 0.0), valid, wfr
 
@@ -240,7 +244,7 @@ def _view_result(v, image_id, uv, placed, depth_mm, scores, spurious, persons, a
     valid = placed & (depth_mm > 0)
     room = backproject_to_room(uv, depth_mm, focal[v], principal[v], world_from_cam[v])
     room = np.where(valid[..., None], room, 0.0)
-    kps, boxes = view_targets(persons)
+    kps, boxes = _view_targets(persons)
     labels = label_skeletons(uv, placed, kps, boxes, thresh=thresh)
     return ViewSkeletons(v, int(image_id), uv, placed, room, valid, scores, labels, spurious)
 
@@ -254,11 +258,11 @@ def gt_noisy_frame(
             f"gt_noisy: frame {frame.frame_id} has no depth images; load the "
             "dataset with its image root"
         )
-    arrays = rig_arrays(frame.rig)
+    arrays = _rig_arrays(frame.rig)
     views = []
     for v in range(frame.num_views):
         depth = np.asarray(frame.depth[v])
-        uv, placed, scores, spurious = noisy_view_skeletons(
+        uv, placed, scores, spurious = _noisy_view_skeletons(
             frame.persons2d[v], depth, depth.shape, rng, noise
         )
         d = depth_at_pixels(depth, uv, depth_window) * placed
@@ -276,5 +280,109 @@ def gt_noisy_frame(
                 label_thresh,
             )
         )
-    gt, gv, wfr = room_ground_truth(frame)
+    gt, gv, wfr = _room_ground_truth(frame)
     return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
+
+
+#: the skeleton sources of the prior experiments (``config.skeletons``).
+SKELETON_SOURCES = ("gt_noisy", "pictorial")
+
+
+class PictorialSource:
+    """The detector + single-view pictorial stage as a skeleton source.
+
+    Args:
+      detector_dir: a detector export (see :func:`mvpose_jax.detector.load_detector`).
+      pictorial_dir: pictorial parameters (see :func:`mvpose_jax.pictorial.load_params`).
+      modality, scale: detector input; "" / 0 take the checkpoint's values.
+    """
+
+    def __init__(
+        self, detector_dir: str, pictorial_dir: str, modality: str = "", scale: float = 0.0
+    ):
+        self._detector, dcfg = detector.load_detector(detector_dir)
+        self._params, _ = pictorial.load_params(pictorial_dir)
+        data = dcfg.get("data", {}) if hasattr(dcfg, "get") else {}
+        self.modality = modality or str(data.get("modality", "rgbd"))
+        self.scale = float(scale) or float(data.get("scale", 1.0))
+        self.depth_norm = str(data.get("depth_norm", "metres") or "metres")
+
+    def frame(self, frame, *, label_thresh: float = 0.2) -> FrameSkeletons:
+        """The frame's detector + 3DPS skeletons, in the room frame, with their labels."""
+        if frame.depth is None or frame.color is None:
+            raise ValueError(
+                f"pictorial: frame {frame.frame_id} has no images; load the "
+                "dataset with its image root"
+            )
+        inputs = detector.prepare_inputs(
+            frame.color, frame.depth, self.modality, self.scale, self.depth_norm
+        )
+        scores = detector.predict_scores(self._detector, inputs)
+        config = dataclasses.replace(self._params.config, input_scale=self.scale)
+        sk = jax.device_get(
+            pictorial.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
+        )
+        arrays = _rig_arrays(frame.rig)
+        focal, principal, world_from_cam = arrays
+        views = []
+        for v in range(frame.num_views):
+            keep = np.asarray(sk.valid[v], bool)
+            uv = np.asarray(sk.uv[v], np.float64)[keep]
+            jv = np.asarray(sk.joint_valid[v], bool)[keep]
+            xyz = np.asarray(sk.xyz_cam[v], np.float64)[keep]
+            room = xyz @ world_from_cam[v][:3, :3].T + world_from_cam[v][:3, 3]
+            h, w = frame.depth.shape[1:]
+            placed = in_image_bounds(uv[..., 0], uv[..., 1], w, h)
+            kps, boxes = _view_targets(frame.persons2d[v])
+            views.append(
+                ViewSkeletons(
+                    v,
+                    int(frame.image_ids[v]),
+                    uv,
+                    placed,
+                    np.where(jv[..., None], room, 0.0),
+                    jv,
+                    np.asarray(sk.score[v], np.float64)[keep],
+                    label_skeletons(uv, placed, kps, boxes, thresh=label_thresh),
+                    np.zeros(int(keep.sum()), bool),
+                )
+            )
+        gt, gv, wfr = _room_ground_truth(frame)
+        return FrameSkeletons(frame.frame_id, frame.day, views, gt, gv, wfr)
+
+
+def collect_skeletons(dataset, config, *, progress: bool = False) -> list[FrameSkeletons]:
+    """Runs the configured skeleton source over every frame of an MVOR-layout dataset.
+
+    Args:
+      dataset: an :class:`~mvpose_jax.data.mvor.MVORDataset` (or any iterable of
+        :class:`~mvpose_jax.data.types.MultiViewFrame`).
+      config: ``skeletons`` (one of :data:`SKELETON_SOURCES`), ``seed``, ``noise`` (gt_noisy),
+        ``models.detector`` / ``models.pictorial`` / ``detector.modality`` /
+        ``detector.scale`` (pictorial), ``label.thresh``.
+    """
+    name = config.skeletons
+    if name not in SKELETON_SOURCES:
+        raise ValueError(
+            f"collect_skeletons: config.skeletons must be one of {SKELETON_SOURCES}, got {name!r}"
+        )
+    thresh = float(config.label.thresh)
+    source = None
+    if name == "pictorial":
+        source = PictorialSource(
+            config.models.detector,
+            config.models.pictorial,
+            config.detector.modality,
+            config.detector.scale,
+        )
+    frames = []
+    iterator = iter(dataset)
+    if progress:
+        iterator = tqdm.tqdm(iterator, total=len(dataset), desc=f"skeletons ({name})")
+    for index, frame in enumerate(iterator):
+        if source is None:
+            rng = np.random.default_rng([int(config.seed), index])
+            frames.append(gt_noisy_frame(frame, rng, config.noise, label_thresh=thresh))
+        else:
+            frames.append(source.frame(frame, label_thresh=thresh))
+    return frames

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 import pytest
 
+from configs.loader import load_config
 from experiments import protocol
-from experiments.common import load_config
 from mvpose_jax import evaluate
 from mvpose_jax.data.synthetic import generate_dataset
 from mvpose_jax.data.synthetic.config import get_config as synthetic_config

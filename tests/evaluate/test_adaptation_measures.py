@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_evaluate import gt_json, person, pred3, skel
+from evaluate_data import gt_json, person, pred3, skel
 
 from mvpose_jax import evaluate, pipeline
 from mvpose_jax.evaluate.results import parse_detection
