@@ -56,9 +56,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # architecture the warm start needs), person-centred crops, a short schedule.
     c.detector = detector_config.get_config("corpus")
     c.detector.data.corpus = ""
-    c.detector.train.steps = 400
-    c.detector.train.eval_every = 400  # validate at the end
-    c.detector.train.ckpt_every = 100
+    # 1,600 steps: on the validation day of docs/protocol.md's shifted recording the
+    # peak-PCK curve of this schedule flattens between 1,200 and 1,600 steps.
+    c.detector.train.steps = 1600
+    c.detector.train.eval_every = 400  # the validation curve in detector/metrics.jsonl
+    c.detector.train.ckpt_every = 200
     c.detector.optim.lr = 1e-3
     c.detector.optim.warmup_steps = 40
     if smoke:  # the shipped architecture (the warm start needs it), a few steps
@@ -78,6 +80,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.pictorial.train = sv.train
     c.pictorial.operating_point = sv.operating_point
     c.pictorial.warm_start = True  # False: the neutral start of Table 1
+    # Keep whichever of the learned, the re-thresholded shipped and the shipped parameters
+    # scores the best validation PCK (False: always the learned ones).
+    c.pictorial.select = True
 
     # The pipeline (prior, fusion, refinement, runner) of both the shipped and adapted runs.
     c.pipeline = pipeline_config.get_config("smoke" if smoke else None)

@@ -235,8 +235,16 @@ def detector_peaks(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> d
 
 
 def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> pathlib.Path:
-    """3DPS weights learned on ``fold.fit`` with the fine-tuned detector, from the shipped
-    weights, at the operating point of ``fold.val``; saved at ``out`` (reused when there)."""
+    """3DPS parameters for the fine-tuned detector, chosen on ``fold.val``; saved at ``out``
+    (reused when there).
+
+    Candidates: the weights learned on ``fold.fit`` (from the shipped ones with
+    ``pictorial.warm_start``) at their validation operating point, the shipped weights at
+    that kind of operating point re-chosen on the validation views, and the shipped
+    parameters as they are. With ``pictorial.select`` the one with the highest validation
+    PCK is kept (ties: the shipped, then the re-thresholded shipped), else the learned one;
+    every candidate's validation PCK is in the saved metadata.
+    """
     if (out / "params.json").is_file():
         return out
     model, dcfg = load_detector(detector_dir)
@@ -246,20 +254,38 @@ def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> 
     fit_views = adapt.collect_views(fit_ds, model, modality, scale, **kw)
     val_views = adapt.collect_views(val_ds, model, modality, scale, **kw)
     shipped, _ = load_params(pipeline.resolve_asset(config.shipped.pictorial))
-    params, hist, op = adapt.learn_pictorial(
+    op_kw = dict(
+        limits=tuple(config.pictorial.operating_point.limits),
+        pck_thresh=float(config.eval.pck_thresh),
+    )
+    learned, hist, op = adapt.learn_pictorial(
         fit_views,
         val_views,
         val_ds,
         shipped.config,
         config.pictorial.train.to_dict(),
         init=shipped if config.pictorial.warm_start else None,
-        limits=tuple(config.pictorial.operating_point.limits),
-        pck_thresh=float(config.eval.pck_thresh),
+        **op_kw,
     )
+    candidates = {
+        "shipped": shipped,
+        "shipped_rethresholded": adapt.choose_operating_point(shipped, val_views, val_ds, **op_kw)[
+            0
+        ],
+        "learned": learned,
+    }
+    val_pck = {}
+    for name, params in candidates.items():
+        results, _ = adapt.run_views(params, val_views)
+        rep = evaluate.pck2d(val_ds, results, float(config.eval.pck_thresh), keypoints="keypoints")
+        val_pck[name] = rep["mean"]
+    chosen = max(val_pck, key=val_pck.get) if config.pictorial.select else "learned"
     save_params(
-        params,
+        candidates[chosen],
         out,
         metadata={
+            "chosen": chosen,
+            "val_pck": val_pck,
             "fit_days": list(fold.fit),
             "val_days": list(fold.val),
             "detector": str(detector_dir),
@@ -267,8 +293,13 @@ def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> 
             "train_views": len(fit_views),
             "num_positives": hist.get("num_positives"),
             "final_loss": hist["loss"][-1],
-            "operating_point": {k: op[k] for k in ("threshold", "max_per_image", "f1")},
+            "learned_operating_point": {k: op[k] for k in ("threshold", "max_per_image", "f1")},
         },
+    )
+    print(
+        f"[protocol] {fold.name}: 3DPS on the validation days, PCK "
+        + ", ".join(f"{k} {v:.1f}" for k, v in val_pck.items())
+        + f": keeping {chosen}"
     )
     return out
 
@@ -582,8 +613,11 @@ def run_protocol(config, workdir: str | None = None) -> dict:
     write_json(workdir / "metrics.json", metrics)
     print(format_summary(summary))
     for r in records:
+        ps = r["pictorial"]
         print(
-            f"\n{r['fold']}: run_pipeline with the adapted models:\n  {r['run_pipeline_overrides']}"
+            f"\n{r['fold']}: 3DPS kept: {ps['chosen']} (validation PCK "
+            + ", ".join(f"{k} {v:.1f}" for k, v in ps["val_pck"].items())
+            + f"); run_pipeline with the adapted models:\n  {r['run_pipeline_overrides']}"
         )
     return metrics
 

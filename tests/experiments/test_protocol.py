@@ -91,6 +91,7 @@ def test_protocol_end_to_end(finished):
         assert (models / sub).is_file(), sub
     meta = json.loads((models / "pictorial_rgbd" / "params.json").read_text())["metadata"]
     assert meta["fit_days"] == [1] and meta["val_days"] == [2]
+    assert meta["chosen"] == max(meta["val_pck"], key=meta["val_pck"].get)
     assert "--config.models.detector=" in fold["run_pipeline_overrides"]
 
 
@@ -234,3 +235,17 @@ def test_coco_keypoints_scored_by_mvor_script(finished, dataset, tmp_path):
     own = evaluate.pck2d(gt, dets, keypoints="keypoints")
     assert all(own[c] == ours[c] for c in ("Shou", "Hip", "Elbo", "Wris"))
     assert own["per_joint"]["head"] == ours["per_joint"]["head"]
+
+
+@pytest.mark.slow  # nine pipeline runs; the folds themselves are checked by test_fold_errors
+def test_leave_one_day_out_pools_every_fold(dataset, tmp_path):
+    cfg = _config(dataset, train_days=(), test_days=())
+    cfg.protocol.folds = "all"
+    metrics = protocol.run_protocol(cfg, str(tmp_path))
+    assert metrics["test_days"] == [1, 2, 3]
+    assert [f["fold"]["test"] for f in metrics["folds"]] == [(1,), (2,), (3,)]
+    for f in metrics["folds"]:
+        models = tmp_path / f"fold_test{f['fold']['test'][0]}" / "models"
+        assert (models / "pictorial_rgbd" / "params.json").is_file()
+    persons = sum(f["runs"]["adapted"]["pck2d"]["num_persons"] for f in metrics["folds"])
+    assert metrics["runs"]["adapted"]["persons"] == persons  # every test day, pooled
