@@ -45,23 +45,10 @@ from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.config import DECODINGS, PSConfig
-from mvpose_jax.pictorial.inference import detect_views, to_coco_results
-from mvpose_jax.pictorial.learning import TrainView, fit
 from mvpose_jax.pictorial.model import argmax_params, save_params
-from mvpose_jax.skeleton import NUM_JOINTS
+from mvpose_jax.pipeline import adapt
 
 _MODES = ("3dps", "2dps", "argmax")
-
-
-@dataclasses.dataclass
-class ViewData:
-    """One view as seen by the single-view stage (host arrays)."""
-
-    image_id: int
-    frame_index: int
-    view: int
-    train: TrainView
-    color: np.ndarray | None = None
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
@@ -93,59 +80,6 @@ def setting_name(setting: str) -> str:
     label = {"3dps": "Deep3DPS", "2dps": "Deep2DPS", "argmax": "Argmax"}[mode]
     decoding = setting_decoding(setting)
     return f"{label} ({names[modality]}{', ' + decoding if decoding else ''})"
-
-
-def keypoints_of(persons) -> np.ndarray:
-    """(P, J, 3) (u, v, visibility) of the annotated (not box-only) people of a view."""
-    kps = [np.asarray(p.keypoints, np.float64) for p in persons if not p.only_bbox]
-    return np.stack(kps) if kps else np.zeros((0, NUM_JOINTS, 3))
-
-
-def collect_views(
-    dataset,
-    model,
-    modality: str,
-    scale: float,
-    *,
-    keep_color: bool = False,
-    frames: list[int] | None = None,
-    depth_norm: str = "metres",
-) -> list[ViewData]:
-    """Runs the detector over frames of an MVOR-layout dataset (images loaded lazily)."""
-    out = []
-    indices = range(len(dataset)) if frames is None else frames
-    for fi in indices:
-        frame = dataset[fi]
-        if frame.color is None or frame.depth is None:
-            raise ValueError(f"frame {frame.frame_id} has no images: give the dataset's image root")
-        inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale, depth_norm)
-        scores = np.asarray(jax.device_get(detector.predict_scores(model, inputs)))
-        for v in range(frame.num_views):
-            tv = TrainView(
-                scores[v], frame.depth[v], frame.rig.camera(v), keypoints_of(frame.persons2d[v])
-            )
-            out.append(
-                ViewData(int(frame.image_ids[v]), fi, v, tv, frame.color[v] if keep_color else None)
-            )
-    return out
-
-
-def run_setting(params, views: list[ViewData], config: PSConfig, *, batch: int = 3):
-    """Detections of every view (vmapped over batches of views) → (COCO results, skeletons)."""
-    results, skeletons = [], []
-    for start in range(0, len(views), batch):
-        chunk = views[start : start + batch]
-        if len(chunk) < batch:  # pad to keep one compiled shape
-            chunk = chunk + [chunk[-1]] * (batch - len(chunk))
-        scores = np.stack([v.train.scores for v in chunk])
-        depth = np.stack([np.asarray(v.train.depth) for v in chunk])
-        cams = jax.tree.map(lambda *x: np.stack(x), *[v.train.camera for v in chunk])
-        sk = jax.device_get(detect_views(params, scores, depth, cams, config=config))
-        for i, v in enumerate(views[start : start + batch]):
-            one = jax.tree.map(lambda x, i=i: x[i], sk)
-            skeletons.append(one)
-            results += to_coco_results(one, v.image_id)
-    return results, skeletons
 
 
 def table1_data(config, workdir: pathlib.Path):
@@ -189,7 +123,7 @@ def table1_data(config, workdir: pathlib.Path):
     return ann, split["train"], split["val"], split["test"]
 
 
-def figure_views(test_views: list[ViewData], num_views: int) -> list[int]:
+def figure_views(test_views: list[adapt.ViewData], num_views: int) -> list[int]:
     """Image ids of the test views drawn in the figure: a seeded choice among those with
     annotated people."""
     with_people = [i for i, v in enumerate(test_views) if len(v.train.keypoints)]
@@ -202,34 +136,12 @@ def figure_views(test_views: list[ViewData], num_views: int) -> list[int]:
     return [test_views[i].image_id for i in sorted(pick)]
 
 
-def _min_alpha(train_config):
-    """The configured lower bound on the appearance weights (None: free)."""
-    v = float(train_config.get("min_alpha", -1e9))
-    return None if v <= -1e8 else v
-
-
-def fit_setting(setting, cfg: PSConfig, train_views: list[ViewData], config):
+def fit_setting(setting, cfg: PSConfig, train_views: list[adapt.ViewData], config):
     """(parameters, training history) of one setting, fitted on ``train_views``."""
     mode, modality = parse_setting(setting)
     if mode == "argmax":
         return argmax_params(cfg), {}
-    tc = config.train
-    params, hist = fit(
-        [v.train for v in train_views],
-        cfg,
-        steps=int(tc.steps),
-        learning_rate=float(tc.learning_rate),
-        l2=float(tc.l2),
-        batch_size=int(tc.batch_size),
-        seed=int(tc.seed),
-        neg_weight=float(tc.neg_weight),
-        train_candidates=int(tc.candidates) or None,
-        positives=str(tc.get("positives", "latent")),
-        occluded=str(tc.get("occluded", "annotated")),
-        min_alpha=_min_alpha(tc),
-        verbose=True,
-    )
-    return params, hist
+    return adapt.fit_views(train_views, cfg, config.train.to_dict(), verbose=True)
 
 
 def operating_point_samples(params, test_views, skels, sample_ids) -> dict:
@@ -253,9 +165,9 @@ class ModalityViews:
     validation and test datasets), the extra datasets' views, the figure's image ids and
     the fits' provenance."""
 
-    train: list[ViewData]
-    val: list[ViewData]
-    test: list[ViewData]
+    train: list[adapt.ViewData]
+    val: list[adapt.ViewData]
+    test: list[adapt.ViewData]
     val_ds: object
     test_ds: object
     extra: dict
@@ -263,26 +175,16 @@ class ModalityViews:
     provenance: dict
 
 
-#: every decoded skeleton (after suppression, up to max_people): for the precision-recall
-#: curves and the choice of the operating point.
-_ALL = -1e9
-
-
 def choose_operating_point(params, views: ModalityViews, config):
     """Parameters whose threshold and skeleton limit are the validation rigs' best F1
-    (:func:`mvpose_jax.evaluate.best_operating_point`), and that choice."""
-    if params.config.mode == "argmax":
-        return params, {"threshold": None, "max_per_image": 1, "criterion": "one per view"}
-    limits = tuple(int(x) for x in config.operating_point.limits)
-    cfg = dataclasses.replace(params.config, threshold=_ALL, max_people=max(limits))
-    results, _ = run_setting(params, views.val, cfg)
-    op = evaluate.best_operating_point(
-        views.val_ds, results, limits=limits, thresh=float(config.eval.pck_thresh)
+    (:func:`mvpose_jax.pipeline.adapt.choose_operating_point`), and that choice."""
+    return adapt.choose_operating_point(
+        params,
+        views.val,
+        views.val_ds,
+        limits=tuple(config.operating_point.limits),
+        pck_thresh=float(config.eval.pck_thresh),
     )
-    chosen = dataclasses.replace(
-        params.config, threshold=op["threshold"], max_people=op["max_per_image"]
-    )
-    return dataclasses.replace(params, config=chosen), op
 
 
 def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
@@ -302,16 +204,18 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     if config.ship_dir and setting_decoding(setting) is None:
         ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
-    val_results, _ = run_setting(params, views.val, params.config)
+    val_results, _ = adapt.run_views(params, views.val, params.config)
     val_pck = pck_row(evaluate.pck2d(views.val_ds, val_results, thresh=pck_thresh))
     t0 = time.time()
-    results, skels = run_setting(params, views.test, params.config)
+    results, skels = adapt.run_views(params, views.test, params.config)
     report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh, return_rows=True)
     row = pck_row(report)
     all_cfg = params.config
     if mode != "argmax":
-        all_cfg = dataclasses.replace(params.config, threshold=_ALL, max_people=base.max_people)
-    all_results, _ = run_setting(params, views.test, all_cfg)
+        all_cfg = dataclasses.replace(
+            params.config, threshold=adapt.ALL_SKELETONS, max_people=base.max_people
+        )
+    all_results, _ = adapt.run_views(params, views.test, all_cfg)
     all_report = evaluate.pck2d(views.test_ds, all_results, thresh=pck_thresh)
     pr = evaluate.detect2d(views.test_ds, all_results, pck_thresh)
     at_op = evaluate.detect2d(views.test_ds, results, pck_thresh)
@@ -349,13 +253,13 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     samples = operating_point_samples(params, views.test, skels, set(views.sample_ids) | set(worst))
     extras = {}
     for e_name, (e_views, e_ann, e_root) in views.extra.items():
-        e_res, _ = run_setting(params, e_views, params.config)
+        e_res, _ = adapt.run_views(params, e_views, params.config)
         e_rep = evaluate.pck2d(mvor.load_mvor(e_ann, e_root), e_res, thresh=pck_thresh)
         extras[e_name] = pck_row(e_rep)
     return row, record, samples, extras, report
 
 
-def truth_ceiling(test_views: list[ViewData], test_ds, config) -> dict:
+def truth_ceiling(test_views: list[adapt.ViewData], test_ds, config) -> dict:
     """{name: pck2d report (with rows)} of the test truth's own skeletons as detections
     (:func:`mvpose_jax.evaluate.truth_detections`)."""
     thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
@@ -364,7 +268,9 @@ def truth_ceiling(test_views: list[ViewData], test_ds, config) -> dict:
     return {"Ceiling: truth skeletons": report}
 
 
-def candidate_ceiling(test_views: list[ViewData], test_ds, cfg: PSConfig, name, config) -> dict:
+def candidate_ceiling(
+    test_views: list[adapt.ViewData], test_ds, cfg: PSConfig, name, config
+) -> dict:
     """{name: pck2d report (with rows)} of the best skeletons of ``cfg``'s candidates on the
     test views' score maps (:func:`mvpose_jax.evaluate.best_candidate_detections`; ``name``:
     the detector's modality)."""
@@ -490,9 +396,9 @@ def _modality_views(modality, config, datasets, extra, sample_ids, ann):
     scale = float(config.detector_scale) or float(dcfg.get("data", {}).get("scale", 1.0))
     kw = dict(depth_norm=str(dcfg.get("data", {}).get("depth_norm", "metres") or "metres"))
     t0 = time.time()
-    train_views = collect_views(train_ds, model, modality, scale, **kw)
-    val_views = collect_views(val_ds, model, modality, scale, **kw)
-    test_views = collect_views(test_ds, model, modality, scale, keep_color=True, **kw)
+    train_views = adapt.collect_views(train_ds, model, modality, scale, **kw)
+    val_views = adapt.collect_views(val_ds, model, modality, scale, **kw)
+    test_views = adapt.collect_views(test_ds, model, modality, scale, keep_color=True, **kw)
     print(
         f"[{modality}] detector on {len(train_views)} fit + {len(val_views)} validation + "
         f"{len(test_views)} test views ({time.time() - t0:.0f}s)"
@@ -501,7 +407,7 @@ def _modality_views(modality, config, datasets, extra, sample_ids, ann):
         sample_ids = figure_views(test_views, config.figure.num_views)
     extra_views = {
         e_name: (
-            collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale, **kw),
+            adapt.collect_views(mvor.load_mvor(e_ann, e_root), model, modality, scale, **kw),
             e_ann,
             e_root,
         )

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from experiments import figures
-from mvpose_jax import stats
+from mvpose_jax import evaluate, stats
 from mvpose_jax.skeleton import DRAW_EDGES, NUM_JOINTS, PCK_GROUPS
 
 TABLE_GROUPS = ("Head", "Shld", "Elbow", "Wrist", "Hip")
@@ -54,40 +54,21 @@ def format_intervals(records: dict, order, title: str) -> str:
     return "\n".join(lines)
 
 
+#: Table 1's columns and their joints (Avg: every joint, as the mean of the five groups).
+TABLE1_COLUMNS = {
+    **{name: PCK_GROUPS[_GROUP[name]] for name in TABLE_GROUPS},
+    "Avg": tuple(range(NUM_JOINTS)),
+}
+
+
 def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
     """(estimate, low, high) per Table 1 column from pck2d's rows, resampling test images."""
-    rows = report["rows"]
-    ids, correct = rows["image_ids"], rows["correct"]
-    images, inv = np.unique(ids, return_inverse=True)
-    out = {}
-    for name in TABLE_GROUPS + ("Avg",):
-        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
-        hits = np.bincount(inv, weights=correct[:, joints].sum(1), minlength=len(images))
-        counts = np.bincount(inv, minlength=len(images)) * len(joints)
-        est, lo, hi = stats.bootstrap_ratio(hits, counts, n_boot=n_boot, seed=seed)
-        out[name] = (100 * est, 100 * lo, 100 * hi)
-    return out
+    return evaluate.pck_intervals(report, columns=TABLE1_COLUMNS, n_boot=n_boot, seed=seed)
 
 
 def pck_differences(rep_a: dict, rep_b: dict, n_boot: int, seed: int) -> dict:
     """Paired (estimate, low, high) of PCK(a) - PCK(b) per column, resampling test images."""
-    ra, rb = rep_a["rows"], rep_b["rows"]
-    if not np.array_equal(ra["image_ids"], rb["image_ids"]):
-        raise ValueError("pck_differences: the reports hold different people")
-    images, inv = np.unique(ra["image_ids"], return_inverse=True)
-    out = {}
-    for name in TABLE_GROUPS + ("Avg",):
-        joints = list(range(NUM_JOINTS)) if name == "Avg" else list(PCK_GROUPS[_GROUP[name]])
-        counts = np.bincount(inv, minlength=len(images)) * len(joints)
-        ha, hb = (
-            np.bincount(inv, weights=r["correct"][:, joints].sum(1), minlength=len(images))
-            for r in (ra, rb)
-        )
-        est, lo, hi = stats.bootstrap_ratio_difference(
-            ha, counts, hb, counts, n_boot=n_boot, seed=seed
-        )
-        out[name] = (100 * est, 100 * lo, 100 * hi)
-    return out
+    return evaluate.pck_differences(rep_a, rep_b, columns=TABLE1_COLUMNS, n_boot=n_boot, seed=seed)
 
 
 def worst_views(report: dict, num: int) -> list[int]:

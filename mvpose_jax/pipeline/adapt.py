@@ -9,8 +9,9 @@ The pieces the paper's protocol runs on each training split, shared by Table 1
   one compiled shape), as COCO-style results.
 * :func:`choose_operating_point` — the score threshold and skeleton limit with the best
   F1 on validation views.
-* :func:`learn_pictorial` — the structured SVM fit (:func:`mvpose_jax.pictorial.learning.fit`)
-  from given parameters, then the operating point.
+* :func:`fit_views` — the structured SVM fit (:func:`mvpose_jax.pictorial.learning.fit`)
+  with a config block's settings, from given parameters or the neutral start;
+  :func:`learn_pictorial` — that fit, then the operating point.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ __all__ = [
     "ViewData",
     "choose_operating_point",
     "collect_views",
+    "fit_views",
     "keypoints_of",
     "learn_pictorial",
     "run_views",
@@ -144,24 +146,18 @@ def choose_operating_point(
     return dataclasses.replace(params, config=chosen), op
 
 
-def learn_pictorial(
+def fit_views(
     train_views: Sequence[ViewData],
-    val_views: Sequence[ViewData],
-    val_ds,
     config,
     train: Mapping,
     *,
     init: PSParams | None = None,
-    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
-    pck_thresh: float = 0.2,
     verbose: bool = False,
 ):
-    """Fits pictorial parameters on training views, then their operating point on
-    validation views.
+    """(parameters, history) of the structured SVM fit on annotated views.
 
     Args:
-      train_views, val_views, val_ds: the fit views, the validation views and the dataset
-        (ground truth) of the latter.
+      train_views: the fit views.
       config: the :class:`~mvpose_jax.pictorial.PSConfig` (structure, decoding).
       train: the fit's settings (``steps``, ``learning_rate``, ``l2``, ``batch_size``,
         ``seed``, ``neg_weight``, ``candidates`` (0 = the config's K), optional
@@ -169,16 +165,11 @@ def learn_pictorial(
         ``configs/single_view.py``'s ``train`` block.
       init: parameters to start from (and to regularise towards), e.g. shipped ones; default
         the neutral start.
-
-    Returns:
-      (parameters at their operating point, fit history, operating point).
     """
     if not train_views:
-        raise ValueError("learn_pictorial: no training views")
-    if not val_views:
-        raise ValueError("learn_pictorial: no validation views")
+        raise ValueError("fit_views: no training views")
     min_alpha = float(train.get("min_alpha", -1e9))
-    params, hist = fit(
+    return fit(
         [v.train for v in train_views],
         config,
         steps=int(train["steps"]),
@@ -194,6 +185,29 @@ def learn_pictorial(
         min_alpha=None if min_alpha <= -1e8 else min_alpha,
         verbose=verbose,
     )
+
+
+def learn_pictorial(
+    train_views: Sequence[ViewData],
+    val_views: Sequence[ViewData],
+    val_ds,
+    config,
+    train: Mapping,
+    *,
+    init: PSParams | None = None,
+    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
+    pck_thresh: float = 0.2,
+    verbose: bool = False,
+):
+    """Fits pictorial parameters on training views (:func:`fit_views`), then their operating
+    point on validation views (:func:`choose_operating_point`).
+
+    Returns:
+      (parameters at their operating point, fit history, operating point).
+    """
+    if not val_views:
+        raise ValueError("learn_pictorial: no validation views")
+    params, hist = fit_views(train_views, config, train, init=init, verbose=verbose)
     params, op = choose_operating_point(
         params, val_views, val_ds, limits=limits, pck_thresh=pck_thresh
     )
