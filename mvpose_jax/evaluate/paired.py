@@ -51,6 +51,18 @@ def _side_errors(joints, valid, truth, truth_valid, sides: str) -> np.ndarray:
     return err
 
 
+def _match(preds, gt_joints, gt_valid, max_dist_mm: float) -> list[tuple[int, int]]:
+    """errors3d's matching of one frame's parsed predictions to its truth."""
+    return match_frame3d(
+        np.stack([p.joints for p in preds]),
+        np.stack([p.valid for p in preds]),
+        [p.score for p in preds],
+        gt_joints,
+        gt_valid,
+        max_dist_mm,
+    )
+
+
 def paired_errors3d(
     gt,
     predictions: Mapping[str, list],
@@ -93,14 +105,7 @@ def paired_errors3d(
             continue
         gj, gv = gt_skeletons(ds, fid)
         ref = [parsed[reference][i] for i in idx]
-        for pi, gi in match_frame3d(
-            np.stack([p.joints for p in ref]),
-            np.stack([p.valid for p in ref]),
-            [p.score for p in ref],
-            gj,
-            gv,
-            max_dist_mm,
-        ):
+        for pi, gi in _match(ref, gj, gv, max_dist_mm):
             errors = {}
             for name, preds in parsed.items():
                 p = preds[idx[pi]]
@@ -151,15 +156,7 @@ def truth_paired_errors3d(
         gj, gv = gt_skeletons(ds, fid)
         owner: dict[str, dict[int, object]] = {}
         for name, preds in sets.items():
-            pairs = match_frame3d(
-                np.stack([p.joints for p in preds]),
-                np.stack([p.valid for p in preds]),
-                [p.score for p in preds],
-                gj,
-                gv,
-                max_dist_mm,
-            )
-            owner[name] = {gi: preds[pi] for pi, gi in pairs}
+            owner[name] = {gi: preds[pi] for pi, gi in _match(preds, gj, gv, max_dist_mm)}
         for gi in range(len(gj)):
             if not all(gi in owner[n] for n in predictions):
                 continue
