@@ -35,6 +35,13 @@ class EnergyAudit:
       error_mm: (S + 1, N) mean error over the truth's valid free joints after each stage.
       displacement_mm: (S, N) mean move of the free joints in each stage.
       support: (N,) supporting views of each skeleton.
+      joint_error_mm: (S + 1, N, J) each joint's error after each stage, NaN where the
+        truth lacks it or the joint is fixed.
+      associated: (N, J) bool, joints whose first-stage label was an association
+        hypothesis (all False without ``RefineSettings.association``).
+      gross_truth_below: (N, J) float, for joints off by more than ``gross_mm`` initially:
+        1 where the initial skeleton with that joint moved to its truth has a lower energy
+        than the initial skeleton, else 0; NaN for the other joints.
     """
 
     energy_truth: np.ndarray
@@ -45,6 +52,9 @@ class EnergyAudit:
     error_mm: np.ndarray
     displacement_mm: np.ndarray
     support: np.ndarray
+    joint_error_mm: np.ndarray | None = None
+    associated: np.ndarray | None = None
+    gross_truth_below: np.ndarray | None = None
 
 
 @jax.jit(static_argnames=("config",))
@@ -69,6 +79,7 @@ def audit_frame(
     *,
     support=None,
     pad_to: int = 8,
+    gross_mm: float = 500.0,
     **changes,
 ) -> EnergyAudit:
     """Audits the refinement of one frame's skeletons that have a matched truth.
@@ -84,6 +95,7 @@ def audit_frame(
         :func:`mvpose_jax.multiview.refine.refine_batch` (the polish is not audited:
         ``settings.polish_steps`` is not used).
       support: (N,) supporting views (for the summary's groups).
+      gross_mm: initial joints this far from the truth are the audit's gross joints.
     """
     settings = settings.replace(**changes)
     part_lengths, config, fixed = settings.part_lengths, settings.config, settings.fixed
@@ -102,9 +114,18 @@ def audit_frame(
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])
     stages = [init]
     x, v = pad(init), pad(init_valid)
-    for k, step in settings.schedule:  # one stage at a time, without the polish
-        one = RefineSettings(part_lengths=mu, schedule=((k, step),), config=config, fixed=fixed)
+    associated = np.zeros((n, NUM_JOINTS), bool)
+    for s, (k, step) in enumerate(settings.schedule):  # one stage at a time, no polish
+        one = RefineSettings(
+            part_lengths=mu,
+            schedule=((k, step),),
+            config=config,
+            fixed=fixed,
+            association=settings.association if s == 0 else None,
+        )
         res = refine_batch(x, v, maps, rig, lam, one)
+        if s == 0:
+            associated = np.asarray(res.associated)[:n]
         x = np.asarray(res.joints, np.float32)
         v = np.ones_like(v)
         stages.append(x[:n])
@@ -125,6 +146,24 @@ def audit_frame(
         t = jax.device_get(_terms_batch(jnp.asarray(pad(joints)), maps, rig, lam, mu, config))
         terms[name] = {k: np.asarray(val, np.float64)[:n] for k, val in t.items()}
     total = {k: sum(t.values()) for k, t in terms.items()}
+    joint_err = np.where(scored[None], err, np.nan)
+    # Each gross initial joint alone moved to its truth: does the energy prefer it?
+    gross = np.where(scored, err[0], 0.0) > gross_mm
+    gross_below = np.full((n, NUM_JOINTS), np.nan)
+    which = np.argwhere(gross)
+    if len(which):
+        moved = stage_joints[0][which[:, 0]].copy()
+        moved[np.arange(len(which)), which[:, 1]] = truth[which[:, 0], which[:, 1]]
+        e_moved = []
+        for a in range(0, len(moved), size):
+            chunk = moved[a : a + size]
+            full = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
+            t = jax.device_get(_terms_batch(jnp.asarray(full), maps, rig, lam, mu, config))
+            e_moved.append(sum(np.asarray(val, np.float64) for val in t.values())[: len(chunk)])
+        e_moved = np.concatenate(e_moved)
+        gross_below[which[:, 0], which[:, 1]] = (e_moved < total["initial"][which[:, 0]]).astype(
+            np.float64
+        )
     return EnergyAudit(
         energy_truth=total["truth"],
         energy_initial=total["initial"],
@@ -134,10 +173,43 @@ def audit_frame(
         error_mm=error_mm,
         displacement_mm=disp,
         support=np.ones(n, np.int64) if support is None else np.asarray(support, np.int64),
+        joint_error_mm=joint_err,
+        associated=associated,
+        gross_truth_below=gross_below,
     )
 
 
-def summarize_audits(audits: list[EnergyAudit]) -> dict:
+def _joint_summary(audits: list[EnergyAudit], mask, gross_mm: float, near_mm: float) -> dict:
+    """Gross initial joints and association labels of the skeletons ``mask`` selects."""
+    je = np.concatenate([a.joint_error_mm for a in audits], axis=1)[:, mask]  # (S+1, n, J)
+    assoc = np.concatenate([a.associated for a in audits])[mask]
+    below = np.concatenate([a.gross_truth_below for a in audits])[mask]
+    init, first, final = je[0], je[1], je[-1]
+    scored = np.isfinite(init)
+    gross = scored & (np.where(scored, init, 0) > gross_mm)
+    won = assoc & scored
+    share = lambda a, b: float(a.sum() / b.sum()) if b.sum() else float("nan")
+    return {
+        "joints": int(scored.sum()),
+        "gross_initial": int(gross.sum()),
+        "gross_truth_below_initial": share(np.nan_to_num(below) * gross, gross),
+        "gross_final_within_near": share(
+            gross & (np.nan_to_num(final, nan=np.inf) <= near_mm), gross
+        ),
+        "gross_final_still_gross": share(gross & (np.nan_to_num(final) > gross_mm), gross),
+        "association_labels": int(won.sum()),
+        "association_share": share(won, scored),
+        "association_right": share(won & (np.nan_to_num(first, nan=np.inf) <= near_mm), won),
+        "association_right_final": share(won & (np.nan_to_num(final, nan=np.inf) <= near_mm), won),
+        "association_on_gross": share(won & gross, gross),
+        "gross_share_initial": share(gross, scored),
+        "gross_share_final": share(scored & (np.nan_to_num(final) > gross_mm), scored),
+    }
+
+
+def summarize_audits(
+    audits: list[EnergyAudit], gross_mm: float = 500.0, near_mm: float = 100.0
+) -> dict:
     """The audit's figures over many frames, overall and per supporting-view count.
 
     Returns:
@@ -146,7 +218,11 @@ def summarize_audits(audits: list[EnergyAudit]) -> dict:
       ``truth_below_solution`` (the solver could have gone lower at the truth: the energy
       is not at fault there); ``solution_closer`` (share whose solution is closer to the
       truth than the initial skeleton); mean errors before and after (mm); per stage the mean
-      displacement and error; and the mean of each term at truth / initial / solution.
+      displacement and error; the mean of each term at truth / initial / solution; and
+      ``joints``: the gross initial joints (> ``gross_mm``): how many, the share whose
+      truth alone lowers the energy, the share that end within ``near_mm`` or still gross;
+      the association labels: how many won, and the share right (within ``near_mm`` of the
+      truth after the first stage, and at the end).
     """
     if not audits:
         raise ValueError("summarize_audits: no audits")
@@ -179,6 +255,7 @@ def summarize_audits(audits: list[EnergyAudit]) -> dict:
             "stage_error_mm": err[:, m].mean(1).tolist(),
             "stage_displacement_mm": disp[:, m].mean(1).tolist(),
             "terms": {w: {k: float(v[m].mean()) for k, v in t.items()} for w, t in terms.items()},
+            "joints": _joint_summary(audits, m, gross_mm, near_mm),
             "energy": {
                 "truth": float(et[m].mean()),
                 "initial": float(ei[m].mean()),

@@ -10,6 +10,8 @@ import numpy as np
 import optax
 
 from mvpose_jax import geometry, ops
+from mvpose_jax.multiview import associate
+from mvpose_jax.multiview.associate import AssociationSettings
 from mvpose_jax.multiview.energy import (
     DEFAULT_ENERGY_CONFIG,
     DEFAULT_PART_LENGTHS_MM,
@@ -30,6 +32,7 @@ from mvpose_jax.multiview.energy import (
 from mvpose_jax.skeleton import HEAD, LSHO, NECK, NUM_JOINTS, RSHO, TREE_EDGES
 
 __all__ = [
+    "AssociationSettings",
     "DEFAULT_PART_LENGTHS_MM",
     "FIXED_JOINTS",
     "PAPER_LAMBDAS",
@@ -49,6 +52,7 @@ __all__ = [
     "refine_batch",
     "refine_grid",
     "refine_prepared",
+    "association_labels",
 ]
 
 #: the paper's label schedule, (k, step in mm): (3, 50 cm), (5, 10 cm), (7, 2 cm), (7, 1 cm).
@@ -75,6 +79,11 @@ class RefineSettings:
       fixed: joints kept in place (default head and neck).
       polish_steps: Adam steps of the continuous final stage (0 = off).
       polish_lr: Adam learning rate, mm per step.
+      association: None (off: the program is the cube-only schedule), or
+        :class:`~mvpose_jax.multiview.associate.AssociationSettings`: the first stage's
+        label set of every free joint is then its cube plus up to H 3D hypotheses that the
+        views' score-map peaks support (:mod:`mvpose_jax.multiview.associate`), solved
+        exactly by dense tree min-sum over that union.
     """
 
     part_lengths: object = None
@@ -83,6 +92,7 @@ class RefineSettings:
     fixed: tuple[int, ...] = FIXED_JOINTS
     polish_steps: int = 0
     polish_lr: float = 2.0
+    association: AssociationSettings | None = None
 
     def replace(self, **changes) -> RefineSettings:
         """These settings with ``changes`` (field names; an unknown one is a TypeError)."""
@@ -108,6 +118,8 @@ class RefineResult:
       initialized: (..., J) bool, joints that were missing and initialised.
       in_view: (...) bool, False where the skeleton was returned unchanged (no valid joint,
         or no valid joint projecting into any view).
+      associated: (..., J) bool, joints whose first-stage label was an association
+        hypothesis (all False without ``RefineSettings.association``).
     """
 
     joints: jax.Array
@@ -118,6 +130,7 @@ class RefineResult:
     polished: jax.Array
     initialized: jax.Array
     in_view: jax.Array
+    associated: jax.Array
 
 
 # --------------------------------------------------------------------------- validation
@@ -297,6 +310,106 @@ def _stage(
     return X.at[free].set(new_free), const + emin
 
 
+def _association_points(X, mu, maps, rig, k: int, step, tree: _Tree, config, assoc):
+    """The association stage's labels: points (Jf, L, 3, B) and validity (Jf, L, B).
+
+    Labels 0 .. k**3 - 1 are the cube around each free joint (the order of
+    :func:`ops.cube_offsets`), the H after them the joint's hypotheses
+    (:func:`associate.select_hypotheses`, padding invalid).
+    """
+    free = np.array(tree.free)
+    B = X.shape[-1]
+    disp = ops.cube_offsets(k, 1.0) * step  # (Lc, 3)
+    cube = X[free][:, None] + disp[None, :, :, None]  # (Jf, Lc, 3, B)
+    pool = associate.hypothesis_pool(maps, rig, tree.free, config, assoc)
+    anchors, chain = associate.anchor_structure(tree.fixed, tree.free, mu)
+    hyp, hvalid = associate.select_hypotheses(
+        pool, X[anchors], assoc.radius_factor * chain, int(assoc.hypotheses)
+    )
+    pts = jnp.concatenate([cube, hyp], 1)
+    ok = jnp.concatenate([jnp.ones((len(free), k**3, B), bool), hvalid], 1)
+    return pts, ok
+
+
+def _dense_forest_min_sum(U, pairs, slot_parents):
+    """Exact min-sum over a forest with dense pair tables, batch minor.
+
+    Args:
+      U: (n, L, B) unaries (+inf = label not allowed).
+      pairs: per slot, (L, L, B) table [parent label, child label] or None for roots.
+      slot_parents: host tuple of n parent slots (-1 = root).
+
+    Returns:
+      (B,) minimum energy and (n, B) int32 labels (ties: the lowest label).
+    """
+    n = len(slot_parents)
+    depth = [0] * n
+    for s in range(n):
+        p = slot_parents[s]
+        while p >= 0:
+            depth[s] += 1
+            p = slot_parents[p]
+    order = sorted(range(n), key=lambda s: -depth[s])  # children before parents
+    total = [U[s] for s in range(n)]
+    best = {}
+    for c in order:
+        p = slot_parents[c]
+        if p < 0:
+            continue
+        cand = pairs[c] + total[c][None]  # (Lp, Lc, B)
+        best[c] = jnp.argmin(cand, axis=1).astype(jnp.int32)
+        total[p] = total[p] + jnp.min(cand, axis=1)
+    lab = [None] * n
+    emin = 0.0
+    for r in (s for s in range(n) if slot_parents[s] < 0):
+        lab[r] = jnp.argmin(total[r], axis=0).astype(jnp.int32)
+        emin = emin + jnp.min(total[r], axis=0)
+    for c in reversed(order):
+        p = slot_parents[c]
+        if p >= 0:
+            lab[c] = jnp.take_along_axis(best[c], lab[p][None], 0)[0]
+    return emin, jnp.stack(lab)
+
+
+def _association_stage(X, lam, mu, maps, rig, k: int, step, tree: _Tree, config, const, assoc):
+    """The exact first stage over each free joint's cube plus its hypotheses.
+
+    Same energy as :func:`_stage` (unaries with the fixed joints' edges folded in, the
+    part-length pair costs), on the union label set; dense (L, L) pair tables per edge and
+    :func:`_dense_forest_min_sum`.
+
+    Returns:
+      new X (J, 3, B), the stage's minimum energy (B,), and (Jf, B) bool: the label is a
+      hypothesis.
+    """
+    free = np.array(tree.free)
+    pts, ok = _association_points(X, mu, maps, rig, k, step, tree, config, assoc)
+    px, py, pz = pts[:, :, 0], pts[:, :, 1], pts[:, :, 2]  # (Jf, L, B)
+    conf, depth = _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config)
+    U = lam[0] * conf + lam[1] * depth
+    slot = {j: n for n, j in enumerate(tree.free)}
+    for e, fj, j in tree.folded:
+        n = slot[j]
+        dist = jnp.sqrt(
+            jnp.square(px[n] - X[fj, 0])
+            + jnp.square(py[n] - X[fj, 1])
+            + jnp.square(pz[n] - X[fj, 2])
+        )
+        U = U.at[n].add(jnp.abs(dist - mu[e]) * 1e-3)
+    U = jnp.where(ok, U, jnp.inf)
+    pairs = []
+    for c, p in enumerate(tree.slot_parents):
+        if p < 0:
+            pairs.append(None)
+            continue
+        diff = pts[p][:, None] - pts[c][None]  # (Lp, Lc, 3, B)
+        dist = jnp.sqrt(jnp.sum(jnp.square(diff), axis=2))
+        pairs.append(jnp.abs(dist - mu[tree.slot_edges[c]]) * 1e-3)
+    emin, lab = _dense_forest_min_sum(U, pairs, tree.slot_parents)
+    new = jnp.take_along_axis(pts, lab[:, None, None, :], axis=1)[:, 0]  # (Jf, 3, B)
+    return X.at[free].set(new), const + emin, lab >= k**3
+
+
 def _initialise(joints: jax.Array, valid: jax.Array):
     """Fills missing joints (docs/refine.md). joints (B, J, 3), valid (B, J) → same + flags."""
     valid = valid & jnp.all(jnp.isfinite(joints), -1)
@@ -317,7 +430,19 @@ def _initialise(joints: jax.Array, valid: jax.Array):
 
 
 def _refine_core(
-    joints, valid, maps, rig, lambdas, mu, *, schedule, config, fixed, polish_steps, polish_lr
+    joints,
+    valid,
+    maps,
+    rig,
+    lambdas,
+    mu,
+    *,
+    schedule,
+    config,
+    fixed,
+    polish_steps,
+    polish_lr,
+    association=None,
 ):
     """Batched refinement. joints (B, J, 3), valid (B, J), lambdas (B, 2)."""
     tree = _build_tree(fixed)
@@ -337,8 +462,15 @@ def _refine_core(
     stage_e = []
     # Stages are unrolled: a lax.scan over equal-k stages (one traced body, faster to
     # compile) gave wrong backtracking under an outer jax.vmap in jax 0.10.2.
-    for k, step in schedule:
-        X, e = _stage(X, lam, mu, maps, rig, k, step, tree, config, const)
+    associated = jnp.zeros((B, NUM_JOINTS), bool)
+    for n, (k, step) in enumerate(schedule):
+        if n == 0 and association is not None:
+            X, e, hyp = _association_stage(
+                X, lam, mu, maps, rig, k, step, tree, config, const, association
+            )
+            associated = associated.at[:, np.array(tree.free)].set(hyp.T)
+        else:
+            X, e = _stage(X, lam, mu, maps, rig, k, step, tree, config, const)
         stage_e.append(e)
     Xd = jnp.moveaxis(X, -1, 0)
     e_disc = stage_e[-1]
@@ -368,6 +500,7 @@ def _refine_core(
         polished=keep & active,
         initialized=initialized,
         in_view=active,
+        associated=associated & active[:, None],
     )
 
 
@@ -397,7 +530,7 @@ def _polish(x, lam, free_mask, maps, rig, mu, config, steps, lr):
     return x + free_mask * best_d, best_e
 
 
-_STATIC = ("schedule", "config", "fixed", "polish_steps", "polish_lr")
+_STATIC = ("schedule", "config", "fixed", "polish_steps", "polish_lr", "association")
 _refine_jit = jax.jit(_refine_core, static_argnames=_STATIC)
 
 
@@ -429,7 +562,17 @@ def _static(sched, settings: RefineSettings) -> dict:
         fixed=tuple(settings.fixed),
         polish_steps=int(settings.polish_steps),
         polish_lr=float(settings.polish_lr),
+        association=_check_association(settings.association),
     )
+
+
+def _check_association(association):
+    if association is not None and not isinstance(association, AssociationSettings):
+        raise ValueError(
+            "refine: association must be None or an AssociationSettings, got "
+            f"{type(association).__name__}"
+        )
+    return association
 
 
 def refine_batch(
@@ -585,3 +728,50 @@ def refine(
     settings = settings.replace(**changes)
     maps = prepare_maps(score_maps, depth, settings.config)
     return refine_prepared(joints, valid, maps, rig, lambdas, settings)
+
+
+def _labels_core(joints, valid, maps, rig, mu, *, k, step, config, fixed, association):
+    tree = _build_tree(fixed)
+    X0, _, _ = _initialise(jnp.asarray(joints, jnp.float32), valid)
+    X = jnp.moveaxis(X0, 0, -1)
+    pts, ok = _association_points(X, mu, maps, rig, k, step, tree, config, association)
+    hyp = jnp.where(ok[:, k**3 :, None], pts[:, k**3 :], jnp.nan)  # (Jf, H, 3, B)
+    out = jnp.full((NUM_JOINTS,) + hyp.shape[1:], jnp.nan, jnp.float32)
+    out = out.at[np.array(tree.free)].set(hyp)
+    return jnp.moveaxis(out, -1, 0)  # (B, J, H, 3)
+
+
+_labels_jit = jax.jit(_labels_core, static_argnames=("k", "step", "config", "fixed", "association"))
+
+
+def association_labels(
+    joints, valid, maps: PreparedMaps, rig: geometry.Rig, settings: RefineSettings, **changes
+) -> jax.Array:
+    """The association hypotheses the first stage adds to each free joint's cube.
+
+    Args:
+      joints: (N, J, 3) initial joints, room mm; valid: (N, J) bool.
+      maps, rig: as for :func:`refine_batch`.
+      settings: with ``association`` set (ValueError otherwise).
+
+    Returns:
+      (N, J, H, 3) float32 room mm, NaN for padding slots and for the fixed joints (the
+      labels after the cube, in the solver's order; the NumPy reference takes them).
+    """
+    settings = settings.replace(**changes)
+    if settings.association is None:
+        raise ValueError("association_labels: settings.association is None")
+    joints, valid, _, mu, sched = _prep_inputs(joints, valid, maps, rig, (0.0, 0.0), settings, 1)
+    k, step = sched[0]
+    return _labels_jit(
+        joints,
+        valid,
+        maps,
+        rig,
+        mu,
+        k=k,
+        step=step,
+        config=settings.config,
+        fixed=tuple(settings.fixed),
+        association=_check_association(settings.association),
+    )

@@ -123,17 +123,28 @@ def cube(k, step):
     return (g.reshape(-1, 3) - (k - 1) / 2.0) * step
 
 
-def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK)):
-    """One exact stage by min-sum over the tree; returns (new X (J, 3), min energy)."""
+def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK), extra=None):
+    """One exact stage by min-sum over the tree; returns (new X (J, 3), min energy).
+
+    ``extra``: optional (J, H, 3) further labels per joint after its cube (room mm; rows
+    with NaN are padding, never chosen; ignored for fixed joints), the association stage's
+    union label set.
+    """
     ra = _rig_arrays(rig)
     disp = cube(k, step)
     states = []
     unary = []
     for j in range(NUM_JOINTS):
         s = X[j][None] if j in fixed else X[j][None] + disp
+        ok = np.ones(len(s), bool)
+        if extra is not None and j not in fixed:
+            e = np.asarray(extra[j], np.float64).reshape(-1, 3)
+            good = np.all(np.isfinite(e), -1)
+            s = np.concatenate([s, np.where(good[:, None], e, 0.0)])
+            ok = np.concatenate([ok, good])
         cc, dc = unary_np(s, j, conf, depth, ra, cfg)
         states.append(s)
-        unary.append(lambdas[0] * cc + lambdas[1] * dc)
+        unary.append(np.where(ok, lambdas[0] * cc + lambdas[1] * dc, np.inf))
     # Children lists and an order with children before parents.
     children = {j: [] for j in range(NUM_JOINTS)}
     for p, c in TREE_EDGES:
@@ -167,11 +178,24 @@ def stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed=(HEAD, NECK))
     return Xn, emin
 
 
-def refine_np(joints, valid, conf, depth, rig, lambdas, mu, schedule, cfg, fixed=(HEAD, NECK)):
+def refine_np(
+    joints,
+    valid,
+    conf,
+    depth,
+    rig,
+    lambdas,
+    mu,
+    schedule,
+    cfg,
+    fixed=(HEAD, NECK),
+    hypotheses=None,
+):
     """The whole schedule for one skeleton; returns (joints (J, 3), stage energies list).
 
     Skeletons with no valid joint or none projecting into any view are returned unchanged,
-    as in the JAX version.
+    as in the JAX version. ``hypotheses`` (J, H, 3), NaN = padding: the first stage's label
+    set of every free joint is its cube plus these points (the association stage).
     """
     conf = np.asarray(conf, np.float64)
     depth = np.asarray(depth, np.float64)
@@ -196,7 +220,8 @@ def refine_np(joints, valid, conf, depth, rig, lambdas, mu, schedule, cfg, fixed
     if not seen:
         return X, [e0] * len(schedule)
     energies = []
-    for k, step in schedule:
-        X, e = stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed)
+    for n, (k, step) in enumerate(schedule):
+        extra = hypotheses if n == 0 else None
+        X, e = stage_np(X, conf, depth, rig, lambdas, mu, k, step, cfg, fixed, extra)
         energies.append(e)
     return X, energies
