@@ -211,9 +211,12 @@ class Skeleton3D:
       valid: (10,) bool, False where a joint has no 3D position (e.g. no depth).
       score: detection score (higher is more confident).
       views: the views supporting this skeleton (one for a single-view skeleton).
+      joint_scores: optional (10,) per-joint detector scores (the fusion's robust vote
+        weighs them; None = the skeleton's score for every joint).
     """
 
     joints: np.ndarray
     valid: np.ndarray
     score: float
     views: tuple[int, ...] = ()
+    joint_scores: np.ndarray | None = None

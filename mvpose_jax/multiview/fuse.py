@@ -58,6 +58,7 @@ class _Member:
     joints: np.ndarray  # (J, 3) with invalid joints zeroed
     valid: np.ndarray  # (J,) bool
     score: float
+    joint_scores: np.ndarray = None  # (J,) per-joint evidence (default: the score)
 
 
 @dataclasses.dataclass
@@ -68,8 +69,11 @@ class _Cluster:
     joints: np.ndarray = None
     valid: np.ndarray = None
     count: np.ndarray = None
+    robust_mm: float | None = None
 
     def update(self):
+        if self.robust_mm is not None:
+            return self._update_robust(float(self.robust_mm))
         acc = np.zeros((NUM_JOINTS, 3))
         cnt = np.zeros(NUM_JOINTS, np.int64)
         for m, f in zip(self.members, self.flips):
@@ -79,6 +83,32 @@ class _Cluster:
         self.count = cnt
         self.valid = cnt > 0
         self.joints = np.where(self.valid[:, None], acc / np.maximum(cnt, 1)[:, None], 0.0)
+
+    def _update_robust(self, radius: float):
+        """Per joint, the members that agree with the largest consensus: each member's joint
+        gathers those within ``radius``; the largest group wins (ties: the larger summed
+        joint score), and its mean is the joint. Views that disagree by more are outvoted;
+        of two that disagree, the one with the higher joint score is kept."""
+        pts = [[] for _ in range(NUM_JOINTS)]
+        for m, f in zip(self.members, self.flips):
+            perm = FLIP_PERM if f else np.arange(NUM_JOINTS)
+            js = m.joint_scores if m.joint_scores is not None else np.full(NUM_JOINTS, m.score)
+            for j in range(NUM_JOINTS):
+                if m.valid[perm[j]]:
+                    pts[j].append((m.joints[perm[j]], float(js[perm[j]])))
+        self.joints = np.zeros((NUM_JOINTS, 3))
+        self.count = np.zeros(NUM_JOINTS, np.int64)
+        for j, cand in enumerate(pts):
+            if not cand:
+                continue
+            p = np.stack([c[0] for c in cand])
+            s = np.array([c[1] for c in cand])
+            near = np.linalg.norm(p[:, None] - p[None], axis=-1) <= radius  # (n, n)
+            rank = [(int(near[i].sum()), float(s[near[i]].sum()), -i) for i in range(len(p))]
+            best = max(range(len(p)), key=lambda i: rank[i])
+            self.joints[j] = p[near[best]].mean(0)
+            self.count[j] = int(near[best].sum())
+        self.valid = self.count > 0
 
     @property
     def key(self) -> tuple[int, int]:
@@ -121,7 +151,15 @@ def _check_skeleton(s, v: int, i: int):
     views = tuple(int(x) for x in getattr(s, "views", ()) or ())
     if views and v not in views:
         raise ValueError(f"{where}: is listed under view {v} but its views are {views}")
-    return np.where(valid[:, None], joints, 0.0), valid, score, frozenset(views or (v,))
+    js = getattr(s, "joint_scores", None)
+    if js is not None:
+        js = np.asarray(js, np.float64)
+        if js.shape != (NUM_JOINTS,) or not np.all(np.isfinite(js[valid])):
+            raise ValueError(
+                f"{where}: joint_scores must be ({NUM_JOINTS},) and finite on valid joints, "
+                f"got shape {js.shape}"
+            )
+    return np.where(valid[:, None], joints, 0.0), valid, score, frozenset(views or (v,)), js
 
 
 def _side_swap(a: _Cluster, b: _Cluster) -> bool:
@@ -135,6 +173,18 @@ def _side_swap(a: _Cluster, b: _Cluster) -> bool:
     if not keep or not swap:
         return False
     return float(np.mean(swap)) < float(np.mean(keep))
+
+
+def _check_robust(robust_mm) -> float | None:
+    if robust_mm is None:
+        return None
+    r = float(robust_mm)
+    if not np.isfinite(r) or r < METRES_SUSPECT_MM:
+        raise ValueError(
+            f"fuse: robust_mm must be None or a finite distance in mm >= {METRES_SUSPECT_MM:g}, "
+            f"got {robust_mm}"
+        )
+    return r
 
 
 def _check_settings(threshold_mm, room_bounds_mm) -> tuple[float, np.ndarray | None]:
@@ -158,7 +208,7 @@ def _check_settings(threshold_mm, room_bounds_mm) -> tuple[float, np.ndarray | N
     return threshold_mm, bounds
 
 
-def _singletons(skeletons, bounds, stats: FuseStats) -> list[_Cluster]:
+def _singletons(skeletons, bounds, stats: FuseStats, robust_mm=None) -> list[_Cluster]:
     """One cluster per usable input skeleton (checked; dropped ones counted in ``stats``)."""
     if isinstance(skeletons, (str, bytes)) or not isinstance(skeletons, Sequence):
         raise ValueError("fuse: skeletons must be a list (per view) of lists of skeletons")
@@ -172,7 +222,7 @@ def _singletons(skeletons, bounds, stats: FuseStats) -> list[_Cluster]:
             stats.num_empty_views += 1
         for i, s in enumerate(view):
             stats.num_input += 1
-            joints, valid, score, views = _check_skeleton(s, v, i)
+            joints, valid, score, views, js = _check_skeleton(s, v, i)
             if not np.any(valid):
                 stats.num_dropped_no_joints += 1
                 continue
@@ -183,7 +233,12 @@ def _singletons(skeletons, bounds, stats: FuseStats) -> list[_Cluster]:
                     continue
             if not (valid[HEAD] and valid[NECK]):
                 stats.num_without_head_or_neck += 1
-            c = _Cluster([_Member((v, i), views, joints, valid, score)], [False], views)
+            c = _Cluster(
+                [_Member((v, i), views, joints, valid, score, js)],
+                [False],
+                views,
+                robust_mm=robust_mm,
+            )
             c.update()
             clusters.append(c)
     return clusters
@@ -242,6 +297,7 @@ def fuse_with_stats(
     *,
     threshold_mm: float = 300.0,
     room_bounds_mm=None,
+    robust_mm: float | None = None,
 ) -> tuple[list[FusedSkeleton], FuseStats]:
     """Fuses per-view room-frame skeletons; docs/prior_fusion.md gives the rules.
 
@@ -253,19 +309,27 @@ def fuse_with_stats(
       threshold_mm: T_s, mm; heads and necks must both be closer than this to merge.
       room_bounds_mm: optional ((xmin, ymin, zmin), (xmax, ymax, zmax)) in mm; skeletons
         whose median valid joint lies outside are dropped and counted.
+      robust_mm: None (the mean of every member's joint, the paper's rule), or a body scale
+        in mm: per joint, members farther than this from the largest agreeing group are
+        outvoted (with two that disagree, the higher joint score wins; skeletons'
+        ``joint_scores`` when given, else their scores).
 
     Returns:
       (fused skeletons, statistics).
     """
     threshold_mm, bounds = _check_settings(threshold_mm, room_bounds_mm)
+    robust_mm = _check_robust(robust_mm)
     stats = FuseStats()
-    clusters = _singletons(skeletons, bounds, stats)
+    clusters = _singletons(skeletons, bounds, stats, robust_mm)
     while (pair := _closest_pair(clusters, threshold_mm)) is not None:
         a, b = pair
         ca, cb = clusters[a], clusters[b]
         swap = _side_swap(ca, cb)
         merged = _Cluster(
-            ca.members + cb.members, ca.flips + [f ^ swap for f in cb.flips], ca.views | cb.views
+            ca.members + cb.members,
+            ca.flips + [f ^ swap for f in cb.flips],
+            ca.views | cb.views,
+            robust_mm=robust_mm,
         )
         merged.update()
         clusters = [c for k, c in enumerate(clusters) if k not in (a, b)] + [merged]
@@ -281,6 +345,7 @@ def fuse(
     *,
     threshold_mm: float = 300.0,
     room_bounds_mm=None,
+    robust_mm: float | None = None,
 ) -> list[FusedSkeleton]:
     """Fuses per-view room-frame skeletons (paper Section 3.3.1).
 
@@ -289,4 +354,6 @@ def fuse(
     Returns:
       The fused skeletons, most supported first.
     """
-    return fuse_with_stats(skeletons, threshold_mm=threshold_mm, room_bounds_mm=room_bounds_mm)[0]
+    return fuse_with_stats(
+        skeletons, threshold_mm=threshold_mm, room_bounds_mm=room_bounds_mm, robust_mm=robust_mm
+    )[0]

@@ -266,3 +266,31 @@ def test_empty_and_dropped_are_counted():
     assert stats.num_input == 4 and stats.num_empty_views == 1
     assert stats.num_dropped_no_joints == 1 and stats.num_dropped_out_of_bounds == 1
     assert len(out) == 1 and out[0].views == (0, 2) and stats.num_output == 1
+
+
+def test_robust_fusion_outvotes_a_disagreeing_view():
+    rng = np.random.default_rng(0)
+    base = np.array([[0.0, 0, 1700], [0, 0, 1500], [-200, 0, 1450], [200, 0, 1450]])
+    body = np.concatenate([base, rng.normal(0, 200, (6, 3)) + [0, 0, 1000]])
+    views = []
+    for v in range(3):
+        j = body + rng.normal(0, 20, body.shape)
+        if v == 2:
+            j[LWRI] += (900.0, 0, 0)  # one view took a neighbour's wrist
+        views.append([Skeleton3D(j, np.ones(10, bool), 1.0, (v,))])
+    plain = fuse(views)[0]
+    robust = fuse(views, robust_mm=300.0)[0]
+    assert np.linalg.norm(plain.joints[LWRI] - body[LWRI]) > 250
+    assert np.linalg.norm(robust.joints[LWRI] - body[LWRI]) < 50
+    assert robust.joint_support[LWRI] == 2
+    # Two views that disagree: the higher joint score is kept.
+    js = np.ones(10)
+    js[LWRI] = 0.9
+    two = [
+        [Skeleton3D(views[1][0].joints, np.ones(10, bool), 1.0, (0,), joint_scores=js * 0.5)],
+        [Skeleton3D(views[2][0].joints, np.ones(10, bool), 1.0, (1,), joint_scores=js)],
+    ]
+    kept = fuse(two, robust_mm=300.0)[0]
+    np.testing.assert_allclose(kept.joints[LWRI], views[2][0].joints[LWRI])
+    with pytest.raises(ValueError, match="robust_mm"):
+        fuse(views, robust_mm=0.3)
