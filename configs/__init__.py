@@ -12,10 +12,12 @@ __all__ = [
     "PAPER_ENERGY",
     "PAPER_LAMBDAS",
     "PAPER_SCHEDULE",
+    "REFINE_ASSOCIATION",
     "REFINE_ENERGY",
     "REFINE_LAMBDAS",
     "REFINE_SCHEDULE",
     "SMOKE_SCHEDULE",
+    "association_config",
     "energy_settings",
 ]
 
@@ -32,6 +34,20 @@ REFINE_LAMBDAS = (0.5, 0.25)
 #: EnergyConfig fields over the detector's reading of its score maps: the distance
 #: transform's reach in image pixels, the visibility depth term, missing depth at 5 cm.
 REFINE_ENERGY = dict(dt_reach_px=40.0, depth_mode="visibility", depth_missing_m=0.05)
+#: the first stage's re-association across views (AssociationSettings fields; enabled False
+#: = the cube-only schedule): up to 16 hypotheses per free joint from the views' score-map
+#: peaks, lifted with depth and triangulated, within the part lengths from the neck (radius
+#: 1.0 x, chosen on the fit and val rigs: docs/refine.md).
+REFINE_ASSOCIATION = dict(
+    enabled=True,
+    hypotheses=16,
+    peaks=8,
+    min_score=0.3,
+    radius_factor=1.0,
+    triangulate=True,
+    max_ray_gap_mm=150.0,
+    nms_mm=80.0,
+)
 #: the paper's energy, as EnergyConfig fields (a diagnostic column of Table 2).
 PAPER_ENERGY = dict(
     dt_reach_px=0.0,
@@ -63,3 +79,11 @@ def energy_settings(**values):
     for k, v in values.items():
         c[k] = v
     return c
+
+
+def association_config(**values):
+    """A ConfigDict of the association settings (``REFINE_ASSOCIATION`` with ``values``);
+    :func:`mvpose_jax.multiview.associate.from_config` turns it into the library's value."""
+    import ml_collections
+
+    return ml_collections.ConfigDict(dict(REFINE_ASSOCIATION, **values))

@@ -25,6 +25,7 @@ from configs import (
     REFINE_LAMBDAS,
     REFINE_SCHEDULE,
     SMOKE_SCHEDULE,
+    association_config,
     energy_settings,
 )
 
@@ -67,6 +68,9 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.max_people = 8  # skeletons per frame are padded to this (one compilation)
     c.schedule = REFINE_SCHEDULE  # (k, step mm)
     c.energy = energy_settings(**REFINE_ENERGY)  # EnergyConfig fields (None: default)
+    # The first stage's re-association across views (AssociationSettings fields): Table 2's
+    # "after_assoc" column, the audit's and the sweep's label sets; enabled=False: off.
+    c.association = association_config()
     # The real chain (init = "pipeline", scores = "detector"): shipped models, optional prior.
     c.chain = ml_collections.ConfigDict()
     c.chain.detector = "assets/detector_rgbd"
@@ -74,6 +78,7 @@ def source_config(c: ml_collections.ConfigDict) -> None:
     c.chain.prior = ""  # a forest file fitted on the training days; "" = no prior
     c.chain.prior_threshold = 0.5
     c.chain.fuse_threshold_mm = 300.0  # T_s
+    c.chain.fuse_robust_mm = 0.0  # > 0: per-joint vote of the fusion (configs/pipeline.py)
     c.chain.pictorial_threshold = ml_collections.config_dict.placeholder(float)  # None = shipped
 
 

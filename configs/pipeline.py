@@ -18,7 +18,14 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE, SMOKE_SCHEDULE, energy_settings
+from configs import (
+    REFINE_ENERGY,
+    REFINE_LAMBDAS,
+    REFINE_SCHEDULE,
+    SMOKE_SCHEDULE,
+    association_config,
+    energy_settings,
+)
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -74,6 +81,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
     c.fuse = ml_collections.ConfigDict()
     c.fuse.threshold_mm = 300.0  # T_s: heads and necks closer than this merge
+    # > 0: per joint, views farther than this (mm) from the largest agreeing group are
+    # outvoted (two that disagree: the higher part score wins); 0 = the mean of all views.
+    c.fuse.robust_mm = 0.0
 
     c.refine = ml_collections.ConfigDict()
     c.refine.lambdas = REFINE_LAMBDAS  # (lambda1, lambda2) of Eq. (2)
@@ -81,6 +91,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.refine.energy = energy_settings(**REFINE_ENERGY)  # EnergyConfig fields (None: default)
     c.refine.part_lengths = ()  # (9,) mm per tree edge; () = training data, else defaults
     c.refine.polish_steps = 0  # continuous Adam stage after the discrete ones (0 = off)
+    # The first stage's re-association across views (AssociationSettings fields; enabled
+    # False: the cube-only schedule).
+    c.refine.association = association_config()
     c.refine.max_skeletons = 8  # skeletons per frame per device program (padded)
 
     c.runner = ml_collections.ConfigDict()

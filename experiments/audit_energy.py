@@ -22,6 +22,7 @@ from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
+from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import audit as A
 from mvpose_jax.multiview import refine as R
 
@@ -47,7 +48,12 @@ def run(config, workdir):
         for name, spec in config.variants.items():
             ecfg, lam, sched = energy_variant(m.energy_config, spec)
             maps = R.prepare_maps(m.scores, m.depth, ecfg)
-            settings = R.RefineSettings(part_lengths=mu, schedule=sched, config=ecfg)
+            settings = R.RefineSettings(
+                part_lengths=mu,
+                schedule=sched,
+                config=ecfg,
+                association=associate.from_config(spec.get("association", {})),
+            )
             audits[name].append(
                 A.audit_frame(
                     m.init,
@@ -96,6 +102,23 @@ def format_summary(summary: dict) -> str:
                 f"{s['error_solution_mm'] / 10:>11.1f}   "
                 f"{ti['conf']:.2f}/{ti['depth']:.2f}/{ti['pair']:.2f} -> "
                 f"{tt['conf']:.2f}/{tt['depth']:.2f}/{tt['pair']:.2f}"
+            )
+    lines.append(
+        "gross initial joints (> 50 cm): truth alone lowers E / end within 10 cm / still > 50 cm;"
+        " association labels: won (share of joints), right after the association stage / at "
+        "the end (within 10 cm); refined joints > 50 cm"
+    )
+    for name, groups in summary.items():
+        for g, s in groups.items():
+            j = s["joints"]
+            pc = lambda x: "-" if x != x else f"{100 * x:.0f}%"
+            lines.append(
+                f"{name:<22}{g:>8} gross {j['gross_initial']:>4}: "
+                f"{pc(j['gross_truth_below_initial'])}"
+                f" / {pc(j['gross_final_within_near'])} / {pc(j['gross_final_still_gross'])};"
+                f" assoc {j['association_labels']} ({pc(j['association_share'])}): "
+                f"{pc(j['association_right'])} / {pc(j['association_right_final'])};"
+                f" > 50 cm {pc(j['gross_share_initial'])} -> {pc(j['gross_share_final'])}"
             )
     return "\n".join(lines)
 

@@ -39,6 +39,7 @@ from mvpose_jax.evaluate import (
     predictions3d_from_arrays,
 )
 from mvpose_jax.files import write_json
+from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import refine as R
 
 GROUPS = ("Head", "Neck", "Shld", "Hip", "Elbow", "Wrist", "avg")
@@ -83,7 +84,8 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         counts[tag] = n + 1
         prefix = f"{tag}_" if tag else ""
         P, N = len(inp.gt), len(inp.init)
-        joints = np.concatenate([inp.gt, out["initial"], out["after_opt"]])
+        col = ex.get("column", "after_opt")
+        joints = np.concatenate([inp.gt, out["initial"], out[col]])
         valid = np.concatenate([inp.valid, inp.init_valid, inp.init_valid])
         colors = [viz.person_color(p) for p in range(P)] + [
             viz.person_color(p) for p in range(N)
@@ -107,7 +109,7 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
         paths.append(viz.save_figure(fig, workdir / f"{prefix}skeletons3d_{n}.png"))
         uv, vis = viz.project_skeletons(
             frame.rig,
-            np.concatenate([out["initial"], out["after_opt"]]),
+            np.concatenate([out["initial"], out[col]]),
             np.concatenate([inp.init_valid] * 2),
         )
         cols = [(0.6, 0.6, 0.6)] * N + [viz.person_color(p) for p in range(N)]
@@ -123,14 +125,24 @@ def figures(examples, workdir: pathlib.Path) -> list[str]:
 
 
 def refine_frame(
-    inp, rig, lambdas, mu, config, polish_steps=0, schedule=None, maps=None, energy=None
+    inp,
+    rig,
+    lambdas,
+    mu,
+    config,
+    polish_steps=0,
+    schedule=None,
+    maps=None,
+    energy=None,
+    association=None,
 ):
     """Refines a frame's skeletons in padded chunks of ``config.max_people``.
 
     ``schedule`` overrides ``config.schedule`` (a diagnostic column); ``energy`` is the
     :class:`refine.EnergyConfig` (default: the inputs' own reading of the score maps with
     ``config.energy``); ``maps`` are the frame's :func:`refine.prepare_maps` for it when the
-    caller already has them.
+    caller already has them; ``association`` is the first stage's
+    :class:`refine.AssociationSettings` (None: the cube-only schedule).
 
     Returns:
       (N, J, 3) room mm (unpadded) and the last chunk's :class:`refine.RefineResult`.
@@ -143,6 +155,7 @@ def refine_frame(
         schedule=tuple(tuple(s) for s in (schedule or config.schedule)),
         config=ecfg,
         polish_steps=polish_steps,
+        association=association,
     )
     m = int(config.max_people)
     out, res = [], None
@@ -156,23 +169,35 @@ def refine_frame(
 
 def table2_columns(config) -> dict:
     """The columns of Table 2: None for the initial skeletons, else (λ, polish steps,
-    schedule, energy settings): the configured refinement, without Φdepth, with the polish,
-    and the ``config.diagnostic`` columns (e.g. the paper's energy and schedule)."""
+    schedule, energy settings, association settings or None): the configured refinement
+    without the association (``after_opt``, today's), with it (``after_assoc``, when
+    ``config.association.enabled``), without Φdepth, with the polish, and the
+    ``config.diagnostic`` columns (e.g. the paper's energy and schedule)."""
     energy = dict(config.get("energy", {}))
     sched = tuple(tuple(s) for s in config.schedule)
     cols = {
         "initial": None,
-        "after_opt": (tuple(config.lambdas), 0, sched, energy),
-        "opt_no_depth": ((config.lambdas[0], 0.0), 0, sched, energy),
+        "after_opt": (tuple(config.lambdas), 0, sched, energy, None),
     }
+    assoc = associate.from_config(config.get("association", {}))
+    if assoc is not None:
+        cols["after_assoc"] = (tuple(config.lambdas), 0, sched, energy, assoc)
+    cols["opt_no_depth"] = ((config.lambdas[0], 0.0), 0, sched, energy, None)
     if config.polish_steps > 0:
-        cols["after_opt_polish"] = (tuple(config.lambdas), config.polish_steps, sched, energy)
+        cols["after_opt_polish"] = (
+            tuple(config.lambdas),
+            config.polish_steps,
+            sched,
+            energy,
+            None,
+        )
     for name, spec in dict(config.get("diagnostic", {})).items():
         cols[name] = (
             tuple(spec["lambdas"]),
             0,
             tuple(tuple(s) for s in spec["schedule"]),
             dict(energy, **dict(spec.get("energy", {}))),
+            None,
         )
     return cols
 
@@ -252,8 +277,111 @@ def frame_columns(inp, variants: dict, mu, config) -> dict:
             schedule=spec[2],
             maps=maps[ecfg],
             energy=ecfg,
+            association=spec[4],
         )
     return out
+
+
+def _by_support(records: list[dict]):
+    """("all", every record), then ("1", the one-view records), ... (non-empty)."""
+    if records:
+        yield "all", records
+    for x in sorted({r["support"] for r in records}):
+        yield str(x), [r for r in records if r["support"] == x]
+
+
+def joint_measures(
+    records: list[dict],
+    columns,
+    reference: str,
+    *,
+    near_mm: float = 100.0,
+    gross_mm: float = 500.0,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict:
+    """Shares of joints within ``near_mm`` of the truth and off by more than ``gross_mm``,
+    per support and part group, with 95 % bootstrap intervals over skeletons, and their
+    paired differences ``column - reference``.
+
+    Returns:
+      {support: {"skeletons", "parts": {group: {column: {"within": (est, lo, hi),
+      "gross": ...}, "c - ref": {"within": ..., "gross": ...}}}}}, shares in [0, 1].
+    """
+    out = {}
+    for s, recs in _by_support(records):
+        group = {"skeletons": len(recs), "parts": {}}
+        for g, joints in PAIRED_GROUPS.items():
+            counts = {}
+            for c in columns:
+                e = np.array([r["errors"][c][list(joints)] for r in recs])
+                ok = np.isfinite(e)
+                counts[c] = (
+                    (np.where(ok, e, np.inf) <= near_mm).sum(1),
+                    (np.where(ok, e, 0.0) > gross_mm).sum(1),
+                    ok.sum(1),
+                )
+            cell = {}
+            for c, (near, gross, n) in counts.items():
+                kw = dict(n_boot=n_boot, seed=seed)
+                cell[c] = {
+                    "within": stats.bootstrap_ratio(near, n, **kw),
+                    "gross": stats.bootstrap_ratio(gross, n, **kw),
+                }
+                if c != reference:
+                    rn, rg, rc = counts[reference]
+                    cell[f"{c} - {reference}"] = {
+                        "within": stats.bootstrap_ratio_difference(near, n, rn, rc, **kw),
+                        "gross": stats.bootstrap_ratio_difference(gross, n, rg, rc, **kw),
+                    }
+            group["parts"][g] = cell
+        out[s] = group
+    return out
+
+
+def format_measures(
+    intervals: dict, spread: dict, measures: dict, association: dict | None, columns
+) -> str:
+    """Per support: mean, median, share within 10 cm and beyond 50 cm (avg† joints) of each
+    column, then the new refinement minus today's, paired, with 95 % intervals."""
+    lines = [
+        "avg† joints per support: mean (cm) | median (cm) | within 10 cm (%) | > 50 cm (%), "
+        "95 % bootstrap intervals over skeletons"
+    ]
+    for s, g in intervals.items():
+        lines.append(f"  support {s} ({g['skeletons']} skeletons)")
+        for c in columns:
+            mean = g["parts"]["avg"][c]
+            share = measures[s]["parts"]["avg"][c]
+            lines.append(
+                f"    {c:<18} {stats.format_ci(*mean, scale=1.0)} | "
+                f"{spread[s][c]['median']:.1f} | {stats.format_ci(*share['within'])} | "
+                f"{stats.format_ci(*share['gross'])}"
+            )
+    if association:
+        lines.append("after_assoc - after_opt (paired): mean (cm) | median (cm) | within | > 50")
+        for s, g in association.items():
+            d = g["parts"]["avg"]["after_assoc - after_opt"]
+            med = g.get("median_difference")
+            share = measures[s]["parts"]["avg"].get("after_assoc - after_opt")
+            cell = f"{stats.format_ci(*d, scale=1.0)}"
+            cell += f" | {stats.format_ci(*med, scale=1.0)}" if med else " | -"
+            if share:
+                cell += (
+                    f" | {stats.format_ci(*share['within'])} | {stats.format_ci(*share['gross'])}"
+                )
+            lines.append(f"  support {s}: {cell}")
+        lines.append("per part, > 50 cm (%): after_opt -> after_assoc")
+        for s in measures:
+            parts = measures[s]["parts"]
+            row = ", ".join(
+                f"{g} {100 * parts[g]['after_opt']['gross'][0]:.1f} -> "
+                f"{100 * parts[g]['after_assoc']['gross'][0]:.1f}"
+                for g in PAIRED_GROUPS
+                if g != "avg"
+            )
+            lines.append(f"  support {s}: {row}")
+    return "\n".join(lines)
 
 
 def worst_frames(records: list[dict], num: int, column: str = "after_opt") -> list[str]:
@@ -286,7 +414,9 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
       (metrics per column, predictions per column, figure examples, seconds, intervals:
       :func:`error_intervals` of the matched skeletons, analysis: ``"sides"`` the same with
       left/right labels re-assigned by the truth's shoulders, ``"spread"``
-      :func:`error_spread`, ``"ablation"`` the paired ``opt_no_depth - after_opt`` of the
+      :func:`error_spread`, ``"measures"`` :func:`joint_measures`, ``"association"`` the
+      paired ``after_assoc - after_opt`` of the mean and the median (with the association
+      on), ``"ablation"`` the paired ``opt_no_depth - after_opt`` of the
       mean and the median).
       On the real chain the examples are the first ``config.num_figures`` frames and then,
       tagged ``"worst"``, the frames with the largest refined error (run again).
@@ -323,7 +453,9 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     ablation = error_intervals(records, ["after_opt", "opt_no_depth"], "after_opt", **boot)
     for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
         ablation[s]["median_difference"] = med
+    new = "after_assoc" if "after_assoc" in variants else "after_opt"
     analysis = {
+        "measures": joint_measures(records, list(variants), "after_opt", **boot),
         "sides": error_intervals(
             paired_errors3d(run, preds, "initial", sides="shoulders"),
             list(variants),
@@ -333,13 +465,18 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         "spread": error_spread(records, list(variants)),
         "ablation": ablation,
     }
+    if new != "after_opt":  # the new refinement against today's, paired
+        vs = error_intervals(records, ["after_opt", new], "after_opt", **boot)
+        for s, med in median_difference(records, new, "after_opt", **boot).items():
+            vs[s]["median_difference"] = med
+        analysis["association"] = vs
     if chain is not None:  # the chain is deterministic: the worst frames can be run again
-        two = {k: variants[k] for k in ("initial", "after_opt")}
-        for fid in worst_frames(records, int(config.num_figures)):
+        two = {k: variants[k] for k in ("initial", new)}
+        for fid in worst_frames(records, int(config.num_figures), new):
             frame = dataset.frame(fid)
             inp = chain.frame_inputs(frame)
             out = frame_columns(inp, two, mu, config)
-            examples.append(dict(frame=frame, inp=inp, out=out, tag="worst"))
+            examples.append(dict(frame=frame, inp=inp, out=out, tag="worst", column=new))
         for m in metrics.values():
             m["chain"] = dict(prior=chain.uses_prior, prior_file=str(config.chain.prior))
     return metrics, preds, examples, time.perf_counter() - t0, intervals, analysis
@@ -372,6 +509,7 @@ def run_multiview(config, workdir) -> dict:
     metrics, _, examples, seconds, intervals, analysis = run_table2(test, mu, config)
     columns = list(metrics)
     by_sides, spread, ablation = analysis["sides"], analysis["spread"], analysis["ablation"]
+    assoc = analysis.get("association")
     table = (
         format_table(metrics, columns)
         + "\n\n"
@@ -386,6 +524,8 @@ def run_multiview(config, workdir) -> dict:
         + format_spread(spread, columns)
         + "\n\n"
         + format_ablation(ablation)
+        + "\n\n"
+        + format_measures(intervals, spread, analysis["measures"], assoc, columns)
     )
     print(table)
     (workdir / "table2.txt").write_text(table + "\n")
@@ -397,6 +537,8 @@ def run_multiview(config, workdir) -> dict:
         intervals_side_agnostic=by_sides,
         spread=spread,
         ablation_depth=ablation,
+        measures=analysis["measures"],
+        association=assoc,
         part_lengths_mm=mu.tolist(),
         seconds=seconds,
         figures=figs,

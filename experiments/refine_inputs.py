@@ -252,6 +252,7 @@ class ChainSource:
         pc.stages.refine = False  # the experiment refines, with and without Phi_depth
         pc.prior.threshold = float(ch.prior_threshold)
         pc.fuse.threshold_mm = float(ch.fuse_threshold_mm)
+        pc.fuse.robust_mm = float(ch.get("fuse_robust_mm", 0.0))
         if ch.get("pictorial_threshold") is not None:
             pc.pictorial.threshold = float(ch.pictorial_threshold)
         self.pipeline = pipeline.Pipeline(pc)

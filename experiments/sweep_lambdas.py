@@ -15,6 +15,7 @@ from mvpose_jax import viz
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
+from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.skeleton import HEAD, NECK
 
@@ -54,7 +55,10 @@ def run_sweep(dataset, mu, config, progress=print):
         x = refine_inputs.pad(inp.init.astype(np.float32), size, 0.0)
         v = refine_inputs.pad(inp.init_valid, size, False)
         settings = R.RefineSettings(
-            part_lengths=mu, schedule=tuple(tuple(s) for s in config.schedule), config=ecfg
+            part_lengths=mu,
+            schedule=tuple(tuple(s) for s in config.schedule),
+            config=ecfg,
+            association=associate.from_config(config.get("association", {})),
         )
         res = R.refine_grid(x, v, maps, frame.rig, grid, settings)
         J = np.asarray(res.joints)[:, :n]  # (G, n, J, 3)

@@ -20,6 +20,7 @@ from mvpose_jax import pictorial as ps_mod
 from mvpose_jax.data.types import Skeleton3D
 from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.detector.model import OUTPUT_STRIDE, forward_logits, scores_from_logits
+from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import refine as refine_mod
 from mvpose_jax.multiview.fuse import fuse
 from mvpose_jax.pipeline.assets import resolve_asset
@@ -242,6 +243,7 @@ class Pipeline:
             schedule=tuple((int(k), float(step)) for k, step in rc.schedule),
             config=self.energy_config,
             polish_steps=int(rc.polish_steps),
+            association=associate.from_config(rc.get("association", {})),
         )
 
     def _refine_fn(self):
@@ -395,10 +397,19 @@ class Pipeline:
             if keep[k]:
                 per_view[v].append(
                     Skeleton3D(
-                        joints=room[v, p], valid=jvalid[v, p], score=float(score[v, p]), views=(v,)
+                        joints=room[v, p],
+                        valid=jvalid[v, p],
+                        score=float(score[v, p]),
+                        views=(v,),
+                        joint_scores=part_scores[v, p],
                     )
                 )
-        fused = fuse(per_view, threshold_mm=float(self.config.fuse.threshold_mm))
+        robust = float(self.config.fuse.get("robust_mm", 0.0))
+        fused = fuse(
+            per_view,
+            threshold_mm=float(self.config.fuse.threshold_mm),
+            robust_mm=robust if robust > 0 else None,
+        )
         self.times.add("fuse", time.perf_counter() - t0)
 
         det_records = []

@@ -8,17 +8,22 @@ from mvpose_jax.stats import format_ci
 __all__ = ["failure_line", "format_change", "format_report"]
 
 
-def format_change(change: dict) -> str:
+def format_change(change: dict, spread: dict | None = None) -> str:
     """The refined joints' mean error before and after refinement, with 95 % intervals over
-    skeletons, per number of supporting views."""
+    skeletons, per number of supporting views; with ``spread`` (:func:`evaluate.error_spread`)
+    also the share of joints off by more than 50 cm, before and after."""
     lines = ["Refined joints (avg†), mean error in cm with 95 % bootstrap intervals over skeletons"]
     for s, g in change.items():
         c = g["parts"]["avg"]
         ci = {k: format_ci(*v, scale=1.0) for k, v in c.items()}
-        lines.append(
+        line = (
             f"  support {s:>3} ({g['skeletons']:>3} skeletons): initial {ci['initial']} -> "
             f"refined {ci['refined']}, refined - initial {ci['refined - initial']}"
         )
+        if spread and s in spread:
+            a, b = spread[s]["initial"]["gross_share"], spread[s]["refined"]["gross_share"]
+            line += f"; joints > 50 cm {100 * a:.1f} -> {100 * b:.1f} %"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -67,7 +72,7 @@ def format_report(metrics: dict, title: str = "") -> str:
         lines += ["(refinement did not run: no 'after' table)", ""]
     change = metrics.get("refinement_change")
     if change:
-        lines += [format_change(change), ""]
+        lines += [format_change(change, metrics.get("refinement_spread")), ""]
     lines += [
         "3D detection after fusion" + (" and refinement" if refined else ""),
         evaluate.format_detect3d(metrics["detect3d"]),

@@ -511,7 +511,9 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
        "num_frames", "num_failed_frames", "failed_frames", "num_skeletons" (3D, final),
        "num_detections2d" (single-view), "errors_file", "stages", "files",
        "refinement_change" (:func:`mvpose_jax.evaluate.error_intervals` of the skeletons
-       before and after refinement, paired; None without refinement or 3D truth)}.
+       before and after refinement, paired; None without refinement or 3D truth),
+       "refinement_spread" (:func:`mvpose_jax.evaluate.error_spread` of the same pairs:
+       median, 90th percentile and share of joints off by > 50 cm)}.
 
     Raises:
       FramesFailedError: the records of the dataset's frames are all errors.
@@ -554,6 +556,7 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
         fn = evaluate.errors3d if key.startswith("errors") else evaluate.detect3d
         metrics[key] = fn(dataset, paths[name]) if truth["3d"] else None
     metrics["refinement_change"] = None
+    metrics["refinement_spread"] = None
     if truth["3d"] and "refine" in stages:
         pairs = evaluate.paired_errors3d(
             dataset,
@@ -563,4 +566,5 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
         metrics["refinement_change"] = evaluate.error_intervals(
             pairs, ("initial", "refined"), "initial"
         )
+        metrics["refinement_spread"] = evaluate.error_spread(pairs, ("initial", "refined"))
     return metrics

@@ -219,7 +219,17 @@ def test_chain_smoke(one_frame_dataset):
         for cell in group["parts"].values():
             est, lo, hi = cell["after_opt - initial"]
             assert np.isnan(est) or lo <= est <= hi
-    assert set(metrics) == {"initial", "after_opt", "opt_no_depth", "paper"}
+    assert set(metrics) == {"initial", "after_opt", "after_assoc", "opt_no_depth", "paper"}
+    # The association against today's refinement, paired, and the joint shares.
+    for s, g in analysis["association"].items():
+        est, lo, hi = g["parts"]["avg"]["after_assoc - after_opt"]
+        assert np.isnan(est) or lo <= est <= hi
+        share = analysis["measures"][s]["parts"]["avg"]
+        for c in ("initial", "after_opt", "after_assoc"):
+            for k in ("within", "gross"):
+                est, lo, hi = share[c][k]
+                assert 0.0 <= est <= 1.0 and lo <= est + 1e-12 and est <= hi + 1e-12
+        assert "within" in share["after_assoc - after_opt"]
     first = [e for e in examples if "tag" not in e]
     worst = [e for e in examples if e.get("tag") == "worst"]
     assert len(preds["initial"]) == n and len(first) == 1
@@ -257,11 +267,25 @@ def test_run_multiview_smoke_writes_every_table(tmp_path):
     cfg.diagnostic = {}
     out = run_multiview(cfg, tmp_path / "work")
     text = (tmp_path / "work" / "table2.txt").read_text()
-    for heading in ("avg† error", "side-agnostic", "90th percentile", "Φdepth ablation"):
+    headings = ("avg† error", "side-agnostic", "90th percentile", "Φdepth ablation")
+    for heading in headings + ("within 10 cm", "after_assoc - after_opt (paired)"):
         assert heading in text
     assert set(out["ablation_depth"]) == set(out["intervals"]) == set(out["spread"])
+    assert set(out["association"]) == set(out["measures"]) == set(out["intervals"])
     metrics = json.loads((tmp_path / "work" / "metrics.json").read_text())
-    assert metrics["columns"] == out["columns"] == ["initial", "after_opt", "opt_no_depth"]
+    want = ["initial", "after_opt", "after_assoc", "opt_no_depth"]
+    assert metrics["columns"] == out["columns"] == want
+
+
+def test_association_off_drops_its_column():
+    from configs.multiview import get_config
+    from experiments.multiview import table2_columns
+
+    cfg = get_config("smoke")
+    assert "after_assoc" in table2_columns(cfg)
+    cfg.association.enabled = False
+    cols = table2_columns(cfg)
+    assert "after_assoc" not in cols and all(c is None or c[4] is None for c in cols.values())
 
 
 def test_worst_frames_ranks_frames_by_their_mean_refined_error():
