@@ -5,6 +5,9 @@ Side by side, on the toy scene of :mod:`mvpose_jax.multiview.refine_toy` at MVOR
 
 * the jitted four-stage schedule (``refine_batch``) in skeletons/s at batch 1, 16 and 256;
 * the NumPy reference of the same exact algorithm (a few skeletons);
+* the refinement with the association stage (the first stage's cube plus 3D hypotheses of
+  every view's score-map peaks) at batch 256 against the NumPy reference on the same label
+  sets;
 * PGMax max-product (10 undamped iterations) on the MRF of one k = 7 stage (the same unaries
   and pair tables), against the jitted k = 7 stage alone;
 * the (lambda1, lambda2) grid 11 x 11 by ``jax.vmap`` (``refine_grid``) against a Python
@@ -27,12 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.machine import write_json
-from configs import REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE
+from configs import REFINE_ASSOCIATION, REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE
+from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
 from mvpose_jax.multiview import refine_toy as toy
-from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS
+from mvpose_jax.skeleton import HEAD, LWRI, NECK, NUM_JOINTS
 
 
 def _best(fn, repeats: int) -> float:
@@ -117,6 +121,61 @@ def bench_numpy(scene, maps, mu, n):
     ours = R.refine_batch(x, v, maps, scene.rig, part_lengths=mu)
     same = bool(np.allclose(np.stack([r[0] for r in res]), np.asarray(ours.joints), atol=0.05))
     return {"skeletons": n, "seconds": t, "skeletons_per_s": n / t, "same_joints_as_jax": same}
+
+
+def bench_association(scene, maps, mu, batch, n_np, repeats):
+    """The refinement with the association stage (configs.REFINE_ASSOCIATION) at ``batch``
+    against the NumPy reference on the same label sets (the cube plus the hypotheses of
+    :func:`refine.association_labels`), side by side; the paper's schedule and energy."""
+    assoc = associate.from_config(REFINE_ASSOCIATION)
+    settings = R.RefineSettings(part_lengths=mu, association=assoc)
+    x, v = _skeletons(scene.people, batch, batch, sigma=150.0)
+    x[::4, LWRI] += np.float32(600.0)  # a gross joint in every fourth skeleton
+
+    def run():
+        return R.refine_batch(x, v, maps, scene.rig, R.PAPER_LAMBDAS, settings)
+
+    t0 = time.perf_counter()
+    ours = jax.block_until_ready(run())
+    first = time.perf_counter() - t0
+    t = _best(run, repeats)
+    hyp = np.asarray(R.association_labels(x[:n_np], v[:n_np], maps, scene.rig, settings))
+    conf, depth = np.asarray(maps.conf), np.asarray(maps.depth)
+    t0 = time.perf_counter()
+    ref = [
+        RR.refine_np(
+            x[i],
+            v[i],
+            conf,
+            depth,
+            scene.rig,
+            R.PAPER_LAMBDAS,
+            mu,
+            R.PAPER_SCHEDULE,
+            R.EnergyConfig(),
+            hypotheses=hyp[i],
+        )
+        for i in range(n_np)
+    ]
+    t_np = time.perf_counter() - t0
+    same = bool(
+        np.allclose(np.stack([r[0] for r in ref]), np.asarray(ours.joints)[:n_np], atol=0.05)
+    )
+    labels = 27 + int(assoc.hypotheses)
+    return {
+        "batch": batch,
+        "labels_first_stage": labels,
+        "association": dataclasses.asdict(assoc),
+        "seconds": t,
+        "first_call_s": first,
+        "skeletons_per_s": batch / t,
+        "numpy_skeletons": n_np,
+        "numpy_seconds": t_np,
+        "numpy_skeletons_per_s": n_np / t_np,
+        "speedup_vs_numpy": (batch / t) / (n_np / t_np),
+        "same_joints_as_numpy": same,
+        "associated_share": float(np.asarray(ours.associated).mean()),
+    }
 
 
 def _stage_mrf(scene, maps, mu, x, k, step):
@@ -270,6 +329,9 @@ def main(out_dir: pathlib.Path, quick: bool = False) -> dict:
     res["jax"] = bench_throughput(scene, maps, mu, batches, 5)
     res["configured"] = bench_configured(scene, mu, batches[-1], 5)
     res["numpy"] = bench_numpy(scene, maps, mu, 1 if quick else 3)
+    res["association"] = bench_association(
+        scene, maps, mu, 16 if quick else 256, 1 if quick else 3, 3 if quick else 5
+    )
     res["pgmax"] = bench_pgmax(scene, maps, mu, 1 if quick else 2, 16 if quick else 64, 2)
     nf = 2 if quick else 3
     scenes = [toy.make_toy_scene(2, seed=100 + i) for i in range(nf)]
@@ -291,6 +353,14 @@ def print_table(res: dict) -> None:
         print(
             f"  {b:>6} {r['skeletons_per_s']:10.1f} {n['skeletons_per_s']:10.2f} "
             f"{r['skeletons_per_s'] / n['skeletons_per_s']:10.1f}"
+        )
+    a = res.get("association")
+    if a:
+        print(
+            f"  with the association stage ({a['labels_first_stage']} labels in the first), "
+            f"batch {a['batch']}: {a['skeletons_per_s']:.1f} skeletons/s; NumPy reference on "
+            f"the same label sets {a['numpy_skeletons_per_s']:.2f}/s: "
+            f"{a['speedup_vs_numpy']:.0f}x (same joints: {a['same_joints_as_numpy']})"
         )
     c = res.get("configured")
     if c:
