@@ -2,7 +2,7 @@
 
 - :mod:`~mvpose_jax.evaluate.results`: the ground truth and the result lists, read and built.
 - :mod:`~mvpose_jax.evaluate.pck`: MVOR's 2D PCK; 2D person detection and its operating point.
-- :mod:`~mvpose_jax.evaluate.pck_intervals`: bootstrap intervals of a 2D PCK over test
+- :mod:`~mvpose_jax.evaluate.pck_bootstrap`: bootstrap intervals of a 2D PCK over test
   images, alone and paired.
 - :mod:`~mvpose_jax.evaluate.ceilings`: detections built from the truth (the truth itself, the
   best skeleton of given candidates), the ceilings of a 2D PCK result.
@@ -49,7 +49,7 @@ from mvpose_jax.evaluate.pck import (
     pck2d,
     pck_per_joint,
 )
-from mvpose_jax.evaluate.pck_intervals import (
+from mvpose_jax.evaluate.pck_bootstrap import (
     PCK_INTERVAL_COLUMNS,
     pck_differences,
     pck_intervals,
