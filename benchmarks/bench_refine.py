@@ -31,7 +31,7 @@ import numpy as np
 
 from benchmarks.machine import write_json
 from configs import REFINE_ASSOCIATION, REFINE_ENERGY, REFINE_LAMBDAS, REFINE_SCHEDULE
-from mvpose_jax.multiview import associate
+from mvpose_jax.multiview import associate, stages
 from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
@@ -180,7 +180,7 @@ def bench_association(scene, maps, mu, batch, n_np, repeats):
 
 def _stage_mrf(scene, maps, mu, x, k, step):
     """Unaries (8, L) and dense pair tables (6, L, L) of one stage, for PGMax (energies)."""
-    tree = R._build_tree(R.FIXED_JOINTS)
+    tree = stages.build_tree(R.FIXED_JOINTS)
     disp = R.label_offsets(k, step)
     lam = np.array(R.PAPER_LAMBDAS)
     cfg = R.EnergyConfig()
@@ -201,14 +201,14 @@ def _stage_mrf(scene, maps, mu, x, k, step):
 def bench_pgmax(scene, maps, mu, problems, ours_batch, repeats):
     k, step = 7, 20.0
     out = {"k": k, "labels": k**3, "free_joints": 8, "edges": 6}
-    tree = R._build_tree(R.FIXED_JOINTS)
+    tree = stages.build_tree(R.FIXED_JOINTS)
     # Our jitted k = 7 stage alone.
     x, _ = _skeletons(scene.people, ours_batch, 3)
     X = jnp.asarray(np.moveaxis(x, 0, -1))
     lam = jnp.broadcast_to(jnp.asarray(R.PAPER_LAMBDAS, jnp.float32)[:, None], (2, ours_batch))
     const = jnp.zeros((ours_batch,), jnp.float32)
     stage = jax.jit(
-        lambda X, lam: R._stage(
+        lambda X, lam: stages.cube_stage(
             X, lam, jnp.asarray(mu), maps, scene.rig, k, step, tree, R.EnergyConfig(), const
         )
     )

@@ -449,27 +449,8 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
     boot = dict(n_boot=int(config.get("n_boot", 2000)), seed=int(config.seed))
     records = paired_errors3d(run, preds, "initial")
     intervals = error_intervals(records, list(variants), "initial", **boot)
-    # The ablation of Phi_depth, paired: the refinement without it minus with it.
-    ablation = error_intervals(records, ["after_opt", "opt_no_depth"], "after_opt", **boot)
-    for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
-        ablation[s]["median_difference"] = med
     new = "after_assoc" if "after_assoc" in variants else "after_opt"
-    analysis = {
-        "measures": joint_measures(records, list(variants), "after_opt", **boot),
-        "sides": error_intervals(
-            paired_errors3d(run, preds, "initial", sides="shoulders"),
-            list(variants),
-            "initial",
-            **boot,
-        ),
-        "spread": error_spread(records, list(variants)),
-        "ablation": ablation,
-    }
-    if new != "after_opt":  # the new refinement against today's, paired
-        vs = error_intervals(records, ["after_opt", new], "after_opt", **boot)
-        for s, med in median_difference(records, new, "after_opt", **boot).items():
-            vs[s]["median_difference"] = med
-        analysis["association"] = vs
+    analysis = _analysis(run, records, preds, list(variants), new, boot)
     if chain is not None:  # the chain is deterministic: the worst frames can be run again
         two = {k: variants[k] for k in ("initial", new)}
         for fid in worst_frames(records, int(config.num_figures), new):
@@ -480,6 +461,30 @@ def run_table2(dataset, mu, config, progress=print, chain=None):
         for m in metrics.values():
             m["chain"] = dict(prior=chain.uses_prior, prior_file=str(config.chain.prior))
     return metrics, preds, examples, time.perf_counter() - t0, intervals, analysis
+
+
+def _analysis(run, records, preds, columns: list[str], new: str, boot: dict) -> dict:
+    """Table 2's analyses beside its intervals: per-joint measures, the side-agnostic
+    intervals, the spread, the paired Φdepth ablation and, when ``new`` is not today's
+    refinement, ``new`` against it (mean and median, paired)."""
+    # The ablation of Phi_depth, paired: the refinement without it minus with it.
+    ablation = error_intervals(records, ["after_opt", "opt_no_depth"], "after_opt", **boot)
+    for s, med in median_difference(records, "opt_no_depth", "after_opt", **boot).items():
+        ablation[s]["median_difference"] = med
+    analysis = {
+        "measures": joint_measures(records, columns, "after_opt", **boot),
+        "sides": error_intervals(
+            paired_errors3d(run, preds, "initial", sides="shoulders"), columns, "initial", **boot
+        ),
+        "spread": error_spread(records, columns),
+        "ablation": ablation,
+    }
+    if new != "after_opt":  # the new refinement against today's, paired
+        vs = error_intervals(records, ["after_opt", new], "after_opt", **boot)
+        for s, med in median_difference(records, new, "after_opt", **boot).items():
+            vs[s]["median_difference"] = med
+        analysis["association"] = vs
+    return analysis
 
 
 def table2_data(config):

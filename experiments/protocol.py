@@ -40,28 +40,18 @@ import time
 import numpy as np
 
 from experiments.cli import run_script
+from experiments.protocol_report import RUNS, format_summary, summarise
 from experiments.runs import build_pipeline, short_metrics
 from mvpose_jax import evaluate, pipeline
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.detector import load_detector
-from mvpose_jax.detector.evaluation import PEAK_PCK_COLUMNS, peak_pck_columns, peak_results
+from mvpose_jax.detector.evaluation import peak_results
 from mvpose_jax.detector.train import train_and_evaluate
 from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.model import load_params, save_params
 from mvpose_jax.pipeline import adapt
 from mvpose_jax.prior import AutoContextForest
-from mvpose_jax.skeleton import NUM_JOINTS, PCK_GROUPS
-from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
 
-#: the pipeline runs compared on the test days: (detector adapted, 3DPS adapted, prior and
-#: part lengths fitted on the training days).
-RUNS = {
-    "shipped": (False, False, False),
-    "detector": (True, False, True),
-    "adapted": (True, True, True),
-}
-#: the paired differences reported.
-DIFFERENCES = (("adapted", "shipped"), ("adapted", "detector"), ("detector", "shipped"))
 STAGES = ("data", "detector", "pictorial", "detector_pck", "runs")
 
 
@@ -362,154 +352,6 @@ def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_di
     return metrics
 
 
-def _load_list(path) -> list:
-    return json.loads(pathlib.Path(path).read_text())
-
-
-def _pooled_peaks(workdir: pathlib.Path, folds: list[Fold], boot: dict) -> dict:
-    """Detector peak PCK (%) of the shipped and fine-tuned detectors over the folds' test
-    images, with intervals and the paired difference."""
-    cols = {}
-    for name in ("shipped", "adapted"):
-        hit, counted = [], []
-        for f in folds:
-            saved = json.loads((workdir / f.name / "peaks.json").read_text())[name]
-            hit.append(np.asarray(saved["hit"], bool).reshape(-1, NUM_JOINTS))
-            counted.append(np.asarray(saved["counted"], bool).reshape(hit[-1].shape))
-        cols[name] = peak_pck_columns(np.concatenate(hit), np.concatenate(counted))
-    out = {
-        name: {c: _percent(bootstrap_ratio(*cols[name][c], **boot)) for c in PEAK_PCK_COLUMNS}
-        for name in cols
-    }
-    out["adapted - shipped"] = {
-        c: _percent(bootstrap_ratio_difference(*cols["adapted"][c], *cols["shipped"][c], **boot))
-        for c in PEAK_PCK_COLUMNS
-    }
-    out["images"] = int(len(cols["shipped"]["mean"][0]))
-    return out
-
-
-def _percent(t) -> tuple[float, float, float]:
-    return tuple(100.0 * float(x) for x in t)
-
-
-def _support_table(records: list[dict], name: str, config) -> dict:
-    """Per support: skeletons, mean avg† error (cm) with its interval, median, gross share."""
-    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
-    means = evaluate.error_intervals(records, (name,), name, **boot)
-    spread = evaluate.error_spread(records, (name,), gross_mm=float(config.eval.gross_mm))
-    return {
-        s: {
-            "skeletons": means[s]["skeletons"],
-            "mean_cm": means[s]["parts"]["avg"][name],
-            "median_cm": spread[s][name]["median"],
-            "gross_share": spread[s][name]["gross_share"],
-        }
-        for s in means
-    }
-
-
-def summarise(ds, folds: list[Fold], workdir: pathlib.Path, config) -> dict:
-    """The runs' measures pooled over the folds' test days, and their paired differences."""
-    test_days = sorted({d for f in folds for d in f.test})
-    test_ds = ds.split(test_days)
-    thresh = float(config.eval.pck_thresh)
-    boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
-    dets = {r: [] for r in RUNS}
-    preds = {r: [] for r in RUNS}
-    for f in folds:
-        for r in RUNS:
-            run_dir = workdir / f.name / "runs" / r
-            dets[r] += _load_list(run_dir / "detections2d.json")
-            preds[r] += _load_list(run_dir / "predictions3d.json")
-    reports, runs = {}, {}
-    for r in RUNS:
-        reports[r] = evaluate.pck2d(
-            test_ds, dets[r], thresh, keypoints="keypoints", return_rows=True
-        )
-        records = evaluate.paired_errors3d(test_ds, {r: preds[r]}, r)
-        det3d = evaluate.detect3d(test_ds, preds[r])
-        runs[r] = {
-            "pck": {k: reports[r][k] for k in (*PCK_GROUPS, "mean")},
-            "pck_interval": evaluate.pck_intervals(reports[r], **boot),
-            "persons": reports[r]["num_persons"],
-            "errors3d": _support_table(records, r, config),
-            "ap3d": det3d["ap"],
-        }
-    paired = evaluate.truth_paired_errors3d(test_ds, preds, "adapted")
-    peaks = _pooled_peaks(workdir, folds, boot)
-    diffs = {}
-    for a, b in DIFFERENCES:
-        iv = evaluate.error_intervals(paired, (a, b), b, **boot)
-        diffs[f"{a} - {b}"] = {
-            "pck": evaluate.pck_differences(reports[a], reports[b], **boot),
-            "error3d_cm": {
-                s: {"skeletons": g["skeletons"], "mean": g["parts"]["avg"][f"{a} - {b}"]}
-                for s, g in iv.items()
-            },
-            "median3d_cm": evaluate.median_difference(paired, a, b, **boot),
-        }
-    return {
-        "test_days": test_days,
-        "detector_peak_pck": peaks,
-        "runs": runs,
-        "differences": diffs,
-        "paired_persons3d": len(paired),
-        "note": (
-            f"pck: every single-view skeleton, MVOR's PCK@{thresh} on the 10 joints; "
-            "errors3d: avg† (every joint but head and neck), each run's own matched skeletons "
-            "by its support; "
-            "differences: pck paired by person (intervals over test images), 3D paired by "
-            "annotated person matched in every run, grouped by the adapted run's support"
-        ),
-    }
-
-
-def _ci(t, digits=1) -> str:
-    est, lo, hi = t
-    return f"{est:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
-
-
-def format_summary(summary: dict) -> str:
-    """The protocol's tables: single-view PCK, 3D error by support, AP, paired differences."""
-    runs = summary["runs"]
-    peaks = summary["detector_peak_pck"]
-    cols = (*PCK_GROUPS, "mean")
-    lines = [f"Test days {summary['test_days']}", "", "Detector peak PCK@0.2 (%)"]
-    for name in ("shipped", "adapted", "adapted - shipped"):
-        lines.append(
-            f"{name:<18}"
-            + "".join(f"{peaks[name][c][0]:8.1f}" for c in cols)
-            + f"   mean {_ci(peaks[name]['mean'])}"
-        )
-    lines += ["", "Single-view PCK@0.2 (%)"]
-    lines.append(f"{'run':<10}" + "".join(f"{c:>8}" for c in cols) + "   mean, 95 % interval")
-    for r, m in runs.items():
-        lines.append(
-            f"{r:<10}"
-            + "".join(f"{m['pck'][c]:8.1f}" for c in cols)
-            + f"   {_ci(m['pck_interval']['mean'])} ({m['persons']} persons)"
-        )
-    lines += ["", "3D error of the refined parts (avg†, cm): mean [95 %], median, share > 50 cm"]
-    for r, m in runs.items():
-        for s, g in m["errors3d"].items():
-            lines.append(
-                f"{r:<10} support {s:>3} ({g['skeletons']:>4} skeletons): {_ci(g['mean_cm'])}, "
-                f"median {g['median_cm']:.1f}, {100 * g['gross_share']:.1f} %"
-            )
-        lines.append(f"{r:<10} 3D detection AP {m['ap3d']:.3f}")
-    lines += ["", f"Paired differences ({summary['paired_persons3d']} 3D persons in every run)"]
-    for name, d in summary["differences"].items():
-        lines.append(f"{name}: PCK mean {_ci(d['pck']['mean'])} points")
-        for s, g in d["error3d_cm"].items():
-            med = d["median3d_cm"].get(s)
-            lines.append(
-                f"    3D support {s:>3} ({g['skeletons']:>4}): mean {_ci(g['mean'])} cm"
-                + (f", median {_ci(med)} cm" if med else "")
-            )
-    return "\n".join(lines)
-
-
 def _pipeline_overrides(models_dir: pathlib.Path) -> str:
     """The ``run_pipeline`` flags that load the adapted models."""
     saved = json.loads((models_dir / "part_lengths.json").read_text())
@@ -602,7 +444,9 @@ def run_protocol(config, workdir: str | None = None) -> dict:
     for f in folds:
         models_dir = workdir / ("models" if len(folds) == 1 else f"{f.name}/models")
         records.append(run_fold(config, ds, f, workdir, models_dir))
-    summary = summarise(ds, folds, workdir, config)
+    summary = summarise(
+        ds, {d for f in folds for d in f.test}, [workdir / f.name for f in folds], config
+    )
     metrics = {
         "dataset": {"annotations": str(ann), "root": str(root), "days": list(ds.days)},
         "folds": records,

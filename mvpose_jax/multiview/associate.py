@@ -187,26 +187,10 @@ def hypothesis_pool(
     kinds = [np.zeros(V * vals.shape[-1], np.int32)]
     if settings.triangulate and V > 1:
         for a, b in itertools.combinations(range(V), 2):
-            ra, rb = ray[a][:, :, None, :], ray[b][:, None, :, :]  # (Jp, K, 1, 3), (Jp, 1, K, 3)
-            w0 = origin[a] - origin[b]
-            aa, bb, cc = (ra * ra).sum(-1), (ra * rb).sum(-1), (rb * rb).sum(-1)
-            dd, ee = (ra * w0).sum(-1), (rb * w0).sum(-1)
-            den = aa * cc - bb * bb
-            good = den > 1e-9 * aa * cc
-            den = jnp.where(good, den, 1.0)
-            s = (bb * ee - cc * dd) / den  # depth along view a's ray (camera-frame z)
-            t = (aa * ee - bb * dd) / den
-            p, q = origin[a] + ra * s[..., None], origin[b] + rb * t[..., None]
-            gap = jnp.sqrt(jnp.sum(jnp.square(p - q), -1))
-            tri_ok = (
-                good
-                & ok[a][:, :, None]
-                & ok[b][:, None, :]
-                & (s > config.near_mm)
-                & (t > config.near_mm)
-                & (gap < settings.max_ray_gap_mm)
+            mid, tri_ok = _triangulate_pair(
+                (origin[a], ray[a], ok[a]), (origin[b], ray[b], ok[b]), config, settings
             )
-            pts.append((0.5 * (p + q)).reshape(len(parts), -1, 3))
+            pts.append(mid.reshape(len(parts), -1, 3))
             oks.append(tri_ok.reshape(len(parts), -1))
             kinds.append(np.ones(tri_ok.shape[1] * tri_ok.shape[2], np.int32))
     points = jnp.concatenate(pts, 1)
@@ -224,6 +208,34 @@ def hypothesis_pool(
         keep=keep,
         kind=jnp.asarray(np.concatenate(kinds)),
     )
+
+
+def _triangulate_pair(view_a, view_b, config: EnergyConfig, settings: AssociationSettings):
+    """Every peak pair of two views triangulated: the mid-point of the closest points of
+    their rays, and whether it stands (both peaks valid, in front of both cameras, rays
+    closer than ``settings.max_ray_gap_mm``). Each view is (origin (3,), rays (Jp, K, 3)
+    with unit camera-frame z, peak validity (Jp, K)); returns ((Jp, K, K, 3), (Jp, K, K))."""
+    (oa, ray_a, ok_a), (ob, ray_b, ok_b) = view_a, view_b
+    ra, rb = ray_a[:, :, None, :], ray_b[:, None, :, :]  # (Jp, K, 1, 3), (Jp, 1, K, 3)
+    w0 = oa - ob
+    aa, bb, cc = (ra * ra).sum(-1), (ra * rb).sum(-1), (rb * rb).sum(-1)
+    dd, ee = (ra * w0).sum(-1), (rb * w0).sum(-1)
+    den = aa * cc - bb * bb
+    good = den > 1e-9 * aa * cc
+    den = jnp.where(good, den, 1.0)
+    s = (bb * ee - cc * dd) / den  # depth along view a's ray (camera-frame z)
+    t = (aa * ee - bb * dd) / den
+    p, q = oa + ra * s[..., None], ob + rb * t[..., None]
+    gap = jnp.sqrt(jnp.sum(jnp.square(p - q), -1))
+    tri_ok = (
+        good
+        & ok_a[:, :, None]
+        & ok_b[:, None, :]
+        & (s > config.near_mm)
+        & (t > config.near_mm)
+        & (gap < settings.max_ray_gap_mm)
+    )
+    return 0.5 * (p + q), tri_ok
 
 
 def _nms(points: jax.Array, score: jax.Array, radius: float) -> jax.Array:

@@ -99,37 +99,15 @@ def audit_frame(
     """
     settings = settings.replace(**changes)
     part_lengths, config, fixed = settings.part_lengths, settings.config, settings.fixed
-    init = np.asarray(init, np.float32).reshape(-1, NUM_JOINTS, 3)
-    init_valid = np.asarray(init_valid, bool).reshape(-1, NUM_JOINTS)
-    truth = np.asarray(truth, np.float32).reshape(-1, NUM_JOINTS, 3)
-    truth_valid = np.asarray(truth_valid, bool).reshape(-1, NUM_JOINTS) & np.all(
-        np.isfinite(truth), -1
-    )
+    init, init_valid, truth, truth_valid = _audit_inputs(init, init_valid, truth, truth_valid)
     n = len(init)
-    if truth.shape[0] != n:
-        raise ValueError(f"audit_frame: {n} skeletons but {truth.shape[0]} truths")
     lam = jnp.asarray(lambdas, jnp.float32)
     mu = None if part_lengths is None else jnp.asarray(part_lengths, jnp.float32)
     size = max(pad_to, -(-n // pad_to) * pad_to)
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], size - n, 0)])
-    stages = [init]
-    x, v = pad(init), pad(init_valid)
-    associated = np.zeros((n, NUM_JOINTS), bool)
-    for s, (k, step) in enumerate(settings.schedule):  # one stage at a time, no polish
-        one = RefineSettings(
-            part_lengths=mu,
-            schedule=((k, step),),
-            config=config,
-            fixed=fixed,
-            association=settings.association if s == 0 else None,
-        )
-        res = refine_batch(x, v, maps, rig, lam, one)
-        if s == 0:
-            associated = np.asarray(res.associated)[:n]
-        x = np.asarray(res.joints, np.float32)
-        v = np.ones_like(v)
-        stages.append(x[:n])
-    stage_joints = np.stack(stages)
+    stage_joints, associated = _stage_by_stage(
+        pad(init), pad(init_valid), n, maps, rig, lam, mu, settings
+    )
     free = np.array([j not in fixed for j in range(NUM_JOINTS)])
     scored = truth_valid & free
     err = np.linalg.norm(stage_joints - truth[None], axis=-1)  # (S+1, N, J)
@@ -137,33 +115,22 @@ def audit_frame(
         error_mm = np.where(scored[None], err, 0).sum(-1) / np.maximum(scored.sum(-1), 1)
         disp = np.linalg.norm(np.diff(stage_joints, axis=0), axis=-1)[..., free].mean(-1)
     truth_full = np.where(truth_valid[..., None], truth, stage_joints[0])
-    terms = {}
-    for name, joints in (
-        ("truth", truth_full),
-        ("initial", stage_joints[0]),
-        ("solution", stage_joints[-1]),
-    ):
-        t = jax.device_get(_terms_batch(jnp.asarray(pad(joints)), maps, rig, lam, mu, config))
-        terms[name] = {k: np.asarray(val, np.float64)[:n] for k, val in t.items()}
+    energy_args = (maps, rig, lam, mu, config)
+    terms = {
+        name: _padded_terms(pad(joints), n, energy_args)
+        for name, joints in (
+            ("truth", truth_full),
+            ("initial", stage_joints[0]),
+            ("solution", stage_joints[-1]),
+        )
+    }
     total = {k: sum(t.values()) for k, t in terms.items()}
     joint_err = np.where(scored[None], err, np.nan)
     # Each gross initial joint alone moved to its truth: does the energy prefer it?
     gross = np.where(scored, err[0], 0.0) > gross_mm
-    gross_below = np.full((n, NUM_JOINTS), np.nan)
-    which = np.argwhere(gross)
-    if len(which):
-        moved = stage_joints[0][which[:, 0]].copy()
-        moved[np.arange(len(which)), which[:, 1]] = truth[which[:, 0], which[:, 1]]
-        e_moved = []
-        for a in range(0, len(moved), size):
-            chunk = moved[a : a + size]
-            full = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
-            t = jax.device_get(_terms_batch(jnp.asarray(full), maps, rig, lam, mu, config))
-            e_moved.append(sum(np.asarray(val, np.float64) for val in t.values())[: len(chunk)])
-        e_moved = np.concatenate(e_moved)
-        gross_below[which[:, 0], which[:, 1]] = (e_moved < total["initial"][which[:, 0]]).astype(
-            np.float64
-        )
+    gross_below = _gross_truth_below(
+        stage_joints[0], truth, gross, total["initial"], size, energy_args
+    )
     return EnergyAudit(
         energy_truth=total["truth"],
         energy_initial=total["initial"],
@@ -177,6 +144,72 @@ def audit_frame(
         associated=associated,
         gross_truth_below=gross_below,
     )
+
+
+def _audit_inputs(init, init_valid, truth, truth_valid):
+    """The audit's inputs as (N, J, 3) float32 and (N, J) bool arrays (a truth joint that is
+    not finite is not valid); the truths must match the skeletons one to one."""
+    init = np.asarray(init, np.float32).reshape(-1, NUM_JOINTS, 3)
+    init_valid = np.asarray(init_valid, bool).reshape(-1, NUM_JOINTS)
+    truth = np.asarray(truth, np.float32).reshape(-1, NUM_JOINTS, 3)
+    truth_valid = np.asarray(truth_valid, bool).reshape(-1, NUM_JOINTS) & np.all(
+        np.isfinite(truth), -1
+    )
+    if truth.shape[0] != len(init):
+        raise ValueError(f"audit_frame: {len(init)} skeletons but {truth.shape[0]} truths")
+    return init, init_valid, truth, truth_valid
+
+
+def _padded_terms(joints, n: int, energy_args) -> dict:
+    """The energy's terms of padded skeletons, the first ``n`` kept (float64)."""
+    maps, rig, lam, mu, config = energy_args
+    t = jax.device_get(_terms_batch(jnp.asarray(joints), maps, rig, lam, mu, config))
+    return {k: np.asarray(val, np.float64)[:n] for k, val in t.items()}
+
+
+def _stage_by_stage(x, v, n: int, maps, rig, lam, mu, settings: RefineSettings):
+    """The schedule's stages run one at a time on padded skeletons (the association, when
+    set, in the first): ((S + 1, n, J, 3) joints before and after each stage, (n, J) which
+    joints took an association label)."""
+    stages = [x[:n]]
+    associated = np.zeros((n, NUM_JOINTS), bool)
+    for s, (k, step) in enumerate(settings.schedule):  # one stage at a time, no polish
+        one = RefineSettings(
+            part_lengths=mu,
+            schedule=((k, step),),
+            config=settings.config,
+            fixed=settings.fixed,
+            association=settings.association if s == 0 else None,
+        )
+        res = refine_batch(x, v, maps, rig, lam, one)
+        if s == 0:
+            associated = np.asarray(res.associated)[:n]
+        x = np.asarray(res.joints, np.float32)
+        v = np.ones_like(v)
+        stages.append(x[:n])
+    return np.stack(stages), associated
+
+
+def _gross_truth_below(initial, truth, gross, energy_initial, size: int, energy_args):
+    """(n, J): for each gross initial joint, 1 when moving that joint alone to its truth
+    lowers the skeleton's energy, else 0 (NaN for the other joints); evaluated in padded
+    batches of ``size`` skeletons. ``energy_args``: (maps, rig, lambdas, mu, config)."""
+    maps, rig, lam, mu, config = energy_args
+    below = np.full(gross.shape, np.nan)
+    which = np.argwhere(gross)
+    if not len(which):
+        return below
+    moved = initial[which[:, 0]].copy()
+    moved[np.arange(len(which)), which[:, 1]] = truth[which[:, 0], which[:, 1]]
+    e_moved = []
+    for a in range(0, len(moved), size):
+        chunk = moved[a : a + size]
+        full = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
+        t = jax.device_get(_terms_batch(jnp.asarray(full), maps, rig, lam, mu, config))
+        e_moved.append(sum(np.asarray(val, np.float64) for val in t.values())[: len(chunk)])
+    e_moved = np.concatenate(e_moved)
+    below[which[:, 0], which[:, 1]] = (e_moved < energy_initial[which[:, 0]]).astype(np.float64)
+    return below
 
 
 def _joint_summary(audits: list[EnergyAudit], mask, gross_mm: float, near_mm: float) -> dict:

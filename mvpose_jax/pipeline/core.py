@@ -411,23 +411,20 @@ class Pipeline:
         )
         self.times.add("fuse", time.perf_counter() - t0)
 
-        det_records = []
-        for k, (v, p) in enumerate(dets):
-            kp = np.concatenate([uv[v, p], part_scores[v, p][:, None]], axis=1)
-            det_records.append(
-                {
-                    "view": int(fi.views[v]),
-                    "image_id": int(fi.image_ids[v]),
-                    "keypoints": _tolist(kp.reshape(-1)),
-                    "score": float(score[v, p]),
-                    "keypoints3D_room": _tolist(
-                        np.where(jvalid[v, p][:, None], room[v, p], 0.0).reshape(-1)
-                    ),
-                    "joint_valid": [bool(x) for x in jvalid[v, p]],
-                    "prior": None if np.isnan(prob[k]) else float(prob[k]),
-                    "kept": bool(keep[k]),
-                }
+        det_records = [
+            _detection_record(
+                fi,
+                v,
+                uv[v, p],
+                part_scores[v, p],
+                score[v, p],
+                room[v, p],
+                jvalid[v, p],
+                prob[k],
+                keep[k],
             )
+            for k, (v, p) in enumerate(dets)
+        ]
         fused_j = np.array([np.asarray(f.joints, np.float64) for f in fused]).reshape(
             -1, NUM_JOINTS, 3
         )
@@ -522,6 +519,21 @@ class Pipeline:
             "skeletons": skeletons,
             "detections2d": pf["detections2d"],
         }
+
+
+def _detection_record(fi, v, uv, part_scores, score, room, jvalid, prob, kept) -> dict:
+    """One single-view skeleton of a result record (``detections2d``)."""
+    kp = np.concatenate([uv, part_scores[:, None]], axis=1)
+    return {
+        "view": int(fi.views[v]),
+        "image_id": int(fi.image_ids[v]),
+        "keypoints": _tolist(kp.reshape(-1)),
+        "score": float(score),
+        "keypoints3D_room": _tolist(np.where(jvalid[:, None], room, 0.0).reshape(-1)),
+        "joint_valid": [bool(x) for x in jvalid],
+        "prior": None if np.isnan(prob) else float(prob),
+        "kept": bool(kept),
+    }
 
 
 def _cfg_get(cfg, dotted: str, default):

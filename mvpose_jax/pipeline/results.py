@@ -114,6 +114,45 @@ def truth_present(dataset) -> dict[str, bool]:
     return {"2d": bool(has2d), "3d": bool(has3d)}
 
 
+def _pck_metrics(dataset, detections_path, has_truth: bool) -> dict:
+    """The single-view PCK of a run's detections: of the method's own 10 joints (its
+    predicted neck), and as MVOR's script reads the same file (``coco_keypoints``: the neck
+    at the shoulders' mid-point); None without 2D truth."""
+    if not has_truth:
+        return {"pck2d": None, "pck2d_coco": None}
+    return {
+        "pck2d": evaluate.pck2d(dataset, detections_path, keypoints="keypoints"),
+        "pck2d_coco": evaluate.pck2d(dataset, detections_path, keypoints="coco_keypoints"),
+    }
+
+
+def _metrics3d(dataset, paths: dict, has_truth: bool, refined: bool) -> dict:
+    """The 3D tables of a run (errors and detection, before and after refinement) and the
+    refinement's paired change and spread; None without 3D truth."""
+    out = {}
+    for key, name in (
+        ("errors3d_initial", "predictions3d_initial"),
+        ("errors3d", "predictions3d"),
+        ("detect3d", "predictions3d"),
+        ("detect3d_initial", "predictions3d_initial"),
+    ):
+        fn = evaluate.errors3d if key.startswith("errors") else evaluate.detect3d
+        out[key] = fn(dataset, paths[name]) if has_truth else None
+    out["refinement_change"] = None
+    out["refinement_spread"] = None
+    if has_truth and refined:
+        pairs = evaluate.paired_errors3d(
+            dataset,
+            {"initial": paths["predictions3d_initial"], "refined": paths["predictions3d"]},
+            "initial",
+        )
+        out["refinement_change"] = evaluate.error_intervals(
+            pairs, ("initial", "refined"), "initial"
+        )
+        out["refinement_spread"] = evaluate.error_spread(pairs, ("initial", "refined"))
+    return out
+
+
 def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     """The paper's metrics of pipeline results on the frames of ``dataset``.
 
@@ -156,18 +195,7 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
     stages = sorted({s for r in ok for s in r["stages"]}, key=STAGES.index)
     truth = truth_present(dataset)
     metrics = {
-        # The method's own 10 joints (its predicted neck), and as MVOR's script reads the
-        # same file (coco_keypoints: the neck at the shoulders' mid-point).
-        "pck2d": (
-            evaluate.pck2d(dataset, paths["detections2d"], keypoints="keypoints")
-            if truth["2d"]
-            else None
-        ),
-        "pck2d_coco": (
-            evaluate.pck2d(dataset, paths["detections2d"], keypoints="coco_keypoints")
-            if truth["2d"]
-            else None
-        ),
+        **_pck_metrics(dataset, paths["detections2d"], truth["2d"]),
         "view_quality": view_quality(ok),
         "truth": truth,
         "num_frames": len(ok),
@@ -179,24 +207,5 @@ def evaluate_records(dataset, records: Sequence[dict], out_dir) -> dict:
         "stages": stages,
         "files": paths,
     }
-    for key, name in (
-        ("errors3d_initial", "predictions3d_initial"),
-        ("errors3d", "predictions3d"),
-        ("detect3d", "predictions3d"),
-        ("detect3d_initial", "predictions3d_initial"),
-    ):
-        fn = evaluate.errors3d if key.startswith("errors") else evaluate.detect3d
-        metrics[key] = fn(dataset, paths[name]) if truth["3d"] else None
-    metrics["refinement_change"] = None
-    metrics["refinement_spread"] = None
-    if truth["3d"] and "refine" in stages:
-        pairs = evaluate.paired_errors3d(
-            dataset,
-            {"initial": paths["predictions3d_initial"], "refined": paths["predictions3d"]},
-            "initial",
-        )
-        metrics["refinement_change"] = evaluate.error_intervals(
-            pairs, ("initial", "refined"), "initial"
-        )
-        metrics["refinement_spread"] = evaluate.error_spread(pairs, ("initial", "refined"))
+    metrics.update(_metrics3d(dataset, paths, truth["3d"], "refine" in stages))
     return metrics

@@ -15,6 +15,7 @@ from mvpose_jax.multiview import associate as A
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
 from mvpose_jax.multiview import refine_toy as toy
+from mvpose_jax.multiview import stages
 from mvpose_jax.skeleton import HEAD, LWRI, NECK, NUM_JOINTS, RELB, RWRI
 
 GOLDEN = pathlib.Path(__file__).parent / "data" / "refine_cube_golden.npz"
@@ -49,7 +50,7 @@ def test_dense_forest_min_sum_equals_bruteforce():
     U = rng.random((n, L, B)).astype(np.float32)
     U[2, 3] = np.inf  # a padded label
     pairs = [None if p < 0 else rng.random((L, L, B)).astype(np.float32) for p in parents]
-    emin, lab = R._dense_forest_min_sum(
+    emin, lab = stages.dense_forest_min_sum(
         jnp.asarray(U), [None if t is None else jnp.asarray(t) for t in pairs], parents
     )
     for b in range(B):

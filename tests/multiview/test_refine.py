@@ -13,6 +13,7 @@ from mvpose_jax.multiview import energy as RE
 from mvpose_jax.multiview import refine as R
 from mvpose_jax.multiview import refine_reference as RR
 from mvpose_jax.multiview import refine_toy as toy
+from mvpose_jax.multiview import stages
 from mvpose_jax.skeleton import (
     HEAD,
     LELB,
@@ -332,7 +333,7 @@ def test_missing_joints_initialised_from_parents(scene):
     valid = np.ones(NUM_JOINTS, bool)
     valid[[LELB, LWRI, RHIP]] = False
     x0[LWRI] = np.nan
-    X, init, _ = R._initialise(jnp.asarray(x0[None]), jnp.asarray(valid[None]))
+    X, init, _ = stages.initialise(jnp.asarray(x0[None]), jnp.asarray(valid[None]))
     X = np.asarray(X[0])
     np.testing.assert_allclose(X[LELB], x0[LSHO], atol=1e-3)
     np.testing.assert_allclose(X[LWRI], x0[LSHO], atol=1e-3)
@@ -354,10 +355,10 @@ def test_missing_joints_initialised_from_parents(scene):
     # Neck missing: mean of the shoulders; no shoulder: the head.
     v2 = np.ones(NUM_JOINTS, bool)
     v2[NECK] = False
-    X2, _, _ = R._initialise(jnp.asarray(x0[None]), jnp.asarray(v2[None]))
+    X2, _, _ = stages.initialise(jnp.asarray(x0[None]), jnp.asarray(v2[None]))
     np.testing.assert_allclose(np.asarray(X2[0, NECK]), x0[[LSHO, RSHO]].mean(0), atol=1e-3)
     v2[[LSHO, RSHO]] = False
-    X3, _, _ = R._initialise(jnp.asarray(x0[None]), jnp.asarray(v2[None]))
+    X3, _, _ = stages.initialise(jnp.asarray(x0[None]), jnp.asarray(v2[None]))
     np.testing.assert_allclose(np.asarray(X3[0, NECK]), x0[HEAD], atol=1e-3)
 
 
