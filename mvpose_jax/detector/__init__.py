@@ -3,7 +3,8 @@
 Public API:
 
 * :func:`create_detector` (config -> model), :func:`load_detector` (checkpoint -> model,
-  config), :func:`predict_scores` (model, normalised inputs -> (B, J, h, w) scores).
+  config), :func:`predict_scores` (model, normalised inputs -> (B, J, h, w) scores),
+  :func:`predict_outputs` (the scores and, with the optional limb head, the limb fields).
 * :func:`prepare_inputs` — colour/depth to normalised network input (see
   :mod:`mvpose_jax.detector.inputs` for the constants and the pixel <-> cell mapping:
   cell (r, c) is centred on network-input pixel (8c + 3.5, 8r + 3.5)).
@@ -20,7 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from mvpose_jax.detector.checkpoint import ArchitectureMismatch, export_detector, load_detector
+from mvpose_jax.detector.checkpoint import (
+    ArchitectureMismatch,
+    export_detector,
+    load_detector,
+    warm_start_detector,
+)
 from mvpose_jax.detector.inputs import (
     CELL_OFFSET,
     DEPTH_SCALE,
@@ -33,6 +39,7 @@ from mvpose_jax.detector.inputs import (
 from mvpose_jax.detector.model import (
     ARCHITECTURES,
     MODALITY_CHANNELS,
+    NUM_LIMBS,
     OUTPUT_STRIDE,
     ResNet18,
     ResNet34,
@@ -52,6 +59,7 @@ __all__ = [
     "CELL_OFFSET",
     "DEPTH_SCALE",
     "MODALITY_CHANNELS",
+    "NUM_LIMBS",
     "OUTPUT_STRIDE",
     "RGB_MEAN",
     "RGB_STD",
@@ -68,11 +76,13 @@ __all__ = [
     "load_detector",
     "output_shape",
     "pixel_to_cell",
+    "predict_outputs",
     "predict_scores",
     "prepare_inputs",
     "scores_from_logits",
     "shipped_detector_path",
     "load_shipped_detector",
+    "warm_start_detector",
 ]
 
 ASSETS = pathlib.Path(__file__).resolve().parents[1] / "assets"
@@ -101,6 +111,55 @@ def _scores(graphdef, params, batch_stats, images):
     return scores_from_logits(forward_logits(graphdef, (params, batch_stats), images))
 
 
+@jax.jit(static_argnums=0)
+def _outputs(graphdef, params, batch_stats, images):
+    model = nnx.merge(graphdef, params, batch_stats)
+    raw = model(images)
+    slope, offset = model.calibration
+    logits = raw["logits"]
+    if (slope, offset) != (1.0, 0.0):  # as forward_logits
+        logits = logits * jnp.float32(slope) + jnp.float32(offset)
+    out = {"scores": scores_from_logits(logits)}
+    if "limb" in raw:
+        out["limb_fields"] = jnp.transpose(raw["limb"].astype(jnp.float32), (0, 3, 4, 1, 2))
+    return out
+
+
+def predict_outputs(model: ResNetDetector, images) -> dict:
+    """Part scores and, when the model has the limb head, its limb fields.
+
+    Args:
+      model, images: as in :func:`predict_scores`.
+
+    Returns:
+      dict with ``"scores"`` (B, J, h, w) as :func:`predict_scores` and, only with
+      ``model.limb_fields``, ``"limb_fields"`` (B, E, 2, h, w) float32: per edge of
+      :data:`mvpose_jax.skeleton.TREE_EDGES` the (x, y) part affinity field on the same
+      cells (the input :func:`mvpose_jax.pictorial.detect` takes as ``limb_fields``).
+    """
+    images = _checked_images(model, images, "predict_outputs")
+    graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
+    return _outputs(graphdef, params, batch_stats, jnp.asarray(images, jnp.float32))
+
+
+def _checked_images(model: ResNetDetector, images, where: str):
+    if isinstance(images, (list, tuple)):
+        shapes = {tuple(np.shape(x)) for x in images}
+        if len(shapes) != 1:
+            raise ValueError(f"{where}: images of a batch must have one size, got {sorted(shapes)}")
+        images = np.stack([np.asarray(x) for x in images])
+    if np.ndim(images) != 4 or np.shape(images)[-1] != model.in_channels:
+        raise ValueError(
+            f"{where}: expected images (B, H, W, {model.in_channels}) for this "
+            f"model, got shape {np.shape(images)}"
+        )
+    if np.dtype(images.dtype) == np.uint8:
+        raise ValueError(
+            f"{where}: images must be normalised float32 (use prepare_inputs), got uint8"
+        )
+    return images
+
+
 def predict_scores(model: ResNetDetector, images) -> jax.Array:
     """Part score maps of a batch, in the model's current mode (eval after loading).
 
@@ -111,23 +170,9 @@ def predict_scores(model: ResNetDetector, images) -> jax.Array:
 
     Returns:
       (B, J, ceil(H/8), ceil(W/8)) float32 scores in [0, 1]; cell (r, c) is centred on input
-      pixel (8c + 3.5, 8r + 3.5).
+      pixel (8c + 3.5, 8r + 3.5). The limb fields of a model with the limb head:
+      :func:`predict_outputs`.
     """
-    if isinstance(images, (list, tuple)):
-        shapes = {tuple(np.shape(x)) for x in images}
-        if len(shapes) != 1:
-            raise ValueError(
-                f"predict_scores: images of a batch must have one size, got {sorted(shapes)}"
-            )
-        images = np.stack([np.asarray(x) for x in images])
-    if np.ndim(images) != 4 or np.shape(images)[-1] != model.in_channels:
-        raise ValueError(
-            f"predict_scores: expected images (B, H, W, {model.in_channels}) for this "
-            f"model, got shape {np.shape(images)}"
-        )
-    if np.dtype(images.dtype) == np.uint8:
-        raise ValueError(
-            "predict_scores: images must be normalised float32 (use prepare_inputs), got uint8"
-        )
+    images = _checked_images(model, images, "predict_scores")
     graphdef, params, batch_stats = nnx.split(model, nnx.Param, nnx.BatchStat)
     return _scores(graphdef, params, batch_stats, jnp.asarray(images, jnp.float32))

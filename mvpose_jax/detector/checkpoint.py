@@ -11,6 +11,7 @@ import orbax.checkpoint as ocp
 from absl import logging
 from flax import nnx
 
+from mvpose_jax.detector.model import create_detector
 from mvpose_jax.detector.state import abstract_model_state, abstract_train_state, config_to_dict
 
 __all__ = [
@@ -21,10 +22,19 @@ __all__ = [
     "check_architecture",
     "export_detector",
     "load_detector",
+    "warm_start_detector",
 ]
 
 #: config entries that decide the parameter shapes; a checkpoint must agree on them.
-ARCH_KEYS = (("model", "arch"), ("model", "width"), ("model", "locref"), ("data", "modality"))
+ARCH_KEYS = (
+    ("model", "arch"),
+    ("model", "width"),
+    ("model", "locref"),
+    ("model", "limb_fields"),
+    ("data", "modality"),
+)
+#: the optional heads among ARCH_KEYS: a warm start may add or drop them.
+HEAD_KEYS = ("model.locref", "model.limb_fields")
 
 
 class ArchitectureMismatch(ValueError):
@@ -36,7 +46,8 @@ def architecture_of(config) -> dict:
     cfg = config_to_dict(config)
     out = {}
     for sec, key in ARCH_KEYS:
-        out[f"{sec}.{key}"] = cfg.get(sec, {}).get(key, False if key == "locref" else None)
+        default = False if key in ("locref", "limb_fields") else None
+        out[f"{sec}.{key}"] = cfg.get(sec, {}).get(key, default)
     return out
 
 
@@ -229,3 +240,52 @@ def load_detector(checkpoint_dir, config=None):
     model = nnx.merge(graphdef, params, batch_stats)
     model.eval()
     return model, ml_collections.ConfigDict(stored)
+
+
+def warm_start_detector(config, checkpoint_dir):
+    """The detector of ``config`` started from a checkpoint that may lack some of its heads.
+
+    With the checkpoint's architecture equal to ``config``'s this is :func:`load_detector`.
+    Otherwise the backbone (arch, width, modality) must agree; every parameter and
+    BatchNorm statistic the two share (same path and shape) comes from the checkpoint, the
+    rest (e.g. the limb head of ``model.limb_fields`` on an export without it) keeps its
+    initialisation, and the checkpoint's heads that ``config`` lacks are dropped. The model
+    takes the checkpoint's score calibration, as :func:`load_detector` does.
+
+    Args:
+      config: the detector config to build.
+      checkpoint_dir: anything :func:`load_detector` reads.
+
+    Returns:
+      (model in eval mode, new terms): the sorted top-level names of the modules that did
+      not come from the checkpoint (empty when the architectures agree).
+
+    Raises:
+      ArchitectureMismatch: the backbones differ.
+    """
+    stored_model, stored = load_detector(checkpoint_dir)
+    a, b = architecture_of(stored), architecture_of(config)
+    if a == b:
+        return load_detector(checkpoint_dir, config)[0], []
+    backbone = {k: (a[k], b[k]) for k in a if k not in HEAD_KEYS and a[k] != b[k]}
+    if backbone:
+        check_architecture(stored, config, f"detector checkpoint {checkpoint_dir}")
+    cfg = config_to_dict(config)
+    cfg["model"]["calibration"] = list(stored_model.calibration)
+    model = create_detector(cfg)
+    flat_state = lambda m: dict(nnx.to_flat_state(nnx.state(m)))
+    have, want = flat_state(stored_model), flat_state(model)
+    new, flat = set(), []
+    for path, var in want.items():
+        old = have.get(path)
+        if old is not None and old.shape == var.shape:
+            var = var.replace(old.get_value())
+        else:
+            new.add(str(path[0]))
+        flat.append((path, var))
+    dropped = sorted({str(p[0]) for p in have} - {str(p[0]) for p in want})
+    nnx.update(model, nnx.from_flat_state(flat))
+    if dropped:
+        logging.info("warm start from %s: dropped terms %s", checkpoint_dir, dropped)
+    model.eval()
+    return model, sorted(new)

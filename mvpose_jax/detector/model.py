@@ -11,7 +11,10 @@ import numpy as np
 from flax import nnx
 
 from mvpose_jax.detector.layers import max_pool, nnx_conv_general_dilated
-from mvpose_jax.skeleton import NUM_JOINTS
+from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
+
+#: limb fields of the optional head: one per inference-tree edge, in TREE_EDGES order.
+NUM_LIMBS = len(TREE_EDGES)
 
 OUTPUT_STRIDE = 8
 #: stage strides (first block) and dilations of a stride-8 backbone.
@@ -146,6 +149,9 @@ class ResNetDetector(nnx.Module):
         ``width * 2**k`` planes.
       num_joints: number of part score maps.
       locref: add the location-refinement head (two offsets per joint and cell).
+      limb_fields: add the limb head: a part affinity field per edge of
+        :data:`mvpose_jax.skeleton.TREE_EDGES` (2 channels, the unit vector parent -> child
+        on the limb, zero elsewhere), linear outputs.
       head_bias_init: initial logit of the part head (a low prior keeps early training
         stable when positives are rare).
       calibration: (slope, offset) of the logit map fitted after training
@@ -157,7 +163,9 @@ class ResNetDetector(nnx.Module):
     Calling the module on ``x`` of shape (B, H, W, in_channels) float32 (normalised as in
     :func:`mvpose_jax.detector.inputs.prepare_inputs`) returns a dict with ``"logits"``
     (B, ceil(H/8), ceil(W/8), J) and, when ``locref``, ``"locref"`` (B, h, w, J, 2) offsets
-    in units of :data:`mvpose_jax.detector.targets.LOCREF_STDEV` pixels.
+    in units of :data:`mvpose_jax.detector.targets.LOCREF_STDEV` pixels, and, when
+    ``limb_fields``, ``"limb"`` (B, h, w, E, 2) fields (E = :data:`NUM_LIMBS`, last axis
+    (x, y) in network-input pixel directions).
     """
 
     def __init__(
@@ -169,6 +177,7 @@ class ResNetDetector(nnx.Module):
         width: int = 64,
         num_joints: int = NUM_JOINTS,
         locref: bool = False,
+        limb_fields: bool = False,
         head_bias_init: float = -4.0,
         calibration: tuple[float, float] = (1.0, 0.0),
         rngs: nnx.Rngs,
@@ -224,6 +233,10 @@ class ResNetDetector(nnx.Module):
         self.locref_head = nnx.data(
             _head(cin, 2 * num_joints, nnx.initializers.zeros, rngs=rngs) if locref else None
         )
+        # Created after the other heads so that a model without it draws the same weights.
+        self.limb_head = nnx.data(
+            _head(cin, 2 * NUM_LIMBS, nnx.initializers.zeros, rngs=rngs) if limb_fields else None
+        )
 
     def features(self, x: jax.Array) -> jax.Array:
         """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels)."""
@@ -245,6 +258,9 @@ class ResNetDetector(nnx.Module):
         if self.locref_head is not None:
             loc = self.locref_head(f)
             out["locref"] = loc.reshape(*loc.shape[:-1], self.num_joints, 2)
+        if self.limb_head is not None:
+            limb = self.limb_head(f)
+            out["limb"] = limb.reshape(*limb.shape[:-1], NUM_LIMBS, 2)
         return out
 
 
@@ -273,7 +289,8 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
     Args:
       config: the full detector config (with ``model`` and ``data.modality``) or its
         ``model`` sub-dict plus a ``modality`` key. ``model`` has ``arch`` (a key of
-        :data:`ARCHITECTURES`), ``width``, ``locref`` and optionally ``head_bias_init``.
+        :data:`ARCHITECTURES`), ``width``, ``locref`` and optionally ``limb_fields``
+        (default False) and ``head_bias_init``.
       seed: parameter-initialisation seed (default ``config.seed`` or 0).
 
     Returns:
@@ -303,6 +320,7 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
             in_channels=MODALITY_CHANNELS[modality],
             width=int(model_cfg["width"]),
             locref=bool(model_cfg.get("locref", False)),
+            limb_fields=bool(model_cfg.get("limb_fields", False)),
             head_bias_init=head_bias,
             calibration=calibration,
             rngs=nnx.Rngs(seed),
@@ -324,14 +342,18 @@ def host_initialize(
     dominates the start-up time of small runs on the CPU).
     """
     graphdef, state = nnx.split(abstract)
-    rng = np.random.default_rng(seed)
+    main_rng = np.random.default_rng(seed)
+    # The limb head draws from its own stream, so that adding it leaves every other initial
+    # weight as it is without the head.
+    limb_rng = np.random.default_rng([seed, 1])
     last_bn = "bn2" if block == "basic" else "bn3"
 
     def fill(path, var):
         names = [str(p) for p in path]
         shape, dtype = var.shape, var.dtype
         leaf, owner = names[-1], names[-2] if len(names) > 1 else ""
-        is_head = names[0] in ("head", "locref_head")
+        is_head = names[0] in ("head", "locref_head", "limb_head")
+        rng = limb_rng if names[0] == "limb_head" else main_rng
         if leaf == "kernel":
             if is_head:
                 value = rng.normal(0.0, 0.01, shape)

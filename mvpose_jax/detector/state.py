@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 #: top-level modules trained at ``optim.lr``; the rest at ``optim.lr * optim.backbone_lr_mult``.
-ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "head", "locref_head")
+ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "head", "locref_head", "limb_head")
 
 
 def config_to_dict(config) -> dict:

@@ -24,7 +24,12 @@ from mvpose_jax.detector.calibration import (
     fit_calibration,
     peak_events,
 )
-from mvpose_jax.detector.checkpoint import TrainCheckpoints, export_detector, load_detector
+from mvpose_jax.detector.checkpoint import (
+    TrainCheckpoints,
+    export_detector,
+    load_detector,
+    warm_start_detector,
+)
 from mvpose_jax.detector.data import (
     BatchIterator,
     DetectorData,
@@ -41,7 +46,12 @@ from mvpose_jax.detector.state import (
     init_train_state,
     make_optimizer,
 )
-from mvpose_jax.detector.targets import batch_targets, detector_loss, sample_negatives
+from mvpose_jax.detector.targets import (
+    batch_limb_targets,
+    batch_targets,
+    detector_loss,
+    sample_negatives,
+)
 from mvpose_jax.detector.torch_import import load_torchvision_weights
 from mvpose_jax.files import write_json
 from mvpose_jax.skeleton import JOINT_NAMES, PCK_GROUPS
@@ -76,6 +86,9 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
     tx = make_optimizer(config)
     radius, neg_ratio = float(config.train.radius), float(config.train.neg_ratio)
     locref_weight = float(config.train.locref_weight)
+    limbs = bool(config.model.get("limb_fields", False))
+    limb_weight = float(config.train.get("limb_weight", 1.0))
+    limb_width = float(config.train.get("limb_width", 8.0))
     repl = NamedSharding(mesh, P())
 
     def step_fn(state, images, keypoints, data_state):
@@ -83,11 +96,14 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
         targets, loc_t = batch_targets(keypoints, out_hw, radius)
         key = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
         weights = sample_negatives(key, targets, neg_ratio)
+        limb_t = batch_limb_targets(keypoints, out_hw, limb_width) if limbs else None
 
         def loss_fn(params):
             model = nnx.merge(graphdef, params, state["batch_stats"], copy=True)
             outputs = model(images)
-            loss, metrics = detector_loss(outputs, targets, loc_t, weights, locref_weight)
+            loss, metrics = detector_loss(
+                outputs, targets, loc_t, weights, locref_weight, limb_t, limb_weight
+            )
             return loss, (metrics, nnx.state(model, nnx.BatchStat))
 
         (loss, (metrics, new_bs)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
@@ -505,10 +521,14 @@ def _load_splits(config):
 
 
 def _initial_model(config):
-    """The model a fresh run starts from: ``model.init_from`` (a weights-only export, same
-    architecture) or ``model.init_torchvision`` weights, else None (random init)."""
+    """The model a fresh run starts from: ``model.init_from`` (a weights-only export of the
+    same backbone; heads the export lacks, e.g. the limb head, start from their
+    initialisation: :func:`~mvpose_jax.detector.checkpoint.warm_start_detector`) or
+    ``model.init_torchvision`` weights, else None (random init)."""
     if config.model.get("init_from", ""):
-        model, _ = load_detector(config.model.init_from, config)
+        model, new = warm_start_detector(config, config.model.init_from)
+        if new:
+            logging.info("warm start from %s: new terms %s", config.model.init_from, new)
         model.train()
         return model
     if config.model.init_torchvision:
