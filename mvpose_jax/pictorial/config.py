@@ -69,6 +69,10 @@ class PSConfig:
       nms_overlap: a skeleton is suppressed when its mean part-box IoU with a better kept
         skeleton exceeds this.
       score_eps: detector scores are clipped to [eps, 1 - eps] before the log-odds.
+
+    Limb term (used only when inference is given limb fields):
+      limb_samples: points of a (parent, child) segment at which the limb field is read for
+        the appearance pairwise term (:func:`mvpose_jax.pictorial.limbs.limb_scores`).
     """
 
     mode: str = "3dps"
@@ -94,6 +98,7 @@ class PSConfig:
     part_box_px: float = 32.0
     nms_overlap: float = 0.3
     score_eps: float = 1e-4
+    limb_samples: int = 10
 
     def __post_init__(self):
         if self.mode not in _MODES:
@@ -109,6 +114,7 @@ class PSConfig:
             "median_size",
             "search_size",
             "search_step",
+            "limb_samples",
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"PSConfig.{name} must be >= 1, got {getattr(self, name)}")

@@ -13,6 +13,7 @@ from mvpose_jax.ops._tracing import count_trace
 from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
 from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
 from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.pictorial.limbs import NUM_LIMBS, limb_scores
 from mvpose_jax.pictorial.model import PSParams, appearance
 from mvpose_jax.skeleton import NUM_JOINTS, PARENTS
 
@@ -106,7 +107,7 @@ _CHILDREN = tuple(c for c in range(NUM_JOINTS) if _PARENTS[c] >= 0)
 _EDGE_PARENTS = tuple(_PARENTS[c] for c in _CHILDREN)
 
 
-def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
+def edge_tables(params: PSParams, cand: Candidates, config: PSConfig, limb=None) -> tuple:
     """Pairwise tables of Eq. (1), one (S, S) array per edge, for the tree kernel.
 
     Entry ``[kp * m + tp, kc * m + tc]`` of child c's table is
@@ -121,6 +122,10 @@ def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
       params: model parameters (m types).
       cand: candidates with K per part.
       config: the model's config.
+      limb: optional (J, K, K) limb-field line integrals
+        (:func:`mvpose_jax.pictorial.limbs.limb_scores`); child c's table then adds
+        ``params.limb[c] * limb[c, kp, kc]`` to every type pair. None: the term is off (the
+        tables are exactly those without it).
 
     Returns:
       tuple of J entries: None at the root, else (K * m, K * m) float32.
@@ -162,6 +167,9 @@ def edge_tables(params: PSParams, cand: Candidates, config: PSConfig) -> tuple:
         d3 = jnp.where(both, d3, config.missing_depth_m)
         e = e + w[..., 0] * d3[:, :, None, :]
     e = e + col_b[:, None]
+    if limb is not None:
+        col_limb = jnp.einsum("sk,epk->eps", by_cand, limb[ch], precision=hi)  # (E, Kp, S)
+        e = e + params.limb[ch][:, None, None, None] * col_limb[:, :, None, :]
     stacked = e.reshape(len(_CHILDREN), k * m, k * m)
     tables = [None] * NUM_JOINTS
     for i, c in enumerate(_CHILDREN):
@@ -259,11 +267,14 @@ def _decode_exclusive(unaries, mask, tables, cand: Candidates, config: PSConfig,
     return states // m, states % m, scores, ok
 
 
-def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
-    """Max-product, multi-person decoding (``config.decoding``) and NMS for one view."""
+def decode(params: PSParams, cand: Candidates, config: PSConfig, limb=None) -> Skeletons2D:
+    """Max-product, multi-person decoding (``config.decoding``) and NMS for one view.
+
+    ``limb``: optional (J, K, K) limb-field line integrals (see :func:`edge_tables`).
+    """
     m = params.num_types
     unaries, mask = _unaries(params, cand, config)
-    tables = edge_tables(params, cand, config)
+    tables = edge_tables(params, cand, config, limb)
     if config.decoding == "exclusive":
         k_idx, types, scores, ok = _decode_exclusive(unaries, mask, tables, cand, config, m)
     else:
@@ -274,23 +285,28 @@ def decode(params: PSParams, cand: Candidates, config: PSConfig) -> Skeletons2D:
     return _slots(cand, uv, k_idx, types, scores, keep, config.max_people)
 
 
-def _detect_impl(params: PSParams, scores, depth, camera, config: PSConfig) -> Skeletons2D:
+def _detect_impl(
+    params: PSParams, scores, depth, camera, config: PSConfig, limb_fields=None
+) -> Skeletons2D:
     count_trace("pictorial.detect")
     # depth keeps its dtype (e.g. uint16): only the window readings are converted.
     cand = extract_candidates(scores.astype(jnp.float32), depth, camera, config)
-    return decode(params, cand, config)
+    limb = None
+    if limb_fields is not None and config.mode != "argmax":
+        limb = limb_scores(limb_fields, cand, config)
+    return decode(params, cand, config, limb)
 
 
 _detect_jit = jax.jit(_detect_impl, static_argnames=("config",))
 
 
 def _detect_views_impl(
-    params: PSParams, scores, depth, cameras, config: PSConfig, batching: str
+    params: PSParams, scores, depth, cameras, config: PSConfig, batching: str, limb_fields=None
 ) -> Skeletons2D:
-    one = lambda s, d, c: _detect_impl(params, s, d, c, config)
+    one = lambda s, d, c, f: _detect_impl(params, s, d, c, config, f)
     if batching == "vmap":
-        return jax.vmap(one)(scores, depth, cameras)
-    return jax.lax.map(lambda a: one(*a), (scores, depth, cameras))
+        return jax.vmap(one)(scores, depth, cameras, limb_fields)
+    return jax.lax.map(lambda a: one(*a), (scores, depth, cameras, limb_fields))
 
 
 _detect_views_jit = jax.jit(_detect_views_impl, static_argnames=("config", "batching"))
@@ -323,6 +339,21 @@ def _host(x):
     if x.dtype == np.float64:
         x = x.astype(np.float32)
     return x
+
+
+def _check_limb_fields(limb_fields, scores, *, batched: bool) -> None:
+    """Raises ValueError for limb fields that do not fit the score maps."""
+    if limb_fields is None:
+        return
+    lead = scores.shape[:1] if batched else ()
+    expected = lead + (NUM_LIMBS, 2) + tuple(scores.shape[-2:])
+    if tuple(limb_fields.shape) != expected:
+        raise ValueError(
+            f"limb_fields must be {expected} ({'V, ' if batched else ''}edges, (x, y), the "
+            f"score maps' h, w), got shape {tuple(limb_fields.shape)}"
+        )
+    if isinstance(limb_fields, np.ndarray) and not np.all(np.isfinite(limb_fields)):
+        raise ValueError("limb_fields contain NaN/inf values")
 
 
 def _check_inputs(
@@ -386,6 +417,7 @@ def detect(
     camera: geometry.Camera,
     *,
     config: PSConfig | dict | None = None,
+    limb_fields=None,
 ) -> Skeletons2D:
     """Detects the skeletons of an unknown number of people in one view.
 
@@ -395,18 +427,27 @@ def detect(
       depth: (H, W) depth, mm, 0 = no reading (uint16 or float).
       camera: the view's :class:`~mvpose_jax.geometry.Camera` (H x W image).
       config: inference settings overriding ``params.config`` (same model structure).
+      limb_fields: optional (E, 2, h, w) float32 limb fields of the view on the score maps'
+        cells (E = 9 edges of :data:`mvpose_jax.skeleton.TREE_EDGES`; the detector's
+        ``predict_outputs(...)["limb_fields"]``): adds the appearance pairwise term with the
+        weights ``params.limb``. None (the default): the term is off, as with parameters
+        whose limb weights are 0.
 
     Returns:
       :class:`Skeletons2D` with P = config.max_people slots.
 
     Raises:
       ValueError: untrained parameters, a config of another structure, scores/depth of
-        incompatible sizes, NaN or out-of-range scores, negative depth.
+        incompatible sizes, NaN or out-of-range scores, negative depth, limb fields that do
+        not fit the score maps.
     """
     config = _resolve_config(params, config)
     scores, depth = _host(scores), _host(depth)
     _check_inputs(params, scores, depth, camera, config, batched=False)
-    return _detect_jit(params, scores, depth, camera, config=config)
+    if limb_fields is not None:
+        limb_fields = _host(limb_fields)
+        _check_limb_fields(limb_fields, scores, batched=False)
+    return _detect_jit(params, scores, depth, camera, config=config, limb_fields=limb_fields)
 
 
 def detect_views(
@@ -417,12 +458,14 @@ def detect_views(
     *,
     config: PSConfig | dict | None = None,
     batching: str = "vmap",
+    limb_fields=None,
 ) -> Skeletons2D:
     """:func:`detect` over the V views of a frame, in one compiled program.
 
     Args:
       scores: (V, J, h, w); depth: (V, H, W); cameras: a Camera with arrays stacked over V
         or a :class:`~mvpose_jax.geometry.Rig`.
+      limb_fields: optional (V, E, 2, h, w) limb fields (see :func:`detect`).
       batching: "vmap" (``jax.vmap`` of :func:`detect`'s kernel, the default: one program
         over all views, the fastest on CPU) or "map" (``lax.map``: the single-view program
         once per view). Both give the same skeletons.
@@ -435,6 +478,9 @@ def detect_views(
         cameras = cameras.cameras
     scores, depth = _host(scores), _host(depth)
     _check_inputs(params, scores, depth, cameras, config, batched=True)
+    if limb_fields is not None:
+        limb_fields = _host(limb_fields)
+        _check_limb_fields(limb_fields, scores, batched=True)
     v = scores.shape[0]
     if cameras.focal.shape[0] != v:
         raise ValueError(f"{v} views of scores but {cameras.focal.shape[0]} cameras")
@@ -452,7 +498,9 @@ def detect_views(
         )
     if batching not in ("map", "vmap"):
         raise ValueError(f"batching must be 'map' or 'vmap', got {batching!r}")
-    return _detect_views_jit(params, scores, depth, cameras, config=config, batching=batching)
+    return _detect_views_jit(
+        params, scores, depth, cameras, config=config, batching=batching, limb_fields=limb_fields
+    )
 
 
 def to_coco_results(skeletons: Skeletons2D, image_id: int) -> list[dict]:

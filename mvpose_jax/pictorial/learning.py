@@ -18,6 +18,7 @@ from mvpose_jax.pictorial.candidates import (
     points_as_candidates,
 )
 from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.pictorial.limbs import limb_scores
 from mvpose_jax.pictorial.model import PSParams, appearance, potentials
 from mvpose_jax.pictorial.training_views import (
     TrainView,
@@ -64,6 +65,8 @@ class Examples:
       aug_mask: (N, J, S) bool, states allowed in loss-augmented inference.
       delta: (N, J, S) float, the loss of each state.
       weight: (N,) float, 1 for a real example, 0 for padding.
+      limb: (N, J, K', K') limb-field line integrals between the candidates (K' slots as
+        ``cand``), or None when the views have no limb fields.
     """
 
     cand: Candidates
@@ -71,6 +74,7 @@ class Examples:
     aug_mask: jax.Array
     delta: jax.Array
     weight: jax.Array
+    limb: jax.Array | None = None
 
 
 def _radius(kp: np.ndarray, radius_frac: float, min_radius_px: float) -> float:
@@ -85,6 +89,7 @@ _extract = jax.jit(
 _points = jax.jit(
     jax.vmap(points_as_candidates, in_axes=(0, 0, 0, 0, 0, None)), static_argnames=("config",)
 )
+_limbs = jax.jit(jax.vmap(limb_scores, in_axes=(0, 0, None)), static_argnames=("config",))
 
 
 def _positive_masks(
@@ -186,16 +191,20 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
         kw["positives"] == "latent",
         kw["occluded"] == "latent",
     )
+    limb = None
+    if kw["fields"] is not None:
+        limb = _limbs(kw["fields"][pv], jax.tree.map(jnp.asarray, full), config)
     return Examples(
         full,
         jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
         jnp.asarray(aug_mask.reshape(n, NUM_JOINTS, s)),
         jnp.asarray(delta.reshape(n, NUM_JOINTS, s)),
         jnp.ones((n,), jnp.float32),
+        limb,
     )
 
 
-def _negatives(views, config, cand, box_pad_px: float) -> Examples:
+def _negatives(views, config, cand, box_pad_px: float, fields=None) -> Examples:
     """One negative example per view: the candidates outside all annotated boxes."""
     m = config.num_types
     k = cand.score.shape[-1]
@@ -221,6 +230,7 @@ def _negatives(views, config, cand, box_pad_px: float) -> Examples:
         jnp.asarray(neg_mask.reshape(nv, NUM_JOINTS, k * m)),
         jnp.zeros((nv, NUM_JOINTS, k * m), jnp.float32),
         jnp.asarray(weight),
+        None if fields is None else _limbs(fields, jax.tree.map(jnp.asarray, cand), config),
     )
 
 
@@ -253,7 +263,12 @@ def build_examples(
 
     Returns:
       (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
-      person-free region) and ``weight``.
+      person-free region) and ``weight``. With limb fields on every view, both carry the
+      limb-field line integrals of their candidates (``limb``).
+
+    Raises:
+      ValueError: no views, bad options, views of different sizes, limb fields on some
+        views only.
     """
     if not views:
         raise ValueError("build_examples: no training views")
@@ -274,6 +289,7 @@ def build_examples(
     depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
     cams = stack_cameras([v.camera for v in views])
     cand = jax.device_get(_extract(scores, depth, cams, config))
+    fields = _view_fields(views)
     pos = _positives(
         views,
         params,
@@ -287,10 +303,24 @@ def build_examples(
         min_joints=min_joints,
         positives=positives,
         occluded=occluded,
+        fields=fields,
     )
-    neg = _negatives(views, config, cand, box_pad_px)
+    neg = _negatives(views, config, cand, box_pad_px, fields)
     as_jnp = lambda t: None if t is None else jax.tree.map(jnp.asarray, t)
     return as_jnp(pos), as_jnp(neg)
+
+
+def _view_fields(views) -> jax.Array | None:
+    """(V, E, 2, h, w) limb fields of the views, or None when no view has them."""
+    have = [v.limb_fields is not None for v in views]
+    if not any(have):
+        return None
+    if not all(have):
+        raise ValueError(
+            f"limb fields on {sum(have)} of {len(views)} training views: give them on every "
+            "view or on none"
+        )
+    return jnp.asarray(np.stack([v.limb_fields for v in views]))
 
 
 # ----------------------------------------------------------------------------- losses
@@ -303,7 +333,7 @@ def _best(unaries, pairwise, mask):
 
 def positive_terms(params: PSParams, ex: Examples, config: PSConfig):
     """(S(y_gt), max_y S(y) + Delta) of one positive example."""
-    un, pw, mask = potentials(params, ex.cand, config)
+    un, pw, mask = potentials(params, ex.cand, config, ex.limb)
     s_gt = jnp.max(_best(un, pw, ex.gt_mask & mask))
     s_aug = jnp.max(_best(un + ex.delta, pw, ex.aug_mask & mask))
     return s_gt, s_aug
@@ -311,7 +341,7 @@ def positive_terms(params: PSParams, ex: Examples, config: PSConfig):
 
 def negative_roots(params: PSParams, ex: Examples, config: PSConfig, num_roots: int):
     """The ``num_roots`` best root max-marginals of one negative region."""
-    un, pw, mask = potentials(params, ex.cand, config)
+    un, pw, mask = potentials(params, ex.cand, config, ex.limb)
     roots = _best(un, pw, ex.aug_mask & mask)
     return jax.lax.top_k(roots, min(num_roots, roots.shape[0]))[0]
 
@@ -407,8 +437,12 @@ def _ssvm_step(
     min_alpha=None,
 ):
     """The jitted SSVM step ``(weights, optimiser state, key) -> (weights, state, loss,
-    (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``."""
+    (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``; the weights
+    are the entries of the dict it is given (``init.weights()``, plus ``limb`` when the
+    limb term is learned)."""
     ref = init.weights()
+    if pos.limb is not None:
+        ref["limb"] = init.limb
     npos = pos.weight.shape[0]
     nneg = neg.weight.shape[0]
 
@@ -489,6 +523,10 @@ def fit(
         alpha >= min_alpha); None leaves them free. A positive bound makes every part's
         detector score count for it.
 
+    With limb fields on the views (:class:`TrainView` ``limb_fields``) the per-edge limb
+    weights (``PSParams.limb``, from ``init``: 0 at the neutral start) are learned with
+    the others; without, they keep their initial values (0: the term off).
+
     Returns:
       (params with ``trained=True``, history dict of per-step loss terms).
     """
@@ -503,6 +541,8 @@ def fit(
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
     weights = init.weights()
+    if pos.limb is not None:
+        weights["limb"] = init.limb
     tx = optax.adam(learning_rate)
     opt_state = tx.init(weights)
     npos = pos.weight.shape[0]

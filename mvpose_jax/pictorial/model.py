@@ -9,6 +9,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from absl import logging
 
 from mvpose_jax.pictorial.candidates import Candidates
 from mvpose_jax.pictorial.config import PSConfig
@@ -36,6 +37,11 @@ class PSParams:
       root_centres: (m, 2 * n_root_children) k-means centres of the root's types: its
         children's offsets (pixels) relative to the root, concatenated.
       lengths: (J,) median 3D part length (metres) to the parent; root entry 0.
+      limb: (J,) weight of the appearance pairwise term of each edge (the limb-field line
+        integral between the parent's and the child's candidates,
+        :func:`mvpose_jax.pictorial.limbs.limb_scores`); root entry unused. 0 (the term
+        off) unless learned with limb fields; the term enters only when inference is given
+        limb fields.
       config: the :class:`PSConfig` the parameters belong to (static).
       trained: False until the parameters were fitted or loaded (static); inference refuses
         untrained parameters except in "argmax" mode.
@@ -48,8 +54,14 @@ class PSParams:
     anchors: jax.Array
     root_centres: jax.Array
     lengths: jax.Array
+    limb: jax.Array
     config: PSConfig = dataclasses.field(metadata=dict(static=True), default=PSConfig())
     trained: bool = dataclasses.field(metadata=dict(static=True), default=False)
+
+    @property
+    def limb_on(self) -> bool:
+        """Whether any edge has a non-zero limb weight (host-side)."""
+        return bool(np.any(np.asarray(self.limb) != 0))
 
     @property
     def num_types(self) -> int:
@@ -112,6 +124,7 @@ def init_params(
         anchors=f(anchors),
         root_centres=f(root_centres),
         lengths=f(lengths),
+        limb=f(np.zeros(j)),
         config=config,
         trained=trained,
     )
@@ -154,8 +167,13 @@ def _edge_features(params: PSParams, cand: Candidates, config: PSConfig) -> jax.
     return jnp.stack([d3, dc, dc * dc, dr, dr * dr], axis=-1)
 
 
-def potentials(params: PSParams, cand: Candidates, config: PSConfig):
+def potentials(params: PSParams, cand: Candidates, config: PSConfig, limb=None):
     """Unary and pairwise scores of the tree model over the K x m states.
+
+    Args:
+      limb: optional (J, K, K) limb-field line integrals
+        (:func:`mvpose_jax.pictorial.limbs.limb_scores`); ``params.limb`` times them is
+        added to every type pair of an edge. None: the term is off.
 
     Returns:
       unaries (J, S), pairwise (J, S, S) as pairwise[c, s_parent, s_child] (root row 0),
@@ -174,6 +192,8 @@ def potentials(params: PSParams, cand: Candidates, config: PSConfig):
     psi = _edge_features(params, cand, config)  # (J, Kp, Kc, mc, 5)
     e = jnp.einsum("jpcuf,jtuf->jptcu", psi, params.w)  # (J, Kp, mp, Kc, mc)
     e = e + params.b_edge[:, None, :, None, :]
+    if limb is not None:
+        e = e + params.limb[:, None, None, None, None] * limb[:, :, None, :, None]
     e = e * jnp.asarray(_EDGE_MASK)[:, None, None, None, None]
     return unaries, e.reshape(nj, k * m, k * m), mask
 
@@ -242,7 +262,11 @@ def save_params(params: PSParams, path: str | os.PathLike, *, metadata: dict | N
 
 
 def load_params(path: str | os.PathLike) -> tuple[PSParams, dict]:
-    """Reads parameters written by :func:`save_params`; returns (params, metadata)."""
+    """Reads parameters written by :func:`save_params`; returns (params, metadata).
+
+    Files written before the limb term existed load with ``limb`` = 0 (the term off;
+    logged), and so give exactly their former results.
+    """
     npz = os.path.join(path, "params.npz")
     js = os.path.join(path, "params.json")
     if not (os.path.exists(npz) and os.path.exists(js)):
@@ -256,6 +280,10 @@ def load_params(path: str | os.PathLike) -> tuple[PSParams, dict]:
     with np.load(npz) as data:
         arrays = {k: jnp.asarray(data[k], jnp.float32) for k in data.files}
     expected = {f.name for f in dataclasses.fields(PSParams)} - {"config", "trained"}
+    if "limb" not in arrays and set(arrays) == expected - {"limb"}:
+        # Written before the limb term existed: the term is off.
+        logging.info("load_params: %s has no limb weights; the limb term is off", path)
+        arrays["limb"] = jnp.zeros((NUM_JOINTS,), jnp.float32)
     if set(arrays) != expected:
         raise ValueError(
             f"load_params: {npz} has arrays {sorted(arrays)}, expected {sorted(expected)}"

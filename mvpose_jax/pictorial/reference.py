@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mvpose_jax.pictorial.config import PSConfig
-from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
+from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT, TREE_EDGES
 
 _ORDER_TOP_DOWN = []
 
@@ -105,8 +105,48 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
     return cand
 
 
-def potentials(params, cand: dict, config: PSConfig):
-    """Unaries (J, S), pairwise (J, S, S) [c, s_parent, s_child], mask (J, S); s = k*m + t."""
+def _bilinear(field: np.ndarray, x: float, y: float) -> np.ndarray:
+    """One (2, h, w) field read at cell (x = column, y = row), clamped to the map."""
+    _, h, w = field.shape
+    x, y = min(max(x, 0.0), w - 1.0), min(max(y, 0.0), h - 1.0)
+    x0, y0 = int(np.floor(x)), int(np.floor(y))
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    top = field[:, y0, x0] * (1 - fx) + field[:, y0, x1] * fx
+    bottom = field[:, y1, x0] * (1 - fx) + field[:, y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def limb_scores(limb_fields: np.ndarray, cand: dict, config: PSConfig) -> np.ndarray:
+    """(J, K, K) [child, k_parent, k_child] line integrals of the limb fields (E, 2, h, w)
+    along every candidate segment, one sample at a time (see :mod:`..limbs`)."""
+    fields = np.asarray(limb_fields, np.float64)
+    uv = np.asarray(cand["uv"], np.float64)
+    k = uv.shape[1]
+    n = config.limb_samples
+    out = np.zeros((NUM_JOINTS, k, k))
+    for e, (p, c) in enumerate(TREE_EDGES):
+        for kp in range(k):
+            for kc in range(k):
+                seg = uv[c, kc] - uv[p, kp]
+                norm = float(np.hypot(seg[0], seg[1]))
+                if norm <= 1e-6:
+                    continue
+                unit = seg / norm
+                total = 0.0
+                for i in range(n):
+                    pt = uv[p, kp] + (i + 0.5) / n * seg
+                    cell = (pt * config.input_scale - config.offset) / config.stride
+                    total += float(_bilinear(fields[e], cell[0], cell[1]) @ unit)
+                out[c, kp, kc] = total / n
+    return out
+
+
+def potentials(params, cand: dict, config: PSConfig, limb_fields=None):
+    """Unaries (J, S), pairwise (J, S, S) [c, s_parent, s_child], mask (J, S); s = k*m + t.
+
+    With ``limb_fields`` (E, 2, h, w), ``params.limb[c]`` times the line integral
+    (:func:`limb_scores`) is added to every type pair of edge c."""
     m = int(np.asarray(params.b_node).shape[1])
     nj, k = cand["score"].shape
     s = np.clip(cand["score"], config.score_eps, 1 - config.score_eps)
@@ -122,6 +162,10 @@ def potentials(params, cand: dict, config: PSConfig):
     b_edge = np.asarray(params.b_edge, np.float64)
     anchors = np.asarray(params.anchors, np.float64)
     lengths = np.asarray(params.lengths, np.float64)
+    limb = None
+    if limb_fields is not None:
+        limb = limb_scores(limb_fields, cand, config)
+        limb_w = np.asarray(params.limb, np.float64)
     for c in range(nj):
         p = PARENTS[c]
         if p < 0:
@@ -141,6 +185,8 @@ def potentials(params, cand: dict, config: PSConfig):
             psi = np.stack([d3, rel[..., 0], rel[..., 0] ** 2, rel[..., 1], rel[..., 1] ** 2], -1)
             for tp in range(m):
                 table[:, tp, :, tc] = psi @ w[c, tp, tc] + b_edge[c, tp, tc]
+                if limb is not None:
+                    table[:, tp, :, tc] += limb_w[c] * limb[c]
         pairwise[c] = table.reshape(k * m, k * m)
     return unaries, pairwise, mask
 
@@ -190,10 +236,10 @@ def _decoded(cand, config, unaries, pairwise, mask):
     ]
 
 
-def detect(params, scores, depth, focal, principal, config: PSConfig) -> dict:
+def detect(params, scores, depth, focal, principal, config: PSConfig, limb_fields=None) -> dict:
     """Reference of :func:`.inference.detect`; returns a dict of the Skeletons2D fields."""
     cand = candidates(scores, depth, focal, principal, config)
-    unaries, pairwise, mask = potentials(params, cand, config)
+    unaries, pairwise, mask = potentials(params, cand, config, limb_fields)
     m = unaries.shape[1] // cand["score"].shape[1]
     kept = []
     box = config.part_box_px

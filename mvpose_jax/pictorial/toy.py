@@ -111,3 +111,19 @@ def scene_depth(
                 disc = (uu - p[0]) ** 2 + (vv - p[1]) ** 2 <= body_radius_px**2
                 depth = np.where(disc, np.minimum(depth, z), depth)
     return np.round(depth).astype(np.uint16)
+
+
+def limb_fields(people_uv, shape_hw, *, width_px: float = 8.0) -> np.ndarray:
+    """(E, 2, h, w) float32 ideal limb fields of people (the detector's training targets,
+    :func:`mvpose_jax.detector.targets.make_limb_targets`, on the stride-8 cells).
+
+    Args:
+      people_uv: (P, J, 2) pixel positions (original image = detector input).
+      shape_hw: (h, w) of the maps.
+    """
+    from mvpose_jax.detector.targets import make_limb_targets
+
+    uv = np.asarray(people_uv, np.float32).reshape(-1, NUM_JOINTS, 2)
+    kp = np.concatenate([uv, np.full(uv.shape[:-1] + (1,), 2.0, np.float32)], -1)
+    fields, _ = make_limb_targets(kp, tuple(shape_hw), width_px)
+    return np.transpose(np.asarray(fields), (2, 3, 0, 1)).astype(np.float32)

@@ -14,7 +14,7 @@ from mvpose_jax import geometry
 from mvpose_jax.pictorial.candidates import depth_at
 from mvpose_jax.pictorial.config import PSConfig
 from mvpose_jax.pictorial.model import ROOT_CHILDREN, PSParams, init_params
-from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT
+from mvpose_jax.skeleton import NUM_JOINTS, PARENTS, ROOT, TREE_EDGES
 
 
 @dataclasses.dataclass
@@ -26,12 +26,15 @@ class TrainView:
       depth: (H, W) mm, 0 = no reading.
       camera: the view's camera.
       keypoints: (P, J, 3) annotated people (u, v, visibility > 0 = annotated), P may be 0.
+      limb_fields: optional (E, 2, h, w) limb fields of the view (the detector's); with
+        them on every view, learning fits the limb weights too.
     """
 
     scores: np.ndarray
     depth: np.ndarray
     camera: geometry.Camera
     keypoints: np.ndarray
+    limb_fields: np.ndarray | None = None
 
     def __post_init__(self):
         self.scores = np.asarray(self.scores, np.float32)
@@ -47,6 +50,13 @@ class TrainView:
             )
         if not np.all(np.isfinite(self.scores)):
             raise ValueError("TrainView.scores contain NaN/inf")
+        if self.limb_fields is not None:
+            self.limb_fields = np.asarray(self.limb_fields, np.float32)
+            expected = (len(TREE_EDGES), 2) + self.scores.shape[1:]
+            if self.limb_fields.shape != expected or not np.all(np.isfinite(self.limb_fields)):
+                raise ValueError(
+                    f"TrainView.limb_fields must be finite {expected}, got {self.limb_fields.shape}"
+                )
 
 
 def stack_cameras(cams):
