@@ -34,12 +34,15 @@ from mvpose_jax.detector.data import (
     BatchIterator,
     DetectorData,
     Prefetcher,
-    augment_sample,
     data_from_mvor,
     data_from_shards,
 )
-from mvpose_jax.detector.inputs import CELL_OFFSET
-from mvpose_jax.detector.model import OUTPUT_STRIDE, create_detector, forward_logits, output_shape
+from mvpose_jax.detector.evaluation import (
+    evaluate_pck,
+    image_logits,
+    original_keypoints,
+)
+from mvpose_jax.detector.model import create_detector, output_shape
 from mvpose_jax.detector.state import (
     abstract_train_state,
     config_to_dict,
@@ -54,7 +57,7 @@ from mvpose_jax.detector.targets import (
 )
 from mvpose_jax.detector.torch_import import load_torchvision_weights
 from mvpose_jax.files import write_json
-from mvpose_jax.skeleton import JOINT_NAMES, PCK_GROUPS
+from mvpose_jax.skeleton import PCK_GROUPS
 
 
 def make_mesh(devices=None) -> jax.sharding.Mesh:
@@ -129,16 +132,7 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
     def step(state, images, keypoints, data_state=None):
         """One step; ``data_state`` ({"epoch", "position"} after this batch) is stored in the
         new state (default: unchanged)."""
-        if images.ndim != 4 or keypoints.ndim != 4 or images.shape[0] != keypoints.shape[0]:
-            raise ValueError(
-                f"train step: images must be (B, H, W, C) and keypoints (B, P, J, 3) "
-                f"with one B, got {images.shape} and {keypoints.shape}"
-            )
-        if images.shape[0] % n_dev:
-            raise ValueError(
-                f"train step: batch size {images.shape[0]} is not a multiple of the "
-                f"{n_dev} devices of the mesh"
-            )
+        _check_batch(images, keypoints, n_dev)
         images = jax.device_put(np.asarray(images, np.float32), batch_sharding)
         keypoints = jax.device_put(np.asarray(keypoints, np.float32), batch_sharding)
         if data_state is None:
@@ -152,126 +146,23 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
     return step
 
 
+def _check_batch(images, keypoints, n_dev: int) -> None:
+    """A training batch's shapes: (B, H, W, C) images and (B, P, J, 3) keypoints, B a
+    multiple of the mesh's devices."""
+    if images.ndim != 4 or keypoints.ndim != 4 or images.shape[0] != keypoints.shape[0]:
+        raise ValueError(
+            f"train step: images must be (B, H, W, C) and keypoints (B, P, J, 3) "
+            f"with one B, got {images.shape} and {keypoints.shape}"
+        )
+    if images.shape[0] % n_dev:
+        raise ValueError(
+            f"train step: batch size {images.shape[0]} is not a multiple of the "
+            f"{n_dev} devices of the mesh"
+        )
+
+
 def replicate(state, mesh):
     return jax.device_put(state, NamedSharding(mesh, P()))
-
-
-_forward_logits = jax.jit(forward_logits, static_argnums=0)
-
-
-def peak_locations(logits: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per image and part, the arg-max cell in original-image pixels and its score.
-
-    Args:
-      logits: (B, h, w, J) logits.
-      scale: the network-input scale.
-
-    Returns:
-      uv: (B, J, 2) original-image pixels of the peaks; score: (B, J) sigmoid scores.
-    """
-    b, h, w, j = logits.shape
-    flat = np.transpose(logits, (0, 3, 1, 2)).reshape(b, j, h * w)
-    idx = flat.argmax(-1)
-    r, c = idx // w, idx % w
-    uv = np.stack([OUTPUT_STRIDE * c + CELL_OFFSET, OUTPUT_STRIDE * r + CELL_OFFSET], -1) / scale
-    score = 1.0 / (1.0 + np.exp(-np.take_along_axis(flat, idx[..., None], -1)[..., 0]))
-    return uv, score
-
-
-def peak_pck(peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2) -> dict:
-    """Per-part peak PCK (MVOR threshold): is each part's single peak on some annotated joint?
-
-    For every image and part with at least one annotated ground-truth joint, the part's
-    peak counts as correct when it lies within ``alpha * (max side + 1)`` of the keypoint
-    box (of that person's annotated joints) from the same joint of any person.
-
-    Args:
-      peaks: (N, J, 2) peak pixels (original image).
-      keypoints: (N, P, J, 3) ground truth in the same pixels, vis 0 = absent.
-      alpha: the PCK factor (0.2 in MVOR).
-
-    Returns:
-      dict with per-joint accuracies (JOINT_NAMES), the paper's groups (PCK_GROUPS) and
-      "mean" (over all counted image-part pairs), all in [0, 1] (NaN if a part is never
-      annotated), plus "count".
-    """
-    hit, counted = peak_hits(peaks, keypoints, alpha)
-    out = {}
-    for j, name in enumerate(JOINT_NAMES):
-        n = counted[:, j].sum()
-        out[name] = float(hit[:, j].sum() / n) if n else float("nan")
-    for g, joints in PCK_GROUPS.items():
-        n = counted[:, list(joints)].sum()
-        out[g] = float(hit[:, list(joints)].sum() / n) if n else float("nan")
-    out["mean"] = float(hit[counted].mean()) if counted.any() else float("nan")
-    out["count"] = int(counted.sum())
-    return out
-
-
-def peak_hits(
-    peaks: np.ndarray, keypoints: np.ndarray, alpha: float = 0.2
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per image and part of :func:`peak_pck`: (correct (N, J) bool, annotated (N, J) bool)."""
-    vis = keypoints[..., 2] > 0  # (N, P, J)
-    big = 1e9
-    lo = np.where(vis[..., None], keypoints[..., :2], big).min(2)  # (N, P, 2)
-    hi = np.where(vis[..., None], keypoints[..., :2], -big).max(2)
-    has = vis.any(-1)
-    side = np.where(has, np.max(hi - lo, -1), 0.0)
-    thr = alpha * (side + 1.0)  # (N, P)
-    dist = np.linalg.norm(keypoints[..., :2] - peaks[:, None], axis=-1)  # (N, P, J)
-    hit = (vis & (dist <= thr[..., None])).any(1)  # (N, J)
-    return hit, vis.any(1)
-
-
-def image_logits(
-    graphdef_eval,
-    params,
-    batch_stats,
-    data: DetectorData,
-    modality: str,
-    batch_size: int = 8,
-    depth_norm: str = "metres",
-) -> np.ndarray:
-    """(N, h, w, J) logits (with the model's calibration) of un-augmented whole images."""
-    out = []
-    for start in range(0, len(data), batch_size):
-        xs = [
-            augment_sample(data, i, None, None, modality, depth_norm)[0]
-            for i in range(start, min(start + batch_size, len(data)))
-        ]
-        out.append(
-            np.asarray(
-                jax.device_get(
-                    _forward_logits(graphdef_eval, (params, batch_stats), jnp.asarray(np.stack(xs)))
-                )
-            )
-        )
-    return np.concatenate(out)
-
-
-def _evaluate_pck(
-    graphdef_eval,
-    params,
-    batch_stats,
-    data: DetectorData,
-    modality: str,
-    batch_size: int = 8,
-    alpha: float = 0.2,
-    depth_norm: str = "metres",
-) -> dict:
-    """Per-part peak PCK of a model on un-augmented samples (see :func:`peak_pck`)."""
-    logits = image_logits(
-        graphdef_eval, params, batch_stats, data, modality, batch_size, depth_norm
-    )
-    return peak_pck(peak_locations(logits, data.scale)[0], original_keypoints(data), alpha)
-
-
-def original_keypoints(data: DetectorData) -> np.ndarray:
-    """(N, P, J, 3) ground truth of ``data`` in original-image pixels."""
-    gt = data.keypoints.copy()
-    gt[..., :2] /= data.scale
-    return gt
 
 
 def _eval_graphdef(graphdef, state):
@@ -361,7 +252,7 @@ def train(
 
 def _validate(graphdef, state, val_data: DetectorData, config) -> dict:
     """Per-part peak PCK of the current state on the validation images (eval mode)."""
-    return _evaluate_pck(
+    return evaluate_pck(
         _eval_graphdef(graphdef, state),
         state["params"],
         state["batch_stats"],

@@ -13,6 +13,7 @@ from configs.detector import get_config
 from mvpose_jax.detector import export_detector, load_detector, predict_scores
 from mvpose_jax.detector.checkpoint import TrainCheckpoints
 from mvpose_jax.detector.data import BatchIterator, DetectorData, augment_sample
+from mvpose_jax.detector.evaluation import peak_pck
 from mvpose_jax.detector.state import (
     abstract_train_state,
     init_train_state,
@@ -22,7 +23,6 @@ from mvpose_jax.detector.state import (
 from mvpose_jax.detector.train import (
     make_mesh,
     make_train_step,
-    peak_pck,
     read_metrics,
     replicate,
     train,
