@@ -99,24 +99,28 @@ def bench_configured(scene, mu, batch, repeats):
     }
 
 
+def _reference(x, v, conf, depth, rig, mu, hypotheses=None):
+    """The NumPy reference on one skeleton: the paper's λ, schedule and energy (with the
+    association stage's label sets when ``hypotheses`` are given)."""
+    return RR.refine_np(
+        x,
+        v,
+        conf,
+        depth,
+        rig,
+        R.PAPER_LAMBDAS,
+        mu,
+        R.PAPER_SCHEDULE,
+        R.EnergyConfig(),
+        hypotheses=hypotheses,
+    )
+
+
 def bench_numpy(scene, maps, mu, n):
     x, v = _skeletons(scene.people, n, 7)
     conf, depth = np.asarray(maps.conf), np.asarray(maps.depth)
     t0 = time.perf_counter()
-    res = [
-        RR.refine_np(
-            x[i],
-            v[i],
-            conf,
-            depth,
-            scene.rig,
-            R.PAPER_LAMBDAS,
-            mu,
-            R.PAPER_SCHEDULE,
-            R.EnergyConfig(),
-        )
-        for i in range(n)
-    ]
+    res = [_reference(x[i], v[i], conf, depth, scene.rig, mu) for i in range(n)]
     t = time.perf_counter() - t0
     ours = R.refine_batch(x, v, maps, scene.rig, part_lengths=mu)
     same = bool(np.allclose(np.stack([r[0] for r in res]), np.asarray(ours.joints), atol=0.05))
@@ -142,21 +146,7 @@ def bench_association(scene, maps, mu, batch, n_np, repeats):
     hyp = np.asarray(R.association_labels(x[:n_np], v[:n_np], maps, scene.rig, settings))
     conf, depth = np.asarray(maps.conf), np.asarray(maps.depth)
     t0 = time.perf_counter()
-    ref = [
-        RR.refine_np(
-            x[i],
-            v[i],
-            conf,
-            depth,
-            scene.rig,
-            R.PAPER_LAMBDAS,
-            mu,
-            R.PAPER_SCHEDULE,
-            R.EnergyConfig(),
-            hypotheses=hyp[i],
-        )
-        for i in range(n_np)
-    ]
+    ref = [_reference(x[i], v[i], conf, depth, scene.rig, mu, hyp[i]) for i in range(n_np)]
     t_np = time.perf_counter() - t0
     same = bool(
         np.allclose(np.stack([r[0] for r in ref]), np.asarray(ours.joints)[:n_np], atol=0.05)

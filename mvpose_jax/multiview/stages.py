@@ -109,10 +109,9 @@ def fixed_constant(X, lam, mu, maps, rig, tree: Tree, config):
     return const
 
 
-def free_unaries(X, lam, mu, disp, maps, rig, tree: Tree, config):
-    """Unary costs (Jf, L, B) of every label of every free joint, folded edges included."""
-    free = np.array(tree.free)
-    px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
+def _label_unaries(px, py, pz, X, lam, mu, maps, rig, tree: Tree, config):
+    """Unary costs (Jf, L, B) of the free joints' labels at (px, py, pz), the part-length
+    costs of the edges folded from fixed joints included."""
     conf, depth = _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config)
     U = lam[0] * conf + lam[1] * depth
     slot = {j: n for n, j in enumerate(tree.free)}
@@ -124,6 +123,14 @@ def free_unaries(X, lam, mu, disp, maps, rig, tree: Tree, config):
             + jnp.square(pz[n] - X[fj, 2])
         )
         U = U.at[n].add(jnp.abs(dist - mu[e]) * 1e-3)
+    return U
+
+
+def free_unaries(X, lam, mu, disp, maps, rig, tree: Tree, config):
+    """Unary costs (Jf, L, B) of every label of every free joint, folded edges included."""
+    free = np.array(tree.free)
+    px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
+    U = _label_unaries(px, py, pz, X, lam, mu, maps, rig, tree, config)
     return U
 
 
@@ -256,17 +263,7 @@ def association_stage(X, lam, mu, maps, rig, k: int, step, tree: Tree, config, c
     free = np.array(tree.free)
     pts, ok = association_points(X, mu, maps, rig, k, step, tree, config, assoc)
     px, py, pz = pts[:, :, 0], pts[:, :, 1], pts[:, :, 2]  # (Jf, L, B)
-    conf, depth = _unary_costs_xyz(px, py, pz, tree.free, maps, rig, config)
-    U = lam[0] * conf + lam[1] * depth
-    slot = {j: n for n, j in enumerate(tree.free)}
-    for e, fj, j in tree.folded:
-        n = slot[j]
-        dist = jnp.sqrt(
-            jnp.square(px[n] - X[fj, 0])
-            + jnp.square(py[n] - X[fj, 1])
-            + jnp.square(pz[n] - X[fj, 2])
-        )
-        U = U.at[n].add(jnp.abs(dist - mu[e]) * 1e-3)
+    U = _label_unaries(px, py, pz, X, lam, mu, maps, rig, tree, config)
     U = jnp.where(ok, U, jnp.inf)
     pairs = []
     for c, p in enumerate(tree.slot_parents):
