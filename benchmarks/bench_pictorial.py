@@ -42,6 +42,11 @@ DEPTH_MISSING = 0.05
 
 def _scene(seed: int):
     """One view: camera, (J, 60, 80) score maps, (480, 640) uint16 depth."""
+    return scene_with_people(seed)[:3]
+
+
+def scene_with_people(seed: int):
+    """:func:`_scene`'s view and its people's (P, J, 2) pixel positions."""
     rng = np.random.default_rng(seed)
     cam = toy.toy_camera(640, 480, focal=525.0)
     people = [
@@ -54,7 +59,7 @@ def _scene(seed: int):
     # A depth sensor's readings: noise of a few mm and missing pixels (0).
     depth = depth + rng.normal(0.0, DEPTH_NOISE_MM, size=depth.shape)
     depth[rng.uniform(size=depth.shape) < DEPTH_MISSING] = 0.0
-    return cam, scores, np.clip(np.round(depth), 0, 65535).astype(np.uint16)
+    return cam, scores, np.clip(np.round(depth), 0, 65535).astype(np.uint16), uv
 
 
 def _timeit_interleaved(fns: dict, rounds: int, calls: int) -> dict:
