@@ -62,6 +62,17 @@ def scene_with_people(seed: int):
     return cam, scores, np.clip(np.round(depth), 0, 65535).astype(np.uint16), uv
 
 
+def bench_params(config: PSConfig):
+    """The benchmarks' pictorial parameters: seeded random anchors, lengths 0.3."""
+    rng = np.random.default_rng(0)
+    return init_params(
+        config,
+        anchors=rng.normal(scale=10.0, size=(NUM_JOINTS, 3, 2)),
+        lengths=np.full(NUM_JOINTS, 0.3),
+        trained=True,
+    )
+
+
 def _timeit_interleaved(fns: dict, rounds: int, calls: int) -> dict:
     """Best wall time (s) of one call of each callable.
 
@@ -127,13 +138,7 @@ def main(out_dir: pathlib.Path) -> dict:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = PSConfig()
-    rng = np.random.default_rng(0)
-    params = init_params(
-        config,
-        anchors=rng.normal(scale=10.0, size=(NUM_JOINTS, 3, 2)),
-        lengths=np.full(NUM_JOINTS, 0.3),
-        trained=True,
-    )
+    params = bench_params(config)
     # Twelve different views: four frames of a three-camera rig.
     views = [_scene(seed) for seed in range(BATCH)]
     cam, scores, depth = views[0]

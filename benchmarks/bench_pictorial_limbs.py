@@ -28,11 +28,12 @@ from benchmarks.bench_pictorial import (
     _same,
     _stack,
     _timeit_interleaved,
+    bench_params,
     scene_with_people,
 )
 from benchmarks.machine import write_json
-from mvpose_jax.pictorial import PSConfig, detect_views, init_params, reference, toy
-from mvpose_jax.skeleton import NUM_JOINTS, PARENTS
+from mvpose_jax.pictorial import PSConfig, detect_views, reference, toy
+from mvpose_jax.skeleton import PARENTS
 
 VIEWS = 3
 
@@ -41,13 +42,7 @@ def main(out_dir: pathlib.Path) -> dict:
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = PSConfig()
-    rng = np.random.default_rng(0)
-    params = init_params(
-        config,
-        anchors=rng.normal(scale=10.0, size=(NUM_JOINTS, 3, 2)),
-        lengths=np.full(NUM_JOINTS, 0.3),
-        trained=True,
-    )
+    params = bench_params(config)
     params = dataclasses.replace(params, limb=jnp.asarray(1.0 * (PARENTS >= 0), jnp.float32))
     scenes = [scene_with_people(seed) for seed in range(VIEWS)]
     views = [s[:3] for s in scenes]

@@ -41,7 +41,7 @@ import numpy as np
 
 from experiments.cli import run_script
 from experiments.protocol_report import RUNS, format_summary, summarise
-from experiments.runs import build_pipeline, short_metrics
+from experiments.runs import build_pipeline, short_metrics, train_and_test
 from mvpose_jax import evaluate, pipeline
 from mvpose_jax.data.mvor import load_mvor
 from mvpose_jax.detector import load_detector
@@ -50,7 +50,6 @@ from mvpose_jax.detector.train import train_and_evaluate
 from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.model import load_params, save_params
 from mvpose_jax.pipeline import adapt
-from mvpose_jax.prior import AutoContextForest
 
 STAGES = ("data", "detector", "pictorial", "detector_pck", "runs")
 
@@ -138,7 +137,7 @@ def make_folds(config, days: list[int]) -> list[Fold]:
 
 def recording_report(ds, fold: Fold, min_depth_share: float) -> dict:
     """The truth of the fold's days and, per camera, dropped views and views without depth
-    (every frame loaded once: the PNGs are read).
+    (every depth PNG is read, the colour PNGs only looked for).
 
     Raises:
       ValueError: the training days lack 2D keypoints or 3D persons (naming which).
@@ -160,19 +159,16 @@ def recording_report(ds, fold: Fold, min_depth_share: float) -> dict:
     frames = []
     sub = ds.split(list(fold.train) + list(fold.test))
     for fid in sub.frame_ids:
-        try:
-            fi = pipeline.load_frame(sub, fid)
-        except ValueError:  # no view with both images
-            n = len(sub.image_ids_of(fid))
-            frames.append({"views": [], "missing_views": list(range(n)), "depth_valid": []})
-            continue
-        frames.append(
-            {
-                "views": list(fi.views),
-                "missing_views": list(fi.missing_views),
-                "depth_valid": list(fi.depth_valid),
-            }
-        )
+        views, missing, shares = [], [], []
+        for v, iid in enumerate(sub.image_ids_of(fid)):
+            try:  # the views the pipeline would drop: a PNG missing or unreadable
+                if not sub.color_path(iid).is_file():
+                    raise FileNotFoundError(sub.color_path(iid))
+                shares.append(pipeline.depth_share(sub.load_depth(iid)))
+                views.append(v)
+            except (FileNotFoundError, ValueError):
+                missing.append(v)
+        frames.append({"views": views, "missing_views": missing, "depth_valid": shares})
     quality = pipeline.view_quality(frames, min_depth_share=min_depth_share)
     return {"truth": truth, "view_quality": quality, "frames": len(frames)}
 
@@ -294,43 +290,24 @@ def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> 
     return out
 
 
-def _fit_chain_models(pl, train_ds, run_dir: pathlib.Path, models_dir: pathlib.Path, config):
-    """The prior and the part lengths fitted on the training days (reused when saved).
-
-    Returns:
-      None, or why the prior could not be fitted (e.g. training skeletons of one class
-      only); the test frames then run without it, as ``run_pipeline`` does.
-    """
-    prior_path = models_dir / "prior_rgbd" / "forest.skops"
-    lengths_path = models_dir / "part_lengths.json"
-    saved = _stage_done(lengths_path)
-    if saved is None:
-        train_dir = run_dir / "train"
-        pipeline.run_dataset(pl, train_ds, train_dir, progress=False, prior=False, refine=False)
-        records = pipeline.collect_results(train_dir)
-        lengths = pipeline.gt_part_lengths(train_ds).astype(np.float64)
-        saved = {"part_lengths_mm": lengths.round(1).tolist()}
-        try:
-            forest, saved["prior_training"] = pipeline.fit_prior(
-                records, train_ds, config.pipeline.prior.forest
-            )
-            prior_path.parent.mkdir(parents=True, exist_ok=True)
-            forest.save(prior_path)
-        except ValueError as exc:
-            saved["prior_skipped"] = str(exc)
-        write_json(lengths_path, saved)
-    pl.set_part_lengths(np.asarray(saved["part_lengths_mm"], np.float32))
-    if "prior_skipped" in saved:
-        print(
-            f"[protocol] prior not fitted, the test frames run without it: {saved['prior_skipped']}"
-        )
-        return saved["prior_skipped"]
-    pl.set_forest(AutoContextForest.load(prior_path))
-    return None
+def _save_chain_models(pl, metrics: dict, models_dir: pathlib.Path) -> None:
+    """Writes the prior and the part lengths a run fitted on the training days (what
+    ``run_pipeline`` loads): ``prior_rgbd/forest.skops`` unless it could not be fitted, and
+    ``part_lengths.json``."""
+    info = metrics["run"]
+    saved = {"part_lengths_mm": np.asarray(pl.part_lengths, np.float64).tolist()}
+    if "prior_skipped" in info:
+        saved["prior_skipped"] = info["prior_skipped"]
+    elif pl.use_prior:
+        saved["prior_training"] = info.get("prior_training")
+        pl.forest.save(models_dir / "prior_rgbd" / "forest.skops")
+    write_json(models_dir / "part_lengths.json", saved)
 
 
 def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_dir, models_dir):
-    """One pipeline run of :data:`RUNS` on the fold's test days; returns its metrics."""
+    """One pipeline run of :data:`RUNS` on the fold's test days
+    (:func:`experiments.runs.train_and_test`: the prior and part lengths fitted on the
+    training days where the run adapts them); returns its metrics."""
     adapt_det, adapt_ps, fit_chain = RUNS[name]
     cfg = copy.deepcopy(config.pipeline)
     with cfg.unlocked():
@@ -339,15 +316,11 @@ def run_chain(name, config, ds, fold: Fold, fold_dir, detector_dir, pictorial_di
         cfg.models.prior = config.shipped.prior
     run_dir = fold_dir / "runs" / name
     pl = build_pipeline(cfg)
-    skipped = None
+    train_ds = ds.split(list(fold.train)) if fit_chain else None
+    metrics = train_and_test(pl, train_ds, ds.split(list(fold.test)), run_dir, cfg, progress=False)
+    metrics["prior_skipped"] = metrics["run"].get("prior_skipped")
     if fit_chain:
-        own = models_dir if name == "adapted" else run_dir / "models"
-        skipped = _fit_chain_models(pl, ds.split(list(fold.train)), run_dir, own, config)
-    test_ds = ds.split(list(fold.test))
-    extra = {"prior": False} if skipped else {}
-    pipeline.run_dataset(pl, test_ds, run_dir, progress=False, **extra)
-    metrics = pipeline.evaluate_records(test_ds, pipeline.collect_results(run_dir), run_dir)
-    metrics["prior_skipped"] = skipped
+        _save_chain_models(pl, metrics, models_dir if name == "adapted" else run_dir / "models")
     write_json(run_dir / "metrics.json", short_metrics(metrics))
     return metrics
 

@@ -130,8 +130,7 @@ def free_unaries(X, lam, mu, disp, maps, rig, tree: Tree, config):
     """Unary costs (Jf, L, B) of every label of every free joint, folded edges included."""
     free = np.array(tree.free)
     px, py, pz = (X[free, a][:, None, :] + disp[None, :, a, None] for a in range(3))  # (Jf, L, B)
-    U = _label_unaries(px, py, pz, X, lam, mu, maps, rig, tree, config)
-    return U
+    return _label_unaries(px, py, pz, X, lam, mu, maps, rig, tree, config)
 
 
 def pair_tables(X, mu, k: int, step, tree: Tree):

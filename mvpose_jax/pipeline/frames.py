@@ -17,6 +17,7 @@ __all__ = [
     "MIN_DEPTH_SHARE",
     "FrameInput",
     "check_frame",
+    "depth_share",
     "format_view_quality",
     "load_frame",
     "open_dataset",
@@ -155,7 +156,7 @@ def check_frame(frame, *, color=None, depth=None) -> FrameInput:
         depth=depth_arr,
         missing_views=tuple(missing),
         day=int(getattr(frame, "day", 0) or 0),
-        depth_valid=tuple(float(np.count_nonzero(d)) / d.size for d in depth_arr),
+        depth_valid=tuple(depth_share(d) for d in depth_arr),
     )
 
 
@@ -214,6 +215,12 @@ def load_frame(dataset, frame_id: str) -> FrameInput:
     return check_frame(frame, color=colors, depth=depths)
 
 
+def depth_share(depth: np.ndarray) -> float:
+    """The share of a depth image's pixels with a reading (non-zero)."""
+    depth = np.asarray(depth)
+    return float(np.count_nonzero(depth)) / depth.size if depth.size else 0.0
+
+
 def view_quality(records, *, min_depth_share: float = MIN_DEPTH_SHARE) -> dict:
     """Per camera, what the frames of a run lacked: views dropped (a missing PNG), views
     without any depth reading, and views with a depth share below ``min_depth_share``.
@@ -256,10 +263,12 @@ def format_view_quality(quality: dict) -> str:
     lines = []
     for cam, c in quality["cameras"].items():
         if c["dropped"] or c["low_depth"]:
+            share = c["median_depth_share"]
+            median = "none" if share is None else f"{share:.2f}"
             lines.append(
                 f"  {cam}: {c['dropped']} of {c['frames']} views dropped (image missing), "
                 f"{c['no_depth']} without any depth reading, {c['low_depth']} with depth on "
-                f"< {100 * bound:.0f} % of the pixels (median share {c['median_depth_share']})"
+                f"< {100 * bound:.0f} % of the pixels (median share {median})"
             )
     if not lines:
         return ""

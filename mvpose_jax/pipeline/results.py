@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
 from collections.abc import Iterable, Sequence
 
@@ -120,9 +121,10 @@ def _pck_metrics(dataset, detections_path, has_truth: bool) -> dict:
     at the shoulders' mid-point); None without 2D truth."""
     if not has_truth:
         return {"pck2d": None, "pck2d_coco": None}
+    dets = json.loads(pathlib.Path(detections_path).read_text())
     return {
-        "pck2d": evaluate.pck2d(dataset, detections_path, keypoints="keypoints"),
-        "pck2d_coco": evaluate.pck2d(dataset, detections_path, keypoints="coco_keypoints"),
+        "pck2d": evaluate.pck2d(dataset, dets, keypoints="keypoints"),
+        "pck2d_coco": evaluate.pck2d(dataset, dets, keypoints="coco_keypoints"),
     }
 
 
