@@ -9,6 +9,8 @@
 Without ``data.annotations`` a synthetic operating room (``data.synthetic``, see
 configs/synthetic.py) is generated once into ``<workdir>/data``; days ``train_days`` train
 the structured SVM and days ``test_days`` are the test split, every view a single image.
+A detector with the limb head adds the limb term to every 3DPS / 2DPS setting; a setting
+ending in ``:nolimb`` leaves it out (fit, operating point and test).
 ``ship_dir`` (e.g. ``mvpose_jax/assets``) saves the fitted parameters as
 ``pictorial_<modality>`` (3DPS) and ``pictorial_2dps_<modality>``.
 """
@@ -49,6 +51,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.detector_scale = 0.0  # 0 = the detector checkpoint's own input scale
     c.settings = (
         "3dps:rgbd",
+        "3dps:rgbd:nolimb",  # the same detector's score maps without the limb term
         "3dps:rgb",
         "3dps:depth",
         "2dps:rgbd",
@@ -109,6 +112,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             n_boot=200 if smoke else 2000,
             seed=0,
             compare=(
+                ("3dps:rgbd", "3dps:rgbd:nolimb"),
                 ("3dps:rgbd", "2dps:rgbd"),
                 ("2dps:rgbd", "argmax:rgbd"),
                 ("3dps:rgbd", "3dps:rgb"),

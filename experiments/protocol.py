@@ -193,8 +193,10 @@ def finetune_detector(config, ds, fold: Fold, fold_dir: pathlib.Path) -> pathlib
         # What the warm start needs to match: the shipped model and its inputs.
         for key in ("modality", "scale", "depth_norm"):
             cfg.data[key] = shipped.data.get(key, cfg.data.get(key))
-        for key in ("arch", "width", "locref"):
-            cfg.model[key] = shipped.model[key]
+        for key in ("arch", "width", "locref", "limb_fields"):
+            cfg.model[key] = shipped.model.get(key, cfg.model.get(key, False))
+        for key in ("limb_width", "limb_weight"):  # the limb head's targets and loss
+            cfg.train[key] = shipped.get("train", {}).get(key, cfg.train[key])
         cfg.model.init_from = shipped_path
     done = _stage_done(out / "metrics.json")
     if not (done and done.get("step") == int(cfg.train.steps)):

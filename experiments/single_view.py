@@ -49,14 +49,15 @@ from mvpose_jax.pictorial.model import argmax_params, save_params
 from mvpose_jax.pipeline import adapt
 
 _MODES = ("3dps", "2dps", "argmax")
+_NO_LIMB = "nolimb"  # a setting option: the single-view stage without the limb term
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
-    """ "3dps:rgbd" (or "3dps:rgbd:nms") → ("3dps", "rgbd") with checks."""
+    """ "3dps:rgbd" (or "3dps:rgbd:nms", "3dps:rgbd:nolimb") → ("3dps", "rgbd") with checks."""
     if ":" not in setting:
-        raise ValueError(f"setting {setting!r} must be '<mode>:<modality>[:<decoding>]'")
+        raise ValueError(f"setting {setting!r} must be '<mode>:<modality>[:<decoding>][:nolimb]'")
     mode, modality = setting.split(":")[:2]
-    setting_decoding(setting)
+    setting_options(setting)
     if mode not in _MODES:
         raise ValueError(f"setting {setting!r}: mode must be one of {_MODES}")
     if modality not in ("rgbd", "rgb", "depth"):
@@ -64,22 +65,46 @@ def parse_setting(setting: str) -> tuple[str, str]:
     return mode, modality
 
 
+def setting_options(setting: str) -> tuple[str | None, bool]:
+    """(decoding or None, limb term) of a setting: "3dps:rgbd:nms" → ("nms", True),
+    "3dps:rgbd:nolimb" → (None, False)."""
+    options = setting.split(":")[2:]
+    unknown = [o for o in options if o not in DECODINGS and o != _NO_LIMB]
+    decodings = [o for o in options if o in DECODINGS]
+    if unknown or len(decodings) > 1 or len(set(options)) != len(options):
+        raise ValueError(
+            f"setting {setting!r}: options after the modality must be at most one decoding "
+            f"of {DECODINGS} and {_NO_LIMB!r}"
+        )
+    return (decodings[0] if decodings else None), _NO_LIMB not in options
+
+
 def setting_decoding(setting: str) -> str | None:
     """The decoding a setting names ("3dps:rgbd:nms" → "nms"), or None."""
-    parts = setting.split(":")
-    if len(parts) > 3 or (len(parts) == 3 and parts[2] not in DECODINGS):
-        raise ValueError(f"setting {setting!r}: a third field must be one of {DECODINGS}")
-    return parts[2] if len(parts) == 3 else None
+    return setting_options(setting)[0]
 
 
 def setting_name(setting: str) -> str:
     """The table's name of a setting: "3dps:rgbd" → "Deep3DPS (RGB-D)", "3dps:rgbd:nms" →
-    "Deep3DPS (RGB-D, nms)"."""
+    "Deep3DPS (RGB-D, nms)", "3dps:rgbd:nolimb" → "Deep3DPS (RGB-D, no limb term)"."""
     mode, modality = parse_setting(setting)
     names = {"rgbd": "RGB-D", "rgb": "RGB", "depth": "Depth"}
     label = {"3dps": "Deep3DPS", "2dps": "Deep2DPS", "argmax": "Argmax"}[mode]
-    decoding = setting_decoding(setting)
-    return f"{label} ({names[modality]}{', ' + decoding if decoding else ''})"
+    decoding, limbs = setting_options(setting)
+    extra = ([decoding] if decoding else []) + ([] if limbs else ["no limb term"])
+    return f"{label} ({', '.join([names[modality]] + extra)})"
+
+
+def setting_views(setting: str, views: ModalityViews) -> ModalityViews:
+    """The views a setting runs on: without their limb fields for a "nolimb" setting (its
+    fit, operating point and test then leave the limb term out), else as collected."""
+    if setting_options(setting)[1]:
+        return views
+    drop = adapt.without_limb_fields
+    extra = {k: (drop(v), a, r) for k, (v, a, r) in views.extra.items()}
+    return dataclasses.replace(
+        views, train=drop(views.train), val=drop(views.val), test=drop(views.test), extra=extra
+    )
 
 
 def table1_data(config, workdir: pathlib.Path):
@@ -196,12 +221,13 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     """
     mode = parse_setting(setting)[0]
     cfg = dataclasses.replace(base, mode=mode, decoding=setting_decoding(setting) or base.decoding)
+    views = setting_views(setting, views)
     pck_thresh = float(config.eval.pck_thresh)
     boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
     t0 = time.time()
     params, hist = fit_setting(setting, cfg, views.train, config)
     params, op = choose_operating_point(params, views, config)
-    if config.ship_dir and setting_decoding(setting) is None:
+    if config.ship_dir and setting_options(setting) == (None, True):
         ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
     val_results, _ = adapt.run_views(params, views.val, params.config)
@@ -287,7 +313,8 @@ def candidate_ceiling(
 
 
 def _weights_summary(params) -> dict:
-    """The learned weights per part: alpha, and per edge the mean 3D and displacement weights."""
+    """The learned weights per part: alpha, per edge the mean 3D and displacement weights
+    and the limb term's weight (0: off)."""
     if params.config.mode == "argmax":
         return {}
     w = np.asarray(params.w)
@@ -295,6 +322,7 @@ def _weights_summary(params) -> dict:
         "alpha": np.asarray(params.alpha).tolist(),
         "w_d3": w[..., 0].mean(axis=(1, 2)).tolist(),
         "w_disp": w[..., 1:].mean(axis=(1, 2)).tolist(),
+        "limb": np.asarray(params.limb).tolist(),
     }
 
 

@@ -49,6 +49,7 @@ from mvpose_jax.detector.model import (
     ResNetTiny,
     create_detector,
     forward_logits,
+    forward_outputs,
     output_shape,
     scores_from_logits,
 )
@@ -73,6 +74,7 @@ __all__ = [
     "create_detector",
     "export_detector",
     "forward_logits",
+    "forward_outputs",
     "load_detector",
     "output_shape",
     "pixel_to_cell",
@@ -113,16 +115,9 @@ def _scores(graphdef, params, batch_stats, images):
 
 @jax.jit(static_argnums=0)
 def _outputs(graphdef, params, batch_stats, images):
-    model = nnx.merge(graphdef, params, batch_stats)
-    raw = model(images)
-    slope, offset = model.calibration
-    logits = raw["logits"]
-    if (slope, offset) != (1.0, 0.0):  # as forward_logits
-        logits = logits * jnp.float32(slope) + jnp.float32(offset)
-    out = {"scores": scores_from_logits(logits)}
-    if "limb" in raw:
-        out["limb_fields"] = jnp.transpose(raw["limb"].astype(jnp.float32), (0, 3, 4, 1, 2))
-    return out
+    out = forward_outputs(graphdef, (params, batch_stats), images)
+    scores = scores_from_logits(out.pop("logits"))
+    return {"scores": scores, **out}
 
 
 def predict_outputs(model: ResNetDetector, images) -> dict:

@@ -399,9 +399,21 @@ def forward_logits(graphdef: nnx.GraphDef, states: Sequence, images: jax.Array) 
     ``(params, batch_stats)``), ``images`` (B, H, W, C) normalised network input. The logits
     carry the model's calibration (``slope * logit + offset``).
     """
+    return forward_outputs(graphdef, states, images)["logits"]
+
+
+def forward_outputs(graphdef: nnx.GraphDef, states: Sequence, images: jax.Array) -> dict:
+    """:func:`forward_logits` with every head: ``"logits"`` (B, h, w, J), calibrated, and,
+    when the model has the limb head, ``"limb_fields"`` (B, E, 2, h, w) float32 (edges of
+    :data:`~mvpose_jax.skeleton.TREE_EDGES`, (x, y)), the layout that
+    :func:`mvpose_jax.pictorial.detect` reads."""
     model = nnx.merge(graphdef, *states)
     slope, offset = model.calibration
-    logits = model(images)["logits"]
-    if (slope, offset) == (1.0, 0.0):
-        return logits
-    return logits * jnp.float32(slope) + jnp.float32(offset)
+    raw = model(images)
+    logits = raw["logits"]
+    if (slope, offset) != (1.0, 0.0):
+        logits = logits * jnp.float32(slope) + jnp.float32(offset)
+    out = {"logits": logits}
+    if "limb" in raw:
+        out["limb_fields"] = jnp.transpose(raw["limb"].astype(jnp.float32), (0, 3, 4, 1, 2))
+    return out

@@ -34,9 +34,11 @@ __all__ = [
     "choose_operating_point",
     "collect_views",
     "fit_views",
+    "has_limb_fields",
     "keypoints_of",
     "learn_pictorial",
     "run_views",
+    "without_limb_fields",
 ]
 
 #: a threshold below every root score: every decoded skeleton is kept.
@@ -72,6 +74,10 @@ def collect_views(
 ) -> list[ViewData]:
     """Runs the detector over frames of an MVOR-layout dataset (images loaded lazily).
 
+    A detector with the limb head also gives each view its limb fields
+    (:attr:`~mvpose_jax.pictorial.TrainView.limb_fields`), which :func:`fit_views` and
+    :func:`run_views` then use.
+
     Args:
       dataset: an ``MVORDataset`` with its image root.
       model: the detector (eval mode); modality, scale, depth_norm: its inputs.
@@ -88,10 +94,16 @@ def collect_views(
         if frame.color is None or frame.depth is None:
             raise ValueError(f"frame {frame.frame_id} has no images: give the dataset's image root")
         inputs = detector.prepare_inputs(frame.color, frame.depth, modality, scale, depth_norm)
-        scores = np.asarray(jax.device_get(detector.predict_scores(model, inputs)))
+        outputs = jax.device_get(detector.predict_outputs(model, inputs))
+        scores = np.asarray(outputs["scores"])
+        fields = outputs.get("limb_fields")
         for v in range(frame.num_views):
             tv = TrainView(
-                scores[v], frame.depth[v], frame.rig.camera(v), keypoints_of(frame.persons2d[v])
+                scores[v],
+                frame.depth[v],
+                frame.rig.camera(v),
+                keypoints_of(frame.persons2d[v]),
+                None if fields is None else np.asarray(fields[v]),
             )
             out.append(
                 ViewData(int(frame.image_ids[v]), fi, v, tv, frame.color[v] if keep_color else None)
@@ -99,12 +111,39 @@ def collect_views(
     return out
 
 
+def has_limb_fields(views: Sequence[ViewData]) -> bool:
+    """Whether the views carry limb fields: all of them (True) or none (False).
+
+    Raises:
+      ValueError: only some of them do (views of different detectors).
+    """
+    have = [v.train.limb_fields is not None for v in views]
+    if any(have) and not all(have):
+        raise ValueError(
+            f"limb fields on {sum(have)} of {len(have)} views: views of one detector either "
+            "all have them or none"
+        )
+    return bool(have) and all(have)
+
+
+def without_limb_fields(views: Sequence[ViewData]) -> list[ViewData]:
+    """The views with their limb fields dropped (the single-view stage without the limb
+    term, e.g. Table 1's "no limb term" rows)."""
+    return [
+        dataclasses.replace(v, train=dataclasses.replace(v.train, limb_fields=None)) for v in views
+    ]
+
+
 def run_views(params: PSParams, views: Sequence[ViewData], config=None, *, batch: int = 3):
     """Detections of every view (vmapped over batches of views) → (COCO results, skeletons).
 
     ``config`` (a :class:`~mvpose_jax.pictorial.PSConfig`) defaults to the parameters' own.
+    Views with limb fields (:func:`collect_views` of a detector with the limb head) add the
+    limb term with the parameters' limb weights; drop them (:func:`without_limb_fields`)
+    to run without it.
     """
     config = params.config if config is None else config
+    limbs = has_limb_fields(views)
     results, skeletons = [], []
     for start in range(0, len(views), batch):
         chunk = list(views[start : start + batch])
@@ -113,7 +152,10 @@ def run_views(params: PSParams, views: Sequence[ViewData], config=None, *, batch
         scores = np.stack([v.train.scores for v in chunk])
         depth = np.stack([np.asarray(v.train.depth) for v in chunk])
         cams = jax.tree.map(lambda *x: np.stack(x), *[v.train.camera for v in chunk])
-        sk = jax.device_get(detect_views(params, scores, depth, cams, config=config))
+        fields = np.stack([v.train.limb_fields for v in chunk]) if limbs else None
+        sk = jax.device_get(
+            detect_views(params, scores, depth, cams, config=config, limb_fields=fields)
+        )
         for i, v in enumerate(views[start : start + batch]):
             one = jax.tree.map(lambda x, i=i: x[i], sk)
             skeletons.append(one)

@@ -18,7 +18,7 @@ from mvpose_jax import distributed, geometry
 from mvpose_jax import pictorial as ps_mod
 from mvpose_jax.data.types import Skeleton3D
 from mvpose_jax.detector.inputs import CELL_OFFSET
-from mvpose_jax.detector.model import OUTPUT_STRIDE, forward_logits, scores_from_logits
+from mvpose_jax.detector.model import OUTPUT_STRIDE, forward_outputs, scores_from_logits
 from mvpose_jax.multiview import associate
 from mvpose_jax.multiview import refine as refine_mod
 from mvpose_jax.multiview.fuse import fuse
@@ -135,6 +135,7 @@ class Pipeline:
         self.scale = float(cfg.detector.scale or _cfg_get(det_cfg, "data.scale", 1.0))
         self.depth_norm = str(_cfg_get(det_cfg, "data.depth_norm", "metres") or "metres")
         detector.eval()
+        self.detector_has_limbs = getattr(detector, "limb_head", None) is not None
         self._det_graph, self._det_state = nnx.split(detector)
         if pictorial_params is None:
             self.model_paths["pictorial"] = resolve_asset(cfg.models.pictorial)
@@ -209,21 +210,37 @@ class Pipeline:
         self.part_lengths = lengths
 
     # ------------------------------------------------------------------ device programs
+    @property
+    def uses_limb_fields(self) -> bool:
+        """Whether the single-view stage has the limb term: the detector has the limb head
+        and the pictorial parameters have non-zero limb weights (otherwise the fields are
+        neither computed nor read)."""
+        return bool(self.detector_has_limbs and self.pictorial_params.limb_on)
+
     def _detector_fn(self):
-        """Per view: network input (h, w, C) → part scores (J, h/8, w/8)."""
+        """Per view: network input (h, w, C) → {"scores": (J, h/8, w/8)} and, with the limb
+        term, {"limb_fields": (E, 2, h/8, w/8)}."""
         graph = self._det_graph
+        limbs = self.uses_limb_fields
 
-        def scores_of(det_state, image):
-            return scores_from_logits(forward_logits(graph, (det_state,), image[None]))[0]
+        def outputs_of(det_state, image):
+            out = forward_outputs(graph, (det_state,), image[None])
+            res = {"scores": scores_from_logits(out["logits"])[0]}
+            if limbs:
+                res["limb_fields"] = out["limb_fields"][0]
+            return res
 
-        return scores_of
+        return outputs_of
 
     def _pictorial_fn(self):
-        """Per view: scores (J, h, w), depth (H, W), camera → Skeletons2D (P, ...)."""
+        """Per view: scores (J, h, w), depth (H, W), camera, limb fields or None →
+        Skeletons2D (P, ...)."""
         ps_config = self.pictorial_config
 
-        def skeletons_of(ps_params, scores, depth, camera):
-            return ps_mod.detect(ps_params, scores, depth, camera, config=ps_config)
+        def skeletons_of(ps_params, scores, depth, camera, fields):
+            return ps_mod.detect(
+                ps_params, scores, depth, camera, config=ps_config, limb_fields=fields
+            )
 
         return skeletons_of
 
@@ -331,15 +348,21 @@ class Pipeline:
             self._detect = distributed.ShardedMap(
                 self._detector_fn(), (None, 0), mesh=self.mesh, per_device=self.per_device
             )
-        scores_views = self._detect(self._det_state, images)
+        det_out = self._detect(self._det_state, images)
+        scores_views = det_out["scores"]
         self.times.add("detector", time.perf_counter() - t0)
 
         t0 = time.perf_counter()
         if self._pictorial is None:
             self._pictorial = distributed.ShardedMap(
-                self._pictorial_fn(), (None, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
+                self._pictorial_fn(),
+                (None, 0, 0, 0, 0),
+                mesh=self.mesh,
+                per_device=self.per_device,
             )
-        sk_views = self._pictorial(self.pictorial_params, scores_views, depth_views, cameras)
+        sk_views = self._pictorial(
+            self.pictorial_params, scores_views, depth_views, cameras, det_out.get("limb_fields")
+        )
         self.times.add("pictorial", time.perf_counter() - t0)
 
         nf = len(inputs)

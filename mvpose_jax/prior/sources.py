@@ -317,10 +317,19 @@ class PictorialSource:
         inputs = detector.prepare_inputs(
             frame.color, frame.depth, self.modality, self.scale, self.depth_norm
         )
-        scores = detector.predict_scores(self._detector, inputs)
+        out = detector.predict_outputs(self._detector, inputs)
+        # the limb term when both the detector (its head) and the parameters (weights) have it
+        fields = out.get("limb_fields") if self._params.limb_on else None
         config = dataclasses.replace(self._params.config, input_scale=self.scale)
         sk = jax.device_get(
-            pictorial.detect_views(self._params, scores, frame.depth, frame.rig, config=config)
+            pictorial.detect_views(
+                self._params,
+                out["scores"],
+                frame.depth,
+                frame.rig,
+                config=config,
+                limb_fields=fields,
+            )
         )
         arrays = _rig_arrays(frame.rig)
         focal, principal, world_from_cam = arrays

@@ -7,7 +7,12 @@ import pytest
 
 from configs import detector as detector_configs
 from configs import single_view
-from experiments.single_view import parse_setting, setting_decoding, setting_name
+from experiments.single_view import (
+    parse_setting,
+    setting_decoding,
+    setting_name,
+    setting_options,
+)
 from experiments.table1_report import format_table, pck_row
 
 
@@ -23,8 +28,13 @@ def test_setting_names_and_rows():
     assert parse_setting("3dps:rgbd:nms") == ("3dps", "rgbd")
     assert setting_decoding("3dps:rgbd:nms") == "nms" and setting_decoding("3dps:rgbd") is None
     assert setting_name("3dps:rgbd:exclusive") == "Deep3DPS (RGB-D, exclusive)"
-    with pytest.raises(ValueError, match="third field"):
-        parse_setting("3dps:rgbd:greedy")
+    for bad in ("3dps:rgbd:greedy", "3dps:rgbd:nms:exclusive", "3dps:rgbd:nolimb:nolimb"):
+        with pytest.raises(ValueError, match="options after the modality"):
+            parse_setting(bad)
+    assert setting_options("3dps:rgbd:nolimb") == (None, False)
+    assert setting_options("3dps:rgbd:nolimb:nms") == ("nms", False)
+    assert setting_options("3dps:rgbd") == (None, True)
+    assert setting_name("3dps:rgbd:nolimb") == "Deep3DPS (RGB-D, no limb term)"
     row = pck_row({"Head": 90.0, "Shou": 80.0, "Elbo": 70.0, "Wris": 60.0, "Hip": 50.0})
     assert row["Avg"] == pytest.approx(70.0) and row["Shld"] == 80.0
     assert "Deep3DPS" in format_table({"Deep3DPS (RGB)": row}, "t")
@@ -39,17 +49,28 @@ def test_table1_smoke_end_to_end(tmp_path):
     from mvpose_jax.pictorial import load_params
 
     dcfg = detector_configs.get_config("smoke")
+    dcfg.model.limb_fields = True  # the limb term on, and off in the ":nolimb" setting
     model = detector.create_detector(dcfg)
     model.eval()
     detector.export_detector(model, dcfg, tmp_path / "det")
     cfg = single_view.get_config("smoke")
     cfg.data.synthetic.frames = 4
     cfg.detectors.rgbd = str(tmp_path / "det")
-    cfg.settings = ("3dps:rgbd", "argmax:rgbd", "3dps:rgbd:nms")
+    cfg.settings = ("3dps:rgbd", "argmax:rgbd", "3dps:rgbd:nms", "3dps:rgbd:nolimb")
+    cfg.eval.compare = (("3dps:rgbd", "3dps:rgbd:nolimb"),)
     cfg.train.steps = 3
     cfg.ship_dir = str(tmp_path / "ship")
     metrics = run_table1(cfg, tmp_path / "work")
-    assert set(metrics["table1"]) == {"Deep3DPS (RGB-D)", "Argmax (RGB-D)", "Deep3DPS (RGB-D, nms)"}
+    assert set(metrics["table1"]) == {
+        "Deep3DPS (RGB-D)",
+        "Argmax (RGB-D)",
+        "Deep3DPS (RGB-D, nms)",
+        "Deep3DPS (RGB-D, no limb term)",
+    }
+    assert "Deep3DPS (RGB-D) - Deep3DPS (RGB-D, no limb term)" in metrics["differences"]
+    limb_w = metrics["settings"]
+    assert np.any(np.asarray(limb_w["Deep3DPS (RGB-D)"]["weights"]["limb"]) != 0)
+    assert not np.any(np.asarray(limb_w["Deep3DPS (RGB-D, no limb term)"]["weights"]["limb"]))
     assert 0.0 <= metrics["settings"]["Deep3DPS (RGB-D)"]["val_pck"]["Avg"] <= 100.0
     fail = metrics["settings"]["Deep3DPS (RGB-D)"]["failures"]
     assert sum(fail["outcomes"].values()) == pytest.approx(1.0)
@@ -67,7 +88,7 @@ def test_table1_smoke_end_to_end(tmp_path):
     assert (tmp_path / "work" / "precision_recall.png").exists()
     assert (tmp_path / "work" / "worst_views.png").exists()
     params, meta = load_params(tmp_path / "ship" / "pictorial_rgbd")
-    assert params.trained and meta["setting"] == "3dps:rgbd"
+    assert params.trained and meta["setting"] == "3dps:rgbd" and params.limb_on
     op = meta["operating_point"]
     assert params.config.threshold == pytest.approx(op["threshold"])
     assert params.config.max_people == op["max_per_image"]
