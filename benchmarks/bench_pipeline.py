@@ -9,7 +9,10 @@ Measured after an untimed pass over the same frames (which compiles the device p
 
 * end to end: 3 views, MVOR's distribution of people, frames/s and the share of each stage;
 * people: 1, 2, 3, 4, 6, 8 clinicians (3 views), seconds per frame by stage;
-* views: 1 to 6 cameras (2 clinicians; the first V cameras of the rig).
+* views: 1 to 6 cameras (2 clinicians; the first V cameras of the rig);
+* limb term: with shipped models that have it (a detector with the limb head, 3DPS limb
+  weights), end to end with the term against the same models with it off (limb weights 0,
+  so the detector's limb head is not computed either), runs alternated.
 
 The prior is fitted on the end-to-end frames' own single-view skeletons (paper-size forest),
 so its cost is the real one. Models: the shipped ones (``mvpose_jax/assets``); a missing
@@ -149,6 +152,7 @@ def main(out_dir: pathlib.Path) -> dict:
         "skeletons_refined_per_frame": nsk / n,
     }
 
+    limb_term = _limb_term_comparison(pl, e2e, use_prior)
     people = _people_sweep(pl, ids, views_of, use_prior)
     views = _views_sweep(pl, ids, views_of, use_prior)
 
@@ -162,6 +166,7 @@ def main(out_dir: pathlib.Path) -> dict:
         "render_seconds": render_s,
         "compile_seconds": compile_s,
         "end_to_end": end_to_end,
+        "limb_term": limb_term,
         "people": people,
         "views": views,
         "seconds_total": time.perf_counter() - t_start,
@@ -171,6 +176,46 @@ def main(out_dir: pathlib.Path) -> dict:
     shutil.rmtree(tmp, ignore_errors=True)
     print(format_table(result))
     return result
+
+
+def _limb_term_comparison(pl, frames, use_prior, repeats: int = 3) -> dict | None:
+    """Frames/s end to end with the limb term and with it off (the same models, limb weights
+    0), alternated ``repeats`` times; None when the models lack the term."""
+    import dataclasses
+
+    import numpy as np
+
+    if not pl.uses_limb_fields:
+        return None
+    params = pl.pictorial_params
+    off = pipeline.Pipeline(
+        pl.config,
+        detector=(pl.detector_model(), pl.detector_config),
+        pictorial_params=dataclasses.replace(params, limb=np.zeros_like(params.limb)),
+        forest=pl.forest,
+        part_lengths=pl.part_lengths if pl.use_refine else None,
+        mesh=pl.mesh,
+    )
+    off.run(frames, prior=False)  # untimed: compiles the programs without the term
+    on_s, off_s = [], []
+    for _ in range(repeats):
+        on_s.append(_timed(pl, frames, prior=use_prior)[0])
+        off_s.append(_timed(off, frames, prior=use_prior)[0])
+    n = len(frames)
+    on_fps, off_fps = n / float(np.median(on_s)), n / float(np.median(off_s))
+    print(
+        f"[bench_pipeline] limb term on {on_fps:.2f} frames/s, off {off_fps:.2f} frames/s",
+        flush=True,
+    )
+    return {
+        "frames": n,
+        "repeats": repeats,
+        "frames_per_s_on": on_fps,
+        "frames_per_s_off": off_fps,
+        "on_over_off_time": (1.0 / on_fps) / (1.0 / off_fps),
+        "seconds_on": on_s,
+        "seconds_off": off_s,
+    }
 
 
 def _views_of(frames, fid, nv):
@@ -261,6 +306,12 @@ def format_table(r: dict) -> str:
         f"skeletons refined per frame); compile {r['compile_seconds']:.0f} s",
         "share of time: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in e["stage_share"].items()),
     ]
+    lt = r.get("limb_term")
+    if lt:
+        lines.append(
+            f"limb term: on {lt['frames_per_s_on']:.2f} frames/s, off {lt['frames_per_s_off']:.2f} "
+            f"frames/s (time on / off {lt['on_over_off_time']:.2f}, median of {lt['repeats']})"
+        )
     for name, unit in (("people", "people"), ("views", "views")):
         d = r[name]
         base = d["seconds_per_frame"][0]

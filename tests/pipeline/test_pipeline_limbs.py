@@ -121,3 +121,18 @@ def test_adapt_views_carry_the_fields_and_dropping_them_equals_zero_weights():
     key = lambda rs: sorted((r["image_id"], round(r["score"], 4)) for r in rs)
     assert key(res_dropped) == key(res_zero)
     assert key(res_on) != key(res_dropped)
+
+
+def test_benchmark_times_the_pipeline_with_and_without_the_limb_term():
+    from benchmarks.bench_pipeline import _limb_term_comparison
+
+    base = T.tiny_pipeline()
+    frames = T.tiny_frames(1)
+    assert _limb_term_comparison(base, frames, False) is None  # no limb head: nothing to time
+    on = pipeline.Pipeline(
+        base.config, detector=_limb_detector(), pictorial_params=_params(5.0), forest=base.forest
+    )
+    on.run(frames, prior=False)
+    r = _limb_term_comparison(on, frames, False, repeats=1)
+    assert r["frames_per_s_on"] > 0 and r["frames_per_s_off"] > 0
+    assert r["on_over_off_time"] == pytest.approx(r["frames_per_s_off"] / r["frames_per_s_on"])
