@@ -109,6 +109,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict(
         dict(
             pck_thresh=0.2,
+            # validation candidate ceilings at these K per part (pictorial.num_candidates)
+            candidate_sweep=(12,) if smoke else (16, 24, 32, 48),
             n_boot=200 if smoke else 2000,
             seed=0,
             compare=(

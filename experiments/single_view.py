@@ -312,6 +312,19 @@ def candidate_ceiling(
     return {f"Ceiling: K={cfg.num_candidates} candidates, {name}": report}
 
 
+def candidate_sweep(val_views, val_ds, cfg: PSConfig, name, config) -> dict:
+    """{K: validation candidate ceiling row} for each candidate count K of
+    ``config.eval.candidate_sweep`` (the count is a choice made on the validation rigs; the
+    3DPS cost grows as K²); {} when the sweep is empty."""
+    out = {}
+    for k in tuple(config.eval.get("candidate_sweep", ())):
+        ck = dataclasses.replace(cfg, num_candidates=int(k))
+        (report,) = candidate_ceiling(val_views, val_ds, ck, name, config).values()
+        out[int(k)] = pck_row(report)
+        print(f"[{name}] val candidate ceiling, K={int(k)}: {out[int(k)]}")
+    return out
+
+
 def _weights_summary(params) -> dict:
     """The learned weights per part: alpha, per edge the mean 3D and displacement weights
     and the limb term's weight (0: off)."""
@@ -360,7 +373,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     settings = list(config.settings)
     base = PSConfig.from_mapping(config.pictorial)
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
-    sample_ids, ceilings = None, {}
+    sample_ids, ceilings, sweeps = None, {}, {}
     for modality in sorted({parse_setting(s)[1] for s in settings}):
         views, scale = _modality_views(
             modality, config, (train_ds, val_ds, test_ds), extra, sample_ids, ann
@@ -371,6 +384,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             if not ceilings:  # the truth's ceiling: the same for every detector
                 ceilings.update(truth_ceiling(views.test, test_ds, config))
             ceilings.update(candidate_ceiling(views.test, test_ds, scaled, modality, config))
+            sweeps[modality] = candidate_sweep(views.val, val_ds, scaled, modality, config)
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
             name = setting_name(setting)
             rows[name], fits[name], figure_samples[name], extras, reports[name] = run_one_setting(
@@ -397,6 +411,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         "intervals": {n: fits[n]["pck_interval"] for n in order},
         "differences": diffs,
         "ceilings": {"table": ceiling_rows, "intervals": ceiling_intervals},
+        "candidate_sweep_val": sweeps,
         "extra": extra_rows,
         "settings": fits,
         "data": {

@@ -75,6 +75,8 @@ def test_table1_smoke_end_to_end(tmp_path):
     fail = metrics["settings"]["Deep3DPS (RGB-D)"]["failures"]
     assert sum(fail["outcomes"].values()) == pytest.approx(1.0)
     assert "loses its points" in (tmp_path / "work" / "table.txt").read_text()
+    sweep = metrics["candidate_sweep_val"]["rgbd"]
+    assert list(sweep) == [12] and 0.0 <= sweep[12]["Avg"] <= 100.0
     ceilings = metrics["ceilings"]["table"]
     assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
     for row in metrics["table1"].values():
