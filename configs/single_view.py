@@ -109,8 +109,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict(
         dict(
             pck_thresh=0.2,
-            # validation candidate ceilings at these K per part (pictorial.num_candidates)
-            candidate_sweep=(12,) if smoke else (16, 24, 32, 48),
+            # validation candidate ceilings at these (K, min_score) (pictorial.num_candidates,
+            # pictorial.min_score: the candidates per part and the score below which they
+            # are masked)
+            candidate_sweep=((12, 0.05),)
+            if smoke
+            else ((24, 0.05), (24, 0.02), (24, 0.01), (48, 0.01), (48, 0.002)),
             n_boot=200 if smoke else 2000,
             seed=0,
             compare=(

@@ -313,15 +313,16 @@ def candidate_ceiling(
 
 
 def candidate_sweep(val_views, val_ds, cfg: PSConfig, name, config) -> dict:
-    """{K: validation candidate ceiling row} for each candidate count K of
-    ``config.eval.candidate_sweep`` (the count is a choice made on the validation rigs; the
-    3DPS cost grows as K²); {} when the sweep is empty."""
+    """{"K=k, min_score=s": validation candidate ceiling row} for each (candidate count,
+    minimum score) pair of ``config.eval.candidate_sweep`` (choices made on the validation
+    rigs: the 3DPS cost grows as K², while min_score only masks states); {} when empty."""
     out = {}
-    for k in tuple(config.eval.get("candidate_sweep", ())):
-        ck = dataclasses.replace(cfg, num_candidates=int(k))
+    for k, min_score in tuple(config.eval.get("candidate_sweep", ())):
+        ck = dataclasses.replace(cfg, num_candidates=int(k), min_score=float(min_score))
         (report,) = candidate_ceiling(val_views, val_ds, ck, name, config).values()
-        out[int(k)] = pck_row(report)
-        print(f"[{name}] val candidate ceiling, K={int(k)}: {out[int(k)]}")
+        key = f"K={int(k)}, min_score={float(min_score):g}"
+        out[key] = pck_row(report)
+        print(f"[{name}] val candidate ceiling, {key}: {out[key]}")
     return out
 
 

@@ -76,7 +76,8 @@ def test_table1_smoke_end_to_end(tmp_path):
     assert sum(fail["outcomes"].values()) == pytest.approx(1.0)
     assert "loses its points" in (tmp_path / "work" / "table.txt").read_text()
     sweep = metrics["candidate_sweep_val"]["rgbd"]
-    assert list(sweep) == [12] and 0.0 <= sweep[12]["Avg"] <= 100.0
+    assert list(sweep) == ["K=12, min_score=0.05"]
+    assert 0.0 <= sweep["K=12, min_score=0.05"]["Avg"] <= 100.0
     ceilings = metrics["ceilings"]["table"]
     assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
     for row in metrics["table1"].values():
