@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import time
 from collections.abc import Sequence
 
@@ -89,7 +90,8 @@ class Pipeline:
 
     Call :meth:`run` on a list of frames; :meth:`run_one` on one. ``model_paths`` says which
     file each model ("detector", "pictorial", "prior") was loaded from (None for one passed
-    in or set later).
+    in or set later); ``skipped`` which stages and terms are off, and why (e.g. the 3DPS limb
+    term with a detector that has no limb head).
     """
 
     def __init__(
@@ -148,6 +150,14 @@ class Pipeline:
             **{k: v for k, v in dict(cfg.pictorial).items() if v is not None},
         }
         self.pictorial_config = dataclasses.replace(pictorial_params.config, **overrides)
+        if not self.uses_limb_fields:
+            why = (
+                "the detector has no limb head"
+                if not self.detector_has_limbs
+                else "the pictorial parameters have no limb weights"
+            )
+            self.skipped["limb term"] = why
+            logging.info("Pipeline: the 3DPS limb term is off (%s)", why)
         if self.use_refine:
             self.energy_config = score_map_energy_config(
                 self.scale, **dict(cfg.refine.get("energy", {}))

@@ -184,7 +184,7 @@ def test_train_step_with_the_limb_head_runs():
 
 
 def test_warm_start_from_an_export_without_the_head():
-    path = shipped_detector_path("rgbd")
+    path = shipped_detector_path("rgb")  # shipped without the limb head
     shipped, stored = load_detector(path)
     assert shipped.limb_head is None
     cfg = ml_collections.ConfigDict(stored.to_dict())
@@ -192,7 +192,7 @@ def test_warm_start_from_an_export_without_the_head():
     model, new = warm_start_detector(cfg, path)
     assert new == ["limb_head"]
     assert model.calibration == shipped.calibration
-    images = np.random.default_rng(0).normal(size=(1, 48, 64, 4)).astype(np.float32)
+    images = np.random.default_rng(0).normal(size=(1, 48, 64, 3)).astype(np.float32)
     res = predict_outputs(model, images)
     np.testing.assert_array_equal(res["scores"], predict_scores(shipped, images))
     # The new head starts from its initialisation: zero bias, small kernel.

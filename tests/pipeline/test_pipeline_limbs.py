@@ -95,7 +95,9 @@ def test_pipeline_leaves_the_fields_out_without_limb_weights_or_head():
         base.config, detector=_limb_detector(), pictorial_params=_params(0.0), forest=base.forest
     )
     assert off.detector_has_limbs and not off.uses_limb_fields
+    assert off.skipped["limb term"] == "the pictorial parameters have no limb weights"
     assert not base.detector_has_limbs and not base.uses_limb_fields
+    assert base.skipped["limb term"] == "the detector has no limb head"
 
 
 def test_adapt_views_carry_the_fields_and_dropping_them_equals_zero_weights():
