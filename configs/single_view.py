@@ -67,6 +67,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         dict(
             num_types=3,
             num_candidates=24,
+            min_score=0.05,  # candidates below this detector score are masked out
             max_people=8,
             num_roots=32,
             threshold=0.0,
@@ -100,6 +101,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             positives="latent",  # or "annotated" (see pictorial.learning.build_examples)
             occluded="annotated",  # or "latent": occluded joints free in the positives
             min_alpha=0.6,  # alpha >= this (projected steps, bound chosen on val); -1e9: free
+            min_limb=-1e9,  # the limb weights' bound, likewise (-1e9: free)
         )
     )
     # Every setting is scored at its operating point: the root threshold and skeleton

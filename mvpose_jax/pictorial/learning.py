@@ -435,6 +435,7 @@ def _ssvm_step(
     num_neg_roots,
     batch_size,
     min_alpha=None,
+    min_limb=None,
 ):
     """The jitted SSVM step ``(weights, optimiser state, key) -> (weights, state, loss,
     (hinge_det, hinge_struct, hinge_neg, reg))`` on batches drawn with ``key``; the weights
@@ -464,6 +465,8 @@ def _ssvm_step(
         w = optax.apply_updates(w, updates)
         if min_alpha is not None:  # projected step: the evidence never counts against a part
             w = dict(w, alpha=jnp.maximum(w["alpha"], min_alpha))
+        if min_limb is not None and "limb" in w:  # nor a limb's evidence against its edge
+            w = dict(w, limb=jnp.maximum(w["limb"], min_limb))
         return w, state, loss, aux
 
     return step
@@ -502,6 +505,7 @@ def fit(
     positives: str = "latent",
     occluded: str = "annotated",
     min_alpha: float | None = None,
+    min_limb: float | None = None,
     verbose: bool = False,
 ):
     """Fits the weights on annotated views by the structured SVM above.
@@ -522,6 +526,8 @@ def fit(
       min_alpha: a lower bound on the appearance weights (each step projected onto
         alpha >= min_alpha); None leaves them free. A positive bound makes every part's
         detector score count for it.
+      min_limb: the same bound for the limb weights (learned only with limb fields); None
+        leaves them free.
 
     With limb fields on the views (:class:`TrainView` ``limb_fields``) the per-edge limb
     weights (``PSParams.limb``, from ``init``: 0 at the neutral start) are learned with
@@ -557,6 +563,7 @@ def fit(
         num_neg_roots=num_neg_roots,
         batch_size=batch_size,
         min_alpha=None if min_alpha is None else float(min_alpha),
+        min_limb=None if min_limb is None else float(min_limb),
     )
     t0 = time.time()
     weights, hist = _run_steps(step, weights, opt_state, jax.random.key(seed), steps, verbose)

@@ -203,7 +203,7 @@ def fit_views(
       config: the :class:`~mvpose_jax.pictorial.PSConfig` (structure, decoding).
       train: the fit's settings (``steps``, ``learning_rate``, ``l2``, ``batch_size``,
         ``seed``, ``neg_weight``, ``candidates`` (0 = the config's K), optional
-        ``positives``, ``occluded`` and ``min_alpha`` (<= -1e8: free)), as in
+        ``positives``, ``occluded``, ``min_alpha`` and ``min_limb`` (<= -1e8: free)), as in
         ``configs/single_view.py``'s ``train`` block.
       init: parameters to start from (and to regularise towards), e.g. shipped ones; default
         the neutral start.
@@ -211,6 +211,7 @@ def fit_views(
     if not train_views:
         raise ValueError("fit_views: no training views")
     min_alpha = float(train.get("min_alpha", -1e9))
+    min_limb = float(train.get("min_limb", -1e9))
     return fit(
         [v.train for v in train_views],
         config,
@@ -225,6 +226,7 @@ def fit_views(
         positives=str(train.get("positives", "latent")),
         occluded=str(train.get("occluded", "annotated")),
         min_alpha=None if min_alpha <= -1e8 else min_alpha,
+        min_limb=None if min_limb <= -1e8 else min_limb,
         verbose=verbose,
     )
 

@@ -237,3 +237,15 @@ def test_learning_moves_the_limb_weight_above_zero_only_with_fields():
     mixed[0] = dataclasses.replace(mixed[0], limb_fields=None)
     with pytest.raises(ValueError, match="every view or on none"):
         fit(mixed, cfg, **kw)
+
+
+def test_min_limb_bounds_the_learned_limb_weights():
+    cfg = PSConfig(num_types=2, num_candidates=6, max_people=2, num_roots=8)
+    views = _learning_views(2)
+    # fields that point the wrong way: free weights learn to count against the limb
+    flipped = [dataclasses.replace(v, limb_fields=-v.limb_fields) for v in views]
+    kw = dict(steps=30, learning_rate=0.05, batch_size=8, seed=0, positives="annotated")
+    free, _ = fit(flipped, cfg, **kw)
+    assert np.min(np.asarray(free.limb)[PARENTS >= 0]) < -0.05
+    bounded, _ = fit(flipped, cfg, min_limb=0.0, **kw)
+    assert np.min(np.asarray(bounded.limb)) >= 0.0
