@@ -67,7 +67,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         dict(
             num_types=3,
             num_candidates=24,
-            min_score=0.05,  # candidates below this detector score are masked out
+            # Candidates below this detector score are masked out. Chosen on the val rigs
+            # with the shipped RGB-D detector: 0.02 raises the candidate ceiling from 75.8 to
+            # 76.7 and 3DPS without the limb term from 64.1 to 65.9 (0.05 before).
+            min_score=0.02,
             max_people=8,
             num_roots=32,
             threshold=0.0,
@@ -101,7 +104,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             positives="latent",  # or "annotated" (see pictorial.learning.build_examples)
             occluded="annotated",  # or "latent": occluded joints free in the positives
             min_alpha=0.6,  # alpha >= this (projected steps, bound chosen on val); -1e9: free
-            min_limb=-1e9,  # the limb weights' bound, likewise (-1e9: free)
+            # The limb weights' bound, likewise (-1e9: free). Free, the SSVM gives the arms'
+            # edges negative weights (val PCK 63.7 with the term, 64.1 without, min_score
+            # 0.05); the bound was chosen on the val rigs (min_score 0.02, val PCK of 3DPS
+            # RGB-D): none 65.9, 0: 65.4, 1: 65.6, 2: 66.5, 4: 66.6, 8: 67.5, 16: 68.1,
+            # 32: 68.2, 64: 67.6. At 32 every edge's weight sits at the bound.
+            min_limb=32.0,
         )
     )
     # Every setting is scored at its operating point: the root threshold and skeleton
