@@ -523,11 +523,8 @@ def fit(
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
         shrink quadratically) at the price of fewer hard negatives per view.
       positives, occluded: see :func:`build_examples`.
-      min_alpha: a lower bound on the appearance weights (each step projected onto
-        alpha >= min_alpha); None leaves them free. A positive bound makes every part's
-        detector score count for it.
-      min_limb: the same bound for the limb weights (learned only with limb fields); None
-        leaves them free.
+      min_alpha, min_limb: lower bounds on the appearance and the limb weights (each step
+        projected onto alpha >= min_alpha, limb >= min_limb); None leaves them free.
 
     With limb fields on the views (:class:`TrainView` ``limb_fields``) the per-edge limb
     weights (``PSParams.limb``, from ``init``: 0 at the neutral start) are learned with
