@@ -235,7 +235,7 @@ def test_chain_smoke(one_frame_dataset):
     assert len(preds["initial"]) == n and len(first) == 1
     assert len(worst) <= cfg.num_figures  # the chain's worst matched frames, run again
     for w in worst:
-        np.testing.assert_allclose(w["out"]["initial"], w["inp"]["init"])
+        np.testing.assert_allclose(w["out"]["initial"], w["inp"].init)
     m0 = metrics["initial"]
     assert m0["num_predictions"] == n
     assert m0["num_gt"] == len(ds.persons3d(ds.frame_ids[0]))

@@ -43,6 +43,9 @@ def dataset(tmp_path_factory) -> pathlib.Path:
 
 def _config(ann, **data):
     cfg = load_config(REPO / "configs" / "protocol.py", "smoke")
+    # decode every root state: at 160 x 120 the shipped models' operating point keeps no
+    # skeleton, and these tests check the protocol's bookkeeping, not its accuracy
+    cfg.pipeline.pictorial.threshold = -1e9
     cfg.data.annotations = str(ann)
     cfg.data.train_days = data.pop("train_days", (1, 2))
     cfg.data.test_days = data.pop("test_days", (3,))
