@@ -23,6 +23,7 @@ Sized for ~2-4 minutes on 2 cores: 6 + 12 + 12 timed frames.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import pathlib
 import shutil
@@ -30,6 +31,7 @@ import tempfile
 import time
 
 import jax
+import numpy as np
 
 from benchmarks.machine import write_json
 from configs.loader import load_config
@@ -181,10 +183,6 @@ def main(out_dir: pathlib.Path) -> dict:
 def _limb_term_comparison(pl, frames, use_prior, repeats: int = 3) -> dict | None:
     """Frames/s end to end with the limb term and with it off (the same models, limb weights
     0), alternated ``repeats`` times; None when the models lack the term."""
-    import dataclasses
-
-    import numpy as np
-
     if not pl.uses_limb_fields:
         return None
     params = pl.pictorial_params

@@ -341,6 +341,15 @@ def _host(x):
     return x
 
 
+def _read_limb_fields(params: PSParams, limb_fields):
+    """The limb fields inference reads: None when the parameters' limb weights are all 0
+    (the term would add nothing, so its K x K tables are not computed); traced weights
+    (inside a caller's jit) keep the fields."""
+    if limb_fields is None or isinstance(params.limb, jax.core.Tracer):
+        return limb_fields
+    return limb_fields if params.limb_on else None
+
+
 def _check_limb_fields(limb_fields, scores, *, batched: bool) -> None:
     """Raises ValueError for limb fields that do not fit the score maps."""
     if limb_fields is None:
@@ -431,7 +440,7 @@ def detect(
         cells (E = 9 edges of :data:`mvpose_jax.skeleton.TREE_EDGES`; the detector's
         ``predict_outputs(...)["limb_fields"]``): adds the appearance pairwise term with the
         weights ``params.limb``. None (the default): the term is off, as with parameters
-        whose limb weights are 0.
+        whose limb weights are 0 (whose fields are then not read).
 
     Returns:
       :class:`Skeletons2D` with P = config.max_people slots.
@@ -447,6 +456,7 @@ def detect(
     if limb_fields is not None:
         limb_fields = _host(limb_fields)
         _check_limb_fields(limb_fields, scores, batched=False)
+    limb_fields = _read_limb_fields(params, limb_fields)
     return _detect_jit(params, scores, depth, camera, config=config, limb_fields=limb_fields)
 
 
@@ -481,6 +491,7 @@ def detect_views(
     if limb_fields is not None:
         limb_fields = _host(limb_fields)
         _check_limb_fields(limb_fields, scores, batched=True)
+    limb_fields = _read_limb_fields(params, limb_fields)
     v = scores.shape[0]
     if cameras.focal.shape[0] != v:
         raise ValueError(f"{v} views of scores but {cameras.focal.shape[0]} cameras")

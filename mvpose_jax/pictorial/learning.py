@@ -27,6 +27,7 @@ from mvpose_jax.pictorial.training_views import (
     initial_params,
     part_lengths,
     stack_cameras,
+    views_have_limb_fields,
 )
 from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS, PARENTS, ROOT
 
@@ -46,6 +47,7 @@ __all__ = [
     "part_lengths",
     "positive_coverage",
     "positive_terms",
+    "views_have_limb_fields",
 ]
 
 _PARENTS = tuple(int(p) for p in PARENTS)
@@ -312,14 +314,8 @@ def build_examples(
 
 def _view_fields(views) -> jax.Array | None:
     """(V, E, 2, h, w) limb fields of the views, or None when no view has them."""
-    have = [v.limb_fields is not None for v in views]
-    if not any(have):
+    if not views_have_limb_fields(views):
         return None
-    if not all(have):
-        raise ValueError(
-            f"limb fields on {sum(have)} of {len(views)} training views: give them on every "
-            "view or on none"
-        )
     return jnp.asarray(np.stack([v.limb_fields for v in views]))
 
 

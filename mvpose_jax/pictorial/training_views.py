@@ -59,6 +59,20 @@ class TrainView:
                 )
 
 
+def views_have_limb_fields(views) -> bool:
+    """Whether training views carry limb fields: all of them (True) or none (False).
+
+    Raises:
+      ValueError: only some of them do.
+    """
+    have = [v.limb_fields is not None for v in views]
+    if any(have) and not all(have):
+        raise ValueError(
+            f"limb fields on {sum(have)} of {len(have)} views: give them on every view or on none"
+        )
+    return bool(have) and all(have)
+
+
 def stack_cameras(cams):
     """Cameras stacked leaf-wise along a new leading axis (for vmap)."""
     return jax.tree.map(lambda *x: jnp.stack(x), *cams)

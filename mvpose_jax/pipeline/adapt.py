@@ -24,7 +24,7 @@ import numpy as np
 
 from mvpose_jax import detector, evaluate
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
-from mvpose_jax.pictorial.learning import TrainView, fit
+from mvpose_jax.pictorial.learning import TrainView, fit, views_have_limb_fields
 from mvpose_jax.pictorial.model import PSParams
 from mvpose_jax.skeleton import NUM_JOINTS
 
@@ -112,18 +112,9 @@ def collect_views(
 
 
 def has_limb_fields(views: Sequence[ViewData]) -> bool:
-    """Whether the views carry limb fields: all of them (True) or none (False).
-
-    Raises:
-      ValueError: only some of them do (views of different detectors).
-    """
-    have = [v.train.limb_fields is not None for v in views]
-    if any(have) and not all(have):
-        raise ValueError(
-            f"limb fields on {sum(have)} of {len(have)} views: views of one detector either "
-            "all have them or none"
-        )
-    return bool(have) and all(have)
+    """Whether the views carry limb fields: all of them (True) or none (False)
+    (:func:`mvpose_jax.pictorial.learning.views_have_limb_fields`; mixed views raise)."""
+    return views_have_limb_fields([v.train for v in views])
 
 
 def without_limb_fields(views: Sequence[ViewData]) -> list[ViewData]:

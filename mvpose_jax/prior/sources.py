@@ -318,8 +318,6 @@ class PictorialSource:
             frame.color, frame.depth, self.modality, self.scale, self.depth_norm
         )
         out = detector.predict_outputs(self._detector, inputs)
-        # the limb term when both the detector (its head) and the parameters (weights) have it
-        fields = out.get("limb_fields") if self._params.limb_on else None
         config = dataclasses.replace(self._params.config, input_scale=self.scale)
         sk = jax.device_get(
             pictorial.detect_views(
@@ -328,7 +326,7 @@ class PictorialSource:
                 frame.depth,
                 frame.rig,
                 config=config,
-                limb_fields=fields,
+                limb_fields=out.get("limb_fields"),
             )
         )
         arrays = _rig_arrays(frame.rig)
