@@ -24,21 +24,26 @@ def sample_positions(num_samples: int) -> np.ndarray:
 def _bilinear(fields: jax.Array, cells: jax.Array) -> jax.Array:
     """Fields (E, 2, h, w) read at fractional cells (E, ..., 2) as (c, r) -> (E, ..., 2).
 
-    Cells outside the map read the nearest border cell.
+    Cells outside the map read the nearest border cell. Every cell's four bilinear corners
+    are packed beside it first (shifted slices, the last row and column repeated), so each
+    point costs one gather of 8 values instead of four of 2: the same products and sums
+    as reading the corners one by one, in half the time on CPU.
     """
     e, _, h, w = fields.shape
-    flat = jnp.transpose(fields, (0, 2, 3, 1)).reshape(e, h * w, 2)
+    f = jnp.transpose(fields, (0, 2, 3, 1))  # (E, h, w, 2)
+    right = jnp.concatenate([f[:, :, 1:], f[:, :, -1:]], axis=2)  # cell (r, c + 1)
+    below = jnp.concatenate([f[:, 1:], f[:, -1:]], axis=1)  # (r + 1, c)
+    diag = jnp.concatenate([right[:, 1:], right[:, -1:]], axis=1)  # (r + 1, c + 1)
+    packed = jnp.concatenate([f, right, below, diag], axis=-1).reshape(e, h * w, 8)
     x = jnp.clip(cells[..., 0], 0.0, w - 1.0)
     y = jnp.clip(cells[..., 1], 0.0, h - 1.0)
     x0 = jnp.floor(x).astype(jnp.int32)
     y0 = jnp.floor(y).astype(jnp.int32)
-    x1, y1 = jnp.minimum(x0 + 1, w - 1), jnp.minimum(y0 + 1, h - 1)
     fx, fy = (x - x0)[..., None], (y - y0)[..., None]
     lead = (e,) + (1,) * (cells.ndim - 2)
-    ei = jnp.arange(e).reshape(lead)
-    at = lambda yy, xx: flat[ei, yy * w + xx]
-    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
-    bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    corners = packed[jnp.arange(e).reshape(lead), y0 * w + x0]  # (E, ..., 8)
+    top = corners[..., 0:2] * (1 - fx) + corners[..., 2:4] * fx
+    bottom = corners[..., 4:6] * (1 - fx) + corners[..., 6:8] * fx
     return top * (1 - fy) + bottom * fy
 
 
