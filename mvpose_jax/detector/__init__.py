@@ -10,6 +10,7 @@ Public API:
   cell (r, c) is centred on network-input pixel (8c + 3.5, 8r + 3.5)).
 * Training: :func:`mvpose_jax.detector.train.train`; weight import:
   :func:`mvpose_jax.detector.torch_import.load_torchvision_weights`.
+* :mod:`mvpose_jax.detector.votes` — finer part maps from the location-refinement head.
 """
 
 from __future__ import annotations
