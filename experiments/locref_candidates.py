@@ -17,8 +17,10 @@ import jax
 import numpy as np
 
 from experiments import cli
-from experiments import single_view as table1
+from experiments.table1_report import pck_row
 from mvpose_jax import detector, evaluate
+from mvpose_jax.data import mvor
+from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.detector import votes
 from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.candidates import extract_candidates
@@ -78,10 +80,26 @@ def joint_recall(views, cfg: PSConfig, thresh: float) -> tuple[dict, float]:
     return recall, n_cand / max(len(views), 1) / NUM_JOINTS
 
 
+def candidate_ceiling(views, dataset, cfg: PSConfig, thresh: float, seed: int) -> dict:
+    """Table-1 row of the best skeletons of ``cfg``'s candidates on the views
+    (:func:`mvpose_jax.evaluate.best_candidate_detections`)."""
+    find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
+    items = []
+    for v in views:
+        t = v.train
+        cand = jax.device_get(find(np.asarray(t.scores), np.asarray(t.depth), t.camera))
+        items.append((v.image_id, t.keypoints, np.asarray(cand.uv), np.asarray(cand.valid)))
+    best = evaluate.best_candidate_detections(items, thresh, seed)
+    return pck_row(evaluate.pck2d(dataset, best, thresh=thresh))
+
+
 def run(config, workdir) -> dict:
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    _, fit_ds, val_ds, _ = table1.table1_data(config, workdir)
+    if not config.data.get("corpus", ""):
+        raise ValueError("locref_candidates: data.corpus (a corpus manifest) is required")
+    manifest = read_manifest(config.data.corpus)
+    fit_ds, val_ds = (mvor.load_mvor(*dataset_paths(manifest, s)) for s in ("fit", "val"))
     model, dcfg = detector.load_detector(str(config.detector))
     scale = float(config.detector_scale) or float(dcfg.get("data", {}).get("scale", 1.0))
     norm = str(dcfg.get("data", {}).get("depth_norm", "metres") or "metres")
@@ -104,18 +122,19 @@ def run(config, workdir) -> dict:
             finer_views(val_views, val_off, up, sigma),
         )
         recall, per_part = joint_recall(vv, cfg, thresh)
-        (ceiling,) = table1.candidate_ceiling(vv, val_ds, cfg, "rgbd", config).values()
+        ceiling = candidate_ceiling(vv, val_ds, cfg, thresh, int(config.eval.seed))
         params, _ = adapt.fit_views(fv, cfg, config.train.to_dict())
-        mv = table1.ModalityViews(fv, vv, vv, val_ds, val_ds, {}, [], {})
-        params, op = table1.choose_operating_point(params, mv, config)
+        params, op = adapt.choose_operating_point(
+            params, vv, val_ds, limits=tuple(config.operating_point.limits), pck_thresh=thresh
+        )
         res, _ = adapt.run_views(params, vv, params.config)
         results[name] = {
             "up": up,
             "sigma": sigma,
             "val_joint_recall": recall,
             "val_candidates_per_part": per_part,
-            "val_candidate_ceiling": table1.pck_row(ceiling),
-            "val_pck_3dps": table1.pck_row(evaluate.pck2d(val_ds, res, thresh=thresh)),
+            "val_candidate_ceiling": ceiling,
+            "val_pck_3dps": pck_row(evaluate.pck2d(val_ds, res, thresh=thresh)),
             "operating_point": {"threshold": op["threshold"], "max_per_image": op["max_per_image"]},
             "seconds": time.time() - t0,
         }
