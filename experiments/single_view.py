@@ -232,15 +232,17 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     fit_s = time.time() - t0
     val_results, _ = adapt.run_views(params, views.val, params.config)
     val_pck = pck_row(evaluate.pck2d(views.val_ds, val_results, thresh=pck_thresh))
-    t0 = time.time()
-    results, skels = adapt.run_views(params, views.test, params.config)
-    report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh, return_rows=True)
-    row = pck_row(report)
     all_cfg = params.config
     if mode != "argmax":
         all_cfg = dataclasses.replace(
             params.config, threshold=adapt.ALL_SKELETONS, max_people=base.max_people
         )
+    val_all, _ = adapt.run_views(params, views.val, all_cfg)
+    val_pck_all = pck_row(evaluate.pck2d(views.val_ds, val_all, thresh=pck_thresh))
+    t0 = time.time()
+    results, skels = adapt.run_views(params, views.test, params.config)
+    report = evaluate.pck2d(views.test_ds, results, thresh=pck_thresh, return_rows=True)
+    row = pck_row(report)
     all_results, _ = adapt.run_views(params, views.test, all_cfg)
     all_report = evaluate.pck2d(views.test_ds, all_results, thresh=pck_thresh)
     pr = evaluate.detect2d(views.test_ds, all_results, pck_thresh)
@@ -251,6 +253,9 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
         "test_seconds": time.time() - t0,
         "operating_point": op,
         "val_pck": val_pck,
+        # every decoded skeleton kept (no threshold, max_people slots): what the F1
+        # operating point costs in PCK
+        "val_pck_all_decoded": val_pck_all,
         "detections": len(results),
         "persons": report["num_persons"],
         "test_images": len({v.image_id for v in views.test}),
