@@ -113,9 +113,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         )
     )
     # Every setting is scored at its operating point: the root threshold and skeleton
-    # limit with the best F1 of 2D person detection on the validation views
-    # (mvpose_jax.evaluate.best_operating_point), saved with the shipped parameters.
-    c.operating_point = ml_collections.ConfigDict(dict(limits=(1, 2, 3, 4, 5, 6, 7, 8)))
+    # limit with the best mean PCK on the validation views (criterion "pck",
+    # mvpose_jax.evaluate.best_pck_operating_point; "f1": the best F1 of 2D person
+    # detection, evaluate.best_operating_point), saved with the shipped parameters. PCK is
+    # what Table 1 measures: with the shipped RGB-D 3DPS the F1 point (threshold -8.05, 6
+    # per view) scored val PCK 68.2 and every decoded skeleton 70.5.
+    c.operating_point = ml_collections.ConfigDict(
+        dict(limits=(1, 2, 3, 4, 5, 6, 7, 8), criterion="pck")
+    )
     c.eval = ml_collections.ConfigDict(
         dict(
             pck_thresh=0.2,

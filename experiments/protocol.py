@@ -245,6 +245,7 @@ def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> 
     op_kw = dict(
         limits=tuple(config.pictorial.operating_point.limits),
         pck_thresh=float(config.eval.pck_thresh),
+        criterion=str(config.pictorial.operating_point.get("criterion", "f1")),
     )
     learned, hist, op = adapt.learn_pictorial(
         fit_views,

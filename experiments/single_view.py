@@ -201,14 +201,16 @@ class ModalityViews:
 
 
 def choose_operating_point(params, views: ModalityViews, config):
-    """Parameters whose threshold and skeleton limit are the validation rigs' best F1
-    (:func:`mvpose_jax.pipeline.adapt.choose_operating_point`), and that choice."""
+    """Parameters whose threshold and skeleton limit are the validation rigs' best by
+    ``config.operating_point.criterion`` (:func:`mvpose_jax.pipeline.adapt.choose_operating_point`),
+    and that choice."""
     return adapt.choose_operating_point(
         params,
         views.val,
         views.val_ds,
         limits=tuple(config.operating_point.limits),
         pck_thresh=float(config.eval.pck_thresh),
+        criterion=str(config.operating_point.get("criterion", "f1")),
     )
 
 

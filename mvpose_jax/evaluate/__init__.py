@@ -41,6 +41,7 @@ from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, f
 from mvpose_jax.evaluate.pck import (
     PCK_COLUMNS,
     best_operating_point,
+    best_pck_operating_point,
     box_coverage,
     detect2d,
     format_pck,
@@ -72,6 +73,7 @@ __all__ = [
     "average_precision",
     "best_candidate_detections",
     "best_operating_point",
+    "best_pck_operating_point",
     "box_coverage",
     "coco17_to_mvor10_eval",
     "detect2d",

@@ -350,6 +350,60 @@ def best_operating_point(
     return best
 
 
+def best_pck_operating_point(
+    gt,
+    detections: list[dict],
+    *,
+    limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
+    thresh: float = 0.2,
+    num_thresholds: int = 40,
+) -> dict:
+    """The score threshold and per-image detection limit with the highest mean PCK
+    (:func:`pck2d`, the measure Table 1 reports).
+
+    For every limit L the ``L`` best-scoring detections of each image are kept; thresholds
+    are tried half-way between consecutive distinct scores at ``num_thresholds`` evenly
+    spaced ranks of the kept scores, and below every score (all kept). The best (threshold,
+    L) wins; ties: the higher threshold, then the smaller L. ``score > threshold``
+    reproduces the choice.
+
+    Returns:
+      dict with ``threshold``, ``max_per_image``, ``pck`` (mean, %), ``criterion`` and
+      ``per_limit`` (the best mean PCK of each limit).
+    """
+    if not detections:
+        raise ValueError("best_pck_operating_point: no detections")
+    by_image: dict[int, list[dict]] = {}
+    for e in detections:
+        by_image.setdefault(int(e["image_id"]), []).append(e)
+    best, per_limit = None, {}
+    for limit in sorted({int(x) for x in limits}):
+        if limit < 1:
+            raise ValueError(f"best_pck_operating_point: limits must be >= 1, got {limit}")
+        kept = [
+            e
+            for dets in by_image.values()
+            for e in sorted(dets, key=lambda d: -float(d["score"]))[:limit]
+        ]
+        sc = np.unique([float(e["score"]) for e in kept])  # ascending, distinct
+        ranks = np.unique(np.linspace(0, len(sc) - 1, num_thresholds).round().astype(int))
+        # descending thresholds: the first of equal PCK (the highest) is kept
+        cuts = [(sc[i - 1] + sc[i]) / 2 for i in ranks[::-1] if i > 0] + [sc[0] - 1.0]
+        top = None
+        for t in cuts:
+            pck = float(
+                pck2d(gt, [e for e in kept if float(e["score"]) > t], thresh=thresh)["mean"]
+            )
+            if top is None or pck > top[0] + 1e-9:
+                top = (pck, float(t))
+        per_limit[limit] = top[0]
+        if best is None or top[0] > best["pck"] + 1e-9:
+            best = {"threshold": top[1], "max_per_image": limit, "pck": top[0]}
+    best["criterion"] = f"max mean PCK@{thresh} (MVOR protocol) of the kept detections"
+    best["per_limit"] = per_limit
+    return best
+
+
 def format_pck(result: dict) -> str:
     """MVOR's two-line PCK print: ``[Head Shou  Hip Elbo Wris] [ mean ]``."""
     vals = " ".join(f"{result[c]:4.1f}" for c in PCK_COLUMNS)

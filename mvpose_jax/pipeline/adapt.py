@@ -43,6 +43,8 @@ __all__ = [
 
 #: a threshold below every root score: every decoded skeleton is kept.
 ALL_SKELETONS = -1e9
+#: what :func:`choose_operating_point` maximises on the validation views.
+OP_CRITERIA = ("f1", "pck")
 
 
 @dataclasses.dataclass
@@ -161,18 +163,28 @@ def choose_operating_point(
     *,
     limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
     pck_thresh: float = 0.2,
+    criterion: str = "f1",
 ):
-    """Parameters whose threshold and skeleton limit are the validation views' best F1
-    (:func:`mvpose_jax.evaluate.best_operating_point`), and that choice.
+    """Parameters whose threshold and skeleton limit are the validation views' best, and
+    that choice: ``criterion`` "f1", the best F1 of 2D person detection
+    (:func:`mvpose_jax.evaluate.best_operating_point`), or "pck", the best mean PCK
+    (:func:`mvpose_jax.evaluate.best_pck_operating_point`).
 
     The argmax baseline keeps its one skeleton per view.
     """
+    if criterion not in OP_CRITERIA:
+        raise ValueError(
+            f"choose_operating_point: criterion must be one of {OP_CRITERIA}, got {criterion!r}"
+        )
     if params.config.mode == "argmax":
         return params, {"threshold": None, "max_per_image": 1, "criterion": "one per view"}
     limits = tuple(int(x) for x in limits)
     cfg = dataclasses.replace(params.config, threshold=ALL_SKELETONS, max_people=max(limits))
     results, _ = run_views(params, val_views, cfg)
-    op = evaluate.best_operating_point(val_ds, results, limits=limits, thresh=float(pck_thresh))
+    choose = (
+        evaluate.best_pck_operating_point if criterion == "pck" else evaluate.best_operating_point
+    )
+    op = choose(val_ds, results, limits=limits, thresh=float(pck_thresh))
     chosen = dataclasses.replace(
         params.config, threshold=op["threshold"], max_people=op["max_per_image"]
     )
@@ -232,6 +244,7 @@ def learn_pictorial(
     init: PSParams | None = None,
     limits: Sequence[int] = (1, 2, 3, 4, 5, 6, 7, 8),
     pck_thresh: float = 0.2,
+    criterion: str = "f1",
     verbose: bool = False,
 ):
     """Fits pictorial parameters on training views (:func:`fit_views`), then their operating
@@ -244,6 +257,6 @@ def learn_pictorial(
         raise ValueError("learn_pictorial: no validation views")
     params, hist = fit_views(train_views, config, train, init=init, verbose=verbose)
     params, op = choose_operating_point(
-        params, val_views, val_ds, limits=limits, pck_thresh=pck_thresh
+        params, val_views, val_ds, limits=limits, pck_thresh=pck_thresh, criterion=criterion
     )
     return params, hist, op

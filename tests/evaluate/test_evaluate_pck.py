@@ -375,6 +375,38 @@ def test_best_operating_point():
         best_operating_point(gt, [])
 
 
+def test_best_pck_operating_point_keeps_what_pck_rewards():
+    from mvpose_jax.evaluate import best_operating_point, best_pck_operating_point
+
+    a, b = person(np.random.default_rng(1)), person(np.random.default_rng(2), lo=400, hi=500)
+    gt = gt_json([[a, b], [a]])
+    wrong = a.copy()
+    wrong[:, :2] += 300  # covers nobody: it costs F1, never PCK
+    dets = [det(0, a, 5.0), det(0, b, 3.0), det(1, wrong, 4.0), det(1, a, 1.0), det(1, wrong, 0.5)]
+    op = best_pck_operating_point(gt, dets, limits=(1, 2, 3))
+    # image 1's person needs its own skeleton, ranked below the wrong one: limit >= 2 and a
+    # threshold below 1.0; then every person is right
+    assert op["max_per_image"] == 2 and op["threshold"] < 1.0
+    assert op["pck"] == pytest.approx(100.0)
+    assert op["per_limit"][1] < 100.0 and op["per_limit"][3] == pytest.approx(100.0)
+    images = {d["image_id"] for d in dets}
+    ranked = [
+        sorted((d for d in dets if d["image_id"] == i), key=lambda d: -d["score"]) for i in images
+    ]
+    kept = [e for r in ranked for e in r[:2] if e["score"] > op["threshold"]]
+    assert pck2d(gt, kept)["mean"] == pytest.approx(op["pck"])
+    assert best_operating_point(gt, dets, limits=(1, 2, 3))["threshold"] < 1.0
+    with pytest.raises(ValueError, match="no detections"):
+        best_pck_operating_point(gt, [])
+
+
+def test_choose_operating_point_refuses_an_unknown_criterion():
+    from mvpose_jax.pipeline import adapt
+
+    with pytest.raises(ValueError, match="criterion must be one of"):
+        adapt.choose_operating_point(None, [], None, criterion="recall")
+
+
 def test_truth_detections_score_the_annotated_share_when_people_are_apart():
     a = person(np.random.default_rng(1), 100, 200, missing=(3, 7))
     b = person(np.random.default_rng(2), 400, 500)
