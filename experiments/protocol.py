@@ -282,7 +282,11 @@ def learn_pictorial(config, ds, fold: Fold, detector_dir, out: pathlib.Path) -> 
             "train_views": len(fit_views),
             "num_positives": hist.get("num_positives"),
             "final_loss": hist["loss"][-1],
-            "learned_operating_point": {k: op[k] for k in ("threshold", "max_per_image", "f1")},
+            "learned_operating_point": {
+                k: op[k]
+                for k in ("threshold", "max_per_image", "f1", "pck", "criterion")
+                if k in op
+            },
         },
     )
     print(
