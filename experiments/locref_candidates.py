@@ -125,7 +125,12 @@ def run(config, workdir) -> dict:
         ceiling = candidate_ceiling(vv, val_ds, cfg, thresh, int(config.eval.seed))
         params, _ = adapt.fit_views(fv, cfg, config.train.to_dict())
         params, op = adapt.choose_operating_point(
-            params, vv, val_ds, limits=tuple(config.operating_point.limits), pck_thresh=thresh
+            params,
+            vv,
+            val_ds,
+            limits=tuple(config.operating_point.limits),
+            pck_thresh=thresh,
+            criterion=str(config.operating_point.get("criterion", "f1")),
         )
         res, _ = adapt.run_views(params, vv, params.config)
         results[name] = {

@@ -294,6 +294,20 @@ def detect2d(
     }
 
 
+def _kept_per_limit(detections: list[dict], limits: Sequence[int], where: str):
+    """(L, the ``L`` best-scoring detections of every image) for each limit, ascending."""
+    if not detections:
+        raise ValueError(f"{where}: no detections")
+    by_image: dict[int, list[dict]] = {}
+    for e in detections:
+        by_image.setdefault(int(e["image_id"]), []).append(e)
+    ranked = [sorted(dets, key=lambda d: -float(d["score"])) for dets in by_image.values()]
+    for limit in sorted({int(x) for x in limits}):
+        if limit < 1:
+            raise ValueError(f"{where}: limits must be >= 1, got {limit}")
+        yield limit, [e for dets in ranked for e in dets[:limit]]
+
+
 def best_operating_point(
     gt,
     detections: list[dict],
@@ -315,20 +329,8 @@ def best_operating_point(
       dict with ``threshold``, ``max_per_image``, ``f1``, ``precision``, ``recall``,
       ``criterion`` and ``per_limit`` (the best F1 of each limit).
     """
-    if not detections:
-        raise ValueError("best_operating_point: no detections")
-    by_image: dict[int, list[dict]] = {}
-    for e in detections:
-        by_image.setdefault(int(e["image_id"]), []).append(e)
     best, per_limit = None, {}
-    for limit in sorted({int(x) for x in limits}):
-        if limit < 1:
-            raise ValueError(f"best_operating_point: limits must be >= 1, got {limit}")
-        kept = [
-            e
-            for dets in by_image.values()
-            for e in sorted(dets, key=lambda d: -float(d["score"]))[:limit]
-        ]
+    for limit, kept in _kept_per_limit(detections, limits, "best_operating_point"):
         r = detect2d(gt, kept, thresh, overlap=overlap, min_correct=min_correct)
         i = int(np.argmax(r["f1"]))
         per_limit[limit] = float(r["f1"][i])
@@ -371,20 +373,8 @@ def best_pck_operating_point(
       dict with ``threshold``, ``max_per_image``, ``pck`` (mean, %), ``criterion`` and
       ``per_limit`` (the best mean PCK of each limit).
     """
-    if not detections:
-        raise ValueError("best_pck_operating_point: no detections")
-    by_image: dict[int, list[dict]] = {}
-    for e in detections:
-        by_image.setdefault(int(e["image_id"]), []).append(e)
     best, per_limit = None, {}
-    for limit in sorted({int(x) for x in limits}):
-        if limit < 1:
-            raise ValueError(f"best_pck_operating_point: limits must be >= 1, got {limit}")
-        kept = [
-            e
-            for dets in by_image.values()
-            for e in sorted(dets, key=lambda d: -float(d["score"]))[:limit]
-        ]
+    for limit, kept in _kept_per_limit(detections, limits, "best_pck_operating_point"):
         sc = np.unique([float(e["score"]) for e in kept])  # ascending, distinct
         ranks = np.unique(np.linspace(0, len(sc) - 1, num_thresholds).round().astype(int))
         # descending thresholds: the first of equal PCK (the highest) is kept
