@@ -13,7 +13,6 @@ import dataclasses
 import pathlib
 import time
 
-import jax
 import numpy as np
 
 from experiments import cli
@@ -23,7 +22,6 @@ from mvpose_jax.data import mvor
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.detector import votes
 from mvpose_jax.files import write_json
-from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.config import PSConfig
 from mvpose_jax.pipeline import adapt
 from mvpose_jax.skeleton import JOINT_NAMES, NUM_JOINTS
@@ -55,16 +53,11 @@ def finer_views(views, offsets, up: int, sigma: float) -> list[adapt.ViewData]:
     return out
 
 
-def joint_recall(views, cfg: PSConfig, thresh: float) -> tuple[dict, float]:
+def joint_recall(views, candidates, thresh: float) -> tuple[dict, float]:
     """({part: share of annotated joints with a valid candidate within the PCK radius}, valid
-    candidates per part and view)."""
-    find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
+    candidates per part and view) of the views' candidates (:func:`adapt.view_candidates`)."""
     hits, counts, n_cand = np.zeros(NUM_JOINTS), np.zeros(NUM_JOINTS), 0
-    for v in views:
-        cand = jax.device_get(
-            find(np.asarray(v.train.scores), np.asarray(v.train.depth), v.train.camera)
-        )
-        uv, ok = np.asarray(cand.uv), np.asarray(cand.valid)
+    for v, (uv, ok) in zip(views, candidates, strict=True):
         n_cand += int(ok.sum())
         for kp in v.train.keypoints:
             ann = ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
@@ -78,19 +71,6 @@ def joint_recall(views, cfg: PSConfig, thresh: float) -> tuple[dict, float]:
     recall = {name: 100.0 * h / max(c, 1) for name, h, c in zip(JOINT_NAMES, hits, counts)}
     recall["all"] = 100.0 * hits.sum() / max(counts.sum(), 1)
     return recall, n_cand / max(len(views), 1) / NUM_JOINTS
-
-
-def candidate_ceiling(views, dataset, cfg: PSConfig, thresh: float, seed: int) -> dict:
-    """Table-1 row of the best skeletons of ``cfg``'s candidates on the views
-    (:func:`mvpose_jax.evaluate.best_candidate_detections`)."""
-    find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
-    items = []
-    for v in views:
-        t = v.train
-        cand = jax.device_get(find(np.asarray(t.scores), np.asarray(t.depth), t.camera))
-        items.append((v.image_id, t.keypoints, np.asarray(cand.uv), np.asarray(cand.valid)))
-    best = evaluate.best_candidate_detections(items, thresh, seed)
-    return pck_row(evaluate.pck2d(dataset, best, thresh=thresh))
 
 
 def run(config, workdir) -> dict:
@@ -121,8 +101,10 @@ def run(config, workdir) -> dict:
             finer_views(fit_views, fit_off, up, sigma),
             finer_views(val_views, val_off, up, sigma),
         )
-        recall, per_part = joint_recall(vv, cfg, thresh)
-        ceiling = candidate_ceiling(vv, val_ds, cfg, thresh, int(config.eval.seed))
+        cands = adapt.view_candidates(vv, cfg)
+        recall, per_part = joint_recall(vv, cands, thresh)
+        seed = int(config.eval.seed)
+        ceiling = pck_row(adapt.candidate_ceiling(vv, val_ds, cands, thresh=thresh, seed=seed))
         params, _ = adapt.fit_views(fv, cfg, config.train.to_dict())
         params, op = adapt.choose_operating_point(
             params,

@@ -23,7 +23,6 @@ import os
 import pathlib
 import time
 
-import jax
 import numpy as np
 
 from experiments import cli
@@ -43,7 +42,6 @@ from mvpose_jax import detector, evaluate
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
 from mvpose_jax.files import write_json
-from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.config import DECODINGS, PSConfig
 from mvpose_jax.pictorial.model import argmax_params, save_params
 from mvpose_jax.pipeline import adapt
@@ -307,15 +305,14 @@ def candidate_ceiling(
     """{name: pck2d report (with rows)} of the best skeletons of ``cfg``'s candidates on the
     test views' score maps (:func:`mvpose_jax.evaluate.best_candidate_detections`; ``name``:
     the detector's modality)."""
-    thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
-    find = jax.jit(lambda s, d, c: extract_candidates(s, d, c, cfg))
-    items = []
-    for v in test_views:
-        scores = np.asarray(v.train.scores, np.float32)
-        cand = jax.device_get(find(scores, np.asarray(v.train.depth), v.train.camera))
-        items.append((v.image_id, v.train.keypoints, np.asarray(cand.uv), np.asarray(cand.valid)))
-    best = evaluate.best_candidate_detections(items, thresh, seed)
-    report = evaluate.pck2d(test_ds, best, thresh=thresh, return_rows=True)
+    report = adapt.candidate_ceiling(
+        test_views,
+        test_ds,
+        adapt.view_candidates(test_views, cfg),
+        thresh=float(config.eval.pck_thresh),
+        seed=int(config.eval.seed),
+        return_rows=True,
+    )
     return {f"Ceiling: K={cfg.num_candidates} candidates, {name}": report}
 
 

@@ -373,8 +373,11 @@ def best_pck_operating_point(
       dict with ``threshold``, ``max_per_image``, ``pck`` (mean, %), ``criterion`` and
       ``per_limit`` (the best mean PCK of each limit).
     """
-    best, per_limit = None, {}
+    best, per_limit, last = None, {}, (-1, None)
     for limit, kept in _kept_per_limit(detections, limits, "best_pck_operating_point"):
+        if len(kept) == last[0]:  # no image has more detections: the same sweep again
+            per_limit[limit] = last[1]
+            continue
         sc = np.unique([float(e["score"]) for e in kept])  # ascending, distinct
         ranks = np.unique(np.linspace(0, len(sc) - 1, num_thresholds).round().astype(int))
         # descending thresholds: the first of equal PCK (the highest) is kept
@@ -387,6 +390,7 @@ def best_pck_operating_point(
             if top is None or pck > top[0] + 1e-9:
                 top = (pck, float(t))
         per_limit[limit] = top[0]
+        last = (len(kept), top[0])
         if best is None or top[0] > best["pck"] + 1e-9:
             best = {"threshold": top[1], "max_per_image": limit, "pck": top[0]}
     best["criterion"] = f"max mean PCK@{thresh} (MVOR protocol) of the kept detections"

@@ -8,7 +8,9 @@ The pieces the paper's protocol runs on each training split, shared by Table 1
 * :func:`run_views` — every view's skeletons under some pictorial parameters (batched,
   one compiled shape), as COCO-style results.
 * :func:`choose_operating_point` — the score threshold and skeleton limit with the best
-  F1 on validation views.
+  F1 or PCK on validation views.
+* :func:`view_candidates`, :func:`candidate_ceiling` — every view's candidates under a
+  pictorial config, and the PCK of the best skeletons they allow.
 * :func:`fit_views` — the structured SVM fit (:func:`mvpose_jax.pictorial.learning.fit`)
   with a config block's settings, from given parameters or the neutral start;
   :func:`learn_pictorial` — that fit, then the operating point.
@@ -23,6 +25,7 @@ import jax
 import numpy as np
 
 from mvpose_jax import detector, evaluate
+from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
 from mvpose_jax.pictorial.learning import TrainView, fit, views_have_limb_fields
 from mvpose_jax.pictorial.model import PSParams
@@ -31,6 +34,7 @@ from mvpose_jax.skeleton import NUM_JOINTS
 __all__ = [
     "ALL_SKELETONS",
     "ViewData",
+    "candidate_ceiling",
     "choose_operating_point",
     "collect_views",
     "fit_views",
@@ -38,6 +42,7 @@ __all__ = [
     "keypoints_of",
     "learn_pictorial",
     "run_views",
+    "view_candidates",
     "without_limb_fields",
 ]
 
@@ -154,6 +159,43 @@ def run_views(params: PSParams, views: Sequence[ViewData], config=None, *, batch
             skeletons.append(one)
             results += to_coco_results(one, v.image_id)
     return results, skeletons
+
+
+_candidates_jit = jax.jit(extract_candidates, static_argnames=("config",))
+
+
+def view_candidates(views: Sequence[ViewData], config) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every view's candidates under a :class:`~mvpose_jax.pictorial.PSConfig`
+    (:func:`~mvpose_jax.pictorial.candidates.extract_candidates`) as host arrays (pixels
+    (J, K, 2), validity (J, K)); one compiled program per config and map size."""
+    out = []
+    for v in views:
+        t = v.train
+        cand = jax.device_get(
+            _candidates_jit(np.asarray(t.scores), np.asarray(t.depth), t.camera, config=config)
+        )
+        out.append((np.asarray(cand.uv), np.asarray(cand.valid)))
+    return out
+
+
+def candidate_ceiling(
+    views: Sequence[ViewData],
+    dataset,
+    candidates: Sequence[tuple[np.ndarray, np.ndarray]],
+    *,
+    thresh: float = 0.2,
+    seed: int = 0,
+    return_rows: bool = False,
+) -> dict:
+    """The :func:`mvpose_jax.evaluate.pck2d` report of the best skeletons that the views'
+    ``candidates`` (:func:`view_candidates`) allow
+    (:func:`mvpose_jax.evaluate.best_candidate_detections`, in a ``seed``-ed score order)."""
+    items = [
+        (v.image_id, v.train.keypoints, uv, ok)
+        for v, (uv, ok) in zip(views, candidates, strict=True)
+    ]
+    best = evaluate.best_candidate_detections(items, thresh, seed)
+    return evaluate.pck2d(dataset, best, thresh=thresh, return_rows=return_rows)
 
 
 def choose_operating_point(
