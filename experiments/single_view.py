@@ -290,13 +290,14 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     return row, record, samples, extras, report
 
 
-def truth_ceiling(test_views: list[adapt.ViewData], test_ds, config) -> dict:
-    """{name: pck2d report (with rows)} of the test truth's own skeletons as detections
-    (:func:`mvpose_jax.evaluate.truth_detections`)."""
+def truth_ceiling(test_views: list[adapt.ViewData], test_ds, config) -> tuple[dict, dict]:
+    """({name: pck2d report (with rows)}, its :func:`mvpose_jax.evaluate.pck_failures`) of
+    the test truth's own skeletons as detections
+    (:func:`mvpose_jax.evaluate.truth_detections`): where the matching alone loses points."""
     thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
     truth = evaluate.truth_detections([(v.image_id, v.train.keypoints) for v in test_views], seed)
     report = evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True)
-    return {"Ceiling: truth skeletons": report}
+    return {"Ceiling: truth skeletons": report}, evaluate.pck_failures(test_ds, truth, thresh)
 
 
 def candidate_ceiling(
@@ -378,7 +379,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     settings = list(config.settings)
     base = PSConfig.from_mapping(config.pictorial)
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
-    sample_ids, ceilings, sweeps = None, {}, {}
+    sample_ids, ceilings, sweeps, truth_failures = None, {}, {}, None
     for modality in sorted({parse_setting(s)[1] for s in settings}):
         views, scale = _modality_views(
             modality, config, (train_ds, val_ds, test_ds), extra, sample_ids, ann
@@ -387,7 +388,8 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         scaled = dataclasses.replace(base, input_scale=scale)
         if any(s.startswith(f"3dps:{modality}") for s in settings):
             if not ceilings:  # the truth's ceiling: the same for every detector
-                ceilings.update(truth_ceiling(views.test, test_ds, config))
+                truth_reports, truth_failures = truth_ceiling(views.test, test_ds, config)
+                ceilings.update(truth_reports)
             ceilings.update(candidate_ceiling(views.test, test_ds, scaled, modality, config))
             sweeps[modality] = candidate_sweep(views.val, val_ds, scaled, modality, config)
         for setting in [s for s in settings if parse_setting(s)[1] == modality]:
@@ -408,14 +410,18 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
     )
     write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title)
     diffs, ceiling_rows, ceiling_intervals = _report_sections(
-        workdir, config, order, fits, reports, ceilings
+        workdir, config, order, fits, reports, ceilings, truth_failures
     )
     _draw_worst_views(workdir, order[0], fits, figure_samples)
     metrics = {
         "table1": rows,
         "intervals": {n: fits[n]["pck_interval"] for n in order},
         "differences": diffs,
-        "ceilings": {"table": ceiling_rows, "intervals": ceiling_intervals},
+        "ceilings": {
+            "table": ceiling_rows,
+            "intervals": ceiling_intervals,
+            "truth_failures": truth_failures,
+        },
         "candidate_sweep_val": sweeps,
         "extra": extra_rows,
         "settings": fits,
@@ -474,9 +480,10 @@ def _modality_views(modality, config, datasets, extra, sample_ids, ann):
     return views, scale
 
 
-def _report_sections(workdir, config, order, fits, reports, ceilings):
+def _report_sections(workdir, config, order, fits, reports, ceilings, truth_failures=None):
     """Prints and appends to ``table.txt`` the intervals, the paired differences, the first
-    setting's failures and the ceilings; returns (differences, ceiling rows, their
+    setting's failures, the ceilings and the truth's failures (what the matching alone
+    loses); returns (differences, ceiling rows, their
     intervals)."""
     boot = dict(n_boot=int(config.eval.n_boot), seed=int(config.eval.seed))
     intervals = format_intervals(
@@ -504,6 +511,12 @@ def _report_sections(workdir, config, order, fits, reports, ceilings):
             + "\n\n"
             + format_intervals(
                 ceiling_intervals, list(ceilings), "95 % bootstrap intervals over views"
+            )
+        )
+    if truth_failures is not None:
+        sections.append(
+            evaluate.format_failures(
+                truth_failures, "Where the truth's own skeletons lose their points (matching)"
             )
         )
     text = "\n\n".join(sections)

@@ -17,10 +17,14 @@ from mvpose_jax.evaluate.pck import (
 from mvpose_jax.evaluate.results import as_dataset, as_list
 from mvpose_jax.skeleton import FLIP_PERM, JOINT_NAMES, NUM_JOINTS
 
-__all__ = ["JOINT_KINDS", "OUTCOMES", "format_failures", "pck_failures"]
+__all__ = ["JOINT_KINDS", "NEIGHBOUR_CAUSES", "OUTCOMES", "format_failures", "pck_failures"]
 
 #: what happens to an annotated person under MVOR's matching.
 OUTCOMES = ("unmatched", "neighbour's skeleton", "own skeleton")
+#: why a person was given a neighbour's skeleton: one of the detections is the person's own
+#: (it fits this person best) but a neighbour's, scored higher, covers the person's box too
+#: (the matching's choice), or none of the detections is the person's (the decoder's).
+NEIGHBOUR_CAUSES = ("own skeleton outscored", "no own skeleton")
 #: what a joint of a person matched to its own skeleton is.
 JOINT_KINDS = ("correct", "other side", "on a neighbour", "elsewhere", "unannotated")
 
@@ -51,12 +55,27 @@ def _joint_kind(j: int, pred: np.ndarray, kp: np.ndarray, others: list, radius: 
     return 3
 
 
+def _has_own(cand: list, kps: list, i: int, thresh: float) -> bool:
+    """Whether some detection has a correct joint on person ``i`` and fits it best."""
+    for pred, *_ in cand:
+        fits = [pck_per_joint(pred, q, thresh).sum() for q in kps]
+        if fits[i] > 0 and fits[i] >= max(fits):
+            return True
+    return False
+
+
 def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
     """Breaks MVOR's 2D PCK (:func:`~mvpose_jax.evaluate.pck.pck2d`, same matching) down.
 
     Each annotated person is *unmatched* (no detection's box covers more than ``overlap``
     of its box), given a *neighbour's skeleton* (its matched detection has more
     PCK-correct joints on another annotated person of the image) or its *own skeleton*.
+    A person given a neighbour's skeleton is split by cause (:data:`NEIGHBOUR_CAUSES`): the
+    *own skeleton outscored* when some detection of the image has at least one correct
+    joint on the person and fits it best, so MVOR's many-to-one matching (the
+    highest-scoring detection covering the box) chose the neighbour's; *no own skeleton*
+    otherwise, a decoding failure. Even the truth's own skeletons, in any score order where
+    a larger person's skeleton outscores a smaller one behind it, give the first.
     Each joint of the last kind is *correct*, on the person's *other side* (within the PCK
     radius of the opposite left/right joint), *on a neighbour* (within the radius of any
     joint of another annotated person), *elsewhere*, or *unannotated*. The side-agnostic
@@ -65,6 +84,8 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
 
     Returns:
       dict with ``persons``, ``outcomes`` (share of persons per :data:`OUTCOMES`),
+      ``neighbour_causes`` (share of all persons per :data:`NEIGHBOUR_CAUSES`; the two sum
+      to the neighbour's-skeleton outcome),
       ``joints`` (joint name → share per :data:`JOINT_KINDS`, over own-skeleton persons),
       ``own_correct`` (share of correct joints of own-skeleton persons), ``pck`` and
       ``pck_side_agnostic`` (MVOR's five columns and ``mean``, percent).
@@ -73,6 +94,7 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
     dets, source = as_list(detections, "detections")
     per_image = _detections_per_image(ds, dets, source)
     outcome = np.zeros(len(OUTCOMES))
+    causes = np.zeros(len(NEIGHBOUR_CAUSES))
     kinds = np.zeros((NUM_JOINTS, len(JOINT_KINDS)))
     rows, rows_any = [], []
     for iid in ds.images:
@@ -92,8 +114,9 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
             mirrored = pck_per_joint(pred[FLIP_PERM], kps[i], thresh)
             rows.append(correct)
             rows_any.append(mirrored if mirrored.sum() > correct.sum() else correct)
-            if int(np.argmax(fits)) != i:
+            if max(fits) > fits[i]:
                 outcome[1] += 1
+                causes[0 if _has_own(cand, kps, i, thresh) else 1] += 1
                 continue
             outcome[2] += 1
             others = kps[:i] + kps[i + 1 :]
@@ -111,6 +134,7 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
     return {
         "persons": len(rows),
         "outcomes": dict(zip(OUTCOMES, (outcome / len(rows)).tolist())),
+        "neighbour_causes": dict(zip(NEIGHBOUR_CAUSES, (causes / len(rows)).tolist())),
         "joints": {
             name: dict(zip(JOINT_KINDS, (kinds[j] / max(own[j, 0], 1)).tolist()))
             for j, name in enumerate(JOINT_NAMES)
@@ -129,6 +153,8 @@ def format_failures(f: dict, title: str) -> str:
         f"  {f['persons']} annotated persons: "
         + ", ".join(f"{k} {100 * v:.1f} %" for k, v in o.items())
         + f"; {100 * f['own_correct']:.1f} % of the own-skeleton joints correct",
+        "  neighbour's skeleton by cause: "
+        + ", ".join(f"{k} {100 * v:.1f} %" for k, v in f["neighbour_causes"].items()),
         f"  PCK mean {f['pck']['mean']:.1f}; side-agnostic (a skeleton read mirrored where "
         f"that is better) {f['pck_side_agnostic']['mean']:.1f}",
         f"  {'joint (own skeletons, %)':26s}" + "".join(f"{k:>16s}" for k in JOINT_KINDS),

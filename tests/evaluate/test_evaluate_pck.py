@@ -500,3 +500,20 @@ def test_pck_failures_side_agnostic_reads_a_mirrored_skeleton_as_correct():
     f = pck_failures(gt, [det(0, a[FLIP_PERM])])
     assert f["pck_side_agnostic"]["mean"] == pytest.approx(100.0)
     assert f["pck"]["mean"] < 100.0
+
+
+def test_pck_failures_splits_a_neighbours_skeleton_by_cause():
+    """A small person inside a larger one's box is given the larger one's skeleton (the
+    higher score wins MVOR's matching): "own skeleton outscored" when its own skeleton is
+    among the detections, "no own skeleton" when it is not."""
+    a = person(np.random.default_rng(1), 100, 200)
+    c = person(np.random.default_rng(3), 150, 180)  # inside a's box
+    gt = gt_json([[a, c]])
+    outscored = pck_failures(gt, [det(0, a, 2.0), det(0, c, 1.0)])
+    missing = pck_failures(gt, [det(0, a, 2.0)])
+    for f in (outscored, missing):
+        assert f["outcomes"]["neighbour's skeleton"] == pytest.approx(0.5)
+        assert sum(f["neighbour_causes"].values()) == pytest.approx(0.5)
+    assert outscored["neighbour_causes"]["own skeleton outscored"] == pytest.approx(0.5)
+    assert missing["neighbour_causes"]["no own skeleton"] == pytest.approx(0.5)
+    assert "own skeleton outscored 50.0 %" in format_failures(outscored, "t")

@@ -80,6 +80,9 @@ def test_table1_smoke_end_to_end(tmp_path):
     assert 0.0 <= sweep["K=12, min_score=0.05"]["Avg"] <= 100.0
     ceilings = metrics["ceilings"]["table"]
     assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
+    truth_fail = metrics["ceilings"]["truth_failures"]
+    assert truth_fail["neighbour_causes"]["no own skeleton"] == 0.0  # the truth is its own
+    assert "truth's own skeletons lose" in (tmp_path / "work" / "table.txt").read_text()
     for row in metrics["table1"].values():
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
     saved = json.loads((tmp_path / "work" / "metrics.json").read_text())
