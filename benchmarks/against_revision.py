@@ -4,9 +4,10 @@
 
 The revision is checked out into a temporary git worktree (its own code and its own
 shipped models), and each checkout's end-to-end pipeline (``bench_pipeline``'s six
-640 x 480 frames of 3 views, prior fitted on them, the first pass untimed) is timed in a
-fresh process, the two alternated over ``rounds`` (the order swapped every round), so that
-the machine's drift falls on both alike. Writes ``against_<rev>.json`` (seconds per frame
+640 x 480 frames of 3 views, prior fitted on them, a first pass without and one with the
+prior untimed, so that no timed pass compiles) is timed in a fresh process, the two
+alternated over ``rounds`` (the order swapped every round), so that the machine's drift
+falls on both alike. Writes ``against_<rev>.json`` (seconds per frame
 of every run, per stage, the medians and their ratio, the CPU) into ``--out``. The earlier
 revision must have ``benchmarks/bench_pipeline.py`` with ``_render``, ``_models``,
 ``_views_of`` and ``_timed``, as this one does.
@@ -48,6 +49,7 @@ try:
     pl.set_forest(forest)
 except ValueError as exc:
     note += f"; prior not run: {exc}"
+pl.run(e2e, prior=pl.forest is not None)  # untimed: the skeletons the prior keeps compile too
 runs = []
 for _ in range(int(sys.argv[1])):
     wall, stages, nsk = B._timed(pl, e2e, prior=pl.forest is not None)

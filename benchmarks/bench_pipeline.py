@@ -141,6 +141,8 @@ def main(out_dir: pathlib.Path) -> dict:
     use_prior = pl.forest is not None
 
     print(f"[bench_pipeline] prior {prior_note}", flush=True)
+    # untimed: the refinement compiles one program per row width the kept skeletons need
+    pl.run(e2e, prior=use_prior)
     wall, stages, nsk = _timed(pl, e2e, prior=use_prior)
     n = len(e2e)
     total = sum(stages.values())
@@ -241,6 +243,7 @@ def _people_sweep(pl, ids, views_of, use_prior) -> dict:
     }
     for p in PEOPLE:
         fr = [views_of(f, 3) for f in ids[f"people_{p}"]]
+        pl.run(fr, prior=use_prior)  # untimed: a new row width of the refinement compiles
         wall, stages, nsk = _timed(pl, fr, prior=use_prior)
         people["seconds_per_frame"].append(wall / len(fr))
         people["stage_seconds_per_frame"].append({k: v / len(fr) for k, v in stages.items()})

@@ -94,7 +94,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The first stage's re-association across views (AssociationSettings fields; enabled
     # False: the cube-only schedule).
     c.refine.association = association_config()
-    c.refine.max_skeletons = 8  # skeletons per frame per device program (padded)
+    # Widths of the refinement's programs: a frame's fused skeletons fill rows of the widest
+    # while more remain, the rest one row of the narrowest that holds them (padded).
+    c.refine.row_sizes = (2, 4, 8)
 
     c.runner = ml_collections.ConfigDict()
     c.runner.batch_frames = 4  # frames loaded and written together (a multiple of the devices)

@@ -27,7 +27,7 @@ from mvpose_jax.evaluate.detection3d import (
     match_detections3d,
     precision_at_recall,
 )
-from mvpose_jax.evaluate.failures import format_failures, pck_failures
+from mvpose_jax.evaluate.failures import NEIGHBOUR_CAUSES, format_failures, pck_failures
 from mvpose_jax.evaluate.match3d import MAX_DIST_MM, match_frame3d
 from mvpose_jax.evaluate.paired import (
     PAIRED_GROUPS,
@@ -67,6 +67,7 @@ __all__ = [
     "ERROR_PARTS",
     "MAX_DIST_MM",
     "MVOR_PARTS",
+    "NEIGHBOUR_CAUSES",
     "PAIRED_GROUPS",
     "PCK_COLUMNS",
     "PCK_INTERVAL_COLUMNS",

@@ -24,7 +24,13 @@ from mvpose_jax.pipeline.assets import (
     prior_model_mismatch,
     resolve_asset,
 )
-from mvpose_jax.pipeline.core import STAGES, Pipeline, StageTimes, score_map_energy_config
+from mvpose_jax.pipeline.core import (
+    STAGES,
+    Pipeline,
+    StageTimes,
+    refine_rows,
+    score_map_energy_config,
+)
 from mvpose_jax.pipeline.frames import (
     MIN_DEPTH_SHARE,
     FrameInput,
@@ -87,6 +93,7 @@ __all__ = [
     "prior_model_mismatch",
     "prior_training_set",
     "read_results",
+    "refine_rows",
     "resolve_asset",
     "results_path",
     "run_batch",

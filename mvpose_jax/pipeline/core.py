@@ -28,7 +28,7 @@ from mvpose_jax.pipeline.frames import FrameInput, check_frame
 from mvpose_jax.prior import AutoContextForest, skeleton_features
 from mvpose_jax.skeleton import NUM_JOINTS
 
-__all__ = ["STAGES", "Pipeline", "StageTimes", "score_map_energy_config"]
+__all__ = ["STAGES", "Pipeline", "StageTimes", "refine_rows", "score_map_energy_config"]
 
 STAGES = ("detector", "pictorial", "prior", "fuse", "refine")
 
@@ -67,6 +67,44 @@ class StageTimes:
 
     def add(self, stage: str, dt: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + float(dt)
+
+
+def check_row_sizes(sizes, where: str = "config.refine.row_sizes") -> tuple[int, ...]:
+    """The refinement's program widths as a tuple of increasing positive ints (ValueError
+    naming ``where`` otherwise)."""
+    try:
+        out = tuple(int(w) for w in sizes)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} must be a sequence of ints, got {sizes!r}") from None
+    if not out or any(w < 1 for w in out) or any(a >= b for a, b in zip(out, out[1:])):
+        raise ValueError(f"{where} must be increasing positive ints, got {sizes!r}")
+    return out
+
+
+def refine_rows(counts: dict[int, int], sizes: Sequence[int]) -> list[tuple[int, int, int, int]]:
+    """How the refinement packs each frame's fused skeletons into programs.
+
+    A frame of ``n`` skeletons fills rows of the largest width while more than it remain,
+    and the rest one row of the smallest width that holds them, so the solver's work follows
+    the count instead of a fixed padding, and a frame's rows depend on the frame alone (its
+    results do not change with the frames batched beside it).
+
+    Args:
+      counts: {frame index: number of fused skeletons (> 0)}.
+      sizes: increasing row widths (:func:`check_row_sizes`).
+
+    Returns:
+      (frame, first skeleton, end skeleton, row width) per row, frame by frame.
+    """
+    widest = sizes[-1]
+    rows = []
+    for b, n in counts.items():
+        start = 0
+        while n - start > widest:
+            rows.append((b, start, start + widest, widest))
+            start += widest
+        rows.append((b, start, n, next(w for w in sizes if w >= n - start)))
+    return rows
 
 
 def _tolist(x) -> list:
@@ -159,6 +197,7 @@ class Pipeline:
             self.skipped["limb term"] = why
             logging.info("Pipeline: the 3DPS limb term is off (%s)", why)
         if self.use_refine:
+            self.row_sizes = check_row_sizes(cfg.refine.row_sizes)
             self.energy_config = score_map_energy_config(
                 self.scale, **dict(cfg.refine.get("energy", {}))
             )
@@ -472,8 +511,8 @@ class Pipeline:
         }
 
     def _refine_group(self, inputs, per_frame, scores, depth) -> None:
-        """Refines the fused skeletons of every frame of a group (one sharded program)."""
-        n_max = int(self.config.refine.max_skeletons)
+        """Refines the fused skeletons of every frame of a group: one sharded program per
+        row width of :func:`refine_rows` (a frame's rows depend on the frame alone)."""
         if self._back is None:
             self._maps = distributed.ShardedMap(
                 self._maps_fn(), (0, 0), mesh=self.mesh, per_device=self.per_device
@@ -481,36 +520,35 @@ class Pipeline:
             self._back = distributed.ShardedMap(
                 self._refine_fn(), (None, 0, 0, 0, 0), mesh=self.mesh, per_device=self.per_device
             )
-        todo = [b for b, pf in enumerate(per_frame) if len(pf["fused"])]
-        if not todo:
+        counts = {b: len(pf["fused"]) for b, pf in enumerate(per_frame) if len(pf["fused"])}
+        if not counts:
             return
-        # A frame with more fused skeletons than one program holds runs in several rows.
-        rows = []
-        for b in todo:
-            n = len(per_frame[b]["fused"])
-            for start in range(0, n, n_max):
-                rows.append((b, start, min(n, start + n_max)))
-        J = np.zeros((len(rows), n_max, NUM_JOINTS, 3), np.float32)
-        M = np.zeros((len(rows), n_max, NUM_JOINTS), bool)
-        for r, (b, s, e) in enumerate(rows):
-            J[r, : e - s] = per_frame[b]["initial_room"][s:e]
-            M[r, : e - s] = per_frame[b]["valid"][s:e]
-            # Padding rows repeat the first skeleton so the solver never sees an empty one.
-            J[r, e - s :] = per_frame[b]["initial_room"][s]
-            M[r, e - s :] = per_frame[b]["valid"][s]
-        rb = [b for b, _, _ in rows]
-        rigs = distributed.stack_trees([inputs[b].rig for b in rb])
+        todo = list(counts)
         # Maps once per frame (a frame of several rows reuses its own).
         frame_maps = self._maps(np.asarray(scores)[todo], depth[todo])
         slot = {b: i for i, b in enumerate(todo)}
-        maps = jax.tree.map(lambda x: x[[slot[b] for b in rb]], frame_maps)
-        out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M, maps, rigs)
         for b in todo:
             per_frame[b]["refined_room"] = np.zeros_like(per_frame[b]["initial_room"])
-            per_frame[b]["energy"] = np.zeros(len(per_frame[b]["fused"]))
-        for r, (b, s, e) in enumerate(rows):
-            per_frame[b]["refined_room"][s:e] = out_j[r, : e - s]
-            per_frame[b]["energy"][s:e] = out_e[r, : e - s]
+            per_frame[b]["energy"] = np.zeros(counts[b])
+        rows = refine_rows(counts, self.row_sizes)
+        for width in sorted({w for *_, w in rows}):
+            group = [(b, s, e) for b, s, e, w in rows if w == width]
+            J = np.zeros((len(group), width, NUM_JOINTS, 3), np.float32)
+            M = np.zeros((len(group), width, NUM_JOINTS), bool)
+            for r, (b, s, e) in enumerate(group):
+                J[r, : e - s] = per_frame[b]["initial_room"][s:e]
+                M[r, : e - s] = per_frame[b]["valid"][s:e]
+                # Padding slots repeat the row's first skeleton: the solver never sees an
+                # empty one.
+                J[r, e - s :] = per_frame[b]["initial_room"][s]
+                M[r, e - s :] = per_frame[b]["valid"][s]
+            rb = [b for b, _, _ in group]
+            rigs = distributed.stack_trees([inputs[b].rig for b in rb])
+            maps = jax.tree.map(lambda x, rb=rb: x[[slot[b] for b in rb]], frame_maps)
+            out_j, out_e, _ = self._back(jnp.asarray(self.part_lengths), J, M, maps, rigs)
+            for r, (b, s, e) in enumerate(group):
+                per_frame[b]["refined_room"][s:e] = out_j[r, : e - s]
+                per_frame[b]["energy"][s:e] = out_e[r, : e - s]
 
     def _finish(self, fi: FrameInput, pf: dict, run: _Stages) -> dict:
         rig = fi.rig

@@ -56,7 +56,11 @@ def format_report(metrics: dict, title: str = "") -> str:
     if metrics["pck2d"] is None:
         lines += ["(no 2D keypoint annotations in the dataset: no PCK)", ""]
     else:
-        lines += [evaluate.format_pck(metrics["pck2d"]), ""]
+        lines += [evaluate.format_pck(metrics["pck2d"])]
+        if "mean_interval" in metrics["pck2d"]:
+            est, lo, hi = metrics["pck2d"]["mean_interval"]
+            lines += [f"  mean {est:.1f} [{lo:.1f}, {hi:.1f}] (95 % bootstrap over views)"]
+        lines += [""]
     if metrics["errors3d"] is None:
         lines += [
             "(no 3D annotations in the dataset: no 3D error or detection tables; "

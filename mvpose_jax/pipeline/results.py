@@ -117,13 +117,17 @@ def truth_present(dataset) -> dict[str, bool]:
 
 def _pck_metrics(dataset, detections_path, has_truth: bool) -> dict:
     """The single-view PCK of a run's detections: of the method's own 10 joints (its
-    predicted neck), and as MVOR's script reads the same file (``coco_keypoints``: the neck
+    predicted neck; with ``mean_interval``, the mean's 95 % bootstrap interval over views),
+    and as MVOR's script reads the same file (``coco_keypoints``: the neck
     at the shoulders' mid-point); None without 2D truth."""
     if not has_truth:
         return {"pck2d": None, "pck2d_coco": None}
     dets = json.loads(pathlib.Path(detections_path).read_text())
+    pck = evaluate.pck2d(dataset, dets, keypoints="keypoints", return_rows=True)
+    # the mean's 95 % bootstrap interval over views (their people move together)
+    pck["mean_interval"] = list(evaluate.pck_intervals({"rows": pck.pop("rows")})["mean"])
     return {
-        "pck2d": evaluate.pck2d(dataset, dets, keypoints="keypoints"),
+        "pck2d": pck,
         "pck2d_coco": evaluate.pck2d(dataset, dets, keypoints="coco_keypoints"),
     }
 

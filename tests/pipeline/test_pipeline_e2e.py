@@ -259,6 +259,29 @@ def test_pipeline_config_errors(tmp_path):
         load_config(tmp_path / "none.py")
     with pytest.raises(ValueError, match="part_lengths must have 9"):
         tiny_pipeline(**{"refine.part_lengths": (1.0, 2.0)})
+    with pytest.raises(ValueError, match=r"row_sizes must be increasing"):
+        tiny_pipeline(**{"refine.row_sizes": (4, 2)})
+
+
+def test_refine_rows_follow_each_frames_count():
+    rows = pipeline.refine_rows({0: 1, 3: 3, 5: 8, 7: 11}, (2, 4, 8))
+    assert rows == [(0, 0, 1, 2), (3, 0, 3, 4), (5, 0, 8, 8), (7, 0, 8, 8), (7, 8, 11, 4)]
+    assert pipeline.refine_rows({2: 5}, (8,)) == [(2, 0, 5, 8)]
+
+
+def test_refined_skeletons_do_not_depend_on_the_row_widths(tiny):
+    """Narrow rows (one skeleton a program) and the default widths refine alike: each
+    skeleton is its own problem, padding only fills the program."""
+    frames = tiny_frames(2)
+    one = tiny_pipeline(**{"refine.row_sizes": (1,)}).run(frames)
+    res = tiny.run(frames)
+    assert sum(len(r["skeletons"]) for r in res) > 1
+    for a, b in zip(one, res):
+        assert len(a["skeletons"]) == len(b["skeletons"])
+        for sa, sb in zip(a["skeletons"], b["skeletons"]):
+            # the cube search is discrete: equal labels, the same joints to float rounding
+            np.testing.assert_allclose(sa["keypoints3D_room"], sb["keypoints3D_room"], atol=1e-3)
+            assert sa["energy"] == pytest.approx(sb["energy"], rel=1e-5, abs=1e-6)
 
 
 def test_prior_training_labels_and_fit(tmp_path):
@@ -309,10 +332,13 @@ def test_evaluate_records_report_and_figures(tiny, tmp_path):
     recs = pipeline.collect_results(tmp_path / "run")
     m = pipeline.evaluate_records(ds, recs, tmp_path / "run")
     assert m["num_frames"] == 2 and m["pck2d"]["num_persons"] == 6
+    est, lo, hi = m["pck2d"]["mean_interval"]
+    assert lo <= est <= hi and est == pytest.approx(m["pck2d"]["mean"])
+    assert "rows" not in m["pck2d"]
     assert m["detect3d"]["num_gt"] == 2
     assert m["stages"][:2] == ["detector", "pictorial"]
     text = pipeline.format_report(m, "tiny")
-    assert "Single-view PCK" in text and "3D detection" in text
+    assert "Single-view PCK" in text and "3D detection" in text and "95 % bootstrap" in text
     assert ("After multi-view refinement" in text) == ("refine" in m["stages"])
     paths = make_figures(ds, recs, tmp_path / "fig", m, num_frames=1)
     assert paths and all(pathlib.Path(p).stat().st_size > 0 for p in paths)
