@@ -36,6 +36,7 @@ import numpy as np
 
 from mvpose_jax import geometry
 from mvpose_jax.multiview.energy import EnergyConfig, PreparedMaps, _unary_costs_xyz
+from mvpose_jax.ops.nms import greedy_suppression
 from mvpose_jax.skeleton import PARENTS, TREE_EDGES
 
 __all__ = [
@@ -239,25 +240,23 @@ def _triangulate_pair(view_a, view_b, config: EnergyConfig, settings: Associatio
 
 
 def _nms(points: jax.Array, score: jax.Array, radius: float) -> jax.Array:
-    """Greedy 3D non-maximum suppression per part: (Jp, M, 3), (Jp, M) → keep (Jp, M)."""
+    """Greedy 3D non-maximum suppression per part: (Jp, M, 3), (Jp, M) → keep (Jp, M):
+    a point is kept when no kept point of a higher score (ties: lower index) lies within
+    ``radius`` (:func:`mvpose_jax.ops.greedy_suppression`)."""
     valid = jnp.isfinite(score)
     if radius <= 0:
         return valid
     order = jnp.argsort(-jnp.where(valid, score, -jnp.inf), axis=1, stable=True)
     p = jnp.take_along_axis(points, order[..., None], 1)
     ok = jnp.take_along_axis(valid, order, 1)
-    M = p.shape[1]
-    rank = jnp.arange(M)
-
-    def body(i, keep):
-        pi = jax.lax.dynamic_index_in_dim(p, i, 1, keepdims=True)  # (Jp, 1, 3)
-        near = jnp.sum(jnp.square(p - pi), -1) < radius * radius
-        ki = jax.lax.dynamic_index_in_dim(keep, i, 1, keepdims=True)
-        return keep & ~(ki & near & (rank > i)[None])
-
-    keep_sorted = jax.lax.fori_loop(0, M, body, ok)
-    inv = jnp.argsort(order, axis=1)
-    return jnp.take_along_axis(keep_sorted, inv, 1)
+    # (Jp, M, M) squared distances, one coordinate plane at a time (a trailing axis of 3
+    # would make the reduction strided, several times slower on CPU)
+    x, y, z = (p[..., a] for a in range(3))
+    dx, dy, dz = (c[:, :, None] - c[:, None, :] for c in (x, y, z))
+    d2 = dx * dx + dy * dy + dz * dz
+    keep_sorted = greedy_suppression(ok, d2 < radius * radius)
+    rows = jnp.arange(order.shape[0])[:, None]
+    return jnp.zeros_like(keep_sorted).at[rows, order].set(keep_sorted)  # back to input order
 
 
 def anchor_structure(fixed, free, part_lengths) -> tuple[np.ndarray, jax.Array]:

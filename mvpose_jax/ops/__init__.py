@@ -7,6 +7,7 @@
 - :mod:`~mvpose_jax.ops.lattice`: exact tree min-sum over cube labels with pair costs that
   depend on label differences (min-plus correlation messages), batched.
 - :mod:`~mvpose_jax.ops.median`: masked median filter for depth images.
+- :mod:`~mvpose_jax.ops.nms`: greedy non-maximum suppression, exact and vectorised.
 """
 
 from mvpose_jax.ops._tracing import trace_counts
@@ -20,6 +21,7 @@ from mvpose_jax.ops.lattice import (
     lattice_tree_min_sum,
 )
 from mvpose_jax.ops.median import masked_median_filter
+from mvpose_jax.ops.nms import greedy_suppression
 from mvpose_jax.ops.sampling import bilinear_sample, nearest_sample
 from mvpose_jax.ops.tree import (
     TreeMaxProduct,
@@ -40,6 +42,7 @@ __all__ = [
     "lattice_forest",
     "lattice_min_convolution",
     "lattice_tree_min_sum",
+    "greedy_suppression",
     "masked_median_filter",
     "DENSE_MAX_LENGTH",
     "distance_transform_1d",

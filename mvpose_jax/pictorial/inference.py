@@ -10,6 +10,7 @@ import numpy as np
 
 from mvpose_jax import geometry
 from mvpose_jax.ops._tracing import count_trace
+from mvpose_jax.ops.nms import greedy_suppression
 from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
 from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
 from mvpose_jax.pictorial.config import PSConfig
@@ -70,14 +71,9 @@ def part_box_overlap(uv_a: jax.Array, uv_b: jax.Array, box: float) -> jax.Array:
 
 
 def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: float) -> jax.Array:
-    """Greedy suppression of items given in decreasing score order.
-
-    Item i is kept when it is ``ok`` and no kept item before it overlaps it by more than
-    ``thresh``. That keep vector is the unique fixed point of
-    ``keep_i = ok_i & ~any_{j < i}(keep_j & overlap_ij > thresh)``; iterating the map from
-    ``keep = ok`` makes entries 0..t exact after t + 1 steps, so a ``while_loop`` until
-    nothing changes returns it exactly, typically after a few vectorised steps instead of
-    one step per item.
+    """Greedy suppression of items given in decreasing score order: item i is kept when it
+    is ``ok`` and no kept item before it overlaps it by more than ``thresh``
+    (:func:`mvpose_jax.ops.greedy_suppression`).
 
     Args:
       scores: (R,) unused for ordering (items must already be sorted); kept for clarity.
@@ -88,19 +84,7 @@ def greedy_nms(scores: jax.Array, ok: jax.Array, overlap: jax.Array, thresh: flo
       (R,) bool kept.
     """
     del scores
-    r = ok.shape[0]
-    conflict = (overlap > thresh) & (jnp.arange(r)[None, :] < jnp.arange(r)[:, None])
-
-    def step(keep):
-        return ok & ~jnp.any(conflict & keep[None, :], axis=1)
-
-    def cond(state):
-        keep, prev = state
-        return jnp.any(keep != prev)
-
-    first = step(ok)
-    keep, _ = jax.lax.while_loop(cond, lambda st: (step(st[0]), st[0]), (first, ok))
-    return keep
+    return greedy_suppression(ok, overlap > thresh)
 
 
 _CHILDREN = tuple(c for c in range(NUM_JOINTS) if _PARENTS[c] >= 0)

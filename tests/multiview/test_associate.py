@@ -248,6 +248,26 @@ def test_nms_keeps_the_better_of_two_close_points():
     np.testing.assert_array_equal(np.asarray(keep[0]), [False, True, True])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nms_equals_the_point_by_point_greedy_loop(seed):
+    """Crowded random points (long suppression chains), ties and invalid points: the
+    vectorised fixed point keeps exactly what the sequential greedy loop keeps."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 400, (3, 60, 3)).astype(np.float32)
+    score = rng.integers(0, 20, (3, 60)).astype(np.float32)  # many ties
+    score[rng.random((3, 60)) < 0.2] = -np.inf
+    got = np.asarray(A._nms(jnp.asarray(pts), jnp.asarray(score), 80.0))
+    for j in range(3):
+        order = sorted(range(60), key=lambda i: (-score[j, i], i))
+        kept = []
+        for i in order:
+            if np.isfinite(score[j, i]) and all(
+                np.sum((pts[j, i] - pts[j, q]) ** 2) >= 80.0**2 for q in kept
+            ):
+                kept.append(i)
+        np.testing.assert_array_equal(got[j], np.isin(np.arange(60), kept))
+
+
 def test_anchor_structure_chains_to_the_neck():
     mu = np.arange(1.0, 10.0, dtype=np.float32) * 100
     anchors, lengths = A.anchor_structure(R.FIXED_JOINTS, (LWRI,), mu)
