@@ -83,6 +83,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # (each at its best-F1 operating point; 2DPS 59.8 against 58.9). Table 1's
             # ":nms" settings and their val_pck in metrics.json repeat the comparison.
             decoding="exclusive",
+            # points of a (parent, child) segment at which the limb field is read
+            limb_samples=10,
         )
     )
     if smoke:
