@@ -291,13 +291,19 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
 
 
 def truth_ceiling(test_views: list[adapt.ViewData], test_ds, config) -> tuple[dict, dict]:
-    """({name: pck2d report (with rows)}, its :func:`mvpose_jax.evaluate.pck_failures`) of
-    the test truth's own skeletons as detections
-    (:func:`mvpose_jax.evaluate.truth_detections`): where the matching alone loses points."""
+    """({name: pck2d report (with rows)}, {score order: :func:`mvpose_jax.evaluate.pck_failures`})
+    of the test truth's own skeletons as detections
+    (:func:`mvpose_jax.evaluate.truth_detections`, the report in the random order): where
+    the matching alone loses points, and how much that rides on the scores' order."""
     thresh, seed = float(config.eval.pck_thresh), int(config.eval.seed)
-    truth = evaluate.truth_detections([(v.image_id, v.train.keypoints) for v in test_views], seed)
-    report = evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True)
-    return {"Ceiling: truth skeletons": report}, evaluate.pck_failures(test_ds, truth, thresh)
+    kps = [(v.image_id, v.train.keypoints) for v in test_views]
+    failures = {}
+    for order in evaluate.TRUTH_ORDERS:
+        truth = evaluate.truth_detections(kps, seed, order=order)
+        failures[order] = evaluate.pck_failures(test_ds, truth, thresh)
+        if order == "random":
+            report = evaluate.pck2d(test_ds, truth, thresh=thresh, return_rows=True)
+    return {"Ceiling: truth skeletons": report}, failures
 
 
 def candidate_ceiling(
@@ -514,9 +520,17 @@ def _report_sections(workdir, config, order, fits, reports, ceilings, truth_fail
             )
         )
     if truth_failures is not None:
+        neighbour = "neighbour's skeleton"
         sections.append(
             evaluate.format_failures(
-                truth_failures, "Where the truth's own skeletons lose their points (matching)"
+                truth_failures["random"],
+                "Where the truth's own skeletons lose their points (matching, random order)",
+            )
+            + "\n  by score order: "
+            + "; ".join(
+                f"{order}: PCK {f['pck']['mean']:.1f}, neighbour's skeleton "
+                f"{100 * f['outcomes'][neighbour]:.1f} %"
+                for order, f in truth_failures.items()
             )
         )
     text = "\n\n".join(sections)

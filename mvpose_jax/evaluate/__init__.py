@@ -18,7 +18,11 @@
 - :mod:`~mvpose_jax.evaluate.cli`: ``python -m mvpose_jax.evaluate pck2d|errors3d|detect3d``.
 """
 
-from mvpose_jax.evaluate.ceilings import best_candidate_detections, truth_detections
+from mvpose_jax.evaluate.ceilings import (
+    TRUTH_ORDERS,
+    best_candidate_detections,
+    truth_detections,
+)
 from mvpose_jax.evaluate.cli import main
 from mvpose_jax.evaluate.detection3d import (
     detect3d,
@@ -71,6 +75,7 @@ __all__ = [
     "PAIRED_GROUPS",
     "PCK_COLUMNS",
     "PCK_INTERVAL_COLUMNS",
+    "TRUTH_ORDERS",
     "average_precision",
     "best_candidate_detections",
     "best_operating_point",

@@ -26,7 +26,7 @@ import numpy as np
 
 from mvpose_jax.skeleton import NUM_JOINTS
 
-__all__ = ["best_candidate_detections", "truth_detections"]
+__all__ = ["TRUTH_ORDERS", "best_candidate_detections", "truth_detections"]
 
 #: a joint without a candidate in reach is placed this many PCK radii from the truth
 OUTSIDE = 1.05
@@ -53,23 +53,39 @@ def _check(kps: np.ndarray, where: str) -> np.ndarray:
     return kps
 
 
-def truth_detections(views: Iterable[tuple[int, np.ndarray]], seed: int = 0) -> list[dict]:
+#: score orders of :func:`truth_detections`: seeded random, or by the box of the annotated
+#: joints, smaller people first or larger people first (how much the matching rides on it).
+TRUTH_ORDERS = ("random", "small first", "large first")
+
+
+def truth_detections(
+    views: Iterable[tuple[int, np.ndarray]], seed: int = 0, order: str = "random"
+) -> list[dict]:
     """Each annotated person of each view as a detection of itself.
 
     Args:
       views: (image id, keypoints (P, J, 3) as (u, v, visibility), (0, 0) = unannotated).
       seed: of the random score order.
+      order: the score order (:data:`TRUTH_ORDERS`): "random", or by the area of the box
+        of the person's annotated joints, "small first" (a smaller person's skeleton
+        outscores a larger one's) or "large first".
 
     Returns:
       COCO-style results (one per person with at least one annotated joint).
     """
+    if order not in TRUTH_ORDERS:
+        raise ValueError(f"truth_detections: order must be one of {TRUTH_ORDERS}, got {order!r}")
     rng = np.random.default_rng(seed)
     out = []
     for image_id, kps in views:
         for kp in _check(kps, f"image {image_id}"):
             ok = _annotated(kp)
             if ok.any():
-                out.append(_entry(image_id, np.where(ok[:, None], kp[:, :2], 0.0), rng.random()))
+                score = rng.random()
+                if order != "random":
+                    area = float(np.prod(np.ptp(kp[ok, :2], axis=0) + 1.0))
+                    score = -area if order == "small first" else area
+                out.append(_entry(image_id, np.where(ok[:, None], kp[:, :2], 0.0), score))
     return out
 
 

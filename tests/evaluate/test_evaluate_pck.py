@@ -434,6 +434,19 @@ def test_truth_detections_lose_a_person_inside_a_neighbours_box():
     assert outcomes == {(True, False), (False, True)}
 
 
+def test_truth_detections_score_orders_decide_the_nested_person():
+    big = person(np.random.default_rng(3), 100, 400)
+    small = person(np.random.default_rng(4), 200, 260)
+    gt = gt_json([[big, small]])
+    views = [(image_id_of(1, 1, 0), np.stack([big, small]))]
+    small_first = truth_detections(views, order="small first")
+    assert small_first[1]["score"] > small_first[0]["score"]
+    assert pck2d(gt, small_first)["mean"] == pytest.approx(100.0)
+    assert pck2d(gt, truth_detections(views, order="large first"))["mean"] < 100.0
+    with pytest.raises(ValueError, match="order must be one of"):
+        truth_detections(views, order="by height")
+
+
 def test_best_candidate_detections_hit_only_within_the_radius():
     kp = person(np.random.default_rng(5), 100, 300)
     g = kp[:, :2]

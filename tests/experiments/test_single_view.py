@@ -14,6 +14,7 @@ from experiments.single_view import (
     setting_options,
 )
 from experiments.table1_report import format_table, pck_row
+from mvpose_jax import evaluate
 
 
 def test_setting_names_and_rows():
@@ -81,7 +82,9 @@ def test_table1_smoke_end_to_end(tmp_path):
     ceilings = metrics["ceilings"]["table"]
     assert len(ceilings) == 2 and all(0.0 <= r["Avg"] <= 100.0 for r in ceilings.values())
     truth_fail = metrics["ceilings"]["truth_failures"]
-    assert truth_fail["neighbour_causes"]["no own skeleton"] == 0.0  # the truth is its own
+    assert set(truth_fail) == set(evaluate.TRUTH_ORDERS)
+    for f in truth_fail.values():  # the truth is always its own skeleton
+        assert f["neighbour_causes"]["no own skeleton"] == 0.0
     assert "truth's own skeletons lose" in (tmp_path / "work" / "table.txt").read_text()
     for row in metrics["table1"].values():
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
