@@ -81,8 +81,9 @@ def truth_detections(
         for kp in _check(kps, f"image {image_id}"):
             ok = _annotated(kp)
             if ok.any():
-                score = rng.random()
-                if order != "random":
+                if order == "random":
+                    score = rng.random()
+                else:
                     area = float(np.prod(np.ptp(kp[ok, :2], axis=0) + 1.0))
                     score = -area if order == "small first" else area
                 out.append(_entry(image_id, np.where(ok[:, None], kp[:, :2], 0.0), score))

@@ -55,15 +55,6 @@ def _joint_kind(j: int, pred: np.ndarray, kp: np.ndarray, others: list, radius: 
     return 3
 
 
-def _has_own(cand: list, kps: list, i: int, thresh: float) -> bool:
-    """Whether some detection has a correct joint on person ``i`` and fits it best."""
-    for pred, *_ in cand:
-        fits = [pck_per_joint(pred, q, thresh).sum() for q in kps]
-        if fits[i] > 0 and fits[i] >= max(fits):
-            return True
-    return False
-
-
 def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -> dict:
     """Breaks MVOR's 2D PCK (:func:`~mvpose_jax.evaluate.pck.pck2d`, same matching) down.
 
@@ -101,6 +92,10 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
         cand, boxes, scores = _image_detections(per_image, iid)
         people = [p for p in ds.persons2d(iid) if not p.only_bbox and p.valid.any()]
         kps = [np.asarray(p.keypoints, np.float64) for p in people]
+        # fit[d, q]: PCK-correct joints of detection d on annotated person q
+        fit = np.array(
+            [[pck_per_joint(pred, q, thresh).sum() for q in kps] for pred, *_ in cand]
+        ).reshape(len(cand), len(kps))
         for i, person in enumerate(people):
             k = match_detection(_gt_box(person), boxes, scores, overlap)
             if k < 0:
@@ -109,14 +104,15 @@ def pck_failures(gt, detections, thresh: float = 0.2, *, overlap: float = 0.3) -
                 rows_any.append(rows[-1])
                 continue
             pred = cand[k][0]
-            fits = [pck_per_joint(pred, q, thresh).sum() for q in kps]
             correct = pck_per_joint(pred, kps[i], thresh)
             mirrored = pck_per_joint(pred[FLIP_PERM], kps[i], thresh)
             rows.append(correct)
             rows_any.append(mirrored if mirrored.sum() > correct.sum() else correct)
-            if max(fits) > fits[i]:
+            if fit[k].max() > fit[k, i]:
                 outcome[1] += 1
-                causes[0 if _has_own(cand, kps, i, thresh) else 1] += 1
+                # own skeleton outscored: a detection with a correct joint on i fits i best
+                has_own = np.any((fit[:, i] > 0) & (fit[:, i] >= fit.max(axis=1)))
+                causes[0 if has_own else 1] += 1
                 continue
             outcome[2] += 1
             others = kps[:i] + kps[i + 1 :]

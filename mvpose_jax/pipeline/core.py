@@ -69,9 +69,10 @@ class StageTimes:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + float(dt)
 
 
-def check_row_sizes(sizes, where: str = "config.refine.row_sizes") -> tuple[int, ...]:
-    """The refinement's program widths as a tuple of increasing positive ints (ValueError
-    naming ``where`` otherwise)."""
+def check_row_sizes(sizes) -> tuple[int, ...]:
+    """``config.refine.row_sizes`` as a tuple of increasing positive ints (ValueError
+    naming the key otherwise)."""
+    where = "config.refine.row_sizes"
     try:
         out = tuple(int(w) for w in sizes)
     except (TypeError, ValueError):
