@@ -66,7 +66,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.pictorial = ml_collections.ConfigDict(
         dict(
             num_types=3,
-            num_candidates=24,
+            # Chosen on the val rigs (3DPS RGB-D val PCK, best-PCK operating point): K = 12
+            # gives what K = 24 gives (70.5; at min_score 0.02 a part rarely has more than
+            # 12 candidates), in a state space half as large.
+            num_candidates=12,
+            # Virtual candidates (PSConfig.virtual_candidates): a state for a joint the
+            # detector does not see, at its mean offset from each of the parent's best
+            # candidates, with this detector score and no depth. Val PCK with K = 12:
+            # none 70.5; 12 at score 0.05 / 0.02 / 0.005 / 0.001 / 0.0003: 70.3 / 70.4 /
+            # 70.8 / 71.2 / 71.4; 6 at 0.001: 71.2 (fewer states than 12).
+            virtual_candidates=6,
+            virtual_score=0.0003,
             # Candidates below this detector score are masked out. Chosen on the val rigs
             # with the shipped RGB-D detector: 0.02 raises the candidate ceiling from 75.8 to
             # 76.7 and 3DPS without the limb term from 64.1 to 65.9 (0.05 before).
@@ -105,6 +115,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             seed=0,
             positives="latent",  # or "annotated" (see pictorial.learning.build_examples)
             occluded="annotated",  # or "latent": occluded joints free in the positives
+            # or "rooted": the structured hinge also decodes the person's own neck with
+            # anyone's limbs (pictorial.learning.build_examples). Val PCK 70.4 against 70.5
+            # (K = 24, no virtual candidates): left out.
+            neighbours="excluded",
             min_alpha=0.6,  # alpha >= this (projected steps, bound chosen on val); -1e9: free
             # The limb weights' bound, likewise (-1e9: free). Free, the SSVM gives the arms'
             # edges negative weights (val PCK 63.7 with the term, 64.1 without, min_score
@@ -131,7 +145,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # are masked)
             candidate_sweep=((12, 0.05),)
             if smoke
-            else ((24, 0.05), (24, 0.02), (24, 0.01), (48, 0.01), (48, 0.002)),
+            else ((12, 0.02), (24, 0.05), (24, 0.02), (24, 0.01), (48, 0.01), (48, 0.002)),
             n_boot=200 if smoke else 2000,
             seed=0,
             compare=(

@@ -11,6 +11,7 @@ import numpy as np
 from mvpose_jax import geometry
 from mvpose_jax.ops.median import _float_keys, _from_float_keys
 from mvpose_jax.pictorial.config import PSConfig
+from mvpose_jax.skeleton import PARENTS
 
 
 @jax.tree_util.register_dataclass
@@ -326,3 +327,47 @@ def points_as_candidates(
 def concat_candidates(a: Candidates, b: Candidates) -> Candidates:
     """Candidates of ``a`` followed by those of ``b`` along the K axis."""
     return jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=1), a, b)
+
+
+def with_virtual(cand: Candidates, anchors: jax.Array, config: PSConfig) -> Candidates:
+    """``cand`` followed by ``config.virtual_candidates`` virtual candidates per part.
+
+    A virtual candidate of part c stands for a joint the detector does not see (occluded,
+    or outside the image): virtual candidate i of c lies at its parent's candidate i moved
+    by c's mean mixture anchor (the typical offset from the parent), with detector score
+    ``config.virtual_score`` and no depth (so an edge to it takes the missing-depth
+    feature). It is a state wherever that parent candidate is. The root has none (their
+    slots are masked). With ``virtual_candidates`` = 0, ``cand`` itself.
+
+    Args:
+      cand: (J, K) candidates.
+      anchors: (J, m, 2) mixture anchors of the parameters (pixels, child minus parent).
+      config: ``virtual_candidates`` (<= K) and ``virtual_score``.
+
+    Returns:
+      :class:`Candidates` with K + ``virtual_candidates`` slots.
+    """
+    nv = int(config.virtual_candidates)
+    if nv == 0:
+        return cand
+    nj, k = cand.score.shape
+    if nv > k:
+        raise ValueError(
+            f"with_virtual: virtual_candidates ({nv}) must be <= the candidates per part ({k})"
+        )
+    parents = np.asarray(PARENTS)
+    has_parent = jnp.asarray(parents >= 0)[:, None]  # (J, 1)
+    par = np.where(parents >= 0, parents, 0)
+    shift = jnp.mean(anchors.astype(jnp.float32), axis=1)  # (J, 2)
+    uv = cand.uv[par, :nv] + shift[:, None, :]
+    valid = cand.valid[par, :nv] & has_parent
+    zeros = jnp.zeros((nj, nv), jnp.float32)
+    virtual = Candidates(
+        jnp.where(valid[..., None], uv, 0.0),
+        jnp.full((nj, nv), config.virtual_score, jnp.float32),
+        zeros,
+        jnp.zeros((nj, nv, 3), jnp.float32),
+        valid,
+        jnp.zeros((nj, nv), bool),
+    )
+    return concat_candidates(cand, virtual)

@@ -32,6 +32,12 @@ class PSConfig:
         ``min_keep`` best of each part (a part occluded everywhere still gets states).
       min_keep: see ``min_score``.
       subcell: refine each candidate by a parabola fit of the score map along rows/columns.
+      virtual_candidates: V, virtual candidates added to each non-root part
+        (:func:`mvpose_jax.pictorial.candidates.with_virtual`): a state for a joint the
+        detector does not see, at the part's mean offset from each of its parent's V best
+        candidates, with detector score ``virtual_score`` and no depth; S = (K + V) * m.
+        0 (the default): none.
+      virtual_score: see ``virtual_candidates``.
 
     Geometry of the score maps:
       stride, offset: score cell (r, c) is centred at pixel (stride*c + offset,
@@ -83,6 +89,8 @@ class PSConfig:
     min_score: float = 0.05
     min_keep: int = 3
     subcell: bool = True
+    virtual_candidates: int = 0
+    virtual_score: float = 0.02
     stride: int = 8
     offset: float = CELL_OFFSET
     input_scale: float = 1.0
@@ -118,6 +126,13 @@ class PSConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"PSConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= int(self.virtual_candidates) <= int(self.num_candidates):
+            raise ValueError(
+                f"PSConfig.virtual_candidates must be in [0, num_candidates="
+                f"{self.num_candidates}], got {self.virtual_candidates}"
+            )
+        if not 0 < self.virtual_score < 1:
+            raise ValueError(f"PSConfig.virtual_score must be in (0, 1), got {self.virtual_score}")
         if self.median_size % 2 == 0 or self.search_size % 2 == 0:
             raise ValueError(
                 f"PSConfig: median_size and search_size must be odd, got "
@@ -138,7 +153,7 @@ class PSConfig:
 
     @property
     def num_states(self) -> int:
-        return self.num_candidates * self.num_types
+        return (self.num_candidates + self.virtual_candidates) * self.num_types
 
     @classmethod
     def from_mapping(cls, cfg: Mapping | PSConfig | None) -> PSConfig:

@@ -12,7 +12,7 @@ from mvpose_jax import geometry
 from mvpose_jax.ops._tracing import count_trace
 from mvpose_jax.ops.nms import greedy_suppression
 from mvpose_jax.ops.tree import tree_backtrack, tree_max_product
-from mvpose_jax.pictorial.candidates import Candidates, extract_candidates
+from mvpose_jax.pictorial.candidates import Candidates, extract_candidates, with_virtual
 from mvpose_jax.pictorial.config import PSConfig
 from mvpose_jax.pictorial.limbs import NUM_LIMBS, limb_scores
 from mvpose_jax.pictorial.model import PSParams, appearance
@@ -275,6 +275,7 @@ def _detect_impl(
     count_trace("pictorial.detect")
     # depth keeps its dtype (e.g. uint16): only the window readings are converted.
     cand = extract_candidates(scores.astype(jnp.float32), depth, camera, config)
+    cand = with_virtual(cand, params.anchors, config)
     limb = None
     if limb_fields is not None and config.mode != "argmax":
         limb = limb_scores(limb_fields, cand, config)

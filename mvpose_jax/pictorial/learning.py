@@ -16,6 +16,7 @@ from mvpose_jax.pictorial.candidates import (
     concat_candidates,
     extract_candidates,
     points_as_candidates,
+    with_virtual,
 )
 from mvpose_jax.pictorial.config import PSConfig
 from mvpose_jax.pictorial.limbs import limb_scores
@@ -34,6 +35,7 @@ from mvpose_jax.skeleton import HEAD, NECK, NUM_JOINTS, PARENTS, ROOT
 # The training views and the initialisation live in .training_views; they are part of this
 # module's interface too.
 __all__ = [
+    "NEIGHBOURS",
     "Examples",
     "TrainView",
     "assign_types",
@@ -51,6 +53,8 @@ __all__ = [
 ]
 
 _PARENTS = tuple(int(p) for p in PARENTS)
+# How the structured hinge treats other annotated people's candidates (build_examples).
+NEIGHBOURS = ("excluded", "rooted")
 
 
 # ----------------------------------------------------------------------------- examples
@@ -69,6 +73,9 @@ class Examples:
       weight: (N,) float, 1 for a real example, 0 for padding.
       limb: (N, J, K', K') limb-field line integrals between the candidates (K' slots as
         ``cand``), or None when the views have no limb fields.
+      rooted_mask: (N, J, S) bool, the states of a second loss-augmented decode whose root
+        is the person's own (a zero-loss root state) and whose other joints may take any
+        candidate, other people's included; None when that decode is off.
     """
 
     cand: Candidates
@@ -77,6 +84,7 @@ class Examples:
     delta: jax.Array
     weight: jax.Array
     limb: jax.Array | None = None
+    rooted_mask: jax.Array | None = None
 
 
 def _radius(kp: np.ndarray, radius_frac: float, min_radius_px: float) -> float:
@@ -107,19 +115,23 @@ def _positive_masks(
     latent: bool = True,
     occluded_latent: bool = False,
 ):
-    """(gt_mask, aug_mask, delta), each (n, J, K + 1, m), of the positive examples.
+    """(gt_mask, aug_mask, rooted_mask, delta), each (n, J, K + 1, m), of the positive
+    examples.
 
     ``gt_mask`` marks the states the positive configuration may take: the appended
     ground-truth candidate and, with ``latent``, every detected candidate within the
     joint's radius of the annotation (those with zero loss), of the joint's type when known;
     an unannotated joint may take any detected candidate. ``aug_mask`` marks the states the
     loss-augmented decode may use (not another person's joint), ``delta`` the Hamming loss
-    of a candidate farther than the joint's radius from the annotation. With
-    ``occluded_latent`` an occluded joint (visibility 1) is treated as unannotated.
+    of a candidate farther than the joint's radius from the annotation. ``rooted_mask``
+    marks those of the rooted decode: the root at its zero-loss candidates (any type), every
+    other joint at any candidate, another person's included. With ``occluded_latent`` an
+    occluded joint (visibility 1) is treated as unannotated.
     """
     n = len(kps)
     gt_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
     aug_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
+    rooted_mask = np.zeros((n, NUM_JOINTS, k + 1, m), bool)
     delta = np.zeros((n, NUM_JOINTS, k + 1, m), np.float32)
     for i in range(n):
         kp = kps[i]
@@ -130,6 +142,7 @@ def _positive_masks(
         for j in range(NUM_JOINTS):
             allowed = valid[j].copy()
             anchored = kp[j, 2] > (1 if occluded_latent else 0)
+            rooted = valid[j].copy()
             if anchored:
                 t = types[i, j]
                 tsel = slice(t, t + 1) if t >= 0 else slice(None)
@@ -139,6 +152,8 @@ def _positive_masks(
                     near = valid[j, :k] & (dist[:k] <= r)
                     gt_mask[i, j, :k, tsel] |= near[:, None]
                 delta[i, j] = (dist > r)[:, None] / NUM_JOINTS
+                if j == ROOT:
+                    rooted &= dist <= r
                 for o in others:
                     if o[j, 2] <= 0 or np.allclose(o, kp):
                         continue
@@ -147,8 +162,10 @@ def _positive_masks(
             else:
                 gt_mask[i, j, :k, :] = valid[j, :k, None]
                 allowed[k] = False
+                rooted[k] = False
             aug_mask[i, j] = allowed[:, None]
-    return gt_mask, aug_mask, delta
+            rooted_mask[i, j] = rooted[:, None]
+    return gt_mask, aug_mask, rooted_mask, delta
 
 
 def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Examples | None:
@@ -180,7 +197,7 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
     full = jax.device_get(jax.vmap(concat_candidates)(base, gt))
     n = len(pos_kp)
     s = (k + 1) * m
-    gt_mask, aug_mask, delta = _positive_masks(
+    gt_mask, aug_mask, rooted_mask, delta = _positive_masks(
         kps,
         types,
         full,
@@ -196,6 +213,9 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
     limb = None
     if kw["fields"] is not None:
         limb = _limbs(kw["fields"][pv], jax.tree.map(jnp.asarray, full), config)
+    rooted = None
+    if kw["neighbours"] == "rooted":
+        rooted = jnp.asarray(rooted_mask.reshape(n, NUM_JOINTS, s))
     return Examples(
         full,
         jnp.asarray(gt_mask.reshape(n, NUM_JOINTS, s)),
@@ -203,6 +223,7 @@ def _positives(views, params, config, scores, depth, cams, cand, **kw) -> Exampl
         jnp.asarray(delta.reshape(n, NUM_JOINTS, s)),
         jnp.ones((n,), jnp.float32),
         limb,
+        rooted,
     )
 
 
@@ -247,6 +268,7 @@ def build_examples(
     min_joints: int = 4,
     positives: str = "latent",
     occluded: str = "annotated",
+    neighbours: str = "excluded",
 ):
     """Positive (per annotated person) and negative (per view) examples.
 
@@ -262,6 +284,12 @@ def build_examples(
         "latent" (it is free, like an unannotated joint, and carries no loss): the detector
         cannot see an occluded joint, and asking its weak score to win pushes the
         appearance weights down (docs/pictorial.md measures both).
+      neighbours: "excluded" (the loss-augmented decode never takes a candidate on another
+        annotated person's same joint, so that other people are not hard negatives of this
+        one) or "rooted" (also a second decode whose root is the person's own and whose
+        other joints may take anyone's candidates, so that a skeleton built from this
+        person's neck and a neighbour's limbs is a violation; the structured hinge takes the
+        larger of the two).
 
     Returns:
       (positives, negatives) :class:`Examples`; negatives use only ``aug_mask`` (the
@@ -282,6 +310,10 @@ def build_examples(
         raise ValueError(
             f"build_examples: occluded must be 'latent' or 'annotated', got {occluded!r}"
         )
+    if neighbours not in NEIGHBOURS:
+        raise ValueError(
+            f"build_examples: neighbours must be one of {NEIGHBOURS}, got {neighbours!r}"
+        )
     shapes = {(v.scores.shape, np.asarray(v.depth).shape) for v in views}
     if len(shapes) != 1:
         raise ValueError(
@@ -290,7 +322,10 @@ def build_examples(
     scores = jnp.asarray(np.stack([v.scores for v in views]))
     depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
     cams = stack_cameras([v.camera for v in views])
-    cand = jax.device_get(_extract(scores, depth, cams, config))
+    cand = _extract(scores, depth, cams, config)
+    if config.virtual_candidates:
+        cand = jax.vmap(with_virtual, in_axes=(0, None, None))(cand, params.anchors, config)
+    cand = jax.device_get(cand)
     fields = _view_fields(views)
     pos = _positives(
         views,
@@ -305,6 +340,7 @@ def build_examples(
         min_joints=min_joints,
         positives=positives,
         occluded=occluded,
+        neighbours=neighbours,
         fields=fields,
     )
     neg = _negatives(views, config, cand, box_pad_px, fields)
@@ -332,6 +368,8 @@ def positive_terms(params: PSParams, ex: Examples, config: PSConfig):
     un, pw, mask = potentials(params, ex.cand, config, ex.limb)
     s_gt = jnp.max(_best(un, pw, ex.gt_mask & mask))
     s_aug = jnp.max(_best(un + ex.delta, pw, ex.aug_mask & mask))
+    if ex.rooted_mask is not None:  # the person's own root with anyone's limbs
+        s_aug = jnp.maximum(s_aug, jnp.max(_best(un + ex.delta, pw, ex.rooted_mask & mask)))
     return s_gt, s_aug
 
 
@@ -500,6 +538,7 @@ def fit(
     train_candidates: int | None = None,
     positives: str = "latent",
     occluded: str = "annotated",
+    neighbours: str = "excluded",
     min_alpha: float | None = None,
     min_limb: float | None = None,
     verbose: bool = False,
@@ -518,7 +557,7 @@ def fit(
       train_candidates: candidates per part during training (default: config's K). The
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
         shrink quadratically) at the price of fewer hard negatives per view.
-      positives, occluded: see :func:`build_examples`.
+      positives, occluded, neighbours: see :func:`build_examples`.
       min_alpha, min_limb: lower bounds on the appearance and the limb weights (each step
         projected onto alpha >= min_alpha, limb >= min_limb); None leaves them free.
 
@@ -535,8 +574,14 @@ def fit(
         init = initial_params(views, config, seed=seed)
     train_config = config
     if train_candidates is not None:
-        train_config = dataclasses.replace(config, num_candidates=int(train_candidates))
-    pos, neg = build_examples(views, init, train_config, positives=positives, occluded=occluded)
+        train_config = dataclasses.replace(
+            config,
+            num_candidates=int(train_candidates),
+            virtual_candidates=min(config.virtual_candidates, int(train_candidates)),
+        )
+    pos, neg = build_examples(
+        views, init, train_config, positives=positives, occluded=occluded, neighbours=neighbours
+    )
     if pos is None:
         raise ValueError("fit: no annotated person with enough joints in the training views")
     weights = init.weights()

@@ -105,6 +105,34 @@ def candidates(scores: np.ndarray, depth: np.ndarray, focal, principal, config: 
     return cand
 
 
+def virtual_candidates(cand: dict, anchors, config: PSConfig) -> dict:
+    """Reference of :func:`.candidates.with_virtual`: ``cand`` followed by, for every part
+    with a parent, one candidate per parent candidate i < V at that candidate plus the
+    part's mean anchor, scored ``virtual_score``, without depth."""
+    nv = int(config.virtual_candidates)
+    if nv == 0:
+        return cand
+    nj = cand["score"].shape[0]
+    anchors = np.asarray(anchors, np.float64)
+    extra = {
+        "uv": np.zeros((nj, nv, 2)),
+        "score": np.full((nj, nv), float(np.float32(config.virtual_score))),
+        "valid": np.zeros((nj, nv), bool),
+        "depth": np.zeros((nj, nv)),
+        "depth_valid": np.zeros((nj, nv), bool),
+        "xyz": np.zeros((nj, nv, 3)),
+    }
+    for c in range(nj):
+        p = int(PARENTS[c])
+        if p < 0:
+            continue
+        for i in range(nv):
+            if cand["valid"][p, i]:
+                extra["valid"][c, i] = True
+                extra["uv"][c, i] = cand["uv"][p, i] + anchors[c].mean(axis=0)
+    return {n: np.concatenate([cand[n], extra[n]], axis=1) for n in cand}
+
+
 def _bilinear(field: np.ndarray, x: float, y: float) -> np.ndarray:
     """One (2, h, w) field read at cell (x = column, y = row), clamped to the map."""
     _, h, w = field.shape
@@ -239,6 +267,7 @@ def _decoded(cand, config, unaries, pairwise, mask):
 def detect(params, scores, depth, focal, principal, config: PSConfig, limb_fields=None) -> dict:
     """Reference of :func:`.inference.detect`; returns a dict of the Skeletons2D fields."""
     cand = candidates(scores, depth, focal, principal, config)
+    cand = virtual_candidates(cand, params.anchors, config)
     unaries, pairwise, mask = potentials(params, cand, config, limb_fields)
     m = unaries.shape[1] // cand["score"].shape[1]
     kept = []

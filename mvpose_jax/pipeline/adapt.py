@@ -248,8 +248,8 @@ def fit_views(
       config: the :class:`~mvpose_jax.pictorial.PSConfig` (structure, decoding).
       train: the fit's settings (``steps``, ``learning_rate``, ``l2``, ``batch_size``,
         ``seed``, ``neg_weight``, ``candidates`` (0 = the config's K), optional
-        ``positives``, ``occluded``, ``min_alpha`` and ``min_limb`` (<= -1e8: free)), as in
-        ``configs/single_view.py``'s ``train`` block.
+        ``positives``, ``occluded``, ``neighbours``, ``min_alpha`` and ``min_limb``
+        (<= -1e8: free)), as in ``configs/single_view.py``'s ``train`` block.
       init: parameters to start from (and to regularise towards), e.g. shipped ones; default
         the neutral start.
     """
@@ -270,6 +270,7 @@ def fit_views(
         train_candidates=int(train["candidates"]) or None,
         positives=str(train.get("positives", "latent")),
         occluded=str(train.get("occluded", "annotated")),
+        neighbours=str(train.get("neighbours", "excluded")),
         min_alpha=None if min_alpha <= -1e8 else min_alpha,
         min_limb=None if min_limb <= -1e8 else min_limb,
         verbose=verbose,

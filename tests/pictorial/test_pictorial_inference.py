@@ -115,12 +115,15 @@ def test_max_marginals_equal_brute_force(seed, mode):
         assert total == pytest.approx(brute[r], rel=1e-4, abs=1e-3)
 
 
+@pytest.mark.parametrize("virtual", [0, 4])
 @pytest.mark.parametrize("decoding", ["nms", "exclusive"])
 @pytest.mark.parametrize("seed", range(3))
-def test_detect_equals_numpy_reference(seed, decoding):
+def test_detect_equals_numpy_reference(seed, decoding, virtual):
     rng = np.random.default_rng(10 + seed)
     cam = toy.toy_camera()
-    cfg = dataclasses.replace(SMALL, threshold=-1e9, decoding=decoding)
+    cfg = dataclasses.replace(
+        SMALL, threshold=-1e9, decoding=decoding, virtual_candidates=virtual, virtual_score=0.1
+    )
     params = random_params(cfg, rng)
     scores, depth = random_view(rng, cam, (30, 40))
     out = jax.device_get(detect(params, scores, depth, cam, config=cfg))
