@@ -72,7 +72,10 @@ def get_config(arg=None):
     c.train.neg_ratio = 3.0
     c.train.locref_weight = 0.05
     c.train.limb_weight = 1.0  # weight of the masked L2 limb-field loss (limb head only)
-    c.train.limb_width = 8.0  # half-width of a limb in the field targets, network pixels
+    # Half-width of a limb in the field targets, network pixels. Chosen on the val rigs
+    # (docs/detector.md): continuing the shipped RGB-D detector 2,000 steps at 8 / 16 / 24
+    # gave 3DPS val PCK 71.3 / 72.0 / 71.8; the shipped one was continued at 16.
+    c.train.limb_width = 16.0
     c.train.log_every = 10
     c.train.eval_every = 500
     c.train.ckpt_every = 500
