@@ -361,11 +361,10 @@ def with_virtual(cand: Candidates, anchors: jax.Array, config: PSConfig) -> Cand
     shift = jnp.mean(anchors.astype(jnp.float32), axis=1)  # (J, 2)
     uv = cand.uv[par, :nv] + shift[:, None, :]
     valid = cand.valid[par, :nv] & has_parent
-    zeros = jnp.zeros((nj, nv), jnp.float32)
     virtual = Candidates(
         jnp.where(valid[..., None], uv, 0.0),
         jnp.full((nj, nv), config.virtual_score, jnp.float32),
-        zeros,
+        jnp.zeros((nj, nv), jnp.float32),
         jnp.zeros((nj, nv, 3), jnp.float32),
         valid,
         jnp.zeros((nj, nv), bool),

@@ -96,6 +96,7 @@ def _radius(kp: np.ndarray, radius_frac: float, min_radius_px: float) -> float:
 _extract = jax.jit(
     jax.vmap(extract_candidates, in_axes=(0, 0, 0, None)), static_argnames=("config",)
 )
+_virtual = jax.jit(jax.vmap(with_virtual, in_axes=(0, None, None)), static_argnames=("config",))
 _points = jax.jit(
     jax.vmap(points_as_candidates, in_axes=(0, 0, 0, 0, 0, None)), static_argnames=("config",)
 )
@@ -322,10 +323,7 @@ def build_examples(
     scores = jnp.asarray(np.stack([v.scores for v in views]))
     depth = jnp.asarray(np.stack([np.asarray(v.depth, np.float32) for v in views]))
     cams = stack_cameras([v.camera for v in views])
-    cand = _extract(scores, depth, cams, config)
-    if config.virtual_candidates:
-        cand = jax.vmap(with_virtual, in_axes=(0, None, None))(cand, params.anchors, config)
-    cand = jax.device_get(cand)
+    cand = jax.device_get(_virtual(_extract(scores, depth, cams, config), params.anchors, config))
     fields = _view_fields(views)
     pos = _positives(
         views,
@@ -556,7 +554,8 @@ def fit(
       init: starting parameters (default: neutral start with fitted mixtures and lengths).
       train_candidates: candidates per part during training (default: config's K). The
         weights do not depend on K; fewer candidates make steps cheaper (the S x S tables
-        shrink quadratically) at the price of fewer hard negatives per view.
+        shrink quadratically) at the price of fewer hard negatives per view. The
+        virtual candidates are capped at that count too (``PSConfig`` requires V <= K).
       positives, occluded, neighbours: see :func:`build_examples`.
       min_alpha, min_limb: lower bounds on the appearance and the limb weights (each step
         projected onto alpha >= min_alpha, limb >= min_limb); None leaves them free.
