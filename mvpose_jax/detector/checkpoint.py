@@ -31,10 +31,26 @@ ARCH_KEYS = (
     ("model", "width"),
     ("model", "locref"),
     ("model", "limb_fields"),
+    ("model", "backbone_stride"),
+    ("model", "decoder_width"),
     ("data", "modality"),
 )
-#: the optional heads among ARCH_KEYS: a warm start may add or drop them.
-HEAD_KEYS = ("model.locref", "model.limb_fields")
+#: the values of ARCH_KEYS that configs written before the key existed mean.
+_ARCH_DEFAULTS = {
+    "locref": False,
+    "limb_fields": False,
+    "backbone_stride": 8,
+    "decoder_width": 64,
+}
+#: the ARCH_KEYS a warm start may change: the optional heads (added or dropped), and the
+#: backbone's stride and decoder (the stages' weights keep their shapes; a new decoder
+#: starts from its initialisation).
+HEAD_KEYS = (
+    "model.locref",
+    "model.limb_fields",
+    "model.backbone_stride",
+    "model.decoder_width",
+)
 
 
 class ArchitectureMismatch(ValueError):
@@ -46,8 +62,9 @@ def architecture_of(config) -> dict:
     cfg = config_to_dict(config)
     out = {}
     for sec, key in ARCH_KEYS:
-        default = False if key in ("locref", "limb_fields") else None
-        out[f"{sec}.{key}"] = cfg.get(sec, {}).get(key, default)
+        out[f"{sec}.{key}"] = cfg.get(sec, {}).get(key, _ARCH_DEFAULTS.get(key))
+    if out["model.backbone_stride"] == 8:  # no decoder: its width shapes nothing
+        out["model.decoder_width"] = None
     return out
 
 

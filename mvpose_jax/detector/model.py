@@ -1,4 +1,5 @@
-"""The ResNet part detector in Flax NNX: stride-8 dilated backbone, sigmoid part head."""
+"""The ResNet part detector in Flax NNX: a stride-8 backbone (dilated, or strided with a
+top-down decoder back to stride 8) and a sigmoid part head."""
 
 from __future__ import annotations
 
@@ -17,9 +18,14 @@ from mvpose_jax.skeleton import NUM_JOINTS, TREE_EDGES
 NUM_LIMBS = len(TREE_EDGES)
 
 OUTPUT_STRIDE = 8
-#: stage strides (first block) and dilations of a stride-8 backbone.
-_STAGE_STRIDES = (1, 2, 1, 1)
-_STAGE_DILATIONS = (1, 1, 2, 4)
+#: backbone output stride -> (stage strides (first block), stage dilations). At 8 the last
+#: two stages are dilated and the heads read the last stage; at 16 and 32 the stages are
+#: strided and a top-down decoder brings the features back to stride 8 (:class:`Decoder`).
+BACKBONE_STRIDES = {
+    8: ((1, 2, 1, 1), (1, 1, 2, 4)),
+    16: ((1, 2, 2, 1), (1, 1, 1, 2)),
+    32: ((1, 2, 2, 2), (1, 1, 1, 1)),
+}
 
 
 def _conv(cin, cout, k, stride=1, dilation=1, *, rngs):
@@ -138,6 +144,37 @@ class Bottleneck(nnx.Module):
 _BLOCKS = {"basic": BasicBlock, "bottleneck": Bottleneck}
 
 
+def _upsample2(x: jax.Array, like: jax.Array) -> jax.Array:
+    """Nearest-neighbour x2 upsampling of (B, h, w, C), cropped to ``like``'s (h, w)."""
+    y = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+    return y[:, : like.shape[1], : like.shape[2]]
+
+
+class Decoder(nnx.Module):
+    """Top-down path from a strided backbone's stages back to stride 8.
+
+    It reads one stage per stride from 8 up (the last at each), each a stride 2 coarser
+    than the one before. A 1x1 lateral convolution takes each to ``width`` channels; from
+    the coarsest, each level is upsampled x2 (nearest) and added to the next finer lateral;
+    a 3x3 convolution, BatchNorm and ReLU finish at stride 8.
+
+    Args:
+      channels: output channels of the stages it reads, finest (stride 8) first.
+      width: channels of the path and of its output.
+    """
+
+    def __init__(self, channels: Sequence[int], width: int, *, rngs: nnx.Rngs):
+        self.laterals = nnx.List([_conv(c, width, 1, rngs=rngs) for c in channels])
+        self.smooth_conv = _conv(width, width, 3, rngs=rngs)
+        self.smooth_bn = _bn(width, rngs=rngs)
+
+    def __call__(self, feats: Sequence[jax.Array]) -> jax.Array:
+        y = self.laterals[-1](feats[-1])
+        for lateral, f in zip(self.laterals[-2::-1], feats[-2::-1]):
+            y = _upsample2(y, f) + lateral(f)
+        return jax.nn.relu(self.smooth_bn(self.smooth_conv(y)))
+
+
 class ResNetDetector(nnx.Module):
     """ResNet backbone at output stride 8 with a sigmoid part head.
 
@@ -148,6 +185,11 @@ class ResNetDetector(nnx.Module):
       width: channels of the stem and the first stage (64 is the standard ResNet); stage k has
         ``width * 2**k`` planes.
       num_joints: number of part score maps.
+      backbone_stride: output stride of the backbone, a key of :data:`BACKBONE_STRIDES`: 8
+        (dilated last stages, the heads read the last stage) or 16 / 32 (strided stages and
+        a :class:`Decoder` of ``decoder_width`` channels back to stride 8: at width 16 and
+        240 x 320 inputs, 16 costs about half the time of 8 on a CPU).
+      decoder_width: channels of the decoder (``backbone_stride`` > 8 only).
       locref: add the location-refinement head (two offsets per joint and cell).
       limb_fields: add the limb head: a part affinity field per edge of
         :data:`mvpose_jax.skeleton.TREE_EDGES` (2 channels, the unit vector parent -> child
@@ -176,6 +218,8 @@ class ResNetDetector(nnx.Module):
         in_channels: int = 4,
         width: int = 64,
         num_joints: int = NUM_JOINTS,
+        backbone_stride: int = OUTPUT_STRIDE,
+        decoder_width: int = 64,
         locref: bool = False,
         limb_fields: bool = False,
         head_bias_init: float = -4.0,
@@ -194,6 +238,13 @@ class ResNetDetector(nnx.Module):
             )
         if width < 1:
             raise ValueError(f"ResNetDetector: width must be >= 1, got {width}")
+        if backbone_stride not in BACKBONE_STRIDES:
+            raise ValueError(
+                f"ResNetDetector: backbone_stride must be one of {sorted(BACKBONE_STRIDES)}, "
+                f"got {backbone_stride}"
+            )
+        if backbone_stride > OUTPUT_STRIDE and decoder_width < 1:
+            raise ValueError(f"ResNetDetector: decoder_width must be >= 1, got {decoder_width}")
         calibration = tuple(float(c) for c in calibration)
         if len(calibration) != 2 or not np.all(np.isfinite(calibration)) or calibration[0] <= 0:
             raise ValueError(
@@ -205,11 +256,11 @@ class ResNetDetector(nnx.Module):
         block_cls = _BLOCKS[block]
         self.stem_conv = _conv(in_channels, width, 7, 2, rngs=rngs)
         self.stem_bn = _bn(width, rngs=rngs)
-        stages = []
+        stages, stage_channels = [], []
         cin = width
         prev_dilation = 1
         for k, (n, stride, dilation) in enumerate(
-            zip(stage_sizes, _STAGE_STRIDES, _STAGE_DILATIONS)
+            zip(stage_sizes, *BACKBONE_STRIDES[backbone_stride])
         ):
             planes = width * 2**k
             blocks = []
@@ -227,7 +278,24 @@ class ResNetDetector(nnx.Module):
                 cin = planes * block_cls.expansion
             prev_dilation = dilation
             stages.append(nnx.List(blocks))
+            stage_channels.append(cin)
         self.stages = nnx.List(stages)
+        self.backbone_stride = backbone_stride
+        # The stem is at stride 4; the decoder reads the last stage at each stride >= 8.
+        strides = 4 * np.cumprod(BACKBONE_STRIDES[backbone_stride][0])
+        self.decoder_inputs = tuple(
+            int(k)
+            for k in range(len(strides))
+            if strides[k] >= OUTPUT_STRIDE
+            and (k == len(strides) - 1 or strides[k + 1] != strides[k])
+        )
+        self.decoder = nnx.data(
+            Decoder([stage_channels[k] for k in self.decoder_inputs], decoder_width, rngs=rngs)
+            if backbone_stride > OUTPUT_STRIDE
+            else None
+        )
+        if self.decoder is not None:
+            cin = decoder_width
         self.feature_channels = cin
         self.head = _head(cin, num_joints, nnx.initializers.constant(head_bias_init), rngs=rngs)
         self.locref_head = nnx.data(
@@ -239,7 +307,8 @@ class ResNetDetector(nnx.Module):
         )
 
     def features(self, x: jax.Array) -> jax.Array:
-        """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels)."""
+        """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels): the last stage,
+        or the decoder's output over the stages from stride 8 on."""
         if x.ndim != 4 or x.shape[-1] != self.in_channels:
             raise ValueError(
                 f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
@@ -247,10 +316,14 @@ class ResNetDetector(nnx.Module):
             )
         x = jax.nn.relu(self.stem_bn(self.stem_conv(x)))
         x = max_pool(x, 3, 2, 1)
+        feats = []
         for stage in self.stages:
             for blk in stage:
                 x = blk(x)
-        return x
+            feats.append(x)
+        if self.decoder is None:
+            return x
+        return self.decoder([feats[k] for k in self.decoder_inputs])
 
     def __call__(self, x: jax.Array) -> dict[str, jax.Array]:
         f = self.features(x)
@@ -290,7 +363,8 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
       config: the full detector config (with ``model`` and ``data.modality``) or its
         ``model`` sub-dict plus a ``modality`` key. ``model`` has ``arch`` (a key of
         :data:`ARCHITECTURES`), ``width``, ``locref`` and optionally ``limb_fields``
-        (default False) and ``head_bias_init``.
+        (default False), ``backbone_stride`` (default 8), ``decoder_width`` (default 64)
+        and ``head_bias_init``.
       seed: parameter-initialisation seed (default ``config.seed`` or 0).
 
     Returns:
@@ -319,6 +393,8 @@ def create_detector(config, *, seed: int | None = None) -> ResNetDetector:
             block,
             in_channels=MODALITY_CHANNELS[modality],
             width=int(model_cfg["width"]),
+            backbone_stride=int(model_cfg.get("backbone_stride", OUTPUT_STRIDE)),
+            decoder_width=int(model_cfg.get("decoder_width", 64)),
             locref=bool(model_cfg.get("locref", False)),
             limb_fields=bool(model_cfg.get("limb_fields", False)),
             head_bias_init=head_bias,

@@ -24,7 +24,7 @@ __all__ = [
 ]
 
 #: top-level modules trained at ``optim.lr``; the rest at ``optim.lr * optim.backbone_lr_mult``.
-ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "head", "locref_head", "limb_head")
+ADAPTED_PREFIXES = ("stem_conv", "stem_bn", "decoder", "head", "locref_head", "limb_head")
 
 
 def config_to_dict(config) -> dict:
@@ -40,7 +40,8 @@ def _top_key(path) -> str:
 
 
 def param_labels(params):
-    """ "adapted" for the stem and heads, "backbone" for the residual stages (a pytree)."""
+    """ "adapted" for the stem, the decoder and the heads, "backbone" for the residual
+    stages (a pytree)."""
     return jax.tree_util.tree_map_with_path(
         lambda path, _: "adapted" if _top_key(path) in ADAPTED_PREFIXES else "backbone", params
     )
@@ -67,8 +68,8 @@ def learning_rate_schedule(optim, total_steps: int, base_lr: float):
 def make_optimizer(config) -> optax.GradientTransformation:
     """The optax transformation for ``config.optim`` over ``config.train.steps`` steps.
 
-    ``optax.multi_transform`` over :func:`param_labels`: the "adapted" layers (stem and
-    heads) at ``optim.lr``, the backbone at ``optim.lr * optim.backbone_lr_mult``.
+    ``optax.multi_transform`` over :func:`param_labels`: the "adapted" layers (stem,
+    decoder and heads) at ``optim.lr``, the backbone at ``optim.lr * optim.backbone_lr_mult``.
     """
     optim, steps = config.optim, int(config.train.steps)
 
