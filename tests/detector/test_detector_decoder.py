@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from configs.detector import get_config
 from mvpose_jax.detector import (
     create_detector,
     load_detector,
@@ -18,8 +17,6 @@ from mvpose_jax.detector import (
 from mvpose_jax.detector.checkpoint import architecture_of, check_architecture
 from mvpose_jax.detector.layers import max_pool
 from mvpose_jax.detector.model import BACKBONE_STRIDES, ResNetDetector
-from mvpose_jax.detector.state import init_train_state, param_labels
-from mvpose_jax.detector.train import make_mesh, make_train_step
 from mvpose_jax.skeleton import NUM_JOINTS
 
 
@@ -110,25 +107,3 @@ def test_warm_start_of_a_strided_model_from_the_dilated_export():
     assert out["scores"].shape == (1, NUM_JOINTS, 6, 8)
     with pytest.raises(ValueError, match="another architecture"):
         load_detector(path, cfg)
-
-
-def test_train_step_of_a_strided_model_runs():
-    c = get_config("smoke")
-    c.model.arch, c.model.width = "tiny", 8
-    c.model.backbone_stride, c.model.decoder_width = 32, 8
-    c.model.limb_fields = True
-    c.data.scale, c.train.batch_size = 1.0, 2
-    graphdef, state = init_train_state(c)
-    step = make_train_step(graphdef, c, make_mesh())
-    rng = np.random.default_rng(0)
-    images = rng.normal(size=(2, 40, 48, 4)).astype(np.float32)
-    kp = np.zeros((2, 1, NUM_JOINTS, 3), np.float32)
-    kp[..., :2] = rng.uniform(4, 36, (2, 1, NUM_JOINTS, 2))
-    kp[..., 2] = 2
-    before = np.asarray(state["params"]["decoder"]["smooth_conv"]["kernel"].get_value())
-    for _ in range(2):  # the warm-up's first step has a learning rate of 0
-        state, metrics = step(state, images, kp)
-    assert np.isfinite(float(metrics["loss"]))
-    after = np.asarray(state["params"]["decoder"]["smooth_conv"]["kernel"].get_value())
-    assert not np.array_equal(before, after)  # the decoder is trained
-    assert param_labels(state["params"])["decoder"]["smooth_conv"]["kernel"] == "adapted"

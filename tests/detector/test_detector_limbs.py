@@ -16,7 +16,7 @@ from mvpose_jax.detector import (
     shipped_detector_path,
     warm_start_detector,
 )
-from mvpose_jax.detector.state import init_train_state
+from mvpose_jax.detector.state import init_train_state, param_labels
 from mvpose_jax.detector.targets import (
     LIMB_FLIP_PERM,
     batch_limb_targets,
@@ -168,8 +168,10 @@ def test_the_head_leaves_the_other_weights_unchanged():
     assert float(jnp.abs(with_head.limb_head.kernel.get_value()).max()) > 0
 
 
-def test_train_step_with_the_limb_head_runs():
+@pytest.mark.parametrize("backbone_stride", [8, 32])
+def test_train_step_with_the_limb_head_runs(backbone_stride):
     c = _cfg(True)
+    c.model.backbone_stride, c.model.decoder_width = backbone_stride, 8
     graphdef, state = init_train_state(c)
     step = make_train_step(graphdef, c, make_mesh())
     rng = np.random.default_rng(0)
@@ -177,10 +179,16 @@ def test_train_step_with_the_limb_head_runs():
     kp = np.zeros((2, 1, NUM_JOINTS, 3), np.float32)
     kp[..., :2] = rng.uniform(4, 28, (2, 1, NUM_JOINTS, 2))
     kp[..., 2] = 2
-    _, metrics = step(state, images, kp)
+    kernel = lambda p: np.array(p["decoder"]["smooth_conv"]["kernel"].get_value())
+    before = kernel(state["params"]) if backbone_stride > 8 else None  # a copy: donated
+    for _ in range(2):  # the warm-up's first step has a learning rate of 0
+        state, metrics = step(state, images, kp)
     assert np.isfinite(float(metrics["limb"])) and float(metrics["limb"]) > 0
     fields, mask = batch_limb_targets(jnp.asarray(kp), (4, 4), 8.0)
     assert fields.shape == (2, 4, 4, NUM_LIMBS, 2) and mask.shape == (2, 4, 4, NUM_LIMBS)
+    if backbone_stride > 8:  # the strided backbone's decoder trains with the heads
+        assert not np.array_equal(before, kernel(state["params"]))
+        assert param_labels(state["params"])["decoder"]["smooth_conv"]["kernel"] == "adapted"
 
 
 def test_warm_start_from_an_export_without_the_head():
