@@ -187,8 +187,9 @@ class ResNetDetector(nnx.Module):
       num_joints: number of part score maps.
       backbone_stride: output stride of the backbone, a key of :data:`BACKBONE_STRIDES`: 8
         (dilated last stages, the heads read the last stage) or 16 / 32 (strided stages and
-        a :class:`Decoder` of ``decoder_width`` channels back to stride 8: at width 16 and
-        240 x 320 inputs, 16 costs about half the time of 8 on a CPU).
+        a :class:`Decoder` of ``decoder_width`` channels back to stride 8; at width 16 and
+        240 x 320 inputs, 16 runs 1.35x and trains 1.86x faster than 8 on a 2-core CPU,
+        ``benchmarks/bench_detector_stride.py``).
       decoder_width: channels of the decoder (``backbone_stride`` > 8 only).
       locref: add the location-refinement head (two offsets per joint and cell).
       limb_fields: add the limb head: a part affinity field per edge of

@@ -40,22 +40,27 @@ def test_every_backbone_stride_gives_stride8_maps(stride, hw):
     assert out["logits"].shape == (2, -(-hw[0] // 8), -(-hw[1] // 8), NUM_JOINTS)
 
 
+def _stage_outputs(model, x):
+    h = max_pool(jax.nn.relu(model.stem_bn(model.stem_conv(x))), 3, 2, 1)
+    outs = []
+    for stage in model.stages:
+        for blk in stage:
+            h = blk(h)
+        outs.append(h)
+    return outs
+
+
 def test_stage_resolutions_and_decoder_inputs():
     x = jnp.zeros((1, 96, 128, 4))
     for stride, inputs in ((16, (1, 3)), (32, (1, 2, 3))):
-        model = create_detector(_cfg(stride))
+        model = nnx.eval_shape(lambda s=stride: create_detector(_cfg(s)))
         assert model.decoder_inputs == inputs
         assert model.feature_channels == 16
-        h = max_pool(jax.nn.relu(model.stem_bn(model.stem_conv(x))), 3, 2, 1)
-        sizes = []
-        for stage in model.stages:
-            for blk in stage:
-                h = blk(h)
-            sizes.append(h.shape[1])
-        assert sizes[-1] == 96 // stride
+        outs = nnx.eval_shape(lambda s=stride: _stage_outputs(create_detector(_cfg(s)), x))
+        heights = [o.shape[1] for o in outs]
+        assert heights[-1] == 96 // stride
         # each input of the decoder is twice as coarse as the one before
-        read = [sizes[k] for k in inputs]
-        assert read == [96 // 8 // 2**i for i in range(len(inputs))]
+        assert [heights[k] for k in inputs] == [96 // 8 // 2**i for i in range(len(inputs))]
     assert create_detector(_cfg(8)).decoder is None
 
 

@@ -168,10 +168,11 @@ def test_the_head_leaves_the_other_weights_unchanged():
     assert float(jnp.abs(with_head.limb_head.kernel.get_value()).max()) > 0
 
 
-@pytest.mark.parametrize("backbone_stride", [8, 32])
-def test_train_step_with_the_limb_head_runs(backbone_stride):
+def test_train_step_with_the_limb_head_runs():
+    # On the strided backbone (the shipped RGB-D detector's kind; the dilated one's step is
+    # run by tests/detector/test_detector_train.py), so the decoder's training is checked too.
     c = _cfg(True)
-    c.model.backbone_stride, c.model.decoder_width = backbone_stride, 8
+    c.model.backbone_stride, c.model.decoder_width = 32, 8
     graphdef, state = init_train_state(c)
     step = make_train_step(graphdef, c, make_mesh())
     rng = np.random.default_rng(0)
@@ -180,15 +181,15 @@ def test_train_step_with_the_limb_head_runs(backbone_stride):
     kp[..., :2] = rng.uniform(4, 28, (2, 1, NUM_JOINTS, 2))
     kp[..., 2] = 2
     kernel = lambda p: np.array(p["decoder"]["smooth_conv"]["kernel"].get_value())
-    before = kernel(state["params"]) if backbone_stride > 8 else None  # a copy: donated
+    before = kernel(state["params"])  # a copy: the step donates its input
     for _ in range(2):  # the warm-up's first step has a learning rate of 0
         state, metrics = step(state, images, kp)
     assert np.isfinite(float(metrics["limb"])) and float(metrics["limb"]) > 0
     fields, mask = batch_limb_targets(jnp.asarray(kp), (4, 4), 8.0)
     assert fields.shape == (2, 4, 4, NUM_LIMBS, 2) and mask.shape == (2, 4, 4, NUM_LIMBS)
-    if backbone_stride > 8:  # the strided backbone's decoder trains with the heads
-        assert not np.array_equal(before, kernel(state["params"]))
-        assert param_labels(state["params"])["decoder"]["smooth_conv"]["kernel"] == "adapted"
+    # the decoder trains, with the heads' learning rate
+    assert not np.array_equal(before, kernel(state["params"]))
+    assert param_labels(state["params"])["decoder"]["smooth_conv"]["kernel"] == "adapted"
 
 
 def test_warm_start_from_an_export_without_the_head():
