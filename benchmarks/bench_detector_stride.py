@@ -24,6 +24,7 @@ import numpy as np
 from benchmarks import machine
 from configs.detector import get_config
 from mvpose_jax.detector import create_detector, predict_outputs
+from mvpose_jax.detector.model import count_params
 from mvpose_jax.detector.state import init_train_state
 from mvpose_jax.detector.train import make_mesh, make_train_step, replicate
 from mvpose_jax.skeleton import NUM_JOINTS
@@ -71,8 +72,7 @@ def main(out_dir: pathlib.Path):
         state, m = step(state, x, kp)  # compile
         jax.block_until_ready(m)
         train[s] = [step, state, x, kp]
-        params = sum(int(np.prod(v.shape)) for v in jax.tree.leaves(state["params"]))
-        info[s] = {"params": params}
+        info[s] = {"params": count_params(model)}
 
     def time_infer(s) -> float:
         t = time.perf_counter()

@@ -307,9 +307,8 @@ class ResNetDetector(nnx.Module):
             _head(cin, 2 * NUM_LIMBS, nnx.initializers.zeros, rngs=rngs) if limb_fields else None
         )
 
-    def features(self, x: jax.Array) -> jax.Array:
-        """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels): the last stage,
-        or the decoder's output over the stages from stride 8 on."""
+    def stage_outputs(self, x: jax.Array) -> list[jax.Array]:
+        """(B, H, W, C) input -> the output of each of the 4 stages (NHWC)."""
         if x.ndim != 4 or x.shape[-1] != self.in_channels:
             raise ValueError(
                 f"ResNetDetector: expected input (B, H, W, {self.in_channels}), "
@@ -322,8 +321,14 @@ class ResNetDetector(nnx.Module):
             for blk in stage:
                 x = blk(x)
             feats.append(x)
+        return feats
+
+    def features(self, x: jax.Array) -> jax.Array:
+        """(B, H, W, C) input -> (B, ceil(H/8), ceil(W/8), feature_channels): the last stage,
+        or the decoder's output over the stages from stride 8 on."""
+        feats = self.stage_outputs(x)
         if self.decoder is None:
-            return x
+            return feats[-1]
         return self.decoder([feats[k] for k in self.decoder_inputs])
 
     def __call__(self, x: jax.Array) -> dict[str, jax.Array]:

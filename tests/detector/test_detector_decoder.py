@@ -1,6 +1,5 @@
 """The strided backbone with its top-down decoder (``model.backbone_stride`` 16 / 32)."""
 
-import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -15,7 +14,6 @@ from mvpose_jax.detector import (
     warm_start_detector,
 )
 from mvpose_jax.detector.checkpoint import architecture_of, check_architecture
-from mvpose_jax.detector.layers import max_pool
 from mvpose_jax.detector.model import BACKBONE_STRIDES, ResNetDetector
 from mvpose_jax.skeleton import NUM_JOINTS
 
@@ -40,23 +38,13 @@ def test_every_backbone_stride_gives_stride8_maps(stride, hw):
     assert out["logits"].shape == (2, -(-hw[0] // 8), -(-hw[1] // 8), NUM_JOINTS)
 
 
-def _stage_outputs(model, x):
-    h = max_pool(jax.nn.relu(model.stem_bn(model.stem_conv(x))), 3, 2, 1)
-    outs = []
-    for stage in model.stages:
-        for blk in stage:
-            h = blk(h)
-        outs.append(h)
-    return outs
-
-
 def test_stage_resolutions_and_decoder_inputs():
     x = jnp.zeros((1, 96, 128, 4))
     for stride, inputs in ((16, (1, 3)), (32, (1, 2, 3))):
         model = nnx.eval_shape(lambda s=stride: create_detector(_cfg(s)))
         assert model.decoder_inputs == inputs
         assert model.feature_channels == 16
-        outs = nnx.eval_shape(lambda s=stride: _stage_outputs(create_detector(_cfg(s)), x))
+        outs = nnx.eval_shape(lambda s=stride: create_detector(_cfg(s)).stage_outputs(x))
         heights = [o.shape[1] for o in outs]
         assert heights[-1] == 96 // stride
         # each input of the decoder is twice as coarse as the one before
@@ -93,8 +81,9 @@ def test_bad_backbone_stride():
 
 
 def test_warm_start_of_a_strided_model_from_the_dilated_export():
-    path = shipped_detector_path("rgbd")
+    path = shipped_detector_path("rgb")  # shipped dilated (stride 8)
     shipped, stored = load_detector(path)
+    assert shipped.decoder is None
     cfg = ml_collections.ConfigDict(stored.to_dict())
     cfg.model.backbone_stride = 16
     cfg.model.decoder_width = 32
@@ -107,7 +96,7 @@ def test_warm_start_of_a_strided_model_from_the_dilated_export():
         np.asarray(model.stages[3][0].conv1.kernel.get_value()),
         np.asarray(shipped.stages[3][0].conv1.kernel.get_value()),
     )
-    images = np.random.default_rng(0).normal(size=(1, 48, 64, 4)).astype(np.float32)
+    images = np.random.default_rng(0).normal(size=(1, 48, 64, 3)).astype(np.float32)
     out = predict_outputs(model, images)
     assert out["scores"].shape == (1, NUM_JOINTS, 6, 8)
     with pytest.raises(ValueError, match="another architecture"):
