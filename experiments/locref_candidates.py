@@ -63,8 +63,7 @@ def joint_recall(views, candidates, thresh: float) -> tuple[dict, float]:
             ann = ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
             if not ann.any():
                 continue
-            g = kp[ann, :2]
-            radius = thresh * np.max(g.max(0) - g.min(0) + 1)
+            radius = thresh * evaluate.person_size(kp)
             near = ok & (np.linalg.norm(uv - kp[:, None, :2], axis=-1) <= radius)
             hits += ann & near.any(axis=1)
             counts += ann

@@ -29,9 +29,11 @@ from experiments import cli
 from experiments.table1_report import (
     draw_detections,
     draw_pr_curves,
+    format_by_size,
     format_intervals,
     format_table,
     jsonable,
+    pck_by_size,
     pck_differences,
     pck_intervals,
     pck_row,
@@ -415,7 +417,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         f"{images} views, {persons} annotated persons"
     )
     write_table1(workdir, rows, extra_rows, figure_samples, sample_ids, order, title)
-    diffs, ceiling_rows, ceiling_intervals = _report_sections(
+    diffs, ceiling_rows, ceiling_intervals, by_size = _report_sections(
         workdir, config, order, fits, reports, ceilings, truth_failures
     )
     _draw_worst_views(workdir, order[0], fits, figure_samples)
@@ -428,6 +430,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             "intervals": ceiling_intervals,
             "truth_failures": truth_failures,
         },
+        "by_size": by_size,
         "candidate_sweep_val": sweeps,
         "extra": extra_rows,
         "settings": fits,
@@ -519,6 +522,17 @@ def _report_sections(workdir, config, order, fits, reports, ceilings, truth_fail
                 ceiling_intervals, list(ceilings), "95 % bootstrap intervals over views"
             )
         )
+    by_size = {
+        n: pck_by_size(r, tuple(config.eval.size_edges), **boot)
+        for n, r in list(reports.items()) + list(ceilings.items())
+    }
+    sections.append(
+        format_by_size(
+            by_size,
+            "PCK by person size on the test rigs (the PCK normaliser: max side + 1 of the "
+            "box of the annotated joints, original pixels), 95 % bootstrap intervals over views",
+        )
+    )
     if truth_failures is not None:
         neighbour = "neighbour's skeleton"
         sections.append(
@@ -538,7 +552,7 @@ def _report_sections(workdir, config, order, fits, reports, ceilings, truth_fail
     with (workdir / "table.txt").open("a") as f:
         f.write("\n" + text + "\n")
     draw_pr_curves(workdir / "precision_recall.png", fits, order)
-    return diffs, ceiling_rows, ceiling_intervals
+    return diffs, ceiling_rows, ceiling_intervals, by_size
 
 
 def _draw_worst_views(workdir, first, fits, figure_samples) -> None:

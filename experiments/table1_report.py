@@ -66,6 +66,39 @@ def pck_intervals(report: dict, n_boot: int, seed: int) -> dict:
     return evaluate.pck_intervals(report, columns=TABLE1_COLUMNS, n_boot=n_boot, seed=seed)
 
 
+def pck_by_size(report: dict, edges, n_boot: int, seed: int) -> list[dict]:
+    """PCK by person size (:func:`mvpose_jax.evaluate.pck_by_size`) in Table 1's columns."""
+    return evaluate.pck_by_size(report, edges, columns=TABLE1_COLUMNS, n_boot=n_boot, seed=seed)
+
+
+def format_by_size(records: dict[str, list[dict]], title: str, columns=("Avg", "Wrist")) -> str:
+    """One row per setting, per size bin the ``columns`` with their intervals; the header
+    gives each bin's edges and number of people."""
+    first = next(iter(records.values()))
+    w = max([26] + [len(n) + 1 for n in records])
+    cell = 20
+    bins = [
+        (f"{b['lo']:.0f}-{b['hi']:.0f} px" if b["hi"] < 1e4 else f">= {b['lo']:.0f} px")
+        + f" ({b['persons']} people)"
+        for b in first
+    ]
+    head = "".join(f"{b:^{cell * len(columns)}s}" for b in bins)
+    lines = [
+        title,
+        f"{'':{w}s}" + head,
+        f"{'Setting':{w}s}" + "".join(f"{c:>{cell}s}" for _ in first for c in columns),
+    ]
+    for name, per_bin in records.items():
+        cells = ""
+        for b in per_bin:
+            for c in columns:
+                iv = b["pck"].get(c)
+                text = stats.format_ci(*(x / 100 for x in iv)) if iv else "-"
+                cells += f"{text:>{cell}s}"
+        lines.append(f"{name:{w}s}{cells}")
+    return "\n".join(lines)
+
+
 def pck_differences(rep_a: dict, rep_b: dict, n_boot: int, seed: int) -> dict:
     """Paired (estimate, low, high) of PCK(a) - PCK(b) per column, resampling test images."""
     return evaluate.pck_differences(rep_a, rep_b, columns=TABLE1_COLUMNS, n_boot=n_boot, seed=seed)

@@ -53,9 +53,11 @@ from mvpose_jax.evaluate.pck import (
     match_detection,
     pck2d,
     pck_per_joint,
+    person_size,
 )
 from mvpose_jax.evaluate.pck_bootstrap import (
     PCK_INTERVAL_COLUMNS,
+    pck_by_size,
     pck_differences,
     pck_intervals,
 )
@@ -104,8 +106,10 @@ __all__ = [
     "pck2d",
     "pck_differences",
     "pck_failures",
+    "pck_by_size",
     "pck_intervals",
     "pck_per_joint",
+    "person_size",
     "precision_at_recall",
     "truth_paired_errors3d",
     "predictions3d_from_arrays",

@@ -24,6 +24,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from mvpose_jax.evaluate.pck import person_size
 from mvpose_jax.skeleton import NUM_JOINTS
 
 __all__ = ["TRUTH_ORDERS", "best_candidate_detections", "truth_detections"]
@@ -131,8 +132,7 @@ def best_candidate_detections(
             ok = _annotated(kp)
             if not ok.any():
                 continue
-            g = kp[ok, :2]
-            radius = thresh * np.max(g.max(0) - g.min(0) + 1)
+            radius = thresh * person_size(kp)
             dist = np.linalg.norm(cand_uv - kp[:, None, :2], axis=-1)
             dist = np.where(cand_ok, dist, np.inf)
             best = np.argmin(dist, axis=1)

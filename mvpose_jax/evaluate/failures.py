@@ -13,6 +13,7 @@ from mvpose_jax.evaluate.pck import (
     _pck_columns,
     match_detection,
     pck_per_joint,
+    person_size,
 )
 from mvpose_jax.evaluate.results import as_dataset, as_list
 from mvpose_jax.skeleton import FLIP_PERM, JOINT_NAMES, NUM_JOINTS
@@ -34,8 +35,7 @@ def _annotated(kp: np.ndarray) -> np.ndarray:
 
 
 def _radius(kp: np.ndarray, thresh: float) -> float:
-    g = kp[_annotated(kp), :2]
-    return thresh * float(np.max(g.max(0) - g.min(0) + 1))
+    return thresh * person_size(kp)
 
 
 def _joint_kind(j: int, pred: np.ndarray, kp: np.ndarray, others: list, radius: float) -> int:

@@ -22,6 +22,7 @@ __all__ = [
     "match_detection",
     "pck2d",
     "pck_per_joint",
+    "person_size",
 ]
 
 PCK_COLUMNS = ("Head", "Shou", "Hip", "Elbo", "Wris")
@@ -78,6 +79,17 @@ def match_detection(
     return int(cand[np.argmax(s)])  # argmax: first of equal maxima
 
 
+def person_size(gt: np.ndarray) -> float:
+    """A ground-truth person's size in MVOR's PCK rule: ``max side + 1`` of the box of its
+    annotated joints ((J, 3) (u, v, visibility), (0, 0) = unannotated); 0 with none."""
+    gt = np.asarray(gt, np.float64)
+    ok = ~((gt[:, 0] == 0) & (gt[:, 1] == 0))
+    if not ok.any():
+        return 0.0
+    g = gt[ok, :2]
+    return float(np.max(g.max(0) - g.min(0) + 1))
+
+
 def pck_per_joint(pred_uv: np.ndarray, gt: np.ndarray, thresh: float = 0.2) -> np.ndarray:
     """Which predicted joints are correct for one ground-truth person (MVOR's PCK rule).
 
@@ -103,8 +115,7 @@ def pck_per_joint(pred_uv: np.ndarray, gt: np.ndarray, thresh: float = 0.2) -> n
     if not gt_ok.any():
         return np.zeros(pred.shape[0], bool)
     pred_ok = ~np.isnan(pred).any(1) & ~((pred[:, 0] == 0) & (pred[:, 1] == 0))
-    g = gt[gt_ok, :2]
-    size = np.max(g.max(0) - g.min(0) + 1)
+    size = person_size(gt)
     dist = np.linalg.norm(np.where(pred_ok[:, None], pred, 0.0) - gt[:, :2], axis=1)
     return gt_ok & pred_ok & (dist <= thresh * size)
 
@@ -177,8 +188,9 @@ def pck2d(
         :func:`~mvpose_jax.evaluate.results.parse_detection` reads them).
       thresh: PCK threshold as a fraction of the person size.
       overlap: box coverage a detection needs to be matched to a person.
-      return_rows: also return ``rows``: per ground-truth person its ``image_ids`` and
-        ``correct`` (P, J) joints, e.g. for bootstrap intervals over images.
+      return_rows: also return ``rows``: per ground-truth person its ``image_ids``,
+        ``correct`` (P, J) joints and ``size`` (the PCK normaliser, :func:`person_size`),
+        e.g. for bootstrap intervals over images or PCK by person size.
       keypoints: which keys of an entry are read: "auto" (``coco_keypoints`` when present,
         as MVOR's script), "keypoints" (the 10 joints, a predicted neck included) or
         "coco_keypoints" (:func:`~mvpose_jax.evaluate.results.parse_detection`).
@@ -197,7 +209,7 @@ def pck2d(
     if not thresh > 0:
         raise ValueError(f"pck2d: thresh must be > 0, got {thresh}")
     per_image = _detections_per_image(ds, dets, source, keypoints)
-    rows, row_images, matched = [], [], 0
+    rows, row_images, sizes, matched = [], [], [], 0
     for iid in ds.images:
         cand, boxes, scores = _image_detections(per_image, iid)
         for person in ds.persons2d(iid):
@@ -205,6 +217,7 @@ def pck2d(
                 continue
             k = match_detection(_gt_box(person), boxes, scores, overlap)
             row_images.append(iid)
+            sizes.append(person_size(person.keypoints))
             if k < 0:
                 rows.append(np.zeros(NUM_JOINTS, bool))
             else:
@@ -221,7 +234,11 @@ def pck2d(
         num_persons=len(rows), num_matched=matched, num_detections=len(dets), thresh=float(thresh)
     )
     if return_rows:
-        out["rows"] = {"image_ids": np.asarray(row_images, np.int64), "correct": np.stack(rows)}
+        out["rows"] = {
+            "image_ids": np.asarray(row_images, np.int64),
+            "correct": np.stack(rows),
+            "size": np.asarray(sizes, np.float64),
+        }
     return out
 
 

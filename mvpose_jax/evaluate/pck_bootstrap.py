@@ -9,7 +9,7 @@ import numpy as np
 from mvpose_jax.skeleton import NUM_JOINTS, PCK_GROUPS
 from mvpose_jax.stats import bootstrap_ratio, bootstrap_ratio_difference
 
-__all__ = ["PCK_INTERVAL_COLUMNS", "pck_differences", "pck_intervals"]
+__all__ = ["PCK_INTERVAL_COLUMNS", "pck_by_size", "pck_differences", "pck_intervals"]
 
 #: the columns of :func:`pck2d` (the five part groups and their mean, which weighs every
 #: joint equally since each group holds two joints).
@@ -77,4 +77,45 @@ def pck_differences(
     for name in columns:
         est, lo, hi = bootstrap_ratio_difference(*ha[name], *hb[name], n_boot=n_boot, seed=seed)
         out[name] = (100 * est, 100 * lo, 100 * hi)
+    return out
+
+
+def pck_by_size(
+    report: dict,
+    edges,
+    *,
+    columns: Mapping[str, tuple[int, ...]] = PCK_INTERVAL_COLUMNS,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> list[dict]:
+    """PCK of the people in each size bin, with bootstrap intervals over their images.
+
+    The size is the PCK normaliser (``max side + 1`` of the box of a person's annotated
+    joints, :func:`~mvpose_jax.evaluate.pck.person_size`, in the image's pixels), so the
+    bins say how PCK falls with the pixels a person covers.
+
+    Args:
+      report: a :func:`pck2d` report made with ``return_rows=True``.
+      edges: increasing bin edges, bin i = [edges[i], edges[i + 1]).
+      columns: {name: joint indices}; default pck2d's five groups and ``mean``.
+
+    Returns:
+      per bin ``{"lo", "hi", "persons", "pck": {column: (estimate, low, high)} }`` in
+      percent; ``pck`` is empty for a bin without people.
+    """
+    if "rows" not in report or "size" not in report["rows"]:
+        raise ValueError(
+            "pck_by_size: the report has no rows with sizes (call pck2d with return_rows=True)"
+        )
+    edges = np.asarray(edges, np.float64)
+    if edges.ndim != 1 or len(edges) < 2 or not np.all(np.diff(edges) > 0):
+        raise ValueError(f"pck_by_size: edges must increase, got {edges.tolist()}")
+    rows = report["rows"]
+    size = np.asarray(rows["size"], np.float64)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (size >= lo) & (size < hi)
+        sub = {"rows": {k: np.asarray(v)[m] for k, v in rows.items()}}
+        pck = pck_intervals(sub, columns=columns, n_boot=n_boot, seed=seed) if m.any() else {}
+        out.append({"lo": float(lo), "hi": float(hi), "persons": int(m.sum()), "pck": pck})
     return out

@@ -59,6 +59,33 @@ def test_pck_intervals_and_paired_differences():
         evaluate.pck_intervals(evaluate.pck2d(gt, good))
 
 
+def test_pck_by_size_splits_people_by_their_pck_normaliser():
+    rng = np.random.default_rng(4)
+    small, large = person(rng), person(rng)
+    small[:, :2] = 100 + (small[:, :2] - small[:, :2].min(0)) * 0.25  # a quarter of the size
+    gt = gt_json([[small], [large], [small, large]])
+    ids = sorted(evaluate.results.as_dataset(gt).images)
+    # The small people are found, the large ones missed (their joints 500 px away).
+    dets = [
+        {"image_id": iid, "score": 1.0, "keypoints": kp.reshape(-1).tolist()}
+        for iid, kp in zip(ids, (small, large + 500, small))
+    ] + [{"image_id": ids[2], "score": 0.5, "keypoints": (large + 500).reshape(-1).tolist()}]
+    rep = evaluate.pck2d(gt, dets, return_rows=True)
+    sizes = [evaluate.person_size(p) for p in (small, large)]
+    np.testing.assert_allclose(sorted(set(rep["rows"]["size"])), sorted(sizes))
+    edge = float(np.mean(sizes))
+    bins = evaluate.pck_by_size(rep, (0.0, edge, 1e4), n_boot=50)
+    assert [b["persons"] for b in bins] == [2, 2]
+    assert bins[0]["pck"]["mean"][0] == pytest.approx(100.0)
+    assert bins[1]["pck"]["mean"][0] == pytest.approx(0.0)
+    empty = evaluate.pck_by_size(rep, (1e4, 2e4), n_boot=50)
+    assert empty == [{"lo": 1e4, "hi": 2e4, "persons": 0, "pck": {}}]
+    with pytest.raises(ValueError, match="edges must increase"):
+        evaluate.pck_by_size(rep, (100.0, 50.0))
+    with pytest.raises(ValueError, match="return_rows=True"):
+        evaluate.pck_by_size(evaluate.pck2d(gt, dets), (0.0, 1e4))
+
+
 def test_coco17_export_round_trip_and_reader_choice():
     rng = np.random.default_rng(0)
     joints = rng.uniform(10, 600, (NUM_JOINTS, 2))

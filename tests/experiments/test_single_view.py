@@ -86,6 +86,11 @@ def test_table1_smoke_end_to_end(tmp_path):
     for f in truth_fail.values():  # the truth is always its own skeleton
         assert f["neighbour_causes"]["no own skeleton"] == 0.0
     assert "truth's own skeletons lose" in (tmp_path / "work" / "table.txt").read_text()
+    assert "PCK by person size" in (tmp_path / "work" / "table.txt").read_text()
+    by_size = metrics["by_size"]
+    assert set(by_size) == set(metrics["table1"]) | set(ceilings)
+    persons = metrics["data"]["test_persons"]
+    assert all(sum(b["persons"] for b in bins) == persons for bins in by_size.values())
     for row in metrics["table1"].values():
         assert all(0.0 <= row[g] <= 100.0 for g in ("Head", "Shld", "Elbow", "Wrist", "Hip"))
     saved = json.loads((tmp_path / "work" / "metrics.json").read_text())
