@@ -524,7 +524,7 @@ def _report_sections(workdir, config, order, fits, reports, ceilings, truth_fail
         )
     by_size = {
         n: pck_by_size(r, tuple(config.eval.size_edges), **boot)
-        for n, r in list(reports.items()) + list(ceilings.items())
+        for n, r in [(n, reports[n]) for n in order if n in reports] + list(ceilings.items())
     }
     sections.append(
         format_by_size(
