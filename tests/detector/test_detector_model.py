@@ -146,6 +146,19 @@ def test_prepare_inputs_normalisation(seed):
     np.testing.assert_array_equal(prepare_inputs(None, depth, "depth"), x[..., 3:])
 
 
+def test_color_table_is_the_formula_bit_for_bit():
+    from mvpose_jax.detector.inputs import normalize_color
+
+    v = np.arange(256, dtype=np.uint8)
+    rgb = np.stack([v, v[::-1], np.roll(v, 77)], -1).reshape(16, 16, 3)  # every value, channel
+    formula = ((rgb.astype(np.float32) / 255.0) - RGB_MEAN) / RGB_STD
+    table = normalize_color(rgb)
+    assert table.dtype == np.float32 and table.shape == rgb.shape
+    np.testing.assert_array_equal(table, formula)
+    np.testing.assert_array_equal(normalize_color(rgb[0, 0]), formula[0, 0])  # one pixel
+    np.testing.assert_array_equal(normalize_color(rgb.astype(np.float32)), formula)
+
+
 def test_prepare_inputs_scale_keeps_missing_depth_exact():
     depth = np.zeros((1, 480, 640), np.uint16)
     depth[:, :, 320:] = 2500
