@@ -148,8 +148,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             else ((12, 0.02), (24, 0.05), (24, 0.02), (24, 0.01), (48, 0.01), (48, 0.002)),
             n_boot=200 if smoke else 2000,
             seed=0,
-            # PCK by person size (the PCK normaliser, original pixels): bins of these edges.
-            # On the val rigs 44 % of the annotated joints are on people under 100 px.
+            # PCK by person size (the PCK normaliser, original pixels): bins of these edges
+            # (an edge of 10,000 px or more is printed as no bound). On the val rigs 46 %
+            # of the annotated people are under 100 px.
             size_edges=(0.0, 100.0, 150.0, 10000.0),
             compare=(
                 ("3dps:rgbd", "3dps:rgbd:nolimb"),

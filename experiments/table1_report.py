@@ -73,7 +73,7 @@ def pck_by_size(report: dict, edges, n_boot: int, seed: int) -> list[dict]:
 
 def format_by_size(records: dict[str, list[dict]], title: str, columns=("Avg", "Wrist")) -> str:
     """One row per setting, per size bin the ``columns`` with their intervals; the header
-    gives each bin's edges and number of people."""
+    gives each bin's edges (an upper edge of 10,000 px or more as none) and its people."""
     first = next(iter(records.values()))
     w = max([26] + [len(n) + 1 for n in records])
     cell = 20
