@@ -60,7 +60,7 @@ def joint_recall(views, candidates, thresh: float) -> tuple[dict, float]:
     for v, (uv, ok) in zip(views, candidates, strict=True):
         n_cand += int(ok.sum())
         for kp in v.train.keypoints:
-            ann = ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
+            ann = evaluate.annotated_joints(kp)
             if not ann.any():
                 continue
             radius = thresh * evaluate.person_size(kp)

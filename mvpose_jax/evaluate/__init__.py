@@ -44,6 +44,7 @@ from mvpose_jax.evaluate.paired import (
 from mvpose_jax.evaluate.part_errors import ERROR_PARTS, MVOR_PARTS, errors3d, format_errors3d
 from mvpose_jax.evaluate.pck import (
     PCK_COLUMNS,
+    annotated_joints,
     best_operating_point,
     best_pck_operating_point,
     box_coverage,
@@ -106,6 +107,7 @@ __all__ = [
     "pck2d",
     "pck_differences",
     "pck_failures",
+    "annotated_joints",
     "pck_by_size",
     "pck_intervals",
     "pck_per_joint",

@@ -24,17 +24,13 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mvpose_jax.evaluate.pck import person_size
+from mvpose_jax.evaluate.pck import annotated_joints, person_size
 from mvpose_jax.skeleton import NUM_JOINTS
 
 __all__ = ["TRUTH_ORDERS", "best_candidate_detections", "truth_detections"]
 
 #: a joint without a candidate in reach is placed this many PCK radii from the truth
 OUTSIDE = 1.05
-
-
-def _annotated(kp: np.ndarray) -> np.ndarray:
-    return ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
 
 
 def _entry(image_id: int, uv: np.ndarray, score: float) -> dict:
@@ -80,7 +76,7 @@ def truth_detections(
     out = []
     for image_id, kps in views:
         for kp in _check(kps, f"image {image_id}"):
-            ok = _annotated(kp)
+            ok = annotated_joints(kp)
             if ok.any():
                 if order == "random":
                     score = rng.random()
@@ -129,7 +125,7 @@ def best_candidate_detections(
             )
         j = np.arange(NUM_JOINTS)
         for kp in kps:
-            ok = _annotated(kp)
+            ok = annotated_joints(kp)
             if not ok.any():
                 continue
             radius = thresh * person_size(kp)

@@ -11,6 +11,7 @@ from mvpose_jax.evaluate.pck import (
     _gt_box,
     _image_detections,
     _pck_columns,
+    annotated_joints,
     match_detection,
     pck_per_joint,
     person_size,
@@ -30,16 +31,12 @@ NEIGHBOUR_CAUSES = ("own skeleton outscored", "no own skeleton")
 JOINT_KINDS = ("correct", "other side", "on a neighbour", "elsewhere", "unannotated")
 
 
-def _annotated(kp: np.ndarray) -> np.ndarray:
-    return ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
-
-
 def _radius(kp: np.ndarray, thresh: float) -> float:
     return thresh * person_size(kp)
 
 
 def _joint_kind(j: int, pred: np.ndarray, kp: np.ndarray, others: list, radius: float) -> int:
-    ok = _annotated(kp)
+    ok = annotated_joints(kp)
     if not ok[j]:
         return 4
     near = lambda a, b: np.linalg.norm(a - b) <= radius
@@ -49,7 +46,7 @@ def _joint_kind(j: int, pred: np.ndarray, kp: np.ndarray, others: list, radius: 
     if ok[f] and near(pred[j], kp[f, :2]):
         return 1
     for q in others:
-        qok = _annotated(q)
+        qok = annotated_joints(q)
         if any(qok[i] and near(pred[j], q[i, :2]) for i in range(NUM_JOINTS)):
             return 2
     return 3

@@ -14,6 +14,7 @@ from mvpose_jax.skeleton import JOINT_NAMES, NUM_JOINTS, PCK_GROUPS
 
 __all__ = [
     "PCK_COLUMNS",
+    "annotated_joints",
     "best_operating_point",
     "box_coverage",
     "detect2d",
@@ -79,11 +80,18 @@ def match_detection(
     return int(cand[np.argmax(s)])  # argmax: first of equal maxima
 
 
+def annotated_joints(kp: np.ndarray) -> np.ndarray:
+    """(J,) bool: the joints of (J, >= 2) keypoints that are not at (0, 0), MVOR's mark of
+    an unannotated (or absent) joint."""
+    kp = np.asarray(kp)
+    return ~((kp[:, 0] == 0) & (kp[:, 1] == 0))
+
+
 def person_size(gt: np.ndarray) -> float:
     """A ground-truth person's size in MVOR's PCK rule: ``max side + 1`` of the box of its
     annotated joints ((J, 3) (u, v, visibility), (0, 0) = unannotated); 0 with none."""
     gt = np.asarray(gt, np.float64)
-    ok = ~((gt[:, 0] == 0) & (gt[:, 1] == 0))
+    ok = annotated_joints(gt)
     if not ok.any():
         return 0.0
     g = gt[ok, :2]
@@ -111,10 +119,10 @@ def pck_per_joint(pred_uv: np.ndarray, gt: np.ndarray, thresh: float = 0.2) -> n
         )
     if not thresh > 0:
         raise ValueError(f"pck_per_joint: thresh must be > 0, got {thresh}")
-    gt_ok = ~((gt[:, 0] == 0) & (gt[:, 1] == 0))
+    gt_ok = annotated_joints(gt)
     if not gt_ok.any():
         return np.zeros(pred.shape[0], bool)
-    pred_ok = ~np.isnan(pred).any(1) & ~((pred[:, 0] == 0) & (pred[:, 1] == 0))
+    pred_ok = ~np.isnan(pred).any(1) & annotated_joints(pred)
     size = person_size(gt)
     dist = np.linalg.norm(np.where(pred_ok[:, None], pred, 0.0) - gt[:, :2], axis=1)
     return gt_ok & pred_ok & (dist <= thresh * size)
