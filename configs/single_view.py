@@ -97,6 +97,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             limb_samples=10,
         )
     )
+    # Per-modality PSConfig fields over c.pictorial (a modality not named takes c.pictorial
+    # as is). RGB-D: K = 8. On the val rigs at min_score 0.02 its parts have 3 candidates
+    # (median, 7 at the 99th percentile, 10 at most; 0.2 % of parts more than 8), and 3DPS
+    # gives 74.6 val PCK at K = 8 as at 12, at the same operating point, in 0.7x the
+    # single-view time. RGB and depth keep 12: 30 % / 18 % of their parts have more than 8.
+    c.pictorial_by_modality = ml_collections.ConfigDict(dict(rgbd=dict(num_candidates=8)))
     if smoke:
         c.pictorial.num_types = 2
         c.pictorial.num_candidates = 12

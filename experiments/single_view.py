@@ -50,6 +50,7 @@ from mvpose_jax.pipeline import adapt
 
 _MODES = ("3dps", "2dps", "argmax")
 _NO_LIMB = "nolimb"  # a setting option: the single-view stage without the limb term
+MODALITIES = ("rgbd", "rgb", "depth")
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
@@ -60,7 +61,7 @@ def parse_setting(setting: str) -> tuple[str, str]:
     setting_options(setting)
     if mode not in _MODES:
         raise ValueError(f"setting {setting!r}: mode must be one of {_MODES}")
-    if modality not in ("rgbd", "rgb", "depth"):
+    if modality not in MODALITIES:
         raise ValueError(f"setting {setting!r}: modality must be rgbd, rgb or depth")
     return mode, modality
 
@@ -105,6 +106,31 @@ def setting_views(setting: str, views: ModalityViews) -> ModalityViews:
     return dataclasses.replace(
         views, train=drop(views.train), val=drop(views.val), test=drop(views.test), extra=extra
     )
+
+
+def modality_pictorial(config, modality: str) -> PSConfig:
+    """The :class:`PSConfig` of one modality's settings: ``config.pictorial`` with the
+    fields of ``config.pictorial_by_modality[modality]`` over it.
+
+    Raises:
+      ValueError: an override of a modality Table 1 does not know, or one with a field or
+        value PSConfig refuses (checked for every modality, named).
+    """
+    by_modality = dict(config.get("pictorial_by_modality", {}) or {})
+    unknown = sorted(set(by_modality) - set(MODALITIES))
+    if unknown:
+        raise ValueError(
+            f"single_view: config.pictorial_by_modality names unknown modalities {unknown}; "
+            f"known: {list(MODALITIES)}"
+        )
+    out = {}
+    for name in {modality, *by_modality}:  # every override is checked, used or not
+        fields = dict(config.pictorial) | dict(by_modality.get(name, {}) or {})
+        try:
+            out[name] = PSConfig.from_mapping(fields)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"single_view: config.pictorial_by_modality.{name}: {err}") from err
+    return out[modality]
 
 
 def table1_data(config, workdir: pathlib.Path):
@@ -385,7 +411,6 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         (str(e.annotations), str(e.root) or None, str(e.name)) for e in config.get("extra", [])
     ]
     settings = list(config.settings)
-    base = PSConfig.from_mapping(config.pictorial)
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
     sample_ids, ceilings, sweeps, truth_failures = None, {}, {}, None
     for modality in sorted({parse_setting(s)[1] for s in settings}):
@@ -393,7 +418,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             modality, config, (train_ds, val_ds, test_ds), extra, sample_ids, ann
         )
         sample_ids = views.sample_ids
-        scaled = dataclasses.replace(base, input_scale=scale)
+        scaled = dataclasses.replace(modality_pictorial(config, modality), input_scale=scale)
         if any(s.startswith(f"3dps:{modality}") for s in settings):
             if not ceilings:  # the truth's ceiling: the same for every detector
                 truth_reports, truth_failures = truth_ceiling(views.test, test_ds, config)
@@ -443,7 +468,11 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             "test_views": images,
             "test_persons": persons,
         },
-        "pictorial_config": base.to_dict(),
+        # each modality's state space (config.pictorial with its pictorial_by_modality)
+        "pictorial_config": {
+            m: modality_pictorial(config, m).to_dict()
+            for m in sorted({parse_setting(s)[1] for s in settings})
+        },
         "seconds": time.time() - t_start,
     }
     write_json(workdir / "metrics.json", jsonable(metrics), indent=2)

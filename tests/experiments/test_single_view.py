@@ -8,6 +8,7 @@ import pytest
 from configs import detector as detector_configs
 from configs import single_view
 from experiments.single_view import (
+    modality_pictorial,
     parse_setting,
     setting_decoding,
     setting_name,
@@ -41,6 +42,29 @@ def test_setting_names_and_rows():
     assert "Deep3DPS" in format_table({"Deep3DPS (RGB)": row}, "t")
     with pytest.raises(ValueError, match="no group Hip"):
         pck_row({"Head": 1.0, "Shou": 1.0, "Elbo": 1.0, "Wris": 1.0})
+
+
+def test_pictorial_config_per_modality():
+    cfg = single_view.get_config("corpus")
+    base = modality_pictorial(cfg, "rgb")
+    assert base.num_candidates == cfg.pictorial.num_candidates == 12
+    assert modality_pictorial(cfg, "depth") == base
+    rgbd = modality_pictorial(cfg, "rgbd")
+    assert rgbd.num_candidates == 8
+    assert rgbd == base.__class__(**(base.__dict__ | {"num_candidates": 8}))
+    cfg.pictorial_by_modality = {"ir": {"num_candidates": 4}}
+    with pytest.raises(ValueError, match=r"unknown modalities \['ir'\]"):
+        modality_pictorial(cfg, "rgb")
+    cfg.pictorial_by_modality = {"rgb": {"num_candidate": 4}}
+    with pytest.raises(ValueError, match=r"pictorial_by_modality.rgb: .*num_candidate"):
+        modality_pictorial(cfg, "rgb")
+    with pytest.raises(ValueError, match=r"pictorial_by_modality.rgb: "):
+        modality_pictorial(cfg, "depth")  # every override is checked
+    cfg.pictorial_by_modality = {"rgbd": {"num_candidates": 0}}
+    with pytest.raises(ValueError, match=r"pictorial_by_modality.rgbd: .*num_candidates"):
+        modality_pictorial(cfg, "rgb")
+    cfg.pictorial_by_modality = {}
+    assert modality_pictorial(cfg, "rgbd") == base
 
 
 @pytest.mark.slow
