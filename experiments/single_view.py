@@ -50,7 +50,6 @@ from mvpose_jax.pipeline import adapt
 
 _MODES = ("3dps", "2dps", "argmax")
 _NO_LIMB = "nolimb"  # a setting option: the single-view stage without the limb term
-MODALITIES = ("rgbd", "rgb", "depth")
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
@@ -61,7 +60,7 @@ def parse_setting(setting: str) -> tuple[str, str]:
     setting_options(setting)
     if mode not in _MODES:
         raise ValueError(f"setting {setting!r}: mode must be one of {_MODES}")
-    if modality not in MODALITIES:
+    if modality not in detector.MODALITY_CHANNELS:
         raise ValueError(f"setting {setting!r}: modality must be rgbd, rgb or depth")
     return mode, modality
 
@@ -117,17 +116,17 @@ def modality_pictorial(config, modality: str) -> PSConfig:
         value PSConfig refuses (checked for every modality, named).
     """
     by_modality = dict(config.get("pictorial_by_modality", {}) or {})
-    unknown = sorted(set(by_modality) - set(MODALITIES))
+    unknown = sorted(set(by_modality) - set(detector.MODALITY_CHANNELS))
     if unknown:
         raise ValueError(
             f"single_view: config.pictorial_by_modality names unknown modalities {unknown}; "
-            f"known: {list(MODALITIES)}"
+            f"known: {list(detector.MODALITY_CHANNELS)}"
         )
+    base = PSConfig.from_mapping(config.pictorial)
     out = {}
-    for name in {modality, *by_modality}:  # every override is checked, used or not
-        fields = dict(config.pictorial) | dict(by_modality.get(name, {}) or {})
+    for name in sorted({modality, *by_modality}):  # every override is checked, used or not
         try:
-            out[name] = PSConfig.from_mapping(fields)
+            out[name] = dataclasses.replace(base, **dict(by_modality.get(name, {}) or {}))
         except (TypeError, ValueError) as err:
             raise ValueError(f"single_view: config.pictorial_by_modality.{name}: {err}") from err
     return out[modality]
@@ -411,14 +410,17 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
         (str(e.annotations), str(e.root) or None, str(e.name)) for e in config.get("extra", [])
     ]
     settings = list(config.settings)
+    modalities = sorted({parse_setting(s)[1] for s in settings})
+    # each modality's state space, checked before any detector runs
+    ps_configs = {m: modality_pictorial(config, m) for m in modalities}
     rows, fits, extra_rows, figure_samples, reports = {}, {}, {e[2]: {} for e in extra}, {}, {}
     sample_ids, ceilings, sweeps, truth_failures = None, {}, {}, None
-    for modality in sorted({parse_setting(s)[1] for s in settings}):
+    for modality in modalities:
         views, scale = _modality_views(
             modality, config, (train_ds, val_ds, test_ds), extra, sample_ids, ann
         )
         sample_ids = views.sample_ids
-        scaled = dataclasses.replace(modality_pictorial(config, modality), input_scale=scale)
+        scaled = dataclasses.replace(ps_configs[modality], input_scale=scale)
         if any(s.startswith(f"3dps:{modality}") for s in settings):
             if not ceilings:  # the truth's ceiling: the same for every detector
                 truth_reports, truth_failures = truth_ceiling(views.test, test_ds, config)
@@ -469,10 +471,7 @@ def run_table1(config, workdir: str | os.PathLike) -> dict:
             "test_persons": persons,
         },
         # each modality's state space (config.pictorial with its pictorial_by_modality)
-        "pictorial_config": {
-            m: modality_pictorial(config, m).to_dict()
-            for m in sorted({parse_setting(s)[1] for s in settings})
-        },
+        "pictorial_config": {m: c.to_dict() for m, c in ps_configs.items()},
         "seconds": time.time() - t_start,
     }
     write_json(workdir / "metrics.json", jsonable(metrics), indent=2)

@@ -1,5 +1,6 @@
 """End-to-end run of the Table-1 experiment on a tiny synthetic dataset (slow: minutes)."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -51,7 +52,7 @@ def test_pictorial_config_per_modality():
     assert modality_pictorial(cfg, "depth") == base
     rgbd = modality_pictorial(cfg, "rgbd")
     assert rgbd.num_candidates == 8
-    assert rgbd == base.__class__(**(base.__dict__ | {"num_candidates": 8}))
+    assert rgbd == dataclasses.replace(base, num_candidates=8)
     cfg.pictorial_by_modality = {"ir": {"num_candidates": 4}}
     with pytest.raises(ValueError, match=r"unknown modalities \['ir'\]"):
         modality_pictorial(cfg, "rgb")
