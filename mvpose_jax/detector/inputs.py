@@ -51,6 +51,8 @@ def _color_formula(color) -> np.ndarray:
 #: :func:`normalize_color` of every uint8 value per channel, (1, 256, 3) float32: a uint8
 #: image is normalised by one table look-up (``cv2.LUT``), bit for bit the formula's values.
 _COLOR_LUT = _color_formula(np.repeat(np.arange(256, dtype=np.uint8)[:, None], 3, 1))[None]
+#: the same table with a fourth channel (0), for writing RGB-D input in one contiguous pass.
+_COLOR_LUT4 = np.concatenate([_COLOR_LUT, np.zeros((1, 256, 1), np.float32)], -1)
 
 
 def normalize_color(color: np.ndarray) -> np.ndarray:
@@ -98,6 +100,22 @@ def normalize_depth(depth: np.ndarray, norm: str = "metres", ref_mm=None) -> np.
         ref_mm = reference_depth(d)
     out = np.where(d > 0, (d - np.float32(ref_mm)) * DEPTH_SCALE, 0.0).astype(np.float32)
     return out[..., None]
+
+
+def _write_color(img: np.ndarray, dst: np.ndarray) -> None:
+    """:func:`normalize_color` of a (h, w, 3) uint8 image into the first three channels of
+    ``dst``, a contiguous (h, w, C) float32 slot: for C = 4 the table lookup writes all four
+    channels in one contiguous pass (the fourth is overwritten by depth afterwards), which
+    is faster than a strided copy into three of them."""
+    if img.dtype != np.uint8:
+        dst[..., :3] = _color_formula(img)
+        return
+    img = np.ascontiguousarray(img)
+    if dst.shape[-1] == 4:
+        rgba = cv2.cvtColor(img, cv2.COLOR_RGB2RGBA)
+        cv2.LUT(rgba.reshape(-1, 1, 4), _COLOR_LUT4, dst=dst.reshape(-1, 1, 4))
+    else:
+        cv2.LUT(img.reshape(-1, 1, 3), _COLOR_LUT, dst=dst.reshape(-1, 1, 3))
 
 
 def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:
@@ -171,7 +189,7 @@ def prepare_inputs(
             if (h, w) != tuple(size):
                 interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
                 img = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=interp)
-            out[b, ..., :3] = normalize_color(img)
+            _write_color(img, out[b])
         if modality in ("rgbd", "depth"):
             dep = parts[-1][b]
             if (h, w) != tuple(size):

@@ -159,6 +159,32 @@ def test_color_table_is_the_formula_bit_for_bit():
     np.testing.assert_array_equal(normalize_color(rgb.astype(np.float32)), formula)
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.7, 0.5])
+def test_prepare_inputs_colour_is_the_table_bit_for_bit(scale):
+    # RGB-D input is written in one contiguous 4-channel pass; its colour channels must be
+    # the look-up table's values of the resized image, exactly as the RGB-only input.
+    import cv2
+
+    from mvpose_jax.detector.inputs import normalize_color
+
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 256, (2, 30, 40, 3), dtype=np.uint8)
+    depth = rng.integers(0, 6000, (2, 30, 40), dtype=np.uint16)
+    x = prepare_inputs(color, depth, "rgbd", scale)
+    h, w = x.shape[1:3]
+    for b in range(2):
+        img = color[b]
+        if (h, w) != (30, 40):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(x[b, ..., :3], normalize_color(img))
+    np.testing.assert_array_equal(prepare_inputs(color, None, "rgb", scale), x[..., :3])
+    np.testing.assert_array_equal(prepare_inputs(None, depth, "depth", scale), x[..., 3:])
+    # other dtypes take the formula (float input resized by the same interpolation)
+    xf = prepare_inputs(color.astype(np.float32), depth, "rgbd", scale)
+    np.testing.assert_allclose(xf[..., :3], x[..., :3], atol=0.05 if scale != 1.0 else 1e-6)
+    np.testing.assert_array_equal(xf[..., 3], x[..., 3])
+
+
 def test_prepare_inputs_scale_keeps_missing_depth_exact():
     depth = np.zeros((1, 480, 640), np.uint16)
     depth[:, :, 320:] = 2500
