@@ -10,7 +10,9 @@ Without ``data.annotations`` a synthetic operating room (``data.synthetic``, see
 configs/synthetic.py) is generated once into ``<workdir>/data``; days ``train_days`` train
 the structured SVM and days ``test_days`` are the test split, every view a single image.
 A detector with the limb head adds the limb term to every 3DPS / 2DPS setting; a setting
-ending in ``:nolimb`` leaves it out (fit, operating point and test).
+ending in ``:nolimb`` leaves it out (fit, operating point and test); one ending in
+``:truthlimb`` feeds it limb fields drawn from the annotations instead of the detector's
+(an upper bound of the limb term, never shipped).
 ``ship_dir`` (e.g. ``mvpose_jax/assets``) saves the fitted parameters as
 ``pictorial_<modality>`` (3DPS) and ``pictorial_2dps_<modality>``.
 """

@@ -6,7 +6,10 @@
 A setting is "<mode>:<modality>[:<decoding>]" with mode in {"3dps", "2dps", "argmax"},
 modality one of the detector checkpoints' ("rgbd", "rgb", "depth") and an optional
 multi-person decoding ("nms" or "exclusive", :class:`~mvpose_jax.pictorial.PSConfig`) that
-overrides ``config.pictorial.decoding`` for that setting (such a setting is never shipped).
+overrides ``config.pictorial.decoding`` for that setting (such a setting is never shipped),
+and an optional limb option: ``nolimb`` (the limb term off: fit, operating point and test)
+or ``truthlimb`` (the limb term fed with fields drawn from the views' own annotations, the
+bound of what any limb head can add over the same candidates; never shipped).
 For each modality the detector runs once over the training and test views; each 3DPS/2DPS
 setting is fitted by the structured SVM (:func:`mvpose_jax.pictorial.learning.fit`) on the
 training views; every setting is then run on each test view as a single image and scored
@@ -49,13 +52,17 @@ from mvpose_jax.pictorial.model import argmax_params, save_params
 from mvpose_jax.pipeline import adapt
 
 _MODES = ("3dps", "2dps", "argmax")
-_NO_LIMB = "nolimb"  # a setting option: the single-view stage without the limb term
+#: setting options that change the limb term: off ("nolimb"), or fed with limb fields drawn
+#: from the views' own annotations ("truthlimb", a diagnostic upper bound, never shipped).
+_LIMB_OPTIONS = {"nolimb": None, "truthlimb": "truth"}
 
 
 def parse_setting(setting: str) -> tuple[str, str]:
     """ "3dps:rgbd" (or "3dps:rgbd:nms", "3dps:rgbd:nolimb") → ("3dps", "rgbd") with checks."""
     if ":" not in setting:
-        raise ValueError(f"setting {setting!r} must be '<mode>:<modality>[:<decoding>][:nolimb]'")
+        raise ValueError(
+            f"setting {setting!r} must be '<mode>:<modality>[:<decoding>][:nolimb|:truthlimb]'"
+        )
     mode, modality = setting.split(":")[:2]
     setting_options(setting)
     if mode not in _MODES:
@@ -67,16 +74,26 @@ def parse_setting(setting: str) -> tuple[str, str]:
 
 def setting_options(setting: str) -> tuple[str | None, bool]:
     """(decoding or None, limb term) of a setting: "3dps:rgbd:nms" → ("nms", True),
-    "3dps:rgbd:nolimb" → (None, False)."""
+    "3dps:rgbd:nolimb" → (None, False), "3dps:rgbd:truthlimb" → (None, True)."""
     options = setting.split(":")[2:]
-    unknown = [o for o in options if o not in DECODINGS and o != _NO_LIMB]
+    unknown = [o for o in options if o not in DECODINGS and o not in _LIMB_OPTIONS]
     decodings = [o for o in options if o in DECODINGS]
-    if unknown or len(decodings) > 1 or len(set(options)) != len(options):
+    limbs = [o for o in options if o in _LIMB_OPTIONS]
+    if unknown or len(decodings) > 1 or len(limbs) > 1 or len(set(options)) != len(options):
         raise ValueError(
             f"setting {setting!r}: options after the modality must be at most one decoding "
-            f"of {DECODINGS} and {_NO_LIMB!r}"
+            f"of {DECODINGS} and at most one of {sorted(_LIMB_OPTIONS)}"
         )
-    return (decodings[0] if decodings else None), _NO_LIMB not in options
+    return (decodings[0] if decodings else None), setting_limbs(setting) is not None
+
+
+def setting_limbs(setting: str) -> str | None:
+    """Where a setting's limb fields come from: "detector" (as collected), "truth" (drawn
+    from the annotations, ":truthlimb") or None (no limb term, ":nolimb")."""
+    for option in setting.split(":")[2:]:
+        if option in _LIMB_OPTIONS:
+            return _LIMB_OPTIONS[option]
+    return "detector"
 
 
 def setting_decoding(setting: str) -> str | None:
@@ -86,21 +103,31 @@ def setting_decoding(setting: str) -> str | None:
 
 def setting_name(setting: str) -> str:
     """The table's name of a setting: "3dps:rgbd" → "Deep3DPS (RGB-D)", "3dps:rgbd:nms" →
-    "Deep3DPS (RGB-D, nms)", "3dps:rgbd:nolimb" → "Deep3DPS (RGB-D, no limb term)"."""
+    "Deep3DPS (RGB-D, nms)", "3dps:rgbd:nolimb" → "Deep3DPS (RGB-D, no limb term)",
+    "3dps:rgbd:truthlimb" → "Deep3DPS (RGB-D, truth limb fields)"."""
     mode, modality = parse_setting(setting)
     names = {"rgbd": "RGB-D", "rgb": "RGB", "depth": "Depth"}
     label = {"3dps": "Deep3DPS", "2dps": "Deep2DPS", "argmax": "Argmax"}[mode]
-    decoding, limbs = setting_options(setting)
-    extra = ([decoding] if decoding else []) + ([] if limbs else ["no limb term"])
+    decoding = setting_options(setting)[0]
+    limbs = {"detector": [], None: ["no limb term"], "truth": ["truth limb fields"]}
+    extra = ([decoding] if decoding else []) + limbs[setting_limbs(setting)]
     return f"{label} ({', '.join([names[modality]] + extra)})"
 
 
 def setting_views(setting: str, views: ModalityViews) -> ModalityViews:
     """The views a setting runs on: without their limb fields for a "nolimb" setting (its
-    fit, operating point and test then leave the limb term out), else as collected."""
-    if setting_options(setting)[1]:
+    fit, operating point and test then leave the limb term out), with fields drawn from
+    their annotations for a "truthlimb" one, else as collected."""
+    source = setting_limbs(setting)
+    if source == "detector":
         return views
-    drop = adapt.without_limb_fields
+    if source == "truth":
+
+        def drop(v):
+            return adapt.with_truth_limb_fields(v, views.scale, views.limb_width_px)
+
+    else:
+        drop = adapt.without_limb_fields
     extra = {k: (drop(v), a, r) for k, (v, a, r) in views.extra.items()}
     return dataclasses.replace(
         views, train=drop(views.train), val=drop(views.val), test=drop(views.test), extra=extra
@@ -223,6 +250,8 @@ class ModalityViews:
     extra: dict
     sample_ids: list[int]
     provenance: dict
+    scale: float = 1.0  # the detector's input scale
+    limb_width_px: float = 16.0  # its recipe's limb half-width, network-input pixels
 
 
 def choose_operating_point(params, views: ModalityViews, config):
@@ -254,7 +283,11 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     t0 = time.time()
     params, hist = fit_setting(setting, cfg, views.train, config)
     params, op = choose_operating_point(params, views, config)
-    if config.ship_dir and setting_options(setting) == (None, True):
+    if (
+        config.ship_dir
+        and setting_options(setting) == (None, True)
+        and setting_limbs(setting) == "detector"
+    ):
         ship_setting(setting, params, hist, views, config, op)
     fit_s = time.time() - t0
     val_results, _ = adapt.run_views(params, views.val, params.config)
@@ -513,6 +546,8 @@ def _modality_views(modality, config, datasets, extra, sample_ids, ann):
         extra_views,
         sample_ids,
         {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
+        scale=scale,
+        limb_width_px=float(dcfg.get("train", {}).get("limb_width", 16.0)),
     )
     return views, scale
 

@@ -9,7 +9,7 @@ import optax
 
 from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.detector.model import OUTPUT_STRIDE
-from mvpose_jax.skeleton import FLIP_PERM, TREE_EDGES
+from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS, TREE_EDGES
 
 _EDGE_PARENT = np.array([a for a, _ in TREE_EDGES], np.int32)
 _EDGE_CHILD = np.array([b for _, b in TREE_EDGES], np.int32)
@@ -114,6 +114,18 @@ def make_limb_targets(keypoints: jax.Array, out_hw: tuple[int, int], width: floa
     unknown = vis.any(-1)[:, None] & ~both  # (P, E)
     masked = jnp.any(inside[:, :, :, None] & unknown[None, None], axis=2)
     return fields, (~masked).astype(jnp.float32)
+
+
+def limb_field_maps(keypoints, out_hw: tuple[int, int], width: float = 8.0) -> np.ndarray:
+    """(E, 2, h, w) float32 host array of :func:`make_limb_targets`' fields (the layout of
+    the detector's ``limb_fields`` output) for (P, J, 3) network-input keypoints; zeros
+    for P = 0."""
+    kp = np.asarray(keypoints, np.float32).reshape(-1, NUM_JOINTS, 3)
+    h, w = (int(n) for n in out_hw)
+    if not kp.shape[0]:
+        return np.zeros((len(TREE_EDGES), 2, h, w), np.float32)
+    fields, _ = make_limb_targets(jnp.asarray(kp), (h, w), float(width))
+    return np.ascontiguousarray(np.transpose(np.asarray(fields, np.float32), (2, 3, 0, 1)))
 
 
 def batch_limb_targets(keypoints: jax.Array, out_hw: tuple[int, int], width: float = 8.0):

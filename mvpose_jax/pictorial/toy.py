@@ -121,9 +121,8 @@ def limb_fields(people_uv, shape_hw, *, width_px: float = 8.0) -> np.ndarray:
       people_uv: (P, J, 2) pixel positions (original image = detector input).
       shape_hw: (h, w) of the maps.
     """
-    from mvpose_jax.detector.targets import make_limb_targets
+    from mvpose_jax.detector.targets import limb_field_maps
 
     uv = np.asarray(people_uv, np.float32).reshape(-1, NUM_JOINTS, 2)
     kp = np.concatenate([uv, np.full(uv.shape[:-1] + (1,), 2.0, np.float32)], -1)
-    fields, _ = make_limb_targets(kp, tuple(shape_hw), width_px)
-    return np.transpose(np.asarray(fields), (2, 3, 0, 1)).astype(np.float32)
+    return limb_field_maps(kp, tuple(shape_hw), width_px)

@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from mvpose_jax import detector, evaluate
+from mvpose_jax.detector.targets import limb_field_maps
 from mvpose_jax.pictorial.candidates import extract_candidates
 from mvpose_jax.pictorial.inference import detect_views, to_coco_results
 from mvpose_jax.pictorial.learning import TrainView, fit, views_have_limb_fields
@@ -43,6 +44,7 @@ __all__ = [
     "learn_pictorial",
     "run_views",
     "view_candidates",
+    "with_truth_limb_fields",
     "without_limb_fields",
 ]
 
@@ -130,6 +132,34 @@ def without_limb_fields(views: Sequence[ViewData]) -> list[ViewData]:
     return [
         dataclasses.replace(v, train=dataclasses.replace(v.train, limb_fields=None)) for v in views
     ]
+
+
+def with_truth_limb_fields(
+    views: Sequence[ViewData], scale: float, width_px: float
+) -> list[ViewData]:
+    """The views with limb fields drawn from their own annotations instead of a detector's:
+    :func:`mvpose_jax.detector.targets.make_limb_targets` of each view's annotated people on
+    its score cells. With them the limb term sees perfect limb evidence over the same
+    candidates, which bounds what any limb head can add (a diagnostic, e.g. Table 1's
+    "truth limb fields" row; never shipped).
+
+    Args:
+      views: views of :func:`collect_views` (keypoints in image pixels).
+      scale: the detector's input scale (image pixels → network-input pixels).
+      width_px: half-width of a limb in network-input pixels (the detector recipe's
+        ``train.limb_width``).
+    """
+    if not scale > 0 or not width_px > 0:
+        raise ValueError(
+            f"with_truth_limb_fields: scale and width_px must be > 0, got {scale}, {width_px}"
+        )
+    out = []
+    for v in views:
+        kp = np.array(v.train.keypoints, np.float32).reshape(-1, NUM_JOINTS, 3)
+        kp[..., :2] *= np.float32(scale)
+        fields = limb_field_maps(kp, np.asarray(v.train.scores).shape[1:], float(width_px))
+        out.append(dataclasses.replace(v, train=dataclasses.replace(v.train, limb_fields=fields)))
+    return out
 
 
 def run_views(params: PSParams, views: Sequence[ViewData], config=None, *, batch: int = 3):

@@ -12,6 +12,7 @@ from experiments.single_view import (
     modality_pictorial,
     parse_setting,
     setting_decoding,
+    setting_limbs,
     setting_name,
     setting_options,
 )
@@ -31,13 +32,22 @@ def test_setting_names_and_rows():
     assert parse_setting("3dps:rgbd:nms") == ("3dps", "rgbd")
     assert setting_decoding("3dps:rgbd:nms") == "nms" and setting_decoding("3dps:rgbd") is None
     assert setting_name("3dps:rgbd:exclusive") == "Deep3DPS (RGB-D, exclusive)"
-    for bad in ("3dps:rgbd:greedy", "3dps:rgbd:nms:exclusive", "3dps:rgbd:nolimb:nolimb"):
+    for bad in (
+        "3dps:rgbd:greedy",
+        "3dps:rgbd:nms:exclusive",
+        "3dps:rgbd:nolimb:nolimb",
+        "3dps:rgbd:nolimb:truthlimb",
+    ):
         with pytest.raises(ValueError, match="options after the modality"):
             parse_setting(bad)
     assert setting_options("3dps:rgbd:nolimb") == (None, False)
     assert setting_options("3dps:rgbd:nolimb:nms") == ("nms", False)
     assert setting_options("3dps:rgbd") == (None, True)
     assert setting_name("3dps:rgbd:nolimb") == "Deep3DPS (RGB-D, no limb term)"
+    assert setting_options("3dps:rgbd:truthlimb:nms") == ("nms", True)
+    assert setting_limbs("3dps:rgbd") == "detector" and setting_limbs("3dps:rgbd:nolimb") is None
+    assert setting_limbs("3dps:rgbd:truthlimb") == "truth"
+    assert setting_name("3dps:rgbd:truthlimb") == "Deep3DPS (RGB-D, truth limb fields)"
     row = pck_row({"Head": 90.0, "Shou": 80.0, "Elbo": 70.0, "Wris": 60.0, "Hip": 50.0})
     assert row["Avg"] == pytest.approx(70.0) and row["Shld"] == 80.0
     assert "Deep3DPS" in format_table({"Deep3DPS (RGB)": row}, "t")
@@ -82,7 +92,14 @@ def test_table1_smoke_end_to_end(tmp_path):
     cfg = single_view.get_config("smoke")
     cfg.data.synthetic.frames = 4
     cfg.detectors.rgbd = str(tmp_path / "det")
-    cfg.settings = ("3dps:rgbd", "argmax:rgbd", "3dps:rgbd:nms", "3dps:rgbd:nolimb")
+    # ":truthlimb" after the shipped setting: it must not overwrite what was shipped
+    cfg.settings = (
+        "3dps:rgbd",
+        "argmax:rgbd",
+        "3dps:rgbd:nms",
+        "3dps:rgbd:nolimb",
+        "3dps:rgbd:truthlimb",
+    )
     cfg.eval.compare = (("3dps:rgbd", "3dps:rgbd:nolimb"),)
     cfg.train.steps = 3
     cfg.ship_dir = str(tmp_path / "ship")
@@ -92,6 +109,7 @@ def test_table1_smoke_end_to_end(tmp_path):
         "Argmax (RGB-D)",
         "Deep3DPS (RGB-D, nms)",
         "Deep3DPS (RGB-D, no limb term)",
+        "Deep3DPS (RGB-D, truth limb fields)",
     }
     assert "Deep3DPS (RGB-D) - Deep3DPS (RGB-D, no limb term)" in metrics["differences"]
     limb_w = metrics["settings"]

@@ -138,3 +138,34 @@ def test_benchmark_times_the_pipeline_with_and_without_the_limb_term():
     r = _limb_term_comparison(on, frames, False, repeats=1)
     assert r["frames_per_s_on"] > 0 and r["frames_per_s_off"] > 0
     assert r["on_over_off_time"] == pytest.approx(r["frames_per_s_off"] / r["frames_per_s_on"])
+
+
+def test_truth_limb_fields_are_the_training_targets_of_the_views_people():
+    from mvpose_jax.pictorial import toy
+    from mvpose_jax.pictorial.training_views import TrainView
+    from mvpose_jax.skeleton import NUM_JOINTS
+
+    cam = toy.toy_camera()
+    xyz = toy.toy_person([0.0, -200.0, 2500.0])
+    uv = toy.project_np(cam, xyz)
+    scores = toy.score_maps([uv], (30, 40))
+    depth = toy.scene_depth(cam, [xyz])
+    kp = np.concatenate([uv, np.ones((NUM_JOINTS, 1))], 1)[None]
+    view = adapt.ViewData(1, 0, 0, TrainView(scores, depth, cam, kp))
+    (got,) = adapt.with_truth_limb_fields([view], 1.0, 8.0)
+    want = toy.limb_fields([uv], (30, 40), width_px=8.0)
+    assert got.train.limb_fields.shape == (detector.NUM_LIMBS, 2, 30, 40)
+    np.testing.assert_array_equal(got.train.limb_fields, want)
+    assert np.abs(want).sum() > 0 and view.train.limb_fields is None  # input views unchanged
+    # the annotations are in image pixels, the cells in network-input pixels
+    (half,) = adapt.with_truth_limb_fields([view], 0.5, 4.0)
+    np.testing.assert_array_equal(
+        half.train.limb_fields, toy.limb_fields([uv * 0.5], (30, 40), width_px=4.0)
+    )
+    empty = adapt.ViewData(2, 0, 0, TrainView(scores, depth, cam, np.zeros((0, NUM_JOINTS, 3))))
+    (none,) = adapt.with_truth_limb_fields([empty], 1.0, 8.0)
+    assert none.train.limb_fields.shape == (detector.NUM_LIMBS, 2, 30, 40)
+    assert not none.train.limb_fields.any()
+    for scale, width in ((0.0, 8.0), (1.0, -1.0)):
+        with pytest.raises(ValueError, match="scale and width_px"):
+            adapt.with_truth_limb_fields([view], scale, width)
