@@ -126,3 +126,24 @@ def limb_fields(people_uv, shape_hw, *, width_px: float = 8.0) -> np.ndarray:
     uv = np.asarray(people_uv, np.float32).reshape(-1, NUM_JOINTS, 2)
     kp = np.concatenate([uv, np.full(uv.shape[:-1] + (1,), 2.0, np.float32)], -1)
     return limb_field_maps(kp, tuple(shape_hw), width_px)
+
+
+def one_person_view(shape_hw=(30, 40), neck_cam_mm=(0.0, -200.0, 2500.0), *, fields=True):
+    """A clean training view of one upright person on the toy camera: its
+    :class:`~mvpose_jax.pictorial.training_views.TrainView` (score maps of ``shape_hw``
+    cells, scene depth, the annotated joints, and the ideal limb fields when ``fields``)
+    and the joints' pixels (J, 2)."""
+    from mvpose_jax.pictorial.training_views import TrainView
+
+    cam = toy_camera()
+    xyz = toy_person(list(neck_cam_mm))
+    uv = project_np(cam, xyz)
+    kp = np.concatenate([uv, np.ones((NUM_JOINTS, 1))], 1)[None]
+    view = TrainView(
+        score_maps([uv], shape_hw),
+        scene_depth(cam, [xyz]),
+        cam,
+        kp,
+        limb_fields([uv], shape_hw) if fields else None,
+    )
+    return view, uv

@@ -5,21 +5,14 @@ import numpy as np
 from experiments import locref_candidates as lc
 from mvpose_jax.detector import votes
 from mvpose_jax.pictorial import PSConfig, toy
-from mvpose_jax.pictorial.training_views import TrainView
 from mvpose_jax.pipeline import adapt
 from mvpose_jax.pipeline.adapt import ViewData
 from mvpose_jax.skeleton import NUM_JOINTS
 
 
 def _view():
-    cam = toy.toy_camera()
-    xyz = toy.toy_person([0.0, -200.0, 2500.0])
-    uv = toy.project_np(cam, xyz)
-    scores = toy.score_maps([uv], (30, 40))
-    depth = toy.scene_depth(cam, [xyz])
-    fields = toy.limb_fields([uv], (30, 40))
-    kp = np.concatenate([uv, np.ones((NUM_JOINTS, 1))], 1)[None]
-    return ViewData(1, 0, 0, TrainView(scores, depth, cam, kp, fields)), uv
+    view, uv = toy.one_person_view((30, 40))
+    return ViewData(1, 0, 0, view), uv
 
 
 def test_every_joint_of_a_clean_view_has_a_candidate_on_either_grid():

@@ -142,16 +142,10 @@ def test_benchmark_times_the_pipeline_with_and_without_the_limb_term():
 
 def test_truth_limb_fields_are_the_training_targets_of_the_views_people():
     from mvpose_jax.pictorial import toy
-    from mvpose_jax.pictorial.training_views import TrainView
     from mvpose_jax.skeleton import NUM_JOINTS
 
-    cam = toy.toy_camera()
-    xyz = toy.toy_person([0.0, -200.0, 2500.0])
-    uv = toy.project_np(cam, xyz)
-    scores = toy.score_maps([uv], (30, 40))
-    depth = toy.scene_depth(cam, [xyz])
-    kp = np.concatenate([uv, np.ones((NUM_JOINTS, 1))], 1)[None]
-    view = adapt.ViewData(1, 0, 0, TrainView(scores, depth, cam, kp))
+    train, uv = toy.one_person_view((30, 40), fields=False)
+    view = adapt.ViewData(1, 0, 0, train)
     (got,) = adapt.with_truth_limb_fields([view], 1.0, 8.0)
     want = toy.limb_fields([uv], (30, 40), width_px=8.0)
     assert got.train.limb_fields.shape == (detector.NUM_LIMBS, 2, 30, 40)
@@ -162,7 +156,8 @@ def test_truth_limb_fields_are_the_training_targets_of_the_views_people():
     np.testing.assert_array_equal(
         half.train.limb_fields, toy.limb_fields([uv * 0.5], (30, 40), width_px=4.0)
     )
-    empty = adapt.ViewData(2, 0, 0, TrainView(scores, depth, cam, np.zeros((0, NUM_JOINTS, 3))))
+    nobody = dataclasses.replace(train, keypoints=np.zeros((0, NUM_JOINTS, 3)))
+    empty = adapt.ViewData(2, 0, 0, nobody)
     (none,) = adapt.with_truth_limb_fields([empty], 1.0, 8.0)
     assert none.train.limb_fields.shape == (detector.NUM_LIMBS, 2, 30, 40)
     assert not none.train.limb_fields.any()
