@@ -103,7 +103,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # as is). RGB-D: K = 8. On the val rigs at min_score 0.02 its parts have 3 candidates
     # (median, 7 at the 99th percentile, 10 at most; 0.2 % of parts more than 8), and 3DPS
     # gives 74.6 val PCK at K = 8 as at 12, at the same operating point, in 0.7x the
-    # single-view time. RGB and depth keep 12: 30 % / 18 % of their parts have more than 8.
+    # single-view time; with the detector at input scale 0.7, 1.1 % of parts have more than
+    # 8 and K = 8 gives the val PCK of K = 12 (75.6). RGB and depth keep 12: 30 % / 18 % of
+    # their parts have more than 8.
     c.pictorial_by_modality = ml_collections.ConfigDict(dict(rgbd=dict(num_candidates=8)))
     if smoke:
         c.pictorial.num_types = 2

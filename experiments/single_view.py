@@ -22,6 +22,7 @@ that its candidates allow.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import pathlib
 import time
@@ -46,6 +47,7 @@ from experiments.table1_report import (
 from mvpose_jax import detector, evaluate
 from mvpose_jax.data import mvor, synthetic
 from mvpose_jax.data.shards import dataset_paths, read_manifest
+from mvpose_jax.detector.targets import DEFAULT_LIMB_WIDTH
 from mvpose_jax.files import write_json
 from mvpose_jax.pictorial.config import DECODINGS, PSConfig
 from mvpose_jax.pictorial.model import argmax_params, save_params
@@ -122,15 +124,14 @@ def setting_views(setting: str, views: ModalityViews) -> ModalityViews:
     if source == "detector":
         return views
     if source == "truth":
-
-        def drop(v):
-            return adapt.with_truth_limb_fields(v, views.scale, views.limb_width_px)
-
+        swap = functools.partial(
+            adapt.with_truth_limb_fields, scale=views.scale, width_px=views.limb_width_px
+        )
     else:
-        drop = adapt.without_limb_fields
-    extra = {k: (drop(v), a, r) for k, (v, a, r) in views.extra.items()}
+        swap = adapt.without_limb_fields
+    extra = {k: (swap(v), a, r) for k, (v, a, r) in views.extra.items()}
     return dataclasses.replace(
-        views, train=drop(views.train), val=drop(views.val), test=drop(views.test), extra=extra
+        views, train=swap(views.train), val=swap(views.val), test=swap(views.test), extra=extra
     )
 
 
@@ -250,8 +251,8 @@ class ModalityViews:
     extra: dict
     sample_ids: list[int]
     provenance: dict
-    scale: float = 1.0  # the detector's input scale
-    limb_width_px: float = 16.0  # its recipe's limb half-width, network-input pixels
+    scale: float  # the detector's input scale
+    limb_width_px: float  # its recipe's limb half-width, network-input pixels
 
 
 def choose_operating_point(params, views: ModalityViews, config):
@@ -285,7 +286,7 @@ def run_one_setting(setting, base: PSConfig, views: ModalityViews, config):
     params, op = choose_operating_point(params, views, config)
     if (
         config.ship_dir
-        and setting_options(setting) == (None, True)
+        and setting_decoding(setting) is None
         and setting_limbs(setting) == "detector"
     ):
         ship_setting(setting, params, hist, views, config, op)
@@ -547,7 +548,7 @@ def _modality_views(modality, config, datasets, extra, sample_ids, ann):
         sample_ids,
         {"detector": det_dir, "annotations": ann, "data": _data_description(config)},
         scale=scale,
-        limb_width_px=float(dcfg.get("train", {}).get("limb_width", 16.0)),
+        limb_width_px=float(dcfg.get("train", {}).get("limb_width", DEFAULT_LIMB_WIDTH)),
     )
     return views, scale
 

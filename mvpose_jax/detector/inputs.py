@@ -103,19 +103,15 @@ def normalize_depth(depth: np.ndarray, norm: str = "metres", ref_mm=None) -> np.
 
 
 def _write_color(img: np.ndarray, dst: np.ndarray) -> None:
-    """:func:`normalize_color` of a (h, w, 3) uint8 image into the first three channels of
-    ``dst``, a contiguous (h, w, C) float32 slot: for C = 4 the table lookup writes all four
-    channels in one contiguous pass (the fourth is overwritten by depth afterwards), which
-    is faster than a strided copy into three of them."""
-    if img.dtype != np.uint8:
-        dst[..., :3] = _color_formula(img)
-        return
-    img = np.ascontiguousarray(img)
-    if dst.shape[-1] == 4:
-        rgba = cv2.cvtColor(img, cv2.COLOR_RGB2RGBA)
+    """:func:`normalize_color` of a (h, w, 3) image into the first three channels of
+    ``dst``, a contiguous (h, w, C) float32 slot. For uint8 RGB-D input (C = 4) the table
+    lookup writes all four channels in one contiguous pass (the fourth is overwritten by
+    depth afterwards), which is faster than a strided copy into three of them."""
+    if dst.shape[-1] == 4 and img.dtype == np.uint8:
+        rgba = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2RGBA)
         cv2.LUT(rgba.reshape(-1, 1, 4), _COLOR_LUT4, dst=dst.reshape(-1, 1, 4))
     else:
-        cv2.LUT(img.reshape(-1, 1, 3), _COLOR_LUT, dst=dst.reshape(-1, 1, 3))
+        dst[..., :3] = normalize_color(img)
 
 
 def _stack(arrs, name: str, ndim_one: int) -> np.ndarray:

@@ -11,6 +11,10 @@ from mvpose_jax.detector.inputs import CELL_OFFSET
 from mvpose_jax.detector.model import OUTPUT_STRIDE
 from mvpose_jax.skeleton import FLIP_PERM, NUM_JOINTS, TREE_EDGES
 
+#: limb half-width (network-input pixels) of the limb-field targets when a recipe names
+#: none (``config.train.limb_width``).
+DEFAULT_LIMB_WIDTH = 8.0
+
 _EDGE_PARENT = np.array([a for a, _ in TREE_EDGES], np.int32)
 _EDGE_CHILD = np.array([b for _, b in TREE_EDGES], np.int32)
 #: limb e of a mirrored image is limb LIMB_FLIP_PERM[e] of the original (left <-> right).

@@ -50,6 +50,7 @@ from mvpose_jax.detector.state import (
     make_optimizer,
 )
 from mvpose_jax.detector.targets import (
+    DEFAULT_LIMB_WIDTH,
     batch_limb_targets,
     batch_targets,
     detector_loss,
@@ -91,7 +92,7 @@ def make_train_step(graphdef, config, mesh: jax.sharding.Mesh):
     locref_weight = float(config.train.locref_weight)
     limbs = bool(config.model.get("limb_fields", False))
     limb_weight = float(config.train.get("limb_weight", 1.0))
-    limb_width = float(config.train.get("limb_width", 8.0))
+    limb_width = float(config.train.get("limb_width", DEFAULT_LIMB_WIDTH))
     repl = NamedSharding(mesh, P())
 
     def step_fn(state, images, keypoints, data_state):
